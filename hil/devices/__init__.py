@@ -1,0 +1,1 @@
+"""Device emulators that speak only CAN and MAVLink: ``python -m hil.devices.<name> --help``."""
