@@ -1,0 +1,106 @@
+"""Navigation math (models/navigation.py) and the WaypointNavigator system."""
+import math
+
+import numpy as np
+import pytest
+
+from evloc_drake.models import navigation as nav
+
+
+@pytest.mark.parametrize("name", sorted(nav.PATHS))
+def test_paths_dense_closed_positive_quadrant(name):
+    p = nav.make_path(name)
+    assert p.ndim == 2 and p.shape[1] == 2 and p.shape[0] > 500
+    steps = np.linalg.norm(np.diff(np.vstack([p, p[:1]]), axis=0), axis=1)
+    assert steps.max() < 0.0101 and steps.min() > 0.003       # 1 cm by arc length (chords at corners)
+    assert np.isclose(np.median(steps), 0.01, rtol=1e-2)
+    assert p.min() >= 0.25 - 1e-9                               # positive quadrant, camera frame
+    assert np.isclose(p.min(axis=0), 0.25, atol=1e-3).all()     # lower-left extreme at (0.25, 0.25)
+
+
+def test_make_path_errors_and_kwargs():
+    with pytest.raises(ValueError, match="allowed values.*square"):
+        nav.make_path("triangle")
+    p = nav.make_path("square", size=1.0, centre=(0.0, 0.0), spacing=0.05)
+    assert np.allclose(p[0], (-0.5, -0.5)) and len(p) == 80
+    assert np.isclose(len(nav.square()) * nav.path_spacing(nav.square()), 8.0)
+
+
+def test_start_pose_on_path():
+    p = nav.square()
+    assert np.allclose(nav.path_start_pose(p), (0.25, 0.25, 0.0))
+    assert np.allclose(nav.path_start_pose(nav.double_square())[2], math.pi / 2)
+
+
+def test_lookahead_monotone_and_cyclic():
+    p = nav.square(spacing=0.01)                                # 800 points
+    t, i = nav.lookahead_target(p, (0.25, 0.25), 0.2, 0)
+    assert i == 0 and np.allclose(t, (0.45, 0.25))
+    # progress never goes backwards even if the robot is behind its last index
+    t, i = nav.lookahead_target(p, (0.25, 0.25), 0.2, 50)
+    assert i == 50
+    # near the end of a lap the index keeps growing and the target wraps to the next lap
+    t, i = nav.lookahead_target(p, (0.25, 0.30), 0.2, 790)
+    assert i == 795 and np.allclose(t, p[(795 + 20) % 800])
+    t, i = nav.lookahead_target(p, (0.30, 0.25), 0.2, 795)
+    assert i == 805                                             # second lap, unwrapped
+    # figure eight: on the shared edge the branch follows the progress, not the other pass
+    d = nav.double_square()
+    _, i1 = nav.lookahead_target(d, d[50], 0.2, 40)
+    assert i1 == 50
+    _, i2 = nav.lookahead_target(d, d[450], 0.2, 440)
+    assert i2 == 450                                             # same point as index 50 twice
+
+
+def test_pure_pursuit_differential():
+    pose = (0.0, 0.0, 0.0)
+    vL, vR = nav.pure_pursuit_differential(pose, (0.2, 0.0), 0.13, 0.148)
+    assert np.isclose(vL, 0.13) and np.isclose(vR, 0.13)
+    vL, vR = nav.pure_pursuit_differential(pose, (0.2, 0.2), 0.13, 0.148)   # target on the left
+    assert vR > vL
+    ld = math.hypot(0.2, 0.2)
+    w = 2 * 0.13 * math.sin(math.pi / 4) / ld
+    assert np.isclose(0.5 * (vL + vR), 0.13 * math.cos(math.pi / 4))
+    assert np.isclose((vR - vL) / 0.148, w)
+    vL, vR = nav.pure_pursuit_differential(pose, (-0.2, -0.01), 0.13, 0.148)  # behind: spin
+    assert np.isclose(vL + vR, 0.0) and vR < 0
+
+
+def test_pure_pursuit_ackermann():
+    v, s = nav.pure_pursuit_ackermann((0, 0, 0), (0.3, 0.0), 0.13, 0.167, 0.6)
+    assert np.isclose(v, 0.13) and s == 0.0
+    v, s = nav.pure_pursuit_ackermann((0, 0, 0), (0.0, -0.3), 0.13, 0.167, 0.6)
+    assert s == -0.6
+    v, s = nav.pure_pursuit_ackermann((0, 0, math.pi / 2), (0.01, 0.3), 0.13, 0.167, 0.6)
+    assert -0.6 < s < 0                                          # target slightly to the right
+
+
+def test_pid_antiwindup_and_saturation():
+    g = nav.PidGains(kp=10.0, ki=50.0, kff=0.0)
+    st = nav.PidState()
+    for _ in range(200):                                         # unreachable reference
+        u, st, e = nav.pid_step(st, [100.0, -100.0], [0.0, 0.0], 0.05, g)
+    assert np.allclose(u, [100.0, -100.0])
+    assert np.all(np.abs(st.integral) < 2.5)                     # integral did not wind up
+    u, st2, e = nav.pid_step(st, [0.0, 0.0], [0.0, 0.0], 0.05, g)
+    assert np.all(np.abs(u) <= 100.0)
+    # unsaturated: PI arithmetic by hand
+    st = nav.PidState()
+    u, st, e = nav.pid_step(st, [1.0, 2.0], [0.5, 2.5], 0.05, nav.PidGains(kp=2, ki=10, kd=0, kff=1))
+    assert np.allclose(e, [0.5, -0.5])
+    assert np.allclose(u, [1 + 2 * 0.5 + 10 * 0.025, 2 - 2 * 0.5 - 10 * 0.025])
+
+
+def test_pid_scalar_matches_vector():
+    g = nav.PidGains(kp=6.0, ki=48.0, kd=0.3)
+    st = nav.PidState()
+    I, ep = [0.0, 0.0], [0.0, 0.0]
+    rng = np.random.default_rng(3)
+    for _ in range(100):
+        ref = rng.normal(0, 8, 2)
+        meas = rng.normal(0, 8, 2)
+        u, st, e = nav.pid_step(st, ref, meas, 0.05, g)
+        for j in range(2):
+            uj, I[j], ej = nav.pid_step_scalar(I[j], ep[j], ref[j], meas[j], 0.05, g)
+            ep[j] = ej
+            assert np.isclose(uj, u[j]) and np.isclose(ej, e[j]) and np.isclose(I[j], st.integral[j])
