@@ -1,0 +1,211 @@
+"""``evloc`` command line: run a diagram file, sweep a parameter, drive the HIL bridge.
+
+    evloc run [FILE] [--set key=value ...] [--out DIR] [--jobs N]
+    evloc sweep FILE --param P --values V1 V2 ... [--seeds N] [--jobs N] [--scheduler ADDRESS]
+    evloc hil run FILE --can INTERFACE:CHANNEL --mavlink URL
+    evloc hil replay FILE --can-log LOG --mavlink-log TLOG
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_DIAGRAM = "differential_square_30min.yaml"
+
+
+def diagram_path(name):
+    """A diagram file: a path, or a name in ./diagrams, or one shipped with the package."""
+    if name is None:
+        name = DEFAULT_DIAGRAM
+    p = Path(name)
+    if p.exists():
+        return p
+    for base in (Path.cwd() / "diagrams", Path(__file__).resolve().parent / "diagrams",
+                 Path(__file__).resolve().parent.parent / "diagrams"):
+        for cand in (base / name, base / f"{name}.yaml"):
+            if cand.exists():
+                return cand
+    from evloc_drake.scenarios.config import ConfigError
+    raise ConfigError(f"diagram file {name!r} not found (looked in ., ./diagrams and the installed diagrams)")
+
+
+def _run_one(args):
+    label, scenario, progress = args
+    from evloc_drake.scenarios.builder import run_scenario
+    return run_scenario(scenario, label=label, progress=progress)
+
+
+def _map(fn, items, jobs):
+    if jobs <= 1 or len(items) <= 1:
+        return [fn(i) for i in items]
+    with ProcessPoolExecutor(max_workers=jobs) as ex:
+        return list(ex.map(fn, items))
+
+
+def _jobs(n):
+    return max(1, n if n else min(os.cpu_count() or 1, 2))
+
+
+def cmd_run(ns):
+    from evloc_drake.analysis import metrics, plots
+    from evloc_drake.scenarios.config import load_experiment, variant_scenarios
+    exp = load_experiment(diagram_path(ns.file))
+    runs = variant_scenarios(exp, ns.set)
+    out = Path(ns.out)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = _jobs(ns.jobs)
+    print(f"{exp.title or exp.scenario.name}: {len(runs)} run(s) of {runs[0][1].duration:g} s simulated, "
+          f"{jobs} process(es)", file=sys.stderr)
+    results = _map(_run_one, [(label, sc, jobs == 1) for label, sc in runs], jobs)
+    rows = [r.metrics for r in results]
+    if exp.reference:
+        metrics.add_improvement(rows, exp.reference)
+    print(exp.title)
+    print(metrics.format_table(rows))
+    print()
+    for r in results:
+        print(f"{r.label}: {r.scenario.duration:g} s simulated in {r.wall_time:.2f} s wall "
+              f"({r.realtime_factor:.0f}x real time); rejected z_v {int(r.stats[-1, 1])}, "
+              f"global corrections {int(r.stats[-1, 4])}")
+    lim = runs[0][1].trigger.ra_lim
+    plots.trajectory(results, out / "trajectory.png", max_time=min(r.scenario.duration for r in results))
+    plots.trajectory(results, out / "trajectory_first_lap.png", max_time=60.0)
+    plots.ra_over_time(results, out / "ra.png", ra_lim=lim, max_time=120.0)
+    plots.error_over_time(results, out / "error.png")
+    (out / "results.json").write_text(json.dumps([r.metrics.as_dict() for r in results], indent=1))
+    print(f"plots and results.json written to {out}/")
+    return 0
+
+
+def _sweep_point(args):
+    label, scenario = args
+    from evloc_drake.scenarios.builder import run_scenario
+    r = run_scenario(scenario, label=label)
+    return label, scenario.seed, r.metrics.as_dict()
+
+
+def sweep_runs(exp, param, values, seeds, extra=None):
+    from evloc_drake.scenarios.config import apply_overrides
+    items = []
+    for v in values:
+        for s in range(seeds):
+            sc = apply_overrides(exp.scenario, list(extra or []) + [f"{param}={v}",
+                                                                      f"seed={exp.scenario.seed + s}"])
+            items.append((f"{param}={v}", sc))
+    return items
+
+
+def cmd_sweep(ns):
+    from evloc_drake.analysis import metrics, plots
+    from evloc_drake.scenarios.config import load_experiment
+    exp = load_experiment(diagram_path(ns.file))
+    param = ns.param or exp.sweep.param
+    values = ns.values or exp.sweep.values
+    seeds = ns.seeds or exp.sweep.seeds
+    if not param or not values:
+        from evloc_drake.scenarios.config import ConfigError
+        raise ConfigError("sweep needs --param and --values (or a sweep: section in the diagram file)")
+    items = sweep_runs(exp, param, values, seeds, ns.set)
+    print(f"sweep {param} over {len(values)} values x {seeds} seeds = {len(items)} runs", file=sys.stderr)
+    if ns.scheduler:
+        from dask.distributed import Client
+        client = Client(ns.scheduler)
+        results = client.gather(client.map(_sweep_point, items, pure=False))
+    else:
+        results = []
+        jobs = _jobs(ns.jobs)
+        with ProcessPoolExecutor(max_workers=jobs) as ex:
+            for i, res in enumerate(ex.map(_sweep_point, items), 1):
+                results.append(res)
+                sys.stderr.write(f"\r{i}/{len(items)} runs done")
+                sys.stderr.flush()
+        sys.stderr.write("\n")
+    table = sweep_table(values, seeds, results, param)
+    print(table["text"])
+    out = Path(ns.out)
+    out.mkdir(parents=True, exist_ok=True)
+    plots.sweep(table["values"], table["error_mean"], table["queries_mean"], out / "sweep.png", param=param,
+                error_std=table["error_std"], query_std=table["queries_std"])
+    (out / "sweep.json").write_text(json.dumps({k: v for k, v in table.items() if k != "text"}, indent=1))
+    print(f"Spearman rho (value, queries) = {table['rho_queries']:.3f}; (value, error %) = "
+          f"{table['rho_error']:.3f}")
+    print(f"plot written to {out}/sweep.png")
+    return 0
+
+
+def sweep_table(values, seeds, results, param):
+    from evloc_drake.analysis import metrics
+    by = {}
+    for label, seed, m in results:
+        by.setdefault(label, []).append(m)
+    rows, em, es, qm, qs = [], [], [], [], []
+    for v in values:
+        ms = by[f"{param}={v}"]
+        e = np.array([m["error_pct"] for m in ms])
+        q = np.array([m["global_queries"] for m in ms])
+        rm = np.array([m["rmse"] for m in ms])
+        em.append(float(e.mean())); es.append(float(e.std())); qm.append(float(q.mean())); qs.append(float(q.std()))
+        rows.append(f"{v:>10g}  {e.mean():9.3f}  {e.std():7.3f}  {q.mean():9.1f}  {q.std():7.1f}  {rm.mean():8.4f}")
+    head = f"{param:>10}  {'error %':>9}  {'sd':>7}  {'queries':>9}  {'sd':>7}  {'RMSE m':>8}"
+    text = "\n".join([head, "-" * len(head)] + rows)
+    return dict(text=text, values=[float(v) for v in values], error_mean=em, error_std=es, queries_mean=qm,
+                queries_std=qs, rho_queries=metrics.spearman_rho(values, qm),
+                rho_error=metrics.spearman_rho(values, em), seeds=seeds)
+
+
+def cmd_hil(ns):
+    from evloc_drake.bridge import hil_cli
+    return hil_cli.main(ns)
+
+
+def build_parser():
+    p = argparse.ArgumentParser(prog="evloc", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="simulate a diagram file and print its result table")
+    r.add_argument("file", nargs="?", default=None, help=f"diagram YAML (default: {DEFAULT_DIAGRAM})")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a field")
+    r.add_argument("--out", default="out", help="folder for PNG plots and results.json")
+    r.add_argument("--jobs", type=int, default=0, help="parallel processes (default: up to 2)")
+    r.set_defaults(fn=cmd_run)
+    s = sub.add_parser("sweep", help="run variants of a diagram in parallel and plot the trade-off")
+    s.add_argument("file")
+    s.add_argument("--param", default=None, help="field to sweep, e.g. trigger.ra_lim")
+    s.add_argument("--values", nargs="+", type=float, default=None)
+    s.add_argument("--seeds", type=int, default=0, help="seeds per value")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    s.add_argument("--jobs", type=int, default=0)
+    s.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://127.0.0.1:8786")
+    s.add_argument("--out", default="out")
+    s.set_defaults(fn=cmd_sweep)
+    h = sub.add_parser("hil", help="hardware-in-the-loop bridge")
+    h.add_argument("action", choices=["run", "replay"])
+    h.add_argument("file", nargs="?", default=None)
+    h.add_argument("--can", default=None, help="INTERFACE:CHANNEL, e.g. remote:ws://127.0.0.1:54701/")
+    h.add_argument("--mavlink", default=None, help="pymavlink URL, e.g. udpin:127.0.0.1:14550")
+    h.add_argument("--duration", type=float, default=60.0)
+    h.add_argument("--record", default=None, help="folder to record the CAN log and MAVLink tlog into")
+    h.add_argument("--can-log", default=None)
+    h.add_argument("--mavlink-log", default=None)
+    h.add_argument("--out", default="out")
+    h.set_defaults(fn=cmd_hil)
+    return p
+
+
+def main(argv=None):
+    from evloc_drake.scenarios.config import ConfigError
+    ns = build_parser().parse_args(argv)
+    try:
+        return ns.fn(ns)
+    except ConfigError as e:
+        print(f"evloc: configuration error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

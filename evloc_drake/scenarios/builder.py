@@ -1,0 +1,257 @@
+"""Turn a :class:`~evloc_drake.scenarios.config.Scenario` into Drake diagrams.
+
+Two halves, following the station pattern of Drake's manipulation examples:
+
+* :func:`make_estimator` — the robot-side estimator as one sub-diagram with the same named ports in
+  simulation, replay and over the HIL bridge: inputs ``u``, ``z_v``, ``global_reply``,
+  ``control_error``, ``n_sat``; outputs ``estimate``, ``pose_velocity``, ``pose_covariance``,
+  ``covariance``, ``stats``, ``request``, ``ra``.
+* :func:`build_simulation` — plant, sensors, navigation, global sensor and link around that estimator,
+  with loggers. :func:`run_scenario` simulates it and returns logs and metrics.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
+
+from evloc_drake.analysis import metrics
+from evloc_drake.estimation.qr_tables import default_qr
+from evloc_drake.estimation.variants import make_filter
+from evloc_drake.models import params as P
+from evloc_drake.scenarios.config import Scenario
+from evloc_drake.systems.filters import SI, LocalizationFilter
+from evloc_drake.systems.link import MEASUREMENT_SIZE, GlobalSensorLink, LinkTiming
+from evloc_drake.systems import triggers as T
+
+
+def robot_params(scenario: Scenario, assumed: bool):
+    """The true robot (assumed=False) or the robot as its calibration believes it to be."""
+    base = P.DIFFERENTIAL_NXT if scenario.robot.kind == "differential" else P.ACKERMANN_NXT
+    if not assumed:
+        return base
+    r = base.wheel_radius * (1.0 + scenario.robot.wheel_radius_error)
+    if scenario.robot.kind == "differential":
+        return P.DifferentialParams(body_width=base.body_width, body_length=base.body_length,
+                                    wheel_track=base.wheel_track * (1.0 + scenario.robot.track_error),
+                                    wheel_radius=r)
+    return P.AckermannParams(b=base.b, c=base.c, wheelbase=base.wheelbase * (1.0 + scenario.robot.track_error),
+                             wheel_radius=r, max_steer=base.max_steer)
+
+
+def make_kernel(scenario: Scenario):
+    """The filter kernel named in the scenario, with Table 8.1/8.2 Q/R and the YAML overrides."""
+    f = scenario.filter
+    qr = default_qr(f.name)
+    qr = {k: (np.array(v, float) if v is not None else None) for k, v in qr.items()}
+    if f.Q:
+        qr["Q"] = np.diag(f.Q)
+    if f.R_v:
+        qr["R_v"] = np.diag(f.R_v)
+    if f.R_p:
+        qr["R_p"] = np.diag(f.R_p)
+    if qr.get("Q") is not None:
+        qr["Q"] = qr["Q"] * f.q_scale
+    for k in ("R_v", "R_p"):
+        if qr.get(k) is not None:
+            qr[k] = qr[k] * f.r_scale
+    kernel = make_filter(f.name, robot_params(scenario, assumed=True), scenario.Ts, qr)
+    return kernel, qr
+
+
+def make_estimator(scenario: Scenario, kernel=None, qr=None):
+    """The estimator sub-diagram: filter + event trigger chain (see module docstring for ports)."""
+    if kernel is None:
+        kernel, qr = make_kernel(scenario)
+    b = DiagramBuilder()
+    x0 = initial_estimate(scenario, kernel)
+    P0 = qr.get("P0") if qr and qr.get("P0") is not None else np.eye(kernel.n) * 1e-6
+    correction = scenario.filter.correction if scenario.global_sensor != "none" else "none"
+    if scenario.trigger.kind == "none":
+        correction = "none"
+    filt = b.AddNamedSystem("filter", LocalizationFilter(
+        kernel, scenario.Ts, x0, P0, correction=correction,
+        delay_compensation=scenario.filter.delay_compensation, R_p=qr.get("R_p") if qr else None))
+    trig = scenario.trigger
+    area = robot_params(scenario, assumed=False).area
+    if trig.kind == "ellipse":
+        ev = b.AddNamedSystem("ellipse_event", T.EllipseAreaTrigger(area, trig.ra_lim))
+    elif trig.kind == "trace":
+        ev = b.AddNamedSystem("trace_event", T.TraceTrigger(trig.trace_lim))
+    elif trig.kind == "periodic":
+        ev = b.AddNamedSystem("periodic_event", T.PeriodicTrigger(trig.period, scenario.Ts))
+    else:
+        ev = b.AddNamedSystem("no_event", _Constant0())
+    if trig.kind in ("ellipse", "trace"):
+        b.Connect(filt.GetOutputPort("pose_covariance"), ev.GetInputPort("pose_covariance"))
+    # the ratio R_A is always reported, whatever fires the request
+    ra = ev if trig.kind == "ellipse" else b.AddNamedSystem("ra_monitor", T.EllipseAreaTrigger(area, 1e300))
+    if ra is not ev:
+        b.Connect(filt.GetOutputPort("pose_covariance"), ra.GetInputPort("pose_covariance"))
+    request = ev.GetOutputPort("request")
+    if scenario.global_sensor == "gps":
+        gate = b.AddNamedSystem("gps_gate", T.GpsGate(trig.n_sat_min))
+        b.Connect(request, gate.GetInputPort("request"))
+        b.ExportInput(gate.GetInputPort("n_sat"), "n_sat")
+        request = gate.GetOutputPort("request")
+    if trig.abrupt_motion and trig.kind != "none":
+        gate = b.AddNamedSystem("abrupt_motion", T.AbruptMotionInhibit(trig.abrupt_threshold,
+                                                                        trig.abrupt_holdoff, scenario.Ts))
+        b.Connect(request, gate.GetInputPort("request"))
+        b.ExportInput(gate.GetInputPort("control_error"), "control_error")
+        request = gate.GetOutputPort("request")
+    if filt.u_dim > 0:
+        b.ExportInput(filt.GetInputPort("u"), "u")
+    b.ExportInput(filt.GetInputPort("z_v"), "z_v")
+    b.ExportInput(filt.GetInputPort("global_reply"), "global_reply")
+    for name in ("estimate", "pose_velocity", "pose_covariance", "covariance", "stats"):
+        b.ExportOutput(filt.GetOutputPort(name), name)
+    b.ExportOutput(request, "request")
+    b.ExportOutput(ra.GetOutputPort("ra"), "ra")
+    d = b.Build()
+    d.set_name("estimator")
+    return d, filt
+
+
+class _Constant0(T.TriggerLogic):
+    """A trigger that never fires (local-only filters)."""
+
+    def __init__(self):
+        super().__init__(0, "or")
+
+
+def initial_estimate(scenario: Scenario, kernel):
+    """Kernel state with the robot's known start pose and zero velocity."""
+    x0 = np.zeros(kernel.n)
+    i = kernel.pose_index
+    x0[i[0]], x0[i[1]], x0[i[2]] = scenario.robot.x0
+    return x0
+
+
+@dataclass
+class SimulationHandles:
+    diagram: object
+    estimator: object
+    filter: object
+    loggers: dict = field(default_factory=dict)
+    systems: dict = field(default_factory=dict)
+
+
+def _world_systems(scenario: Scenario):
+    """Plant, sensor suite, navigator and global sensor for a scenario (import here: optional parts)."""
+    from evloc_drake.scenarios import world
+    return world.make_world(scenario)
+
+
+def build_simulation(scenario: Scenario) -> SimulationHandles:
+    kernel, qr = make_kernel(scenario)
+    b = DiagramBuilder()
+    est_diagram, filt = make_estimator(scenario, kernel, qr)
+    est = b.AddNamedSystem("estimator", est_diagram)
+    w = _world_systems(scenario)
+    for name, sys_ in w.systems.items():
+        b.AddNamedSystem(name, sys_)
+    w.connect(b, est, kernel)
+    link = None
+    if scenario.global_sensor != "none":
+        timing = LinkTiming.preset(scenario.link.kind, latency=scenario.link.latency, jitter=scenario.link.jitter,
+                                   loss=scenario.link.loss, bitrate=scenario.link.bitrate,
+                                   timeout=scenario.link.timeout)
+        link = b.AddNamedSystem("link", GlobalSensorLink(timing, seed=scenario.seed * 1000 + 7, Ts=scenario.Ts))
+        b.Connect(est.GetOutputPort("request"), link.GetInputPort("request"))
+        b.Connect(est.GetOutputPort("pose_velocity"), link.GetInputPort("pose_velocity"))
+        b.Connect(w.measurement_port, link.GetInputPort("measurement"))
+        b.Connect(link.GetOutputPort("global_reply"), est.GetInputPort("global_reply"))
+    else:
+        from evloc_drake.systems.link import REPLY_SIZE
+        zero = b.AddNamedSystem("no_global", ConstantVectorSource(np.zeros(REPLY_SIZE)))
+        b.Connect(zero.get_output_port(), est.GetInputPort("global_reply"))
+    lp = scenario.log_period
+    loggers = {
+        "truth": LogVectorOutput(w.truth_port, b, lp),
+        "estimate": LogVectorOutput(est.GetOutputPort("pose_velocity"), b, lp),
+        "pose_covariance": LogVectorOutput(est.GetOutputPort("pose_covariance"), b, lp),
+        "ra": LogVectorOutput(est.GetOutputPort("ra"), b, lp),
+        "stats": LogVectorOutput(est.GetOutputPort("stats"), b, lp),
+    }
+    if link is not None:
+        loggers["link"] = LogVectorOutput(link.GetOutputPort("link_stats"), b, lp)
+    d = b.Build()
+    return SimulationHandles(d, est, filt, loggers, dict(w.systems, link=link))
+
+
+@dataclass
+class RunResult:
+    label: str
+    scenario: Scenario
+    t: np.ndarray
+    truth: np.ndarray          # (N, 3+) true pose
+    estimate: np.ndarray       # (N, 5) x, y, theta, vx_W, vy_W
+    pose_cov: np.ndarray       # (N, 3, 3)
+    ra: np.ndarray             # (N,)
+    stats: np.ndarray          # (N, STATS_SIZE)
+    link: np.ndarray           # (N, 6) or empty
+    wall_time: float
+    metrics: metrics.RunMetrics = None
+
+    @property
+    def realtime_factor(self):
+        return self.scenario.duration / self.wall_time if self.wall_time > 0 else float("inf")
+
+    def event_times(self):
+        """Times at which a global correction was applied."""
+        c = self.stats[:, SI["global_corrections"]]
+        idx = np.nonzero(np.diff(c) > 0)[0] + 1
+        return self.t[idx]
+
+
+def _progress(label, frac, t0, stream):
+    width = 30
+    n = int(frac * width)
+    el = time.perf_counter() - t0
+    stream.write(f"\r{label[:24]:<24} [{'#' * n}{'.' * (width - n)}] {100 * frac:5.1f}% {el:6.1f}s")
+    stream.flush()
+
+
+def run_scenario(scenario: Scenario, label=None, progress=False, chunks=50) -> RunResult:
+    """Simulate one scenario with Drake's Simulator; progress bar on stderr when asked."""
+    label = label or scenario.name
+    h = build_simulation(scenario)
+    sim = Simulator(h.diagram)
+    sim.set_publish_every_time_step(False)
+    sim.Initialize()
+    t0 = time.perf_counter()
+    for i in range(1, chunks + 1):
+        sim.AdvanceTo(scenario.duration * i / chunks)
+        if progress:
+            _progress(label, i / chunks, t0, sys.stderr)
+    wall = time.perf_counter() - t0
+    if progress:
+        sys.stderr.write("\n")
+    ctx = sim.get_context()
+
+    def log(name):
+        lg = h.loggers[name].FindLog(ctx)
+        return lg.sample_times(), lg.data().T
+
+    t, truth = log("truth")
+    _, est = log("estimate")
+    _, pc = log("pose_covariance")
+    _, ra = log("ra")
+    _, st = log("stats")
+    link = log("link")[1] if "link" in h.loggers else np.zeros((len(t), 6))
+    n = min(len(t), len(est))
+    res = RunResult(label, scenario, t[:n], truth[:n], est[:n], pc[:n].reshape(-1, 3, 3), ra[:n, 0], st[:n],
+                    link[:n], wall)
+    queries = int(link[-1, 0]) if len(link) else 0
+    nbytes = int(link[-1, 3]) if len(link) else 0
+    origin = (0.0, 0.0)
+    res.metrics = metrics.run_metrics(label, res.t, res.truth[:, :3], res.estimate[:, :3], res.pose_cov,
+                                      global_queries=queries, link_bytes=nbytes, origin=origin)
+    return res

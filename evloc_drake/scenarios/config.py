@@ -1,0 +1,317 @@
+"""Typed scenario configuration, loaded from YAML with Drake's ``yaml_load_typed``.
+
+A diagram file is an :class:`Experiment`: a base :class:`Scenario` plus named variants, each a list
+of ``key=value`` overrides in the same syntax as ``evloc run --set``. Every value is checked at load
+time; a bad value raises :class:`ConfigError` naming the field, the value and what is allowed.
+"""
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import List, Optional
+
+import yaml
+from pydrake.common.yaml import yaml_load_typed
+
+
+class ConfigError(ValueError):
+    """A configuration value outside what is allowed; the message names field, value and range."""
+
+
+@dataclass
+class RobotConfig:
+    kind: str = "differential"          # differential | ackermann
+    wheel_radius_error: float = 0.01    # relative calibration error of the radius the robot assumes
+    track_error: float = 0.02           # relative error of the wheel track (or wheelbase) it assumes
+    x0: List[float] = field(default_factory=lambda: [0.25, 0.25, 0.0])
+
+
+@dataclass
+class SensorsConfig:
+    encoder_counts_per_rev: int = 360
+    gyro_noise: float = 0.02            # rad/s, 1 sigma
+    gyro_bias: float = 0.004            # rad/s constant bias left after the static calibration
+    gyro_bias_walk: float = 0.0         # rad/s/sqrt(s)
+    compass_noise: float = 0.03         # rad, 1 sigma on the heading reading
+    compass_distortion: float = 0.03    # rad, amplitude of the heading-dependent distortion
+    accel_noise: float = 0.02           # m/s^2, 1 sigma
+    accel_bias: float = 0.005           # m/s^2
+    camera_noise_xy: float = 0.01       # m, 1 sigma
+    camera_noise_theta: float = 0.005   # rad
+    camera_fps: float = 30.0
+    camera_T_cam: float = 0.05          # s, processing time
+    camera_T_cam_jitter: float = 0.01   # s
+    gps_rate: float = 5.0               # Hz
+    gps_noise: float = 0.5              # m, 1 sigma at the reference satellite count
+    gps_nsat_mean: float = 8.0
+    gps_outage_rate: float = 1.0 / 300.0   # outages per second
+    gps_outage_duration: float = 20.0   # s
+    gps_bias: float = 0.3               # m, slowly varying bias amplitude
+
+
+@dataclass
+class FilterConfig:
+    name: str = "KF2s4m"
+    correction: str = "kalman"          # kalman | simplified (eq. 8.2 with P reset) | none
+    delay_compensation: str = "thesis"  # thesis (eq. 8.1) | timestamped | none
+    q_scale: float = 1.0
+    r_scale: float = 1.0
+    Q: List[float] = field(default_factory=list)      # optional diagonal override
+    R_v: List[float] = field(default_factory=list)    # optional diagonal override
+    R_p: List[float] = field(default_factory=list)    # optional diagonal override
+
+
+@dataclass
+class TriggerConfig:
+    kind: str = "ellipse"               # ellipse | trace | periodic | none
+    ra_lim: float = 0.5                 # R_A,lim for the ellipse event (6.7)
+    trace_lim: float = 0.01             # m^2 for the trace event (6.1)
+    period: float = 0.05                # s, for the periodic trigger
+    abrupt_motion: bool = True          # inhibit while |PID error| > threshold, then hold off
+    abrupt_threshold: float = 2.0
+    abrupt_holdoff: float = 1.0         # s
+    n_sat_min: int = 6                  # GPS gate N_sat > N_sat,min (outdoor)
+
+
+@dataclass
+class LinkConfig:
+    kind: str = "bluetooth"             # bluetooth | usb
+    latency: float = 0.025              # s, one way
+    jitter: float = 0.01                # s, 1 sigma of the extra one-way delay (half-normal)
+    loss: float = 0.0                   # probability a request or reply is lost
+    bitrate: float = 115200.0           # bit/s; payload time = bytes * 8 / bitrate
+    timeout: float = 1.0                # s, give up on a lost request
+
+
+@dataclass
+class NavigationConfig:
+    path: str = "square"
+    size: float = 2.0                   # m, side of the square (or diameter)
+    origin: List[float] = field(default_factory=lambda: [0.25, 0.25])
+    speed: float = 0.14                 # m/s reference
+    lookahead: float = 0.15             # m
+
+
+@dataclass
+class Scenario:
+    name: str = "differential_square"
+    duration: float = 1800.0            # s
+    Ts: float = 0.05                    # s
+    seed: int = 1
+    global_sensor: str = "camera"       # camera | gps | none
+    log_period: float = 0.05            # s
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    sensors: SensorsConfig = field(default_factory=SensorsConfig)
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    trigger: TriggerConfig = field(default_factory=TriggerConfig)
+    link: LinkConfig = field(default_factory=LinkConfig)
+    navigation: NavigationConfig = field(default_factory=NavigationConfig)
+
+
+@dataclass
+class Variant:
+    label: str = "run"
+    set: List[str] = field(default_factory=list)
+
+
+@dataclass
+class SweepConfig:
+    param: str = ""
+    values: List[float] = field(default_factory=list)
+    seeds: int = 1
+
+
+@dataclass
+class Experiment:
+    title: str = ""
+    description: str = ""
+    reference: str = ""                 # label of the row that improvement % is measured against
+    scenario: Scenario = field(default_factory=Scenario)
+    variants: List[Variant] = field(default_factory=list)
+    sweep: SweepConfig = field(default_factory=SweepConfig)
+
+
+FILTER_NAMES = ("KF2s4m", "EKF5s4m", "EKF5s7m", "EKF7s6m", "EKF7s9m", "UKF5s4m", "UKF5s7m", "CEKF5s4m",
+                "EKF6e7m", "EKF6e4m", "EKF3e4m", "KF2e4m", "ODOMETRY", "ENCODER_KF")
+
+# field path -> (check, description of what is allowed)
+_CHOICES = {
+    "robot.kind": ("differential", "ackermann"),
+    "filter.name": FILTER_NAMES,
+    "filter.correction": ("kalman", "simplified", "none"),
+    "filter.delay_compensation": ("thesis", "timestamped", "none"),
+    "trigger.kind": ("ellipse", "trace", "periodic", "none"),
+    "link.kind": ("bluetooth", "usb"),
+    "global_sensor": ("camera", "gps", "none"),
+    "navigation.path": ("square", "double_square", "rectangle", "circle", "lemniscate", "polar_rose",
+                        "rectangular_spiral", "double_diagonal_square"),
+}
+_RANGES = {
+    "duration": (0.0, 7 * 86400.0, False), "Ts": (1e-4, 1.0, False), "log_period": (1e-4, 60.0, False),
+    "seed": (0, 2**31 - 1, True),
+    "robot.wheel_radius_error": (-0.5, 0.5, True), "robot.track_error": (-0.5, 0.5, True),
+    "filter.q_scale": (0.0, 1e6, False), "filter.r_scale": (0.0, 1e6, False),
+    "trigger.ra_lim": (0.0, 1e6, False), "trigger.trace_lim": (0.0, 1e6, False),
+    "trigger.period": (1e-4, 1e6, False), "trigger.abrupt_threshold": (0.0, 1e6, False),
+    "trigger.abrupt_holdoff": (0.0, 60.0, True), "trigger.n_sat_min": (0, 64, True),
+    "link.latency": (0.0, 10.0, True), "link.jitter": (0.0, 10.0, True), "link.loss": (0.0, 1.0, True),
+    "link.bitrate": (1.0, 1e10, False), "link.timeout": (1e-3, 60.0, False),
+    "navigation.size": (0.05, 1e4, False), "navigation.speed": (0.0, 2.0, False),
+    "navigation.lookahead": (0.0, 10.0, False),
+    "sensors.encoder_counts_per_rev": (1, 1e6, True), "sensors.camera_fps": (0.1, 1000.0, False),
+    "sensors.gps_rate": (0.01, 100.0, False), "sensors.gps_nsat_mean": (0.0, 40.0, True),
+}
+
+
+def _type_error(path, value, tp):
+    return ConfigError(f"{path} = {value!r} is not allowed: expected {getattr(tp, '__name__', str(tp))}")
+
+
+def _check_types(schema, raw, prefix=""):
+    """Walk raw YAML against a dataclass schema and name the first field whose value has the wrong type."""
+    if raw is None:
+        return
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{prefix or 'document'} = {raw!r} is not allowed: expected a mapping")
+    hints = typing.get_type_hints(schema)
+    names = {f.name for f in dataclasses.fields(schema)}
+    for key, value in raw.items():
+        path = f"{prefix}{key}"
+        if key not in names:
+            raise ConfigError(f"{path} is not a known field; allowed: {', '.join(sorted(names))}")
+        tp = hints[key]
+        origin = typing.get_origin(tp)
+        if dataclasses.is_dataclass(tp):
+            _check_types(tp, value, path + ".")
+        elif origin in (list, List):
+            (item,) = typing.get_args(tp)
+            if not isinstance(value, list):
+                raise _type_error(path, value, tp)
+            for i, v in enumerate(value):
+                if dataclasses.is_dataclass(item):
+                    _check_types(item, v, f"{path}[{i}].")
+                elif not _scalar_ok(v, item):
+                    raise _type_error(f"{path}[{i}]", v, item)
+        elif origin is typing.Union:
+            args = [a for a in typing.get_args(tp) if a is not type(None)]
+            if value is not None and not any(_scalar_ok(value, a) for a in args):
+                raise _type_error(path, value, args[0])
+        elif not _scalar_ok(value, tp):
+            raise _type_error(path, value, tp)
+
+
+def _scalar_ok(v, tp):
+    if tp is float:
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+    if tp is int:
+        return isinstance(v, int) and not isinstance(v, bool)
+    if tp is bool:
+        return isinstance(v, bool)
+    if tp is str:
+        return isinstance(v, str)
+    return True
+
+
+def _get(obj, path):
+    for part in path.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def validate(scenario: Scenario) -> Scenario:
+    """Check every value against its allowed set or range; raise ConfigError naming the field."""
+    for path, allowed in _CHOICES.items():
+        v = _get(scenario, path)
+        if v not in allowed:
+            raise ConfigError(f"{path} = {v!r} is not allowed; allowed values: {', '.join(allowed)}")
+    for path, (lo, hi, closed) in _RANGES.items():
+        v = _get(scenario, path)
+        ok = (lo <= v <= hi) if closed else (lo < v <= hi)
+        if not ok or v != v:
+            bracket = "[" if closed else "("
+            raise ConfigError(f"{path} = {v!r} is out of range; allowed {bracket}{lo}, {hi}]")
+    if len(scenario.robot.x0) != 3:
+        raise ConfigError(f"robot.x0 = {scenario.robot.x0!r} is not allowed: expected 3 numbers [x, y, theta]")
+    for name in ("Q", "R_v", "R_p"):
+        vals = getattr(scenario.filter, name)
+        if any((not (v >= 0.0)) for v in vals):
+            raise ConfigError(f"filter.{name} = {vals!r} is not allowed: variances must be >= 0")
+    if scenario.duration < scenario.Ts:
+        raise ConfigError(f"duration = {scenario.duration!r} is out of range; must be >= Ts = {scenario.Ts}")
+    kind = scenario.robot.kind
+    ack = scenario.filter.name.endswith("e4m") or scenario.filter.name.endswith("e7m")
+    if (kind == "ackermann") != ack and scenario.filter.name not in ("ODOMETRY", "ENCODER_KF"):
+        raise ConfigError(f"filter.name = {scenario.filter.name!r} is not allowed for robot.kind = {kind!r}")
+    return scenario
+
+
+def _parse_value(text):
+    return yaml.safe_load(text)
+
+
+def apply_overrides(scenario: Scenario, assignments) -> Scenario:
+    """Apply ``key=value`` overrides (``filter.name=KF2s4m``, ``trigger.ra_lim=1.2``) and validate.
+
+    Values are parsed as YAML scalars; types are checked against the schema.
+    """
+    sc = dataclasses.replace(scenario)
+    # deep copy so nested dataclasses of the caller are untouched
+    sc = yaml_load_typed(schema=Scenario, data=yaml.safe_dump(dataclasses.asdict(scenario)),
+                         allow_schema_with_no_yaml=True)
+    for item in assignments or []:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} is not allowed: expected key=value, e.g. trigger.ra_lim=1.0")
+        key, text = item.split("=", 1)
+        key = key.strip()
+        parts = key.split(".")
+        target = sc
+        for p in parts[:-1]:
+            if not hasattr(target, p) or not dataclasses.is_dataclass(getattr(target, p)):
+                raise ConfigError(f"{key} is not a known field")
+            target = getattr(target, p)
+        leaf = parts[-1]
+        if not dataclasses.is_dataclass(target) or leaf not in {f.name for f in dataclasses.fields(target)}:
+            raise ConfigError(f"{key} is not a known field")
+        value = _parse_value(text)
+        tp = typing.get_type_hints(type(target))[leaf]
+        if tp is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if typing.get_origin(tp) in (list, List):
+            if not isinstance(value, list):
+                raise _type_error(key, value, tp)
+            value = [float(v) if isinstance(v, int) else v for v in value]
+        elif not _scalar_ok(value, tp):
+            raise _type_error(key, value, tp)
+        setattr(target, leaf, value)
+    return validate(sc)
+
+
+def load_experiment(path) -> Experiment:
+    """Load and validate a diagram file (YAML)."""
+    path = Path(path)
+    if not path.exists():
+        raise ConfigError(f"diagram file {str(path)!r} does not exist")
+    text = path.read_text()
+    return parse_experiment(text, source=str(path))
+
+
+def parse_experiment(text, source="<string>") -> Experiment:
+    try:
+        raw = yaml.safe_load(text) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{source}: not valid YAML: {e}") from None
+    _check_types(Experiment, raw)
+    exp = yaml_load_typed(schema=Experiment, data=text, allow_schema_with_no_yaml=True)
+    validate(exp.scenario)
+    for v in exp.variants:
+        apply_overrides(exp.scenario, v.set)
+    return exp
+
+
+def variant_scenarios(exp: Experiment, extra_overrides=None):
+    """(label, Scenario) for each variant (or the base scenario when there are none)."""
+    variants = exp.variants or [Variant(label=exp.scenario.filter.name, set=[])]
+    return [(v.label, apply_overrides(exp.scenario, list(v.set) + list(extra_overrides or [])))
+            for v in variants]

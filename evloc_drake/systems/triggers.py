@@ -1,0 +1,157 @@
+"""Event triggers as Drake systems: when should the robot ask for a global correction?
+
+Each trigger outputs ``request`` (1-vector, 1.0 = ask now). Stateless triggers compute it directly from
+their inputs; the abrupt-motion gate keeps its hold-off clock in discrete state. The math is in
+:mod:`evloc_drake.estimation.events`.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+from evloc_drake.estimation import events
+
+
+class PeriodicTrigger(LeafSystem):
+    """Time-based correction: request once every ``period`` seconds (the TCLA/time-based baseline)."""
+
+    def __init__(self, period: float, Ts: float = 0.05):
+        super().__init__()
+        self.period = float(period)
+        self.half = 0.5 * float(Ts)
+        self.DeclareVectorOutputPort("request", 1, self._calc)
+
+    def _calc(self, context, out):
+        t = context.get_time()
+        phase = math.fmod(t + self.half, self.period)
+        out.SetAtIndex(0, 1.0 if phase < 2.0 * self.half else 0.0)
+
+
+class EllipseAreaTrigger(LeafSystem):
+    """The normalised 3-sigma ellipse event R_A > R_A,lim, eqs. (6.6)-(6.7).
+
+    Input ``pose_covariance`` (9, row-major 3x3); outputs ``request`` and ``ra`` (R_A itself).
+    """
+
+    def __init__(self, robot_area: float, ra_lim: float):
+        super().__init__()
+        if not robot_area > 0:
+            raise ValueError(f"robot_area = {robot_area!r} must be > 0")
+        self.robot_area = float(robot_area)
+        self.ra_lim = float(ra_lim)
+        self._P = self.DeclareVectorInputPort("pose_covariance", 9)
+        self.DeclareVectorOutputPort("request", 1, self._calc_request)
+        self.DeclareVectorOutputPort("ra", 1, self._calc_ra)
+
+    def _ra(self, context):
+        p = self._P.Eval(context)
+        return events.area_ratio(np.array([[p[0], p[1]], [p[3], p[4]]]), self.robot_area)
+
+    def _calc_ra(self, context, out):
+        out.SetAtIndex(0, self._ra(context))
+
+    def _calc_request(self, context, out):
+        out.SetAtIndex(0, 1.0 if self._ra(context) > self.ra_lim else 0.0)
+
+
+class TraceTrigger(LeafSystem):
+    """The first-proposal event tr(P_p) > limit, eq. (6.1). Outputs ``request`` and ``trace``."""
+
+    def __init__(self, trace_lim: float, position_only: bool = True):
+        super().__init__()
+        self.trace_lim = float(trace_lim)
+        self.position_only = position_only
+        self._P = self.DeclareVectorInputPort("pose_covariance", 9)
+        self.DeclareVectorOutputPort("request", 1, self._calc_request)
+        self.DeclareVectorOutputPort("trace", 1, self._calc_trace)
+
+    def _trace(self, context):
+        p = self._P.Eval(context).reshape(3, 3)
+        return events.trace_ratio(p[:2, :2] if self.position_only else p)
+
+    def _calc_trace(self, context, out):
+        out.SetAtIndex(0, self._trace(context))
+
+    def _calc_request(self, context, out):
+        out.SetAtIndex(0, 1.0 if self._trace(context) > self.trace_lim else 0.0)
+
+
+class GpsGate(LeafSystem):
+    """Outdoor gate N_sat > N_sat,min (L11015-11024): passes ``request`` only with enough satellites.
+
+    Inputs ``request`` and ``n_sat``; output ``request``.
+    """
+
+    def __init__(self, n_sat_min: int):
+        super().__init__()
+        self.n_sat_min = int(n_sat_min)
+        self._req = self.DeclareVectorInputPort("request", 1)
+        self._nsat = self.DeclareVectorInputPort("n_sat", 1)
+        self.DeclareVectorOutputPort("request", 1, self._calc)
+
+    def _calc(self, context, out):
+        ok = events.gps_gate(self._nsat.Eval(context)[0], self.n_sat_min)
+        out.SetAtIndex(0, 1.0 if (ok and self._req.Eval(context)[0] > 0.5) else 0.0)
+
+
+class AbruptMotionInhibit(LeafSystem):
+    """Abrupt-motion gate (L13405-13440): no request while |PID error| > threshold, nor for
+    ``holdoff`` seconds after it drops back below (the NXT PID settling time, >= 1 s).
+
+    Inputs ``request`` and ``control_error``; output ``request``. Discrete state: the time the error
+    was last above the threshold (-inf at start).
+    """
+
+    def __init__(self, threshold: float = 2.0, holdoff: float = 1.0, Ts: float = 0.05):
+        super().__init__()
+        self.threshold = float(threshold)
+        self.holdoff = float(holdoff)
+        self._req = self.DeclareVectorInputPort("request", 1)
+        self._err = self.DeclareVectorInputPort("control_error", 1)
+        self._s = self.DeclareDiscreteState(np.array([-1e9]))
+        self.DeclarePeriodicDiscreteUpdateEvent(Ts, 0.0, self._update)
+        self.DeclareVectorOutputPort("request", 1, self._calc)
+        self.DeclareVectorOutputPort("inhibited", 1, self._calc_inhibited)
+
+    def _update(self, context, discrete_state):
+        if abs(self._err.Eval(context)[0]) > self.threshold:
+            discrete_state.get_mutable_vector(0).SetAtIndex(0, context.get_time())
+
+    def _inhibited(self, context):
+        if abs(self._err.Eval(context)[0]) > self.threshold:
+            return True
+        last = context.get_discrete_state(0).GetAtIndex(0)
+        return context.get_time() - last < self.holdoff
+
+    def _calc_inhibited(self, context, out):
+        out.SetAtIndex(0, 1.0 if self._inhibited(context) else 0.0)
+
+    def _calc(self, context, out):
+        want = self._req.Eval(context)[0] > 0.5
+        out.SetAtIndex(0, 1.0 if (want and not self._inhibited(context)) else 0.0)
+
+
+class TriggerLogic(LeafSystem):
+    """AND / OR composition of ``n`` request inputs (``request_0`` ... ``request_{n-1}``)."""
+
+    def __init__(self, n: int, mode: str = "and"):
+        super().__init__()
+        if mode not in ("and", "or"):
+            raise ValueError(f"mode = {mode!r} is not allowed; allowed: and, or")
+        self.mode = mode
+        self._ins = [self.DeclareVectorInputPort(f"request_{i}", 1) for i in range(n)]
+        self.DeclareVectorOutputPort("request", 1, self._calc)
+
+    def _calc(self, context, out):
+        vals = [p.Eval(context)[0] > 0.5 for p in self._ins]
+        out.SetAtIndex(0, 1.0 if (all(vals) if self.mode == "and" else any(vals)) else 0.0)
+
+
+def AndTrigger(n: int = 2):
+    return TriggerLogic(n, "and")
+
+
+def OrTrigger(n: int = 2):
+    return TriggerLogic(n, "or")
