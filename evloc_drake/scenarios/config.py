@@ -4,8 +4,8 @@ A diagram file is an :class:`Experiment`: a base :class:`Scenario` plus named va
 of ``key=value`` overrides in the same syntax as ``evloc run --set``. Every value is checked at load
 time; a bad value raises :class:`ConfigError` naming the field, the value and what is allowed.
 """
-from __future__ import annotations
 
+import copy
 import dataclasses
 import typing
 from dataclasses import dataclass, field
@@ -256,10 +256,7 @@ def apply_overrides(scenario: Scenario, assignments) -> Scenario:
 
     Values are parsed as YAML scalars; types are checked against the schema.
     """
-    sc = dataclasses.replace(scenario)
-    # deep copy so nested dataclasses of the caller are untouched
-    sc = yaml_load_typed(schema=Scenario, data=yaml.safe_dump(dataclasses.asdict(scenario)),
-                         allow_schema_with_no_yaml=True)
+    sc = copy.deepcopy(scenario)   # the caller's nested dataclasses stay untouched
     for item in assignments or []:
         if "=" not in item:
             raise ConfigError(f"override {item!r} is not allowed: expected key=value, e.g. trigger.ra_lim=1.0")
