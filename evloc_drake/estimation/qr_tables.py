@@ -1,0 +1,125 @@
+"""Q/R defaults of thesis Tables 8.1 (differential NXT) and 8.2 (Ackermann NXT), in one place.
+
+The thesis numbers are kept verbatim in ``TABLE_8_1`` / ``TABLE_8_2`` (spec ch8_12 §1.6,
+ch3 §3.1; merged cells were lost in the PDF, the column reading below is documented).
+
+Unit interpretation (the thesis never states the units; our states are SI):
+
+* **length entries are read in decimetres**: a variance of ``q`` dm^2 is ``q * 1e-2`` m^2,
+  a velocity variance of ``q`` (dm/s)^2 is ``q * 1e-2`` (m/s)^2. E.g. Q_p = 0.0002 dm^2 =
+  2e-6 m^2 per step; R_GM = 0.015 dm^2 = 1.5e-4 m^2 (sigma 1.2 cm, consistent with a 640x480
+  overhead camera); R_v,enc = 0.4 (dm/s)^2 = 4e-3 (m/s)^2.
+* **angle entries are rad** (rad^2, (rad/s)^2), used as printed.
+
+With this reading the event rates at R_A,lim ~ 0.125 are of the order of Fig. 9.11.
+Override ``LENGTH_VARIANCE_SCALE`` only through ``default_qr(..., length_variance_scale=)``.
+
+Column reading (ours, after spec ch3 §3.1):
+
+* Table 8.1: Q_v = (0.3, 0.1) for the full-state filters (Alg 1-5, read as the Alg 3
+  column), (0.5, 0.2) for Alg 10 and Alg 12 (EKF5s4m, KF2s4m: the merged cell).
+* Table 8.2: Q_w = 0.03 for the slip filters (Alg 3/10/11), 0.9 for Alg 12 (KF2e4m);
+  R_v,y,enc = 0.098 only with slip; R_w,comp = 0.97 only for the no-slip KF2e4m
+  (z_v = [vx, w_enc, w_gyr, w_comp]); the slip filters use z_v = [vx, vy, w_enc, w_gyr].
+
+Not in the thesis (our defaults, documented as such): the initial covariance P0
+(pose 5 mm / 0.01 rad, velocity 1 cm/s / 0.01 rad/s, so R_A(P0) is well below the
+recommended 0.125 < R_A,lim < 2), the accelerometer-measurement variances and the
+random-walk Q of the acceleration states of Alg 1 (EKF7s*), the wheel-speed variance of
+the encoder baselines (derived from R_w,enc through (3.13)).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["TABLE_8_1", "TABLE_8_2", "LENGTH_VARIANCE_SCALE", "default_qr", "VARIANT_QR_KEYS"]
+
+#: dm^2 -> m^2
+LENGTH_VARIANCE_SCALE = 1e-2
+
+# ---- verbatim thesis numbers (units as printed, i.e. unstated) ---------------------------
+TABLE_8_1 = {
+    "Q": {"x": 0.0002, "y": 0.0002, "theta": 0.0002,
+          "v": {"alg3": 0.3, "alg10_12": 0.5},
+          "w": {"alg3": 0.1, "alg10_12": 0.2}},
+    "R": {"x_GM": 0.015, "y_GM": 0.015, "theta_GM": 0.00001,
+          "v_enc": 0.4, "w_enc": 0.015, "w_gyr": 0.023, "w_comp": 0.088},
+}
+TABLE_8_2 = {
+    "Q": {"x": 0.0001, "y": 0.0001, "theta": 0.0001,
+          "vx": 0.01, "vy": 0.01,   # vy printed "-" for Alg 12 (no state); slip filters: same as vx (ours)
+          "w": {"alg3_10_11": 0.03, "alg12": 0.9}},
+    "R": {"x_GM": 0.015, "y_GM": 0.015, "theta_GM": 0.00001,
+          "vx_enc": 0.01, "vy_enc": 0.098, "w_enc": 0.038, "w_gyr": 0.013,
+          "w_comp": {"alg12": 0.97}},
+}
+
+# ---- our (non-thesis) defaults, SI ---------------------------------------------------------
+_P0_POSE = (2.5e-5, 2.5e-5, 1e-4)
+_P0_VEL = 1e-4
+_R_ACC_DIFF = (0.01, 1.0)          # a [(m/s^2)^2], alpha [(rad/s^2)^2]
+_Q_ACC_DIFF = (0.05, 2.0)          # random walk per step
+_R_ACC_ACK = (0.02, 0.02, 0.02)    # u1, u2, u3 [(m/s^2)^2]
+_Q_ACC_ACK = (0.1, 0.1, 0.1)
+
+#: variant name -> (table, column) used
+VARIANT_QR_KEYS = {
+    "KF2s4m": ("8.1", "alg10_12"), "EKF5s4m": ("8.1", "alg10_12"), "EKF5s7m": ("8.1", "alg3"),
+    "EKF7s6m": ("8.1", "alg3"), "EKF7s9m": ("8.1", "alg3"), "UKF5s4m": ("8.1", "alg3"),
+    "CEKF5s4m": ("8.1", "alg3"), "UKF5s7m": ("8.1", "alg3"),
+    "EKF6e7m": ("8.2", "slip"), "EKF6e4m": ("8.2", "slip"), "EKF3e4m": ("8.2", "slip"),
+    "KF2e4m": ("8.2", "noslip"), "ODOMETRY": ("8.1", "encoders"), "ENCODER_KF": ("8.1", "encoders"),
+}
+
+
+def _diff(column, L):
+    t, r = TABLE_8_1["Q"], TABLE_8_1["R"]
+    Q_p = [t["x"] * L, t["y"] * L, t["theta"]]
+    col = "alg3" if column == "alg3" else "alg10_12"
+    Q_v = [t["v"][col] * L, t["w"][col]]
+    R_v = [r["v_enc"] * L, r["w_enc"], r["w_gyr"], r["w_comp"]]
+    R_p = [r["x_GM"] * L, r["y_GM"] * L, r["theta_GM"]]
+    return Q_p, Q_v, R_v, R_p
+
+
+def default_qr(name: str, length_variance_scale: float = LENGTH_VARIANCE_SCALE,
+               wheel_track: float = 0.148) -> dict:
+    """SI defaults for a ``variants.make_filter`` name.
+
+    Returns ``dict(Q=(n,n), R_v=(m,m), R_p=(3,3), P0=(n,n))`` with the kernel's state
+    layout (pose first). All matrices are diagonal. For the Alg 1 variants (EKF7s*) R_v
+    covers ``[z_v(4), a, alpha]``; for ODOMETRY/ENCODER_KF R_v is the wheel-speed
+    covariance of ``z_enc = [v_L, v_R]`` (ODOMETRY uses Q only for its pose covariance).
+    """
+    if name not in VARIANT_QR_KEYS:
+        raise ValueError(f"unknown variant {name!r}; allowed: {sorted(VARIANT_QR_KEYS)}")
+    L = float(length_variance_scale)
+    table, column = VARIANT_QR_KEYS[name]
+    if table == "8.1":
+        Q_p, Q_v, R_v, R_p = _diff("alg3" if column == "alg3" else "alg10_12", L)
+        P0 = list(_P0_POSE) + [_P0_VEL, _P0_VEL]
+        if name in ("EKF7s6m", "EKF7s9m"):
+            Q = Q_p + Q_v + list(_Q_ACC_DIFF)
+            R_v = R_v + list(_R_ACC_DIFF)
+            P0 = P0 + [_R_ACC_DIFF[0], _R_ACC_DIFF[1]]
+        elif column == "encoders":
+            # wheel-speed variance from R_w,enc through (3.13): var(w) = 2 var(v_wheel) / b^2
+            r_wheel = TABLE_8_1["R"]["w_enc"] * wheel_track ** 2 / 2.0
+            R_v = [r_wheel, r_wheel]
+            Q = Q_p + Q_v
+        else:
+            Q = Q_p + Q_v
+    else:
+        t, r = TABLE_8_2["Q"], TABLE_8_2["R"]
+        Q_p = [t["x"] * L, t["y"] * L, t["theta"]]
+        R_p = [r["x_GM"] * L, r["y_GM"] * L, r["theta_GM"]]
+        if column == "slip":
+            Q_v = [t["vx"] * L, t["vy"] * L, t["w"]["alg3_10_11"]]
+            R_v = [r["vx_enc"] * L, r["vy_enc"] * L, r["w_enc"], r["w_gyr"]]
+            P0 = list(_P0_POSE) + [_P0_VEL] * 3
+        else:
+            Q_v = [t["vx"] * L, t["w"]["alg12"]]
+            R_v = [r["vx_enc"] * L, r["w_enc"], r["w_gyr"], r["w_comp"]["alg12"]]
+            P0 = list(_P0_POSE) + [_P0_VEL] * 2
+        Q = Q_p + Q_v
+    return dict(Q=np.diag(Q), R_v=np.diag(R_v), R_p=np.diag(R_p), P0=np.diag(P0))
