@@ -281,6 +281,23 @@ class _Kernel:
 
 
 
+def _pose_only_correct(x, P, z, R, update_cross):
+    """Pose-block KF correction (H_p = I_3): K_p = P_p (P_p + R)^-1 via solve."""
+    Pp = P[:3, :3]
+    S = Pp + R
+    Kt = np.linalg.solve(0.5 * (S + S.T), Pp)       # K_p^T
+    xn = np.array(x, dtype=float)
+    xn[:3] = x[:3] + Kt.T @ (z - x[:3])
+    Pn = np.array(P, dtype=float)
+    Ppn = Pp - Kt.T @ Pp
+    Pn[:3, :3] = 0.5 * (Ppn + Ppn.T)
+    if update_cross and P.shape[0] > 3:
+        C = P[:3, 3:] - Kt.T @ P[:3, 3:]           # (I - K_p) P_pv
+        Pn[:3, 3:] = C
+        Pn[3:, :3] = C.T
+    return xn, Pn
+
+
 # ============================================================================ full-state EKFs
 
 
@@ -374,24 +391,30 @@ class CascadeReducedEKF(CascadeEKF):
     Prediction and local correction as Alg 5; the global correction updates only the pose
     and its covariance block: ``K_p = P_p (P_p + R_p)^-1``, ``x_p += K_p dz``,
     ``P_p -= K_p P_p``; x_v, P_v, P_pv are untouched (K_vp = 0, K_p H_p P_pv omitted:
-    the "less optimistic" filter). EKF5s4m (differential), EKF6e4m (Ackermann)."""
+    the "less optimistic" filter). EKF5s4m (differential), EKF6e4m (Ackermann).
+
+    Covariance consistency (our finding, tested): the literal (5.34) - P_p reduced, P_pv
+    kept - can make the joint P indefinite (P_p shrinks below P_pv P_v^-1 P_vp; seen on the
+    Ackermann slip model within a few hundred steps). By default we therefore apply the
+    omitted term to the cross block, ``P_pv <- (I - K_p) P_pv`` (the Joseph form of the
+    pose-only gain K = [K_p; 0], PSD by construction). x_v, P_v and K_vp = 0 are unchanged,
+    so the velocity estimate is the same either way (and equal to Alg 7's).
+    ``literal_cross=True`` reproduces (5.34) verbatim.
+    """
 
     algorithm = 6
     event_algorithm = 10
+
+    def __init__(self, model="differential", Q=None, R_v=None, R_p=None, P0=None,
+                 params=None, Ts: float = TS, literal_cross: bool = False):
+        super().__init__(model, Q, R_v, R_p, P0, params, Ts)
+        self.literal_cross = bool(literal_cross)
 
     def global_correct(self, x, P, z_p, R_p=None):
         z, R = self._check_zp(x, z_p, R_p)
         if z is None:
             return x, P
-        Pp = P[:3, :3]
-        S = Pp + R
-        Kt = np.linalg.solve(0.5 * (S + S.T), Pp)       # K_p^T
-        xn = np.array(x, dtype=float)
-        xn[:3] = x[:3] + Kt.T @ (z - x[:3])
-        Pn = np.array(P, dtype=float)
-        Ppn = Pp - Kt.T @ Pp
-        Pn[:3, :3] = 0.5 * (Ppn + Ppn.T)
-        return xn, Pn
+        return _pose_only_correct(x, P, z, R, not getattr(self, "literal_cross", True))
 
 
 class FullEKF(CascadeEKF):
@@ -663,7 +686,10 @@ class CascadeModelsEKF(_Kernel):
 
     def global_correct(self, x, P, z_p, R_p=None):
         """(5.43): ``K_p = P_p (P_p + R_p)^-1``, pose and P_p only."""
-        return CascadeReducedEKF.global_correct(self, x, P, z_p, R_p)
+        z, R = self._check_zp(x, z_p, R_p)
+        if z is None:
+            return x, P
+        return _pose_only_correct(x, P, z, R, False)
 
 
 class CascadeModelsKF(_Kernel):
@@ -807,7 +833,10 @@ class CascadeModelsKF(_Kernel):
 
     def global_correct(self, x, P, z_p, R_p=None):
         """(5.45) global stage: ``K_p = P_p (P_p + R_p)^-1``, pose and P_p only."""
-        return CascadeReducedEKF.global_correct(self, x, P, z_p, R_p)
+        z, R = self._check_zp(x, z_p, R_p)
+        if z is None:
+            return x, P
+        return _pose_only_correct(x, P, z, R, False)
 
 
 # ============================================================================ baselines
@@ -879,4 +908,7 @@ class EncoderOdometry(_Kernel):
         return xn, Pn
 
     def global_correct(self, x, P, z_p, R_p=None):
-        return CascadeReducedEKF.global_correct(self, x, P, z_p, R_p)
+        z, R = self._check_zp(x, z_p, R_p)
+        if z is None:
+            return x, P
+        return _pose_only_correct(x, P, z, R, False)
