@@ -341,3 +341,18 @@ def test_long_run_periodic_steady_state_and_riccati():
     np.testing.assert_allclose(hist[0], hist[period], rtol=1e-9, atol=1e-15)
     assert np.all(np.isfinite(x)) and np.abs(x[:2]).max() < 1e-9
     assert max(h[0, 0] for h in hist) < 1e-3
+
+
+def test_alg6_literal_cross_can_be_indefinite_default_is_psd():
+    """What truly holds for (5.34): keeping P_pv while shrinking P_p can break PSD when the
+    pose/velocity correlation is strong; the default (Joseph cross update) cannot."""
+    P = np.block([[np.eye(3), 0.9 * np.eye(3)], [0.9 * np.eye(3), np.eye(3)]])
+    x = np.zeros(6)
+    lit = CascadeReducedEKF("ackermann_slip", R_p=np.full(3, 0.01), literal_cross=True)
+    dfl = CascadeReducedEKF("ackermann_slip", R_p=np.full(3, 0.01))
+    _, Pl = lit.global_correct(x, P, np.zeros(3))
+    _, Pd = dfl.global_correct(x, P, np.zeros(3))
+    assert np.linalg.eigvalsh(Pl).min() < 0
+    assert np.linalg.eigvalsh(Pd).min() > 0
+    np.testing.assert_array_equal(Pl[3:, 3:], Pd[3:, 3:])
+    np.testing.assert_array_equal(Pl[:3, :3], Pd[:3, :3])
