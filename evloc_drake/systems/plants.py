@@ -1,0 +1,284 @@
+"""True robot plants: the NXT differential and Ackermann robots as discrete Drake LeafSystems.
+
+Both plants hold their whole state in discrete state updated by one periodic event at ``Ts``. In
+each period the PWM command read at the event is held (ZOH, as the NXT writes the motors once per
+cycle), the first-order motor model (3.54) G(s) = K/(tau s + 1) is integrated exactly (its ZOH
+solution, ``MotorParams``) over ``substeps`` sub-intervals, and the pose is integrated with the
+exact arc/twist formula (3.10) on each sub-interval using the sub-interval's mean velocities.
+
+Drake convention: after the event at t_k the state holds the values at t_{k+1} = t_k + Ts; a
+system that samples the plant at its own event at t_{k+1} sees the true state at t_{k+1}.
+
+Heading theta is continuous (not wrapped). Accelerations exported on ``wheel_accel`` are the mean
+accelerations over the last period (velocity increment / Ts), which is what a low-pass filtered
+accelerometer sampled at the end of the cycle approximates and is consistent with the velocity
+increments the local filters integrate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+from evloc_drake.models.params import (ACKERMANN_NXT, DIFFERENTIAL_NXT, NXT_MOTOR, TS,
+                                       AckermannParams, DifferentialParams, MotorParams)
+from evloc_drake.models.sensors import ACKERMANN_STEER_GEAR
+
+__all__ = ["DifferentialPlant", "AckermannPlant", "AckermannSlip"]
+
+
+def _motor_pair(motor):
+    if isinstance(motor, MotorParams):
+        return motor, motor
+    left, right = motor
+    return left, right
+
+
+def _sinc(h: float) -> float:
+    if abs(h) < 1e-3:
+        h2 = h * h
+        return 1.0 - h2 / 6.0 + h2 * h2 / 120.0
+    return math.sin(h) / h
+
+
+def _clip_pwm(u: float) -> float:
+    return 100.0 if u > 100.0 else (-100.0 if u < -100.0 else u)
+
+
+class DifferentialPlant(LeafSystem):
+    """Differential-drive NXT robot (Sec. 3.1, Fig. 8.1).
+
+    Args:
+        params: true geometry (``wheel_radius``, ``wheel_track``); the sensors may assume other
+            values (calibration error, ``EncoderConfig``).
+        motor: ``MotorParams`` for both wheels or a pair (left, right) (Table A.2 per-wheel models).
+        Ts: period of the update (0.05 s).
+        substeps: sub-intervals per period for the pose integration (default 5).
+        initial_pose: [x, y, theta] at t = 0 (the robot starts at rest).
+
+    Input port ``pwm`` (2): [left, right] PWM in %, saturated to +-100.
+    Output ports: ``state`` (5) x = [x, y, theta, v, w] (3.24); ``pose`` (3);
+    ``wheel_angles`` (2) [phi_L, phi_R] rad (encoder shafts); ``wheel_accel`` (2) [a_L, a_R] linear
+    wheel accelerations (m/s^2, mean over the last period).
+    """
+
+    def __init__(self, params: DifferentialParams = DIFFERENTIAL_NXT, motor=NXT_MOTOR,
+                 Ts: float = TS, substeps: int = 5, initial_pose=(0.25, 0.25, 0.0)):
+        super().__init__()
+        self.params = params
+        self.Ts = float(Ts)
+        self.substeps = int(substeps)
+        mL, mR = _motor_pair(motor)
+        h = self.Ts / self.substeps
+        self._h = h
+        self._r = float(params.wheel_radius)
+        self._b = float(params.wheel_track)
+        self._K = (mL.K, mR.K)
+        self._tau = (mL.tau, mR.tau)
+        self._e = (math.exp(-h / mL.tau), math.exp(-h / mR.tau))
+        self._c = (mL.tau * (1.0 - self._e[0]), mR.tau * (1.0 - self._e[1]))
+        p0 = np.asarray(initial_pose, dtype=float)
+        self._pwm = self.DeclareVectorInputPort("pwm", 2)
+        self._i_state = self.DeclareDiscreteState(np.concatenate([p0, [0.0, 0.0]]))
+        self._i_pose = self.DeclareDiscreteState(p0.copy())
+        self._i_ang = self.DeclareDiscreteState(2)
+        self._i_acc = self.DeclareDiscreteState(2)
+        self.DeclareStateOutputPort("state", self._i_state)
+        self.DeclareStateOutputPort("pose", self._i_pose)
+        self.DeclareStateOutputPort("wheel_angles", self._i_ang)
+        self.DeclareStateOutputPort("wheel_accel", self._i_acc)
+        self.DeclarePeriodicDiscreteUpdateEvent(self.Ts, 0.0, self._update)
+
+    def set_initial_pose(self, context, pose):
+        """Put the robot at rest at ``pose`` in ``context`` (this system's context)."""
+        pose = np.asarray(pose, dtype=float)
+        context.SetDiscreteState(int(self._i_state), np.concatenate([pose, [0.0, 0.0]]))
+        context.SetDiscreteState(int(self._i_pose), pose)
+        context.SetDiscreteState(int(self._i_ang), np.zeros(2))
+        context.SetDiscreteState(int(self._i_acc), np.zeros(2))
+
+    def _update(self, context, discrete_state):
+        pwm = self._pwm.Eval(context)
+        VL = _clip_pwm(pwm[0])
+        VR = _clip_pwm(pwm[1])
+        x, y, th, v, w = context.get_discrete_state(0).get_value().tolist()
+        phL, phR = context.get_discrete_state(2).get_value().tolist()
+        r, b, h = self._r, self._b, self._h
+        eL, eR = self._e
+        cL, cR = self._c
+        wL = (v - 0.5 * b * w) / r
+        wR = (v + 0.5 * b * w) / r
+        wL0, wR0 = wL, wR
+        ssL = self._K[0] * VL
+        ssR = self._K[1] * VR
+        kv = 0.5 * r / h
+        kw = r / (b * h)
+        for _ in range(self.substeps):
+            # exact ZOH solution of tau w' + w = K V over the sub-interval
+            dL = ssL * h + (wL - ssL) * cL
+            dR = ssR * h + (wR - ssR) * cR
+            wL = ssL + (wL - ssL) * eL
+            wR = ssR + (wR - ssR) * eR
+            phL += dL
+            phR += dR
+            vs = kv * (dL + dR)
+            ws = kw * (dR - dL)
+            # exact arc (3.10) with the sub-interval's mean (v, w)
+            half = 0.5 * h * ws
+            chord = vs * h * _sinc(half)
+            mid = th + half
+            x += chord * math.cos(mid)
+            y += chord * math.sin(mid)
+            th += h * ws
+        v1 = 0.5 * r * (wL + wR)
+        w1 = r * (wR - wL) / b
+        k = r / self.Ts
+        discrete_state.set_value(0, np.array((x, y, th, v1, w1)))
+        discrete_state.set_value(1, np.array((x, y, th)))
+        discrete_state.set_value(2, np.array((phL, phR)))
+        discrete_state.set_value(3, np.array((k * (wL - wL0), k * (wR - wR0))))
+
+
+@dataclass(frozen=True)
+class AckermannSlip:
+    """Modest lateral slip of the Ackermann plant (not identified in the thesis).
+
+    Yaw rate and lateral velocity of the body centre P0 relax with time constant ``tau`` towards the
+    steady state of a linear bicycle model with equal axle distances l_f = l_r = l/2:
+        w_ss  = v_x tan(phi) / (l (1 + understeer v_x^2))           (3.39 with understeer)
+        vy_ss = w_ss (l_r - lateral v_x^2)                            (rear-tyre side slip)
+    ``understeer`` [s^2/m^2], ``lateral`` [s^2/m]. With all zero and tau -> 0 this is the kinematic
+    bicycle (no slip at the rear axle: vy = w l_r at P0).
+    """
+    tau: float = 0.08
+    understeer: float = 0.5
+    lateral: float = 0.3
+
+
+class AckermannPlant(LeafSystem):
+    """Ackermann (car-like) NXT robot (Sec. 3.2, Fig. 8.2): rear drive motor through a
+    differential, front motor driving the steering through gears.
+
+    Args:
+        params: ``AckermannParams`` (wheelbase l, wheel_radius, max_steer).
+        motor: ``MotorParams`` for both motors or a pair (rear, front).
+        Ts, substeps, initial_pose: as in :class:`DifferentialPlant` (default 4 substeps).
+        steer_gear: steering angle per front-motor radian (default 0.2; not in the thesis, which
+            only says two extra gears increase the steering range). The steering stops at
+            +-max_steer (the motor stalls there).
+        slip: :class:`AckermannSlip` (lateral dynamics).
+
+    Input port ``pwm`` (2): [rear drive PWM, front steering-motor PWM] in %, saturated to +-100.
+    Output ports: ``state`` (6) x = [x, y, theta, vx, vy, w] (3.51); ``pose`` (3);
+    ``wheel_angles`` (2) [rear wheel (differential-averaged) angle, front motor angle] rad;
+    ``wheel_accel`` (4) [a_fx, a_fy, a_rx, a_ry] body-frame accelerations at the front and rear
+    axle centres (m/s^2, mean over the last period, (3.38) + rigid-body terms);
+    ``steer`` (2) [phi (true steering angle), front motor speed rad/s].
+    """
+
+    def __init__(self, params: AckermannParams = ACKERMANN_NXT, motor=NXT_MOTOR,
+                 Ts: float = TS, substeps: int = 4, initial_pose=(0.25, 0.25, 0.0),
+                 steer_gear: float = ACKERMANN_STEER_GEAR, slip: AckermannSlip = AckermannSlip()):
+        super().__init__()
+        self.params = params
+        self.Ts = float(Ts)
+        self.substeps = int(substeps)
+        self.slip = slip
+        mr, mf = _motor_pair(motor)
+        h = self.Ts / self.substeps
+        self._h = h
+        self._r = float(params.wheel_radius)
+        self._l = float(params.wheelbase)
+        self._lr = 0.5 * self._l
+        self._ms = float(params.max_steer)
+        self._g = float(steer_gear)
+        self._K = (mr.K, mf.K)
+        self._e = (math.exp(-h / mr.tau), math.exp(-h / mf.tau))
+        self._c = (mr.tau * (1.0 - self._e[0]), mf.tau * (1.0 - self._e[1]))
+        self._es = math.exp(-h / slip.tau) if slip.tau > 0.0 else 0.0
+        p0 = np.asarray(initial_pose, dtype=float)
+        self._pwm = self.DeclareVectorInputPort("pwm", 2)
+        self._i_state = self.DeclareDiscreteState(np.concatenate([p0, [0.0, 0.0, 0.0]]))
+        self._i_pose = self.DeclareDiscreteState(p0.copy())
+        self._i_ang = self.DeclareDiscreteState(2)
+        self._i_acc = self.DeclareDiscreteState(4)
+        self._i_steer = self.DeclareDiscreteState(2)
+        self.DeclareStateOutputPort("state", self._i_state)
+        self.DeclareStateOutputPort("pose", self._i_pose)
+        self.DeclareStateOutputPort("wheel_angles", self._i_ang)
+        self.DeclareStateOutputPort("wheel_accel", self._i_acc)
+        self.DeclareStateOutputPort("steer", self._i_steer)
+        self.DeclarePeriodicDiscreteUpdateEvent(self.Ts, 0.0, self._update)
+
+    def set_initial_pose(self, context, pose):
+        """Put the robot at rest, wheels straight, at ``pose`` in ``context``."""
+        pose = np.asarray(pose, dtype=float)
+        context.SetDiscreteState(int(self._i_state), np.concatenate([pose, np.zeros(3)]))
+        context.SetDiscreteState(int(self._i_pose), pose)
+        context.SetDiscreteState(int(self._i_ang), np.zeros(2))
+        context.SetDiscreteState(int(self._i_acc), np.zeros(4))
+        context.SetDiscreteState(int(self._i_steer), np.zeros(2))
+
+    def _update(self, context, discrete_state):
+        pwm = self._pwm.Eval(context)
+        Vr = _clip_pwm(pwm[0])
+        Vf = _clip_pwm(pwm[1])
+        x, y, th, vx, vy, w = context.get_discrete_state(0).get_value().tolist()
+        phr, phf = context.get_discrete_state(2).get_value().tolist()
+        phi, wf = context.get_discrete_state(4).get_value().tolist()
+        r, h, g, ms, l, lr = self._r, self._h, self._g, self._ms, self._l, self._lr
+        er, ef = self._e
+        cr, cf = self._c
+        es = self._es
+        kus, klat = self.slip.understeer, self.slip.lateral
+        vx0, vy0, w0 = vx, vy, w
+        wr = vx / r
+        ssr = self._K[0] * Vr
+        ssf = self._K[1] * Vf
+        for _ in range(self.substeps):
+            dr = ssr * h + (wr - ssr) * cr
+            wr = ssr + (wr - ssr) * er
+            df = ssf * h + (wf - ssf) * cf
+            wf = ssf + (wf - ssf) * ef
+            phi_new = phi + g * df
+            if phi_new > ms:
+                df = (ms - phi) / g
+                phi_new = ms
+                wf = 0.0 if wf > 0.0 else wf
+            elif phi_new < -ms:
+                df = (-ms - phi) / g
+                phi_new = -ms
+                wf = 0.0 if wf < 0.0 else wf
+            phi = phi_new
+            phr += dr
+            phf += df
+            vxs = r * dr / h
+            vx = r * wr
+            v2 = vx * vx
+            wt = vx * math.tan(phi) / (l * (1.0 + kus * v2))
+            vyt = wt * (lr - klat * v2)
+            w_new = wt + (w - wt) * es
+            vy_new = vyt + (vy - vyt) * es
+            wm = 0.5 * (w + w_new)
+            vym = 0.5 * (vy + vy_new)
+            w, vy = w_new, vy_new
+            half = 0.5 * h * wm
+            sc = h * _sinc(half)
+            mid = th + half
+            c, s = math.cos(mid), math.sin(mid)
+            x += sc * (vxs * c - vym * s)
+            y += sc * (vxs * s + vym * c)
+            th += h * wm
+        iT = 1.0 / self.Ts
+        ax = (vx - vx0) * iT - vy * w           # (3.38)
+        ay = (vy - vy0) * iT + vx * w
+        dw = (w - w0) * iT
+        w2 = w * w
+        discrete_state.set_value(0, np.array((x, y, th, vx, vy, w)))
+        discrete_state.set_value(1, np.array((x, y, th)))
+        discrete_state.set_value(2, np.array((phr, phf)))
+        discrete_state.set_value(3, np.array((ax - w2 * lr, ay + dw * lr, ax + w2 * lr, ay - dw * lr)))
+        discrete_state.set_value(4, np.array((phi, wf)))
