@@ -104,3 +104,72 @@ def test_pid_scalar_matches_vector():
             uj, I[j], ej = nav.pid_step_scalar(I[j], ep[j], ref[j], meas[j], 0.05, g)
             ep[j] = ej
             assert np.isclose(uj, u[j]) and np.isclose(ej, e[j]) and np.isclose(I[j], st.integral[j])
+
+
+# ----------------------------------------------------------------------------------------------
+# Closed loop: plant + sensor suite + navigator fed with the TRUE pose
+# ----------------------------------------------------------------------------------------------
+
+def _closed_loop(mode, path_name, T, seed=1, **nav_kw):
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import LogVectorOutput
+
+    from evloc_drake.models.params import ACKERMANN_NXT
+    from evloc_drake.systems.navigation import WaypointNavigator
+    from evloc_drake.systems.plants import AckermannPlant, DifferentialPlant
+    from evloc_drake.systems.sensors import NxtSensorSuite
+
+    path = nav.make_path(path_name)
+    p0 = nav.path_start_pose(path)
+    b = DiagramBuilder()
+    if mode == "differential":
+        plant = b.AddSystem(DifferentialPlant(initial_pose=p0))
+        suite = b.AddSystem(NxtSensorSuite(seed=seed))
+    else:
+        plant = b.AddSystem(AckermannPlant(initial_pose=p0))
+        suite = b.AddSystem(NxtSensorSuite(ACKERMANN_NXT, robot="ackermann", seed=seed))
+    navigator = b.AddSystem(WaypointNavigator(path, mode=mode, **nav_kw))
+    for n in ("state", "wheel_angles", "wheel_accel"):
+        b.Connect(plant.GetOutputPort(n), suite.GetInputPort(n))
+    b.Connect(plant.GetOutputPort("pose"), navigator.GetInputPort("estimate"))
+    b.Connect(suite.GetOutputPort("z_enc"), navigator.GetInputPort("wheel_speed"))
+    b.Connect(navigator.GetOutputPort("pwm"), plant.GetInputPort("pwm"))
+    lx = LogVectorOutput(plant.GetOutputPort("state"), b, 0.05)
+    le = LogVectorOutput(navigator.GetOutputPort("control_error"), b, 0.05)
+    lu = LogVectorOutput(navigator.GetOutputPort("pwm"), b, 0.05)
+    sim = Simulator(b.Build())
+    sim.Initialize()
+    sim.AdvanceTo(T)
+    ctx = sim.get_context()
+    prog = navigator.GetOutputPort("progress").Eval(navigator.GetMyContextFromRoot(ctx))
+    return (path, lx.FindLog(ctx).data(), le.FindLog(ctx).data()[0], lu.FindLog(ctx).data(),
+            prog[0] / len(path))
+
+
+def test_differential_follows_square_for_three_laps():
+    path, X, err, pwm, laps = _closed_loop("differential", "square", 180.0)
+    cte = np.array([nav.cross_track_error(path, X[:2, i]) for i in range(0, X.shape[1], 5)])
+    assert cte.max() < 0.08 and cte.mean() < 0.02                  # corners cut by < 8 cm
+    assert 2.7 < laps < 3.3                                         # ~1 min per 8 m lap
+    assert np.all(np.abs(pwm) <= 100.0)
+    assert np.mean(err > 2.0) < 0.05                                # guard rarely trips
+    assert X[3, 200:].mean() > 0.11                                 # cruising near v_ref
+
+
+def test_ackermann_follows_double_square():
+    path, X, err, pwm, laps = _closed_loop("ackermann", "double_square", 150.0)
+    cte = np.array([nav.cross_track_error(path, X[:2, i]) for i in range(0, X.shape[1], 5)])
+    assert cte.max() < 0.12 and cte.mean() < 0.04
+    assert laps > 1.8
+    assert np.mean(err > 2.0) < 0.1
+    assert np.abs(X[4]).max() < 0.05                                # lateral slip stays modest
+
+
+def test_navigator_is_deterministic_and_validates_mode():
+    from evloc_drake.systems.navigation import WaypointNavigator
+    a = _closed_loop("differential", "circle", 20.0)
+    b = _closed_loop("differential", "circle", 20.0)
+    assert np.array_equal(a[1], b[1])
+    with pytest.raises(ValueError):
+        WaypointNavigator(nav.square(), mode="hovercraft")

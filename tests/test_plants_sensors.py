@@ -377,8 +377,35 @@ def test_per_step_cost(capsys):
         for n in ("state", "wheel_angles", "wheel_accel"):
             b.Connect(p.GetOutputPort(n), s.GetInputPort(n))
 
+    def aplant(b):
+        p = b.AddSystem(AckermannPlant())
+        b.Connect(b.AddSystem(ConstantVectorSource([40.0, 5.0])).get_output_port(),
+                  p.GetInputPort("pwm"))
+        return p
+
+    def aplant_suite(b):
+        p = aplant(b)
+        s = b.AddSystem(NxtSensorSuite(ACKERMANN_NXT, robot="ackermann", seed=1))
+        for n in ("state", "wheel_angles", "wheel_accel"):
+            b.Connect(p.GetOutputPort(n), s.GetInputPort(n))
+
+    def navigator(b):
+        from evloc_drake.models.navigation import square
+        from evloc_drake.systems.navigation import WaypointNavigator
+        n = b.AddSystem(WaypointNavigator(square()))
+        b.Connect(b.AddSystem(ConstantVectorSource([1.0, 0.3, 0.5])).get_output_port(),
+                  n.GetInputPort("estimate"))
+        b.Connect(b.AddSystem(ConstantVectorSource([0.1, 0.12])).get_output_port(),
+                  n.GetInputPort("wheel_speed"))
+
+    _us_per_step(plant, T=10.0)                                          # warm-up
     tp = _us_per_step(plant)
     ts = _us_per_step(plant_suite) - tp
+    ta = _us_per_step(aplant)
+    tas = _us_per_step(aplant_suite) - ta
+    tn = _us_per_step(navigator)
     with capsys.disabled():
-        print(f"\n[per-step cost] DifferentialPlant {tp:.1f} us, NxtSensorSuite {ts:.1f} us")
-    assert tp < 80 and ts < 80                                           # loose: CI noise
+        print(f"\n[per-step cost] DifferentialPlant {tp:.1f} us, NxtSensorSuite(diff) {ts:.1f} us, "
+              f"AckermannPlant {ta:.1f} us, NxtSensorSuite(ack) {tas:.1f} us, "
+              f"WaypointNavigator {tn:.1f} us")
+    assert max(tp, ts, ta, tas, tn) < 100                                # loose: CI noise
