@@ -41,6 +41,7 @@ from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
 from evloc_drake.models import differential as _diff
 from evloc_drake.models.params import ENCODER_COUNTS_PER_REV, TS, DifferentialParams
+from evloc_drake.systems.link import REPLY_FIELDS
 
 _log = logging.getLogger(__name__)
 
@@ -622,8 +623,8 @@ class NxtDifferentialSensors(LeafSystem):
         discrete_state.get_mutable_vector(self._xi).SetFromVector(x)
 
 
-#: ARCHITECTURE.md ``global_reply`` layout.
-GLOBAL_REPLY = ("seq", "x", "y", "theta", "T_cam", "T_ss", "t_reply", "R_xx", "R_yy", "R_tt", "n_sat")
+#: The core's ``global_reply`` layout (``evloc_drake.systems.link.REPLY_FIELDS``).
+GLOBAL_REPLY = REPLY_FIELDS
 
 
 class CanGlobalPoseLink(LeafSystem):
@@ -634,7 +635,9 @@ class CanGlobalPoseLink(LeafSystem):
     REQ_SEQ is sent. Inputs ``reply`` / ``reply_meta`` (+ their ``*_status``) come from two
     CanSubscribers of GLOBAL_POSE_REPLY and GLOBAL_POSE_REPLY_META. When both halves with the same
     REPLY_SEQ are in, ``global_reply`` (:data:`GLOBAL_REPLY`) gets a new ``seq``; ``T_ss`` is the
-    round trip measured here, ``T_cam`` the responder's processing time. Streamed replies (no
+    round trip measured here, ``T_cam`` the responder's processing time. Optional input
+    ``pose_velocity`` [x, y, theta, vx_W, vy_W] is sampled when a request goes out and fills
+    ``x_ev, y_ev, vx_e, vy_e`` for the delay compensation (8.1)/(8.2). Streamed replies (no
     request outstanding) are delivered too when ``accept_unrequested``.
     """
 
@@ -651,12 +654,14 @@ class CanGlobalPoseLink(LeafSystem):
         self._frame_id = self._msg.frame_id + int(robot_id)
         self._retry = retry_period
         self._accept_unrequested = accept_unrequested
-        # [reply(11), req_seq, t_req, outstanding, last_req_input, pose_count, meta_count, sent]
-        self._xi = self.DeclareDiscreteState(np.zeros(len(GLOBAL_REPLY) + 7))
+        self._pv = self.DeclareVectorInputPort("pose_velocity", 5)
+        # [reply, req_seq, t_req, outstanding, last_req_input, pose_count, meta_count, sent, pv(5)]
+        self._xi = self.DeclareDiscreteState(np.zeros(len(GLOBAL_REPLY) + 12))
         self.DeclarePeriodicDiscreteUpdateEvent(poll_period or iface.poll_period, 0.0, self._step)
         self.DeclareVectorOutputPort(
             "global_reply", len(GLOBAL_REPLY),
-            lambda c, o: o.SetFromVector(c.get_discrete_state(self._xi).get_value()[:11]),
+            lambda c, o: o.SetFromVector(
+                c.get_discrete_state(self._xi).get_value()[:len(GLOBAL_REPLY)]),
             prerequisites_of_calc={self.xd_ticket()})
 
     def _step(self, context, discrete_state):
@@ -674,6 +679,8 @@ class CanGlobalPoseLink(LeafSystem):
             self._iface.send(can.Message(arbitration_id=self._frame_id, is_extended_id=False,
                                          data=data), t)
             x[n + 6] += 1
+            if self._pv.HasValue(context):
+                x[n + 7:n + 12] = self._pv.Eval(context)
         x[n + 3] = 1.0 if req else 0.0
         pc, mc = self._pose_st.Eval(context)[0], self._meta_st.Eval(context)[0]
         if pc > x[n + 4] and mc > x[n + 5]:
@@ -690,6 +697,10 @@ class CanGlobalPoseLink(LeafSystem):
                     x[7] = x[8] = sxy * sxy
                     x[9] = sth * sth
                     x[10] = meta[1]
+                    pv = x[n + 7:n + 12] if answered else np.zeros(5)
+                    x[11:15] = pv[3], pv[4], pv[0], pv[1]
+                    lag = meta[2] + 0.5 * (T_ss - meta[2]) if answered else meta[2]
+                    x[15], x[16] = 1.0, t - lag      # valid, t_capture as in (8.1)
                     if answered:
                         x[n + 2] = 0.0
         discrete_state.get_mutable_vector(self._xi).SetFromVector(x)
@@ -730,4 +741,5 @@ def add_nxt_can_sources(builder, iface: CanInterface, *, robot_id: int = 0,
                     link.GetInputPort("reply_meta_status"))
     return {"z_v": sens.GetOutputPort("z_v"), "u": sens.GetOutputPort("u"),
             "z_enc": sens.GetOutputPort("z_enc"), "global_reply": link.GetOutputPort("global_reply"),
-            "request": link.GetInputPort("request"), "sensors": sens, "link": link, "subs": subs}
+            "request": link.GetInputPort("request"),
+            "pose_velocity": link.GetInputPort("pose_velocity"), "sensors": sens, "link": link, "subs": subs}

@@ -36,6 +36,7 @@ from pydrake.systems.framework import EventStatus, LeafSystem  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
 from evloc_drake.models.params import TS  # noqa: E402
+from evloc_drake.systems.link import REPLY_FIELDS  # noqa: E402
 
 _log = logging.getLogger(__name__)
 mavlink = mavutil.mavlink
@@ -49,14 +50,14 @@ RESTART_GAP_S = 2.0
 #: MavlinkInterface ``status`` layout.
 MAV_LINK_STATUS = ("rx_msgs", "bad_crc", "garbage_bytes", "unknown_msg", "seq_lost",
                    "reader_errors", "silent", "silence_s", "silences", "tx_msgs", "tx_errors")
-#: ARCHITECTURE.md ``global_reply`` layout.
-GLOBAL_REPLY = ("seq", "x", "y", "theta", "T_cam", "T_ss", "t_reply", "R_xx", "R_yy", "R_tt", "n_sat")
-#: MavlinkGpsSubscriber ``fix`` layout (the last fix received, valid or not).
-GPS_FIX = ("x", "y", "theta", "n_sat", "valid", "R_xx", "R_yy", "R_tt", "fix_type", "hdop",
-           "sigma_h", "has_heading")
+#: The core's ``global_reply`` layout (``evloc_drake.systems.link.REPLY_FIELDS``).
+GLOBAL_REPLY = REPLY_FIELDS
+#: MavlinkGpsSubscriber ``fix``: the last fix, valid or not, laid out like the simulated global
+#: sensor's ``measurement`` (pose, validity, capture time, processing time, R diagonal, N_sat).
+GPS_FIX = ("x", "y", "theta", "valid", "t_capture", "T_proc", "R_xx", "R_yy", "R_tt", "n_sat")
 #: MavlinkGpsSubscriber ``status`` layout.
 GPS_STATUS = ("count", "age", "delivered", "no_fix", "out_of_range", "duplicate", "out_of_order",
-              "restarts", "not_requested")
+              "restarts", "not_requested", "fix_type", "hdop", "sigma_h", "has_heading")
 #: MavlinkSetpointSubscriber ``setpoint`` layout.
 SETPOINT = ("count", "age", "has_position", "x", "y", "has_velocity", "v", "w", "has_yaw",
             "theta", "rejected")
@@ -432,12 +433,15 @@ class MavlinkGpsSubscriber(LeafSystem):
     and never delivered (the estimator goes on with local data). A repeated or older
     ``time_usec`` is a duplicate / out-of-order fix; a jump back of more than 2 s is a receiver
     restart (counted, re-synced). R_xx = R_yy = sigma_h^2; R_tt = ``sigma_yaw``^2 when the fix
-    carries a heading, else :data:`NO_HEADING_VAR`. ``T_cam`` = ``gps_delay`` (receiver latency).
+    carries a heading, else :data:`NO_HEADING_VAR`. ``T_cam`` = ``gps_delay`` (receiver latency),
+    ``t_capture`` = receive time - ``gps_delay``.
 
-    Optional input ``request``: when connected, a fix is delivered only while it is 1 (event-based
-    global correction; ``T_ss`` is the time since the request rose); when not connected every
-    valid fix is delivered. Outputs ``global_reply``, ``fix`` (:data:`GPS_FIX`), ``status``
-    (:data:`GPS_STATUS`).
+    Inputs (both optional): ``request`` -- when connected, a fix is delivered only while it is 1
+    (event-based correction; ``T_ss`` is the time since the request rose), otherwise every valid fix
+    is; ``pose_velocity`` [x, y, theta, vx_W, vy_W] -- sampled when the request rises, it fills
+    ``x_ev, y_ev, vx_e, vy_e`` for the delay compensation (8.1)/(8.2).
+    Outputs: ``global_reply`` (:data:`GLOBAL_REPLY`), ``fix`` (:data:`GPS_FIX`), ``n_sat`` (1, for
+    the estimator's N_sat gate) and ``status`` (:data:`GPS_STATUS`).
     """
 
     def __init__(self, iface: MavlinkInterface, datum: GeoDatum, *,
@@ -458,17 +462,21 @@ class MavlinkGpsSubscriber(LeafSystem):
         for k in self._kinds:
             iface._inboxes.setdefault(k, []).append(self._box)
         n_r, n_f, n_s = len(GLOBAL_REPLY), len(GPS_FIX), len(GPS_STATUS)
-        # [reply(11), fix(12), status(9) with t_last at 'age', last_time_usec, has_t, req_prev, t_req]
+        # [reply, fix, status (t_last at 'age'), last_time_usec, has_t, req_prev, t_req, pv(5)]
         self._o = (0, n_r, n_r + n_f, n_r + n_f + n_s)
-        x0 = np.zeros(n_r + n_f + n_s + 4)
-        self._xi = self.DeclareDiscreteState(x0)
+        self._xi = self.DeclareDiscreteState(np.zeros(n_r + n_f + n_s + 9))
         self._req = self.DeclareVectorInputPort("request", 1)
+        self._pv = self.DeclareVectorInputPort("pose_velocity", 5)
         self.DeclarePeriodicUnrestrictedUpdateEvent(iface.poll_period, 0.0, self._update)
         self.DeclareVectorOutputPort("global_reply", n_r,
                                      lambda c, o: o.SetFromVector(self._x(c)[0:n_r]),
                                      prerequisites_of_calc={self.xd_ticket()})
         self.DeclareVectorOutputPort("fix", n_f,
                                      lambda c, o: o.SetFromVector(self._x(c)[n_r:n_r + n_f]),
+                                     prerequisites_of_calc={self.xd_ticket()})
+        i_ns = n_r + GPS_FIX.index("n_sat")
+        self.DeclareVectorOutputPort("n_sat", 1,
+                                     lambda c, o: o.SetFromVector([self._x(c)[i_ns]]),
                                      prerequisites_of_calc={self.xd_ticket()})
         self.DeclareVectorOutputPort("status", n_s, self._calc_status,
                                      prerequisites_of_calc={self.xd_ticket(), self.time_ticket()})
@@ -488,8 +496,11 @@ class MavlinkGpsSubscriber(LeafSystem):
         r0, f0, s0, e0 = self._o
         connected = self._req.HasValue(context)
         req = self._req.Eval(context)[0] > 0.5 if connected else True
-        if connected and req and x[e0 + 2] < 0.5:
+        rising = req and x[e0 + 2] < 0.5
+        if rising:
             x[e0 + 3] = t
+            if self._pv.HasValue(context):
+                x[e0 + 4:e0 + 9] = self._pv.Eval(context)
         x[e0 + 2] = 1.0 if req else 0.0
         msgs = self._iface.take(self._box, self._kinds, t)
         for m in msgs:
@@ -513,12 +524,13 @@ class MavlinkGpsSubscriber(LeafSystem):
             x[e0], x[e0 + 1] = g["time_usec"], 1.0
             st[0] += 1
             st[1] = t
+            st[9:13] = g["fix_type"], g["hdop"], g["sigma_h"], float(g["has_heading"])
             valid = g["fix_type"] >= self._min_fix
             r_tt = self._sigma_yaw ** 2 if g["has_heading"] else NO_HEADING_VAR
             r_xy = g["sigma_h"] ** 2
-            x[f0:f0 + len(GPS_FIX)] = (g["x"], g["y"], g["theta"], g["n_sat"], float(valid),
-                                       r_xy, r_xy, r_tt, g["fix_type"], g["hdop"], g["sigma_h"],
-                                       float(g["has_heading"]))
+            t_cap = t - self._delay
+            x[f0:f0 + len(GPS_FIX)] = (g["x"], g["y"], g["theta"], float(valid), t_cap,
+                                       self._delay, r_xy, r_xy, r_tt, g["n_sat"])
             if not valid:
                 st[3] += 1
                 continue
@@ -526,8 +538,10 @@ class MavlinkGpsSubscriber(LeafSystem):
                 st[8] += 1
                 continue
             T_ss = t - x[e0 + 3] if connected else 0.0
+            pv = x[e0 + 4:e0 + 9]
             x[r0:r0 + len(GLOBAL_REPLY)] = (x[r0] + 1, g["x"], g["y"], g["theta"], self._delay,
-                                            T_ss, t, r_xy, r_xy, r_tt, g["n_sat"])
+                                            T_ss, t, r_xy, r_xy, r_tt, g["n_sat"], pv[3], pv[4],
+                                            pv[0], pv[1], 1.0, t_cap)
             st[2] += 1
         state.get_mutable_discrete_state(self._xi).set_value(x)
         return EventStatus.Succeeded()
