@@ -889,10 +889,10 @@ class EncoderOdometry(_Kernel):
 
     def local_step(self, x, P, u, z_v):
         Ts = self.Ts
-        if valid_measurement(z_v, 2):
+        vw = self._body_velocity(z_v)
+        if vw is not None:
             self.last_local_rejected = False
-            vL, vR = float(z_v[0]), float(z_v[1])
-            v, w = 0.5 * (vL + vR), (vR - vL) / self.track
+            v, w = vw
         else:
             self.last_local_rejected = True
             v, w = float(x[3]), float(x[4])
@@ -907,8 +907,37 @@ class EncoderOdometry(_Kernel):
         Pn[3:, 3:] = self.R_vw
         return xn, Pn
 
+    def _body_velocity(self, z_v):
+        """(v, w) from z_enc = [v_L, v_R] by (3.13); None if invalid."""
+        if not valid_measurement(z_v, 2):
+            return None
+        vL, vR = float(z_v[0]), float(z_v[1])
+        return 0.5 * (vL + vR), (vR - vL) / self.track
+
     def global_correct(self, x, P, z_p, R_p=None):
         z, R = self._check_zp(x, z_p, R_p)
         if z is None:
             return x, P
         return _pose_only_correct(x, P, z, R, False)
+
+
+class AckermannOdometry(EncoderOdometry):
+    """Ackermann baseline odometry: z_enc = [vx_enc, phi_enc, w_front_enc] (rear encoder speed,
+    steering angle from the integrated front encoder, L13221-13229) -> v = vx,
+    w = vx tan(phi) / l (3.39); pose by (3.12). The wheel-speed covariance R_v (2x2 over
+    [vx, phi]) is mapped to (v, w) at the current steering angle."""
+
+    def __init__(self, model="ackermann_noslip", Q=None, R_v=None, R_p=None, P0=None,
+                 params=None, Ts: float = TS):
+        super().__init__(model, Q, R_v, R_p, P0, params, Ts)
+        self.zv_dim = 3
+        self.wheelbase = float(getattr(self.model.params, "wheelbase", 0.167))
+        # as (3.13) maps wheel-speed variance through 1/track, (3.39) maps it through 1/l near phi = 0
+        self.R_vw = np.diag([self.R_v[0, 0], self.R_v[0, 0] / self.wheelbase ** 2])
+
+    def _body_velocity(self, z_v):
+        if not valid_measurement(z_v, 3):
+            return None
+        vx, phi = float(z_v[0]), float(z_v[1])
+        return vx, vx * math.tan(phi) / self.wheelbase
+

@@ -11,7 +11,7 @@ from typing import Optional
 
 from evloc_drake.models.params import TS
 
-from .filters import (CascadeEKF, CascadeModelsEKF, CascadeModelsKF, CascadeReducedEKF,
+from .filters import (AckermannOdometry, CascadeEKF, CascadeModelsEKF, CascadeModelsKF, CascadeReducedEKF,
                       EncoderKF, EncoderOdometry, FullEKF, FullUKF, InputAssignedEKF,
                       InputAssignedUKF)
 from .qr_tables import default_qr
@@ -49,6 +49,8 @@ def make_filter(name: str, params=None, Ts: float = TS, qr: Optional[dict] = Non
     if name not in VARIANTS:
         raise ValueError(f"unknown filter variant {name!r}; allowed: {', '.join(VARIANTS)}")
     cls, model, extra, time_based, _ = VARIANTS[name]
+    if name == "ODOMETRY" and getattr(params, "wheelbase", None) is not None:
+        cls, model = AckermannOdometry, "ackermann_noslip"   # same baseline, car-like encoders
     track = getattr(params, "wheel_track", 0.148) if params is not None else 0.148
     q = default_qr(name, wheel_track=track)
     if qr:

@@ -163,7 +163,8 @@ def build_simulation(scenario: Scenario) -> SimulationHandles:
         timing = LinkTiming.preset(scenario.link.kind, latency=scenario.link.latency, jitter=scenario.link.jitter,
                                    loss=scenario.link.loss, bitrate=scenario.link.bitrate,
                                    timeout=scenario.link.timeout)
-        link = b.AddNamedSystem("link", GlobalSensorLink(timing, seed=scenario.seed * 1000 + 7, Ts=scenario.Ts))
+        link = b.AddNamedSystem("link", GlobalSensorLink(timing, seed=scenario.seed * 1000 + 7, Ts=scenario.Ts,
+                                                               layout=w.layout))
         b.Connect(est.GetOutputPort("request"), link.GetInputPort("request"))
         b.Connect(est.GetOutputPort("pose_velocity"), link.GetInputPort("pose_velocity"))
         b.Connect(w.measurement_port, link.GetInputPort("measurement"))
@@ -224,7 +225,6 @@ def run_scenario(scenario: Scenario, label=None, progress=False, chunks=50) -> R
     label = label or scenario.name
     h = build_simulation(scenario)
     sim = Simulator(h.diagram)
-    sim.set_publish_every_time_step(False)
     sim.Initialize()
     t0 = time.perf_counter()
     for i in range(1, chunks + 1):
@@ -246,9 +246,11 @@ def run_scenario(scenario: Scenario, label=None, progress=False, chunks=50) -> R
     _, ra = log("ra")
     _, st = log("stats")
     link = log("link")[1] if "link" in h.loggers else np.zeros((len(t), 6))
-    n = min(len(t), len(est))
-    res = RunResult(label, scenario, t[:n], truth[:n], est[:n], pc[:n].reshape(-1, 3, 3), ra[:n, 0], st[:n],
-                    link[:n], wall)
+    # the estimate logged at t_k is the pose at t_{k-1}; the truth logged at t_k is the pose at t_{k+1}
+    from evloc_drake.scenarios.world import ESTIMATE_LAG as L
+    n = min(len(t), len(est)) - L
+    res = RunResult(label, scenario, t[L:L + n], truth[:n], est[L:L + n], pc[L:L + n].reshape(-1, 3, 3),
+                    ra[L:L + n, 0], st[L:L + n], link[L:L + n], wall)
     queries = int(link[-1, 0]) if len(link) else 0
     nbytes = int(link[-1, 3]) if len(link) else 0
     origin = (0.0, 0.0)

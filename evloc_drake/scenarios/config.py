@@ -30,25 +30,25 @@ class RobotConfig:
 
 @dataclass
 class SensorsConfig:
+    """Sensor noise and rates (the thesis gives no noise figures; defaults documented in models/sensors.py)."""
     encoder_counts_per_rev: int = 360
     gyro_noise: float = 0.02            # rad/s, 1 sigma
-    gyro_bias: float = 0.004            # rad/s constant bias left after the static calibration
+    gyro_bias: float = 0.005            # rad/s residual bias after the static calibration
     gyro_bias_walk: float = 0.0         # rad/s/sqrt(s)
-    compass_noise: float = 0.03         # rad, 1 sigma on the heading reading
-    compass_distortion: float = 0.03    # rad, amplitude of the heading-dependent distortion
-    accel_noise: float = 0.02           # m/s^2, 1 sigma
-    accel_bias: float = 0.005           # m/s^2
-    camera_noise_xy: float = 0.01       # m, 1 sigma
-    camera_noise_theta: float = 0.005   # rad
+    compass_noise: float = 0.0087       # rad, 1 sigma on the heading reading (0.5 deg)
+    compass_distortion: float = 0.052   # rad, first-harmonic amplitude of the heading distortion (3 deg)
+    accel_noise: float = 0.05           # m/s^2, 1 sigma
+    accel_bias: float = 0.01            # m/s^2 residual bias (sign alternates per axis)
+    camera_noise_xy: float = 0.005      # m, 1 sigma
+    camera_noise_theta: float = 0.01    # rad
     camera_fps: float = 30.0
     camera_T_cam: float = 0.05          # s, processing time
     camera_T_cam_jitter: float = 0.01   # s
-    gps_rate: float = 5.0               # Hz
+    gps_rate: float = 4.0               # Hz
     gps_noise: float = 0.5              # m, 1 sigma at the reference satellite count
-    gps_nsat_mean: float = 8.0
-    gps_outage_rate: float = 1.0 / 300.0   # outages per second
-    gps_outage_duration: float = 20.0   # s
-    gps_bias: float = 0.3               # m, slowly varying bias amplitude
+    gps_nsat_mean: float = 9.0
+    gps_outage_rate: float = 1.0 / 180.0   # outages per second
+    gps_bias: float = 0.5               # m, slowly varying bias amplitude
 
 
 @dataclass

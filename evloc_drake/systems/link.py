@@ -26,9 +26,40 @@ REPLY_FIELDS = ("seq", "x", "y", "theta", "T_cam", "T_ss", "t_reply", "R_xx", "R
 REPLY_SIZE = len(REPLY_FIELDS)
 RI = {name: i for i, name in enumerate(REPLY_FIELDS)}
 
-# Layout of a global sensor's ``measurement`` output (camera frame or GPS fix), what the link samples.
-MEASUREMENT_FIELDS = ("x", "y", "theta", "valid", "t_capture", "T_proc", "R_xx", "R_yy", "R_tt", "n_sat")
-MEASUREMENT_SIZE = len(MEASUREMENT_FIELDS)
+
+@dataclass(frozen=True)
+class MeasurementLayout:
+    """Where the link finds each field in a global sensor's output vector (index, or None if absent).
+
+    Absent ``valid`` means always valid; absent covariance entries mean "use the filter's R_p".
+    """
+    size: int
+    x: int = 0
+    y: int = 1
+    theta: int = 2
+    valid: int = None
+    t_capture: int = None
+    T_proc: int = None
+    R: tuple = None
+    n_sat: int = None
+
+    @staticmethod
+    def camera():
+        """:class:`~evloc_drake.systems.sensors.OverheadCamera` ``frame`` = [x, y, theta, T_cam, k, t_frame]."""
+        return MeasurementLayout(size=6, T_proc=3, t_capture=5)
+
+    @staticmethod
+    def gps():
+        """:class:`~evloc_drake.systems.sensors.Gps` ``fix`` = [x, y, theta, n_sat, valid, R_xx, R_yy, R_tt, t_fix]."""
+        return MeasurementLayout(size=9, n_sat=3, valid=4, R=(5, 6, 7), t_capture=8)
+
+    @staticmethod
+    def generic():
+        """[x, y, theta, valid, t_capture, T_proc, R_xx, R_yy, R_tt, n_sat] (bridge and tests)."""
+        return MeasurementLayout(size=10, valid=3, t_capture=4, T_proc=5, R=(6, 7, 8), n_sat=9)
+
+
+MEASUREMENT_SIZE = 10   # size of MeasurementLayout.generic()
 
 REQUEST_BYTES = 8          # header (id, seq) + opcode
 REPLY_BYTES = 8 + 4 * 4    # header + x, y, theta, T_cam as float32
@@ -75,13 +106,14 @@ class GlobalSensorLink(LeafSystem):
     invalid replies, outstanding].
     """
 
-    def __init__(self, timing: LinkTiming, seed: int, Ts: float = 0.05):
+    def __init__(self, timing: LinkTiming, seed: int, Ts: float = 0.05, layout: MeasurementLayout = None):
         super().__init__()
         self.timing = timing
+        self.layout = layout or MeasurementLayout.generic()
         self.Ts = float(Ts)
         self._noise = NoiseStream(int(seed), 3)
         self._req = self.DeclareVectorInputPort("request", 1)
-        self._meas = self.DeclareVectorInputPort("measurement", MEASUREMENT_SIZE)
+        self._meas = self.DeclareVectorInputPort("measurement", self.layout.size)
         self._pv = self.DeclareVectorInputPort("pose_velocity", 5)
         self._s = self.DeclareDiscreteState(_S_SIZE)
         self._pending = self.DeclareDiscreteState(REPLY_SIZE)      # reply in flight
@@ -134,20 +166,24 @@ class GlobalSensorLink(LeafSystem):
         d_down = self.timing.one_way(REPLY_BYTES, n[1])
         lost = _uniform_from_normal(n[2]) < self.timing.loss
         m = self._meas.Eval(context)
+        L = self.layout
         pv = self._pv.Eval(context)
         reply = np.zeros(REPLY_SIZE)
-        reply[RI["x"]:RI["theta"] + 1] = m[0:3]
-        reply[RI["T_cam"]] = m[5]
+        pose = (m[L.x], m[L.y], m[L.theta])
+        reply[RI["x"]:RI["theta"] + 1] = pose
+        reply[RI["T_cam"]] = m[L.T_proc] if L.T_proc is not None else 0.0
         reply[RI["T_ss"]] = d_up + d_down
         reply[RI["t_reply"]] = t + d_up + d_down
-        reply[RI["R_xx"]:RI["R_tt"] + 1] = m[6:9]
-        reply[RI["n_sat"]] = m[9]
+        if L.R is not None:
+            reply[RI["R_xx"]:RI["R_tt"] + 1] = (m[L.R[0]], m[L.R[1]], m[L.R[2]])
+        reply[RI["n_sat"]] = m[L.n_sat] if L.n_sat is not None else 0.0
+        valid = (m[L.valid] > 0.5) if L.valid is not None else True
         reply[RI["vx_e"]] = pv[3]
         reply[RI["vy_e"]] = pv[4]
         reply[RI["x_ev"]] = pv[0]
         reply[RI["y_ev"]] = pv[1]
-        reply[RI["t_capture"]] = m[4]
-        reply[RI["valid"]] = 1.0 if (m[3] > 0.5 and np.all(np.isfinite(m[0:3]))) else 0.0
+        reply[RI["t_capture"]] = m[L.t_capture] if L.t_capture is not None else t
+        reply[RI["valid"]] = 1.0 if (valid and np.all(np.isfinite(pose))) else 0.0
         xd.get_mutable_vector(1).SetFromVector(reply)
         s[_S_PENDING] = 1.0
         s[_S_T_REQ] = t

@@ -1,0 +1,113 @@
+"""The simulated world around the estimator: plant, NXT sensor suite, navigator, global sensor.
+
+Pipeline timing: every system updates at t_k = k Ts. The plant's state after its update at t_k is
+the pose at t_{k+1}; the sensor suite latches, at t_k, what the robot's sensors read over
+[t_{k-1}, t_k]; the filter, at t_k, fuses what the suite latched one tick earlier. The filter's
+estimate after t_k is therefore the pose at t_{k-1}, and :data:`ESTIMATE_LAG` (2 samples) aligns the
+logged truth with it for the metrics. The global sensor sees the true pose at the time the request
+reaches it (the link samples it then).
+"""
+from dataclasses import dataclass
+
+from evloc_drake.models import navigation as nav
+from evloc_drake.models import sensors as S
+from evloc_drake.scenarios.config import Scenario
+from evloc_drake.systems.link import MeasurementLayout
+from evloc_drake.systems.navigation import WaypointNavigator
+from evloc_drake.systems.plants import AckermannPlant, DifferentialPlant
+from evloc_drake.systems.sensors import Gps, NxtSensorSuite, OverheadCamera
+
+ESTIMATE_LAG = 2
+
+
+@dataclass
+class World:
+    systems: dict
+    truth_port: object
+    measurement_port: object
+    layout: MeasurementLayout
+    n_sat_port: object = None
+
+    def connect(self, b, est, kernel):
+        plant, suite, navi = self.systems["plant"], self.systems["sensors"], self.systems["navigator"]
+        b.Connect(navi.GetOutputPort("pwm"), plant.GetInputPort("pwm"))
+        b.Connect(plant.GetOutputPort("state"), suite.GetInputPort("state"))
+        b.Connect(plant.GetOutputPort("wheel_angles"), suite.GetInputPort("wheel_angles"))
+        b.Connect(plant.GetOutputPort("wheel_accel"), suite.GetInputPort("wheel_accel"))
+        b.Connect(suite.GetOutputPort("z_enc"), navi.GetInputPort("wheel_speed"))
+        b.Connect(est.GetOutputPort("pose_velocity"), navi.GetInputPort("estimate"))
+        if kernel.uses_encoders_only:
+            b.Connect(suite.GetOutputPort("z_enc"), est.GetInputPort("z_v"))
+        else:
+            b.Connect(suite.GetOutputPort("z_v"), est.GetInputPort("z_v"))
+        if kernel.u_dim > 0:
+            b.Connect(suite.GetOutputPort("u"), est.GetInputPort("u"))
+        if est.HasInputPort("control_error"):
+            b.Connect(navi.GetOutputPort("control_error"), est.GetInputPort("control_error"))
+        if est.HasInputPort("n_sat"):
+            b.Connect(self.n_sat_port, est.GetInputPort("n_sat"))
+        if "camera" in self.systems:
+            b.Connect(plant.GetOutputPort("pose"), self.systems["camera"].GetInputPort("true_pose"))
+        if "gps" in self.systems:
+            b.Connect(plant.GetOutputPort("pose"), self.systems["gps"].GetInputPort("true_pose"))
+
+
+def sensor_configs(scenario: Scenario):
+    s, r = scenario.sensors, scenario.robot
+    enc = S.EncoderConfig(counts_per_rev=s.encoder_counts_per_rev, radius_error=r.wheel_radius_error,
+                          track_error=r.track_error)
+    gyro = S.GyroConfig(sigma=s.gyro_noise, bias=s.gyro_bias, bias_rw=s.gyro_bias_walk)
+    deg = 57.29577951308232
+    compass = S.CompassConfig(sigma_deg=s.compass_noise * deg,
+                              distortion_deg=(s.compass_distortion * deg, 0.5 * s.compass_distortion * deg))
+    b = s.accel_bias
+    accel = S.AccelConfig(sigma=s.accel_noise, bias=(b, -b, b, -b))
+    cam = S.CameraConfig(fps=s.camera_fps, sigma_xy=s.camera_noise_xy, sigma_theta=s.camera_noise_theta,
+                         t_cam_mean=s.camera_T_cam, t_cam_jitter=s.camera_T_cam_jitter)
+    gps = S.GpsConfig(rate=s.gps_rate, sigma_xy_ref=s.gps_noise, n_sat_mean=s.gps_nsat_mean,
+                      outage_every=1.0 / s.gps_outage_rate if s.gps_outage_rate > 0 else 1e12,
+                      bias_amp=s.gps_bias)
+    return enc, gyro, compass, accel, cam, gps
+
+
+def make_world(scenario: Scenario) -> World:
+    from evloc_drake.scenarios.builder import robot_params
+    true_p = robot_params(scenario, assumed=False)
+    assumed_p = robot_params(scenario, assumed=True)
+    enc, gyro, compass, accel, cam, gps = sensor_configs(scenario)
+    seed = int(scenario.seed)
+    n = scenario.navigation
+    path = nav.make_path(n.path, size=n.size, centre=_centre(n))
+    start = nav.path_start_pose(path)
+    x0 = list(scenario.robot.x0)
+    if x0 == [0.25, 0.25, 0.0]:          # default: start on the path, heading along it
+        x0 = [float(v) for v in start]
+        scenario.robot.x0 = x0
+    kind = scenario.robot.kind
+    Ts = scenario.Ts
+    if kind == "differential":
+        plant = DifferentialPlant(true_p, Ts=Ts, initial_pose=x0)
+        suite = NxtSensorSuite(true_p, "differential", Ts, seed, encoder=enc, gyro=gyro, compass=compass,
+                               accel=accel)
+    else:
+        slip = scenario.filter.name in ("EKF6e7m", "EKF6e4m", "EKF3e4m")
+        plant = AckermannPlant(true_p, Ts=Ts, initial_pose=x0)
+        suite = NxtSensorSuite(true_p, "ackermann", Ts, seed, encoder=enc, gyro=gyro, compass=compass,
+                               accel=accel, slip=slip)
+    navi = WaypointNavigator(path, mode=kind, params=assumed_p, Ts=Ts, v_ref=n.speed, lookahead=n.lookahead,
+                             estimate_size=5)
+    systems = {"plant": plant, "sensors": suite, "navigator": navi}
+    meas, layout, nsat = None, None, None
+    if scenario.global_sensor == "camera":
+        camera = OverheadCamera(seed * 7919 + 11, cam)
+        systems["camera"] = camera
+        meas, layout = camera.GetOutputPort("frame"), MeasurementLayout.camera()
+    elif scenario.global_sensor == "gps":
+        g = Gps(seed * 7919 + 13, gps)
+        systems["gps"] = g
+        meas, layout, nsat = g.GetOutputPort("fix"), MeasurementLayout.gps(), g.GetOutputPort("n_sat")
+    return World(systems, plant.GetOutputPort("state"), meas, layout, nsat)
+
+
+def _centre(n):
+    return None if not n.origin else (n.origin[0] + 0.5 * n.size, n.origin[1] + 0.5 * n.size)
