@@ -267,3 +267,22 @@ def test_odometry_ekf_monte_carlo_covariance():
         X[:, 2] += dt * ww
     S = np.cov(X.T)
     assert S == pytest.approx(P, rel=0.1, abs=2e-4)
+
+
+def test_innovation_gate_refuses_outliers_in_every_update():
+    x, P = np.zeros(3), 0.01 * np.eye(3)
+    # 1 m off with sigma ~0.14 m: nis = 1/0.02 = 50 per row >> gate 4
+    x1, P1, st, nis = co.pose_correct(x, P, np.array([1.0, 0.0]), rel.H_XY, 0.01 * np.eye(2), gate=4.0)
+    assert st == co.REFUSED_GATE and x1 is x and nis == pytest.approx(50.0)
+    x1, _, st, _ = co.pose_correct(x, P, np.array([0.1, 0.0]), rel.H_XY, 0.01 * np.eye(2), gate=4.0)
+    assert st == co.OK and x1[0] == pytest.approx(0.05)
+    m_bad = rel.RelativeMeasurement(2, np.array([1.0, 0.0]), 0.01 * np.eye(2), rel.H_XY, 1, 1.0)
+    _, _, n, nb = co.ecla_update(x, P, [m_bad], gate=4.0)
+    assert (n, nb) == (0, 1)
+    _, _, n, nb = co.ecla_update(x, P, [m_bad], fusion="ci", gate=4.0)
+    assert (n, nb) == (0, 1)
+    info = co.NeighbourInfo(2, np.array([2.0, 0.0, 0.0]), 1e-4 * np.eye(3))
+    x1, _, st, _ = co.tcla_update(x, P, [info], {2: co.Detection(2, 3.0, 0.0)}, 1e-3, 1e-4, gate=4.0)
+    assert st == co.REFUSED_GATE and x1 is x
+    _, _, n, nb = co.ecla_rb_update(x, P, [info], {2: co.Detection(2, 3.0, 0.0)}, 1e-3, 1e-4, gate=4.0)
+    assert (n, nb) == (0, 1)

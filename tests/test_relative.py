@@ -208,3 +208,15 @@ def test_rb_model_jacobians_finite_difference():
         e = np.eye(3)[k] * eps
         d1 = (rel.neighbour_rb_model(p1 + e, p2)[0] - rel.neighbour_rb_model(p1 - e, p2)[0]) / (2 * eps)
         assert G1[:, k] == pytest.approx(d1, abs=1e-6)
+
+
+def test_case2_own_heading_variance_term():
+    """theta1 enters (7.3) like phi12: R grows by var_theta1 rho^2 U_phi (consistent form only)."""
+    p2 = np.array([2.0, 0.0, 0.0])
+    kw = dict(rho12=2.0, phi12=0.0, theta1_hat=0.0, var_rho12=1e-4, var_phi12=1e-4)
+    m0 = rel.relative_pose_measurement(2, p2, np.zeros((3, 3)), **kw)
+    m1 = rel.relative_pose_measurement(2, p2, np.zeros((3, 3)), var_theta1=0.01, **kw)
+    mt = rel.relative_pose_measurement(2, p2, np.zeros((3, 3)), var_theta1=0.01, covariance="thesis", **kw)
+    assert m1.R[1, 1] - m0.R[1, 1] == pytest.approx(0.01 * 4.0)   # psi = 0: U_phi = [[0,0],[0,1]]
+    assert m1.R[0, 0] == pytest.approx(m0.R[0, 0])
+    assert mt.R == pytest.approx(m0.R)

@@ -46,6 +46,7 @@ OK = "ok"
 REFUSED_NAN = "nan"
 REFUSED_SINGULAR = "singular"
 REFUSED_NONE = "no_measurement"
+REFUSED_GATE = "gated"
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -86,6 +87,11 @@ def time_align(info: NeighbourInfo, t_now: float) -> np.ndarray:
     return np.asarray(info.pose, dtype=float) + np.asarray(info.v_global, dtype=float) * dt
 
 
+def _theta_rows(H3):
+    """Rows of a pose measurement matrix that measure the heading alone (their innovation is an angle)."""
+    return np.nonzero((H3[:, 2] != 0) & (H3[:, 0] == 0) & (H3[:, 1] == 0))[0]
+
+
 def _finite(*arrays) -> bool:
     return all(np.all(np.isfinite(np.asarray(a, dtype=float))) for a in arrays)
 
@@ -94,7 +100,7 @@ def _finite(*arrays) -> bool:
 # Kalman pose corrections
 # ---------------------------------------------------------------------------------------------------
 
-def pose_correct(x, P, z, H3, R, idx=POSE, wrap_theta=True, block_only=False):
+def pose_correct(x, P, z, H3, R, idx=POSE, wrap_theta=True, block_only=False, gate=math.inf):
     """Kalman correction of the pose rows with ``z = H3 x_p + noise`` (H3 is m x 3 over the pose).
 
     ``block_only=False``: EKF on the whole state (H padded with zeros), so velocities and cross terms
@@ -111,7 +117,7 @@ def pose_correct(x, P, z, H3, R, idx=POSE, wrap_theta=True, block_only=False):
     xp = x[idx]
     nu = z - H3 @ xp
     if wrap_theta:
-        th_rows = np.nonzero(H3[:, 2])[0]
+        th_rows = _theta_rows(H3)
         nu[th_rows] = rel.wrap(nu[th_rows])
     if block_only:
         Pp = P[np.ix_(idx, idx)]
@@ -130,6 +136,8 @@ def pose_correct(x, P, z, H3, R, idx=POSE, wrap_theta=True, block_only=False):
     Kt = np.linalg.solve(S, HP)
     w = np.linalg.solve(L, nu)
     nis = float(w @ w)
+    if nis > gate * len(z):
+        return x, P, REFUSED_GATE, nis
     x = x.copy()
     P = P.copy()
     if block_only:
@@ -163,7 +171,7 @@ def ci_correct(x, P, z, H3, R, idx=POSE, wrap_theta=True, iters=24):
     Pp = P[np.ix_(idx, idx)]
     nu = z - H3 @ xp
     if wrap_theta:
-        th_rows = np.nonzero(H3[:, 2])[0]
+        th_rows = _theta_rows(H3)
         nu[th_rows] = rel.wrap(nu[th_rows])
 
     def fuse(w):
@@ -256,10 +264,11 @@ def tcla_rows(pose1, infos: Sequence[NeighbourInfo], detections: dict, var_rho, 
 
 
 def tcla_update(x, P, infos: Sequence[NeighbourInfo], detections: dict, var_rho, var_phi,
-                idx=POSE, var_rho_nb=None, var_phi_nb=None):
+                idx=POSE, var_rho_nb=None, var_phi_nb=None, gate=math.inf):
     """Alg. 13 cooperative correction: one stacked EKF update of the whole state.
 
-    The dimension of z, H, R follows N_D (here the number of rows available).  Returns
+    The dimension of z, H, R follows N_D (here the number of rows available).  ``gate`` is a bound
+    on nu^T S^-1 nu per row (the whole stacked update is refused above ``gate * m``).  Returns
     ``(x, P, status, n_rows)``.
     """
     idx = list(idx)
@@ -282,9 +291,12 @@ def tcla_update(x, P, infos: Sequence[NeighbourInfo], detections: dict, var_rho,
     S = HP @ H.T + R
     S = 0.5 * (S + S.T)
     try:
-        np.linalg.cholesky(S)
+        L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
         return x, P, REFUSED_SINGULAR, 0
+    wv = np.linalg.solve(L, nu)
+    if float(wv @ wv) > gate * len(z):
+        return x, P, REFUSED_GATE, 0
     Kt = np.linalg.solve(S, HP)
     x = x + Kt.T @ nu
     x[idx[2]] = float(rel.wrap(x[idx[2]]))
@@ -298,8 +310,13 @@ def tcla_update(x, P, infos: Sequence[NeighbourInfo], detections: dict, var_rho,
 
 def relative_measurements(pose1, infos: Sequence[NeighbourInfo], detections: dict, var_rho, var_phi,
                           var_rho_nb=None, var_phi_nb=None, covariance="consistent",
-                          full_neighbour_cov=False, thesis_bearing_convention=False):
+                          full_neighbour_cov=False, thesis_bearing_convention=False,
+                          own_var_theta=None, case2_heading_coupled=False):
     """z_r and R_r for every neighbour, with the detection case of §7.1.3 (own and/or its measurement).
+
+    ``own_var_theta``: variance of our heading, added to the Case-2 R_r (see
+    :func:`evloc_drake.models.relative.relative_pose_measurement`); None = thesis (theta1 exact).
+    ``case2_heading_coupled``: Case-2 fixes with the heading column in H (same reference).
 
     Neighbours with no measurement either way, or with non-finite data, are skipped.
     """
@@ -326,7 +343,9 @@ def relative_measurements(pose1, infos: Sequence[NeighbourInfo], detections: dic
             rho21=info.rho_nb, phi21=info.phi_nb, theta1_hat=float(pose1[2]),
             var_rho12=var_rho, var_phi12=var_phi, var_rho21=var_rho_nb, var_phi21=var_phi_nb,
             covariance=covariance, full_neighbour_cov=full_neighbour_cov,
-            thesis_bearing_convention=thesis_bearing_convention, neighbour=info.sender)
+            thesis_bearing_convention=thesis_bearing_convention, neighbour=info.sender,
+            var_theta1=float(own_var_theta) if own_var_theta is not None else 0.0,
+            case2_heading_coupled=case2_heading_coupled)
         if _finite(m.z, m.R):
             out.append(m)
     return out
@@ -343,13 +362,17 @@ def select_measurements(meas, best_only=True, max_range=math.inf, max_score=math
     return keep, n_disc
 
 
-def ecla_update(x, P, meas: Iterable[rel.RelativeMeasurement], idx=POSE, fusion="kf"):
+def ecla_update(x, P, meas: Iterable[rel.RelativeMeasurement], idx=POSE, fusion="kf", gate=math.inf):
     """Alg. 14 relative stage: for each retained neighbour, a sequential pose-block correction with
     ``H_r`` = I3 (Case 1) or [I2 0] (Cases 2/3) and R_r of (7.7)-(7.9) (cascade-reduced: x_v, P_v
     and cross terms unchanged, L12338-12341).  ``fusion="ci"``: covariance intersection instead.
+    ``gate``: per-row bound on the normalised innovation (Kalman S, for both fusions); refused above it.
     Returns ``(x, P, n_fused, n_refused)``."""
     n_ok = n_bad = 0
     for m in meas:
+        if math.isfinite(gate) and not _innovation_ok(x, P, m.z, m.H, m.R, idx, gate * len(m.z)):
+            n_bad += 1
+            continue
         if fusion == "ci":
             x, P, st, _ = ci_correct(x, P, m.z, m.H, m.R, idx)
         else:
@@ -361,7 +384,20 @@ def ecla_update(x, P, meas: Iterable[rel.RelativeMeasurement], idx=POSE, fusion=
     return x, P, n_ok, n_bad
 
 
-def ecla_rb_update(x, P, infos, detections, var_rho, var_phi, idx=POSE, fusion="kf"):
+def _innovation_ok(x, P, z, H3, R, idx, gate, wrap_theta=True):
+    idx = list(idx)
+    nu = np.asarray(z, dtype=float) - H3 @ x[idx]
+    if wrap_theta:
+        r = _theta_rows(H3)
+        nu[r] = rel.wrap(nu[r])
+    S = H3 @ P[np.ix_(idx, idx)] @ H3.T + R
+    try:
+        return float(nu @ np.linalg.solve(S, nu)) <= gate
+    except np.linalg.LinAlgError:
+        return False
+
+
+def ecla_rb_update(x, P, infos, detections, var_rho, var_phi, idx=POSE, fusion="kf", gate=math.inf):
     """Variant of the ECLA relative stage with the (7.1) rows instead of z_r: one neighbour at a time
     (sequential, N_D corrections of 2-4 rows), pose block only.  ``fusion="ci"`` uses CI per neighbour
     (CI on the range/bearing rows, linearised at the current estimate)."""
@@ -376,6 +412,9 @@ def ecla_rb_update(x, P, infos, detections, var_rho, var_phi, idx=POSE, fusion="
         nu[brows] = rel.wrap(nu[brows])
         # linearised pseudo-measurement of the pose: z_lin = H1 x_p + nu
         zl = H1 @ x[idx] + nu
+        if math.isfinite(gate) and not _innovation_ok(x, P, zl, H1, R, idx, gate * len(zl), False):
+            n_bad += 1
+            continue
         if fusion == "ci":
             x, P, st, _ = ci_correct(x, P, zl, H1, R, idx, wrap_theta=False)
         else:

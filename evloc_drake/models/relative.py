@@ -219,11 +219,20 @@ def relative_pose_measurement(case, pose2, P2, *, rho12=np.nan, phi12=np.nan, rh
                               phi21=np.nan, theta1_hat=np.nan, var_rho12=0.0, var_phi12=0.0,
                               var_rho21=0.0, var_phi21=0.0, covariance="consistent",
                               full_neighbour_cov=False, thesis_bearing_convention=False,
-                              neighbour=-1):
+                              neighbour=-1, var_theta1=0.0, case2_heading_coupled=False):
     """Build z_r and R_r (7.2)-(7.9) for one neighbour.
 
     ``pose2, P2``: the neighbour's pose and 3x3 covariance from its message (i_R).
     ``var_rho12, var_phi12``: own sensor noise variances; ``var_rho21, var_phi21``: the neighbour's.
+    ``var_theta1``: variance of the own heading estimate used by Case 2 (7.3).  The thesis takes theta1
+    as exact (0, the default); with ``covariance="consistent"`` a positive value adds the term
+    ``var_theta1 * rho12^2 * U_phi`` (theta1 enters (7.3) exactly like phi12).
+    ``case2_heading_coupled``: beyond the thesis.  (7.3) computes z_r from the own heading estimate, so
+    z_r is correlated with the state and a heading error is copied into the position fix (on MRCLAM
+    this makes the thesis form diverge).  Coupled form: linearise (7.3) in the true theta1,
+    ``z_r = x1 + rho12 [-sin psi, cos psi] (theta1 - theta1_hat)``, i.e. ``H = [[1,0,-rho s],[0,1,rho c]]``
+    and the stored z is ``z_r + H[:, 2] theta1_hat`` so that ``z - H x_hat = z_r - (x1_hat, y1_hat)``.
+    The heading is then corrected by Case-2 fixes, and var_theta1 must not be added.
     Returns a :class:`RelativeMeasurement` or raises ``ValueError`` for an impossible case.
     """
     pose2 = np.asarray(pose2, dtype=float)
@@ -235,9 +244,16 @@ def relative_pose_measurement(case, pose2, P2, *, rho12=np.nan, phi12=np.nan, rh
         return RelativeMeasurement(case, z, _sym(J @ Ru @ J.T), H_POSE, neighbour, float(rho12))
     if case == CASE_OWN_ONLY:
         z = case2_position(pose2, rho12, phi12, theta1_hat)
-        J = case2_jacobian(phi12 + theta1_hat, rho12)
-        Ru = _input_cov(P2, [0, 1], [var_rho12, var_phi12], full_neighbour_cov)
-        return RelativeMeasurement(case, z, _sym(J @ Ru @ J.T), H_XY, neighbour, float(rho12))
+        psi = phi12 + theta1_hat
+        J = case2_jacobian(psi, rho12)
+        coupled = bool(case2_heading_coupled)
+        vphi = var_phi12 + (var_theta1 if (covariance == "consistent" and not coupled) else 0.0)
+        Ru = _input_cov(P2, [0, 1], [var_rho12, vphi], full_neighbour_cov)
+        H = H_XY
+        if coupled:
+            H = np.array([[1.0, 0.0, -rho12 * np.sin(psi)], [0.0, 1.0, rho12 * np.cos(psi)]])
+            z = z + H[:, 2] * theta1_hat
+        return RelativeMeasurement(case, z, _sym(J @ Ru @ J.T), H, neighbour, float(rho12))
     if case == CASE_NEIGHBOUR_ONLY:
         z = case3_position(pose2, rho21, phi21, thesis_bearing_convention)
         psi = psi_from_neighbour(pose2[2], phi21, thesis_bearing_convention)
