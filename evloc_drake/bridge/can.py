@@ -40,7 +40,8 @@ from pydrake.common.value import AbstractValue, Value
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
 from evloc_drake.models import differential as _diff
-from evloc_drake.models.params import ENCODER_COUNTS_PER_REV, TS, DifferentialParams
+from evloc_drake.models import sensors as _sensors
+from evloc_drake.models.params import TS, DifferentialParams
 from evloc_drake.systems.link import REPLY_FIELDS
 
 _log = logging.getLogger(__name__)
@@ -547,10 +548,6 @@ class CanPublisher(LeafSystem):
 # NXT-specific adapters: decoded frames <-> the core's ports (z_v, u, z_enc, global_reply)
 # ---------------------------------------------------------------------------------------------
 
-def _wrap_deg(d: float) -> float:
-    return (d + 180.0) % 360.0 - 180.0
-
-
 class NxtDifferentialSensors(LeafSystem):
     """The differential robot's sensor suite rebuilt from CAN: the same ports as the simulated one.
 
@@ -563,13 +560,12 @@ class NxtDifferentialSensors(LeafSystem):
     """
 
     def __init__(self, params: DifferentialParams | None = None, Ts: float = TS,
-                 gyro_bias: float = 0.0, compass_sign: float = -1.0):
+                 gyro_bias: float = 0.0, compass: _sensors.CompassConfig | None = None):
         super().__init__()
         self._p = params or DifferentialParams()
         self._Ts = Ts
         self._gyro_bias = gyro_bias
-        self._compass_sign = compass_sign
-        self._k = 2.0 * math.pi * self._p.wheel_radius / ENCODER_COUNTS_PER_REV
+        self._compass = compass or _sensors.CompassConfig()
         self._enc = self.DeclareVectorInputPort("encoders", 2)
         self._gyr = self.DeclareVectorInputPort("gyro", 1)
         self._cmp = self.DeclareVectorInputPort("compass", 1)
@@ -601,8 +597,8 @@ class NxtDifferentialSensors(LeafSystem):
                 v_L, v_R = x[6], x[7]   # first frame or sender restart: new reference, hold
             else:
                 dt = (_stamp_diff(stamp, x[10], STAMP_MODULO) * 1e-3) or self._Ts
-                v_L = (enc[0] - x[8]) * self._k / dt
-                v_R = (enc[1] - x[9]) * self._k / dt
+                v_L = _sensors.encoder_speed(enc[0] - x[8], self._p.wheel_radius, dt)
+                v_R = _sensors.encoder_speed(enc[1] - x[9], self._p.wheel_radius, dt)
             x[8], x[9], x[10], x[11], x[12] = enc[0], enc[1], stamp, count, restarts
             x[6], x[7] = v_L, v_R
             x[0], x[1] = _diff.wheels_to_body(v_L, v_R, self._p.wheel_track)
@@ -614,7 +610,7 @@ class NxtDifferentialSensors(LeafSystem):
                 w_comp = x[3]
             else:
                 dt = (_stamp_diff(cst[9], x[14], STAMP_MODULO) * 1e-3) or self._Ts
-                w_comp = self._compass_sign * math.radians(_wrap_deg(heading - x[13])) / dt
+                w_comp = _sensors.compass_rate(x[13], heading, dt, self._compass)
             x[13], x[14], x[15], x[16] = heading, cst[9], cst[0], cst[6]
             x[3] = w_comp
         a_L = self._a1.Eval(context)[0]

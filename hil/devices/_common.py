@@ -1,0 +1,71 @@
+"""Shared plumbing of the device emulators: bus opening, paced loops, clean shutdown."""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+
+import can
+
+
+class Stop:
+    """Set by SIGTERM / SIGINT so a device leaves its loop and closes its sockets."""
+
+    def __init__(self):
+        self.flag = False
+        signal.signal(signal.SIGTERM, self._set)
+        signal.signal(signal.SIGINT, self._set)
+
+    def _set(self, *_):
+        self.flag = True
+
+
+def open_can(spec: str) -> can.BusABC:
+    """``INTERFACE:CHANNEL`` -> a python-can bus (``remote:ws://127.0.0.1:PORT/``, ``virtual:x``)."""
+    interface, _, channel = spec.partition(":")
+    return can.Bus(interface=interface, channel=channel)
+
+
+def frame(db, name: str, robot_id: int, values: dict) -> can.Message:
+    m = db.get_message_by_name(name)
+    return can.Message(arbitration_id=m.frame_id + robot_id, is_extended_id=False,
+                       data=m.encode(values, strict=False))
+
+
+class Pacer:
+    """Wall-clock ticks at ``period``; never drifts, skips ticks it missed (and counts them)."""
+
+    def __init__(self, period: float):
+        self.period = period
+        self.t0 = time.monotonic()
+        self.k = 0
+        self.missed = 0
+
+    def wait(self) -> float:
+        self.k += 1
+        target = self.t0 + self.k * self.period
+        now = time.monotonic()
+        if now < target:
+            time.sleep(target - now)
+        elif now - target > self.period:
+            skip = int((now - target) / self.period)
+            self.missed += skip
+            self.k += skip
+        return time.monotonic() - self.t0
+
+
+def base_parser(desc: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=desc)
+    p.add_argument("--duration", type=float, default=0.0, help="seconds to run (0: until SIGTERM)")
+    p.add_argument("--summary", default=None, help="write a JSON summary here at exit")
+    return p
+
+
+def write_summary(path: str | None, summary: dict) -> None:
+    text = json.dumps(summary, indent=1, sort_keys=True)
+    if path:
+        with open(path, "w") as f:
+            f.write(text)
+    print(text, file=sys.stderr, flush=True)
