@@ -195,7 +195,7 @@ class ReplayConfig:
     case2_model: str = "coupled"     # Case-2 z_r: "thesis" (theta1 exact) | "theta_var" | "coupled"
     max_range: float = 6.0           # D_r: camera detections farther than this are refused
     max_score: float = math.inf      # discard neighbours whose trace(R_r[xy]) exceeds this
-    gate: float = 6.0                # per-row innovation gate (outliers of the camera)
+    gate: float = 20.0               # per-row innovation gate (camera outliers; 6 starves overconfident filters)
     mutual_window: float = 0.5       # a reply carries the responder's measurement of us if this recent
     use_requests: bool = True        # a robot whose event is active also fuses the requester's i_T
     Ts: float = 0.05
