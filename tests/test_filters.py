@@ -204,10 +204,14 @@ def test_alg6_alg8_velocity_identical_differential():
         np.testing.assert_allclose(P6[3:, 3:], P8[3:, 3:], atol=1e-12, rtol=0)
 
 
-def test_alg8_fast_path_equals_generic_kf():
-    """KF2s4m's float/information-form step == generic kf_update + (5.42) in numpy."""
+@pytest.mark.parametrize("approx", [False, True])
+def test_alg8_fast_path_equals_generic_kf(approx):
+    """KF2s4m's float/information-form step == generic kf_update + (5.42) in numpy, for the
+    exact-without-cross form and the NXT's cheap form (the KF2s4m default) that skips A_p."""
     rng = np.random.default_rng(8)
     k = make_filter("KF2s4m")
+    assert k.approx_pose_cov
+    k.approx_pose_cov = approx
     m = k.model
     x, P = k.initial_state(np.array([0.3, -0.2, 0.7, 0.1, 0.2]))
     for _ in range(200):
@@ -217,7 +221,8 @@ def test_alg8_fast_path_equals_generic_kf():
         Pv = P[3:, 3:] + k.Q[3:, 3:]
         xv, Pv, _, _ = kf_update(xv, Pv, z, m.H_v, k.R_v)
         A_p, A_pv = dif.pose_jacobians(x[:3], xv, TS)
-        Pp = A_p @ P[:3, :3] @ A_p.T + A_pv @ Pv @ A_pv.T + k.Q[:3, :3]
+        Pp_prev = P[:3, :3] if approx else A_p @ P[:3, :3] @ A_p.T
+        Pp = Pp_prev + A_pv @ Pv @ A_pv.T + k.Q[:3, :3]
         np.testing.assert_allclose(xk[3:], xv, atol=1e-12)
         np.testing.assert_allclose(xk[:3], dif.pose_step(x[:3], xv, TS), atol=1e-12)
         np.testing.assert_allclose(Pk[3:, 3:], Pv, atol=1e-12)
@@ -241,7 +246,7 @@ def test_every_variant_runs_bounded(name):
     if kern.algorithm == 1:
         # accelerations as states: the "u" of the sim is the accelerometer measurement
         pass
-    x, P, errs, n_ev = run(kern, sim, ra_lim=0.5)
+    x, P, errs, n_ev = run(kern, sim, ra_lim=0.05)
     assert np.all(np.isfinite(x)) and np.all(np.isfinite(P))
     assert errs.max() < 0.25, (name, errs.max())
     assert n_ev > 0
@@ -303,10 +308,10 @@ def test_global_correct_wraps_angle_and_simplified():
 
 def test_ebgc_bounds_error_where_local_only_drifts():
     """Biased gyro/compass/encoder rates + 3 % encoder scale error: the local-only KF2s4m
-    drifts, the event-based global correction (Alg 12, R_A,lim = 0.5) keeps it bounded."""
+    drifts, the event-based global correction (Alg 12, R_A,lim = 0.1) keeps it bounded."""
     sim = simulate("differential", 3000, seed=12, gyro_bias=0.02, enc_scale=1.03)
     _, _, e_loc, _ = run(make_filter("KF2s4m"), sim, ra_lim=None, check_spd=False)
-    _, _, e_eb, n_ev = run(make_filter("KF2s4m"), sim, ra_lim=0.5, check_spd=False)
+    _, _, e_eb, n_ev = run(make_filter("KF2s4m"), sim, ra_lim=0.1, check_spd=False)
     assert e_loc[-500:].mean() > 0.3
     assert e_eb.max() < 0.1
     assert e_eb[-500:].mean() < 0.1 * e_loc[-500:].mean()

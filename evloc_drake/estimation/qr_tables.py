@@ -11,6 +11,12 @@ Unit interpretation (the thesis never states the units; our states are SI):
   overhead camera); R_v,enc = 0.4 (dm/s)^2 = 4e-3 (m/s)^2.
 * **angle entries are rad** (rad^2, (rad/s)^2), used as printed.
 
+* **Q entries are spectral densities per second**, discretised as ``Q_k = Q_c Ts`` -- the
+  thesis's own approximation ``Q_k ~ W Q_c W^T Ts`` (L6788-6797) with W = I. Read per step
+  instead, the pose covariance grows ~4x faster than Fig. 9.11's query counts allow (measured:
+  251 queries in 3 min at R_A,lim = 0.125 against the thesis's 95); read per second, the
+  3-min sweep gives the order of Fig. 9.11 (README, "Bandwidth vs accuracy").
+
 With this reading the event rates at R_A,lim ~ 0.125 are of the order of Fig. 9.11.
 Override ``LENGTH_VARIANCE_SCALE`` only through ``default_qr(..., length_variance_scale=)``.
 
@@ -36,6 +42,8 @@ __all__ = ["TABLE_8_1", "TABLE_8_2", "LENGTH_VARIANCE_SCALE", "default_qr", "VAR
 
 #: dm^2 -> m^2
 LENGTH_VARIANCE_SCALE = 1e-2
+#: Q_k = Q_c * Ts with Ts = 50 ms (see the module docstring)
+Q_TIME_SCALE = 0.05
 
 # ---- verbatim thesis numbers (units as printed, i.e. unstated) ---------------------------
 TABLE_8_1 = {
@@ -122,4 +130,4 @@ def default_qr(name: str, length_variance_scale: float = LENGTH_VARIANCE_SCALE,
             R_v = [r["vx_enc"] * L, r["w_enc"], r["w_gyr"], r["w_comp"]["alg12"]]
             P0 = list(_P0_POSE) + [_P0_VEL] * 2
         Q = Q_p + Q_v
-    return dict(Q=np.diag(Q), R_v=np.diag(R_v), R_p=np.diag(R_p), P0=np.diag(P0))
+    return dict(Q=np.diag(Q) * Q_TIME_SCALE, R_v=np.diag(R_v), R_p=np.diag(R_p), P0=np.diag(P0))

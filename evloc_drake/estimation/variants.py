@@ -20,7 +20,7 @@ __all__ = ["make_filter", "VARIANTS", "variant_names"]
 
 #: name -> (class, model, extra kwargs, time_based_global, description)
 VARIANTS = {
-    "KF2s4m": (CascadeModelsKF, "differential", {}, False, "Alg 8/12, differential (3.23)+(3.11)"),
+    "KF2s4m": (CascadeModelsKF, "differential", {"approx_pose_cov": True}, False, "Alg 8/12, differential (3.23)+(3.11)"),
     "EKF5s4m": (CascadeReducedEKF, "differential", {}, False, "Alg 6/10, differential (3.24)"),
     "EKF5s7m": (InputAssignedEKF, "differential", {}, True, "Alg 3, differential, z_v(4)+z_p(3)"),
     "EKF7s6m": (FullEKF, "differential", {}, False, "Alg 1, 7 states (accelerations), z_v+[a,alpha]"),
@@ -29,7 +29,7 @@ VARIANTS = {
     "EKF6e7m": (InputAssignedEKF, "ackermann_slip", {}, True, "Alg 3, Ackermann slip, z_v(4)+z_p(3)"),
     "EKF6e4m": (CascadeReducedEKF, "ackermann_slip", {}, False, "Alg 6/10, Ackermann slip"),
     "EKF3e4m": (CascadeModelsEKF, "ackermann_slip", {}, False, "Alg 7/11, Ackermann slip local 3 states"),
-    "KF2e4m": (CascadeModelsKF, "ackermann_noslip", {}, False, "Alg 8/12, Ackermann no slip"),
+    "KF2e4m": (CascadeModelsKF, "ackermann_noslip", {"approx_pose_cov": True}, False, "Alg 8/12, Ackermann no slip"),
     "CEKF5s4m": (CascadeEKF, "differential", {}, False, "Alg 5/9, differential"),
     "UKF5s7m": (FullUKF, "differential", {"accel_states": False}, True,
                 "Alg 2 (augmented UKF), differential, z_v(4)+z_p(3)"),
