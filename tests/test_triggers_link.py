@@ -97,13 +97,13 @@ def test_link_round_trip_one_outstanding():
     reply, stats = _link_diagram(timing, T_end=3.0)
     t, r = reply.sample_times(), reply.data().T
     seq = r[:, RI["seq"]]
-    # request at 0, reply at 0.12 -> visible from the 0.15 tick; next request at 0.15, reply 0.27 -> 0.30 ...
+    # request at 0, reply at 0.12 -> applied at the 0.15 tick; the next request waits one tick (0.20)
     first = t[np.argmax(seq > 0)]
     assert first == pytest.approx(0.15, abs=1e-9)
     assert r[-1, RI["T_ss"]] == pytest.approx(0.12)
     assert r[-1, RI["x"]] == 1.0 and r[-1, RI["vx_e"]] == 0.1 and r[-1, RI["valid"]] == 1.0
-    # one outstanding: a reply every 3 ticks (0.15 s)
-    assert seq[-1] == pytest.approx(math.floor(3.0 / 0.15), abs=1)
+    # one outstanding, no new request in the tick a reply is applied: a reply every 4 ticks (0.2 s)
+    assert seq[-1] == pytest.approx(math.floor(3.0 / 0.2), abs=1)
     s = stats.data().T[-1]
     assert s[0] - s[2] <= 1  # requests - delivered <= 1 outstanding
     assert s[3] == pytest.approx(s[0] * REQUEST_BYTES + s[2] * REPLY_BYTES)

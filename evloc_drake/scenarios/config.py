@@ -33,12 +33,12 @@ class SensorsConfig:
     """Sensor noise and rates (the thesis gives no noise figures; defaults documented in models/sensors.py)."""
     encoder_counts_per_rev: int = 360
     gyro_noise: float = 0.02            # rad/s, 1 sigma
-    gyro_bias: float = 0.005            # rad/s residual bias after the static calibration
+    gyro_bias: float = 0.001            # rad/s residual bias after the static calibration (0.06 deg/s)
     gyro_bias_walk: float = 0.0         # rad/s/sqrt(s)
     compass_noise: float = 0.0087       # rad, 1 sigma on the heading reading (0.5 deg)
     compass_distortion: float = 0.052   # rad, first-harmonic amplitude of the heading distortion (3 deg)
     accel_noise: float = 0.05           # m/s^2, 1 sigma
-    accel_bias: float = 0.01            # m/s^2 residual bias (sign alternates per axis)
+    accel_bias: float = 0.003           # m/s^2 residual bias after the static calibration (same on every axis)
     camera_noise_xy: float = 0.005      # m, 1 sigma
     camera_noise_theta: float = 0.01    # rad
     camera_fps: float = 30.0

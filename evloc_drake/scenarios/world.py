@@ -61,7 +61,7 @@ def sensor_configs(scenario: Scenario):
     compass = S.CompassConfig(sigma_deg=s.compass_noise * deg,
                               distortion_deg=(s.compass_distortion * deg, 0.5 * s.compass_distortion * deg))
     b = s.accel_bias
-    accel = S.AccelConfig(sigma=s.accel_noise, bias=(b, -b, b, -b))
+    accel = S.AccelConfig(sigma=s.accel_noise, bias=(b, b, b, b))
     cam = S.CameraConfig(fps=s.camera_fps, sigma_xy=s.camera_noise_xy, sigma_theta=s.camera_noise_theta,
                          t_cam_mean=s.camera_T_cam, t_cam_jitter=s.camera_T_cam_jitter)
     gps = S.GpsConfig(rate=s.gps_rate, sigma_xy_ref=s.gps_noise, n_sat_mean=s.gps_nsat_mean,

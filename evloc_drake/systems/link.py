@@ -143,7 +143,8 @@ class GlobalSensorLink(LeafSystem):
     def _update(self, context, xd):
         t = context.get_time()
         s = context.get_discrete_state(0).get_value().copy()
-        if self._arrived(s, t):
+        delivered = self._arrived(s, t)
+        if delivered:
             reply = context.get_discrete_state(1).get_value().copy()
             reply[RI["seq"]] = context.get_discrete_state(2).GetAtIndex(RI["seq"]) + 1.0
             xd.get_mutable_vector(2).SetFromVector(reply)
@@ -155,7 +156,8 @@ class GlobalSensorLink(LeafSystem):
         elif s[_S_PENDING] > 0.5 and s[_S_LOST] > 0.5 and t >= s[_S_T_REQ] + self.timing.timeout - 1e-9:
             s[_S_PENDING] = 0.0
             s[_S_NLOST] += 1.0
-        if s[_S_PENDING] < 0.5 and self._req.Eval(context)[0] > 0.5:
+        # the robot applies a reply before it judges the event again: no new request in the same tick
+        if not delivered and s[_S_PENDING] < 0.5 and self._req.Eval(context)[0] > 0.5:
             self._start_request(context, xd, s, t)
         xd.get_mutable_vector(0).SetFromVector(s)
 
