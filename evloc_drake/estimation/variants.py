@@ -19,6 +19,10 @@ from .qr_tables import default_qr
 __all__ = ["make_filter", "VARIANTS", "variant_names"]
 
 #: name -> (class, model, extra kwargs, time_based_global, description)
+#: Pose covariance of Alg 8/12 (5.42): KF2s4m uses the NXT's cheap form (skips A_p), which with the
+#: differential Q/R reproduces the order of Fig. 9.11's query counts; KF2e4m keeps A_p P_p A_p^T,
+#: because with the Ackermann's much smaller Table 8.2 Q the cheap form ignores how heading
+#: uncertainty spreads into position and was overconfident (NEES 169 vs 12 over 30 min; 2 events).
 VARIANTS = {
     "KF2s4m": (CascadeModelsKF, "differential", {"approx_pose_cov": True}, False, "Alg 8/12, differential (3.23)+(3.11)"),
     "EKF5s4m": (CascadeReducedEKF, "differential", {}, False, "Alg 6/10, differential (3.24)"),
@@ -29,7 +33,7 @@ VARIANTS = {
     "EKF6e7m": (InputAssignedEKF, "ackermann_slip", {}, True, "Alg 3, Ackermann slip, z_v(4)+z_p(3)"),
     "EKF6e4m": (CascadeReducedEKF, "ackermann_slip", {}, False, "Alg 6/10, Ackermann slip"),
     "EKF3e4m": (CascadeModelsEKF, "ackermann_slip", {}, False, "Alg 7/11, Ackermann slip local 3 states"),
-    "KF2e4m": (CascadeModelsKF, "ackermann_noslip", {"approx_pose_cov": True}, False, "Alg 8/12, Ackermann no slip"),
+    "KF2e4m": (CascadeModelsKF, "ackermann_noslip", {"approx_pose_cov": False}, False, "Alg 8/12, Ackermann no slip"),
     "CEKF5s4m": (CascadeEKF, "differential", {}, False, "Alg 5/9, differential"),
     "UKF5s7m": (FullUKF, "differential", {"accel_states": False}, True,
                 "Alg 2 (augmented UKF), differential, z_v(4)+z_p(3)"),

@@ -128,9 +128,10 @@ class _Constant0(T.TriggerLogic):
 
 def initial_estimate(scenario: Scenario, kernel):
     """Kernel state with the robot's known start pose and zero velocity."""
+    from evloc_drake.scenarios.world import start_pose
     x0 = np.zeros(kernel.n)
     i = kernel.pose_index
-    x0[i[0]], x0[i[1]], x0[i[2]] = scenario.robot.x0
+    x0[i[0]], x0[i[1]], x0[i[2]] = start_pose(scenario)
     return x0
 
 

@@ -77,12 +77,8 @@ def make_world(scenario: Scenario) -> World:
     enc, gyro, compass, accel, cam, gps = sensor_configs(scenario)
     seed = int(scenario.seed)
     n = scenario.navigation
-    path = nav.make_path(n.path, size=n.size, centre=_centre(n))
-    start = nav.path_start_pose(path)
-    x0 = list(scenario.robot.x0)
-    if x0 == [0.25, 0.25, 0.0]:          # default: start on the path, heading along it
-        x0 = [float(v) for v in start]
-        scenario.robot.x0 = x0
+    path = reference_path(scenario)
+    x0 = start_pose(scenario)
     kind = scenario.robot.kind
     Ts = scenario.Ts
     if kind == "differential":
@@ -107,6 +103,20 @@ def make_world(scenario: Scenario) -> World:
         systems["gps"] = g
         meas, layout, nsat = g.GetOutputPort("fix"), MeasurementLayout.gps(), g.GetOutputPort("n_sat")
     return World(systems, plant.GetOutputPort("state"), meas, layout, nsat)
+
+
+def reference_path(scenario: Scenario):
+    n = scenario.navigation
+    return nav.make_path(n.path, size=n.size, centre=_centre(n))
+
+
+def start_pose(scenario: Scenario):
+    """The robot's start pose: ``robot.x0``, or, when it is left at its default, the path's start
+    heading along the path (both the plant and the estimator start there)."""
+    x0 = [float(v) for v in scenario.robot.x0]
+    if x0 == [0.25, 0.25, 0.0]:
+        x0 = [float(v) for v in nav.path_start_pose(reference_path(scenario))]
+    return x0
 
 
 def _centre(n):
