@@ -39,6 +39,7 @@ import numpy as np
 from pydrake.common.value import AbstractValue, Value
 from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
+from evloc_drake.bridge.clock import timed
 from evloc_drake.models import differential as _diff
 from evloc_drake.models import sensors as _sensors
 from evloc_drake.models.params import TS, DifferentialParams
@@ -151,7 +152,8 @@ class CanInterface(LeafSystem):
         # discrete: [rx, unknown, reader_errors, silent, t_last_rx, silences, tx, tx_err, err_frames]
         self._xi = self.DeclareDiscreteState(np.array([0, 0, 0, 0, 0.0, 0, 0, 0, 0], float))
         self._ai = self.DeclareAbstractState(Value[object](()))
-        self.DeclarePeriodicUnrestrictedUpdateEvent(self.poll_period, 0.0, self._poll)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self.poll_period, 0.0,
+                                                    timed("read", self._poll))
         self.DeclareVectorOutputPort("status", len(LINK_STATUS), self._calc_status,
                                      prerequisites_of_calc={self.all_state_ticket(),
                                                             self.time_ticket()})
@@ -375,7 +377,8 @@ class CanSubscriber(LeafSystem):
         self._xi = self.DeclareDiscreteState(x0)
         self._ai = self.DeclareAbstractState(Value[object]({}))
         self._box = iface.subscribe(self.frame_id)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(iface.poll_period, 0.0, self._update)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(iface.poll_period, 0.0,
+                                                    timed("read", self._update))
         self.DeclareVectorOutputPort("value", n, self._calc_value,
                                      prerequisites_of_calc={self.xd_ticket()})
         self.DeclareVectorOutputPort("status", len(SUB_STATUS), self._calc_status,
@@ -458,14 +461,16 @@ class CanPublisher(LeafSystem):
     ``trigger``: ``"periodic"`` (every ``period``), ``"per_step"`` (every simulator step),
     ``"on_change"`` (checked every ``period``, sent when the value changed) or ``"forced"``.
     The stamp signal (``T_MS``) is filled with the simulated time in ms modulo 65536, and
-    ``constants`` fills the signals not on the input. Values outside the DBC range are clipped
+    ``constants`` fills the signals not on the input; ``transform`` (with ``input_size``) maps the
+    input vector to the signal values first. Values outside the DBC range are clipped
     and counted (``stats()['clipped']``); a non-finite input skips the frame (``'invalid'``).
     """
 
     def __init__(self, iface: CanInterface, message_name: str, *, robot_id: int = 0,
                  signals: Sequence[str] | None = None, trigger: str = "periodic",
                  period: float = TS, offset: float = 0.0, constants: dict | None = None,
-                 stamp_signal: str | None = "T_MS", counter_signal: str | None = None):
+                 stamp_signal: str | None = "T_MS", counter_signal: str | None = None,
+                 transform=None, input_size: int | None = None):
         super().__init__()
         self._iface = iface
         self.message = iface.dbc.get_message_by_name(message_name)
@@ -477,19 +482,21 @@ class CanPublisher(LeafSystem):
         skip = {self._stamp, self._counter, *self._constants}
         self.signals = list(signals) if signals is not None else [n for n in names if n not in skip]
         self._lims = {s.name: (s.minimum, s.maximum) for s in self.message.signals}
-        self._in = self.DeclareVectorInputPort("value", len(self.signals))
+        self._transform = transform
+        self._in = self.DeclareVectorInputPort("value", input_size or len(self.signals))
         self._last = None
         self._seq = 0
         self.counts = {"sent": 0, "clipped": 0, "invalid": 0, "send_errors": 0}
+        pub = timed("write", self._publish)
         if trigger == "periodic":
-            self.DeclarePeriodicPublishEvent(period, offset, self._publish)
+            self.DeclarePeriodicPublishEvent(period, offset, pub)
         elif trigger == "per_step":
-            self.DeclarePerStepPublishEvent(self._publish)
+            self.DeclarePerStepPublishEvent(pub)
         elif trigger == "on_change":
-            self.DeclarePeriodicPublishEvent(period, offset, self._publish_on_change)
+            self.DeclarePeriodicPublishEvent(period, offset, timed("write", self._publish_on_change))
             self.DeclareInitializationPublishEvent(self._reset)
         elif trigger == "forced":
-            self.DeclareForcedPublishEvent(self._publish)
+            self.DeclareForcedPublishEvent(pub)
         else:
             raise ValueError(f"trigger {trigger!r}: use periodic, per_step, on_change or forced")
 
@@ -533,11 +540,15 @@ class CanPublisher(LeafSystem):
             self.counts["send_errors"] += 1
         return EventStatus.Succeeded()
 
+    def _value(self, context):
+        v = self._in.Eval(context)
+        return self._transform(v) if self._transform is not None else v
+
     def _publish(self, context):
-        return self._send(context, self._in.Eval(context))
+        return self._send(context, self._value(context))
 
     def _publish_on_change(self, context):
-        v = np.array(self._in.Eval(context))
+        v = np.array(self._value(context))
         if self._last is not None and np.array_equal(v, self._last):
             return EventStatus.DidNothing()
         self._last = v
@@ -553,14 +564,17 @@ class NxtDifferentialSensors(LeafSystem):
 
     Inputs: ``encoders`` [ENC_L, ENC_R] counts, ``gyro`` [RATE], ``compass`` [HEADING deg],
     ``accel_1`` / ``accel_2`` [AX] (over the left / right wheel) and the matching ``*_status``
-    ports of the subscribers. Every ``Ts`` it outputs ``z_v`` = [v_enc, w_enc, w_gyr, w_comp],
+    ports of the subscribers. It updates every ``period`` (default: ``Ts``; the station uses the
+    bus poll period so a fresh frame reaches the filter without waiting a whole Ts) and outputs
+    ``z_v`` = [v_enc, w_enc, w_gyr, w_comp],
     ``u`` = [a, alpha] (3.22) and ``z_enc`` = [v_L, v_R] (encoder preprocessing of L13201-13232:
     count difference over the sender's own stamps, then (3.13)). Without a fresh frame the last
     value is held. A sender restart resets the encoder and compass references.
     """
 
     def __init__(self, params: DifferentialParams | None = None, Ts: float = TS,
-                 gyro_bias: float = 0.0, compass: _sensors.CompassConfig | None = None):
+                 gyro_bias: float = 0.0, compass: _sensors.CompassConfig | None = None,
+                 period: float | None = None):
         super().__init__()
         self._p = params or DifferentialParams()
         self._Ts = Ts
@@ -576,7 +590,7 @@ class NxtDifferentialSensors(LeafSystem):
         # [z_v(4), u(2), z_enc(2), encL, encR, enc_stamp, enc_count, enc_restarts, heading,
         #  cmp_stamp, cmp_count, cmp_restarts]
         self._xi = self.DeclareDiscreteState(np.zeros(17))
-        self.DeclarePeriodicDiscreteUpdateEvent(Ts, 0.0, self._step)
+        self.DeclarePeriodicDiscreteUpdateEvent(period or Ts, 0.0, timed("read", self._step))
         self.DeclareVectorOutputPort("z_v", 4, lambda c, o: o.SetFromVector(self._x(c)[0:4]),
                                      prerequisites_of_calc={self.xd_ticket()})
         self.DeclareVectorOutputPort("u", 2, lambda c, o: o.SetFromVector(self._x(c)[4:6]),
@@ -653,7 +667,8 @@ class CanGlobalPoseLink(LeafSystem):
         self._pv = self.DeclareVectorInputPort("pose_velocity", 5)
         # [reply, req_seq, t_req, outstanding, last_req_input, pose_count, meta_count, sent, pv(5)]
         self._xi = self.DeclareDiscreteState(np.zeros(len(GLOBAL_REPLY) + 12))
-        self.DeclarePeriodicDiscreteUpdateEvent(poll_period or iface.poll_period, 0.0, self._step)
+        self.DeclarePeriodicDiscreteUpdateEvent(poll_period or iface.poll_period, 0.0,
+                                                timed("read", self._step))
         self.DeclareVectorOutputPort(
             "global_reply", len(GLOBAL_REPLY),
             lambda c, o: o.SetFromVector(
@@ -716,12 +731,14 @@ def add_nxt_can_sources(builder, iface: CanInterface, *, robot_id: int = 0,
                        ("COMPASS", ["HEADING"]), ("ACCEL_1", ["AX"]), ("ACCEL_2", ["AX"]),
                        ("GLOBAL_POSE_REPLY", ["X", "Y", "THETA", "REPLY_SEQ"]),
                        ("GLOBAL_POSE_REPLY_META", ["REPLY_SEQ", "N_SAT", "T_CAM", "SIGMA_XY",
-                                                   "SIGMA_THETA"])):
+                                                   "SIGMA_THETA"]),
+                       ("NXT_HEARTBEAT", ["UPTIME_MS", "BOOT_COUNT", "STATE", "SEQ", "ERRORS"])):
         subs[name] = builder.AddNamedSystem(pre + "can_" + name.lower(),
                                             CanSubscriber(iface, name, robot_id=robot_id,
                                                           signals=sigs))
     sens = builder.AddNamedSystem(pre + "can_sensors",
-                                  NxtDifferentialSensors(params, Ts, gyro_bias=gyro_bias))
+                                  NxtDifferentialSensors(params, Ts, gyro_bias=gyro_bias,
+                                                         period=iface.poll_period))
     for port, name in (("encoders", "ENCODERS"), ("gyro", "GYRO"), ("compass", "COMPASS"),
                        ("accel_1", "ACCEL_1"), ("accel_2", "ACCEL_2")):
         builder.Connect(subs[name].GetOutputPort("value"), sens.GetInputPort(port))

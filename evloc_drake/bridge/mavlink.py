@@ -35,6 +35,7 @@ from pydrake.common.value import Value  # noqa: E402
 from pydrake.systems.framework import EventStatus, LeafSystem  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
+from evloc_drake.bridge.clock import timed  # noqa: E402
 from evloc_drake.models.params import TS  # noqa: E402
 from evloc_drake.systems.link import REPLY_FIELDS  # noqa: E402
 
@@ -239,7 +240,8 @@ class MavlinkInterface(LeafSystem):
         # [rx, bad_crc, garbage, unknown, seq_lost, reader_err, silent, t_last_rx, silences, tx, tx_err]
         self._xi = self.DeclareDiscreteState(np.zeros(len(MAV_LINK_STATUS)))
         self._ai = self.DeclareAbstractState(Value[object](()))
-        self.DeclarePeriodicUnrestrictedUpdateEvent(self.poll_period, 0.0, self._poll)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self.poll_period, 0.0,
+                                                    timed("read", self._poll))
         self.DeclareVectorOutputPort("status", len(MAV_LINK_STATUS), self._calc_status,
                                      prerequisites_of_calc={self.all_state_ticket(),
                                                             self.time_ticket()})
@@ -467,7 +469,8 @@ class MavlinkGpsSubscriber(LeafSystem):
         self._xi = self.DeclareDiscreteState(np.zeros(n_r + n_f + n_s + 9))
         self._req = self.DeclareVectorInputPort("request", 1)
         self._pv = self.DeclareVectorInputPort("pose_velocity", 5)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(iface.poll_period, 0.0, self._update)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(iface.poll_period, 0.0,
+                                                    timed("read", self._update))
         self.DeclareVectorOutputPort("global_reply", n_r,
                                      lambda c, o: o.SetFromVector(self._x(c)[0:n_r]),
                                      prerequisites_of_calc={self.xd_ticket()})
@@ -565,7 +568,8 @@ class MavlinkSetpointSubscriber(LeafSystem):
         self._iface, self._datum, self._target = iface, datum, target_system
         self._box = iface.subscribe("SET_POSITION_TARGET_LOCAL_NED")
         self._xi = self.DeclareDiscreteState(np.zeros(len(SETPOINT)))
-        self.DeclarePeriodicUnrestrictedUpdateEvent(iface.poll_period, 0.0, self._update)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(iface.poll_period, 0.0,
+                                                    timed("read", self._update))
         self.DeclareVectorOutputPort("setpoint", len(SETPOINT), self._calc,
                                      prerequisites_of_calc={self.xd_ticket(), self.time_ticket()})
 
@@ -614,12 +618,13 @@ class _MavPublisher(LeafSystem):
         super().__init__()
         self._iface = iface
         self.counts = {"sent": 0, "invalid": 0}
+        pub = timed("write", self._publish)
         if trigger == "periodic":
-            self.DeclarePeriodicPublishEvent(period, 0.0, self._publish)
+            self.DeclarePeriodicPublishEvent(period, 0.0, pub)
         elif trigger == "per_step":
-            self.DeclarePerStepPublishEvent(self._publish)
+            self.DeclarePerStepPublishEvent(pub)
         elif trigger == "forced":
-            self.DeclareForcedPublishEvent(self._publish)
+            self.DeclareForcedPublishEvent(pub)
         else:
             raise ValueError(f"trigger {trigger!r}: use periodic, per_step or forced")
 
@@ -711,3 +716,53 @@ class MavlinkHeartbeatPublisher(_MavPublisher):
     def make(self, context):
         return self._iface.mav.heartbeat_encode(self._type, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
                                                 mavlink.MAV_STATE_ACTIVE)
+
+
+DEFAULT_DATUM = GeoDatum(41.3851, 2.1734, 12.0)
+"""Datum the emulators and the HIL runner share unless told otherwise."""
+
+
+class SetpointFollower(LeafSystem):
+    """Turns an external controller's ``setpoint`` (:data:`SETPOINT`) into wheel PWM.
+
+    A body-velocity set-point (v, w) gives the wheel-speed references by the inverse of (3.13); a
+    position set-point is chased with pure pursuit (``models.navigation``) at ``v_ref``. The wheel
+    PIDs are ``models.navigation.pid_step``. A set-point older than ``timeout`` stops the robot.
+    Inputs ``setpoint``, ``pose`` [x, y, theta], ``wheel_speed`` [v_L, v_R] (m/s); output ``pwm``.
+    """
+
+    def __init__(self, params=None, Ts: float = TS, v_ref: float = 0.13, timeout: float = 1.0,
+                 arrive_radius: float = 0.05):
+        super().__init__()
+        from evloc_drake.models import differential as D
+        from evloc_drake.models import navigation as N
+        from evloc_drake.models.params import DIFFERENTIAL_NXT
+        self._D, self._N = D, N
+        self._p = params or DIFFERENTIAL_NXT
+        self._Ts, self._v, self._timeout, self._r_arrive = Ts, v_ref, timeout, arrive_radius
+        self._sp = self.DeclareVectorInputPort("setpoint", len(SETPOINT))
+        self._pose = self.DeclareVectorInputPort("pose", 3)
+        self._ws = self.DeclareVectorInputPort("wheel_speed", 2)
+        self._xi = self.DeclareDiscreteState(np.zeros(6))       # pwm(2), integral(2), prev_e(2)
+        self.DeclarePeriodicDiscreteUpdateEvent(Ts, 0.0, self._step)
+        self.DeclareVectorOutputPort(
+            "pwm", 2, lambda c, o: o.SetFromVector(c.get_discrete_state(self._xi).get_value()[:2]),
+            prerequisites_of_calc={self.xd_ticket()})
+
+    def _step(self, context, discrete_state):
+        sp = dict(zip(SETPOINT, self._sp.Eval(context)))
+        x = context.get_discrete_state(self._xi).get_value()
+        r = self._p.wheel_radius
+        ref = (0.0, 0.0)
+        if sp["count"] > 0 and sp["age"] <= self._timeout:
+            if sp["has_velocity"]:
+                ref = self._D.body_to_wheels(sp["v"], sp["w"], self._p.wheel_track)
+            elif sp["has_position"]:
+                pose = self._pose.Eval(context)
+                if math.hypot(sp["x"] - pose[0], sp["y"] - pose[1]) > self._r_arrive:
+                    ref = self._N.pure_pursuit_differential(pose, (sp["x"], sp["y"]), self._v,
+                                                            self._p.wheel_track)
+        st = self._N.PidState(integral=x[2:4].copy(), prev_error=x[4:6].copy())
+        u, st, _ = self._N.pid_step(st, np.asarray(ref) / r, self._ws.Eval(context) / r, self._Ts)
+        discrete_state.get_mutable_vector(self._xi).SetFromVector(
+            np.concatenate([u, st.integral, st.prev_error]))

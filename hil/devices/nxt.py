@@ -41,6 +41,8 @@ def main(argv=None) -> int:
     p.add_argument("--can", required=True, help="INTERFACE:CHANNEL")
     p.add_argument("--robot-id", type=int, default=0)
     p.add_argument("--rate", type=float, default=20.0, help="sensor rate [Hz]")
+    p.add_argument("--substeps", type=int, default=5,
+                   help="physics steps per sensor period (commands apply at the next one)")
     p.add_argument("--x0", type=float, nargs=3, default=(0.25, 0.25, 0.0))
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--boot-count", type=int, default=1)
@@ -73,10 +75,12 @@ def main(argv=None) -> int:
     n_cmd = n_req = 0
     pending = []                    # camera replies: (t_due, frames)
     log = []
-    pace = Pacer(Ts)
+    h = Ts / a.substeps
+    pace = Pacer(h)
     t_wall0 = time.time()
     t = 0.0
     k = 0
+    sub = 0
     hb_seq = 0
     sent = 0
     try:
@@ -103,18 +107,21 @@ def main(argv=None) -> int:
                             "SIGMA_THETA": 0.005})]))
             if t - t_cmd > a.cmd_timeout:
                 pwm[:] = 0.0
-            # physics over one period: motor (3.54), wheels (3.13), arc step (3.10)
+            # physics over one sub-step: motor (3.54), wheels (3.13), arc step (3.10)
             w_prev = w_wheels.copy()
-            w_wheels = np.asarray(M.motor_velocity_step(w_wheels, pwm, Ts, mot), float)
+            w_wheels = np.asarray(M.motor_velocity_step(w_wheels, pwm, h, mot), float)
             v_m, w_m = D.wheels_to_body(*(0.5 * (w_prev + w_wheels) * par.wheel_radius),
                                         par.wheel_track)
-            pose = np.asarray(D.arc_step(pose, v_m, w_m, Ts), float)
+            pose = np.asarray(D.arc_step(pose, v_m, w_m, h), float)
             v, w = D.wheels_to_body(*(w_wheels * par.wheel_radius), par.wheel_track)
-            angles += 0.5 * (w_prev + w_wheels) * Ts
-            acc = (w_wheels - w_prev) * par.wheel_radius / Ts
+            angles += 0.5 * (w_prev + w_wheels) * h
+            acc = (w_wheels - w_prev) * par.wheel_radius / h
             t = pace.wait()
-            k += 1
+            sub += 1
             log.append((time.time(), pose[0], pose[1], pose[2]))
+            if sub % a.substeps:
+                continue
+            k += 1
             if truth_conn is not None:
                 truth_conn.mav.local_position_ned_send(int(t * 1000) & 0xFFFFFFFF, pose[1], pose[0],
                                                        0.0, v * math.sin(pose[2]),
