@@ -184,6 +184,7 @@ def build_simulation(scenario: Scenario) -> SimulationHandles:
     }
     if link is not None:
         loggers["link"] = LogVectorOutput(link.GetOutputPort("link_stats"), b, lp)
+        loggers["reply"] = LogVectorOutput(link.GetOutputPort("global_reply"), b, lp)
     d = b.Build()
     return SimulationHandles(d, est, filt, loggers, dict(w.systems, link=link))
 
@@ -200,11 +201,23 @@ class RunResult:
     stats: np.ndarray          # (N, STATS_SIZE)
     link: np.ndarray           # (N, 6) or empty
     wall_time: float
+    replies: np.ndarray = None  # (N, REPLY_SIZE) last delivered global reply at each sample
     metrics: metrics.RunMetrics = None
 
     @property
     def realtime_factor(self):
         return self.scenario.duration / self.wall_time if self.wall_time > 0 else float("inf")
+
+    def distance_travelled(self):
+        """Cumulative true distance along the run (m)."""
+        d = np.hypot(np.diff(self.truth[:, 0]), np.diff(self.truth[:, 1]))
+        return np.r_[0.0, np.cumsum(d)]
+
+    def lap_errors(self, lap_length):
+        """Mean position error in each lap of ``lap_length`` metres of true travel."""
+        lap = np.floor(self.distance_travelled() / lap_length).astype(int)
+        e = metrics.position_errors(self.truth[:, :3], self.estimate[:, :3])
+        return np.array([e[lap == k].mean() for k in range(lap.max() + 1)])
 
     def event_times(self):
         """Times at which a global correction was applied."""
@@ -247,11 +260,13 @@ def run_scenario(scenario: Scenario, label=None, progress=False, chunks=50) -> R
     _, ra = log("ra")
     _, st = log("stats")
     link = log("link")[1] if "link" in h.loggers else np.zeros((len(t), 6))
+    replies = log("reply")[1] if "reply" in h.loggers else None
     # the estimate logged at t_k is the pose at t_{k-1}; the truth logged at t_k is the pose at t_{k+1}
     from evloc_drake.scenarios.world import ESTIMATE_LAG as L
     n = min(len(t), len(est)) - L
     res = RunResult(label, scenario, t[L:L + n], truth[:n], est[L:L + n], pc[L:L + n].reshape(-1, 3, 3),
-                    ra[L:L + n, 0], st[L:L + n], link[L:L + n], wall)
+                    ra[L:L + n, 0], st[L:L + n], link[L:L + n], wall,
+                    None if replies is None else replies[L:L + n])
     queries = int(link[-1, 0]) if len(link) else 0
     nbytes = int(link[-1, 3]) if len(link) else 0
     origin = (0.0, 0.0)
