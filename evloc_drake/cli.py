@@ -11,7 +11,8 @@ import argparse
 import json
 import os
 import sys
-from concurrent.futures import ProcessPoolExecutor
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -41,11 +42,20 @@ def _run_one(args):
     return run_scenario(scenario, label=label, progress=progress)
 
 
-def _map(fn, items, jobs):
+def _map(fn, items, jobs, label=lambda item: str(item[0])):
+    """Run ``fn`` over ``items`` in ``jobs`` processes, reporting each finished run on stderr."""
     if jobs <= 1 or len(items) <= 1:
         return [fn(i) for i in items]
+    t0 = time.perf_counter()
+    out = [None] * len(items)
     with ProcessPoolExecutor(max_workers=jobs) as ex:
-        return list(ex.map(fn, items))
+        futures = {ex.submit(fn, item): i for i, item in enumerate(items)}
+        for done, fut in enumerate(as_completed(futures), 1):
+            i = futures[fut]
+            out[i] = fut.result()
+            print(f"[{done}/{len(items)}] {label(items[i])} done after {time.perf_counter() - t0:.1f} s",
+                  file=sys.stderr)
+    return out
 
 
 def _jobs(n):
@@ -118,14 +128,8 @@ def cmd_sweep(ns):
         client = Client(ns.scheduler)
         results = client.gather(client.map(_sweep_point, items, pure=False))
     else:
-        results = []
-        jobs = _jobs(ns.jobs)
-        with ProcessPoolExecutor(max_workers=jobs) as ex:
-            for i, res in enumerate(ex.map(_sweep_point, items), 1):
-                results.append(res)
-                sys.stderr.write(f"\r{i}/{len(items)} runs done")
-                sys.stderr.flush()
-        sys.stderr.write("\n")
+        results = _map(_sweep_point, items, _jobs(ns.jobs),
+                       label=lambda item: f"{item[0]} seed {item[1].seed}")
     table = sweep_table(values, seeds, results, param)
     print(table["text"])
     out = Path(ns.out)
