@@ -19,6 +19,7 @@ set-points) driving the brick's PWM over CAN, and the estimate published on CAN 
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import math
 import time
@@ -137,6 +138,15 @@ def advance_wall_clock(simulator, duration: float, Ts: float = 0.05, rate: float
     raising StopIteration)."""
     simulator.set_target_realtime_rate(rate)
     t_start = simulator.get_context().get_time()
+    gc.collect()
+    gc.freeze()       # full collections of the (large, long-lived) pydrake heap cost ~90 ms
+    try:
+        return _advance(simulator, duration, Ts, rate, on_cycle, t_start)
+    finally:
+        gc.unfreeze()
+
+
+def _advance(simulator, duration, Ts, rate, on_cycle, t_start):
     n = int(round((duration - t_start) / Ts))
     w0 = time.perf_counter()
     epoch0 = time.time() - t_start / rate
@@ -324,8 +334,9 @@ def build_hil(scenario, *, can=None, mavlink=None, robot_id: int = 0, datum=None
         "z_v": LogVectorOutput(src["z_v"], b, lp),
         "pwm": LogVectorOutput(ctl.GetOutputPort("pwm"), b, lp),
         "can_status": LogVectorOutput(can_if.GetOutputPort("status"), b, lp),
-        "encoders_status": LogVectorOutput(src["subs"]["ENCODERS"].GetOutputPort("status"), b, lp),
     }
+    for name, sub in src["subs"].items():
+        loggers[f"{name.lower()}_status"] = LogVectorOutput(sub.GetOutputPort("status"), b, lp)
     if mav_if is not None:
         loggers["mavlink_status"] = LogVectorOutput(mav_if.GetOutputPort("status"), b, lp)
     if gps is not None:
@@ -388,8 +399,9 @@ class HilResult:
         from evloc_drake.bridge.can import LINK_STATUS, SUB_STATUS
         from evloc_drake.bridge.mavlink import GPS_STATUS, MAV_LINK_STATUS
         names = {"can_status": LINK_STATUS, "mavlink_status": MAV_LINK_STATUS,
-                 "gps_status": GPS_STATUS, "encoders_status": SUB_STATUS}
-        links = {k: dict(zip(names.get(k, ()), map(float, v))) for k, v in self.links.items()}
+                 "gps_status": GPS_STATUS}
+        links = {k: dict(zip(names.get(k, SUB_STATUS), map(float, v)))
+                 for k, v in self.links.items()}
         return {"duration": float(self.t[-1]) if len(self.t) else 0.0,
                 "final_estimate": self.estimate[-1, :3].tolist() if len(self.t) else None,
                 "realtime": self.realtime.as_dict() if self.realtime else None,
@@ -421,7 +433,6 @@ def run_hil(scenario, *, can, mavlink=None, duration: float | None = None, robot
     duration = float(duration if duration is not None else scenario.duration)
     try:
         sim = Simulator(station.diagram)
-        sim.set_publish_every_time_step(False)
         sim.Initialize()
         with TaskTimer(scenario.Ts) as tm:
             rt = advance_wall_clock(sim, duration, scenario.Ts, realtime_rate, on_cycle)
@@ -447,7 +458,6 @@ def replay_hil(scenario, record_dir, *, duration: float | None = None, robot_id:
                         replay_dir=rec, gps_delay=gps_delay)
     try:
         sim = Simulator(station.diagram)
-        sim.set_publish_every_time_step(False)
         sim.Initialize()
         w0 = time.perf_counter()
         with TaskTimer(scenario.Ts) as tm:

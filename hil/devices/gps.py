@@ -41,6 +41,7 @@ def main(argv=None) -> int:
     p.add_argument("--sigma", type=float, default=None, help="sigma_xy at the reference N_sat")
     p.add_argument("--bias", type=float, default=None, help="bias amplitude [m]")
     p.add_argument("--outage-every", type=float, default=None, help="mean gap between outages")
+    p.add_argument("--n-sat-mean", type=float, default=None)
     p.add_argument("--heading", action="store_true", help="send the (noisy) heading too")
     p.add_argument("--garbage-every", type=int, default=0)
     p.add_argument("--bad-crc-every", type=int, default=0)
@@ -49,7 +50,8 @@ def main(argv=None) -> int:
 
     cfg = GpsConfig(rate=a.rate)
     over = {k: v for k, v in (("sigma_xy_ref", a.sigma), ("bias_amp", a.bias),
-                             ("outage_every", a.outage_every)) if v is not None}
+                             ("outage_every", a.outage_every), ("n_sat_mean", a.n_sat_mean))
+            if v is not None}
     cfg = dataclasses.replace(cfg, **over)
     model = GpsModel(cfg, a.seed)
     noise = NoiseStream(a.seed, 3)

@@ -8,8 +8,8 @@ A MOTOR_CMD older than ``--cmd-timeout`` stops the motors, as the brick's firmwa
 Optional: ``--truth URL`` sends the true pose as MAVLink LOCAL_POSITION_NED (sysid 250) to the GPS
 emulator, which needs the robot's position; ``--camera`` answers GLOBAL_POSE_REQUEST like the
 overhead camera server (true pose + noise, T_CAM = 50 ms); ``--truth-log`` writes the true pose.
-Fault injection for tests: ``--bad-every N`` sends a wrong-DLC, an unknown-id and an out-of-range
-frame every N cycles; ``--silence START DUR`` stops all traffic for DUR s from START.
+Fault injection for tests: ``--bad-every N`` sends a wrong-DLC, an unknown-id, an out-of-range,
+a duplicated and an out-of-order (late) frame every N cycles; ``--silence START DUR`` stops all traffic for DUR s from START.
 
     python -m hil.devices.nxt --can remote:ws://127.0.0.1:54701/ --duration 60
 """
@@ -157,7 +157,9 @@ def main(argv=None) -> int:
                            can.Message(arbitration_id=0x3A0 + rid, is_extended_id=False,
                                        data=b"\x00" * 8),
                            can.Message(arbitration_id=0x130 + rid, is_extended_id=False,
-                                       data=bytes([0xFF, 0xFF]) + (ms + 1).to_bytes(2, "little"))]
+                                       data=bytes([0xFF, 0xFF]) + (ms + 1).to_bytes(2, "little")),
+                           frames[1],                                   # duplicated stamp
+                           frame(db, "GYRO", rid, {"RATE": 0.0, "T_MS": (ms - 100) % 65536})]
             while pending and pending[0][0] <= t:
                 frames += pending.pop(0)[1]
             for f in frames:
