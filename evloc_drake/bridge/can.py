@@ -47,8 +47,16 @@ from evloc_drake.systems.link import REPLY_FIELDS
 
 _log = logging.getLogger(__name__)
 
-DEFAULT_DBC_PATH = Path(os.environ.get(
-    "EVLOC_NXT_DBC", Path(__file__).resolve().parents[2] / "hil" / "nxt.dbc"))
+def _shipped_dbc() -> Path:
+    """``hil/nxt.dbc``: inside the installed package (evloc_drake/hil) or in a source checkout."""
+    here = Path(__file__).resolve()
+    for cand in (here.parents[1] / "hil" / "nxt.dbc", here.parents[2] / "hil" / "nxt.dbc"):
+        if cand.exists():
+            return cand
+    return here.parents[2] / "hil" / "nxt.dbc"
+
+
+DEFAULT_DBC_PATH = Path(os.environ.get("EVLOC_NXT_DBC", _shipped_dbc()))
 """The NXT database shipped in ``hil/nxt.dbc`` (override with ``$EVLOC_NXT_DBC``)."""
 
 LOG_MARKER_ID = 0x7FF
