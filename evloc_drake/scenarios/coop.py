@@ -1,0 +1,808 @@
+"""Cooperative group scenarios (thesis ch. 11): typed config, diagram, Table 11.1, Fig. 11.9, plots.
+
+A coop diagram file has ``kind: coop`` at the top level and is a :class:`CoopExperiment`: a base
+:class:`CoopScenario`, named variants (``key=value`` overrides, same syntax as ``evloc run --set``;
+list items as ``robots[2].dropout_time=60``) and an optional sweep.  Values are checked at load time;
+a bad value raises :class:`~evloc_drake.scenarios.config.ConfigError` naming field, value and range.
+
+Choices the thesis does not give (ch8_12 §1.9 / §7), used by ``diagrams/coop*.yaml``:
+
+- arena: walled square of 12 m (5 robots) / 10 m (10 robots); speeds 0.13-0.16 m/s (NXT at ~35 % PWM);
+- D_r = 1.5 m for every robot (the thesis: same D_r for all), C_r = 3 m >= D_r;
+- relative sensor sigma_rho = 0.05 m, sigma_phi = 0.02 rad (a camera/IR ranger at 1-2 m);
+- odometry (encoders + gyro) noise densities ``a_v |v| + b_v`` = 0.2|v| + 0.01 m/s/sqrt(Hz) and
+  ``a_w |w| + b_w`` = 0.1|w| + 0.035 rad/s/sqrt(Hz): a lone robot's R_A reaches 3.73 in about 30 s,
+  a few times faster than the time between encounters, which is the regime of Table 11.1 (mean R_A
+  above R_A,lim, TCLA itself at R_A ~ 5);
+- A_Ri = 0.9136 m^2 (Fig. 11.2) for R_A, so R_A,lim in {3.73, 5.6, 11.2} means 3sigma areas of
+  3.4, 5.1, 10.2 m^2;
+- network latency 20 ms (one step per hop), reply timeout 0.5 s, messages older than 1 s refused.
+
+``run_coop(scenario)`` builds and simulates the three-system diagram of :mod:`evloc_drake.systems.group`
+and returns a :class:`CoopResult` with per-robot time-averaged P_x, 3sigma area ``9 pi sqrt(det P_xy)``,
+messages (sent + received, principle 12), and the group row of Table 11.1 (averages over the limited
+robots G_RL, message total over all robots).
+"""
+# (no "from __future__ import annotations": pydrake.yaml reads the dataclass field types)
+
+import copy
+import dataclasses
+import json
+import math
+import sys
+import time
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+import yaml
+from pydrake.common.yaml import yaml_load_typed
+
+from evloc_drake.scenarios.config import (ConfigError, SweepConfig, Variant, _check_types, _parse_value,
+                                          _scalar_ok, _type_error)
+
+# ---------------------------------------------------------------------------------------------------
+# typed configuration
+# ---------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class CoopRobot:
+    x0: List[float] = field(default_factory=lambda: [1.0, 1.0, 0.0])
+    goal: List[float] = field(default_factory=list)   # [x, y] (linear behaviour)
+    speed: float = 0.0                  # m/s; 0 = behaviour.speed
+    advanced: bool = False              # G_RA: global pose, zero covariance
+    detection_range: float = 0.0        # D_r [m]; 0 = scenario.detection_range
+    dropout_time: float = -1.0          # s; the robot leaves the network at this time (< 0: never)
+
+
+@dataclass
+class CoopBehaviour:
+    kind: str = "linear"                # linear | braitenberg
+    speed: float = 0.15                 # m/s
+    sensor_range: float = 1.0           # Braitenberg proximity rays [m]
+    gain: float = 2.5                   # rad/s per unit activation
+    w_max: float = 1.5                  # rad/s
+    body_radius: float = 0.15           # m
+    wander_sigma: float = 0.0           # rad/s (OU wander; seeded)
+    wander_tau: float = 5.0             # s
+
+
+@dataclass
+class CoopNoise:
+    a_v: float = 0.2                    # odometry v noise density: a_v |v| + b_v  [m/s/sqrt(Hz)]
+    b_v: float = 0.01
+    a_w: float = 0.1                    # w noise density: a_w |w| + b_w  [rad/s/sqrt(Hz)]
+    b_w: float = 0.035
+    q_p: List[float] = field(default_factory=lambda: [1e-6, 1e-6, 1e-6])   # pose process noise per s
+    sigma_rho: float = 0.05             # m
+    sigma_phi: float = 0.02             # rad
+    P0: List[float] = field(default_factory=lambda: [1e-4, 1e-4, 1e-4])
+
+
+@dataclass
+class CoopNetwork:
+    comm_range: float = 3.0             # C_r [m] (>= every D_r)
+    latency: float = 0.02               # s, one way
+    jitter: float = 0.0                 # s, half-normal scale of the extra delay
+    loss: float = 0.0                   # probability a message is lost
+    reply_timeout: float = 0.5          # s, a requester stops waiting for a neighbour
+    max_age: float = 1.0                # s, older message stamps are refused as stale
+
+
+@dataclass
+class CoopMethod:
+    method: str = "ecla"                # none | tcla | ecla
+    fusion: str = "kf"                  # kf | ci  (ECLA relative update)
+    ra_lim: float = 3.73                # R_A,lim
+    robot_area: float = 0.9136          # A_Ri (Fig. 11.2)
+    best_only: bool = True              # fuse only the best (lowest R_r) neighbour (ch. 11)
+    max_score: float = 0.0              # discard neighbours with trace(R_r[xy]) above this (0 = off)
+    use_requests: bool = True           # a responder whose event is active also fuses the request
+    altruistic: bool = False            # principle 8
+    altruistic_period: float = 1.0      # s between pushes to one neighbour
+    min_request_interval: float = 0.0   # s between two exchanges a robot initiates (0 = thesis)
+    new_neighbour_event: bool = False   # E4
+    nd_min: int = 0                     # E5 (0 = off)
+    covariance_model: str = "consistent"  # consistent | thesis  (R_r of (7.7)-(7.9))
+    gate: float = 0.0                   # per-row innovation gate (0 = off)
+
+
+@dataclass
+class CoopFault:
+    t: float = 0.0
+    kind: str = "nan"                   # nan | unknown_sender | duplicate | stale | beyond_dr | sensor_beyond_dr
+    robot: int = 1                      # receiver (message faults) or observer (sensor glitch), 1-based
+    peer: int = 2                       # observed robot for sensor_beyond_dr, 1-based
+
+
+@dataclass
+class CoopScenario:
+    name: str = "coop"
+    duration: float = 1200.0            # s
+    Ts: float = 0.05                    # s
+    seed: int = 1
+    arena: float = 12.0                 # side of the square arena [m]
+    detection_range: float = 1.5        # D_r default [m]
+    log_period: float = 0.1             # s
+    snapshot_times: List[float] = field(default_factory=lambda: [10.0, 60.0, 120.0])
+    behaviour: CoopBehaviour = field(default_factory=CoopBehaviour)
+    noise: CoopNoise = field(default_factory=CoopNoise)
+    network: CoopNetwork = field(default_factory=CoopNetwork)
+    coop: CoopMethod = field(default_factory=CoopMethod)
+    robots: List[CoopRobot] = field(default_factory=list)
+    faults: List[CoopFault] = field(default_factory=list)
+
+
+@dataclass
+class CoopExperiment:
+    kind: str = "coop"
+    title: str = ""
+    description: str = ""
+    reference: str = ""                 # label of the variant the others are compared with (TCLA)
+    scenario: CoopScenario = field(default_factory=CoopScenario)
+    variants: List[Variant] = field(default_factory=list)
+    sweep: SweepConfig = field(default_factory=SweepConfig)
+
+
+_CHOICES = {
+    "behaviour.kind": ("linear", "braitenberg"),
+    "coop.method": ("none", "tcla", "ecla"),
+    "coop.fusion": ("kf", "ci"),
+    "coop.covariance_model": ("consistent", "thesis"),
+}
+_RANGES = {   # path -> (lo, hi, closed at lo)
+    "duration": (0.0, 7 * 86400.0, False), "Ts": (1e-3, 1.0, False), "seed": (0, 2**31 - 1, True),
+    "arena": (0.5, 1e4, False), "detection_range": (0.0, 1e3, False), "log_period": (1e-3, 60.0, False),
+    "behaviour.speed": (0.0, 0.4, False), "behaviour.sensor_range": (0.0, 20.0, False),
+    "behaviour.gain": (0.0, 100.0, True), "behaviour.w_max": (0.0, 10.0, False),
+    "behaviour.body_radius": (0.0, 2.0, False), "behaviour.wander_sigma": (0.0, 10.0, True),
+    "behaviour.wander_tau": (0.0, 1e4, False),
+    "noise.a_v": (0.0, 10.0, True), "noise.b_v": (0.0, 10.0, True), "noise.a_w": (0.0, 10.0, True),
+    "noise.b_w": (0.0, 10.0, True), "noise.sigma_rho": (0.0, 100.0, False),
+    "noise.sigma_phi": (0.0, math.pi, False),
+    "network.comm_range": (0.0, 1e4, False), "network.latency": (0.0, 10.0, True),
+    "network.jitter": (0.0, 10.0, True), "network.loss": (0.0, 1.0, True),
+    "network.reply_timeout": (0.0, 600.0, False), "network.max_age": (0.0, 1e6, False),
+    "coop.ra_lim": (0.0, 1e6, True), "coop.robot_area": (0.0, 1e6, False), "coop.max_score": (0.0, 1e9, True),
+    "coop.altruistic_period": (0.0, 1e4, False), "coop.min_request_interval": (0.0, 1e4, True),
+    "coop.nd_min": (0, 100, True), "coop.gate": (0.0, 1e9, True),
+}
+_ROBOT_RANGES = {"speed": (0.0, 0.4, True), "detection_range": (0.0, 1e3, True)}
+_FAULT_KINDS = ("nan", "unknown_sender", "duplicate", "stale", "beyond_dr", "sensor_beyond_dr")
+
+
+def _get(obj, path):
+    for part in path.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _range_error(path, v, lo, hi, closed):
+    b = "[" if closed else "("
+    return ConfigError(f"{path} = {v!r} is out of range; allowed {b}{lo}, {hi}]")
+
+
+def validate_coop(sc: CoopScenario) -> CoopScenario:
+    """Check every value; raise ConfigError naming the field, the value and what is allowed."""
+    for path, allowed in _CHOICES.items():
+        v = _get(sc, path)
+        if v not in allowed:
+            raise ConfigError(f"{path} = {v!r} is not allowed; allowed values: {', '.join(allowed)}")
+    for path, (lo, hi, closed) in _RANGES.items():
+        v = _get(sc, path)
+        ok = (lo <= v <= hi) if closed else (lo < v <= hi)
+        if not ok or v != v:
+            raise _range_error(path, v, lo, hi, closed)
+    n = len(sc.robots)
+    if n < 2:
+        raise ConfigError(f"robots = {n} robot(s) is not allowed: a group needs N >= 2 (thesis condition 1)")
+    if not any(r.advanced for r in sc.robots):
+        raise ConfigError("robots[*].advanced = all false is not allowed: at least one robot needs the "
+                          "global pose (thesis condition 6)")
+    for i, r in enumerate(sc.robots):
+        p = f"robots[{i}]"
+        if len(r.x0) != 3:
+            raise ConfigError(f"{p}.x0 = {r.x0!r} is not allowed: expected 3 numbers [x, y, theta]")
+        if not (0.0 < r.x0[0] < sc.arena and 0.0 < r.x0[1] < sc.arena):
+            raise ConfigError(f"{p}.x0 = {r.x0!r} is out of range; x and y must lie in (0, arena = {sc.arena})")
+        if sc.behaviour.kind == "linear":
+            if len(r.goal) != 2:
+                raise ConfigError(f"{p}.goal = {r.goal!r} is not allowed: linear behaviour needs [x, y]")
+            if not (0.0 < r.goal[0] < sc.arena and 0.0 < r.goal[1] < sc.arena):
+                raise ConfigError(f"{p}.goal = {r.goal!r} is out of range; must lie in (0, arena = {sc.arena})")
+        for name, (lo, hi, closed) in _ROBOT_RANGES.items():
+            v = getattr(r, name)
+            if not (lo <= v <= hi):
+                raise _range_error(f"{p}.{name}", v, lo, hi, closed)
+        dr = r.detection_range or sc.detection_range
+        if dr > sc.network.comm_range:
+            raise ConfigError(f"{p}.detection_range = {dr!r} is out of range; must be <= network.comm_range = "
+                              f"{sc.network.comm_range} (principle 4: C_r >= D_r)")
+    for name in ("q_p", "P0"):
+        vals = getattr(sc.noise, name)
+        if len(vals) != 3 or any(not (v >= 0.0) for v in vals):
+            raise ConfigError(f"noise.{name} = {vals!r} is not allowed: expected 3 variances >= 0")
+    for i, f in enumerate(sc.faults):
+        if f.kind not in _FAULT_KINDS:
+            raise ConfigError(f"faults[{i}].kind = {f.kind!r} is not allowed; allowed values: {', '.join(_FAULT_KINDS)}")
+        for name in ("robot", "peer"):
+            v = getattr(f, name)
+            if not (1 <= v <= n):
+                raise ConfigError(f"faults[{i}].{name} = {v!r} is out of range; allowed [1, {n}]")
+    if sc.duration < sc.Ts:
+        raise ConfigError(f"duration = {sc.duration!r} is out of range; must be >= Ts = {sc.Ts}")
+    return sc
+
+
+def _resolve(target, part, key):
+    name, idx = part, None
+    if part.endswith("]") and "[" in part:
+        name, rest = part[:-1].split("[", 1)
+        try:
+            idx = int(rest)
+        except ValueError:
+            raise ConfigError(f"{key}: index {rest!r} is not allowed: expected an integer") from None
+    if not dataclasses.is_dataclass(target) or name not in {f.name for f in dataclasses.fields(target)}:
+        raise ConfigError(f"{key} is not a known field")
+    return name, idx
+
+
+def apply_coop_overrides(sc: CoopScenario, assignments) -> CoopScenario:
+    """``key=value`` overrides (``coop.ra_lim=5.6``, ``robots[2].dropout_time=60``), then validate."""
+    sc = copy.deepcopy(sc)
+    for item in assignments or []:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} is not allowed: expected key=value, e.g. coop.ra_lim=5.6")
+        key, text = item.split("=", 1)
+        key = key.strip()
+        parts = key.split(".")
+        target = sc
+        for p in parts[:-1]:
+            name, idx = _resolve(target, p, key)
+            target = getattr(target, name)
+            if idx is not None:
+                if not isinstance(target, list) or not (-len(target) <= idx < len(target)):
+                    raise ConfigError(f"{key}: index {idx} is out of range; the list has {len(target)} items")
+                target = target[idx]
+            if not dataclasses.is_dataclass(target):
+                raise ConfigError(f"{key} is not a known field")
+        leaf, idx = _resolve(target, parts[-1], key)
+        if idx is not None:
+            raise ConfigError(f"{key}: cannot assign a whole list item; set one of its fields")
+        value = _parse_value(text)
+        tp = typing.get_type_hints(type(target))[leaf]
+        if tp is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if typing.get_origin(tp) in (list, List):
+            if not isinstance(value, list):
+                raise _type_error(key, value, tp)
+            value = [float(v) if isinstance(v, int) else v for v in value]
+        elif not _scalar_ok(value, tp):
+            raise _type_error(key, value, tp)
+        setattr(target, leaf, value)
+    return validate_coop(sc)
+
+
+def parse_coop_experiment(text, source="<string>") -> CoopExperiment:
+    try:
+        raw = yaml.safe_load(text) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{source}: not valid YAML: {e}") from None
+    if raw.get("kind", "coop") != "coop":
+        raise ConfigError(f"kind = {raw.get('kind')!r} is not allowed here; allowed values: coop")
+    _check_types(CoopExperiment, raw)
+    exp = yaml_load_typed(schema=CoopExperiment, data=text, allow_schema_with_no_yaml=True)
+    validate_coop(exp.scenario)
+    for v in exp.variants:
+        apply_coop_overrides(exp.scenario, v.set)
+    return exp
+
+
+def load_coop_experiment(path) -> CoopExperiment:
+    path = Path(path)
+    if not path.exists():
+        raise ConfigError(f"diagram file {str(path)!r} does not exist")
+    return parse_coop_experiment(path.read_text(), source=str(path))
+
+
+def coop_variants(exp: CoopExperiment, extra_overrides=None):
+    """(label, CoopScenario) per variant (the base scenario alone when there are none)."""
+    variants = exp.variants or [Variant(label=exp.scenario.coop.method.upper(), set=[])]
+    return [(v.label, apply_coop_overrides(exp.scenario, list(v.set) + list(extra_overrides or [])))
+            for v in variants]
+
+
+# ---------------------------------------------------------------------------------------------------
+# diagram and run
+# ---------------------------------------------------------------------------------------------------
+
+def make_spec(sc: CoopScenario):
+    from evloc_drake.systems.group import GroupSpec
+    R = sc.robots
+    N = len(R)
+    b = sc.behaviour
+    return GroupSpec(
+        x0=np.array([r.x0 for r in R], dtype=float),
+        advanced=np.array([r.advanced for r in R]),
+        detection_range=np.array([r.detection_range or sc.detection_range for r in R]),
+        arena=sc.arena, Ts=sc.Ts, seed=sc.seed, behaviour=b.kind,
+        goals=np.array([r.goal for r in R], dtype=float) if b.kind == "linear" else None,
+        speed=np.array([r.speed or b.speed for r in R]),
+        braitenberg=dict(sensor_range=b.sensor_range, gain=b.gain, w_max=b.w_max, body_radius=b.body_radius,
+                         wander_sigma=b.wander_sigma, wander_tau=b.wander_tau),
+        a_v=sc.noise.a_v, b_v=sc.noise.b_v, a_w=sc.noise.a_w, b_w=sc.noise.b_w, q_p=tuple(sc.noise.q_p),
+        sigma_rho=sc.noise.sigma_rho, sigma_phi=sc.noise.sigma_phi, P0=tuple(sc.noise.P0),
+        comm_range=sc.network.comm_range, latency=sc.network.latency, jitter=sc.network.jitter,
+        loss=sc.network.loss, reply_timeout=sc.network.reply_timeout, max_age=sc.network.max_age,
+        dropout=np.array([r.dropout_time if r.dropout_time >= 0 else np.inf for r in R]),
+        method=sc.coop.method, fusion=sc.coop.fusion, ra_lim=sc.coop.ra_lim, robot_area=sc.coop.robot_area,
+        best_only=sc.coop.best_only, max_score=sc.coop.max_score or math.inf,
+        use_requests=sc.coop.use_requests, altruistic=sc.coop.altruistic,
+        altruistic_period=sc.coop.altruistic_period, min_request_interval=sc.coop.min_request_interval,
+        new_neighbour_event=sc.coop.new_neighbour_event, nd_min=sc.coop.nd_min,
+        covariance_model=sc.coop.covariance_model, gate=sc.coop.gate or math.inf,
+        faults=[(f.t, f.kind, f.robot - 1, f.peer - 1) for f in sc.faults])
+
+
+def build_coop_diagram(sc: CoopScenario, keep_entries: bool = True):
+    """The diagram: GroupPlant -> CooperativeEstimators <-> Network, with C++ log sinks.
+    Returns ``(diagram, parts)`` with parts = dict(plant, estimators, network, loggers)."""
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import LogVectorOutput
+    from evloc_drake.systems.group import CooperativeEstimators, GroupPlant, Network
+    spec = make_spec(sc)
+    b = DiagramBuilder()
+    plant = b.AddSystem(GroupPlant(spec))
+    est = b.AddSystem(CooperativeEstimators(spec))
+    net = b.AddSystem(Network(spec, keep_entries=keep_entries))
+    b.Connect(plant.GetOutputPort("state"), est.GetInputPort("true_state"))
+    b.Connect(plant.GetOutputPort("odometry"), est.GetInputPort("odometry"))
+    b.Connect(plant.GetOutputPort("detections"), est.GetInputPort("detections"))
+    b.Connect(net.GetOutputPort("inbox"), est.GetInputPort("inbox"))
+    b.Connect(est.GetOutputPort("outbox"), net.GetInputPort("outbox"))
+    b.Connect(plant.GetOutputPort("pose"), net.GetInputPort("true_pose"))
+    lp = sc.log_period
+    loggers = dict(est=LogVectorOutput(est.GetOutputPort("estimate"), b, lp),
+                   cov=LogVectorOutput(est.GetOutputPort("covariance"), b, lp),
+                   truth=LogVectorOutput(plant.GetOutputPort("pose"), b, lp))
+    diagram = b.Build()
+    return diagram, dict(plant=plant, estimators=est, network=net, loggers=loggers, spec=spec)
+
+
+@dataclass
+class CoopResult:
+    label: str
+    scenario: CoopScenario
+    t: np.ndarray                       # (K,)
+    est: np.ndarray                     # (K, N, 3)
+    P: np.ndarray                       # (K, N, 3, 3)
+    truth: np.ndarray                   # (K, N, 3)
+    advanced: np.ndarray                # (N,) bool
+    detection_range: np.ndarray         # (N,)
+    sent: np.ndarray                    # (N,)
+    received: np.ndarray                # (N,)
+    bytes_sent: np.ndarray              # (N,)
+    lost: int
+    lost_by_reason: Dict[str, int]
+    stats: Dict[str, np.ndarray]        # STAT_FIELDS -> (N,)
+    contacts: np.ndarray                # (N,) wall contacts
+    wall_time: float
+    steps: int
+    entries: Optional[np.ndarray] = None  # (M, 6): t, robot, rx(1)/tx(0), peer, kind, nbytes
+
+    @property
+    def N(self) -> int:
+        return int(self.est.shape[1])
+
+    @property
+    def messages(self) -> np.ndarray:
+        """Per robot, sent + received (thesis count)."""
+        return self.sent + self.received
+
+    @property
+    def total_messages(self) -> int:
+        return int(self.messages.sum())
+
+    @property
+    def limited(self) -> np.ndarray:
+        return ~self.advanced
+
+    def Px_mean(self) -> np.ndarray:
+        return self.P[:, :, 0, 0].mean(axis=0)
+
+    def Py_mean(self) -> np.ndarray:
+        return self.P[:, :, 1, 1].mean(axis=0)
+
+    def area(self) -> np.ndarray:
+        """3sigma ellipse area 9 pi sqrt(det P_xy), (K, N)."""
+        P = self.P
+        det = P[:, :, 0, 0] * P[:, :, 1, 1] - P[:, :, 0, 1] * P[:, :, 1, 0]
+        return 9.0 * math.pi * np.sqrt(np.maximum(det, 0.0))
+
+    def area_mean(self) -> np.ndarray:
+        return self.area().mean(axis=0)
+
+    def position_rmse(self) -> np.ndarray:
+        e = np.hypot(self.est[..., 0] - self.truth[..., 0], self.est[..., 1] - self.truth[..., 1])
+        return np.sqrt(np.mean(e * e, axis=0))
+
+    def nees(self) -> np.ndarray:
+        """Mean 2-D position NEES per robot (2 for a consistent filter; nan for G_RA)."""
+        e = self.est[..., :2] - self.truth[..., :2]
+        P = self.P
+        det = P[:, :, 0, 0] * P[:, :, 1, 1] - P[:, :, 0, 1] ** 2
+        q = (P[:, :, 1, 1] * e[..., 0] ** 2 - 2 * P[:, :, 0, 1] * e[..., 0] * e[..., 1]
+             + P[:, :, 0, 0] * e[..., 1] ** 2)
+        out = np.full(self.N, np.nan)
+        for i in range(self.N):
+            ok = det[:, i] > 1e-12
+            if ok.any():
+                out[i] = float(np.mean(q[ok, i] / det[ok, i]))
+        return out
+
+    def quarter_ratio(self) -> np.ndarray:
+        """Mean of trace(P_xy) over the last quarter / over the second quarter, per robot (nan for G_RA)."""
+        tr = self.P[:, :, 0, 0] + self.P[:, :, 1, 1]
+        K = len(self.t)
+        q2 = tr[K // 4:K // 2].mean(axis=0)
+        q4 = tr[3 * K // 4:].mean(axis=0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(q2 > 0, q4 / q2, np.nan)
+        r[self.advanced] = np.nan
+        return r
+
+    def group(self) -> dict:
+        """Table 11.1 group row: averages over G_RL, message total over all robots; plus TP_y (Fig. 11.9)."""
+        L = self.limited
+        return dict(Px=float(self.Px_mean()[L].mean()), area=float(self.area_mean()[L].mean()),
+                    messages=self.total_messages, TPy=float(self.Py_mean()[L].mean()),
+                    bytes=int(self.bytes_sent.sum()), rmse=float(np.sqrt(np.mean(self.position_rmse()[L] ** 2))),
+                    nees=float(np.nanmean(self.nees()[L])), max_quarter_ratio=float(np.nanmax(self.quarter_ratio())),
+                    refused=int(self.stats["validator_refused"].sum() + self.stats["sensor_refused"].sum()))
+
+    def summary(self) -> dict:
+        """JSON-able summary (per robot and group)."""
+        return dict(label=self.label, duration=self.scenario.duration, wall_time=self.wall_time,
+                    steps=self.steps, group=self.group(),
+                    robots=[dict(robot=i + 1, advanced=bool(self.advanced[i]), Px=float(self.Px_mean()[i]),
+                                 area=float(self.area_mean()[i]), messages=int(self.messages[i]),
+                                 sent=int(self.sent[i]), received=int(self.received[i]),
+                                 bytes_sent=int(self.bytes_sent[i]), rmse=float(self.position_rmse()[i]),
+                                 nees=float(self.nees()[i]), quarter_ratio=float(self.quarter_ratio()[i]),
+                                 updates=int(self.stats["updates"][i]), contacts=int(self.contacts[i]),
+                                 **{k: int(v[i]) for k, v in self.stats.items() if k.startswith("refused")
+                                    or k in ("sensor_refused", "validator_refused", "timeouts")})
+                            for i in range(self.N)],
+                    lost=self.lost, lost_by_reason=self.lost_by_reason)
+
+
+def run_coop(config: CoopScenario, label: Optional[str] = None, keep_entries: bool = False) -> CoopResult:
+    """Simulate one coop scenario (deterministic in ``config.seed``)."""
+    from pydrake.systems.analysis import Simulator
+    from evloc_drake.systems.group import STAT_FIELDS
+    sc = validate_coop(copy.deepcopy(config))
+    diagram, parts = build_coop_diagram(sc, keep_entries=keep_entries)
+    sim = Simulator(diagram)
+    t0 = time.perf_counter()
+    sim.Initialize()
+    sim.AdvanceTo(sc.duration)
+    wall = time.perf_counter() - t0
+    ctx = sim.get_context()
+    N = len(sc.robots)
+    lg = parts["loggers"]
+
+    def data(name):
+        log = lg[name].FindLog(ctx)
+        return log.sample_times().copy(), log.data().T.copy()
+
+    t, est = data("est")
+    _, cov = data("cov")
+    _, truth = data("truth")
+    net = parts["network"]
+    est_sys = parts["estimators"]
+    stats = est_sys.GetOutputPort("stats").Eval(est_sys.GetMyContextFromRoot(ctx)).reshape(N, len(STAT_FIELDS))
+    plant = parts["plant"]
+    contacts = plant.GetOutputPort("contacts").Eval(plant.GetMyContextFromRoot(ctx))
+    log = net.log
+    entries = None
+    if keep_entries:
+        entries = np.array([(e.t, e.robot, 1 if e.direction == "rx" else 0, e.peer, e.kind, e.nbytes)
+                            for e in log.entries], dtype=float).reshape(-1, 6)
+    spec = parts["spec"]
+    return CoopResult(
+        label=label or sc.name, scenario=sc, t=t, est=est.reshape(-1, N, 3), P=cov.reshape(-1, N, 3, 3),
+        truth=truth.reshape(-1, N, 3), advanced=spec.advanced.copy(), detection_range=spec.detection_range.copy(),
+        sent=np.array([log.sent[i] for i in range(N)]), received=np.array([log.received[i] for i in range(N)]),
+        bytes_sent=np.array([log.bytes_sent[i] for i in range(N)]), lost=int(log.lost),
+        lost_by_reason=dict(net.lost_by_reason), stats={k: stats[:, i].copy() for i, k in enumerate(STAT_FIELDS)},
+        contacts=np.asarray(contacts).copy(), wall_time=wall, steps=int(round(sc.duration / sc.Ts)),
+        entries=entries)
+
+
+# ---------------------------------------------------------------------------------------------------
+# tables
+# ---------------------------------------------------------------------------------------------------
+
+def format_coop_table(result, others: Sequence = ()) -> str:
+    """Table 11.1 layout: per robot time-averaged P_x, 3sigma area, messages; the G_R row (averages over
+    the limited robots, message total over all).  ``result`` may be one CoopResult or a list; the
+    variants are printed side by side (four per block)."""
+    results = list(result) if isinstance(result, (list, tuple)) else [result]
+    results += list(others)
+    blocks = []
+    for b0 in range(0, len(results), 4):
+        rs = results[b0:b0 + 4]
+        w = 30
+        head = f"{'R_i':>5} " + "".join(f"{r.label[:w]:^{w}}" for r in rs)
+        sub = f"{'':>5} " + "".join(f"{'P_x':>9}{'A_ellip':>10}{'Msgs':>9}  " for _ in rs)
+        lines = [head, sub, "-" * len(sub)]
+        N = rs[0].N
+        for i in range(N):
+            row = f"{i + 1:>4}{'*' if rs[0].advanced[i] else ' '} "
+            for r in rs:
+                row += f"{r.Px_mean()[i]:9.4f}{r.area_mean()[i]:10.4f}{int(r.messages[i]):9d}  "
+            lines.append(row)
+        row = f"{'G_R':>5} "
+        for r in rs:
+            g = r.group()
+            row += f"{g['Px']:9.4f}{g['area']:10.4f}{g['messages']:9d}  "
+        lines += ["-" * len(sub), row]
+        blocks.append("\n".join(lines))
+    note = "(* = advanced robot G_RA; P_x in m^2, A_ellip = 9 pi sqrt(det P_xy) in m^2; G_R row: P_x and " \
+           "A_ellip averaged over the limited robots, messages (sent + received) summed over all)"
+    return "\n\n".join(blocks) + "\n" + note
+
+
+def compare_lines(results, reference: str) -> List[str]:
+    """Messages and covariance of each variant relative to the reference, and the boundedness check."""
+    ref = next((r for r in results if r.label == reference), None)
+    lines = []
+    for r in results:
+        g = r.group()
+        s = (f"{r.label}: T.M. = {g['messages']}, group P_x = {g['Px']:.4f}, TP_y = {g['TPy']:.4f}, "
+             f"RMSE = {g['rmse']:.3f} m, NEES = {g['nees']:.2f}, max last/second-quarter = "
+             f"{g['max_quarter_ratio']:.2f}, refused = {g['refused']}, {r.wall_time:.1f} s wall")
+        if ref is not None and r is not ref:
+            gr = ref.group()
+            s += (f"; vs {reference}: messages {100.0 * g['messages'] / max(gr['messages'], 1):.2f} %, "
+                  f"P_x x{g['Px'] / gr['Px']:.2f}")
+        lines.append(s)
+    return lines
+
+
+# ---------------------------------------------------------------------------------------------------
+# plots
+# ---------------------------------------------------------------------------------------------------
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def plot_covariance(results, path, max_time=None):
+    """All robots' P_x over time, one panel per variant."""
+    plt = _plt()
+    results = list(results)
+    fig, axes = plt.subplots(len(results), 1, figsize=(10, 2.6 * len(results)), squeeze=False, sharex=True)
+    for ax, r in zip(axes[:, 0], results):
+        sel = slice(None) if max_time is None else r.t <= max_time
+        for i in range(r.N):
+            ax.plot(r.t[sel], r.P[sel, i, 0, 0], lw=0.7, label=f"R{i + 1}" + ("*" if r.advanced[i] else ""))
+        ax.set_ylabel("P_x [m^2]")
+        ax.set_title(f"{r.label}  (T.M. = {r.total_messages})", fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(ncol=min(10, results[0].N), fontsize=7, loc="upper right")
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_topview(result, path, times=None):
+    """Top view of the arena at chosen instants: robots (index, heading line), D_r circles and the 3sigma
+    area drawn as a dark disc of equal area (thesis Figs. 8.7/8.8)."""
+    plt = _plt()
+    from matplotlib.patches import Circle, Rectangle
+    r = result
+    times = list(times if times is not None else r.scenario.snapshot_times) or [r.t[-1]]
+    L = r.scenario.arena
+    fig, axes = plt.subplots(1, len(times), figsize=(4.2 * len(times), 4.4), squeeze=False)
+    A = r.area()
+    for ax, tq in zip(axes[0], times):
+        k = int(np.clip(np.searchsorted(r.t, tq), 0, len(r.t) - 1))
+        ax.add_patch(Rectangle((0, 0), L, L, fill=False, lw=2, color="k"))
+        for i in range(r.N):
+            x, y, th = r.truth[k, i]
+            ax.add_patch(Circle((x, y), math.sqrt(A[k, i] / math.pi), color="0.25", alpha=0.6, lw=0))
+            ax.add_patch(Circle((x, y), r.detection_range[i], fill=False, lw=0.6, color="tab:blue"))
+            ax.add_patch(Circle((x, y), 0.15, color="gold" if r.advanced[i] else "0.85", ec="k", lw=0.5))
+            ax.plot([x, x + 0.3 * math.cos(th)], [y, y + 0.3 * math.sin(th)], color="w", lw=1.2)
+            ax.text(x, y, str(i + 1), ha="center", va="center", fontsize=6)
+        ax.set_xlim(-0.3, L + 0.3)
+        ax.set_ylim(-0.3, L + 0.3)
+        ax.set_aspect("equal")
+        ax.set_title(f"{r.label}, t = {r.t[k]:.0f} s", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_tradeoff(table, path):
+    """Fig. 11.9: total mean covariance TP_y and total messages against R_A,lim, and TP_y vs T.M."""
+    plt = _plt()
+    v = np.array(table["values"])
+    c = np.array(table["cov_mean"])
+    cs = np.array(table["cov_std"])
+    m = np.array(table["msgs_mean"])
+    ms = np.array(table["msgs_std"])
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
+    a1.errorbar(v, c, yerr=cs, color="tab:red", marker="o", capsize=3)
+    a1.set_xlabel(table["param"])
+    a1.set_ylabel("TP_y [m^2]", color="tab:red")
+    a1b = a1.twinx()
+    a1b.errorbar(v, m, yerr=ms, color="tab:blue", marker="s", capsize=3)
+    a1b.set_ylabel("total messages T.M.", color="tab:blue")
+    a1.grid(alpha=0.3)
+    a2.errorbar(m, c, xerr=ms, yerr=cs, marker="o", capsize=3)
+    for vi, mi, ci in zip(v, m, c):
+        a2.annotate(f"{vi:g}", (mi, ci), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    a2.set_xlabel("total messages T.M.")
+    a2.set_ylabel("total mean covariance TP_y [m^2]")
+    a2.grid(alpha=0.3)
+    fig.suptitle("accuracy-bandwidth trade-off (thesis Fig. 11.9)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------------
+# CLI entry points (evloc run / evloc sweep dispatch here for kind: coop)
+# ---------------------------------------------------------------------------------------------------
+
+def _run_item(args):
+    label, sc = args
+    return run_coop(sc, label=label)
+
+
+def _map(items, jobs):
+    if jobs <= 1 or len(items) <= 1:
+        return [_run_item(i) for i in items]
+    from concurrent.futures import ProcessPoolExecutor
+    with ProcessPoolExecutor(max_workers=jobs) as ex:
+        return list(ex.map(_run_item, items))
+
+
+def _jobs(n):
+    import os
+    return max(1, n if n else min(os.cpu_count() or 1, 2))
+
+
+def run_coop_file(path, overrides=None, out_dir="out", jobs=0) -> int:
+    """``evloc run`` for a coop diagram: every variant, Table 11.1, comparisons, PNGs, results.json."""
+    exp = load_coop_experiment(path)
+    runs = coop_variants(exp, overrides)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = _jobs(jobs)
+    print(f"{exp.title or exp.scenario.name}: {len(runs)} run(s) of {runs[0][1].duration:g} s, "
+          f"{len(runs[0][1].robots)} robots, {jobs} process(es)", file=sys.stderr)
+    results = _map(runs, jobs)
+    print(exp.title)
+    print(format_coop_table(results))
+    print()
+    for line in compare_lines(results, exp.reference):
+        print(line)
+    plot_covariance(results, out / "coop_covariance.png")
+    plot_covariance(results, out / "coop_covariance_first_3min.png", max_time=180.0)
+    for r in results:
+        safe = "".join(ch if ch.isalnum() else "_" for ch in r.label)
+        plot_topview(r, out / f"coop_topview_{safe}.png")
+    (out / "coop_results.json").write_text(json.dumps([r.summary() for r in results], indent=1))
+    print(f"plots and coop_results.json written to {out}/")
+    return 0
+
+
+def _sweep_item(args):
+    label, value, seed, sc = args
+    r = run_coop(sc, label=label)
+    g = r.group()
+    return dict(label=label, value=value, seed=seed, TPy=g["TPy"], Px=g["Px"], messages=g["messages"],
+                max_quarter_ratio=g["max_quarter_ratio"], nees=g["nees"], rmse=g["rmse"], wall=r.wall_time)
+
+
+def sweep_items(exp: CoopExperiment, param, values, seeds, overrides=None):
+    items = []
+    for v in values:
+        for s in range(seeds):
+            sc = apply_coop_overrides(exp.scenario, list(overrides or []) +
+                                      [f"{param}={v}", f"seed={exp.scenario.seed + s}"])
+            items.append((f"{param}={v:g}", float(v), exp.scenario.seed + s, sc))
+    return items
+
+
+def _spearman(a, b):
+    a = np.argsort(np.argsort(a)).astype(float)
+    b = np.argsort(np.argsort(b)).astype(float)
+    if a.std() == 0 or b.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(a, b)[0, 1])
+
+
+def sweep_table(param, values, seeds, rows) -> dict:
+    by = {}
+    for r in rows:
+        by.setdefault(r["value"], []).append(r)
+    cm, cs, mm, ms, qr = [], [], [], [], []
+    lines = []
+    head = f"{param:>14}  {'TP_y m^2':>9}  {'sd':>7}  {'T.M.':>9}  {'sd':>8}  {'max q4/q2':>9}  {'NEES':>6}"
+    for v in values:
+        rs = by[float(v)]
+        c = np.array([r["TPy"] for r in rs])
+        m = np.array([r["messages"] for r in rs], dtype=float)
+        q = max(r["max_quarter_ratio"] for r in rs)
+        cm.append(float(c.mean())); cs.append(float(c.std())); mm.append(float(m.mean())); ms.append(float(m.std()))
+        qr.append(float(q))
+        lines.append(f"{v:>14g}  {c.mean():9.4f}  {c.std():7.4f}  {m.mean():9.0f}  {m.std():8.0f}  {q:9.2f}  "
+                     f"{np.mean([r['nees'] for r in rs]):6.2f}")
+    mono_m = bool(np.all(np.diff(mm) <= 0))
+    mono_c = bool(np.all(np.diff(cm) >= 0))
+    text = "\n".join([head, "-" * len(head)] + lines)
+    text += (f"\nmessages fall monotonically with {param}: {mono_m}; covariance rises monotonically: {mono_c}"
+             f"; Spearman (value, T.M.) = {_spearman(values, mm):.3f}, (value, TP_y) = {_spearman(values, cm):.3f}")
+    return dict(param=param, values=[float(v) for v in values], seeds=seeds, cov_mean=cm, cov_std=cs,
+                msgs_mean=mm, msgs_std=ms, max_quarter_ratio=qr, monotone_messages=mono_m,
+                monotone_covariance=mono_c, text=text, rows=rows)
+
+
+def sweep_coop_file(path, param=None, values=None, seeds=None, overrides=None, out_dir="out", jobs=0,
+                    scheduler=None) -> int:
+    """``evloc sweep`` for a coop diagram: (value x seed) runs in processes or on a Dask cluster;
+    prints the trade-off table, writes coop_tradeoff.png (Fig. 11.9) and coop_sweep.json."""
+    exp = load_coop_experiment(path)
+    param = param or exp.sweep.param
+    values = list(values or exp.sweep.values)
+    seeds = int(seeds or exp.sweep.seeds or 1)
+    if not param or not values:
+        raise ConfigError("sweep needs --param and --values (or a sweep: section in the diagram file)")
+    items = sweep_items(exp, param, values, seeds, overrides)
+    print(f"coop sweep {param} over {len(values)} values x {seeds} seeds = {len(items)} runs", file=sys.stderr)
+    if scheduler:
+        try:
+            from dask.distributed import Client
+        except ImportError:
+            raise RuntimeError("--scheduler needs dask.distributed (pip install 'dask[distributed]'); "
+                               "run without --scheduler to use local processes") from None
+        client = Client(scheduler)
+        try:
+            rows = client.gather(client.map(_sweep_item, items, pure=False))
+        finally:
+            client.close()
+    else:
+        jobs = _jobs(jobs)
+        if jobs <= 1:
+            rows = []
+            for i, it in enumerate(items, 1):
+                rows.append(_sweep_item(it))
+                sys.stderr.write(f"\r{i}/{len(items)} runs done")
+        else:
+            from concurrent.futures import ProcessPoolExecutor
+            rows = []
+            with ProcessPoolExecutor(max_workers=jobs) as ex:
+                for i, res in enumerate(ex.map(_sweep_item, items), 1):
+                    rows.append(res)
+                    sys.stderr.write(f"\r{i}/{len(items)} runs done")
+        sys.stderr.write("\n")
+    table = sweep_table(param, values, seeds, rows)
+    print(exp.title)
+    print(table["text"])
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    plot_tradeoff(table, out / "coop_tradeoff.png")
+    (out / "coop_sweep.json").write_text(json.dumps({k: v for k, v in table.items() if k != "text"}, indent=1))
+    print(f"plot written to {out}/coop_tradeoff.png")
+    return 0

@@ -1,0 +1,669 @@
+"""Drake systems of the cooperative group simulation (thesis §8.3 / ch. 11), vectorised across robots.
+
+Three LeafSystems carry the whole group (a 10-robot, 46-min run is 55 200 steps, so the diagram has
+about 1 ms per step for everything; one Python system per robot and per agent would not fit):
+
+``GroupPlant``  -- the N true robots (models.group: (3.57) -> (3.34) -> (3.24)), their behaviour
+    (linear cyclic or Braitenberg, on the true pose), the walls, and the sensors: measured body
+    velocities (encoders/gyro, noise matching the filters' model) and the omnidirectional range/bearing
+    sensor (7.1) within each robot's D_r.
+    Inputs: none.  Outputs: ``state`` (N*5, x = [x, y, theta, v, w] per robot), ``pose`` (N*3),
+    ``odometry`` (N*2: [v, w] measured), ``detections`` (2*N*N: rho then phi, row i = seen by robot i,
+    NaN = not detected), ``contacts`` (N, wall contacts so far).
+
+``CooperativeEstimators`` -- every robot's agent (requester/responder, principle 5-8) and filter:
+    local odometry EKF (vectorised ``OdometryEKF``), advanced robots (G_RA) with the true pose and zero
+    covariance (thesis L13699), TCLA (Alg. 13, every step, all neighbours in D_r, stacked) or ECLA
+    (Alg. 14: request only when R_A > R_A,lim and N_D >= 1, sequential best-neighbour pose updates,
+    ``fusion="ci"`` for covariance intersection), always answering requests, optional altruistic push.
+    Every received message goes through the receiver's :class:`MessageValidator` (NaN, unknown sender,
+    duplicate/stale, beyond D_r are refused and counted); own detections beyond D_r are refused and
+    counted too.  A neighbour that never answers (dropped out, lost message) costs a ``reply_timeout``.
+    Inputs: ``true_state`` (N*5), ``odometry`` (N*2), ``detections`` (2*N*N), ``inbox`` (abstract).
+    Outputs: ``estimate`` (N*3), ``covariance`` (N*9 row-major 3x3 per robot), ``ra`` (N), ``outbox``
+    (abstract), ``stats`` (N*len(STAT_FIELDS)).
+
+``Network`` -- delivers each message if sender and receiver are on the air (dropout) and within the
+    communication range C_r (true distance at transmission), after ``latency`` + half-normal
+    ``jitter``, unless lost (probability ``loss``); fault injection for tests.  Every message sent and
+    received is logged with time, sender, receiver, kind and bytes (principle 12) in ``Network.log`` (a
+    :class:`MessageLog`).
+    Inputs: ``outbox`` (abstract), ``true_pose`` (N*3).  Output: ``inbox`` (abstract).
+
+Timing (Drake convention of ARCHITECTURE.md: after the event at t_k a state holds the values at t_{k+1}).
+The estimator's event at t_k corrects its estimate of pose_k with the detections of t_k, answers and
+sends messages stamped t_k, then predicts to t_{k+1}.  The network's ``inbox`` output has direct
+feed-through from ``outbox``, so a message sent at t_k with latency <= Ts arrives at the event t_{k+1};
+a request/reply round trip is two steps.  Received poses are shifted to the receiver's time with the
+sender's global velocities (spec §2.6.5).
+
+State.  Numeric plant state is discrete state; agents and in-flight messages are abstract state whose
+``__deepcopy__`` copies only what changes (Drake clones abstract state twice per step).  The message
+log is a side record like a log sink: it is cleared by an initialization event, so it always describes
+the last simulation started from a fresh context (re-running gives identical numbers).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import List, Optional, Sequence, Tuple
+
+import numpy as np
+from pydrake.common.value import Value
+from pydrake.systems.framework import LeafSystem
+
+from evloc_drake.estimation import cooperative as co
+from evloc_drake.estimation import messages as mg
+from evloc_drake.models import group as gm
+from evloc_drake.models.noise import NoiseStream
+from evloc_drake.models.params import DIFFERENTIAL_NXT, NXT_MOTOR, TS
+
+__all__ = ["GroupSpec", "GroupPlant", "CooperativeEstimators", "Network", "STAT_FIELDS", "FAULT_KINDS"]
+
+#: per-robot counters on the ``stats`` port (columns)
+STAT_FIELDS = ("updates", "requests_started", "timeouts", "sensor_refused", "validator_refused",
+               "refused_nan", "refused_unknown", "refused_duplicate", "refused_stale", "refused_range",
+               "refused_other", "fused_meas", "gated")
+_S = {n: i for i, n in enumerate(STAT_FIELDS)}
+_REASON_COL = {mg.Reason.NAN: "refused_nan", mg.Reason.UNKNOWN_SENDER: "refused_unknown",
+               mg.Reason.DUPLICATE: "refused_duplicate", mg.Reason.STALE: "refused_stale",
+               mg.Reason.OUT_OF_RANGE: "refused_range"}
+
+#: network-injected message faults, and the sensor glitch injected by the plant
+FAULT_KINDS = ("nan", "unknown_sender", "duplicate", "stale", "beyond_dr", "sensor_beyond_dr")
+
+
+@dataclass
+class GroupSpec:
+    """Everything the three systems need (built by ``scenarios.coop`` from the typed config)."""
+
+    x0: np.ndarray                         # (N, 3) initial true poses
+    advanced: np.ndarray                   # (N,) bool, G_RA
+    detection_range: np.ndarray            # (N,) D_r [m]
+    arena: float = 10.0                    # side of the square arena [m]
+    Ts: float = TS
+    seed: int = 1
+    behaviour: str = "linear"              # linear | braitenberg
+    goals: Optional[np.ndarray] = None     # (N, 2) for linear
+    speed: np.ndarray = None               # (N,) m/s
+    braitenberg: dict = field(default_factory=dict)   # BraitenbergBehaviour keyword arguments
+    # sensor noise (densities of OdometryEKF's model, per sqrt(s)) and relative sensor
+    a_v: float = 0.05
+    b_v: float = 0.005
+    a_w: float = 0.05
+    b_w: float = 0.01
+    q_p: Tuple[float, float, float] = (1e-6, 1e-6, 1e-6)
+    sigma_rho: float = 0.05
+    sigma_phi: float = 0.02
+    P0: Tuple[float, float, float] = (1e-4, 1e-4, 1e-4)
+    # network
+    comm_range: float = 4.0
+    latency: float = 0.02
+    jitter: float = 0.0
+    loss: float = 0.0
+    reply_timeout: float = 0.5
+    max_age: float = 1.0
+    dropout: np.ndarray = None             # (N,) time the robot leaves the network (inf = never)
+    # cooperative localization
+    method: str = "ecla"                   # none | tcla | ecla
+    fusion: str = "kf"                     # kf | ci   (ECLA relative update)
+    ra_lim: float = 3.73
+    robot_area: float = 0.9136
+    best_only: bool = True
+    max_score: float = math.inf
+    use_requests: bool = True
+    altruistic: bool = False
+    altruistic_period: float = 1.0
+    min_request_interval: float = 0.0
+    new_neighbour_event: bool = False
+    nd_min: int = 0
+    covariance_model: str = "consistent"
+    gate: float = math.inf
+    faults: List[tuple] = field(default_factory=list)   # (t, kind, robot, peer)
+
+    @property
+    def N(self) -> int:
+        return int(self.x0.shape[0])
+
+    def __post_init__(self):
+        N = self.x0.shape[0]
+        self.x0 = np.asarray(self.x0, dtype=float).reshape(N, 3)
+        self.advanced = np.asarray(self.advanced, dtype=bool).reshape(N)
+        self.detection_range = np.asarray(self.detection_range, dtype=float).reshape(N)
+        self.speed = np.full(N, 0.15) if self.speed is None else np.asarray(self.speed, float).reshape(N)
+        self.dropout = np.full(N, np.inf) if self.dropout is None else np.asarray(self.dropout, float).reshape(N)
+
+
+# ---------------------------------------------------------------------------------------------------
+# plant + sensors
+# ---------------------------------------------------------------------------------------------------
+
+class GroupPlant(LeafSystem):
+    """N true robots with behaviour, walls and sensors (see the module docstring for the ports)."""
+
+    def __init__(self, spec: GroupSpec, params=DIFFERENTIAL_NXT, motor=NXT_MOTOR):
+        super().__init__()
+        self.spec = spec
+        self.params = params
+        self.motor = motor
+        N = spec.N
+        self.N = N
+        self.Ts = float(spec.Ts)
+        if spec.behaviour == "linear":
+            goals = np.asarray(spec.goals, dtype=float).reshape(N, 2)
+            self.behaviour = gm.LinearBehaviour(spec.x0[:, :2].copy(), goals, spec.speed)
+        elif spec.behaviour == "braitenberg":
+            self.behaviour = gm.BraitenbergBehaviour(arena=spec.arena, speed=spec.speed, **spec.braitenberg)
+        else:
+            raise ValueError(f"unknown behaviour {spec.behaviour!r}")
+        self.body_radius = float(spec.braitenberg.get("body_radius", 0.15))
+        # noise: [v, w] per robot, rho and phi per pair, wander per robot
+        self._noise = NoiseStream(spec.seed * 1000 + 17, 2 * N + 2 * N * N + N)
+        self._sensor_faults = [(float(t), int(r), int(p)) for (t, kind, r, p) in spec.faults
+                               if kind == "sensor_beyond_dr"]
+        # state layout: X (5N) | A_w (2N) | V_prev (2N) | to_goal (N) | wander (N) | contacts (N) | turn (N)
+        self._o = np.cumsum([0, 5 * N, 2 * N, 2 * N, N, N, N, N])
+        s0 = np.zeros(self._o[-1])
+        X0 = np.zeros((N, 5))
+        X0[:, :3] = spec.x0
+        s0[:5 * N] = X0.ravel()
+        s0[self._o[3]:self._o[4]] = 1.0
+        self._i = self.DeclareDiscreteState(s0)
+        self.DeclareVectorOutputPort("state", 5 * N, self._calc_state)
+        self.DeclareVectorOutputPort("pose", 3 * N, self._calc_pose)
+        self.DeclareVectorOutputPort("odometry", 2 * N, self._calc_odometry)
+        self.DeclareVectorOutputPort("detections", 2 * N * N, self._calc_detections)
+        self.DeclareVectorOutputPort("contacts", N, self._calc_contacts)
+        self.DeclarePeriodicDiscreteUpdateEvent(self.Ts, 0.0, self._update)
+
+    def _X(self, context):
+        return context.get_discrete_state(self._i).get_value()[:5 * self.N].reshape(self.N, 5)
+
+    def _k(self, context):
+        return int(round(context.get_time() / self.Ts))
+
+    def _calc_state(self, context, out):
+        out.SetFromVector(context.get_discrete_state(self._i).get_value()[:5 * self.N])
+
+    def _calc_pose(self, context, out):
+        out.SetFromVector(self._X(context)[:, :3].ravel())
+
+    def _calc_contacts(self, context, out):
+        out.SetFromVector(context.get_discrete_state(self._i).get_value()[self._o[5]:self._o[6]])
+
+    def _calc_odometry(self, context, out):
+        X = self._X(context)
+        sp = self.spec
+        n = self._noise.normal(self._k(context))
+        sv, sw = gm.velocity_noise_std(X[:, 3], X[:, 4], sp.a_v, sp.b_v, sp.a_w, sp.b_w, self.Ts)
+        N = self.N
+        z = np.empty((N, 2))
+        z[:, 0] = X[:, 3] + sv * n[:N]
+        z[:, 1] = X[:, 4] + sw * n[N:2 * N]
+        out.SetFromVector(z.ravel())
+
+    def _calc_detections(self, context, out):
+        X = self._X(context)
+        N = self.N
+        n = self._noise.normal(self._k(context))
+        nz = n[2 * N:2 * N + 2 * N * N].reshape(2, N, N)
+        rho, phi = gm.relative_detections(X[:, :3], self.spec.detection_range, self.spec.sigma_rho,
+                                          self.spec.sigma_phi, nz)
+        if self._sensor_faults:
+            t = context.get_time()
+            for (tf, r, p) in self._sensor_faults:
+                if abs(t - tf) < 0.5 * self.Ts:      # one glitch sample: a range beyond D_r
+                    rho[r, p] = self.spec.detection_range[r] + 1.0
+                    phi[r, p] = 0.0
+        out.SetFromVector(np.concatenate([rho.ravel(), phi.ravel()]))
+
+    def _update(self, context, discrete_state):
+        s = context.get_discrete_state(self._i).get_value()
+        o = self._o
+        N = self.N
+        X = s[:o[1]].reshape(N, 5)
+        A = s[o[1]:o[2]].reshape(N, 2)
+        Vp = s[o[2]:o[3]].reshape(N, 2)
+        to_goal = s[o[3]:o[4]] > 0.5
+        wander = s[o[4]:o[5]].copy()
+        contacts = s[o[5]:o[6]].copy()
+        turn = s[o[6]:o[7]]
+        if isinstance(self.behaviour, gm.LinearBehaviour):
+            v, w, to_goal = self.behaviour.command(X, to_goal)
+        else:
+            v, w, turn = self.behaviour.command(X, wander, turn)
+            b = self.behaviour
+            if b.wander_sigma > 0:
+                n = self._noise.normal(self._k(context))[2 * N + 2 * N * N:]
+                a = math.exp(-self.Ts / b.wander_tau)
+                wander = a * wander + b.wander_sigma * math.sqrt(1 - a * a) * n
+        V = gm.pwm_for(v, w, X, self.Ts, self.params, self.motor)
+        Xn, An, _ = gm.group_step(X, A, V, Vp, self.Ts, self.params, self.motor)
+        Xn, hit = gm.clamp_to_arena(Xn, self.spec.arena, self.body_radius)
+        contacts = contacts + hit
+        new = np.concatenate([Xn.ravel(), An.ravel(), V.ravel(), to_goal.astype(float), wander, contacts, turn])
+        discrete_state.get_mutable_vector(self._i).SetFromVector(new)
+
+
+# ---------------------------------------------------------------------------------------------------
+# agents and filters
+# ---------------------------------------------------------------------------------------------------
+
+def _copy_validator(v: mg.MessageValidator) -> mg.MessageValidator:
+    c = mg.MessageValidator.__new__(mg.MessageValidator)
+    c.__dict__.update(v.__dict__)
+    c.last_seq = dict(v.last_seq)
+    c.counts = dict(v.counts)
+    return c
+
+
+def _copy_trigger(t: co.CooperativeTrigger) -> co.CooperativeTrigger:
+    c = co.CooperativeTrigger.__new__(co.CooperativeTrigger)
+    c.__dict__.update(t.__dict__)
+    c._contacted = set(t._contacted)
+    c.fired = dict(t.fired)
+    return c
+
+
+class _Agents:
+    """Abstract state of CooperativeEstimators: every robot's filter and agent (copied cheaply)."""
+
+    def __init__(self, spec: GroupSpec):
+        N = spec.N
+        self.x = spec.x0.copy()
+        self.P = np.zeros((N, 3, 3))
+        for i in range(N):
+            if not spec.advanced[i]:
+                self.P[i] = np.diag(spec.P0)
+        self.seq = np.zeros(N, dtype=np.int64)
+        self.waiting = np.zeros(N, dtype=bool)
+        self.deadline = np.zeros(N)
+        self.expected: List[frozenset] = [frozenset()] * N
+        self.last_request = np.full(N, -np.inf)
+        self.help = np.zeros((N, N), dtype=bool)
+        self.last_push = np.full((N, N), -np.inf)
+        self.stats = np.zeros((N, len(STAT_FIELDS)))
+        ids = list(range(N))
+        self.validators = [mg.MessageValidator(i, ids, detection_range=dict(enumerate(spec.detection_range)),
+                                               max_age=spec.max_age) for i in ids]
+        tc = co.TriggerConfig(ra_lim=spec.ra_lim, robot_area=spec.robot_area,
+                              new_neighbour=spec.new_neighbour_event, nd_min=spec.nd_min)
+        self.triggers = [co.CooperativeTrigger(tc) for _ in ids]
+        self.outbox: list = []
+
+    # Copy-on-write: Drake clones abstract state twice per step, so the clone is shallow and the
+    # update makes the state it receives private (``own``) before changing anything: arrays are
+    # copied once per step, a validator or trigger only when it is used (``validator``/``trigger``).
+    def __deepcopy__(self, memo):
+        c = _Agents.__new__(_Agents)
+        c.__dict__.update(self.__dict__)
+        c.expected = list(self.expected)
+        c.validators = list(self.validators)
+        c.triggers = list(self.triggers)
+        c._owned_v = set()
+        c._owned_t = set()
+        return c
+
+    def own(self):
+        for name in ("x", "P", "seq", "waiting", "deadline", "last_request", "help", "last_push", "stats"):
+            setattr(self, name, getattr(self, name).copy())
+        self.expected = list(self.expected)
+        self.validators = list(self.validators)
+        self.triggers = list(self.triggers)
+        self._owned_v = set()
+        self._owned_t = set()
+
+    def validator(self, i) -> mg.MessageValidator:
+        if i not in self._owned_v:
+            self.validators[i] = _copy_validator(self.validators[i])
+            self._owned_v.add(i)
+        return self.validators[i]
+
+    def trigger(self, i) -> co.CooperativeTrigger:
+        if i not in self._owned_t:
+            self.triggers[i] = _copy_trigger(self.triggers[i])
+            self._owned_t.add(i)
+        return self.triggers[i]
+
+
+class CooperativeEstimators(LeafSystem):
+    """All robots' agents and filters (see the module docstring for the ports and the protocol)."""
+
+    def __init__(self, spec: GroupSpec):
+        super().__init__()
+        if spec.method not in ("none", "tcla", "ecla"):
+            raise ValueError(f"unknown method {spec.method!r}")
+        if spec.fusion not in ("kf", "ci"):
+            raise ValueError(f"unknown fusion {spec.fusion!r}")
+        self.spec = spec
+        N = spec.N
+        self.N = N
+        self.Ts = float(spec.Ts)
+        self._var_rho = spec.sigma_rho ** 2
+        self._var_phi = spec.sigma_phi ** 2
+        self._true = self.DeclareVectorInputPort("true_state", 5 * N)
+        self._odo = self.DeclareVectorInputPort("odometry", 2 * N)
+        self._det = self.DeclareVectorInputPort("detections", 2 * N * N)
+        self._inbox = self.DeclareAbstractInputPort("inbox", Value[object]([]))
+        self._i = self.DeclareAbstractState(Value[object](_Agents(spec)))
+        self.DeclareVectorOutputPort("estimate", 3 * N, self._calc_est,
+                                     prerequisites_of_calc={self.all_state_ticket()})
+        self.DeclareVectorOutputPort("covariance", 9 * N, self._calc_cov,
+                                     prerequisites_of_calc={self.all_state_ticket()})
+        self.DeclareVectorOutputPort("ra", N, self._calc_ra, prerequisites_of_calc={self.all_state_ticket()})
+        self.DeclareVectorOutputPort("stats", N * len(STAT_FIELDS), self._calc_stats,
+                                     prerequisites_of_calc={self.all_state_ticket()})
+        self.DeclareAbstractOutputPort("outbox", lambda: Value[object]([]), self._calc_outbox,
+                                       prerequisites_of_calc={self.all_state_ticket()})
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self.Ts, 0.0, self._update)
+
+    # outputs ----------------------------------------------------------------------------------------
+    def _agents(self, context) -> _Agents:
+        return context.get_abstract_state(self._i).get_value()
+
+    def _calc_est(self, context, out):
+        out.SetFromVector(self._agents(context).x.ravel())
+
+    def _calc_cov(self, context, out):
+        out.SetFromVector(self._agents(context).P.ravel())
+
+    def _calc_ra(self, context, out):
+        out.SetFromVector(gm.area_ratios(self._agents(context).P, self.spec.robot_area))
+
+    def _calc_stats(self, context, out):
+        out.SetFromVector(self._agents(context).stats.ravel())
+
+    def _calc_outbox(self, context, out):
+        out.set_value(self._agents(context).outbox)
+
+    # helpers ----------------------------------------------------------------------------------------
+    def _send(self, S: _Agents, out, t, kind, snd, rcv, vglob, rho=math.nan, phi=math.nan):
+        S.seq[snd] += 1
+        m = mg.CoopMessage(kind, snd, rcv, int(S.seq[snd]), t, S.x[snd], S.P[snd], vglob[snd], rho, phi, 0.0)
+        out.append((t, snd, rcv, kind, mg.encode(m)))
+
+    def _fuse(self, S: _Agents, r, infos, rho, phi, valid, t):
+        sp = self.spec
+        per = {}
+        for info in infos:                      # one info per neighbour: prefer one with M_R,r
+            if info.sender not in per or (info.sees_us and not per[info.sender].sees_us):
+                per[info.sender] = info
+        infos = []
+        for info in per.values():
+            info.pose = co.time_align(info, t)
+            infos.append(info)
+        dets = {int(j): co.Detection(int(j), float(rho[r, j]), float(phi[r, j])) for j in np.nonzero(valid[r])[0]}
+        x, P = S.x[r], S.P[r]
+        if sp.method == "tcla":
+            xn, Pn, st, n = co.tcla_update(x, P, infos, dets, self._var_rho, self._var_phi, gate=sp.gate)
+            ok = st == co.OK
+            if st == co.REFUSED_GATE:
+                S.stats[r, _S["gated"]] += 1
+            nf = 1 if ok else 0
+        else:
+            meas = co.relative_measurements(x, infos, dets, self._var_rho, self._var_phi,
+                                            covariance=sp.covariance_model)
+            kept, _ = co.select_measurements(meas, sp.best_only, float(sp.detection_range[r]), sp.max_score)
+            xn, Pn, nf, nb = co.ecla_update(x, P, kept, fusion=sp.fusion, gate=sp.gate)
+            S.stats[r, _S["gated"]] += nb
+            ok = nf > 0
+        if ok:
+            S.x[r] = xn
+            S.P[r] = Pn
+            S.stats[r, _S["updates"]] += 1
+            S.stats[r, _S["fused_meas"]] += nf
+            S.trigger(r).contacted(per.keys())
+
+    # the step ---------------------------------------------------------------------------------------
+    def _update(self, context, state):
+        sp = self.spec
+        N = self.N
+        Ts = self.Ts
+        t = context.get_time()
+        S: _Agents = state.get_mutable_abstract_state(self._i).get_mutable_value()
+        S.own()
+        Xt = self._true.Eval(context).reshape(N, 5)
+        odo = self._odo.Eval(context).reshape(N, 2)
+        det = self._det.Eval(context)
+        rho = det[:N * N].reshape(N, N)
+        phi = det[N * N:].reshape(N, N)
+        inbox = self._inbox.Eval(context)
+        alive = t < sp.dropout
+        adv = sp.advanced
+        # own detections: NaN = not detected; a finite reading outside (0, D_r] is refused and counted
+        finite = np.isfinite(rho) & np.isfinite(phi)
+        valid = finite & (rho > 0.0) & (rho <= sp.detection_range[:, None])
+        bad = finite & ~valid
+        if bad.any():
+            S.stats[:, _S["sensor_refused"]] += bad.sum(axis=1)
+        # advanced robots: true pose, zero covariance (thesis L13699)
+        S.x[adv] = Xt[adv, :3]
+        S.P[adv] = 0.0
+        coop = sp.method != "none"
+        out: list = []
+        if coop:
+            vglob = np.empty((N, 3))
+            vglob[:, 0] = odo[:, 0] * np.cos(S.x[:, 2])
+            vglob[:, 1] = odo[:, 0] * np.sin(S.x[:, 2])
+            vglob[:, 2] = odo[:, 1]
+            if adv.any():
+                vglob[adv, 0] = Xt[adv, 3] * np.cos(Xt[adv, 2])
+                vglob[adv, 1] = Xt[adv, 3] * np.sin(Xt[adv, 2])
+                vglob[adv, 2] = Xt[adv, 4]
+            ra = gm.area_ratios(S.P, sp.robot_area)
+            tcla = sp.method == "tcla"
+            fuse_in = {}
+            replies = []
+            for (snd, rcv, raw) in inbox:
+                if not alive[rcv]:
+                    continue
+                val = S.validator(rcv)
+                reason, m = val.check(raw, t)
+                if m is None:
+                    S.stats[rcv, _S["validator_refused"]] += 1
+                    S.stats[rcv, _S[_REASON_COL.get(reason, "refused_other")]] += 1
+                    continue
+                active = (not adv[rcv]) and (tcla or ra[rcv] > sp.ra_lim)
+                if m.kind == mg.REQUEST:
+                    replies.append((rcv, m.sender))
+                    if active and sp.use_requests:
+                        fuse_in.setdefault(rcv, []).append(m.to_info())
+                elif m.kind == mg.REPLY:
+                    waited = S.waiting[rcv] and m.sender in S.expected[rcv]
+                    if waited:
+                        S.expected[rcv] = S.expected[rcv] - {m.sender}
+                    if sp.altruistic and valid[rcv, m.sender]:
+                        S.help[rcv, m.sender] = not m.has_relative
+                    if not adv[rcv] and (waited or active):
+                        fuse_in.setdefault(rcv, []).append(m.to_info())
+                else:  # PUSH (altruistic): used only if the own event is active
+                    if active:
+                        fuse_in.setdefault(rcv, []).append(m.to_info())
+            for r, infos in fuse_in.items():
+                self._fuse(S, r, infos, rho, phi, valid, t)
+            # always answer a request (principle 7), with our measurement of the requester if in D_r
+            for (r, j) in replies:
+                if valid[r, j]:
+                    self._send(S, out, t, mg.REPLY, r, j, vglob, float(rho[r, j]), float(phi[r, j]))
+                else:
+                    self._send(S, out, t, mg.REPLY, r, j, vglob)
+            # initiate exchanges
+            ra = gm.area_ratios(S.P, sp.robot_area)
+            done = S.waiting & ((t >= S.deadline - 1e-9) | np.array([not e for e in S.expected]))
+            for r in np.nonzero(done)[0]:
+                if S.expected[r]:
+                    S.stats[r, _S["timeouts"]] += 1
+                S.waiting[r] = False
+                S.expected[r] = frozenset()
+            cand = ~adv & alive & valid.any(axis=1)
+            if not tcla:
+                cand &= ~S.waiting & (t - S.last_request >= sp.min_request_interval - 1e-9)
+                if not (sp.new_neighbour_event or sp.nd_min > 0):
+                    cand &= ra > sp.ra_lim          # only E2 configured: nothing else can fire
+            for r in np.nonzero(cand)[0]:
+                nb = np.nonzero(valid[r])[0]
+                if tcla:
+                    for j in nb:
+                        self._send(S, out, t, mg.REQUEST, r, int(j), vglob, float(rho[r, j]), float(phi[r, j]))
+                    continue
+                reasons, _ = S.trigger(r).check(S.P[r], nb.tolist(), S.x[r])
+                if not reasons:
+                    continue
+                for j in nb:
+                    self._send(S, out, t, mg.REQUEST, r, int(j), vglob, float(rho[r, j]), float(phi[r, j]))
+                S.waiting[r] = True
+                S.expected[r] = frozenset(int(j) for j in nb)
+                S.deadline[r] = t + sp.reply_timeout
+                S.last_request[r] = t
+                S.stats[r, _S["requests_started"]] += 1
+            if sp.altruistic:
+                for r, j in zip(*np.nonzero(S.help & valid)):
+                    if alive[r] and t - S.last_push[r, j] >= sp.altruistic_period - 1e-9:
+                        self._send(S, out, t, mg.PUSH, int(r), int(j), vglob, float(rho[r, j]), float(phi[r, j]))
+                        S.last_push[r, j] = t
+        S.outbox = out
+        # local prediction to t_{k+1}
+        x, P = gm.odometry_predict(S.x, S.P, odo[:, 0], odo[:, 1], Ts, sp.a_v, sp.b_v, sp.a_w, sp.b_w, sp.q_p)
+        if adv.any():
+            th = Xt[adv, 2]
+            mid = th + 0.5 * Ts * Xt[adv, 4]
+            x[adv, 0] = Xt[adv, 0] + Ts * Xt[adv, 3] * np.cos(mid)
+            x[adv, 1] = Xt[adv, 1] + Ts * Xt[adv, 3] * np.sin(mid)
+            x[adv, 2] = gm.wrap(th + Ts * Xt[adv, 4])
+            P[adv] = 0.0
+        S.x = x
+        S.P = P
+
+
+# ---------------------------------------------------------------------------------------------------
+# network
+# ---------------------------------------------------------------------------------------------------
+
+class _NetState:
+    def __init__(self):
+        self.queue: list = []         # (deliver_t, sender, receiver, kind, raw)
+        self.last_raw: dict = {}      # receiver -> last raw delivered to it
+        self.faults_done: frozenset = frozenset()
+
+    def __deepcopy__(self, memo):
+        c = _NetState.__new__(_NetState)
+        c.queue = list(self.queue)
+        c.last_raw = dict(self.last_raw)
+        c.faults_done = self.faults_done
+        return c
+
+
+def _craft(kind, raw, own_dr):
+    """A faulty copy of a delivered message (fault injection)."""
+    if kind == "duplicate":
+        return raw
+    m = mg.decode(raw)
+    if kind == "nan":
+        m.pose = np.array([math.nan, m.pose[1], m.pose[2]])
+    elif kind == "unknown_sender":
+        m.sender = 999
+    elif kind == "stale":
+        m.seq = max(0, m.seq - 1)
+    elif kind == "beyond_dr":
+        m.seq = m.seq + 100000
+        m.rho = float(own_dr) + 5.0
+        m.phi = 0.0
+    return mg.encode(m)
+
+
+class Network(LeafSystem):
+    """Message delivery within C_r with latency, jitter, loss and dropout; logs every message."""
+
+    def __init__(self, spec: GroupSpec, keep_entries: bool = True):
+        super().__init__()
+        self.spec = spec
+        N = spec.N
+        self.N = N
+        self.Ts = float(spec.Ts)
+        self.keep_entries = keep_entries
+        self.log = mg.MessageLog(range(N), keep_entries=keep_entries)
+        self.lost_by_reason = {"range": 0, "loss": 0, "dropout": 0}
+        self._maxm = 8 * N * N + 8
+        self._rand = NoiseStream(spec.seed * 1000 + 29, self._maxm)
+        self._faults = [(float(t), kind, int(r), int(p)) for (t, kind, r, p) in spec.faults
+                        if kind != "sensor_beyond_dr"]
+        self._out = self.DeclareAbstractInputPort("outbox", Value[object]([]))
+        self._pose = self.DeclareVectorInputPort("true_pose", 3 * N)
+        self._i = self.DeclareAbstractState(Value[object](_NetState()))
+        self.DeclareAbstractOutputPort("inbox", lambda: Value[object]([]), self._calc_inbox)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self.Ts, 0.0, self._update)
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._init)
+
+    def _init(self, context, state):
+        self.log = mg.MessageLog(range(self.N), keep_entries=self.keep_entries)
+        self.lost_by_reason = {"range": 0, "loss": 0, "dropout": 0}
+
+    def _route(self, context):
+        """(delivered now [(snd, rcv, kind, raw)], remaining queue, sent [(ts, snd, rcv, kind, n, lost)],
+        faults fired) -- a pure function of the context."""
+        sp = self.spec
+        t = context.get_time()
+        st: _NetState = context.get_abstract_state(self._i).get_value()
+        outbox = self._out.Eval(context)
+        if not outbox and not st.queue and len(st.faults_done) == len(self._faults):
+            return [], [], [], []
+        sent = []
+        queue = list(st.queue)
+        if outbox:
+            pose = self._pose.Eval(context).reshape(self.N, 3)
+            k = int(round(t / self.Ts))
+            u = self._rand.uniform(k) if (sp.loss > 0 or sp.jitter > 0) else None
+            jit = np.abs(self._rand.normal(k)) if sp.jitter > 0 else None
+            for idx, (ts, snd, rcv, kind, raw) in enumerate(outbox):
+                q = idx % self._maxm
+                if not (t < sp.dropout[snd] and t < sp.dropout[rcv]):
+                    lost = "dropout"
+                elif math.hypot(pose[snd, 0] - pose[rcv, 0], pose[snd, 1] - pose[rcv, 1]) > sp.comm_range:
+                    lost = "range"
+                elif sp.loss > 0 and u[q] < sp.loss:
+                    lost = "loss"
+                else:
+                    lost = None
+                sent.append((ts, snd, rcv, kind, len(raw), lost))
+                if lost is None:
+                    lat = sp.latency + (sp.jitter * jit[q] if jit is not None else 0.0)
+                    queue.append((ts + lat, snd, rcv, kind, raw))
+        due, remaining = [], []
+        for item in queue:
+            (due if item[0] <= t + 1e-9 else remaining).append(item)
+        due.sort(key=lambda it: it[0])
+        delivered = [(snd, rcv, kind, raw, True) for (_, snd, rcv, kind, raw) in due]
+        fired = []
+        for fi, (tf, kind, r, p) in enumerate(self._faults):
+            if fi in st.faults_done or t < tf - 1e-9:
+                continue
+            last = st.last_raw.get(r)
+            if last is None:
+                continue            # nothing to corrupt yet: wait for the first message to r
+            sender = mg.decode(last).sender
+            delivered.append((sender, r, mg.decode(last).kind,
+                              _craft(kind, last, sp.detection_range[sender]), False))
+            fired.append(fi)
+        return delivered, remaining, sent, fired
+
+    def _calc_inbox(self, context, out):
+        delivered, _, _, _ = self._route(context)
+        out.set_value([(snd, rcv, raw) for (snd, rcv, kind, raw, _) in delivered])
+
+    def _update(self, context, state):
+        t = context.get_time()
+        delivered, remaining, sent, fired = self._route(context)
+        S: _NetState = state.get_mutable_abstract_state(self._i).get_mutable_value()
+        log = self.log
+        for (ts, snd, rcv, kind, n, lost) in sent:
+            log.tx(ts, snd, rcv, kind, n)
+            if lost is not None:
+                log.lost += 1
+                self.lost_by_reason[lost] += 1
+        for (snd, rcv, kind, raw, genuine) in delivered:
+            log.rx(t, rcv, snd, kind, len(raw))
+            if genuine:
+                S.last_raw[rcv] = raw
+        S.queue = remaining
+        if fired:
+            S.faults_done = S.faults_done | frozenset(fired)
