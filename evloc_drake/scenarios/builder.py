@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
+from pydrake.systems.primitives import ConstantVectorSource, DiscreteTimeDelay, LogVectorOutput
 
 from evloc_drake.analysis import metrics
 from evloc_drake.estimation.qr_tables import default_qr
@@ -175,8 +175,15 @@ def build_simulation(scenario: Scenario) -> SimulationHandles:
         zero = b.AddNamedSystem("no_global", ConstantVectorSource(np.zeros(REPLY_SIZE)))
         b.Connect(zero.get_output_port(), est.GetInputPort("global_reply"))
     lp = scenario.log_period
+    # the estimate after the update at t_k is the pose at t_{k-1}, the plant's state the pose at
+    # t_{k+1}. A one-step DiscreteTimeDelay (C++, no Python cost) outputs after t_k what it sampled at
+    # t_{k-1}, i.e. the pose at t_{k-1}: ESTIMATE_LAG = 2 logged samples, aligned at any log period
+    from evloc_drake.scenarios.world import ESTIMATE_LAG
+    n_truth = w.truth_port.size()
+    lag = b.AddNamedSystem("truth_delay", DiscreteTimeDelay(scenario.Ts, ESTIMATE_LAG - 1, n_truth))
+    b.Connect(w.truth_port, lag.get_input_port())
     loggers = {
-        "truth": LogVectorOutput(w.truth_port, b, lp),
+        "truth": LogVectorOutput(lag.get_output_port(), b, lp),
         "estimate": LogVectorOutput(est.GetOutputPort("pose_velocity"), b, lp),
         "pose_covariance": LogVectorOutput(est.GetOutputPort("pose_covariance"), b, lp),
         "ra": LogVectorOutput(est.GetOutputPort("ra"), b, lp),
@@ -261,12 +268,13 @@ def run_scenario(scenario: Scenario, label=None, progress=False, chunks=50) -> R
     _, st = log("stats")
     link = log("link")[1] if "link" in h.loggers else np.zeros((len(t), 6))
     replies = log("reply")[1] if "reply" in h.loggers else None
-    # the estimate logged at t_k is the pose at t_{k-1}; the truth logged at t_k is the pose at t_{k+1}
-    from evloc_drake.scenarios.world import ESTIMATE_LAG as L
-    n = min(len(t), len(est)) - L
-    res = RunResult(label, scenario, t[L:L + n], truth[:n], est[L:L + n], pc[L:L + n].reshape(-1, 3, 3),
-                    ra[L:L + n, 0], st[L:L + n], link[L:L + n], wall,
-                    None if replies is None else replies[L:L + n])
+    # drop the first ESTIMATE_LAG ticks, before the delayed truth holds the initial pose
+    from evloc_drake.scenarios.world import ESTIMATE_LAG
+    L = int(np.searchsorted(t, ESTIMATE_LAG * scenario.Ts - 1e-9))
+    n = min(len(t), len(est))
+    sl = slice(L, n)
+    res = RunResult(label, scenario, t[sl], truth[sl], est[sl], pc[sl].reshape(-1, 3, 3), ra[sl, 0], st[sl],
+                    link[sl], wall, None if replies is None else replies[sl])
     queries = int(link[-1, 0]) if len(link) else 0
     nbytes = int(link[-1, 3]) if len(link) else 0
     origin = (0.0, 0.0)
