@@ -30,7 +30,9 @@ variants:
   - {label: "ECLA 3.73", set: [coop.method=ecla, coop.ra_lim=3.73]}
   - {label: "ECLA 5.6", set: [coop.method=ecla, coop.ra_lim=5.6]}
   - {label: "ECLA 11.2", set: [coop.method=ecla, coop.ra_lim=11.2]}
-  - {label: "ECLA-CI 3.73", set: [coop.method=ecla, coop.fusion=ci, coop.ra_lim=3.73]}
+  # CI does not double-count, so a poor neighbour leaves R_A above the limit: a 5-s hold-off between
+  # the exchanges a robot initiates keeps it from re-requesting at every round trip (beyond the thesis)
+  - {label: "ECLA-CI 3.73", set: [coop.method=ecla, coop.fusion=ci, coop.ra_lim=3.73, coop.min_request_interval=5.0]}
 sweep:
   param: coop.ra_lim
   values: [3.73, 5.6, 11.2]

@@ -634,6 +634,7 @@ class Network(LeafSystem):
         due.sort(key=lambda it: it[0])
         delivered = [(snd, rcv, kind, raw, True) for (_, snd, rcv, kind, raw) in due]
         fired = []
+        crafted = []
         for fi, (tf, kind, r, p) in enumerate(self._faults):
             if fi in st.faults_done or t < tf - 1e-9:
                 continue
@@ -641,10 +642,11 @@ class Network(LeafSystem):
             if last is None:
                 continue            # nothing to corrupt yet: wait for the first message to r
             sender = mg.decode(last).sender
-            delivered.append((sender, r, mg.decode(last).kind,
-                              _craft(kind, last, sp.detection_range[sender]), False))
+            crafted.append((sender, r, mg.decode(last).kind,
+                            _craft(kind, last, sp.detection_range[sender]), False))
             fired.append(fi)
-        return delivered, remaining, sent, fired
+        # a corrupted copy of the last message arrives before this step's genuine ones
+        return crafted + delivered, remaining, sent, fired
 
     def _calc_inbox(self, context, out):
         delivered, _, _, _ = self._route(context)

@@ -1,0 +1,231 @@
+"""Group simulation: vectorised plant, behaviours, network, agents, bad input, dropout, short coop5 run."""
+import math
+
+import numpy as np
+import pytest
+
+from evloc_drake.estimation import cooperative as co
+from evloc_drake.estimation import messages as mg
+from evloc_drake.models import differential, group as gm, motor
+from evloc_drake.models.params import DIFFERENTIAL_NXT, NXT_MOTOR
+from evloc_drake.scenarios import coop
+from evloc_drake.scenarios.config import ConfigError
+
+COOP5 = "diagrams/coop5_linear.yaml"
+
+
+def _coop5(over=()):
+    from pathlib import Path
+    exp = coop.load_coop_experiment(Path(__file__).resolve().parent.parent / COOP5)
+    return coop.apply_coop_overrides(exp.scenario, list(over))
+
+
+# --- plant ------------------------------------------------------------------------------------------
+
+def test_group_step_matches_scalar_models_for_one_robot():
+    X = np.array([[1.0, 2.0, 0.3, 0.12, 0.2]])
+    A = np.array([[0.5, -0.2]])
+    Vp = np.array([[30.0, 35.0]])
+    V = np.array([[32.0, 31.0]])
+    Xn, An, u = gm.group_step(X, A, V, Vp)
+    a_w = motor.motor_accel_step(A[0], V[0], Vp[0], 0.05, NXT_MOTOR)          # (3.57)
+    r = DIFFERENTIAL_NXT.wheel_radius
+    a, alpha = differential.accel_three_particle(r * a_w[0], r * a_w[1], DIFFERENTIAL_NXT.lambda_a,
+                                                 DIFFERENTIAL_NXT.lambda_alpha_gamma)      # (3.34)
+    ref = differential.global5_step(X[0], (a, alpha), 0.05)                   # (3.24)
+    np.testing.assert_allclose(An[0], a_w, atol=1e-12)
+    np.testing.assert_allclose(u[0], [a, alpha], atol=1e-12)
+    np.testing.assert_allclose(Xn[0], ref, atol=1e-12)
+    # hand check of (3.57) at 50 ms: a_k = 1.033 (V_k - V_k-1) + 0.6671 a_k-1
+    assert a_w[0] == pytest.approx(1.0332 * 2.0 + 0.6671 * 0.5, abs=2e-3)
+
+
+def test_vectorised_step_equals_per_robot_steps():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(4, 5))
+    A = rng.normal(size=(4, 2))
+    V, Vp = rng.uniform(-50, 50, size=(2, 4, 2))
+    Xn, An, _ = gm.group_step(X, A, V, Vp)
+    for i in range(4):
+        Xi, Ai, _ = gm.group_step(X[i:i + 1], A[i:i + 1], V[i:i + 1], Vp[i:i + 1])
+        np.testing.assert_allclose(Xn[i], Xi[0])
+
+
+def test_pwm_feedforward_reaches_the_commanded_speed():
+    X = np.zeros((1, 5))
+    A = np.zeros((1, 2))
+    Vp = np.zeros((1, 2))
+    for _ in range(100):
+        V = gm.pwm_for(np.array([0.15]), np.array([0.3]), X)
+        X, A, _ = gm.group_step(X, A, V, Vp)
+        Vp = V
+    assert X[0, 3] == pytest.approx(0.15, abs=1e-3)
+    assert X[0, 4] == pytest.approx(0.3, abs=1e-3)
+
+
+def test_vectorised_odometry_prediction_equals_OdometryEKF():
+    ekf = co.OdometryEKF(a_v=0.2, b_v=0.01, a_w=0.1, b_w=0.035, q_p=(1e-6, 2e-6, 3e-6))
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(3, 3))
+    L = rng.normal(size=(3, 3, 3))
+    P = L @ L.transpose(0, 2, 1)
+    v = np.array([0.1, -0.2, 0.0])
+    w = np.array([0.3, 0.0, -1.0])
+    xn, Pn = gm.odometry_predict(x, P, v, w, 0.05, ekf.a_v, ekf.b_v, ekf.a_w, ekf.b_w, ekf.q_p)
+    for i in range(3):
+        xr, Pr = ekf.predict(x[i], P[i], v[i], w[i], 0.05)
+        np.testing.assert_allclose(xn[i], xr, atol=1e-12)
+        np.testing.assert_allclose(Pn[i], Pr, atol=1e-12)
+
+
+def test_relative_detections_within_D_r_only():
+    P3 = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, math.pi / 2], [3.0, 0.0, 0.0]])
+    rho, phi = gm.relative_detections(P3, np.array([1.5, 2.5, 1.5]), 0.0, 0.0)
+    assert rho[0, 1] == pytest.approx(1.0) and phi[0, 1] == pytest.approx(0.0)
+    assert phi[1, 0] == pytest.approx(math.pi / 2)      # robot 0 is to robot 1's left... (ccw from pi/2)
+    assert math.isnan(rho[0, 2]) and rho[1, 2] == pytest.approx(2.0)   # D_r per robot: one-way detection
+    assert math.isnan(rho[2, 1]) and math.isnan(rho[0, 0])
+
+
+def test_braitenberg_keeps_robots_inside_the_arena():
+    L = 6.0
+    N = 8
+    rng = np.random.default_rng(3)
+    X = np.zeros((N, 5))
+    X[:, :2] = rng.uniform(1.0, 5.0, size=(N, 2))
+    X[:, 2] = rng.uniform(-math.pi, math.pi, N)
+    A = np.zeros((N, 2))
+    Vp = np.zeros((N, 2))
+    b = gm.BraitenbergBehaviour(arena=L, speed=np.full(N, 0.2))
+    turn = np.zeros(N)
+    contacts = 0
+    lo, hi = np.inf, -np.inf
+    for _ in range(6000):                                       # 5 min
+        v, w, turn = b.command(X, np.zeros(N), turn)
+        V = gm.pwm_for(v, w, X)
+        X, A, _ = gm.group_step(X, A, V, Vp)
+        Vp = V
+        X, hit = gm.clamp_to_arena(X, L, b.body_radius)
+        contacts += int(hit.sum())
+        lo, hi = min(lo, X[:, :2].min()), max(hi, X[:, :2].max())
+    assert contacts == 0
+    assert lo > b.body_radius and hi < L - b.body_radius
+    assert np.all(np.hypot(*(X[:, :2] - X[:, :2].mean(0)).T) > 0)          # they moved apart
+
+
+# --- network, agents, bad input ----------------------------------------------------------------------
+
+def _two_robot_scenario(**kw):
+    sc = coop.CoopScenario(
+        name="pair", duration=kw.pop("duration", 20.0), arena=10.0, detection_range=1.5, log_period=0.05,
+        behaviour=coop.CoopBehaviour(kind="linear", speed=0.1),
+        robots=[coop.CoopRobot(x0=[4.0, 5.0, 0.0], goal=[6.0, 5.0], advanced=True),
+                coop.CoopRobot(x0=[5.0, 5.5, 0.0], goal=[7.0, 5.5])])
+    sc.coop.method = kw.pop("method", "ecla")
+    sc.coop.ra_lim = kw.pop("ra_lim", 0.05)
+    for k, v in kw.items():
+        setattr(sc, k, v)
+    return sc
+
+
+def test_network_delivers_only_within_C_r_and_logs_sent_and_received():
+    # two robots 1 m apart (within D_r and C_r): messages flow; log counts sent + received per robot
+    r = coop.run_coop(_two_robot_scenario(method="tcla"), keep_entries=True)
+    assert r.total_messages > 0
+    assert r.sent.sum() == r.received.sum() + r.lost
+    e = r.entries
+    assert set(np.unique(e[:, 2])) == {0.0, 1.0}
+    assert np.all(e[:, 5] == mg.WIRE_SIZE)
+    np.testing.assert_array_equal(r.messages, r.sent + r.received)
+    # the config refuses C_r < D_r (principle 4)
+    sc = _two_robot_scenario(method="tcla")
+    sc.network.comm_range = 1.2
+    with pytest.raises(ConfigError, match="comm_range"):
+        coop.run_coop(sc)
+
+
+def test_network_range_check_drops_messages_beyond_C_r():
+    from evloc_drake.systems.group import Network
+    sc = _two_robot_scenario()
+    spec = coop.make_spec(sc)
+    spec.comm_range = 0.5
+    net = Network(spec)
+    ctx = net.CreateDefaultContext()
+    raw = mg.encode(mg.CoopMessage(mg.REQUEST, 1, 0, 1, 0.0, np.zeros(3), np.eye(3)))
+    net.GetInputPort("outbox").FixValue(ctx, [(0.0, 1, 0, mg.REQUEST, raw)])
+    net.GetInputPort("true_pose").FixValue(ctx, np.array([0, 0, 0, 1.0, 0, 0]))
+    ctx.SetTime(0.05)
+    assert net.GetOutputPort("inbox").Eval(ctx) == []
+    net.GetInputPort("true_pose").FixValue(ctx, np.array([0, 0, 0, 0.4, 0, 0]))
+    assert net.GetOutputPort("inbox").Eval(ctx) == [(1, 0, raw)]
+
+
+@pytest.mark.parametrize("kind,col", [("nan", "refused_nan"), ("unknown_sender", "refused_unknown"),
+                                      ("duplicate", "refused_duplicate"), ("stale", "refused_stale"),
+                                      ("beyond_dr", "refused_range"), ("sensor_beyond_dr", "sensor_refused")])
+def test_every_bad_input_is_refused_and_counted_and_the_robot_continues(kind, col):
+    sc = _two_robot_scenario(method="tcla", duration=10.0)
+    sc.faults = [coop.CoopFault(t=3.0, kind=kind, robot=2, peer=1)]
+    r = coop.run_coop(sc)
+    assert r.stats[col][1] == 1
+    ok = coop.run_coop(_two_robot_scenario(method="tcla", duration=10.0))
+    assert ok.stats[col].sum() == 0
+    # the robot kept exchanging and fusing after the fault
+    assert r.stats["updates"][1] >= ok.stats["updates"][1] - 2
+    assert np.all(np.isfinite(r.P)) and np.all(np.isfinite(r.est))
+
+
+def test_dropout_does_not_stall_the_others():
+    base = _coop5(["duration=100", "coop.method=ecla"])
+    drop = _coop5(["duration=100", "coop.method=ecla", "robots[1].dropout_time=20"])
+    r0 = coop.run_coop(base, keep_entries=True)
+    r1 = coop.run_coop(drop, keep_entries=True)
+    e = r1.entries
+    late = e[e[:, 0] > 21.0]
+    # robot 2 (index 1) neither sends nor receives after dropping out; the others keep exchanging
+    assert not np.any((late[:, 1] == 1) & (late[:, 2] == 1))
+    assert np.any((late[:, 1] != 1) & (late[:, 2] == 1))
+    assert r1.stats["updates"][[2, 3, 4]].sum() > 0
+    assert np.all(np.isfinite(r1.P))
+    assert r1.lost_by_reason["dropout"] >= 0
+    assert r0.total_messages > 0
+
+
+def test_rerun_from_fresh_context_is_identical():
+    sc = _two_robot_scenario(duration=8.0)
+    a = coop.run_coop(sc)
+    b = coop.run_coop(sc)
+    np.testing.assert_array_equal(a.est, b.est)
+    np.testing.assert_array_equal(a.messages, b.messages)
+
+
+def test_advanced_robot_has_true_pose_and_zero_covariance():
+    r = coop.run_coop(_two_robot_scenario(duration=5.0))
+    np.testing.assert_allclose(r.est[:, 0], r.truth[:, 0], atol=1e-9)
+    assert np.all(r.P[:, 0] == 0.0)
+
+
+def test_config_errors_name_field_value_and_range():
+    with pytest.raises(ConfigError, match=r"coop.ra_lim = -1.0 is out of range"):
+        coop.apply_coop_overrides(_coop5(), ["coop.ra_lim=-1"])
+    with pytest.raises(ConfigError, match=r"coop.method = 'x' is not allowed; allowed values"):
+        coop.apply_coop_overrides(_coop5(), ["coop.method=x"])
+    with pytest.raises(ConfigError, match=r"robots\[0\].x0"):
+        coop.apply_coop_overrides(_coop5(), ["robots[0].x0=[50.0, 1.0, 0.0]"])
+    with pytest.raises(ConfigError, match=r"index 9 is out of range"):
+        coop.apply_coop_overrides(_coop5(), ["robots[9].speed=0.1"])
+
+
+# --- short coop5 run -----------------------------------------------------------------------------------
+
+def test_short_coop5_ecla_sends_far_fewer_messages_than_tcla_and_stays_bounded():
+    t = coop.run_coop(_coop5(["duration=120", "coop.method=tcla"]), label="TCLA")
+    e = coop.run_coop(_coop5(["duration=120", "coop.method=ecla", "coop.ra_lim=3.73"]), label="ECLA")
+    assert t.total_messages > 0 and e.total_messages > 0
+    assert e.total_messages < 0.05 * t.total_messages
+    for r in (t, e):
+        assert np.all(np.isfinite(r.P))
+        assert r.P[:, ~r.advanced, 0, 0].max() < 5.0
+    assert e.group()["Px"] < 5.0 * t.group()["Px"]
+    text = coop.format_coop_table([t, e])
+    assert "G_R" in text and "TCLA" in text
