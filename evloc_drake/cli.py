@@ -196,6 +196,9 @@ def build_parser():
     h.add_argument("--record", default=None, help="folder to record the CAN log and MAVLink tlog into")
     h.add_argument("--can-log", default=None)
     h.add_argument("--mavlink-log", default=None)
+    h.add_argument("--robot-id", type=int, default=0, help="CAN id offset of the robot (base id + k)")
+    h.add_argument("--setpoints", action="store_true",
+                   help="follow an external controller's SET_POSITION_TARGET_LOCAL_NED instead of the path")
     h.add_argument("--out", default="out")
     h.set_defaults(fn=cmd_hil)
     return p

@@ -32,13 +32,14 @@ def main(ns) -> int:
         if not ns.can:
             raise SystemExit("evloc hil run needs --can INTERFACE:CHANNEL")
         res = run_hil(sc, can=ns.can, mavlink=ns.mavlink, duration=ns.duration,
-                      record_dir=ns.record)
+                      record_dir=ns.record, robot_id=getattr(ns, "robot_id", 0),
+                      setpoints=getattr(ns, "setpoints", False))
         summary = res.summary()
     else:
         rec = ns.record or (str(Path(ns.can_log).parent) if ns.can_log else None)
         if rec is None:
             raise SystemExit("evloc hil replay needs --record DIR (or --can-log DIR/can.asc)")
-        res = replay_hil(sc, rec)
+        res = replay_hil(sc, rec, robot_id=getattr(ns, "robot_id", 0), setpoints=getattr(ns, "setpoints", False))
         summary = res.summary()
         try:
             live = load_recorded(rec)
