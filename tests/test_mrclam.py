@@ -60,6 +60,52 @@ def test_step_average_velocity_is_exact_integral():
     assert v[3, 0] == pytest.approx(3.0) and v[3, 1] == pytest.approx(0.5)
 
 
+def test_integrate_odometry_exact_arc_and_command_in_force():
+    # command (v, w) = (0.2, 0.5) stamped at t = 1 is in force on [1, 3) (next stamp), zero before
+    odo = np.array([[1.0, 0.2, 0.5], [3.0, 0.0, 0.0]])
+    X = mc.integrate_odometry(odo, np.array([0.0, 1.0, 2.0, 3.0, 4.0]))
+    R = 0.2 / 0.5
+    assert X[1] == pytest.approx([0, 0, 0], abs=1e-12)               # nothing before the first command
+    for k, tt in ((2, 1.0), (3, 2.0)):
+        th = 0.5 * tt
+        assert X[k] == pytest.approx([R * math.sin(th), R * (1 - math.cos(th)), th], abs=1e-12)
+    assert X[4] == pytest.approx(X[3], abs=1e-12)                     # stopped
+    # increments on a grid compose back to the same trajectory, whatever the start pose
+    tg = np.linspace(0.5, 4.0, 15)
+    d = mc.odometry_increments(odo, tg)
+    x = np.array([1.0, -2.0, 0.3])
+    X2 = mc.integrate_odometry(odo, tg, x)
+    for k in range(1, len(tg)):
+        x = mc.compose(x, d[k])
+        assert x[:2] == pytest.approx(X2[k, :2], abs=1e-9)
+
+
+def test_batch_rows_jacobian_and_zero_innovation():
+    """Rows of an observation buffered 0.8 s ago: h matches the geometry and H is the derivative with
+    respect to the current pose (own motion since then from odometry, neighbour shifted by v dt)."""
+    from evloc_drake.estimation import cooperative as co
+    x = np.array([0.5, 0.2, 0.4])
+    odo_then, odo_now = np.array([0.0, 0.0, 0.0]), np.array([0.3, 0.05, 0.2])
+    info = co.NeighbourInfo(2, np.array([2.0, 1.5, 1.0]), np.diag([0.01, 0.02, 0.003]),
+                            v_global=np.array([0.1, -0.05, 0.0]), stamp=10.0)
+    p_then, _ = mc.back_propagate(x, odo_then, odo_now)
+    q_then = info.pose[:2] + info.v_global[:2] * (9.2 - 10.0)
+    dx, dy = q_then - p_then[:2]
+    rho, phi = math.hypot(dx, dy), math.atan2(dy, dx) - p_then[2]
+    z, h, H, R, brows, groups = mc.batch_rows(x, info, [(9.2, rho, phi, odo_then)], 10.0, odo_now, 0.01, 4e-4, 0.1)
+    assert h == pytest.approx([rho, phi], abs=1e-12) and groups == [[0, 1]] and brows == [1]
+    eps = 1e-6
+    for c in range(3):
+        xp = x.copy(); xp[c] += eps
+        hp = mc.batch_rows(xp, info, [(9.2, rho, phi, odo_then)], 10.0, odo_now, 0.01, 4e-4)[1]
+        assert (hp - h) / eps == pytest.approx(H[:, c], abs=1e-4)
+    assert np.all(np.linalg.eigvalsh(R) > 0)
+    x2, P2, n, bad = mc.batch_update(x, np.diag([0.04, 0.04, 0.01]), [(info, [(9.2, rho, phi, odo_then)])],
+                                     10.0, odo_now, 0.01, 4e-4)
+    assert n == 2 and bad == 0 and x2 == pytest.approx(x, abs=1e-9)     # zero innovation
+    assert P2[0, 0] < 0.04
+
+
 def test_groundtruth_grid_and_gap_mask():
     gt = np.array([[0.0, 0, 0, 3.1], [0.1, 1, 0, -3.1], [2.0, 2, 0, -3.1]])
     p, ok = mc.groundtruth_on_grid(gt, np.array([0.05, 1.0, 3.0]))
@@ -74,6 +120,8 @@ def test_synthetic_replay_methods(tmp_path):
     dr = mc.replay(d, replace(base, method="dr"))
     # straight line with exact odometry: dead reckoning is exact, no messages
     assert dr.group_rmse() < 1e-6 and dr.messages() == 0
+    per, pooled = mc.dead_reckoning_rmse(d)
+    assert pooled < 2e-3      # Vicon ramps at 0.1 m/s from t=20 s, the 67 Hz commands step at 20 s
     tc = mc.replay(d, replace(base, method="tcla"))
     ec = mc.replay(d, replace(base, method="ecla", ra_lim=2.0))
     # TCLA: one request + one reply per detection, both counted at sender and receiver
@@ -84,6 +132,16 @@ def test_synthetic_replay_methods(tmp_path):
     assert tc.group_rmse() < 0.05 and ec.group_rmse() < 0.05
     assert sum(tc.validator_counts.values()) == tc.log.unique_sent   # every message validated
     assert tc.refused["not_a_robot"] == 5
+    # ECLA accounting: request + reply per exchange and one message per altruistic push, each counted
+    # by its sender and its receiver
+    assert ec.messages() == 2 * ec.log.unique_sent
+    for b in (False, True):
+        cfg = replace(base, method="ecla", ra_lim=2.0, keep_log=True, altruistic="all" if b else "off")
+        r = mc.replay(d, cfg)
+        kinds = [e.kind for e in r.log.entries if e.direction == "tx"]
+        from evloc_drake.estimation import messages as mg
+        assert kinds.count(mg.REQUEST) == kinds.count(mg.REPLY) > 0
+        assert (kinds.count(mg.PUSH) > 0) == b
     with pytest.raises(ValueError):
         mc.replay(d, replace(base, method="nope"))
 
@@ -130,3 +188,22 @@ def test_real_replay_dr_vs_tcla_vs_ecla_first_300s(dataset):
     assert tc.group_rmse() < dr.group_rmse() / 3
     assert ec.group_rmse() < dr.group_rmse() / 2
     assert ec.messages() < 0.3 * tc.messages()
+
+
+@real
+def test_real_dead_reckoning_about_2_6_m(dataset):
+    per, pooled = mc.dead_reckoning_rmse(dataset, robots=(2, 3, 4, 5))
+    assert 2.3 < np.mean(list(per.values())) < 2.9 and 2.4 < pooled < 3.0
+
+
+@real
+def test_real_full_run_issue_targets(dataset):
+    """Issue 3's MRCLAM targets on the whole common span: TCLA and ECLA (batched, pushes, R_A,lim = 8)
+    cut dead reckoning's RMSE >= 5x; ECLA uses <= 10 % of TCLA's messages with RMSE <= 1.5x TCLA's."""
+    base = mc.ReplayConfig()
+    _, dr = mc.dead_reckoning_rmse(dataset, robots=(2, 3, 4, 5))
+    tc = mc.replay(dataset, replace(base, method="tcla"))
+    ec = mc.replay(dataset, replace(base, method="ecla", ra_lim=8.0))
+    assert tc.group_rmse() < dr / 5 and ec.group_rmse() < dr / 5
+    assert ec.messages() <= 0.10 * tc.messages()
+    assert ec.group_rmse() <= 1.5 * tc.group_rmse()

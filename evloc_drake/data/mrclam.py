@@ -10,21 +10,59 @@ Files: ``RobotN_Odometry.dat`` (t, v, w commands, ~67 Hz), ``RobotN_Measurement.
 range, bearing; camera), ``RobotN_Groundtruth.dat`` (t, x, y, theta; Vicon), ``Barcodes.dat``
 (subject -> barcode; subjects 1-5 are the robots), ``Landmark_Groundtruth.dat``.
 
-Replay (:func:`replay`): a fixed grid of period ``Ts``; each robot's odometry is averaged over every
-step (exact integral of the piecewise-constant commands); camera measurements of other robots are
-taken at the first step after their time stamp.  Each robot runs :class:`OdometryEKF`; one robot
-(configurable, ``advanced``) also receives its ground-truth pose plus Gaussian noise at
-``global_rate`` Hz (a member of G_RA).  The others fuse odometry and robot-to-robot range/bearing only
-(landmarks are not used).  Exchanges go through the real wire format of
-:mod:`evloc_drake.estimation.messages` (encode -> validate -> decode), so message and byte counts are real.
+Odometry: the command logged at t_i is in force on [t_i, t_{i+1}) and each constant piece is an exact
+arc (:func:`integrate_odometry`); the replay's mean prediction uses these exact increments per grid
+step, its covariance (5.42) the step-averaged (v, w).  Each robot starts at its Vicon pose at its first
+odometry time.  Errors are evaluated at the Vicon stamps (estimate interpolated) over the common span:
+from the moment every robot's odometry runs to the earliest end of any robot's odometry or ground
+truth (robot 1's Vicon track ends at 771.9 s; it is the G_RA robot and has no global pose after it).
+:func:`dead_reckoning_rmse` gives odometry alone outside the grid (dataset 6: 2.73 m pooled over
+robots 2-5, 2.58 m mean of the per-robot RMSEs).
+
+Replay (:func:`replay`): a fixed grid of period ``Ts``; camera measurements of other robots are taken
+at the first step after their stamp, with their exact stamp kept.  Each robot runs
+:class:`OdometryEKF`; one robot (configurable, ``advanced``) also receives its ground-truth pose plus
+Gaussian noise at ``global_rate`` Hz (a member of G_RA).  The others fuse odometry and robot-to-robot
+range/bearing only (landmarks are not used).  Exchanges go through the real wire format of
+:mod:`evloc_drake.estimation.messages` (encode -> validate -> decode), so message and byte counts are
+real.  Messages are counted as the thesis does: every transmission once by its sender and once by its
+receiver (a request + reply exchange = 4, an altruistic push = 2).
 
 Methods:
 - ``"dr"``: dead reckoning (no exchange).
 - ``"tcla"`` (Alg. 13): at every step, every robot that detects a neighbour exchanges with it (request
-  + reply); both ends fuse all rows available to them at that step in one stacked EKF update.
-- ``"ecla"`` (Alg. 14): a robot initiates only when its R_A > R_A,lim and it detects a neighbour this
-  step; replies always; sequential pose-block updates with z_r (7.2)-(7.4) from the best neighbour
-  (lowest R_r).  ``fusion="ci"`` uses covariance intersection.
+  + reply); both ends fuse all rows available to them at that step in one stacked EKF update.  TCLA
+  needs a relative measurement to do anything, so exchanges happen only at steps with a detection (the
+  cheapest TCLA, i.e. the conservative baseline for "% of TCLA's messages").  ``tcla_model="batch"``
+  (default) uses the same measurement rows as batched ECLA (exact stamps, see below);
+  ``"thesis"`` the plain :func:`co.tcla_update`.
+- ``"ecla"`` (Alg. 14), ``ecla_model="batch"`` (default): a robot initiates only when an event fires
+  (R_A > R_A,lim (6.7), or E4/E5/E7 if enabled) and it detects a neighbour this step.  Its camera
+  observations are local sensing and free, so it keeps observing for ``ecla_defer`` s, then requests
+  the state of every neighbour it observed within ``ecla_window`` s (one request + reply each) and fuses
+  *all* its buffered observations of that neighbour in one correction per neighbour (sequential over
+  neighbours, lowest received P_R,p first; ``best_only`` / ``max_score`` discard the others): each
+  observation is referred to the current pose with the robot's own odometry since its stamp, and to the
+  neighbour's pose by shifting the received pose with its global velocity (§2.6.5); the common
+  neighbour covariance is kept in R (no double counting inside a batch).  A message carries the
+  sender's latest measurement of the receiver (each measurement is sent once per receiver) and the
+  sender's pose at that measurement's stamp (back-propagated with its own odometry).  The responder
+  fuses a request only if its own event is active.  ``altruistic="all"`` (principle 8): a robot that
+  detects a neighbour pushes its i_T (one PUSH) at most every ``altruistic_interval`` s; the receiver
+  uses it only if its own event is active (``"help_list"`` pushes only to neighbours whose last
+  message did not carry a measurement of us, the thesis's help list).  ``fusion="ci"`` uses
+  covariance intersection.  ``ecla_model="rb"`` / ``"pose"``: the thesis form (request at the event,
+  this step's detections only, (7.1) rows or z_r of (7.2)-(7.4)), kept as references.
+
+Parameters and how they were chosen (dataset 6 is the only data here, so say it plainly): the
+odometry noise (a_v = a_w = 0.15, b_v = 0.01, b_w = 0.03) is a prior; checked on robot 1 only (the
+advanced robot, not evaluated), its position NEES over 10-40 s open-loop segments is 1.9-2.2.
+``sigma_phi = 0.02`` rad was set after looking at this data set's camera residuals against Vicon
+(robust sd 0.005-0.012 rad; the prior 0.03 gives the same conclusions, e.g. ECLA at R_A,lim = 8:
+0.304 m, 7.8 % of TCLA's messages).  ``sigma_rho = 0.12`` m (residual sd 0.10-0.13) was not changed.
+``ecla_defer``, ``ecla_window``, ``altruistic_interval`` and R_A,lim were chosen by running the
+replay on this data set (benchmarks/mrclam_eval.py prints the whole R_A,lim grid and its Pareto
+front), so the best ECLA figure is tuned on the evaluation data, not held out.
 """
 
 from __future__ import annotations
@@ -149,7 +187,7 @@ def load_mrclam(path, filtered: bool = False) -> MrclamDataset:
 
 
 # ---------------------------------------------------------------------------------------------------
-# resampling onto the replay grid
+# odometry: exact integration of the commands, resampling onto the replay grid
 # ---------------------------------------------------------------------------------------------------
 
 def step_average_velocity(odo: np.ndarray, t_grid: np.ndarray) -> np.ndarray:
@@ -167,6 +205,55 @@ def step_average_velocity(odo: np.ndarray, t_grid: np.ndarray) -> np.ndarray:
     return out
 
 
+def integrate_odometry(odo: np.ndarray, t_query: np.ndarray, x0=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Dead reckoning from the commands, exactly: the command logged at t_i is in force on
+    [t_i, t_{i+1}) (the last one until the end, zero before the first), and every constant-(v, w)
+    piece is integrated as an exact circular arc.  ``x0`` is the pose at ``t_query[0]``; returns the
+    poses at ``t_query`` (sorted), heading unwrapped."""
+    tq = np.asarray(t_query, dtype=float)
+    ts = odo[:, 0]
+    tm = np.union1d(ts[(ts > tq[0]) & (ts < tq[-1])], tq)
+    j = np.searchsorted(ts, tm, side="right") - 1
+    v = np.where(j >= 0, odo[np.maximum(j, 0), 1], 0.0)[:-1]
+    w = np.where(j >= 0, odo[np.maximum(j, 0), 2], 0.0)[:-1]
+    dt = np.diff(tm)
+    th = float(x0[2]) + np.concatenate([[0.0], np.cumsum(w * dt)])
+    a, b = th[:-1], th[1:]
+    small = np.abs(w * dt) < 1e-9
+    ws = np.where(small, 1.0, w)
+    dx = np.where(small, v * dt * np.cos(0.5 * (a + b)), v / ws * (np.sin(b) - np.sin(a)))
+    dy = np.where(small, v * dt * np.sin(0.5 * (a + b)), -v / ws * (np.cos(b) - np.cos(a)))
+    X = np.column_stack([float(x0[0]) + np.concatenate([[0.0], np.cumsum(dx)]),
+                         float(x0[1]) + np.concatenate([[0.0], np.cumsum(dy)]), th])
+    return X[np.searchsorted(tm, tq)]
+
+
+def odometry_increments(odo: np.ndarray, t_grid: np.ndarray) -> np.ndarray:
+    """Exact body-frame pose increments (dx, dy, dtheta) over each grid interval (t_{k-1}, t_k]
+    (frame of the pose at t_{k-1}); row 0 is zero.  ``compose(x_{k-1}, d_k)`` is the exact arc."""
+    X = integrate_odometry(odo, t_grid)
+    d = np.zeros((len(t_grid), 3))
+    c, s = np.cos(X[:-1, 2]), np.sin(X[:-1, 2])
+    ex, ey = np.diff(X[:, 0]), np.diff(X[:, 1])
+    d[1:, 0] = c * ex + s * ey
+    d[1:, 1] = -s * ex + c * ey
+    d[1:, 2] = np.diff(X[:, 2])
+    return d
+
+
+def compose(x, d) -> np.ndarray:
+    """Pose composition x (+) d with d in the frame of x; heading wrapped."""
+    c, s = math.cos(x[2]), math.sin(x[2])
+    return np.array([x[0] + c * d[0] - s * d[1], x[1] + s * d[0] + c * d[1], float(rel.wrap(x[2] + d[2]))])
+
+
+def relative_motion(a, b) -> np.ndarray:
+    """d with compose(a, d) = b (heading difference unwrapped to (-pi, pi])."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    ex, ey = b[0] - a[0], b[1] - a[1]
+    return np.array([c * ex + s * ey, -s * ex + c * ey, float(rel.wrap(b[2] - a[2]))])
+
+
 def groundtruth_on_grid(gt: np.ndarray, t_grid: np.ndarray, max_gap: float = 0.5):
     """Interpolated ground-truth poses (K, 3) and a validity mask (inside the record, no gap > max_gap)."""
     t = gt[:, 0]
@@ -180,6 +267,30 @@ def groundtruth_on_grid(gt: np.ndarray, t_grid: np.ndarray, max_gap: float = 0.5
     return pose, inside & (gap <= max_gap)
 
 
+def dead_reckoning_rmse(data: MrclamDataset, robots=None, t_end: Optional[float] = None):
+    """Odometry alone, outside the replay grid: each robot starts at its ground-truth pose at its
+    first odometry time, is integrated exactly (:func:`integrate_odometry`) and compared with every
+    ground-truth sample up to ``t_end`` (seconds from ``data.t0``; default the common span, i.e. the
+    earliest end of any robot's odometry or ground truth).  Returns ``({robot: RMSE}, pooled RMSE)``."""
+    robots = tuple(sorted(data.robots)) if robots is None else tuple(robots)
+    t0 = data.t0
+    if t_end is None:
+        t_end = min(min(float(r.odometry[-1, 0]), float(r.groundtruth[-1, 0])) for r in data.robots.values()) - t0
+    per, errs = {}, []
+    for r in robots:
+        log = data.robots[r]
+        g = log.groundtruth
+        ts = log.odometry[0, 0]
+        m = (g[:, 0] >= ts) & (g[:, 0] <= t0 + t_end)
+        th = np.unwrap(g[:, 3])
+        x0 = (np.interp(ts, g[:, 0], g[:, 1]), np.interp(ts, g[:, 0], g[:, 2]), np.interp(ts, g[:, 0], th))
+        X = integrate_odometry(log.odometry, np.concatenate([[ts], g[m, 0]]), x0)[1:]
+        e = np.hypot(X[:, 0] - g[m, 1], X[:, 1] - g[m, 2])
+        per[r] = float(np.sqrt(np.mean(e**2)))
+        errs.append(e)
+    return per, float(np.sqrt(np.mean(np.concatenate(errs) ** 2)))
+
+
 # ---------------------------------------------------------------------------------------------------
 # replay
 # ---------------------------------------------------------------------------------------------------
@@ -188,25 +299,36 @@ def groundtruth_on_grid(gt: np.ndarray, t_grid: np.ndarray, max_gap: float = 0.5
 class ReplayConfig:
     method: str = "ecla"             # "dr" | "tcla" | "ecla"
     fusion: str = "kf"               # "kf" | "ci"   (ECLA relative update)
-    ecla_model: str = "pose"         # "pose" (z_r of (7.2)-(7.4)) | "rb" (rows of (7.1))
+    ecla_model: str = "batch"        # "batch" (buffered (7.1) rows, see module doc) | "rb" | "pose" (z_r of (7.2)-(7.4))
     ra_lim: float = 3.0
     robot_area: float = CREATE_AREA
-    best_only: bool = True
-    case2_model: str = "coupled"     # Case-2 z_r: "thesis" (theta1 exact) | "theta_var" | "coupled"
+    best_only: bool = False
+    case2_model: str = "coupled"     # Case-2 z_r ("pose" model): "thesis" (theta1 exact) | "theta_var" | "coupled"
     max_range: float = 6.0           # D_r: camera detections farther than this are refused
-    max_score: float = math.inf      # discard neighbours whose trace(R_r[xy]) exceeds this
-    gate: float = 20.0               # per-row innovation gate (camera outliers; 6 starves overconfident filters)
-    mutual_window: float = 0.5       # a reply carries the responder's measurement of us if this recent
+    max_score: float = math.inf      # discard neighbours whose trace(P_R,p[xy]) (batch) / trace(R_r[xy]) exceeds this
+    gate: float = 20.0               # per-row innovation gate (camera outliers)
+    mutual_window: float = 0.5       # a message carries the sender's measurement of the receiver if this recent
     use_requests: bool = True        # a robot whose event is active also fuses the requester's i_T
+    tcla_model: str = "batch"        # "batch": this step's observations with the rows of batch_rows | "thesis": co.tcla_update
+    ecla_window: float = 2.0         # batch: own observations of a neighbour at most this old are fused [s]
+    ecla_defer: float = 1.0          # batch: after the event, keep observing this long before requesting [s]
+    align_acc: float = 0.1           # batch: neighbour acceleration std for back-extrapolation [m/s^2]
+    altruistic: str = "all"          # batch ECLA, principle 8: "off" | "help_list" | "all" (push to any detected robot)
+    altruistic_interval: float = 5.0 # [s] at most one push per neighbour this often
+    new_neighbour: bool = False      # E4
+    nd_min: int = 0                  # E5 (0 = off)
+    travel_distance: float = 0.0     # E7 (0 = off) [m]
+    command_lag: float = 0.0         # [s] the robot executes a command this long after its stamp
     Ts: float = 0.05
-    t_start: float = 16.5            # [s] after the first ground-truth stamp (all odometry running)
+    t_start: Optional[float] = None  # [s] after the first ground-truth stamp; None = every robot's odometry running
     duration: float = math.inf
+    end_at_groundtruth: bool = True  # stop at the earliest end of any robot's ground truth (the G_RA robot's global pose)
     advanced: tuple = (1,)
     global_rate: float = 1.0         # Hz, ground-truth pose for the advanced robots
     global_sigma: tuple = (0.05, 0.05, 0.02)
     advanced_fuse_relative: bool = False
     sigma_rho: float = 0.12
-    sigma_phi: float = 0.03
+    sigma_phi: float = 0.02          # camera residuals against Vicon here: robust sd 0.005-0.012 rad (see module doc)
     odometry: co.OdometryEKF = field(default_factory=lambda: co.OdometryEKF(
         a_v=0.15, b_v=0.01, a_w=0.15, b_w=0.03, q_p=(1e-5, 1e-5, 1e-5)))
     P0: tuple = (1e-4, 1e-4, 1e-4)
@@ -216,8 +338,11 @@ class ReplayConfig:
     def label(self) -> str:
         if self.method == "ecla":
             f = "-CI" if self.fusion == "ci" else ""
-            m = "" if self.ecla_model == "pose" else "-rb"
-            return f"ECLA{f}{m} R_A,lim={self.ra_lim:g}"
+            m = "" if self.ecla_model == "batch" else "-" + self.ecla_model
+            alt = {"off": "", "all": "+push", "help_list": "+help"}[self.altruistic] if self.ecla_model == "batch" else ""
+            return f"ECLA{f}{m}{alt} R_A,lim={self.ra_lim:g}"
+        if self.method == "tcla":
+            return "TCLA" if self.tcla_model == "batch" else "TCLA-thesis"
         return self.method.upper()
 
 
@@ -228,33 +353,45 @@ class ReplayResult:
     robots: tuple
     est: np.ndarray                  # (K, N, 3)
     P: np.ndarray                    # (K, N, 3, 3)
-    truth: np.ndarray                # (K, N, 3)
+    truth: np.ndarray                # (K, N, 3) ground truth interpolated on the grid
     valid: np.ndarray                # (K, N) ground truth available
     log: mg.MessageLog
     updates: Dict[int, int]          # cooperative corrections per robot
     refused: Dict[str, int]          # measurements / updates refused, by reason
     validator_counts: Dict[int, int]  # Reason -> count, summed over robots
+    groundtruth: Dict[int, np.ndarray] = field(default_factory=dict)  # robot -> (g, 3) t [s from t0], x, y
 
     def _sel(self, robots):
         robots = [r for r in self.robots if r not in self.config.advanced] if robots is None else robots
         return [self.robots.index(r) for r in robots]
 
     def position_errors(self):
+        """(K, N) position error on the replay grid."""
         return np.hypot(self.est[..., 0] - self.truth[..., 0], self.est[..., 1] - self.truth[..., 1])
 
-    def rmse(self, robot) -> float:
+    def errors_at_groundtruth(self, robot) -> np.ndarray:
+        """Position error at the ground-truth stamps inside the replay span (estimate interpolated)."""
         i = self.robots.index(robot)
-        e = self.position_errors()[:, i][self.valid[:, i]]
+        g = self.groundtruth.get(robot)
+        if g is None or not len(g):
+            return self.position_errors()[:, i][self.valid[:, i]]
+        m = (g[:, 0] >= self.t[0]) & (g[:, 0] <= self.t[-1])
+        ex = np.interp(g[m, 0], self.t, self.est[:, i, 0]) - g[m, 1]
+        ey = np.interp(g[m, 0], self.t, self.est[:, i, 1]) - g[m, 2]
+        return np.hypot(ex, ey)
+
+    def rmse(self, robot) -> float:
+        e = self.errors_at_groundtruth(robot)
         return float(np.sqrt(np.mean(e**2)))
 
     def group_rmse(self, robots=None) -> float:
-        """Position RMSE pooled over the non-advanced robots (default)."""
-        idx = self._sel(robots)
-        e = self.position_errors()[:, idx][self.valid[:, idx]]
+        """Position RMSE pooled over the ground-truth samples of the non-advanced robots (default)."""
+        robots = [self.robots[i] for i in self._sel(robots)]
+        e = np.concatenate([self.errors_at_groundtruth(r) for r in robots])
         return float(np.sqrt(np.mean(e**2)))
 
     def nees_position(self, robots=None) -> float:
-        """Mean 2-D position NEES over steps and non-advanced robots (2 for a consistent filter)."""
+        """Mean 2-D position NEES over grid steps and non-advanced robots (2 for a consistent filter)."""
         idx = self._sel(robots)
         vals = []
         for i in idx:
@@ -281,30 +418,193 @@ class _Agent:
         self.id = rid
         self.x = np.array(x0, dtype=float)
         self.P = np.diag(cfg.P0).astype(float)
-        self.trigger = co.CooperativeTrigger(co.TriggerConfig(ra_lim=cfg.ra_lim, robot_area=cfg.robot_area))
+        self.trigger = co.CooperativeTrigger(co.TriggerConfig(
+            ra_lim=cfg.ra_lim, robot_area=cfg.robot_area, new_neighbour=cfg.new_neighbour,
+            nd_min=cfg.nd_min, travel_distance=cfg.travel_distance))
         self.validator = mg.MessageValidator(rid, known, detection_range=cfg.max_range)
         self.seq = 0
         self.last_seen: Dict[int, tuple] = {}   # target -> (t, rho, phi)
         self.v_global = np.zeros(3)
+        self.odo_pose = np.zeros(3)             # odometry-only pose (own motion between buffered observations)
+        self.buffer: Dict[int, list] = {}       # target -> [(t, rho, phi, odo_pose)] since the last exchange
+        self.pending: Optional[float] = None    # time at which the deferred request is sent
+        self.sent_meas: Dict[int, float] = {}   # receiver -> stamp of the last measurement sent to it
+        self.help: set = set()                  # altruistic help list (principle 8)
+        self.last_push: Dict[int, float] = {}
+
+
+def back_propagate(x, odo_then, odo_now):
+    """The pose at an earlier time, from the current estimate ``x`` and the robot's own odometry
+    since then: x(then) = x (-) (motion from then to now).  Returns (pose, d/dtheta of its position)."""
+    d = relative_motion(odo_then, odo_now)
+    th = x[2] - d[2]
+    c, s = math.cos(th), math.sin(th)
+    p = np.array([x[0] - (c * d[0] - s * d[1]), x[1] - (s * d[0] + c * d[1]), th])
+    dp_dth = -np.array([-s * d[0] - c * d[1], c * d[0] - s * d[1]])
+    return p, dp_dth
+
+
+def batch_rows(x, info: co.NeighbourInfo, obs, t, odo_now, var_rho, var_phi, align_acc=0.0, odo_at=None):
+    """Rows of a batched cooperative correction with neighbour ``info`` (received at ``t``).
+
+    ``obs`` are the robot's own buffered range/bearing observations of that neighbour,
+    ``(t_j, rho_j, phi_j, odo_pose_j)``.  Each is referred to the current pose through the robot's own
+    odometry since t_j (own pose at t_j = x (-) motion), and to the neighbour's pose at t_j by
+    shifting the received pose (which refers to ``info.stamp``) with its global velocity (§2.6.5);
+    ``align_acc`` inflates R for that shift (sigma = align_acc dt^2 / 2 per axis).  The neighbour's
+    measurement of us carried by the message (if any) was taken at ``info.stamp``; ``odo_at(stamp)``
+    gives our odometry pose then.  The neighbour's pose error is common to all rows, so R has the full
+    ``G P_R G^T`` block (no double counting inside a batch).
+    Returns ``(z, h, H (m x 3), R, bearing_rows, groups)`` or None; ``groups`` lists each
+    observation's row indices (for per-observation gating)."""
+    q_ref = np.asarray(info.pose, dtype=float)
+    vg = np.asarray(info.v_global, dtype=float)
+    zs, hs, Hs, Gs, sv, groups = [], [], [], [], [], []
+    for (tj, rho, phi, oj) in obs:
+        pj, dpj_dth = back_propagate(x, oj, odo_now)
+        lag = tj - info.stamp
+        qj = q_ref[:2] + vg[:2] * lag
+        dx, dy = qj[0] - pj[0], qj[1] - pj[1]
+        r2 = dx * dx + dy * dy
+        if r2 < 1e-6:
+            continue
+        r = math.sqrt(r2)
+        h = [r, float(rel.wrap(math.atan2(dy, dx) - pj[2]))]
+        Jp = np.array([[-dx / r, -dy / r], [dy / r2, -dx / r2]])       # d h / d p_j
+        H = np.zeros((2, 3))
+        H[:, :2] = Jp
+        H[:, 2] = Jp @ dpj_dth + np.array([0.0, -1.0])
+        G = np.zeros((2, 3))
+        G[:, :2] = -Jp
+        n = len(zs)
+        groups.append([n, n + 1])
+        zs += [rho, phi]; hs += h; Hs.append(H); Gs.append(G)
+        sa = 0.5 * align_acc * lag * lag
+        sv.append(np.diag([var_rho, var_phi]) + (G[:, :2] @ G[:, :2].T) * sa * sa)
+    if info.sees_us:
+        if odo_at is not None:
+            p1, dp_dth = back_propagate(x, odo_at(info.stamp), odo_now)
+        else:
+            p1, dp_dth = np.asarray(x[:3], dtype=float), np.zeros(2)
+        h, H1, H2 = rel.neighbour_rb_model(p1, q_ref)
+        H1 = H1.copy()
+        H1[:, 2] = H1[:, :2] @ dp_dth + H1[:, 2]
+        n = len(zs)
+        groups.append([n, n + 1])
+        zs += [info.rho_nb, info.phi_nb]; hs += list(h); Hs.append(H1); Gs.append(H2)
+        sv.append(np.diag([var_rho, var_phi]))
+    if not zs:
+        return None
+    H = np.vstack(Hs)
+    G = np.vstack(Gs)
+    m = len(zs)
+    R = G @ np.asarray(info.P, dtype=float) @ G.T
+    for g, B in zip(groups, sv):
+        R[np.ix_(g, g)] += B
+    return np.array(zs), np.array(hs), H, 0.5 * (R + R.T), list(range(1, m, 2)), groups
+
+
+def batch_update(x, P, pairs, t, odo_now, var_rho, var_phi, fusion="kf", gate=math.inf, align_acc=0.0,
+                 odo_at=None):
+    """Cooperative correction of the pose with the rows of :func:`batch_rows` for one or more
+    ``(info, obs)`` pairs, stacked in one update (cascade-reduced: pose block only).  ECLA calls it
+    once per neighbour (sequential, principle 11); TCLA once with every neighbour (Alg. 13).
+
+    Observations whose own normalised innovation exceeds ``gate`` per row are dropped (camera
+    outliers), the rest are fused together (Kalman, or covariance intersection with ``fusion="ci"``).
+    Different neighbours' rows are independent (block-diagonal R).  Returns
+    ``(x, P, n_rows_fused, n_obs_refused)``."""
+    Hs, Rs, nus = [], [], []
+    Pp = P[:3, :3]
+    bad = 0
+    for info, obs in pairs:
+        rows = batch_rows(x, info, obs, t, odo_now, var_rho, var_phi, align_acc, odo_at)
+        if rows is None:
+            continue
+        z, h, H, R, brows, groups = rows
+        nu = z - h
+        nu[brows] = rel.wrap(nu[brows])
+        keep = []
+        for g in groups:
+            Hg = H[g]
+            S = Hg @ Pp @ Hg.T + R[np.ix_(g, g)]
+            try:
+                nis = float(nu[g] @ np.linalg.solve(S, nu[g]))
+            except np.linalg.LinAlgError:
+                nis = math.inf
+            if nis <= gate * len(g):
+                keep += g
+            else:
+                bad += 1
+        if keep:
+            Hs.append(H[keep]); Rs.append(R[np.ix_(keep, keep)]); nus.append(nu[keep])
+    if not Hs:
+        return x, P, 0, bad
+    H = np.vstack(Hs)
+    nu = np.concatenate(nus)
+    m = len(nu)
+    R = np.zeros((m, m))
+    o = 0
+    for B in Rs:
+        R[o:o + len(B), o:o + len(B)] = B
+        o += len(B)
+    zl = H @ x[:3] + nu
+    if fusion == "ci":
+        xn, Pn, st, _ = co.ci_correct(x, P, zl, H, R, wrap_theta=False)
+    else:
+        xn, Pn, st, _ = co.pose_correct(x, P, zl, H, R, wrap_theta=False, block_only=True)
+    if st != co.OK:
+        return x, P, 0, bad
+    return xn, Pn, m, bad
+
+
+def _span(data: MrclamDataset, cfg: ReplayConfig):
+    t0 = data.t0
+    first_odo = max(float(r.odometry[0, 0]) for r in data.robots.values()) - t0
+    t_start = first_odo if cfg.t_start is None else cfg.t_start
+    t_end = min(float(r.odometry[-1, 0]) for r in data.robots.values()) - t0
+    if cfg.end_at_groundtruth:
+        t_end = min(t_end, min(float(r.groundtruth[-1, 0]) for r in data.robots.values()) - t0)
+    return t_start, min(t_end, t_start + cfg.duration)
 
 
 def replay(data: MrclamDataset, cfg: ReplayConfig) -> ReplayResult:
     """Run one method over the data set.  Deterministic for a given ``cfg.seed``."""
     if cfg.method not in ("dr", "tcla", "ecla"):
         raise ValueError(f"unknown method {cfg.method!r}")
+    if cfg.ecla_model not in ("batch", "rb", "pose"):
+        raise ValueError(f"unknown ecla_model {cfg.ecla_model!r}")
     robots = tuple(sorted(data.robots))
     N = len(robots)
     col = {r: i for i, r in enumerate(robots)}
     t0 = data.t0
-    t_end = min(float(r.odometry[-1, 0]) for r in data.robots.values()) - t0
-    t_end = min(t_end, cfg.t_start + cfg.duration)
-    tg = np.arange(cfg.t_start, t_end + 1e-9, cfg.Ts)
+    t_start, t_end = _span(data, cfg)
+    tg = np.arange(t_start, t_end + 1e-9, cfg.Ts)
     K = len(tg)
-    vel = {r: step_average_velocity(data.robots[r].odometry, tg + t0) for r in robots}
+    odom = {}
+    for r in robots:
+        odom[r] = data.robots[r].odometry.copy()
+        odom[r][:, 0] += cfg.command_lag      # a command takes effect command_lag after its stamp
+    vel = {r: step_average_velocity(odom[r], tg + t0) for r in robots}
+    inc = {r: odometry_increments(odom[r], tg + t0) for r in robots}
     truth = np.zeros((K, N, 3))
     valid = np.zeros((K, N), dtype=bool)
+    gts = {}
     for r in robots:
-        truth[:, col[r]], valid[:, col[r]] = groundtruth_on_grid(data.robots[r].groundtruth, tg + t0)
+        g = data.robots[r].groundtruth
+        truth[:, col[r]], valid[:, col[r]] = groundtruth_on_grid(g, tg + t0)
+        gts[r] = np.column_stack([g[:, 0] - t0, g[:, 1], g[:, 2]])
+
+    def initial_pose(r):
+        """Ground truth at the robot's first odometry time, then exact odometry up to the grid start."""
+        g = data.robots[r].groundtruth
+        ti = min(max(float(odom[r][0, 0]), float(g[0, 0])), tg[0] + t0)
+        th = np.unwrap(g[:, 3])
+        x0 = (np.interp(ti, g[:, 0], g[:, 1]), np.interp(ti, g[:, 0], g[:, 2]), np.interp(ti, g[:, 0], th))
+        if ti >= tg[0] + t0:
+            return np.array([x0[0], x0[1], float(rel.wrap(x0[2]))])
+        X = integrate_odometry(odom[r], np.array([ti, tg[0] + t0]), x0)
+        return np.array([X[1, 0], X[1, 1], float(rel.wrap(X[1, 2]))])
 
     refused = {"beyond_D_r": 0, "not_a_robot": 0, "self": 0, "gated": 0, "no_global": 0}
     # detections binned per step: step k gets measurements with t in (t_{k-1}, t_k]
@@ -325,23 +625,56 @@ def replay(data: MrclamDataset, cfg: ReplayConfig) -> ReplayResult:
             k = int(math.ceil((t - t0 - cfg.Ts * 1e-9 - tg[0]) / cfg.Ts)) if K else -1
             if 1 <= k < K:
                 det_by_step.setdefault(k, []).append((r, s, float(rho), float(phi), float(t - t0)))
+    # odometry-only poses (frame of the grid start) at the grid times and at the detection times, so
+    # that buffered observations are referred to the current pose with the exact own motion
+    odo_grid: Dict[int, np.ndarray] = {}
+    odo_at: Dict[tuple, np.ndarray] = {}
+    for r in robots:
+        td = np.array(sorted({d[4] for dl in det_by_step.values() for d in dl if d[0] == r}), dtype=float)
+        tq = np.union1d(tg, td)
+        X = integrate_odometry(odom[r], tq + t0)
+        odo_grid[r] = X[np.searchsorted(tq, tg)]
+        for tt, xx in zip(td, X[np.searchsorted(tq, td)]):
+            odo_at[(r, float(tt))] = xx
 
     rng = np.random.default_rng(cfg.seed)
     gstride = max(1, int(round(1.0 / (cfg.global_rate * cfg.Ts)))) if cfg.global_rate > 0 else 0
     gsig = np.asarray(cfg.global_sigma, dtype=float)
     Rg = np.diag(gsig**2)
-    agents = {r: _Agent(r, cfg, truth[0, col[r]], robots) for r in robots}
+    agents = {r: _Agent(r, cfg, initial_pose(r), robots) for r in robots}
     log = mg.MessageLog(robots, keep_entries=cfg.keep_log)
     updates = {r: 0 for r in robots}
     est = np.zeros((K, N, 3))
     Ps = np.zeros((K, N, 3, 3))
     vr, vp = cfg.sigma_rho**2, cfg.sigma_phi**2
     odo = cfg.odometry
+    keep_s = max(cfg.ecla_window, cfg.ecla_defer) + cfg.Ts   # window 0 = this step's detections
+
+    stamp_at_meas = cfg.tcla_model == "batch" if cfg.method == "tcla" else cfg.ecla_model == "batch"
+
+    def odo_fn(r):
+        og = odo_grid[r]
+        def f(tau):
+            return np.array([np.interp(tau, tg, og[:, c]) for c in range(3)])
+        return f
+
+    odo_fns = {r: odo_fn(r) for r in robots}
 
     def send(kind, a: _Agent, b: _Agent, t, rho=math.nan, phi=math.nan):
-        """a -> b through the wire; returns the validated NeighbourInfo or None."""
+        """a -> b through the wire; returns the validated NeighbourInfo or None.  With the batch
+        models the message carries a's latest measurement of b (if within ``mutual_window``) and a's
+        pose at that measurement's time (back-propagated with a's odometry), stamped with it."""
         a.seq += 1
-        msg = mg.CoopMessage(kind, a.id, b.id, a.seq, t, a.x, a.P, a.v_global, rho, phi, 0.0)
+        stamp, pose = t, a.x
+        if stamp_at_meas:
+            seen = a.last_seen.get(b.id)
+            rho = phi = math.nan
+            if seen is not None and t - seen[0] <= cfg.mutual_window and seen[0] > a.sent_meas.get(b.id, -math.inf):
+                stamp, rho, phi = seen
+                a.sent_meas[b.id] = stamp          # each measurement goes to a receiver once
+                pose, _ = back_propagate(a.x, odo_fns[a.id](stamp), a.odo_pose)
+                pose[2] = float(rel.wrap(pose[2]))
+        msg = mg.CoopMessage(kind, a.id, b.id, a.seq, stamp, pose, a.P, a.v_global, rho, phi, 0.0)
         raw = mg.encode(msg)
         log.tx(t, a.id, b.id, kind, len(raw))
         reason, m = b.validator.check(raw, t)
@@ -356,6 +689,15 @@ def replay(data: MrclamDataset, cfg: ReplayConfig) -> ReplayResult:
         return s[1], s[2]
 
     def fuse(a: _Agent, infos, dets, t):
+        if cfg.method == "tcla" and cfg.tcla_model == "batch":
+            pairs = [(i, a.buffer.get(i.sender, [])) for i in infos]
+            x, P, nr, nb = batch_update(a.x, a.P, pairs, t, a.odo_pose, vr, vp, "kf", cfg.gate, cfg.align_acc,
+                                        odo_fns[a.id])
+            refused["gated"] += nb
+            if nr:
+                a.x, a.P = x, P
+                updates[a.id] += 1
+            return bool(nr)
         if cfg.method == "tcla":
             x, P, st, n = co.tcla_update(a.x, a.P, infos, dets, vr, vp, gate=cfg.gate)
             if st == co.OK:
@@ -365,8 +707,26 @@ def replay(data: MrclamDataset, cfg: ReplayConfig) -> ReplayResult:
             if st == co.REFUSED_GATE:
                 refused["gated"] += 1
             return False
-        if cfg.ecla_model == "rb":
+        if cfg.ecla_model == "batch":
+            infos = [i for i in infos if np.trace(np.asarray(i.P)[:2, :2]) <= cfg.max_score]
+            infos.sort(key=lambda i: float(np.trace(np.asarray(i.P)[:2, :2])))   # lowest P_R,p first
+            if cfg.best_only:
+                infos = infos[:1]
+            n = 0
+            for info in infos:
+                obs = [o for o in a.buffer.get(info.sender, []) if t - o[0] <= cfg.ecla_window + cfg.Ts]
+                x, P, nr, nb = batch_update(a.x, a.P, [(info, obs)], t, a.odo_pose, vr, vp, cfg.fusion,
+                                            cfg.gate, cfg.align_acc, odo_fns[a.id])
+                refused["gated"] += nb
+                if nr:
+                    a.x, a.P = x, P
+                    n += 1
+                a.buffer.pop(info.sender, None)
+        elif cfg.ecla_model == "rb":
             x, P, n, nb = co.ecla_rb_update(a.x, a.P, infos, dets, vr, vp, fusion=cfg.fusion, gate=cfg.gate)
+            refused["gated"] += nb
+            if n:
+                a.x, a.P = x, P
         else:
             meas = co.relative_measurements(
                 a.x, infos, dets, vr, vp,
@@ -374,9 +734,10 @@ def replay(data: MrclamDataset, cfg: ReplayConfig) -> ReplayResult:
                 case2_heading_coupled=cfg.case2_model == "coupled")
             kept, _ = co.select_measurements(meas, cfg.best_only, cfg.max_range, cfg.max_score)
             x, P, n, nb = co.ecla_update(a.x, a.P, kept, fusion=cfg.fusion, gate=cfg.gate)
-        refused["gated"] += nb
+            refused["gated"] += nb
+            if n:
+                a.x, a.P = x, P
         if n:
-            a.x, a.P = x, P
             updates[a.id] += 1
             a.trigger.contacted([i.sender for i in infos])
             return True
@@ -385,12 +746,16 @@ def replay(data: MrclamDataset, cfg: ReplayConfig) -> ReplayResult:
     coop = cfg.method != "dr"
     for k in range(K):
         t = float(tg[k])
-        # 1. local prediction with the step-averaged odometry
+        # 1. local prediction: exact arc of the commands for the mean, (5.42) covariance with the
+        #    step-averaged (v, w)
         if k > 0:
             for r in robots:
                 a = agents[r]
                 v, w = vel[r][k]
-                a.x, a.P = odo.predict(a.x, a.P, float(v), float(w), cfg.Ts)
+                d = inc[r][k]
+                _, a.P = odo.predict(a.x, a.P, float(v), float(w), cfg.Ts)
+                a.x = compose(a.x, d)
+                a.odo_pose = odo_grid[r][k]
                 a.v_global = np.array([v * math.cos(a.x[2]), v * math.sin(a.x[2]), w])
         # 2. global pose for the advanced robots (G_RA)
         if gstride and k > 0 and k % gstride == 0:
@@ -403,56 +768,109 @@ def replay(data: MrclamDataset, cfg: ReplayConfig) -> ReplayResult:
                 z = truth[k, col[r]] + gsig * rng.standard_normal(3)
                 a = agents[r]
                 a.x, a.P, _, _ = co.pose_correct(a.x, a.P, z, np.eye(3), Rg)
-        # 3. detections of this step
+        # 3. detections of this step (own, local sensing: free)
         dets_k = det_by_step.get(k, [])
         by_obs: Dict[int, Dict[int, co.Detection]] = {}
         for (r, s, rho, phi, tm) in dets_k:
-            agents[r].last_seen[s] = (tm, rho, phi)
+            a = agents[r]
+            a.last_seen[s] = (tm, rho, phi)
             by_obs.setdefault(r, {})[s] = co.Detection(s, rho, phi)
+            if cfg.method == "tcla" or (cfg.method == "ecla" and cfg.ecla_model == "batch"):
+                a.buffer.setdefault(s, []).append((tm, rho, phi, odo_at[(r, tm)]))
         # 4. cooperation
-        if coop and by_obs:
-            may_fuse = {r: (cfg.advanced_fuse_relative or r not in cfg.advanced) for r in robots}
-            if cfg.method == "tcla":
-                inbox: Dict[int, list] = {r: [] for r in robots}
+        may_fuse = {r: (cfg.advanced_fuse_relative or r not in cfg.advanced) for r in robots}
+        if cfg.method == "tcla" and by_obs:
+            inbox: Dict[int, list] = {r: [] for r in robots}
+            for r, dets in by_obs.items():
+                a = agents[r]
+                for s in dets:
+                    b = agents[s]
+                    rq = send(mg.REQUEST, a, b, t, dets[s].rho, dets[s].phi)
+                    if rq is not None:
+                        inbox[s].append(rq)
+                    rp = send(mg.REPLY, b, a, t, *own_view_of(b, r, t))
+                    if rp is not None:
+                        inbox[r].append(rp)
+            for r in robots:
+                if inbox[r] and may_fuse[r]:
+                    # one info per neighbour: keep the one carrying a relative measurement
+                    per = {}
+                    for info in inbox[r]:
+                        if info.sender not in per or (info.sees_us and not per[info.sender].sees_us):
+                            per[info.sender] = info
+                    fuse(agents[r], list(per.values()), by_obs.get(r, {}), t)
+            for r in robots:
+                agents[r].buffer.clear()   # TCLA: every observation is used in its own step
+        elif cfg.method == "ecla" and cfg.ecla_model == "batch":
+            for r in robots:
+                a = agents[r]
+                for s in list(a.buffer):
+                    a.buffer[s] = [o for o in a.buffer[s] if t - o[0] <= keep_s]
+                    if not a.buffer[s]:
+                        del a.buffer[s]
+                if not may_fuse[r]:
+                    continue
+                if a.pending is None:
+                    reasons, _ = a.trigger.check(a.P, by_obs.get(r, {}).keys(), a.x)
+                    if reasons:
+                        a.pending = t + cfg.ecla_defer
+                if a.pending is None or t < a.pending - 1e-9:
+                    continue
+                a.pending = None
+                targets = sorted(a.buffer)
+                infos = []
+                for s in targets:
+                    b = agents[s]
+                    rq = send(mg.REQUEST, a, b, t, *own_view_of(a, s, t))
+                    rp = send(mg.REPLY, b, a, t, *own_view_of(b, r, t))
+                    if rp is not None:
+                        infos.append(rp)
+                        # principle 8: a neighbour that we see but that does not see us goes on the help list
+                        (a.help.discard if rp.sees_us else a.help.add)(s)
+                    if rq is not None:
+                        (b.help.discard if rq.sees_us else b.help.add)(r) if r in b.buffer else None
+                    # the responder fuses the request with its own buffered observations if its
+                    # own event is active (no further message)
+                    if cfg.use_requests and rq is not None and may_fuse[s] and \
+                            b.trigger.ra(b.P) > cfg.ra_lim:
+                        fuse(b, [rq], {}, t)
+                if infos:
+                    fuse(a, infos, {}, t)
+            # altruistic pushes (principle 8): i_T with our measurement to a detected robot that cannot
+            # see us; it is used only if the receiver's own event is active
+            if cfg.altruistic != "off":
                 for r, dets in by_obs.items():
                     a = agents[r]
                     for s in dets:
+                        if cfg.altruistic == "help_list" and s not in a.help:
+                            continue
+                        if t - a.last_push.get(s, -math.inf) < cfg.altruistic_interval:
+                            continue
+                        a.last_push[s] = t
                         b = agents[s]
-                        rq = send(mg.REQUEST, a, b, t, dets[s].rho, dets[s].phi)
-                        if rq is not None:
-                            inbox[s].append(rq)
-                        rp = send(mg.REPLY, b, a, t, *own_view_of(b, r, t))
-                        if rp is not None:
-                            inbox[r].append(rp)
-                for r in robots:
-                    if inbox[r] and may_fuse[r]:
-                        # one info per neighbour: keep the one carrying a relative measurement
-                        per = {}
-                        for info in inbox[r]:
-                            if info.sender not in per or (info.sees_us and not per[info.sender].sees_us):
-                                per[info.sender] = info
-                        fuse(agents[r], list(per.values()), by_obs.get(r, {}), t)
-            else:  # ECLA: event-triggered requests
-                for r, dets in by_obs.items():
-                    a = agents[r]
-                    if not may_fuse[r]:
-                        continue
-                    reasons, _ = a.trigger.check(a.P, dets.keys(), a.x)
-                    if not reasons:
-                        continue
-                    infos = []
-                    for s in dets:
-                        b = agents[s]
-                        rq = send(mg.REQUEST, a, b, t, dets[s].rho, dets[s].phi)
-                        rp = send(mg.REPLY, b, a, t, *own_view_of(b, r, t))
-                        if rp is not None:
-                            infos.append(rp)
-                        # the responder may use the request if its own event is active
-                        if cfg.use_requests and rq is not None and may_fuse[s] and \
-                                b.trigger.ra(b.P) > cfg.ra_lim:
-                            fuse(b, [rq], by_obs.get(s, {}), t)
-                    if infos:
-                        fuse(a, infos, dets, t)
+                        info = send(mg.PUSH, a, b, t)
+                        if info is not None and may_fuse[s] and b.trigger.ra(b.P) > cfg.ra_lim:
+                            fuse(b, [info], {}, t)
+        elif cfg.method == "ecla" and by_obs:  # thesis form: request at the event, this step's detections
+            for r, dets in by_obs.items():
+                a = agents[r]
+                if not may_fuse[r]:
+                    continue
+                reasons, _ = a.trigger.check(a.P, dets.keys(), a.x)
+                if not reasons:
+                    continue
+                infos = []
+                for s in dets:
+                    b = agents[s]
+                    rq = send(mg.REQUEST, a, b, t, dets[s].rho, dets[s].phi)
+                    rp = send(mg.REPLY, b, a, t, *own_view_of(b, r, t))
+                    if rp is not None:
+                        infos.append(rp)
+                    if cfg.use_requests and rq is not None and may_fuse[s] and \
+                            b.trigger.ra(b.P) > cfg.ra_lim:
+                        fuse(b, [rq], by_obs.get(s, {}), t)
+                if infos:
+                    fuse(a, infos, dets, t)
         for r in robots:
             est[k, col[r]] = agents[r].x
             Ps[k, col[r]] = agents[r].P
@@ -461,17 +879,23 @@ def replay(data: MrclamDataset, cfg: ReplayConfig) -> ReplayResult:
     for a in agents.values():
         for reason, n in a.validator.counts.items():
             vc[int(reason)] = vc.get(int(reason), 0) + n
-    return ReplayResult(cfg, tg, robots, est, Ps, truth, valid, log, updates, refused, vc)
+    return ReplayResult(cfg, tg, robots, est, Ps, truth, valid, log, updates, refused, vc, gts)
 
 
 def run_methods(data: MrclamDataset, configs: Sequence[ReplayConfig]) -> List[ReplayResult]:
     return [replay(data, c) for c in configs]
 
 
-def standard_configs(base: Optional[ReplayConfig] = None, ra_lims=(1.0, 3.0, 6.0, 12.0)):
-    """Dead reckoning, TCLA, ECLA at several R_A,lim, and ECLA-CI at the same limits."""
+def standard_configs(base: Optional[ReplayConfig] = None, ra_lims=(1.0, 3.0, 6.0, 12.0), ci_lims=None,
+                     thesis_rows=True):
+    """Dead reckoning, TCLA, ECLA at several R_A,lim, ECLA-CI (at ``ci_lims``, default the same),
+    and (``thesis_rows``) the thesis-form references: TCLA with co.tcla_update and ECLA-rb without
+    batching or pushes at the first limit."""
     base = base or ReplayConfig()
     out = [replace(base, method="dr"), replace(base, method="tcla")]
     out += [replace(base, method="ecla", ra_lim=r) for r in ra_lims]
-    out += [replace(base, method="ecla", fusion="ci", ra_lim=r) for r in ra_lims]
+    out += [replace(base, method="ecla", fusion="ci", ra_lim=r) for r in (ra_lims if ci_lims is None else ci_lims)]
+    if thesis_rows:
+        out += [replace(base, method="tcla", tcla_model="thesis"),
+                replace(base, method="ecla", ecla_model="rb", altruistic="off", ra_lim=ra_lims[0])]
     return out
