@@ -124,7 +124,7 @@ class CanInterface(LeafSystem):
     """
 
     def __init__(self, bus: can.BusABC | str | None = None, *, dbc=None, poll_period: float = 0.005,
-                 watchdog_timeout: float = 0.5, record: str | os.PathLike | None = None,
+                 watchdog_timeout: float = 0.3, record: str | os.PathLike | None = None,
                  replay: str | os.PathLike | None = None, keep_errors: int = 100, **bus_kwargs):
         super().__init__()
         self.dbc = load_dbc(dbc)

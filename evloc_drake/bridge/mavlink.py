@@ -207,7 +207,7 @@ class MavlinkInterface(LeafSystem):
 
     def __init__(self, url: str | None = None, *, source_system: int = 1,
                  source_component: int = mavlink.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY,
-                 poll_period: float = 0.005, watchdog_timeout: float = 0.5,
+                 poll_period: float = 0.005, watchdog_timeout: float = 0.3,
                  record: str | os.PathLike | None = None, replay: str | os.PathLike | None = None,
                  keep_errors: int = 100):
         super().__init__()
