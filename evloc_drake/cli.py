@@ -36,6 +36,16 @@ def diagram_path(name):
     raise ConfigError(f"diagram file {name!r} not found (looked in ., ./diagrams and the installed diagrams)")
 
 
+def _is_coop(path):
+    """A cooperative (group) diagram file carries ``kind: coop`` at its top level."""
+    import yaml
+    try:
+        raw = yaml.safe_load(Path(path).read_text()) or {}
+    except (OSError, yaml.YAMLError):
+        return False
+    return isinstance(raw, dict) and raw.get("kind") == "coop"
+
+
 def _run_one(args):
     label, scenario, progress = args
     from evloc_drake.scenarios.builder import run_scenario
@@ -65,7 +75,11 @@ def _jobs(n):
 def cmd_run(ns):
     from evloc_drake.analysis import metrics, plots
     from evloc_drake.scenarios.config import load_experiment, variant_scenarios
-    exp = load_experiment(diagram_path(ns.file))
+    path = diagram_path(ns.file)
+    if _is_coop(path):
+        from evloc_drake.scenarios.coop import run_coop_file
+        return run_coop_file(path, ns.set, ns.out, ns.jobs)
+    exp = load_experiment(path)
     runs = variant_scenarios(exp, ns.set)
     out = Path(ns.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -114,7 +128,11 @@ def sweep_runs(exp, param, values, seeds, extra=None):
 def cmd_sweep(ns):
     from evloc_drake.analysis import metrics, plots
     from evloc_drake.scenarios.config import load_experiment
-    exp = load_experiment(diagram_path(ns.file))
+    path = diagram_path(ns.file)
+    if _is_coop(path):
+        from evloc_drake.scenarios.coop import sweep_coop_file
+        return sweep_coop_file(path, ns.param, ns.values, ns.seeds, ns.set, ns.out, ns.jobs, ns.scheduler)
+    exp = load_experiment(path)
     param = ns.param or exp.sweep.param
     values = ns.values or exp.sweep.values
     seeds = ns.seeds or exp.sweep.seeds
