@@ -11,8 +11,6 @@ import argparse
 import json
 import os
 import sys
-import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -53,23 +51,13 @@ def _run_one(args):
 
 
 def _map(fn, items, jobs, label=lambda item: str(item[0])):
-    """Run ``fn`` over ``items`` in ``jobs`` processes, reporting each finished run on stderr."""
-    if jobs <= 1 or len(items) <= 1:
-        return [fn(i) for i in items]
-    t0 = time.perf_counter()
-    out = [None] * len(items)
-    with ProcessPoolExecutor(max_workers=jobs) as ex:
-        futures = {ex.submit(fn, item): i for i, item in enumerate(items)}
-        for done, fut in enumerate(as_completed(futures), 1):
-            i = futures[fut]
-            out[i] = fut.result()
-            print(f"[{done}/{len(items)}] {label(items[i])} done after {time.perf_counter() - t0:.1f} s",
-                  file=sys.stderr)
-    return out
+    from evloc_drake.scenarios.parallel import run_all
+    return run_all(fn, items, jobs, label=label)
 
 
 def _jobs(n):
-    return max(1, n if n else min(os.cpu_count() or 1, 2))
+    from evloc_drake.scenarios.parallel import default_jobs
+    return default_jobs(n)
 
 
 def cmd_run(ns):
@@ -141,13 +129,8 @@ def cmd_sweep(ns):
         raise ConfigError("sweep needs --param and --values (or a sweep: section in the diagram file)")
     items = sweep_runs(exp, param, values, seeds, ns.set)
     print(f"sweep {param} over {len(values)} values x {seeds} seeds = {len(items)} runs", file=sys.stderr)
-    if ns.scheduler:
-        from dask.distributed import Client
-        client = Client(ns.scheduler)
-        results = client.gather(client.map(_sweep_point, items, pure=False))
-    else:
-        results = _map(_sweep_point, items, _jobs(ns.jobs),
-                       label=lambda item: f"{item[0]} seed {item[1].seed}")
+    from evloc_drake.scenarios.parallel import run_all
+    results = run_all(_sweep_point, items, ns.jobs, ns.scheduler, label=lambda item: f"{item[0]} seed {item[1].seed}")
     table = sweep_table(values, seeds, results, param)
     print(table["text"])
     out = Path(ns.out)

@@ -271,18 +271,22 @@ def apply_overrides(scenario: Scenario, assignments) -> Scenario:
         leaf = parts[-1]
         if not dataclasses.is_dataclass(target) or leaf not in {f.name for f in dataclasses.fields(target)}:
             raise ConfigError(f"{key} is not a known field")
-        value = _parse_value(text)
-        tp = typing.get_type_hints(type(target))[leaf]
-        if tp is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if typing.get_origin(tp) in (list, List):
-            if not isinstance(value, list):
-                raise _type_error(key, value, tp)
-            value = [float(v) if isinstance(v, int) else v for v in value]
-        elif not _scalar_ok(value, tp):
-            raise _type_error(key, value, tp)
-        setattr(target, leaf, value)
+        setattr(target, leaf, coerce_override(key, text, typing.get_type_hints(type(target))[leaf]))
     return validate(sc)
+
+
+def coerce_override(key, text, tp):
+    """Parse the YAML scalar or list ``text`` of override ``key`` and check it against type ``tp``."""
+    value = _parse_value(text)
+    if tp is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if typing.get_origin(tp) in (list, List):
+        if not isinstance(value, list):
+            raise _type_error(key, value, tp)
+        return [float(v) if isinstance(v, int) else v for v in value]
+    if not _scalar_ok(value, tp):
+        raise _type_error(key, value, tp)
+    return value
 
 
 def load_experiment(path) -> Experiment:

@@ -40,7 +40,8 @@ import numpy as np
 import yaml
 from pydrake.common.yaml import yaml_load_typed
 
-from evloc_drake.scenarios.config import (ConfigError, SweepConfig, Variant, _check_types, _parse_value,
+from evloc_drake.scenarios.parallel import default_jobs, run_all
+from evloc_drake.scenarios.config import (ConfigError, SweepConfig, Variant, _check_types, coerce_override, _parse_value,
                                           _scalar_ok, _type_error)
 
 # ---------------------------------------------------------------------------------------------------
@@ -272,17 +273,7 @@ def apply_coop_overrides(sc: CoopScenario, assignments) -> CoopScenario:
         leaf, idx = _resolve(target, parts[-1], key)
         if idx is not None:
             raise ConfigError(f"{key}: cannot assign a whole list item; set one of its fields")
-        value = _parse_value(text)
-        tp = typing.get_type_hints(type(target))[leaf]
-        if tp is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if typing.get_origin(tp) in (list, List):
-            if not isinstance(value, list):
-                raise _type_error(key, value, tp)
-            value = [float(v) if isinstance(v, int) else v for v in value]
-        elif not _scalar_ok(value, tp):
-            raise _type_error(key, value, tp)
-        setattr(target, leaf, value)
+        setattr(target, leaf, coerce_override(key, text, typing.get_type_hints(type(target))[leaf]))
     return validate_coop(sc)
 
 
@@ -670,16 +661,7 @@ def _run_item(args):
 
 
 def _map(items, jobs):
-    if jobs <= 1 or len(items) <= 1:
-        return [_run_item(i) for i in items]
-    from concurrent.futures import ProcessPoolExecutor
-    with ProcessPoolExecutor(max_workers=jobs) as ex:
-        return list(ex.map(_run_item, items))
-
-
-def _jobs(n):
-    import os
-    return max(1, n if n else min(os.cpu_count() or 1, 2))
+    return run_all(_run_item, items, jobs, label=lambda item: str(item[0]))
 
 
 def run_coop_file(path, overrides=None, out_dir="out", jobs=0) -> int:
@@ -688,7 +670,7 @@ def run_coop_file(path, overrides=None, out_dir="out", jobs=0) -> int:
     runs = coop_variants(exp, overrides)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = _jobs(jobs)
+    jobs = default_jobs(jobs)
     print(f"{exp.title or exp.scenario.name}: {len(runs)} run(s) of {runs[0][1].duration:g} s, "
           f"{len(runs[0][1].robots)} robots, {jobs} process(es)", file=sys.stderr)
     results = _map(runs, jobs)
@@ -771,32 +753,7 @@ def sweep_coop_file(path, param=None, values=None, seeds=None, overrides=None, o
         raise ConfigError("sweep needs --param and --values (or a sweep: section in the diagram file)")
     items = sweep_items(exp, param, values, seeds, overrides)
     print(f"coop sweep {param} over {len(values)} values x {seeds} seeds = {len(items)} runs", file=sys.stderr)
-    if scheduler:
-        try:
-            from dask.distributed import Client
-        except ImportError:
-            raise RuntimeError("--scheduler needs dask.distributed (pip install 'dask[distributed]'); "
-                               "run without --scheduler to use local processes") from None
-        client = Client(scheduler)
-        try:
-            rows = client.gather(client.map(_sweep_item, items, pure=False))
-        finally:
-            client.close()
-    else:
-        jobs = _jobs(jobs)
-        if jobs <= 1:
-            rows = []
-            for i, it in enumerate(items, 1):
-                rows.append(_sweep_item(it))
-                sys.stderr.write(f"\r{i}/{len(items)} runs done")
-        else:
-            from concurrent.futures import ProcessPoolExecutor
-            rows = []
-            with ProcessPoolExecutor(max_workers=jobs) as ex:
-                for i, res in enumerate(ex.map(_sweep_item, items), 1):
-                    rows.append(res)
-                    sys.stderr.write(f"\r{i}/{len(items)} runs done")
-        sys.stderr.write("\n")
+    rows = run_all(_sweep_item, items, jobs, scheduler, label=lambda item: str(item[0]))
     table = sweep_table(param, values, seeds, rows)
     print(exp.title)
     print(table["text"])
