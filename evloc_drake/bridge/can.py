@@ -42,6 +42,7 @@ from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 from evloc_drake.bridge.clock import timed
 from evloc_drake.models import differential as _diff
 from evloc_drake.models import sensors as _sensors
+from evloc_drake.bridge._replay import TimedQueues
 from evloc_drake.models.params import TS, DifferentialParams
 from evloc_drake.systems.link import REPLY_FIELDS
 
@@ -147,7 +148,7 @@ class CanInterface(LeafSystem):
         if replay is not None:
             if bus is not None:
                 raise ValueError("give either a bus or replay=, not both")
-            self._replay = _CanReplay(replay)
+            self._replay = _can_replay(replay)
         else:
             self.bus = open_bus(bus, **bus_kwargs) if isinstance(bus, str) else bus
             if self.bus is None:
@@ -206,7 +207,7 @@ class CanInterface(LeafSystem):
     def take(self, box: queue.SimpleQueue, frame_id: int, t: float) -> list:
         """Frames for ``frame_id`` consumed at simulated time ``t`` (recorded when recording)."""
         if self._replay is not None:
-            return self._replay.take(frame_id, t)
+            return self._replay.take((frame_id,), t)
         out = []
         while True:
             try:
@@ -244,7 +245,8 @@ class CanInterface(LeafSystem):
         t = context.get_time()
         x = context.get_discrete_state(self._xi).get_value().copy()
         if self._replay is not None:
-            n_rx, n_unknown = self._replay.counts(t, self._inboxes)
+            ids = self._replay.keys_until(t)
+            n_rx, n_unknown = len(ids), sum(1 for i in ids if i not in self._inboxes)
         else:
             n_rx, n_unknown = self._n_rx, self._n_unknown
             while True:
@@ -298,36 +300,10 @@ class CanInterface(LeafSystem):
             self._writer = None
 
 
-class _CanReplay:
-    """Frames of a recording, by id, handed out at the poll times they were consumed live."""
-
-    EPS = 1e-5
-
-    def __init__(self, path):
-        self._by_id: dict[int, collections.deque] = collections.defaultdict(collections.deque)
-        times = []
-        ids = []
-        for m in can.LogReader(str(path)):
-            if not m.is_rx or m.arbitration_id == LOG_MARKER_ID or m.is_error_frame:
-                continue
-            self._by_id[m.arbitration_id].append(m)
-            times.append(m.timestamp)
-            ids.append(m.arbitration_id)
-        order = np.argsort(times, kind="stable")
-        self._t = np.asarray(times, float)[order]
-        self._ids = np.asarray(ids, int)[order]
-
-    def take(self, frame_id: int, t: float) -> list:
-        d = self._by_id.get(frame_id)
-        out = []
-        while d and d[0].timestamp <= t + self.EPS:
-            out.append(d.popleft())
-        return out
-
-    def counts(self, t: float, inboxes) -> tuple[int, int]:
-        n = int(np.searchsorted(self._t, t + self.EPS, side="right"))
-        known = np.isin(self._ids[:n], np.fromiter(inboxes.keys(), int, len(inboxes)))
-        return n, int(n - known.sum())
+def _can_replay(path) -> TimedQueues:
+    """Received frames of a recording, by arbitration id (markers and error frames left out)."""
+    return TimedQueues((m.timestamp, m.arbitration_id, m) for m in can.LogReader(str(path))
+                       if m.is_rx and m.arbitration_id != LOG_MARKER_ID and not m.is_error_frame)
 
 
 def _keep(context, state) -> None:

@@ -35,6 +35,7 @@ from pydrake.common.value import Value  # noqa: E402
 from pydrake.systems.framework import EventStatus, LeafSystem  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
+from evloc_drake.bridge._replay import TimedQueues  # noqa: E402
 from evloc_drake.bridge.clock import timed  # noqa: E402
 from evloc_drake.models.params import TS  # noqa: E402
 from evloc_drake.systems.link import REPLY_FIELDS  # noqa: E402
@@ -223,7 +224,7 @@ class MavlinkInterface(LeafSystem):
         self.conn = None
         self._log = None
         if replay is not None:
-            self._replay = _TlogReplay(replay)
+            self._replay = _tlog_replay(replay)
             self._mav = mavlink.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         else:
             self.conn = mavutil.mavlink_connection(_check_url(url), source_system=source_system,
@@ -387,42 +388,22 @@ class MavlinkInterface(LeafSystem):
             self._log = None
 
 
-class _TlogReplay:
-    """Messages of a tlog written by :class:`MavlinkInterface`, at the poll times they were used."""
-
-    EPS = 1e-5
-
-    def __init__(self, path):
-        conn = mavutil.mavlink_connection(str(path), robust_parsing=True)
-        msgs = []
-        t0 = None
-        while True:
-            m = conn.recv_msg()
-            if m is None:
-                break
-            if m.get_type() == "BAD_DATA":
-                continue
-            if t0 is None:
-                t0 = m._timestamp       # the marker heartbeat at t = 0
-                continue
-            msgs.append((round(m._timestamp - t0, 6), m))
-        conn.close()
-        self._by_type: dict[str, collections.deque] = collections.defaultdict(collections.deque)
-        for t, m in msgs:
-            self._by_type[m.get_type()].append((t, m))
-        self._t = np.array([t for t, _ in msgs])
-
-    def take(self, kinds, t):
-        out = []
-        for k in kinds:
-            d = self._by_type.get(k)
-            while d and d[0][0] <= t + self.EPS:
-                out.append(d.popleft())
-        out.sort(key=lambda tm: tm[0])
-        return [m for _, m in out]
-
-    def count(self, t) -> int:
-        return int(np.searchsorted(self._t, t + self.EPS, side="right"))
+def _tlog_replay(path) -> TimedQueues:
+    """Messages of a tlog written by :class:`MavlinkInterface`, by type, timed from its marker heartbeat."""
+    conn = mavutil.mavlink_connection(str(path), robust_parsing=True)
+    entries, t0 = [], None
+    while True:
+        m = conn.recv_msg()
+        if m is None:
+            break
+        if m.get_type() == "BAD_DATA":
+            continue
+        if t0 is None:
+            t0 = m._timestamp       # the marker heartbeat at t = 0
+            continue
+        entries.append((round(m._timestamp - t0, 6), m.get_type(), m))
+    conn.close()
+    return TimedQueues(entries)
 
 
 # ------------------------------------------------------------------------------------------
