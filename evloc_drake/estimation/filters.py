@@ -628,7 +628,18 @@ class FullUKF(_Kernel):
 # ============================================================================ cascaded models
 
 
-class CascadeModelsEKF(_Kernel):
+class _PoseOnlyGlobal(_Kernel):
+    """Global stage on the pose alone, ``K_p = P_p (P_p + R_p)^-1`` with H_p = I (5.43)/(5.45):
+    the models-in-cascade filters and the baselines keep no pose-velocity cross-covariance."""
+
+    def global_correct(self, x, P, z_p, R_p=None):
+        z, R = self._check_zp(x, z_p, R_p)
+        if z is None:
+            return x, P
+        return _pose_only_correct(x, P, z, R, False)
+
+
+class CascadeModelsEKF(_PoseOnlyGlobal):
     """Algorithm 7 (cascade filter with cascaded models, (5.38)-(5.44), L10147-10290);
     event-based: Algorithm 11.
 
@@ -684,15 +695,9 @@ class CascadeModelsEKF(_Kernel):
         Pn[3:, 3:] = Pv
         return xn, Pn
 
-    def global_correct(self, x, P, z_p, R_p=None):
-        """(5.43): ``K_p = P_p (P_p + R_p)^-1``, pose and P_p only."""
-        z, R = self._check_zp(x, z_p, R_p)
-        if z is None:
-            return x, P
-        return _pose_only_correct(x, P, z, R, False)
 
 
-class CascadeModelsKF(_Kernel):
+class CascadeModelsKF(_PoseOnlyGlobal):
     """Algorithm 8 (KF cascade with cascaded models, (5.45), L10291-10410); event-based:
     Algorithm 12 (the NXT filter). KF2s4m (differential, (3.23)) and KF2e4m (Ackermann no
     slip, (3.52), pose by (3.11) with v = vx).
@@ -831,12 +836,6 @@ class CascadeModelsKF(_Kernel):
                        (0.0, 0.0, 0.0, b, d)))
         return xn, Pn
 
-    def global_correct(self, x, P, z_p, R_p=None):
-        """(5.45) global stage: ``K_p = P_p (P_p + R_p)^-1``, pose and P_p only."""
-        z, R = self._check_zp(x, z_p, R_p)
-        if z is None:
-            return x, P
-        return _pose_only_correct(x, P, z, R, False)
 
 
 # ============================================================================ baselines
@@ -867,7 +866,7 @@ class EncoderKF(CascadeModelsKF):
         return x, P
 
 
-class EncoderOdometry(_Kernel):
+class EncoderOdometry(_PoseOnlyGlobal):
     """Baseline odometry (Table 9.2): z_enc = [v_L, v_R] -> (v, w) by (3.13), pose by the
     Euler model (3.12). x = [x, y, theta, v, w]; P_p is propagated with the measured-speed
     covariance (``A_p P_p A_p^T + A_pv R_vw A_pv^T + Q_p``) so an event / global correction
@@ -914,18 +913,13 @@ class EncoderOdometry(_Kernel):
         vL, vR = float(z_v[0]), float(z_v[1])
         return 0.5 * (vL + vR), (vR - vL) / self.track
 
-    def global_correct(self, x, P, z_p, R_p=None):
-        z, R = self._check_zp(x, z_p, R_p)
-        if z is None:
-            return x, P
-        return _pose_only_correct(x, P, z, R, False)
 
 
 class AckermannOdometry(EncoderOdometry):
     """Ackermann baseline odometry: z_enc = [vx_enc, phi_enc, w_front_enc] (rear encoder speed,
     steering angle from the integrated front encoder, L13221-13229) -> v = vx,
-    w = vx tan(phi) / l (3.39); pose by (3.12). The wheel-speed covariance R_v (2x2 over
-    [vx, phi]) is mapped to (v, w) at the current steering angle."""
+    w = vx tan(phi) / l (3.39); pose by (3.12). R_v is the rear wheel-speed variance, mapped to
+    (v, w) as the differential baseline maps it through (3.13)."""
 
     def __init__(self, model="ackermann_noslip", Q=None, R_v=None, R_p=None, P0=None,
                  params=None, Ts: float = TS):
