@@ -13,6 +13,8 @@ All outputs are state output ports, so reading them costs no Python callback.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from pydrake.systems.framework import LeafSystem
 
@@ -26,7 +28,8 @@ SI = {name: i for i, name in enumerate(STATS_FIELDS)}
 
 
 def _finite(v):
-    return bool(np.all(np.isfinite(v)))
+    """All entries finite (a NaN or inf makes the dot product non-finite; ~10x cheaper than isfinite.all)."""
+    return math.isfinite(float(v.dot(v))) if v.ndim == 1 else bool(np.all(np.isfinite(v)))
 
 
 class LocalizationFilter(LeafSystem):
