@@ -286,3 +286,33 @@ def test_innovation_gate_refuses_outliers_in_every_update():
     assert st == co.REFUSED_GATE and x1 is x
     _, _, n, nb = co.ecla_rb_update(x, P, [info], {2: co.Detection(2, 3.0, 0.0)}, 1e-3, 1e-4, gate=4.0)
     assert (n, nb) == (0, 1)
+
+
+def test_tcla_iterated_update_is_consistent_where_the_single_ekf_step_is_not():
+    # one G_RL robot with a 0.5 m prior meets an advanced neighbour (P = 0) 1.4 m away: the single EKF
+    # step linearises (7.1) at the prior mean and comes out grossly overconfident; relinearising
+    # (iterations > 1) brings the mean NEES back to the state dimension (3)
+    rng = np.random.default_rng(0)
+    sr, sp = 0.05, 0.02
+    x_true = np.array([5.0, 5.0, 0.3])
+    p2 = np.array([6.0, 6.0, -0.5])
+    P0 = np.diag([0.25, 0.25, 0.05])
+    r12, f12 = rel.range_bearing(x_true, p2)
+    r21, f21 = rel.range_bearing(p2, x_true)
+    out = {1: [], 5: []}
+    for _ in range(300):
+        x = x_true + rng.multivariate_normal(np.zeros(3), P0)
+        info = co.NeighbourInfo(1, p2, np.zeros((3, 3)), rho_nb=r21 + sr * rng.normal(),
+                                phi_nb=f21 + sp * rng.normal())
+        det = {1: co.Detection(1, r12 + sr * rng.normal(), f12 + sp * rng.normal())}
+        for it in out:
+            xn, Pn, st, n = co.tcla_update(x, P0, [info], det, sr ** 2, sp ** 2, iterations=it)
+            assert st == co.OK and n == 4
+            out[it].append(co.nees(co.pose_error(xn, x_true), Pn))
+    assert np.mean(out[1]) > 50.0            # the thesis EKF step: ~190x too confident
+    assert np.mean(out[5]) < 3.0 * 1.3       # 300 runs: chi2(900)/300 is 3 +- 0.25
+    # iterations=1 is exactly the single EKF step
+    xa, Pa, _, _ = co.tcla_update(x, P0, [info], det, sr ** 2, sp ** 2)
+    xb, Pb, _, _ = co.tcla_update(x, P0, [info], det, sr ** 2, sp ** 2, iterations=1)
+    np.testing.assert_array_equal(xa, xb)
+    np.testing.assert_array_equal(Pa, Pb)

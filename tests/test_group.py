@@ -216,6 +216,58 @@ def test_config_errors_name_field_value_and_range():
         coop.apply_coop_overrides(_coop5(), ["robots[9].speed=0.1"])
 
 
+# --- time alignment of the neighbour's measurement (TCLA/ECLA Cases 1 and 3) ----------------------------
+
+def test_neighbour_measurement_is_referred_to_the_receive_time():
+    from evloc_drake.models import relative as rel
+    from evloc_drake.systems.group import align_neighbour_measurement
+    dt = 0.05
+    p1 = np.array([5.0, 5.0, 0.2])
+    p2 = np.array([5.6, 5.9, 3.0])
+    v1 = np.array([0.15 * math.cos(0.2), 0.15 * math.sin(0.2), 0.1])      # global velocities
+    v2 = np.array([0.14 * math.cos(3.0), 0.14 * math.sin(3.0), -0.2])
+    r21, f21 = rel.range_bearing(p2, p1)                                  # measured at the stamp
+    info = co.NeighbourInfo(1, p2.copy(), np.zeros((3, 3)), rho_nb=float(r21), phi_nb=float(f21),
+                            v_global=v2, stamp=10.0)
+    align_neighbour_measurement(info, v1, 10.0 + dt)
+    r_t, f_t = rel.range_bearing(p2 + v2 * dt, p1 + v1 * dt)               # geometry at the receive time
+    assert info.rho_nb == pytest.approx(float(r_t), abs=1e-12)
+    assert info.phi_nb == pytest.approx(float(f_t), abs=1e-12)
+    # what it corrects: the raw t_k measurement against t_{k+1} poses is off by (v1 - v2) dt
+    assert abs(float(r21) - float(r_t)) + float(r_t) * abs(float(rel.wrap(f21 - f_t))) > 0.01
+    # a message without M_R,r, or already at the receive time, is left alone
+    info2 = co.NeighbourInfo(1, p2.copy(), np.zeros((3, 3)), v_global=v2, stamp=10.0)
+    align_neighbour_measurement(info2, v1, 10.05)
+    assert math.isnan(info2.rho_nb)
+
+
+def _passing_pair(seed):
+    sc = coop.CoopScenario(name="pass", duration=30.0, seed=seed, arena=10.0, detection_range=1.5, log_period=0.05,
+                           behaviour=coop.CoopBehaviour(kind="linear", speed=0.15),
+                           robots=[coop.CoopRobot(x0=[2.0, 5.0, 0.0], goal=[8.0, 5.0], advanced=True),
+                                   coop.CoopRobot(x0=[8.0, 5.8, 3.14159], goal=[2.0, 5.8])])
+    sc.coop.method = "tcla"
+    return sc
+
+
+def test_tcla_is_unbiased_and_consistent_while_two_robots_pass_each_other():
+    # R2 (well localised, P0 small, so no linearisation effect) passes the advanced R1 in the opposite
+    # direction at 0.3 m/s closing speed.  Before the neighbour's measurement was referred to the receive
+    # time, R2's along-track error during the contact had a bias of +12..16 mm on every seed and the mean
+    # position NEES was 3.7 (2 = consistent); now the bias is < 4 mm and the NEES 1.7.
+    nees, bias = [], []
+    for seed in (1, 2, 3, 4):
+        r = coop.run_coop(_passing_pair(seed))
+        d = np.hypot(*(r.truth[:, 0, :2] - r.truth[:, 1, :2]).T)
+        k = d < 1.4
+        e = r.est[k, 1, :2] - r.truth[k, 1, :2]
+        P = r.P[k, 1, :2, :2]
+        nees.append(np.einsum("ki,kij,kj->k", e, np.linalg.inv(P), e).mean())
+        bias.append(e[:, 0].mean())
+    assert max(abs(b) for b in bias) < 0.006
+    assert np.mean(nees) < 2.5
+
+
 # --- short coop5 run -----------------------------------------------------------------------------------
 
 def test_short_coop5_ecla_sends_far_fewer_messages_than_tcla_and_stays_bounded():
@@ -229,3 +281,16 @@ def test_short_coop5_ecla_sends_far_fewer_messages_than_tcla_and_stays_bounded()
     assert e.group()["Px"] < 5.0 * t.group()["Px"]
     text = coop.format_coop_table([t, e])
     assert "G_R" in text and "TCLA" in text
+
+
+def test_coop5_full_run_meets_the_message_target_and_every_robot_stays_bounded():
+    # the whole 20-min diagram (~25 s): shorter runs are not an honest check of boundedness here (in the
+    # first ~10 min R3's covariance is still settling into the cycle: a 10-min run gives a ratio of 2.3).
+    # ECLA at 3.73 uses <= 3 % of TCLA's messages with group P_x <= 3x TCLA's, and no robot's mean
+    # trace(P_xy) over the last quarter exceeds 1.5x that over the second quarter, for TCLA and ECLA.
+    t = coop.run_coop(_coop5(["coop.method=tcla"]), label="TCLA")
+    e = coop.run_coop(_coop5(["coop.method=ecla", "coop.ra_lim=3.73"]), label="ECLA")
+    assert e.total_messages <= 0.03 * t.total_messages
+    assert e.group()["Px"] <= 3.0 * t.group()["Px"]
+    for r in (t, e):
+        assert r.group()["max_quarter_ratio"] <= 1.5, (r.label, r.quarter_ratio())

@@ -264,12 +264,16 @@ def tcla_rows(pose1, infos: Sequence[NeighbourInfo], detections: dict, var_rho, 
 
 
 def tcla_update(x, P, infos: Sequence[NeighbourInfo], detections: dict, var_rho, var_phi,
-                idx=POSE, var_rho_nb=None, var_phi_nb=None, gate=math.inf):
+                idx=POSE, var_rho_nb=None, var_phi_nb=None, gate=math.inf, iterations=1):
     """Alg. 13 cooperative correction: one stacked EKF update of the whole state.
 
     The dimension of z, H, R follows N_D (here the number of rows available).  ``gate`` is a bound
-    on nu^T S^-1 nu per row (the whole stacked update is refused above ``gate * m``).  Returns
-    ``(x, P, status, n_rows)``.
+    on nu^T S^-1 nu per row (the whole stacked update is refused above ``gate * m``).
+    ``iterations`` > 1 (beyond the thesis): iterated EKF, h and H relinearised at the updated pose
+    (Gauss-Newton, ``x_{i+1} = x_0 + K_i (z - h(x_i) - H_i (x_0 - x_i))``).  The single EKF step
+    linearises (7.1) at the prior estimate; with a prior of 0.5 m std at a 1.4 m range its NEES after one
+    update is ~190x too large (tests/test_cooperative.py), which is the regime of a G_RL robot meeting a
+    neighbour after a long gap.  Returns ``(x, P, status, n_rows)``.
     """
     idx = list(idx)
     if not infos:
@@ -277,31 +281,37 @@ def tcla_update(x, P, infos: Sequence[NeighbourInfo], detections: dict, var_rho,
     for info in infos:
         if not _finite(info.pose, info.P):
             return x, P, REFUSED_NAN, 0
-    rows = tcla_rows(x[idx], infos, detections, var_rho, var_phi, var_rho_nb, var_phi_nb)
-    if rows is None:
-        return x, P, REFUSED_NONE, 0
-    z, h, H1, R, brows = rows
-    if not _finite(z, R):
-        return x, P, REFUSED_NAN, 0
-    nu = z - h
-    nu[brows] = rel.wrap(nu[brows])
-    H = np.zeros((len(z), x.shape[0]))
-    H[:, idx] = H1
-    HP = H @ P
-    S = HP @ H.T + R
-    S = 0.5 * (S + S.T)
-    try:
-        L = np.linalg.cholesky(S)
-    except np.linalg.LinAlgError:
-        return x, P, REFUSED_SINGULAR, 0
-    wv = np.linalg.solve(L, nu)
-    if float(wv @ wv) > gate * len(z):
-        return x, P, REFUSED_GATE, 0
-    Kt = np.linalg.solve(S, HP)
-    x = x + Kt.T @ nu
-    x[idx[2]] = float(rel.wrap(x[idx[2]]))
+    x0 = x
+    xi = x
+    for it in range(max(1, int(iterations))):
+        rows = tcla_rows(xi[idx], infos, detections, var_rho, var_phi, var_rho_nb, var_phi_nb)
+        if rows is None:
+            return x0, P, REFUSED_NONE, 0
+        z, h, H1, R, brows = rows
+        if not _finite(z, R, h, H1):
+            return x0, P, REFUSED_NAN, 0
+        H = np.zeros((len(z), x.shape[0]))
+        H[:, idx] = H1
+        dx = x0 - xi
+        dx[idx[2]] = float(rel.wrap(dx[idx[2]]))
+        nu = z - h - H @ dx
+        nu[brows] = rel.wrap(nu[brows])
+        HP = H @ P
+        S = HP @ H.T + R
+        S = 0.5 * (S + S.T)
+        try:
+            L = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:
+            return x0, P, REFUSED_SINGULAR, 0
+        if it == 0:
+            wv = np.linalg.solve(L, nu)
+            if float(wv @ wv) > gate * len(z):
+                return x0, P, REFUSED_GATE, 0
+        Kt = np.linalg.solve(S, HP)
+        xi = x0 + Kt.T @ nu
+        xi[idx[2]] = float(rel.wrap(xi[idx[2]]))
     P = P - Kt.T @ HP
-    return x, 0.5 * (P + P.T), OK, len(z)
+    return xi, 0.5 * (P + P.T), OK, len(z)
 
 
 # ---------------------------------------------------------------------------------------------------

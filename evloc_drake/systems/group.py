@@ -119,6 +119,7 @@ class GroupSpec:
     nd_min: int = 0
     covariance_model: str = "consistent"
     gate: float = math.inf
+    tcla_iterations: int = 1               # iterated EKF for the TCLA stacked update (1 = thesis EKF)
     faults: List[tuple] = field(default_factory=list)   # (t, kind, robot, peer)
 
     @property
@@ -265,6 +266,32 @@ def _copy_trigger(t: co.CooperativeTrigger) -> co.CooperativeTrigger:
     return c
 
 
+def align_neighbour_measurement(info: co.NeighbourInfo, v_own, t) -> None:
+    """Refer the neighbour's range/bearing of us (M_R,r, measured at ``info.stamp``) to ``t``, in place.
+
+    The message stamped t_k arrives at t_{k+1}; its pose is shifted to t_{k+1} with the sender's global
+    velocities (:func:`~evloc_drake.estimation.cooperative.time_align`), but its measurement of us was
+    taken at t_k, when we were where our estimate at t_k puts us.  Used as is, the (7.1) rows / z_r of
+    Cases 1 and 3 compare a t_k measurement with t_{k+1} poses: a bias of (v_own - v_nb) dt (15 mm at the
+    0.29 m/s closing speed of coop5, 0.7 sigma_phi in bearing at 1 m), fused 20 times a second by TCLA.
+    Here the relative vector ``d = rho (cos, sin)(theta_2 + phi_21)`` (us minus the neighbour, at t_k) is
+    moved by ``(v_own - v_nb) dt`` -- ``v_own`` is the rate of our own last prediction, so the shift is
+    exactly the one our estimate made -- and re-expressed in the neighbour's heading at ``t``.
+    """
+    if not info.sees_us:
+        return
+    dt = float(t - info.stamp)
+    if dt == 0.0:
+        return
+    th2 = float(info.pose[2])
+    vn = np.asarray(info.v_global, dtype=float)
+    ang = th2 + info.phi_nb
+    dx = info.rho_nb * math.cos(ang) + (float(v_own[0]) - vn[0]) * dt
+    dy = info.rho_nb * math.sin(ang) + (float(v_own[1]) - vn[1]) * dt
+    info.rho_nb = math.hypot(dx, dy)
+    info.phi_nb = float(gm.wrap(math.atan2(dy, dx) - (th2 + vn[2] * dt)))
+
+
 class _Agents:
     """Abstract state of CooperativeEstimators: every robot's filter and agent (copied cheaply)."""
 
@@ -282,6 +309,7 @@ class _Agents:
         self.last_request = np.full(N, -np.inf)
         self.help = np.zeros((N, N), dtype=bool)
         self.last_push = np.full((N, N), -np.inf)
+        self.vprev = np.zeros((N, 3))   # own pose change per second of the last prediction (t_{k-1} -> t_k)
         self.stats = np.zeros((N, len(STAT_FIELDS)))
         ids = list(range(N))
         self.validators = [mg.MessageValidator(i, ids, detection_range=dict(enumerate(spec.detection_range)),
@@ -305,7 +333,8 @@ class _Agents:
         return c
 
     def own(self):
-        for name in ("x", "P", "seq", "waiting", "deadline", "last_request", "help", "last_push", "stats"):
+        for name in ("x", "P", "seq", "waiting", "deadline", "last_request", "help", "last_push", "stats",
+                     "vprev"):
             setattr(self, name, getattr(self, name).copy())
         self.expected = list(self.expected)
         self.validators = list(self.validators)
@@ -390,12 +419,14 @@ class CooperativeEstimators(LeafSystem):
                 per[info.sender] = info
         infos = []
         for info in per.values():
+            align_neighbour_measurement(info, S.vprev[r], t)
             info.pose = co.time_align(info, t)
             infos.append(info)
         dets = {int(j): co.Detection(int(j), float(rho[r, j]), float(phi[r, j])) for j in np.nonzero(valid[r])[0]}
         x, P = S.x[r], S.P[r]
         if sp.method == "tcla":
-            xn, Pn, st, n = co.tcla_update(x, P, infos, dets, self._var_rho, self._var_phi, gate=sp.gate)
+            xn, Pn, st, n = co.tcla_update(x, P, infos, dets, self._var_rho, self._var_phi, gate=sp.gate,
+                                              iterations=sp.tcla_iterations)
             ok = st == co.OK
             if st == co.REFUSED_GATE:
                 S.stats[r, _S["gated"]] += 1
@@ -531,6 +562,8 @@ class CooperativeEstimators(LeafSystem):
             x[adv, 1] = Xt[adv, 1] + Ts * Xt[adv, 3] * np.sin(mid)
             x[adv, 2] = gm.wrap(th + Ts * Xt[adv, 4])
             P[adv] = 0.0
+        S.vprev = (x - S.x) / Ts
+        S.vprev[:, 2] = gm.wrap(x[:, 2] - S.x[:, 2]) / Ts
         S.x = x
         S.P = P
 
