@@ -3,6 +3,17 @@
 # lines (D_r = 1.5 m) meet around mid-path.  TCLA vs ECLA at R_A,lim = 3.73, 5.6, 11.2 (A_Ri = 0.9136 m^2).
 #   evloc run diagrams/coop5_linear.yaml --out out/coop5
 # Arena, speeds, D_r, C_r and noise are our choices (the thesis gives none): see evloc_drake/scenarios/coop.py.
+#
+# One common period.  Speeds differ slightly (0.13-0.16 m/s, "similar across robots", thesis §11.1), and
+# each robot's segment length is chosen so that length / speed = 60 s for all of them (R1 9 m at 0.15,
+# R2 8.4 m at 0.14, R3 9.6 m at 0.16, R4 7.8 m at 0.13, R5 8.7 m at 0.145): every robot turns round after
+# the same time, so the encounter pattern (who meets whom, where, in what order) repeats every cycle
+# (~125 s) instead of drifting.  With equal 9-m segments and these speeds the relative phases drifted by a
+# whole cycle over 20 min; R3 and R5 (two lines from R1, informed only through R2/R4) then spent minutes
+# without a well-informed neighbour and the last/second-quarter covariance ratio was a matter of phase:
+# 1.55 (ECLA 5.6), 2.01 (ECLA 11.2).  With the common period: <= 1.21 for TCLA and every ECLA-KF limit.
+# Lines 0.7 m apart (all robots within D_r of R1) were tried and were worse (ratio 6.5 for TCLA);
+# the new-neighbour event E4 was tried and did not help (ratios 1.6-2.7, 2x the messages).
 kind: coop
 title: "5 robots, linear cyclic trajectories, 20 min: TCLA vs ECLA (thesis Table 11.1)"
 reference: TCLA
@@ -21,15 +32,18 @@ scenario:
   coop: {method: ecla, fusion: kf, ra_lim: 3.73, robot_area: 0.9136, best_only: true}
   robots:
     - {x0: [1.5, 6.0, 0.0], goal: [10.5, 6.0], speed: 0.15, advanced: true}
-    - {x0: [10.5, 5.0, 3.14159], goal: [1.5, 5.0], speed: 0.14}
-    - {x0: [1.5, 4.0, 0.0], goal: [10.5, 4.0], speed: 0.16}
-    - {x0: [10.5, 7.0, 3.14159], goal: [1.5, 7.0], speed: 0.13}
-    - {x0: [1.5, 8.0, 0.0], goal: [10.5, 8.0], speed: 0.145}
+    - {x0: [10.2, 5.0, 3.14159], goal: [1.8, 5.0], speed: 0.14}
+    - {x0: [1.2, 4.0, 0.0], goal: [10.8, 4.0], speed: 0.16}
+    - {x0: [9.9, 7.0, 3.14159], goal: [2.1, 7.0], speed: 0.13}
+    - {x0: [1.65, 8.0, 0.0], goal: [10.35, 8.0], speed: 0.145}
 variants:
   - {label: TCLA, set: [coop.method=tcla]}
   - {label: "ECLA 3.73", set: [coop.method=ecla, coop.ra_lim=3.73]}
   - {label: "ECLA 5.6", set: [coop.method=ecla, coop.ra_lim=5.6]}
   - {label: "ECLA 11.2", set: [coop.method=ecla, coop.ra_lim=11.2]}
+  # beyond the thesis: TCLA with an iterated EKF update (5 relinearisations); same messages as TCLA.  It
+  # shows how much of TCLA's NEES is linearisation (little, here) and how much is double counting
+  - {label: TCLA-IEKF, set: [coop.method=tcla, coop.tcla_iterations=5]}
   # CI does not double-count, so a poor neighbour leaves R_A above the limit: a 5-s hold-off between
   # the exchanges a robot initiates keeps it from re-requesting at every round trip (beyond the thesis)
   - {label: "ECLA-CI 3.73", set: [coop.method=ecla, coop.fusion=ci, coop.ra_lim=3.73, coop.min_request_interval=5.0]}

@@ -16,7 +16,21 @@ Choices the thesis does not give (ch8_12 §1.9 / §7), used by ``diagrams/coop*.
   above R_A,lim, TCLA itself at R_A ~ 5);
 - A_Ri = 0.9136 m^2 (Fig. 11.2) for R_A, so R_A,lim in {3.73, 5.6, 11.2} means 3sigma areas of
   3.4, 5.1, 10.2 m^2;
-- network latency 20 ms (one step per hop), reply timeout 0.5 s, messages older than 1 s refused.
+- network latency 20 ms (one step per hop), reply timeout 0.5 s, messages older than 1 s refused;
+- coop5 trajectories share one period: segment length / speed = 60 s for every robot (speeds 0.13-0.16
+  m/s), so the encounter pattern repeats each ~125-s cycle.  With equal segments the phases drifted a
+  whole cycle in 20 min and a robot two lines from R1 could go minutes without a well-informed neighbour
+  (last/second-quarter covariance ratio 1.55 at R_A,lim 5.6, 2.01 at 11.2; now <= 1.21 for TCLA and
+  ECLA-KF).  Tried and rejected: lines 0.7 m apart (ratio 6.5), the new-neighbour event E4 (1.6-2.7).
+
+TCLA consistency (measured on coop5, see diagrams/coop5_linear.yaml).  Two defects were found and fixed:
+the neighbour's range/bearing of us, measured at the message stamp t_k, was compared with t_{k+1} poses
+(a (v_own - v_nb) dt bias, 15 mm at coop5's closing speed, fused at 20 Hz; ``systems.group.
+align_neighbour_measurement``), and the single EKF step linearises (7.1) at a prior that can be 0.5-1.5 m
+off after a long gap (mean NEES 576 after one update in a Monte-Carlo with a 0.5-m prior;
+``coop.tcla_iterations`` > 1 relinearises, variant TCLA-IEKF).  What remains is the thesis's TCLA:
+two limited robots exchanging at 20 Hz each treat the other's P as independent, so both covariances
+collapse within ~2 s while their common-mode error (which relative measurements cannot see) stays.
 
 ``run_coop(scenario)`` builds and simulates the three-system diagram of :mod:`evloc_drake.systems.group`
 and returns a :class:`CoopResult` with per-robot time-averaged P_x, 3sigma area ``9 pi sqrt(det P_xy)``,
@@ -109,6 +123,7 @@ class CoopMethod:
     nd_min: int = 0                     # E5 (0 = off)
     covariance_model: str = "consistent"  # consistent | thesis  (R_r of (7.7)-(7.9))
     gate: float = 0.0                   # per-row innovation gate (0 = off)
+    tcla_iterations: int = 1            # TCLA: iterated-EKF relinearisations (1 = thesis EKF)
 
 
 @dataclass
@@ -169,7 +184,7 @@ _RANGES = {   # path -> (lo, hi, closed at lo)
     "network.reply_timeout": (0.0, 600.0, False), "network.max_age": (0.0, 1e6, False),
     "coop.ra_lim": (0.0, 1e6, True), "coop.robot_area": (0.0, 1e6, False), "coop.max_score": (0.0, 1e9, True),
     "coop.altruistic_period": (0.0, 1e4, False), "coop.min_request_interval": (0.0, 1e4, True),
-    "coop.nd_min": (0, 100, True), "coop.gate": (0.0, 1e9, True),
+    "coop.nd_min": (0, 100, True), "coop.tcla_iterations": (1, 50, True), "coop.gate": (0.0, 1e9, True),
 }
 _ROBOT_RANGES = {"speed": (0.0, 0.4, True), "detection_range": (0.0, 1e3, True)}
 _FAULT_KINDS = ("nan", "unknown_sender", "duplicate", "stale", "beyond_dr", "sensor_beyond_dr")
@@ -335,6 +350,7 @@ def make_spec(sc: CoopScenario):
         altruistic_period=sc.coop.altruistic_period, min_request_interval=sc.coop.min_request_interval,
         new_neighbour_event=sc.coop.new_neighbour_event, nd_min=sc.coop.nd_min,
         covariance_model=sc.coop.covariance_model, gate=sc.coop.gate or math.inf,
+        tcla_iterations=sc.coop.tcla_iterations,
         faults=[(f.t, f.kind, f.robot - 1, f.peer - 1) for f in sc.faults])
 
 
