@@ -4,6 +4,13 @@
 #   evloc sweep diagrams/coop10_braitenberg.yaml --out out/coop10_sweep      (values/seeds below)
 # Arena, speeds, D_r, C_r, noise and Braitenberg parameters are our choices (the thesis gives none):
 # see evloc_drake/scenarios/coop.py and evloc_drake/models/group.py.
+#
+# Measured (sweep below, seeds 1-3): messages fall and TP_y rises monotonically with R_A,lim, but the
+# worst last/second-quarter covariance ratio is 2.2-8.1 at R_A,lim 0.2 and 1.5-3.2 at 7.  Cause: a lone
+# robot's heading-driven covariance grows ~t^3 (trace 4-17 m^2 after the 90-150 s no-contact gaps that
+# Braitenberg wandering produces several times per run, although each robot is within D_r of someone
+# 40-57 % of the time), so a quarter's mean is set by its longest gap.  Tried and not adopted: D_r = 2 m
+# (worst ratio 17 at 0.2: the floor drops more than the gaps shrink), wander_sigma 0.8 / tau 10 s (18).
 kind: coop
 title: "10 robots, Braitenberg, 46 min: ECLA accuracy-bandwidth trade-off (thesis Fig. 11.9)"
 scenario:

@@ -11,7 +11,9 @@
 # (~125 s) instead of drifting.  With equal 9-m segments and these speeds the relative phases drifted by a
 # whole cycle over 20 min; R3 and R5 (two lines from R1, informed only through R2/R4) then spent minutes
 # without a well-informed neighbour and the last/second-quarter covariance ratio was a matter of phase:
-# 1.55 (ECLA 5.6), 2.01 (ECLA 11.2).  With the common period: <= 1.21 for TCLA and every ECLA-KF limit.
+# 1.55 (ECLA 5.6), 2.01 (ECLA 11.2).  With the common period (seed 1): <= 1.21 for TCLA and every ECLA-KF
+# limit, 0.82 for ECLA-CI.  Seeds 2 and 3: TCLA 1.09 / 1.10 and ECLA-CI 1.07 / 1.07 still pass, ECLA-KF
+# does not (1.78-2.08, always R3: it can cross R2 with R_A just below R_A,lim and then wait a cycle).
 # Lines 0.7 m apart (all robots within D_r of R1) were tried and were worse (ratio 6.5 for TCLA);
 # the new-neighbour event E4 was tried and did not help (ratios 1.6-2.7, 2x the messages).
 kind: coop
@@ -44,9 +46,12 @@ variants:
   # beyond the thesis: TCLA with an iterated EKF update (5 relinearisations); same messages as TCLA.  It
   # shows how much of TCLA's NEES is linearisation (little, here) and how much is double counting
   - {label: TCLA-IEKF, set: [coop.method=tcla, coop.tcla_iterations=5]}
-  # CI does not double-count, so a poor neighbour leaves R_A above the limit: a 5-s hold-off between
-  # the exchanges a robot initiates keeps it from re-requesting at every round trip (beyond the thesis)
-  - {label: "ECLA-CI 3.73", set: [coop.method=ecla, coop.fusion=ci, coop.ra_lim=3.73, coop.min_request_interval=5.0]}
+  # CI does not double-count, so a poor neighbour leaves R_A above the limit: a hold-off between the
+  # exchanges a robot initiates keeps it from re-requesting at every round trip (beyond the thesis).
+  # 2 s leaves ~3 tries in the ~7.5-s window of two robots crossing; measured (20 min, seed 1): hold-off
+  # 0 -> 1328 msgs, P_x 0.34; 2 s -> 708, 0.14, ratio 0.82; 5 s -> 692, 0.20, ratio 1.84 (R2 misses a
+  # crossing late in the run); 10 s -> 332, 9.6 (robots miss whole crossings)
+  - {label: "ECLA-CI 3.73", set: [coop.method=ecla, coop.fusion=ci, coop.ra_lim=3.73, coop.min_request_interval=2.0]}
 sweep:
   param: coop.ra_lim
   values: [3.73, 5.6, 11.2]

@@ -20,8 +20,9 @@ Choices the thesis does not give (ch8_12 §1.9 / §7), used by ``diagrams/coop*.
 - coop5 trajectories share one period: segment length / speed = 60 s for every robot (speeds 0.13-0.16
   m/s), so the encounter pattern repeats each ~125-s cycle.  With equal segments the phases drifted a
   whole cycle in 20 min and a robot two lines from R1 could go minutes without a well-informed neighbour
-  (last/second-quarter covariance ratio 1.55 at R_A,lim 5.6, 2.01 at 11.2; now <= 1.21 for TCLA and
-  ECLA-KF).  Tried and rejected: lines 0.7 m apart (ratio 6.5), the new-neighbour event E4 (1.6-2.7).
+  (last/second-quarter covariance ratio 1.55 at R_A,lim 5.6, 2.01 at 11.2; now, seed 1, <= 1.21 for
+  TCLA and ECLA-KF, 0.82 for ECLA-CI; seeds 2/3 keep TCLA and ECLA-CI <= 1.10 but ECLA-KF reaches
+  1.78-2.08).  Tried and rejected: lines 0.7 m apart (ratio 6.5), the new-neighbour event E4 (1.6-2.7).
 
 TCLA consistency (measured on coop5, see diagrams/coop5_linear.yaml).  Two defects were found and fixed:
 the neighbour's range/bearing of us, measured at the message stamp t_k, was compared with t_{k+1} poses
