@@ -220,18 +220,25 @@ def _get(obj, path):
     return obj
 
 
-def validate(scenario: Scenario) -> Scenario:
-    """Check every value against its allowed set or range; raise ConfigError naming the field."""
-    for path, allowed in _CHOICES.items():
-        v = _get(scenario, path)
+def check_fields(obj, choices, ranges):
+    """Check dotted fields of ``obj``: ``choices`` {path: allowed values}, ``ranges``
+    {path: (lo, hi, closed)} (closed: lo <= v <= hi, else lo < v <= hi). Raises ConfigError naming
+    the field, the value and what is allowed."""
+    for path, allowed in choices.items():
+        v = _get(obj, path)
         if v not in allowed:
             raise ConfigError(f"{path} = {v!r} is not allowed; allowed values: {', '.join(allowed)}")
-    for path, (lo, hi, closed) in _RANGES.items():
-        v = _get(scenario, path)
+    for path, (lo, hi, closed) in ranges.items():
+        v = _get(obj, path)
         ok = (lo <= v <= hi) if closed else (lo < v <= hi)
         if not ok or v != v:
             bracket = "[" if closed else "("
             raise ConfigError(f"{path} = {v!r} is out of range; allowed {bracket}{lo}, {hi}]")
+
+
+def validate(scenario: Scenario) -> Scenario:
+    """Check every value against its allowed set or range; raise ConfigError naming the field."""
+    check_fields(scenario, _CHOICES, _RANGES)
     if len(scenario.robot.x0) != 3:
         raise ConfigError(f"robot.x0 = {scenario.robot.x0!r} is not allowed: expected 3 numbers [x, y, theta]")
     for name in ("Q", "R_v", "R_p"):

@@ -56,7 +56,7 @@ import yaml
 from pydrake.common.yaml import yaml_load_typed
 
 from evloc_drake.scenarios.parallel import default_jobs, run_all
-from evloc_drake.scenarios.config import (ConfigError, SweepConfig, Variant, _check_types, coerce_override, _parse_value,
+from evloc_drake.scenarios.config import (ConfigError, SweepConfig, Variant, _check_types, check_fields, coerce_override, _parse_value,
                                           _scalar_ok, _type_error)
 
 # ---------------------------------------------------------------------------------------------------
@@ -191,28 +191,9 @@ _ROBOT_RANGES = {"speed": (0.0, 0.4, True), "detection_range": (0.0, 1e3, True)}
 _FAULT_KINDS = ("nan", "unknown_sender", "duplicate", "stale", "beyond_dr", "sensor_beyond_dr")
 
 
-def _get(obj, path):
-    for part in path.split("."):
-        obj = getattr(obj, part)
-    return obj
-
-
-def _range_error(path, v, lo, hi, closed):
-    b = "[" if closed else "("
-    return ConfigError(f"{path} = {v!r} is out of range; allowed {b}{lo}, {hi}]")
-
-
 def validate_coop(sc: CoopScenario) -> CoopScenario:
     """Check every value; raise ConfigError naming the field, the value and what is allowed."""
-    for path, allowed in _CHOICES.items():
-        v = _get(sc, path)
-        if v not in allowed:
-            raise ConfigError(f"{path} = {v!r} is not allowed; allowed values: {', '.join(allowed)}")
-    for path, (lo, hi, closed) in _RANGES.items():
-        v = _get(sc, path)
-        ok = (lo <= v <= hi) if closed else (lo < v <= hi)
-        if not ok or v != v:
-            raise _range_error(path, v, lo, hi, closed)
+    check_fields(sc, _CHOICES, _RANGES)
     n = len(sc.robots)
     if n < 2:
         raise ConfigError(f"robots = {n} robot(s) is not allowed: a group needs N >= 2 (thesis condition 1)")
@@ -230,10 +211,10 @@ def validate_coop(sc: CoopScenario) -> CoopScenario:
                 raise ConfigError(f"{p}.goal = {r.goal!r} is not allowed: linear behaviour needs [x, y]")
             if not (0.0 < r.goal[0] < sc.arena and 0.0 < r.goal[1] < sc.arena):
                 raise ConfigError(f"{p}.goal = {r.goal!r} is out of range; must lie in (0, arena = {sc.arena})")
-        for name, (lo, hi, closed) in _ROBOT_RANGES.items():
-            v = getattr(r, name)
-            if not (lo <= v <= hi):
-                raise _range_error(f"{p}.{name}", v, lo, hi, closed)
+        try:
+            check_fields(r, {}, _ROBOT_RANGES)
+        except ConfigError as e:
+            raise ConfigError(f"{p}.{e}") from None
         dr = r.detection_range or sc.detection_range
         if dr > sc.network.comm_range:
             raise ConfigError(f"{p}.detection_range = {dr!r} is out of range; must be <= network.comm_range = "
