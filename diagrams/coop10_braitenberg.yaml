@@ -11,6 +11,11 @@
 # Braitenberg wandering produces several times per run, although each robot is within D_r of someone
 # 40-57 % of the time), so a quarter's mean is set by its longest gap.  Tried and not adopted: D_r = 2 m
 # (worst ratio 17 at 0.2: the floor drops more than the gaps shrink), wander_sigma 0.8 / tau 10 s (18).
+# The coop5 opportunistic exchange (coop.opportunistic_fraction, default 0 = off) is not used here: with
+# f = 0.1 (seeds 1-2, R_A,lim 0.2 / 1 / 3.73 / 7) messages are 2.2-3.2x higher (mean 64589 / 32684 / 18950 /
+# 14460, f = 0: 29640 / 11794 / 6088 / 4514), TP_y falls (0.157 / 0.174 / 0.197 / 0.212, f = 0: 0.165 / 0.198
+# / 0.299 / 0.401; still monotone) but the worst quarter ratio does not improve (9.6 / 9.4 / 6.1 / 5.4, f = 0:
+# 8.1 / 5.3 / 3.6 / 3.2): here the ratio is set by the no-contact gaps, which no exchange rule can shorten.
 kind: coop
 title: "10 robots, Braitenberg, 46 min: ECLA accuracy-bandwidth trade-off (thesis Fig. 11.9)"
 scenario:

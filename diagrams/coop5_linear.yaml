@@ -13,9 +13,16 @@
 # without a well-informed neighbour and the last/second-quarter covariance ratio was a matter of phase:
 # 1.55 (ECLA 5.6), 2.01 (ECLA 11.2).  With the common period (seed 1): <= 1.21 for TCLA and every ECLA-KF
 # limit, 0.82 for ECLA-CI.  Seeds 2 and 3: TCLA 1.09 / 1.10 and ECLA-CI 1.07 / 1.07 still pass, ECLA-KF
-# does not (1.78-2.08, always R3: it can cross R2 with R_A just below R_A,lim and then wait a cycle).
+# with f = 0 (below) does not (1.78-2.08; R3 on seed 2, R2 on seed 3: it can cross its better-informed
+# neighbour with R_A below R_A,lim and then wait a cycle).
 # Lines 0.7 m apart (all robots within D_r of R1) were tried and were worse (ratio 6.5 for TCLA);
 # the new-neighbour event E4 was tried and did not help (ratios 1.6-2.7, 2x the messages).
+# opportunistic_fraction f = 0.1 (beyond Alg. 14; 0 = off, the thesis's ECLA): while R_A > f * R_A,lim, a
+# neighbour that came into D_r and has not been exchanged with in this encounter triggers one exchange (at
+# most one per encounter; E2 above R_A,lim unchanged).  It removes the skipped crossings.  Seeds 1/2/3:
+# worst quarter ratio <= 1.25 for every variant (ECLA 3.73: 1.20 / 1.01 / 1.15; f = 0: 1.21 / 1.81 / 1.80);
+# ECLA 3.73 at 1.8-2.0 % of TCLA's messages (f = 0: 0.9 %), group P_x 1.23-1.28x TCLA (f = 0: 1.85-2.98x).
+# f = 0.25-0.5 fixes ECLA 3.73 but not 5.6 / 11.2 on seed 3 (1.79); f = 0.7 not even 3.73 on seed 2 (1.79).
 kind: coop
 title: "5 robots, linear cyclic trajectories, 20 min: TCLA vs ECLA (thesis Table 11.1)"
 reference: TCLA
@@ -31,7 +38,7 @@ scenario:
   behaviour: {kind: linear, speed: 0.15}
   noise: {a_v: 0.2, b_v: 0.01, a_w: 0.1, b_w: 0.035, sigma_rho: 0.05, sigma_phi: 0.02}
   network: {comm_range: 3.0, latency: 0.02, loss: 0.0, reply_timeout: 0.5, max_age: 1.0}
-  coop: {method: ecla, fusion: kf, ra_lim: 3.73, robot_area: 0.9136, best_only: true}
+  coop: {method: ecla, fusion: kf, ra_lim: 3.73, robot_area: 0.9136, best_only: true, opportunistic_fraction: 0.1}
   robots:
     - {x0: [1.5, 6.0, 0.0], goal: [10.5, 6.0], speed: 0.15, advanced: true}
     - {x0: [10.2, 5.0, 3.14159], goal: [1.8, 5.0], speed: 0.14}
@@ -48,7 +55,7 @@ variants:
   - {label: TCLA-IEKF, set: [coop.method=tcla, coop.tcla_iterations=5]}
   # CI does not double-count, so a poor neighbour leaves R_A above the limit: a hold-off between the
   # exchanges a robot initiates keeps it from re-requesting at every round trip (beyond the thesis).
-  # 2 s leaves ~3 tries in the ~7.5-s window of two robots crossing; measured (20 min, seed 1): hold-off
+  # 2 s leaves ~3 tries in the ~7.5-s window of two robots crossing; measured (20 min, seed 1, f = 0): hold-off
   # 0 -> 1328 msgs, P_x 0.34; 2 s -> 708, 0.14, ratio 0.82; 5 s -> 692, 0.20, ratio 1.84 (R2 misses a
   # crossing late in the run); 10 s -> 332, 9.6 (robots miss whole crossings)
   - {label: "ECLA-CI 3.73", set: [coop.method=ecla, coop.fusion=ci, coop.ra_lim=3.73, coop.min_request_interval=2.0]}

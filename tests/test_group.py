@@ -214,6 +214,8 @@ def test_config_errors_name_field_value_and_range():
         coop.apply_coop_overrides(_coop5(), ["robots[0].x0=[50.0, 1.0, 0.0]"])
     with pytest.raises(ConfigError, match=r"index 9 is out of range"):
         coop.apply_coop_overrides(_coop5(), ["robots[9].speed=0.1"])
+    with pytest.raises(ConfigError, match=r"coop.opportunistic_fraction = 1.5 is out of range"):
+        coop.apply_coop_overrides(_coop5(), ["coop.opportunistic_fraction=1.5"])
 
 
 # --- time alignment of the neighbour's measurement (TCLA/ECLA Cases 1 and 3) ----------------------------
@@ -287,13 +289,28 @@ def test_coop5_full_run_meets_the_message_target_and_stays_bounded():
     # the whole 20-min diagram (~25 s): shorter runs are not an honest check of boundedness here (in the
     # first ~10 min R3's covariance is still settling into the cycle: a 10-min run gives a ratio of 2.3).
     # ECLA at 3.73 uses <= 3 % of TCLA's messages with group P_x <= 3x TCLA's.  Last/second-quarter
-    # ratio of every robot's mean trace(P_xy): TCLA <= 1.5 (1.14 / 1.09 / 1.10 on seeds 1 / 2 / 3).
-    # ECLA-KF is 1.21 on this seed but 1.81 / 1.80 on seeds 2 / 3 (R3, two lines from R1, sometimes
-    # crosses R2 with R_A just below the limit and then waits a cycle), so it is held to "no growth
-    # beyond 2.5x", not to the 1.5x target it does not meet on every seed.
+    # ratio of every robot's mean trace(P_xy): TCLA <= 1.5 (1.14 / 1.09 / 1.10 on seeds 1 / 2 / 3), ECLA-KF
+    # with the coop5 default opportunistic exchange (f = 0.1) <= 1.5 (1.20 / 1.01 / 1.15; with f = 0 it was
+    # 1.21 / 1.81 / 1.80, see test_coop5_opportunistic_exchange_keeps_seed_2_bounded).
     t = coop.run_coop(_coop5(["coop.method=tcla"]), label="TCLA")
     e = coop.run_coop(_coop5(["coop.method=ecla", "coop.ra_lim=3.73"]), label="ECLA")
     assert e.total_messages <= 0.03 * t.total_messages
     assert e.group()["Px"] <= 3.0 * t.group()["Px"]
     assert t.group()["max_quarter_ratio"] <= 1.5, t.quarter_ratio()
-    assert e.group()["max_quarter_ratio"] <= 2.5, e.quarter_ratio()
+    assert e.group()["max_quarter_ratio"] <= 1.5, e.quarter_ratio()
+
+
+def test_coop5_opportunistic_exchange_keeps_seed_2_bounded():
+    # seed 2 failed the 1.5x boundedness target with the thesis's events alone (ECLA-KF 3.73: 1.81, R3:
+    # it crosses R2 with R_A below R_A,lim, skips the exchange and meets R2 again only a cycle later, with
+    # R_A ~20).  The opportunistic exchange (default f = 0.1 in coop5: one exchange per encounter while
+    # R_A > 0.1 R_A,lim) removes the skipped crossings.  Full 20-min runs (two ECLA runs, ~10-20 s each):
+    # the ratio is only meaningful over the whole cycle pattern.
+    on = coop.run_coop(_coop5(["seed=2", "coop.method=ecla", "coop.ra_lim=3.73"]), label="ECLA f=0.1")
+    off = coop.run_coop(_coop5(["seed=2", "coop.method=ecla", "coop.ra_lim=3.73",
+                                "coop.opportunistic_fraction=0"]), label="ECLA f=0")
+    assert off.group()["max_quarter_ratio"] > 1.5, off.quarter_ratio()     # the failure it fixes
+    assert on.group()["max_quarter_ratio"] <= 1.5, on.quarter_ratio()
+    assert on.group()["Px"] < off.group()["Px"]
+    # message budget: TCLA sends ~75,000 messages on this diagram (74,896-75,016 over seeds 1-3)
+    assert off.total_messages < on.total_messages <= 0.03 * 74000

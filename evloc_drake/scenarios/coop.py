@@ -23,6 +23,22 @@ Choices the thesis does not give (ch8_12 §1.9 / §7), used by ``diagrams/coop*.
   (last/second-quarter covariance ratio 1.55 at R_A,lim 5.6, 2.01 at 11.2; now, seed 1, <= 1.21 for
   TCLA and ECLA-KF, 0.82 for ECLA-CI; seeds 2/3 keep TCLA and ECLA-CI <= 1.10 but ECLA-KF reaches
   1.78-2.08).  Tried and rejected: lines 0.7 m apart (ratio 6.5), the new-neighbour event E4 (1.6-2.7).
+- opportunistic exchange ``coop.opportunistic_fraction`` f (beyond Alg. 14 as written; built from the
+  events of §1.3.5, new neighbour in D_r and R_A > R_A,lim with the limit lowered to f R_A,lim): a robot
+  whose R_A exceeds f R_A,lim and that has a neighbour in D_r it has not exchanged with since that
+  neighbour came into D_r initiates one exchange; any exchange with that neighbour marks the encounter,
+  and the mark clears when it leaves D_r, so an encounter yields at most one such exchange (E2 exchanges
+  above R_A,lim are unchanged).  f = 0 (the dataclass default, and coop10's) is the thesis's ECLA;
+  coop5 uses f = 0.1.  Why: in ECLA-KF the seed-2/3 failures were a robot crossing its better-informed
+  neighbour with R_A at 0.1-2.6 (just after an exchange), skipping it, and meeting it next ~60 s later
+  with R_A ~ 15-38 (heading-driven growth ~t^3).  Measured on coop5, seeds 1/2/3, 20 min: f = 0.1 gives
+  worst last/second-quarter ratio <= 1.25 for every variant (ECLA-KF 3.73: 1.20 / 1.01 / 1.15, was
+  1.21 / 1.81 / 1.80), ECLA 3.73 at 1.81-1.96 % of TCLA's messages (was 0.86-0.92 %) with group P_x
+  1.23-1.28x TCLA (was 1.85-2.98x).  Larger f leaves crossings skipped: f = 0.7 seed 2 ECLA 3.73 1.79;
+  f = 0.5 and 0.25 pass ECLA 3.73 on seeds 2/3 (1.20 / 1.32, 0.96 / 1.21) but not ECLA 5.6 / 11.2 on
+  seed 3 (1.79, R2: with f R_A,lim >= 1.4 it still skips R1).
+  In coop10 f = 0.1 costs 2.2-3.2x the messages and does not improve the gap-driven worst quarter
+  ratio (numbers in diagrams/coop10_braitenberg.yaml), so coop10 keeps f = 0.
 
 TCLA consistency (measured on coop5, see diagrams/coop5_linear.yaml).  Two defects were found and fixed:
 the neighbour's range/bearing of us, measured at the message stamp t_k, was compared with t_{k+1} poses
@@ -122,6 +138,9 @@ class CoopMethod:
     min_request_interval: float = 0.0   # s between two exchanges a robot initiates (0 = thesis)
     new_neighbour_event: bool = False   # E4
     nd_min: int = 0                     # E5 (0 = off)
+    # opportunistic exchange, f (0 = off, the thesis's Alg. 14): a neighbour in D_r not yet exchanged with
+    # in this encounter, while R_A > f * R_A,lim, triggers one exchange; at most one per encounter.
+    opportunistic_fraction: float = 0.0
     covariance_model: str = "consistent"  # consistent | thesis  (R_r of (7.7)-(7.9))
     gate: float = 0.0                   # per-row innovation gate (0 = off)
     tcla_iterations: int = 1            # TCLA: iterated-EKF relinearisations (1 = thesis EKF)
@@ -186,6 +205,7 @@ _RANGES = {   # path -> (lo, hi, closed at lo)
     "coop.ra_lim": (0.0, 1e6, True), "coop.robot_area": (0.0, 1e6, False), "coop.max_score": (0.0, 1e9, True),
     "coop.altruistic_period": (0.0, 1e4, False), "coop.min_request_interval": (0.0, 1e4, True),
     "coop.nd_min": (0, 100, True), "coop.tcla_iterations": (1, 50, True), "coop.gate": (0.0, 1e9, True),
+    "coop.opportunistic_fraction": (0.0, 1.0, True),
 }
 _ROBOT_RANGES = {"speed": (0.0, 0.4, True), "detection_range": (0.0, 1e3, True)}
 _FAULT_KINDS = ("nan", "unknown_sender", "duplicate", "stale", "beyond_dr", "sensor_beyond_dr")
@@ -331,6 +351,7 @@ def make_spec(sc: CoopScenario):
         use_requests=sc.coop.use_requests, altruistic=sc.coop.altruistic,
         altruistic_period=sc.coop.altruistic_period, min_request_interval=sc.coop.min_request_interval,
         new_neighbour_event=sc.coop.new_neighbour_event, nd_min=sc.coop.nd_min,
+        opportunistic_fraction=sc.coop.opportunistic_fraction,
         covariance_model=sc.coop.covariance_model, gate=sc.coop.gate or math.inf,
         tcla_iterations=sc.coop.tcla_iterations,
         faults=[(f.t, f.kind, f.robot - 1, f.peer - 1) for f in sc.faults])

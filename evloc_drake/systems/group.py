@@ -117,6 +117,10 @@ class GroupSpec:
     min_request_interval: float = 0.0
     new_neighbour_event: bool = False
     nd_min: int = 0
+    # opportunistic exchange (E4 new neighbour combined with a lowered E2, beyond Alg. 14 as written): a
+    # neighbour in D_r with whom no exchange has been made since it came into D_r, while R_A > f * R_A,lim,
+    # triggers one exchange; at most one per encounter (the pair's flag resets when it leaves D_r).  0 = off
+    opportunistic_fraction: float = 0.0
     covariance_model: str = "consistent"
     gate: float = math.inf
     tcla_iterations: int = 1               # iterated EKF for the TCLA stacked update (1 = thesis EKF)
@@ -309,6 +313,7 @@ class _Agents:
         self.last_request = np.full(N, -np.inf)
         self.help = np.zeros((N, N), dtype=bool)
         self.last_push = np.full((N, N), -np.inf)
+        self.met = np.zeros((N, N), dtype=bool)   # exchanged with j during the current encounter (in D_r)
         self.vprev = np.zeros((N, 3))   # own pose change per second of the last prediction (t_{k-1} -> t_k)
         self.stats = np.zeros((N, len(STAT_FIELDS)))
         ids = list(range(N))
@@ -334,7 +339,7 @@ class _Agents:
 
     def own(self):
         for name in ("x", "P", "seq", "waiting", "deadline", "last_request", "help", "last_push", "stats",
-                     "vprev"):
+                     "vprev", "met"):
             setattr(self, name, getattr(self, name).copy())
         self.expected = list(self.expected)
         self.validators = list(self.validators)
@@ -527,10 +532,14 @@ class CooperativeEstimators(LeafSystem):
                 S.waiting[r] = False
                 S.expected[r] = frozenset()
             cand = ~adv & alive & valid.any(axis=1)
+            opp = np.zeros(N, dtype=bool)
             if not tcla:
+                S.met &= valid                      # an encounter ends when the neighbour leaves D_r
                 cand &= ~S.waiting & (t - S.last_request >= sp.min_request_interval - 1e-9)
+                if sp.opportunistic_fraction > 0.0:
+                    opp = cand & (ra > sp.opportunistic_fraction * sp.ra_lim) & (valid & ~S.met).any(axis=1)
                 if not (sp.new_neighbour_event or sp.nd_min > 0):
-                    cand &= ra > sp.ra_lim          # only E2 configured: nothing else can fire
+                    cand &= (ra > sp.ra_lim) | opp  # only E2 (+ opportunistic) configured
             for r in np.nonzero(cand)[0]:
                 nb = np.nonzero(valid[r])[0]
                 if tcla:
@@ -538,8 +547,9 @@ class CooperativeEstimators(LeafSystem):
                         self._send(S, out, t, mg.REQUEST, r, int(j), vglob, float(rho[r, j]), float(phi[r, j]))
                     continue
                 reasons, _ = S.trigger(r).check(S.P[r], nb.tolist(), S.x[r])
-                if not reasons:
+                if not reasons and not opp[r]:
                     continue
+                S.met[r, nb] = True
                 for j in nb:
                     self._send(S, out, t, mg.REQUEST, r, int(j), vglob, float(rho[r, j]), float(phi[r, j]))
                 S.waiting[r] = True
