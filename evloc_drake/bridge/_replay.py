@@ -1,7 +1,19 @@
-"""Recorded messages handed back at the poll times they were consumed live (CAN and MAVLink replay)."""
+"""Queues between reader threads and the diagram, and recorded messages handed back at the poll times
+they were consumed live (CAN and MAVLink replay)."""
 import collections
+import queue
 
 import numpy as np
+
+
+def drain(box: queue.SimpleQueue) -> list:
+    """Everything a reader thread has queued so far, oldest first, without blocking."""
+    out = []
+    while True:
+        try:
+            out.append(box.get_nowait())
+        except queue.Empty:
+            return out
 
 
 class TimedQueues:

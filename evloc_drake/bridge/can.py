@@ -42,7 +42,7 @@ from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 from evloc_drake.bridge.clock import timed
 from evloc_drake.models import differential as _diff
 from evloc_drake.models import sensors as _sensors
-from evloc_drake.bridge._replay import TimedQueues
+from evloc_drake.bridge._replay import TimedQueues, drain
 from evloc_drake.models.params import TS, DifferentialParams
 from evloc_drake.systems.link import REPLY_FIELDS
 
@@ -208,12 +208,7 @@ class CanInterface(LeafSystem):
         """Frames for ``frame_id`` consumed at simulated time ``t`` (recorded when recording)."""
         if self._replay is not None:
             return self._replay.take((frame_id,), t)
-        out = []
-        while True:
-            try:
-                out.append(box.get_nowait())
-            except queue.Empty:
-                break
+        out = drain(box)
         if out and self._writer is not None:
             for m in out:
                 self._record(m, t, True)

@@ -35,7 +35,7 @@ from pydrake.common.value import Value  # noqa: E402
 from pydrake.systems.framework import EventStatus, LeafSystem  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
-from evloc_drake.bridge._replay import TimedQueues  # noqa: E402
+from evloc_drake.bridge._replay import TimedQueues, drain  # noqa: E402
 from evloc_drake.bridge.clock import timed  # noqa: E402
 from evloc_drake.models.params import TS  # noqa: E402
 from evloc_drake.systems.link import REPLY_FIELDS  # noqa: E402
@@ -311,12 +311,7 @@ class MavlinkInterface(LeafSystem):
         """Messages of ``kinds`` consumed at simulated time ``t`` (recorded when recording)."""
         if self._replay is not None:
             return self._replay.take(kinds, t)
-        out = []
-        while True:
-            try:
-                out.append(box.get_nowait())
-            except queue.Empty:
-                break
+        out = drain(box)
         if out and self._log is not None:
             for m in out:
                 self._write_tlog(m.get_msgbuf(), t)

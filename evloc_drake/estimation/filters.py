@@ -185,6 +185,17 @@ def _as_mat(A, n, name):
     return A
 
 
+def _joint_update(x, P, z_p, R_p, z_v, R_v, H):
+    """One correction with the stacked z = [z_p ; z_v] and block-diagonal R (the literal Alg 1/3
+    full-measurement form, (5.11) row order)."""
+    m = len(z_v)
+    R = np.zeros((3 + m, 3 + m))
+    R[:3, :3] = R_p
+    R[3:, 3:] = R_v
+    x, P, _, _ = kf_update(x, P, np.concatenate([z_p, z_v]), H, R)
+    return x, P
+
+
 class _Kernel:
     """Common configuration and protocol pieces."""
 
@@ -376,13 +387,7 @@ class InputAssignedEKF(CascadeEKF):
             elif zp is not None:
                 x, P, _, _ = kf_update(x, P, zp, self._H_p_full, R)
             return x, P
-        m = self.zv_dim
-        Rj = np.zeros((3 + m, 3 + m))
-        Rj[:3, :3] = R
-        Rj[3:, 3:] = self.R_v
-        z = np.concatenate([zp, np.asarray(z_v, float)])
-        x, P, _, _ = kf_update(x, P, z, self.H_full, Rj)
-        return x, P
+        return _joint_update(x, P, zp, R, np.asarray(z_v, float), self.R_v, self.H_full)
 
 
 class CascadeReducedEKF(CascadeEKF):
@@ -498,12 +503,7 @@ class FullEKF(CascadeEKF):
             if zp is not None:
                 x, P, _, _ = kf_update(x, P, zp, self._H_p_full, R)
             return x, P
-        m = self.meas_dim
-        Rj = np.zeros((3 + m, 3 + m))
-        Rj[:3, :3] = R
-        Rj[3:, 3:] = self.R_v
-        x, P, _, _ = kf_update(x, P, np.concatenate([zp, z]), self.H_full, Rj)
-        return x, P
+        return _joint_update(x, P, zp, R, z, self.R_v, self.H_full)
 
 
 # ============================================================================ UKFs
