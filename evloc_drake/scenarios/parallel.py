@@ -10,10 +10,11 @@ def default_jobs(n=0):
     return max(1, n if n else min(os.cpu_count() or 1, 2))
 
 
-def run_all(fn, items, jobs=0, scheduler=None, label=str, stream=sys.stderr):
+def run_all(fn, items, jobs=0, scheduler=None, label=str, stream=None):
     """``[fn(item) for item in items]``, in order, computed in ``jobs`` processes or on the Dask
     scheduler at ``scheduler`` (e.g. ``tcp://127.0.0.1:8786``); one progress line per finished run."""
     items = list(items)
+    stream = stream or sys.stderr      # looked up per call: sys.stderr may be replaced (pytest capture)
     t0 = time.perf_counter()
     if scheduler:
         try:
