@@ -352,6 +352,17 @@ def _sigmas_of_cov9(P):
     return [math.sqrt(max(P[0], 0.0)), math.sqrt(max(P[4], 0.0)), math.sqrt(max(P[8], 0.0))]
 
 
+def _charge_control(update, context, discrete_state):
+    """Run ``update`` and charge its time to the active timer's 'control' task."""
+    tm = _ACTIVE
+    if tm is None:
+        return update(context, discrete_state)
+    t0 = time.perf_counter()
+    r = update(context, discrete_state)
+    tm.add("control", time.perf_counter() - t0, context.get_time())
+    return r
+
+
 def _timed_navigator():
     from evloc_drake.systems.navigation import WaypointNavigator
 
@@ -359,13 +370,7 @@ def _timed_navigator():
         """The core's navigator with its update charged to the 'control' task."""
 
         def _update_diff(self, context, discrete_state):
-            tm = _ACTIVE
-            if tm is None:
-                return super()._update_diff(context, discrete_state)
-            t0 = time.perf_counter()
-            r = super()._update_diff(context, discrete_state)
-            tm.add("control", time.perf_counter() - t0, context.get_time())
-            return r
+            return _charge_control(super()._update_diff, context, discrete_state)
     return TimedNavigator
 
 
@@ -374,13 +379,7 @@ def _TimedFollower(*a, **kw):
 
     class TimedFollower(SetpointFollower):
         def _step(self, context, discrete_state):
-            tm = _ACTIVE
-            if tm is None:
-                return super()._step(context, discrete_state)
-            t0 = time.perf_counter()
-            r = super()._step(context, discrete_state)
-            tm.add("control", time.perf_counter() - t0, context.get_time())
-            return r
+            return _charge_control(super()._step, context, discrete_state)
     return TimedFollower(*a, **kw)
 
 

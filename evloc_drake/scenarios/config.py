@@ -263,23 +263,48 @@ def apply_overrides(scenario: Scenario, assignments) -> Scenario:
 
     Values are parsed as YAML scalars; types are checked against the schema.
     """
-    sc = copy.deepcopy(scenario)   # the caller's nested dataclasses stay untouched
+    return validate(assign_overrides(scenario, assignments, "trigger.ra_lim=1.0"))
+
+
+def _resolve(target, part, key):
+    """Field name and optional list index of one dotted ``part`` (``robots[2]``) of override ``key``."""
+    name, idx = part, None
+    if part.endswith("]") and "[" in part:
+        name, rest = part[:-1].split("[", 1)
+        try:
+            idx = int(rest)
+        except ValueError:
+            raise ConfigError(f"{key}: index {rest!r} is not allowed: expected an integer") from None
+    if not dataclasses.is_dataclass(target) or name not in {f.name for f in dataclasses.fields(target)}:
+        raise ConfigError(f"{key} is not a known field")
+    return name, idx
+
+
+def assign_overrides(root, assignments, example="trigger.ra_lim=1.0"):
+    """A deep copy of dataclass ``root`` with ``key=value`` overrides applied (dotted keys, list items
+    as ``name[i]``); not validated. ``example`` is shown when an item has no ``=``."""
+    root = copy.deepcopy(root)   # the caller's nested dataclasses stay untouched
     for item in assignments or []:
         if "=" not in item:
-            raise ConfigError(f"override {item!r} is not allowed: expected key=value, e.g. trigger.ra_lim=1.0")
+            raise ConfigError(f"override {item!r} is not allowed: expected key=value, e.g. {example}")
         key, text = item.split("=", 1)
         key = key.strip()
         parts = key.split(".")
-        target = sc
+        target = root
         for p in parts[:-1]:
-            if not hasattr(target, p) or not dataclasses.is_dataclass(getattr(target, p)):
+            name, idx = _resolve(target, p, key)
+            target = getattr(target, name)
+            if idx is not None:
+                if not isinstance(target, list) or not (-len(target) <= idx < len(target)):
+                    raise ConfigError(f"{key}: index {idx} is out of range; the list has {len(target)} items")
+                target = target[idx]
+            if not dataclasses.is_dataclass(target):
                 raise ConfigError(f"{key} is not a known field")
-            target = getattr(target, p)
-        leaf = parts[-1]
-        if not dataclasses.is_dataclass(target) or leaf not in {f.name for f in dataclasses.fields(target)}:
-            raise ConfigError(f"{key} is not a known field")
+        leaf, idx = _resolve(target, parts[-1], key)
+        if idx is not None:
+            raise ConfigError(f"{key}: cannot assign a whole list item; set one of its fields")
         setattr(target, leaf, coerce_override(key, text, typing.get_type_hints(type(target))[leaf]))
-    return validate(sc)
+    return root
 
 
 def coerce_override(key, text, tp):

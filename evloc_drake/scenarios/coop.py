@@ -72,7 +72,7 @@ import yaml
 from pydrake.common.yaml import yaml_load_typed
 
 from evloc_drake.scenarios.parallel import default_jobs, run_all
-from evloc_drake.scenarios.config import (ConfigError, SweepConfig, Variant, _check_types, check_fields, coerce_override, _parse_value,
+from evloc_drake.scenarios.config import (ConfigError, SweepConfig, Variant, _check_types, assign_overrides, check_fields, _parse_value,
                                           _scalar_ok, _type_error)
 
 # ---------------------------------------------------------------------------------------------------
@@ -255,43 +255,9 @@ def validate_coop(sc: CoopScenario) -> CoopScenario:
     return sc
 
 
-def _resolve(target, part, key):
-    name, idx = part, None
-    if part.endswith("]") and "[" in part:
-        name, rest = part[:-1].split("[", 1)
-        try:
-            idx = int(rest)
-        except ValueError:
-            raise ConfigError(f"{key}: index {rest!r} is not allowed: expected an integer") from None
-    if not dataclasses.is_dataclass(target) or name not in {f.name for f in dataclasses.fields(target)}:
-        raise ConfigError(f"{key} is not a known field")
-    return name, idx
-
-
 def apply_coop_overrides(sc: CoopScenario, assignments) -> CoopScenario:
     """``key=value`` overrides (``coop.ra_lim=5.6``, ``robots[2].dropout_time=60``), then validate."""
-    sc = copy.deepcopy(sc)
-    for item in assignments or []:
-        if "=" not in item:
-            raise ConfigError(f"override {item!r} is not allowed: expected key=value, e.g. coop.ra_lim=5.6")
-        key, text = item.split("=", 1)
-        key = key.strip()
-        parts = key.split(".")
-        target = sc
-        for p in parts[:-1]:
-            name, idx = _resolve(target, p, key)
-            target = getattr(target, name)
-            if idx is not None:
-                if not isinstance(target, list) or not (-len(target) <= idx < len(target)):
-                    raise ConfigError(f"{key}: index {idx} is out of range; the list has {len(target)} items")
-                target = target[idx]
-            if not dataclasses.is_dataclass(target):
-                raise ConfigError(f"{key} is not a known field")
-        leaf, idx = _resolve(target, parts[-1], key)
-        if idx is not None:
-            raise ConfigError(f"{key}: cannot assign a whole list item; set one of its fields")
-        setattr(target, leaf, coerce_override(key, text, typing.get_type_hints(type(target))[leaf]))
-    return validate_coop(sc)
+    return validate_coop(assign_overrides(sc, assignments, "coop.ra_lim=5.6"))
 
 
 def parse_coop_experiment(text, source="<string>") -> CoopExperiment:
