@@ -67,6 +67,7 @@ front), so the best ECLA figure is tuned on the evaluation data, not held out.
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 from dataclasses import dataclass, field, replace
@@ -431,6 +432,21 @@ class _Agent:
         self.sent_meas: Dict[int, float] = {}   # receiver -> stamp of the last measurement sent to it
         self.help: set = set()                  # altruistic help list (principle 8)
         self.last_push: Dict[int, float] = {}
+        self.exchange: Optional[tuple] = None   # async ECLA: (deadline, frozenset of awaited repliers)
+
+    def copy(self) -> "_Agent":
+        """Independent copy of everything a step mutates (a Drake abstract state is cloned per step)."""
+        a = object.__new__(_Agent)
+        a.__dict__.update(self.__dict__)
+        a.x, a.P, a.v_global, a.odo_pose = self.x.copy(), self.P.copy(), self.v_global.copy(), self.odo_pose.copy()
+        tr = a.trigger = copy.copy(self.trigger)
+        tr._contacted, tr.fired = set(self.trigger._contacted), dict(self.trigger.fired)
+        va = a.validator = copy.copy(self.validator)
+        va.last_seq, va.counts = dict(self.validator.last_seq), dict(self.validator.counts)
+        a.last_seen, a.sent_meas, a.last_push = dict(self.last_seen), dict(self.sent_meas), dict(self.last_push)
+        a.buffer = {s: list(v) for s, v in self.buffer.items()}
+        a.help = set(self.help)
+        return a
 
 
 def back_propagate(x, odo_then, odo_now):
@@ -568,141 +584,315 @@ def _span(data: MrclamDataset, cfg: ReplayConfig):
     return t_start, min(t_end, t_start + cfg.duration)
 
 
-def replay(data: MrclamDataset, cfg: ReplayConfig) -> ReplayResult:
-    """Run one method over the data set.  Deterministic for a given ``cfg.seed``."""
-    if cfg.method not in ("dr", "tcla", "ecla"):
-        raise ValueError(f"unknown method {cfg.method!r}")
-    if cfg.ecla_model not in ("batch", "rb", "pose"):
-        raise ValueError(f"unknown ecla_model {cfg.ecla_model!r}")
-    robots = tuple(sorted(data.robots))
-    N = len(robots)
-    col = {r: i for i, r in enumerate(robots)}
-    t0 = data.t0
-    t_start, t_end = _span(data, cfg)
-    tg = np.arange(t_start, t_end + 1e-9, cfg.Ts)
-    K = len(tg)
-    odom = {}
-    for r in robots:
-        odom[r] = data.robots[r].odometry.copy()
-        odom[r][:, 0] += cfg.command_lag      # a command takes effect command_lag after its stamp
-    vel = {r: step_average_velocity(odom[r], tg + t0) for r in robots}
-    inc = {r: odometry_increments(odom[r], tg + t0) for r in robots}
-    truth = np.zeros((K, N, 3))
-    valid = np.zeros((K, N), dtype=bool)
-    gts = {}
-    for r in robots:
-        g = data.robots[r].groundtruth
-        truth[:, col[r]], valid[:, col[r]] = groundtruth_on_grid(g, tg + t0)
-        gts[r] = np.column_stack([g[:, 0] - t0, g[:, 1], g[:, 2]])
+#: message delivery of :class:`ReplayCore`: "sync" answers a request and fuses its reply in the same
+#: step (in-process, no latency or loss: :func:`replay`); "async" emits messages and consumes the
+#: delivered ones (a network between steps: :mod:`evloc_drake.systems.mrclam_replay`)
+DELIVERY_MODES = ("sync", "async")
 
-    def initial_pose(r):
-        """Ground truth at the robot's first odometry time, then exact odometry up to the grid start."""
-        g = data.robots[r].groundtruth
-        ti = min(max(float(odom[r][0, 0]), float(g[0, 0])), tg[0] + t0)
-        th = np.unwrap(g[:, 3])
-        x0 = (np.interp(ti, g[:, 0], g[:, 1]), np.interp(ti, g[:, 0], g[:, 2]), np.interp(ti, g[:, 0], th))
-        if ti >= tg[0] + t0:
-            return np.array([x0[0], x0[1], float(rel.wrap(x0[2]))])
-        X = integrate_odometry(odom[r], np.array([ti, tg[0] + t0]), x0)
-        return np.array([X[1, 0], X[1, 1], float(rel.wrap(X[1, 2]))])
 
-    refused = {"beyond_D_r": 0, "not_a_robot": 0, "self": 0, "gated": 0, "no_global": 0}
-    # detections binned per step: step k gets measurements with t in (t_{k-1}, t_k]
-    det_by_step: Dict[int, list] = {}
-    for r in robots:
-        m = data.robots[r].measurements
-        for t, subj, rho, phi in m:
-            s = int(subj)
-            if s not in col:
-                refused["not_a_robot"] += 1
+class ReplayState:
+    """What changes from step to step: the agents, the message log (sync delivery only; with async
+    delivery the network logs), the counters, the step index and the messages emitted by the last
+    step.  A Drake abstract state; ``__deepcopy__`` copies only the mutable parts."""
+
+    def __init__(self, agents: Dict[int, _Agent], log: Optional[mg.MessageLog], updates, refused):
+        self.agents = agents
+        self.log = log
+        self.updates = updates
+        self.refused = refused
+        self.k = -1                  # last step run
+        self.outbox: list = []       # [(sender id, receiver id, kind, raw bytes)] emitted by step k
+
+    def __deepcopy__(self, memo):
+        S = object.__new__(ReplayState)
+        S.agents = {r: a.copy() for r, a in self.agents.items()}
+        S.log = copy.deepcopy(self.log, memo) if self.log is not None else None
+        S.updates, S.refused = dict(self.updates), dict(self.refused)
+        S.k, S.outbox = self.k, list(self.outbox)
+        return S
+
+
+class ReplayCore:
+    """One method over the data set, step by step: the numpy stepper behind :func:`replay` and the
+    Drake replay system.
+
+    ``step(S, k, inbox)`` runs the phases of grid step k on the state ``S`` (:class:`ReplayState`):
+    :meth:`predict` (exact odometry arc, (5.42) covariance), :meth:`global_pose` (G_RA robots),
+    :meth:`observe` (this step's camera detections, buffered) and :meth:`cooperate` (TCLA, Alg. 13, or
+    ECLA, Alg. 14), which consumes the delivered messages ``inbox`` [(sender id, receiver id, raw)] and
+    leaves the messages it emits in ``S.outbox`` [(sender id, receiver id, kind, raw)].
+
+    ``delivery="sync"``: each message goes through the receiver's validator at once and a request is
+    answered and its reply fused within the step (what :func:`replay` does; no latency or loss).
+    ``delivery="async"`` (batch TCLA/ECLA only): a requester sends its REQUESTs at its event and keeps a
+    pending exchange; each REPLY is fused when it arrives with the requester's buffered observations
+    (the received pose is referred to its stamp and shifted with the sender's global velocity, §2.6.5,
+    in :func:`batch_rows`); the exchange is given up ``reply_timeout`` s after the request (late replies
+    are dropped and counted); a responder answers a REQUEST when it arrives (and fuses it if its own
+    event is active); a PUSH is fused on arrival if the receiver's event is active.  TCLA sends a
+    REQUEST at every step with a detection and fuses every request and reply when it arrives.
+    """
+
+    def __init__(self, data: MrclamDataset, cfg: ReplayConfig, delivery: str = "sync",
+                 reply_timeout: float = 1.0):
+        if cfg.method not in ("dr", "tcla", "ecla"):
+            raise ValueError(f"unknown method {cfg.method!r}")
+        if cfg.ecla_model not in ("batch", "rb", "pose"):
+            raise ValueError(f"unknown ecla_model {cfg.ecla_model!r}")
+        if delivery not in DELIVERY_MODES:
+            raise ValueError(f"unknown delivery {delivery!r}")
+        if delivery == "async" and ((cfg.method == "tcla" and cfg.tcla_model != "batch") or
+                                    (cfg.method == "ecla" and cfg.ecla_model != "batch")):
+            raise ValueError("async delivery needs the batch models (tcla_model/ecla_model='batch')")
+        self.cfg, self.delivery, self.reply_timeout = cfg, delivery, float(reply_timeout)
+        self.robots = robots = tuple(sorted(data.robots))
+        self.N = N = len(robots)
+        self.col = col = {r: i for i, r in enumerate(robots)}
+        t0 = data.t0
+        t_start, t_end = _span(data, cfg)
+        self.t = tg = np.arange(t_start, t_end + 1e-9, cfg.Ts)
+        self.K = K = len(tg)
+        odom = {}
+        for r in robots:
+            odom[r] = data.robots[r].odometry.copy()
+            odom[r][:, 0] += cfg.command_lag      # a command takes effect command_lag after its stamp
+        self.vel = {r: step_average_velocity(odom[r], tg + t0) for r in robots}
+        self.inc = {r: odometry_increments(odom[r], tg + t0) for r in robots}
+        self.truth = truth = np.zeros((K, N, 3))
+        self.valid = valid = np.zeros((K, N), dtype=bool)
+        self.groundtruth = {}
+        for r in robots:
+            g = data.robots[r].groundtruth
+            truth[:, col[r]], valid[:, col[r]] = groundtruth_on_grid(g, tg + t0)
+            self.groundtruth[r] = np.column_stack([g[:, 0] - t0, g[:, 1], g[:, 2]])
+
+        def initial_pose(r):
+            """Ground truth at the robot's first odometry time, then exact odometry up to the grid start."""
+            g = data.robots[r].groundtruth
+            ti = min(max(float(odom[r][0, 0]), float(g[0, 0])), tg[0] + t0)
+            th = np.unwrap(g[:, 3])
+            x0 = (np.interp(ti, g[:, 0], g[:, 1]), np.interp(ti, g[:, 0], g[:, 2]), np.interp(ti, g[:, 0], th))
+            if ti >= tg[0] + t0:
+                return np.array([x0[0], x0[1], float(rel.wrap(x0[2]))])
+            X = integrate_odometry(odom[r], np.array([ti, tg[0] + t0]), x0)
+            return np.array([X[1, 0], X[1, 1], float(rel.wrap(X[1, 2]))])
+
+        self.x0 = {r: initial_pose(r) for r in robots}
+        self.refused0 = refused = {"beyond_D_r": 0, "not_a_robot": 0, "self": 0, "gated": 0, "no_global": 0}
+        if delivery == "async":
+            refused.update(reply_timeout=0, late_reply=0)
+        # detections binned per step: step k gets measurements with t in (t_{k-1}, t_k]
+        self.det_by_step = det_by_step = {}
+        for r in robots:
+            m = data.robots[r].measurements
+            for t, subj, rho, phi in m:
+                s = int(subj)
+                if s not in col:
+                    refused["not_a_robot"] += 1
+                    continue
+                if s == r:
+                    refused["self"] += 1
+                    continue
+                if not (0.0 < rho <= cfg.max_range):
+                    refused["beyond_D_r"] += 1
+                    continue
+                k = int(math.ceil((t - t0 - cfg.Ts * 1e-9 - tg[0]) / cfg.Ts)) if K else -1
+                if 1 <= k < K:
+                    det_by_step.setdefault(k, []).append((r, s, float(rho), float(phi), float(t - t0)))
+        # odometry-only poses (frame of the grid start) at the grid times and at the detection times, so
+        # that buffered observations are referred to the current pose with the exact own motion
+        self.odo_grid = odo_grid = {}
+        self.odo_at = odo_at = {}
+        for r in robots:
+            td = np.array(sorted({d[4] for dl in det_by_step.values() for d in dl if d[0] == r}), dtype=float)
+            tq = np.union1d(tg, td)
+            X = integrate_odometry(odom[r], tq + t0)
+            odo_grid[r] = X[np.searchsorted(tq, tg)]
+            for tt, xx in zip(td, X[np.searchsorted(tq, td)]):
+                odo_at[(r, float(tt))] = xx
+        # the advanced robots' global poses: the noise drawn in step order from one seeded generator
+        rng = np.random.default_rng(cfg.seed)
+        self.gstride = gstride = max(1, int(round(1.0 / (cfg.global_rate * cfg.Ts)))) if cfg.global_rate > 0 else 0
+        gsig = np.asarray(cfg.global_sigma, dtype=float)
+        self.Rg = np.diag(gsig**2)
+        self.global_z: Dict[tuple, Optional[np.ndarray]] = {}   # (k, robot) -> z, None = no ground truth
+        for k in range(gstride, K if gstride else 0, gstride or 1):
+            for r in cfg.advanced:
+                if r in col:
+                    self.global_z[(k, r)] = truth[k, col[r]] + gsig * rng.standard_normal(3) \
+                        if valid[k, col[r]] else None
+        self.vr, self.vp = cfg.sigma_rho**2, cfg.sigma_phi**2
+        self.keep_s = max(cfg.ecla_window, cfg.ecla_defer) + cfg.Ts   # window 0 = this step's detections
+        self.stamp_at_meas = cfg.tcla_model == "batch" if cfg.method == "tcla" else cfg.ecla_model == "batch"
+        self.may_fuse = {r: (cfg.advanced_fuse_relative or r not in cfg.advanced) for r in robots}
+
+        def odo_fn(r):
+            og = odo_grid[r]
+            def f(tau):
+                return np.array([np.interp(tau, tg, og[:, c]) for c in range(3)])
+            return f
+
+        self.odo_fns = {r: odo_fn(r) for r in robots}
+
+    # -- state -------------------------------------------------------------------------------------
+
+    def initial_state(self) -> ReplayState:
+        agents = {r: _Agent(r, self.cfg, self.x0[r], self.robots) for r in self.robots}
+        log = mg.MessageLog(self.robots, keep_entries=self.cfg.keep_log) if self.delivery == "sync" else None
+        return ReplayState(agents, log, {r: 0 for r in self.robots}, dict(self.refused0))
+
+    def step(self, S: ReplayState, k: int, inbox: Sequence = ()) -> list:
+        """Grid step k on S (predict, global pose, observe, cooperate); returns ``S.outbox``."""
+        self.predict(S, k)
+        self.global_pose(S, k)
+        by_obs = self.observe(S, k)
+        S.outbox = []
+        self.cooperate(S, k, by_obs, inbox)
+        S.k = k
+        return S.outbox
+
+    def poses(self, S: ReplayState):
+        """(N, 3) estimates and (N, 3, 3) covariances, in robot order."""
+        return (np.array([S.agents[r].x for r in self.robots]), np.array([S.agents[r].P for r in self.robots]))
+
+    def result(self, est, Ps, log: mg.MessageLog, S: ReplayState) -> ReplayResult:
+        vc: Dict[int, int] = {}
+        for a in S.agents.values():
+            for reason, n in a.validator.counts.items():
+                vc[int(reason)] = vc.get(int(reason), 0) + n
+        return ReplayResult(self.cfg, self.t, self.robots, est, Ps, self.truth, self.valid, log, S.updates,
+                            S.refused, vc, self.groundtruth)
+
+    # -- phases ------------------------------------------------------------------------------------
+
+    def predict(self, S: ReplayState, k: int):
+        """Local prediction: exact arc of the commands for the mean, (5.42) covariance with the
+        step-averaged (v, w)."""
+        if k == 0:
+            return
+        cfg = self.cfg
+        for r in self.robots:
+            a = S.agents[r]
+            v, w = self.vel[r][k]
+            _, a.P = cfg.odometry.predict(a.x, a.P, float(v), float(w), cfg.Ts)
+            a.x = compose(a.x, self.inc[r][k])
+            a.odo_pose = self.odo_grid[r][k]
+            a.v_global = np.array([v * math.cos(a.x[2]), v * math.sin(a.x[2]), w])
+
+    def global_pose(self, S: ReplayState, k: int):
+        """Global pose (ground truth + noise, ``global_rate`` Hz) for the advanced robots (G_RA)."""
+        if not (self.gstride and k > 0 and k % self.gstride == 0):
+            return
+        for r in self.cfg.advanced:
+            if r not in self.col:
                 continue
-            if s == r:
-                refused["self"] += 1
+            z = self.global_z[(k, r)]
+            if z is None:
+                S.refused["no_global"] += 1
                 continue
-            if not (0.0 < rho <= cfg.max_range):
-                refused["beyond_D_r"] += 1
-                continue
-            k = int(math.ceil((t - t0 - cfg.Ts * 1e-9 - tg[0]) / cfg.Ts)) if K else -1
-            if 1 <= k < K:
-                det_by_step.setdefault(k, []).append((r, s, float(rho), float(phi), float(t - t0)))
-    # odometry-only poses (frame of the grid start) at the grid times and at the detection times, so
-    # that buffered observations are referred to the current pose with the exact own motion
-    odo_grid: Dict[int, np.ndarray] = {}
-    odo_at: Dict[tuple, np.ndarray] = {}
-    for r in robots:
-        td = np.array(sorted({d[4] for dl in det_by_step.values() for d in dl if d[0] == r}), dtype=float)
-        tq = np.union1d(tg, td)
-        X = integrate_odometry(odom[r], tq + t0)
-        odo_grid[r] = X[np.searchsorted(tq, tg)]
-        for tt, xx in zip(td, X[np.searchsorted(tq, td)]):
-            odo_at[(r, float(tt))] = xx
+            a = S.agents[r]
+            a.x, a.P, _, _ = co.pose_correct(a.x, a.P, z, np.eye(3), self.Rg)
 
-    rng = np.random.default_rng(cfg.seed)
-    gstride = max(1, int(round(1.0 / (cfg.global_rate * cfg.Ts)))) if cfg.global_rate > 0 else 0
-    gsig = np.asarray(cfg.global_sigma, dtype=float)
-    Rg = np.diag(gsig**2)
-    agents = {r: _Agent(r, cfg, initial_pose(r), robots) for r in robots}
-    log = mg.MessageLog(robots, keep_entries=cfg.keep_log)
-    updates = {r: 0 for r in robots}
-    est = np.zeros((K, N, 3))
-    Ps = np.zeros((K, N, 3, 3))
-    vr, vp = cfg.sigma_rho**2, cfg.sigma_phi**2
-    odo = cfg.odometry
-    keep_s = max(cfg.ecla_window, cfg.ecla_defer) + cfg.Ts   # window 0 = this step's detections
+    def observe(self, S: ReplayState, k: int) -> Dict[int, Dict[int, co.Detection]]:
+        """This step's own detections (local sensing: free); buffered for the batch models."""
+        cfg = self.cfg
+        by_obs: Dict[int, Dict[int, co.Detection]] = {}
+        for (r, s, rho, phi, tm) in self.det_by_step.get(k, []):
+            a = S.agents[r]
+            a.last_seen[s] = (tm, rho, phi)
+            by_obs.setdefault(r, {})[s] = co.Detection(s, rho, phi)
+            if cfg.method == "tcla" or (cfg.method == "ecla" and cfg.ecla_model == "batch"):
+                a.buffer.setdefault(s, []).append((tm, rho, phi, self.odo_at[(r, tm)]))
+        return by_obs
 
-    stamp_at_meas = cfg.tcla_model == "batch" if cfg.method == "tcla" else cfg.ecla_model == "batch"
+    def cooperate(self, S: ReplayState, k: int, by_obs, inbox=()):
+        cfg = self.cfg
+        t = float(self.t[k])
+        if cfg.method == "dr":
+            return
+        if self.delivery == "async":
+            received = self._receive(S, inbox, t)
+            if cfg.method == "tcla":
+                self._tcla_async(S, t, by_obs, received)
+            else:
+                self._ecla_async(S, t, by_obs, received)
+            return
+        if cfg.method == "tcla":
+            if by_obs:
+                self._tcla_sync(S, t, by_obs)
+        elif cfg.ecla_model == "batch":
+            self._ecla_batch_sync(S, t, by_obs)
+        elif by_obs:
+            self._ecla_thesis_sync(S, t, by_obs)
 
-    def odo_fn(r):
-        og = odo_grid[r]
-        def f(tau):
-            return np.array([np.interp(tau, tg, og[:, c]) for c in range(3)])
-        return f
+    # -- messages ----------------------------------------------------------------------------------
 
-    odo_fns = {r: odo_fn(r) for r in robots}
-
-    def send(kind, a: _Agent, b: _Agent, t, rho=math.nan, phi=math.nan):
-        """a -> b through the wire; returns the validated NeighbourInfo or None.  With the batch
-        models the message carries a's latest measurement of b (if within ``mutual_window``) and a's
-        pose at that measurement's time (back-propagated with a's odometry), stamped with it."""
+    def send(self, S: ReplayState, kind, a: _Agent, b: _Agent, t, rho=math.nan, phi=math.nan):
+        """a -> b.  With the batch models the message carries a's latest measurement of b (if within
+        ``mutual_window``) and a's pose at that measurement's time (back-propagated with a's odometry),
+        stamped with it.  Sync delivery: through b's validator at once, returns the NeighbourInfo or
+        None; async: appended to ``S.outbox``, returns None."""
+        cfg = self.cfg
         a.seq += 1
         stamp, pose = t, a.x
-        if stamp_at_meas:
+        if self.stamp_at_meas:
             seen = a.last_seen.get(b.id)
             rho = phi = math.nan
             if seen is not None and t - seen[0] <= cfg.mutual_window and seen[0] > a.sent_meas.get(b.id, -math.inf):
                 stamp, rho, phi = seen
                 a.sent_meas[b.id] = stamp          # each measurement goes to a receiver once
-                pose, _ = back_propagate(a.x, odo_fns[a.id](stamp), a.odo_pose)
+                pose, _ = back_propagate(a.x, self.odo_fns[a.id](stamp), a.odo_pose)
                 pose[2] = float(rel.wrap(pose[2]))
         msg = mg.CoopMessage(kind, a.id, b.id, a.seq, stamp, pose, a.P, a.v_global, rho, phi, 0.0)
         raw = mg.encode(msg)
-        log.tx(t, a.id, b.id, kind, len(raw))
+        if self.delivery == "async":
+            S.outbox.append((a.id, b.id, kind, raw))
+            return None
+        S.log.tx(t, a.id, b.id, kind, len(raw))
         reason, m = b.validator.check(raw, t)
-        log.rx(t, b.id, a.id, kind, len(raw), reason)
+        S.log.rx(t, b.id, a.id, kind, len(raw), reason)
         return None if m is None else m.to_info()
 
-    def own_view_of(a: _Agent, target, t):
+    def own_view_of(self, a: _Agent, target, t):
         """a's latest measurement of target if recent enough (the relative field of a message)."""
         s = a.last_seen.get(target)
-        if s is None or t - s[0] > cfg.mutual_window:
+        if s is None or t - s[0] > self.cfg.mutual_window:
             return math.nan, math.nan
         return s[1], s[2]
 
-    def fuse(a: _Agent, infos, dets, t):
+    def _receive(self, S: ReplayState, inbox, t):
+        """Delivered messages through each receiver's validator: [(receiver, kind, NeighbourInfo)]."""
+        out = []
+        for (snd, rcv, raw) in inbox:
+            b = S.agents.get(rcv)
+            if b is None:
+                continue
+            _, m = b.validator.check(raw, t)
+            if m is not None:
+                out.append((b, m.kind, m.to_info()))
+        return out
+
+    # -- fusion ------------------------------------------------------------------------------------
+
+    def fuse(self, S: ReplayState, a: _Agent, infos, dets, t) -> bool:
+        cfg = self.cfg
+        vr, vp, refused = self.vr, self.vp, S.refused
         if cfg.method == "tcla" and cfg.tcla_model == "batch":
             pairs = [(i, a.buffer.get(i.sender, [])) for i in infos]
             x, P, nr, nb = batch_update(a.x, a.P, pairs, t, a.odo_pose, vr, vp, "kf", cfg.gate, cfg.align_acc,
-                                        odo_fns[a.id])
+                                        self.odo_fns[a.id])
             refused["gated"] += nb
+            for i in infos:                  # every observation is used once
+                a.buffer.pop(i.sender, None)
             if nr:
                 a.x, a.P = x, P
-                updates[a.id] += 1
+                S.updates[a.id] += 1
             return bool(nr)
         if cfg.method == "tcla":
             x, P, st, n = co.tcla_update(a.x, a.P, infos, dets, vr, vp, gate=cfg.gate)
             if st == co.OK:
                 a.x, a.P = x, P
-                updates[a.id] += 1
+                S.updates[a.id] += 1
                 return True
             if st == co.REFUSED_GATE:
                 refused["gated"] += 1
@@ -716,7 +906,7 @@ def replay(data: MrclamDataset, cfg: ReplayConfig) -> ReplayResult:
             for info in infos:
                 obs = [o for o in a.buffer.get(info.sender, []) if t - o[0] <= cfg.ecla_window + cfg.Ts]
                 x, P, nr, nb = batch_update(a.x, a.P, [(info, obs)], t, a.odo_pose, vr, vp, cfg.fusion,
-                                            cfg.gate, cfg.align_acc, odo_fns[a.id])
+                                            cfg.gate, cfg.align_acc, self.odo_fns[a.id])
                 refused["gated"] += nb
                 if nr:
                     a.x, a.P = x, P
@@ -738,148 +928,215 @@ def replay(data: MrclamDataset, cfg: ReplayConfig) -> ReplayResult:
             if n:
                 a.x, a.P = x, P
         if n:
-            updates[a.id] += 1
+            S.updates[a.id] += 1
             a.trigger.contacted([i.sender for i in infos])
             return True
         return False
 
-    coop = cfg.method != "dr"
-    for k in range(K):
-        t = float(tg[k])
-        # 1. local prediction: exact arc of the commands for the mean, (5.42) covariance with the
-        #    step-averaged (v, w)
-        if k > 0:
-            for r in robots:
-                a = agents[r]
-                v, w = vel[r][k]
-                d = inc[r][k]
-                _, a.P = odo.predict(a.x, a.P, float(v), float(w), cfg.Ts)
-                a.x = compose(a.x, d)
-                a.odo_pose = odo_grid[r][k]
-                a.v_global = np.array([v * math.cos(a.x[2]), v * math.sin(a.x[2]), w])
-        # 2. global pose for the advanced robots (G_RA)
-        if gstride and k > 0 and k % gstride == 0:
-            for r in cfg.advanced:
-                if r not in col:
-                    continue
-                if not valid[k, col[r]]:
-                    refused["no_global"] += 1
-                    continue
-                z = truth[k, col[r]] + gsig * rng.standard_normal(3)
-                a = agents[r]
-                a.x, a.P, _, _ = co.pose_correct(a.x, a.P, z, np.eye(3), Rg)
-        # 3. detections of this step (own, local sensing: free)
-        dets_k = det_by_step.get(k, [])
-        by_obs: Dict[int, Dict[int, co.Detection]] = {}
-        for (r, s, rho, phi, tm) in dets_k:
-            a = agents[r]
-            a.last_seen[s] = (tm, rho, phi)
-            by_obs.setdefault(r, {})[s] = co.Detection(s, rho, phi)
-            if cfg.method == "tcla" or (cfg.method == "ecla" and cfg.ecla_model == "batch"):
-                a.buffer.setdefault(s, []).append((tm, rho, phi, odo_at[(r, tm)]))
-        # 4. cooperation
-        may_fuse = {r: (cfg.advanced_fuse_relative or r not in cfg.advanced) for r in robots}
-        if cfg.method == "tcla" and by_obs:
-            inbox: Dict[int, list] = {r: [] for r in robots}
-            for r, dets in by_obs.items():
-                a = agents[r]
-                for s in dets:
-                    b = agents[s]
-                    rq = send(mg.REQUEST, a, b, t, dets[s].rho, dets[s].phi)
-                    if rq is not None:
-                        inbox[s].append(rq)
-                    rp = send(mg.REPLY, b, a, t, *own_view_of(b, r, t))
-                    if rp is not None:
-                        inbox[r].append(rp)
-            for r in robots:
-                if inbox[r] and may_fuse[r]:
-                    # one info per neighbour: keep the one carrying a relative measurement
-                    per = {}
-                    for info in inbox[r]:
-                        if info.sender not in per or (info.sees_us and not per[info.sender].sees_us):
-                            per[info.sender] = info
-                    fuse(agents[r], list(per.values()), by_obs.get(r, {}), t)
-            for r in robots:
-                agents[r].buffer.clear()   # TCLA: every observation is used in its own step
-        elif cfg.method == "ecla" and cfg.ecla_model == "batch":
-            for r in robots:
-                a = agents[r]
-                for s in list(a.buffer):
-                    a.buffer[s] = [o for o in a.buffer[s] if t - o[0] <= keep_s]
-                    if not a.buffer[s]:
-                        del a.buffer[s]
-                if not may_fuse[r]:
-                    continue
-                if a.pending is None:
-                    reasons, _ = a.trigger.check(a.P, by_obs.get(r, {}).keys(), a.x)
-                    if reasons:
-                        a.pending = t + cfg.ecla_defer
-                if a.pending is None or t < a.pending - 1e-9:
-                    continue
-                a.pending = None
-                targets = sorted(a.buffer)
-                infos = []
-                for s in targets:
-                    b = agents[s]
-                    rq = send(mg.REQUEST, a, b, t, *own_view_of(a, s, t))
-                    rp = send(mg.REPLY, b, a, t, *own_view_of(b, r, t))
-                    if rp is not None:
-                        infos.append(rp)
-                        # principle 8: a neighbour that we see but that does not see us goes on the help list
-                        (a.help.discard if rp.sees_us else a.help.add)(s)
-                    if rq is not None:
-                        (b.help.discard if rq.sees_us else b.help.add)(r) if r in b.buffer else None
-                    # the responder fuses the request with its own buffered observations if its
-                    # own event is active (no further message)
-                    if cfg.use_requests and rq is not None and may_fuse[s] and \
-                            b.trigger.ra(b.P) > cfg.ra_lim:
-                        fuse(b, [rq], {}, t)
-                if infos:
-                    fuse(a, infos, {}, t)
-            # altruistic pushes (principle 8): i_T with our measurement to a detected robot that cannot
-            # see us; it is used only if the receiver's own event is active
-            if cfg.altruistic != "off":
-                for r, dets in by_obs.items():
-                    a = agents[r]
-                    for s in dets:
-                        if cfg.altruistic == "help_list" and s not in a.help:
-                            continue
-                        if t - a.last_push.get(s, -math.inf) < cfg.altruistic_interval:
-                            continue
-                        a.last_push[s] = t
-                        b = agents[s]
-                        info = send(mg.PUSH, a, b, t)
-                        if info is not None and may_fuse[s] and b.trigger.ra(b.P) > cfg.ra_lim:
-                            fuse(b, [info], {}, t)
-        elif cfg.method == "ecla" and by_obs:  # thesis form: request at the event, this step's detections
-            for r, dets in by_obs.items():
-                a = agents[r]
-                if not may_fuse[r]:
-                    continue
-                reasons, _ = a.trigger.check(a.P, dets.keys(), a.x)
-                if not reasons:
-                    continue
-                infos = []
-                for s in dets:
-                    b = agents[s]
-                    rq = send(mg.REQUEST, a, b, t, dets[s].rho, dets[s].phi)
-                    rp = send(mg.REPLY, b, a, t, *own_view_of(b, r, t))
-                    if rp is not None:
-                        infos.append(rp)
-                    if cfg.use_requests and rq is not None and may_fuse[s] and \
-                            b.trigger.ra(b.P) > cfg.ra_lim:
-                        fuse(b, [rq], by_obs.get(s, {}), t)
-                if infos:
-                    fuse(a, infos, dets, t)
-        for r in robots:
-            est[k, col[r]] = agents[r].x
-            Ps[k, col[r]] = agents[r].P
+    def _event_active(self, b: _Agent) -> bool:
+        return self.may_fuse[b.id] and b.trigger.ra(b.P) > self.cfg.ra_lim
 
-    vc: Dict[int, int] = {}
-    for a in agents.values():
-        for reason, n in a.validator.counts.items():
-            vc[int(reason)] = vc.get(int(reason), 0) + n
-    return ReplayResult(cfg, tg, robots, est, Ps, truth, valid, log, updates, refused, vc, gts)
+    @staticmethod
+    def _one_per_neighbour(infos):
+        """One info per neighbour: keep the one carrying a relative measurement."""
+        per = {}
+        for info in infos:
+            if info.sender not in per or (info.sees_us and not per[info.sender].sees_us):
+                per[info.sender] = info
+        return list(per.values())
+
+    def _on_reply(self, a: _Agent, rp):
+        """Principle 8: a neighbour that we see but that does not see us goes on the help list."""
+        (a.help.discard if rp.sees_us else a.help.add)(rp.sender)
+
+    def _on_request(self, S: ReplayState, b: _Agent, rq, t):
+        """The responder's side of an ECLA request (its reply is already sent): help list, and it fuses
+        the request with its own buffered observations if its own event is active (no further message)."""
+        if rq.sender in b.buffer:
+            (b.help.discard if rq.sees_us else b.help.add)(rq.sender)
+        if self.cfg.use_requests and self._event_active(b):
+            self.fuse(S, b, [rq], {}, t)
+
+    @staticmethod
+    def _prune_buffer(a: _Agent, t, keep_s):
+        for s in list(a.buffer):
+            a.buffer[s] = [o for o in a.buffer[s] if t - o[0] <= keep_s]
+            if not a.buffer[s]:
+                del a.buffer[s]
+
+    def _ecla_request_due(self, a: _Agent, by_obs, t) -> bool:
+        """Alg. 14's event (R_A > R_A,lim or E4/E5/E7, with a detection), then ``ecla_defer`` s of
+        observing before the request."""
+        if a.pending is None:
+            reasons, _ = a.trigger.check(a.P, by_obs.get(a.id, {}).keys(), a.x)
+            if reasons:
+                a.pending = t + self.cfg.ecla_defer
+        if a.pending is None or t < a.pending - 1e-9:
+            return False
+        a.pending = None
+        return True
+
+    def _pushes(self, S: ReplayState, t, by_obs):
+        """Altruistic pushes (principle 8): i_T with our measurement to a detected robot; it is used only
+        if the receiver's own event is active (sync: now; async: on arrival)."""
+        cfg = self.cfg
+        if cfg.altruistic == "off":
+            return
+        for r, dets in by_obs.items():
+            a = S.agents[r]
+            for s in dets:
+                if cfg.altruistic == "help_list" and s not in a.help:
+                    continue
+                if t - a.last_push.get(s, -math.inf) < cfg.altruistic_interval:
+                    continue
+                a.last_push[s] = t
+                b = S.agents[s]
+                info = self.send(S, mg.PUSH, a, b, t)
+                if info is not None and self._event_active(b):
+                    self.fuse(S, b, [info], {}, t)
+
+    # -- synchronous exchanges (in-process, the same step) -----------------------------------------
+
+    def _tcla_sync(self, S: ReplayState, t, by_obs):
+        """Alg. 13: every robot that detects a neighbour exchanges with it (request + reply); both ends
+        fuse all rows available to them at this step in one stacked update."""
+        A = S.agents
+        inbox: Dict[int, list] = {r: [] for r in self.robots}
+        for r, dets in by_obs.items():
+            a = A[r]
+            for s in dets:
+                b = A[s]
+                rq = self.send(S, mg.REQUEST, a, b, t, dets[s].rho, dets[s].phi)
+                if rq is not None:
+                    inbox[s].append(rq)
+                rp = self.send(S, mg.REPLY, b, a, t, *self.own_view_of(b, r, t))
+                if rp is not None:
+                    inbox[r].append(rp)
+        for r in self.robots:
+            if inbox[r] and self.may_fuse[r]:
+                self.fuse(S, A[r], self._one_per_neighbour(inbox[r]), by_obs.get(r, {}), t)
+        for r in self.robots:
+            A[r].buffer.clear()   # TCLA: every observation is used in its own step
+
+    def _ecla_batch_sync(self, S: ReplayState, t, by_obs):
+        """Alg. 14, batched: at the (deferred) event, request every neighbour observed within the window
+        and fuse all buffered observations of each (sequential, lowest P_R,p first); then pushes."""
+        A = S.agents
+        for r in self.robots:
+            a = A[r]
+            self._prune_buffer(a, t, self.keep_s)
+            if not self.may_fuse[r] or not self._ecla_request_due(a, by_obs, t):
+                continue
+            infos = []
+            for s in sorted(a.buffer):
+                b = A[s]
+                rq = self.send(S, mg.REQUEST, a, b, t, *self.own_view_of(a, s, t))
+                rp = self.send(S, mg.REPLY, b, a, t, *self.own_view_of(b, r, t))
+                if rp is not None:
+                    infos.append(rp)
+                    self._on_reply(a, rp)
+                if rq is not None:
+                    self._on_request(S, b, rq, t)
+            if infos:
+                self.fuse(S, a, infos, {}, t)
+        self._pushes(S, t, by_obs)
+
+    def _ecla_thesis_sync(self, S: ReplayState, t, by_obs):
+        """Alg. 14 as written: request at the event, this step's detections only."""
+        cfg = self.cfg
+        A = S.agents
+        for r, dets in by_obs.items():
+            a = A[r]
+            if not self.may_fuse[r]:
+                continue
+            reasons, _ = a.trigger.check(a.P, dets.keys(), a.x)
+            if not reasons:
+                continue
+            infos = []
+            for s in dets:
+                b = A[s]
+                rq = self.send(S, mg.REQUEST, a, b, t, dets[s].rho, dets[s].phi)
+                rp = self.send(S, mg.REPLY, b, a, t, *self.own_view_of(b, r, t))
+                if rp is not None:
+                    infos.append(rp)
+                if cfg.use_requests and rq is not None and self._event_active(b):
+                    self.fuse(S, b, [rq], by_obs.get(s, {}), t)
+            if infos:
+                self.fuse(S, a, infos, dets, t)
+
+    # -- asynchronous exchanges (messages take time, may be lost) ----------------------------------
+
+    def _tcla_async(self, S: ReplayState, t, by_obs, received):
+        """Alg. 13 over a network: answer the requests that arrived, send a request to every robot
+        detected this step, and fuse every request and reply that arrived with the observations of its
+        sender buffered since the last fusion (older than ``reply_timeout`` are dropped)."""
+        A = S.agents
+        for a in A.values():
+            self._prune_buffer(a, t, self.reply_timeout + self.cfg.Ts)
+        got: Dict[int, list] = {r: [] for r in self.robots}
+        for (b, kind, info) in received:
+            if kind == mg.REQUEST:
+                self.send(S, mg.REPLY, b, A[info.sender], t, *self.own_view_of(b, info.sender, t))
+            if kind in (mg.REQUEST, mg.REPLY):
+                got[b.id].append(info)
+        for r, dets in by_obs.items():
+            for s in dets:
+                self.send(S, mg.REQUEST, A[r], A[s], t, dets[s].rho, dets[s].phi)
+        for r in self.robots:
+            if got[r] and self.may_fuse[r]:
+                self.fuse(S, A[r], self._one_per_neighbour(got[r]), {}, t)
+
+    def _ecla_async(self, S: ReplayState, t, by_obs, received):
+        """Alg. 14 over a network: handle what arrived (REQUEST: reply, then fuse it if our event is
+        active; REPLY to an open exchange: fuse with the buffered observations; PUSH: fuse if our event is
+        active), close exchanges that are complete or timed out, send the requests of the events due now,
+        then the pushes."""
+        A = S.agents
+        for a in A.values():
+            self._prune_buffer(a, t, self.keep_s)
+        replies: Dict[int, list] = {}
+        for (b, kind, info) in received:
+            if kind == mg.REQUEST:
+                self.send(S, mg.REPLY, b, A[info.sender], t, *self.own_view_of(b, info.sender, t))
+                self._on_request(S, b, info, t)
+            elif kind == mg.REPLY:
+                ex = b.exchange
+                if ex is None or info.sender not in ex[1]:
+                    S.refused["late_reply"] += 1
+                    continue
+                b.exchange = (ex[0], ex[1] - {info.sender})
+                self._on_reply(b, info)
+                replies.setdefault(b.id, []).append(info)
+            elif kind == mg.PUSH and self._event_active(b):
+                self.fuse(S, b, [info], {}, t)
+        for r in self.robots:
+            a = A[r]
+            if r in replies:
+                self.fuse(S, a, replies[r], {}, t)
+            if a.exchange is not None and (not a.exchange[1] or t >= a.exchange[0] - 1e-9):
+                S.refused["reply_timeout"] += len(a.exchange[1])
+                a.exchange = None
+            if a.exchange is not None or not self.may_fuse[r] or not self._ecla_request_due(a, by_obs, t):
+                continue
+            targets = sorted(a.buffer)
+            for s in targets:
+                self.send(S, mg.REQUEST, a, A[s], t, *self.own_view_of(a, s, t))
+            if targets:
+                a.exchange = (t + self.reply_timeout, frozenset(targets))
+        self._pushes(S, t, by_obs)
+
+
+def replay(data: MrclamDataset, cfg: ReplayConfig) -> ReplayResult:
+    """Run one method over the data set with synchronous in-process delivery (no latency or loss).
+    Deterministic for a given ``cfg.seed``."""
+    core = ReplayCore(data, cfg, delivery="sync")
+    S = core.initial_state()
+    est = np.zeros((core.K, core.N, 3))
+    Ps = np.zeros((core.K, core.N, 3, 3))
+    for k in range(core.K):
+        core.step(S, k)
+        est[k], Ps[k] = core.poses(S)
+    return core.result(est, Ps, S.log, S)
 
 
 def run_methods(data: MrclamDataset, configs: Sequence[ReplayConfig]) -> List[ReplayResult]:
