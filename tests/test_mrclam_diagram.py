@@ -1,0 +1,101 @@
+"""Drake replay diagram of MRCLAM (systems/mrclam_replay.py): the same numbers as the numpy replay
+when delivery is synchronous, close to them with a network of latency <= Ts, and robust to loss."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from evloc_drake.data import mrclam as mc
+from evloc_drake.estimation import messages as mg
+from evloc_drake.systems import mrclam_replay as mr
+from test_mrclam import _write_synthetic   # tests/ is on sys.path (rootdir without __init__.py)
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    return mc.load_mrclam(_write_synthetic(tmp_path_factory.mktemp("mrclam")))
+
+
+SYN = mc.ReplayConfig(t_start=19.0, advanced=(1,), global_rate=2.0, global_sigma=(0.01, 0.01, 0.005))
+
+
+@pytest.mark.parametrize("method", ["tcla", "ecla"])
+def test_synthetic_sync_diagram_equals_numpy_replay(synthetic, method):
+    """network=None: the diagram steps ReplayCore with in-process delivery, exactly as replay()."""
+    cfg = replace(SYN, method=method, ra_lim=2.0)
+    ref = mc.replay(synthetic, cfg)
+    res = mr.run_mrclam_diagram(synthetic, cfg, network=None)
+    assert np.array_equal(res.est, ref.est) and np.array_equal(res.P, ref.P)
+    assert res.messages() == ref.messages() > 0 and res.updates == ref.updates
+    # the logged truth port is Vicon on the same grid (the log sample at t_{k+1} holds step k)
+    assert np.array_equal(res.diagram_truth, np.where(ref.valid[..., None], ref.truth, np.nan), equal_nan=True)
+
+
+def test_synthetic_network_counts_and_total_loss(synthetic):
+    """With latency, messages are counted by the network's log (sent + received, ids 1..5); with every
+    message lost nothing is fused (the estimate is dead reckoning's), exchanges time out and are
+    started again, and lost messages count as sent only."""
+    cfg = replace(SYN, method="ecla", ra_lim=2.0)
+    dr = mc.replay(synthetic, replace(cfg, method="dr"))
+    ok = mr.run_mrclam_diagram(synthetic, replace(cfg, keep_log=True), mr.NetworkConfig(latency=0.1))
+    assert ok.log.lost == 0 and ok.messages() == 2 * ok.log.unique_sent > 0
+    # robot 5 sees no one, so it only answers robot 4 (ids 1..5 on the log, not the network's indices)
+    tx5 = {(e.peer, e.kind) for e in ok.log.entries if e.direction == "tx" and e.robot == 5}
+    assert tx5 == {(4, mg.REPLY)} and ok.log.sent[1] > 0
+    assert ok.group_rmse() < 0.05 and ok.mean_trace() < dr.mean_trace() / 2
+    gone = mr.run_mrclam_diagram(synthetic, cfg, mr.NetworkConfig(latency=0.02, loss=1.0, reply_timeout=0.5))
+    assert np.array_equal(gone.est, dr.est) and sum(gone.updates.values()) == 0
+    assert gone.log.lost == gone.log.unique_sent == gone.messages() > 0
+    assert gone.refused["reply_timeout"] > 4          # several exchanges given up, and new ones started
+    # TCLA with a 0.6 s round trip: the same exchanges as the synchronous replay, except the replies to
+    # the last requests (t = 59.5 s), which are still in the air when the data end
+    tc = mr.run_mrclam_diagram(synthetic, replace(cfg, method="tcla"), mr.NetworkConfig(latency=0.3))
+    n_sync = mc.replay(synthetic, replace(cfg, method="tcla")).messages()
+    assert tc.group_rmse() < 0.05 and n_sync - 8 <= tc.messages() < n_sync
+
+
+DATA = mc.find_data_dir()
+real = pytest.mark.skipif(DATA is None, reason="MRCLAM_Dataset6 not found (set EVLOC_DATA or place shared/data beside the repo)")
+BASE = mc.ReplayConfig(duration=300.0, ra_lim=8.0)
+
+
+@pytest.fixture(scope="module")
+def dataset():
+    return mc.load_mrclam(DATA)
+
+
+@pytest.fixture(scope="module")
+def numpy_runs(dataset):
+    return {m: mc.replay(dataset, replace(BASE, method=m)) for m in ("dr", "tcla", "ecla")}
+
+
+@real
+def test_real_diagram_latency_within_ts_matches_numpy(dataset, numpy_runs):
+    """First 300 s, latency 0.02 s <= Ts, no loss.  Dead reckoning is identical; TCLA and ECLA differ
+    from the synchronous replay only by the two-step round trip.  Measured: TCLA -0.1 % RMSE, same 5984
+    messages; ECLA -2.2 % RMSE, same 438 messages.  Tolerances 1 % (TCLA) and 5 % (ECLA)."""
+    net = mr.NetworkConfig(latency=0.02)
+    dr = mr.run_mrclam_diagram(dataset, replace(BASE, method="dr"), net)
+    assert np.array_equal(dr.est, numpy_runs["dr"].est) and dr.messages() == 0
+    for m, tol in (("tcla", 0.01), ("ecla", 0.05)):
+        ref = numpy_runs[m]
+        res = mr.run_mrclam_diagram(dataset, replace(BASE, method=m), net)
+        assert res.group_rmse() == pytest.approx(ref.group_rmse(), rel=tol), m
+        assert res.messages() == pytest.approx(ref.messages(), rel=0 if m == "tcla" else 0.1), m
+        assert res.refused["reply_timeout"] == 0 and res.log.lost == 0
+
+
+@real
+def test_real_diagram_with_loss(dataset, numpy_runs):
+    """30 % loss: the run completes, lost messages are counted (sent only) and both methods still cut
+    dead reckoning's RMSE at least 2x over the first 300 s (measured 5.0x TCLA, 2.8x ECLA)."""
+    net = mr.NetworkConfig(latency=0.02, loss=0.3)
+    dr = numpy_runs["dr"].group_rmse()
+    for m in ("tcla", "ecla"):
+        res = mr.run_mrclam_diagram(dataset, replace(BASE, method=m), net)
+        log = res.log
+        assert 0.2 < log.lost / log.unique_sent < 0.4
+        assert res.messages() == 2 * log.unique_sent - log.lost           # lost = sent, never received
+        assert res.messages() < numpy_runs[m].messages()
+        assert res.group_rmse() < dr / 2, m
