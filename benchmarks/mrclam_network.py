@@ -1,0 +1,100 @@
+"""MRCLAM dataset replay as a Drake diagram with network latency and loss (systems/mrclam_replay.py).
+
+For every latency x loss pair, runs TCLA and the best ECLA of benchmarks/mrclam_eval.py (batched, pushes
+at most every 5 s, R_A,lim = 8) through :class:`evloc_drake.systems.group.Network` and prints: pooled
+position RMSE of the non-advanced robots at the Vicon stamps, improvement over dead reckoning, messages
+(sent + received over all robots; a lost message counts as sent only), % of the TCLA run's messages at
+the same latency/loss, messages lost, ECLA exchanges given up (reply timeout), mean 2-D position NEES and
+wall time.  Reference rows: dead reckoning (exact arcs, as in mrclam_eval) and the synchronous numpy
+replay (no latency or loss).  Then whether the issue's targets hold in every condition, and the command.
+
+    /work/venv/bin/python benchmarks/mrclam_network.py [--data DIR] [--latency 0.02,0.1,0.3]
+        [--loss 0,0.1,0.3] [--ra-lim 8] [--push-interval 5] [--reply-timeout 1.0] [--duration S] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+import time
+from dataclasses import replace
+
+from evloc_drake.data import mrclam as mc
+from evloc_drake.systems import mrclam_replay as mr
+
+
+def _floats(s):
+    return [float(v) for v in s.split(",") if v]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default=None, help="MRCLAM_DatasetN directory (default: find shared/data)")
+    ap.add_argument("--latency", default="0.02,0.1,0.3", help="one-way latencies [s]")
+    ap.add_argument("--loss", default="0,0.1,0.3", help="loss probabilities")
+    ap.add_argument("--jitter", type=float, default=0.0)
+    ap.add_argument("--ra-lim", type=float, default=8.0)
+    ap.add_argument("--push-interval", type=float, default=5.0)
+    ap.add_argument("--reply-timeout", type=float, default=1.0)
+    ap.add_argument("--duration", type=float, default=float("inf"))
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+
+    path = args.data or mc.find_data_dir()
+    if path is None:
+        print("MRCLAM_Dataset6 not found: pass --data or set EVLOC_DATA", file=sys.stderr)
+        return 2
+    data = mc.load_mrclam(path)
+    base = mc.ReplayConfig(duration=args.duration, seed=args.seed, ra_lim=args.ra_lim,
+                           altruistic_interval=args.push_interval)
+    configs = {"TCLA": replace(base, method="tcla"), "ECLA": replace(base, method="ecla")}
+    others = tuple(r for r in sorted(data.robots) if r not in base.advanced)
+    t_all = time.time()
+    rows = []          # (latency, loss, name, result, seconds)
+    for name, cfg in configs.items():
+        t = time.time()
+        rows.append(("sync", "-", name, mc.replay(data, cfg), time.time() - t))
+    for lat in _floats(args.latency):
+        for loss in _floats(args.loss):
+            net = mr.NetworkConfig(latency=lat, loss=loss, jitter=args.jitter, reply_timeout=args.reply_timeout)
+            for name, cfg in configs.items():
+                t = time.time()
+                rows.append((lat, loss, name, mr.run_mrclam_diagram(data, cfg, net), time.time() - t))
+    r0 = rows[0][3]
+    _, dr = mc.dead_reckoning_rmse(data, robots=others, t_end=None if args.duration == float("inf") else r0.t[-1])
+    print(f"MRCLAM {data.path.name}: replay {r0.t[0]:.1f}-{r0.t[-1]:.1f} s after the first Vicon stamp "
+          f"({len(r0.t)} steps of {base.Ts} s); advanced robot(s) {base.advanced}; RMSE pooled over robots "
+          f"{others}; ECLA R_A,lim = {args.ra_lim:g}, pushes every {args.push_interval:g} s; reply timeout "
+          f"{args.reply_timeout:g} s; jitter {args.jitter:g} s; seed {args.seed}")
+    hdr = (f"{'latency':>7s} {'loss':>4s} {'method':6s} {'RMSE':>6s} {'xDR':>5s} {'msgs':>6s} {'%TCLA':>6s} "
+           f"{'lost':>5s} {'t/o':>4s} {'NEES':>6s} {'wall s':>6s}")
+    print(hdr)
+    print("-" * len(hdr))
+    print(f"{'-':>7s} {'-':>4s} {'DR':6s} {dr:6.3f} {1.0:5.1f} {0:6d} {'':>6s} {0:5d} {0:4d} {'':>6s} {'':>6s}")
+    tcla_msgs = {(lat, loss): r.messages() for (lat, loss, name, r, _) in rows if name == "TCLA"}
+    verdicts = []
+    for (lat, loss, name, r, el) in rows:
+        g = r.group_rmse()
+        m = r.messages()
+        pct = 100.0 * m / tcla_msgs[(lat, loss)]
+        lat_s = lat if isinstance(lat, str) else f"{lat:g}"
+        loss_s = loss if isinstance(loss, str) else f"{loss:g}"
+        print(f"{lat_s:>7s} {loss_s:>4s} {name:6s} {g:6.3f} {dr / g:5.1f} {m:6d} {pct:6.2f} {r.log.lost:5d} "
+              f"{r.refused.get('reply_timeout', 0):4d} {r.nees_position():6.2f} {el:6.1f}")
+        if name == "ECLA":
+            tc = next(x[3] for x in rows if x[0] == lat and x[1] == loss and x[2] == "TCLA")
+            gt = tc.group_rmse()
+            ok = dr / gt >= 5 and dr / g >= 5 and m <= 0.10 * tc.messages() and g <= 1.5 * gt
+            verdicts.append((lat_s, loss_s, dr / gt, dr / g, pct, g / gt, ok))
+    print("targets (TCLA and ECLA cut DR's RMSE >= 5x; ECLA <= 10 % of TCLA's messages with RMSE <= 1.5x TCLA's):")
+    for (lat_s, loss_s, xt, xe, pct, ratio, ok) in verdicts:
+        print(f"  latency {lat_s:>4s} loss {loss_s:>3s}: TCLA {xt:4.1f}x, ECLA {xe:4.1f}x DR, ECLA {pct:5.1f} % of "
+              f"TCLA's messages, {ratio:4.2f}x TCLA's RMSE -> {'met' if ok else 'NOT met'}")
+    print(f"total {time.time() - t_all:.1f} s")
+    print("command: " + " ".join(shlex.quote(a) for a in [sys.executable, *sys.argv]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
