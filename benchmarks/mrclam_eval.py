@@ -87,6 +87,15 @@ def plot_pareto(rows, tc, path):
     plt.close(fig)
 
 
+def load_data(path=None):
+    """The data set at ``path`` (default: found in shared/data), or None with a message on stderr."""
+    path = path or mc.find_data_dir()
+    if path is None:
+        print("MRCLAM_Dataset6 not found: pass --data or set EVLOC_DATA", file=sys.stderr)
+        return None
+    return mc.load_mrclam(path)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=None, help="MRCLAM_DatasetN directory (default: find shared/data)")
@@ -104,11 +113,9 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="folder for CoLo-style PNGs (error and trace(P) per robot)")
     args = ap.parse_args(argv)
 
-    path = args.data or mc.find_data_dir()
-    if path is None:
-        print("MRCLAM_Dataset6 not found: pass --data or set EVLOC_DATA", file=sys.stderr)
+    data = load_data(args.data)
+    if data is None:
         return 2
-    data = mc.load_mrclam(path)
     adv = tuple(int(s) for s in args.advanced.split(",") if s)
     base = mc.ReplayConfig(advanced=adv, duration=args.duration, gate=args.gate, seed=args.seed,
                            global_rate=args.global_rate, best_only=args.best_only,

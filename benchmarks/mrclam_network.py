@@ -22,6 +22,7 @@ from dataclasses import replace
 
 from evloc_drake.data import mrclam as mc
 from evloc_drake.systems import mrclam_replay as mr
+from mrclam_eval import load_data   # benchmarks/ is on sys.path when run as a script
 
 
 def _floats(s):
@@ -41,11 +42,9 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
 
-    path = args.data or mc.find_data_dir()
-    if path is None:
-        print("MRCLAM_Dataset6 not found: pass --data or set EVLOC_DATA", file=sys.stderr)
+    data = load_data(args.data)
+    if data is None:
         return 2
-    data = mc.load_mrclam(path)
     base = mc.ReplayConfig(duration=args.duration, seed=args.seed, ra_lim=args.ra_lim,
                            altruistic_interval=args.push_interval)
     configs = {"TCLA": replace(base, method="tcla"), "ECLA": replace(base, method="ecla")}
