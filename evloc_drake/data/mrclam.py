@@ -412,6 +412,13 @@ class ReplayResult:
         return self.log.total_messages if robot is None else self.log.messages(robot)
 
 
+def _shallow_copy(obj):
+    """A new instance sharing ``obj``'s attribute values (faster than copy.copy)."""
+    c = object.__new__(type(obj))
+    c.__dict__.update(obj.__dict__)
+    return c
+
+
 class _Agent:
     """Per-robot replay state: filter, trigger, validator, sequence counter, latest detections."""
 
@@ -436,12 +443,11 @@ class _Agent:
 
     def copy(self) -> "_Agent":
         """Independent copy of everything a step mutates (a Drake abstract state is cloned per step)."""
-        a = object.__new__(_Agent)
-        a.__dict__.update(self.__dict__)
+        a = _shallow_copy(self)
         a.x, a.P, a.v_global, a.odo_pose = self.x.copy(), self.P.copy(), self.v_global.copy(), self.odo_pose.copy()
-        tr = a.trigger = copy.copy(self.trigger)
+        tr = a.trigger = _shallow_copy(self.trigger)
         tr._contacted, tr.fired = set(self.trigger._contacted), dict(self.trigger.fired)
-        va = a.validator = copy.copy(self.validator)
+        va = a.validator = _shallow_copy(self.validator)
         va.last_seq, va.counts = dict(self.validator.last_seq), dict(self.validator.counts)
         a.last_seen, a.sent_meas, a.last_push = dict(self.last_seen), dict(self.sent_meas), dict(self.last_push)
         a.buffer = {s: list(v) for s, v in self.buffer.items()}
