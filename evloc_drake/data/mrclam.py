@@ -26,7 +26,10 @@ Gaussian noise at ``global_rate`` Hz (a member of G_RA).  The others fuse odomet
 range/bearing only (landmarks are not used).  Exchanges go through the real wire format of
 :mod:`evloc_drake.estimation.messages` (encode -> validate -> decode), so message and byte counts are
 real.  Messages are counted as the thesis does: every transmission once by its sender and once by its
-receiver (a request + reply exchange = 4, an altruistic push = 2).
+receiver (a request + reply exchange = 4, an altruistic push = 2).  The steps are run by
+:class:`ReplayCore`; :func:`replay` delivers messages in-process within the step, and
+:mod:`evloc_drake.systems.mrclam_replay` runs the same core as a Drake diagram whose messages go through
+a network with latency and loss (a lost message counts once, as sent).
 
 Methods:
 - ``"dr"``: dead reckoning (no exchange).
