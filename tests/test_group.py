@@ -314,3 +314,52 @@ def test_coop5_opportunistic_exchange_keeps_seed_2_bounded():
     assert on.group()["Px"] < off.group()["Px"]
     # message budget: TCLA sends ~75,000 messages on this diagram (74,896-75,016 over seeds 1-3)
     assert off.total_messages < on.total_messages <= 0.03 * 74000
+
+
+COOP10 = "diagrams/coop10_braitenberg.yaml"
+
+
+def _coop10(over=()):
+    from pathlib import Path
+    exp = coop.load_coop_experiment(Path(__file__).resolve().parent.parent / COOP10)
+    return coop.apply_coop_overrides(exp.scenario, list(over))
+
+
+def _group_quarter_ratio(r):
+    qm = r.quarter_means()[:, r.limited].mean(axis=1)
+    return qm[3] / qm[1]
+
+
+def _quarter_minima(r, tr):
+    K = len(r.t)
+    return np.array([tr[q * K // 4:(q + 1) * K // 4].min(axis=0) for q in range(4)])
+
+
+def test_coop10_trade_off_ends_and_no_divergence():
+    # the whole 46-min diagram (~30-40 s per run) at both ends of the thesis's range, seed 1, and the same
+    # group without cooperation as the case the divergence checks must catch.  Fig. 11.9 (thesis): TP_y
+    # 0.0204 -> 0.1262 and T.M. 158265 -> 4904 from R_A,lim 0.2 to 7; measured here 0.028 -> 0.166 and
+    # ~22000 -> ~1900 (3-seed means, README).  benchmarks/coop_long_run.py runs the same diagram for
+    # hours, where each robot's last/second-quarter ratio is no longer set by one gap.
+    lo = coop.run_coop(_coop10(["coop.ra_lim=0.2"]), label="ECLA 0.2")
+    hi = coop.run_coop(_coop10(["coop.ra_lim=7"]), label="ECLA 7")
+    dr = coop.run_coop(_coop10(["coop.method=none"]), label="DR")
+    assert lo.total_messages > 5 * hi.total_messages > 0
+    assert lo.group()["TPy"] < 0.3 * hi.group()["TPy"]
+    tr = {r.label: (r.P[:, :, 0, 0] + r.P[:, :, 1, 1])[:, r.limited] for r in (lo, hi, dr)}
+    # bounded: the group's last-quarter mean within 1.5x its second-quarter mean and every robot's trace
+    # below 4 m^2 all run long (largest seen: 1.4 m^2 here, 3.0 m^2 in 6-h runs); without cooperation the
+    # same checks fail by far
+    for r in (lo, hi):
+        print(r.label, "group q4/q2", _group_quarter_ratio(r), "max trace", tr[r.label].max())
+        assert _group_quarter_ratio(r) <= 1.5, r.quarter_means()
+        assert tr[r.label].max() < 4.0, tr[r.label].max(axis=0)
+        # every robot is re-localised in every quarter: its trace falls below 0.2 m^2 (sigma ~0.3 m)
+        assert np.all(_quarter_minima(r, tr[r.label]) < 0.2), _quarter_minima(r, tr[r.label])
+    print("DR group q4/q2", _group_quarter_ratio(dr), "max trace", tr["DR"].max(), "NEES hi", hi.group()["nees"])
+    assert _group_quarter_ratio(dr) > 2.0                 # 2.6: it grows without bound
+    assert tr["DR"].max() > 10.0
+    assert np.all(_quarter_minima(dr, tr["DR"])[1:] > 0.2)
+    # ECLA at the high end is consistent (mean 2-D NEES ~2); at 0.2 it fuses at almost every encounter
+    # step and double counts (NEES ~12, README)
+    assert hi.group()["nees"] < 3.5

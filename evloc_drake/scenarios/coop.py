@@ -14,6 +14,13 @@ Choices the thesis does not give (ch8_12 §1.9 / §7), used by ``diagrams/coop*.
   ``a_w |w| + b_w`` = 0.1|w| + 0.035 rad/s/sqrt(Hz): a lone robot's R_A reaches 3.73 in about 30 s,
   a few times faster than the time between encounters, which is the regime of Table 11.1 (mean R_A
   above R_A,lim, TCLA itself at R_A ~ 5);
+- coop10 uses a gyro-aided heading, ``a_w |w| + b_w`` = 0.02|w| + 0.01 rad/s/sqrt(Hz) (our NXT gyro of
+  models/sensors.py: white 0.02 rad/s at 20 Hz = 0.0045 rad/s/sqrt(Hz) plus a 0.005 rad/s residual
+  bias, and a 2 % scale error).  Why: with coop5's encoder-level 0.1|w| + 0.035 a Braitenberg robot,
+  which turns all the time, loses its heading within a 90-150 s no-contact gap (sigma_theta > 1 rad),
+  its covariance grows ~t^3, the EKF linearisation fails (ECLA 0.2: RMSE 0.94 m, NEES 75) and the
+  group's TP_y (0.155 -> 0.382 m^2) is 2-7x the thesis's Fig. 11.9 (0.0204 -> 0.1262).  With the gyro
+  TP_y is 0.028 -> 0.166 m^2 (3 seeds), RMSE 0.33-0.60 m, NEES ~2 for R_A,lim >= 2;
 - A_Ri = 0.9136 m^2 (Fig. 11.2) for R_A, so R_A,lim in {3.73, 5.6, 11.2} means 3sigma areas of
   3.4, 5.1, 10.2 m^2;
 - network latency 20 ms (one step per hop), reply timeout 0.5 s, messages older than 1 s refused;
@@ -37,8 +44,8 @@ Choices the thesis does not give (ch8_12 §1.9 / §7), used by ``diagrams/coop*.
   1.23-1.28x TCLA (was 1.85-2.98x).  Larger f leaves crossings skipped: f = 0.7 seed 2 ECLA 3.73 1.79;
   f = 0.5 and 0.25 pass ECLA 3.73 on seeds 2/3 (1.20 / 1.32, 0.96 / 1.21) but not ECLA 5.6 / 11.2 on
   seed 3 (1.79, R2: with f R_A,lim >= 1.4 it still skips R1).
-  In coop10 f = 0.1 costs 2.2-3.2x the messages and does not improve the gap-driven worst quarter
-  ratio (numbers in diagrams/coop10_braitenberg.yaml), so coop10 keeps f = 0.
+  In coop10 (with its earlier encoder-level noise) f = 0.1 cost 2.2-3.2x the messages and did not
+  improve the gap-driven worst quarter ratio, so coop10 keeps f = 0.
 
 TCLA consistency (measured on coop5, see diagrams/coop5_linear.yaml).  Two defects were found and fixed:
 the neighbour's range/bearing of us, measured at the message stamp t_k, was compared with t_{k+1} poses
@@ -419,12 +426,16 @@ class CoopResult:
                 out[i] = float(np.mean(q[ok, i] / det[ok, i]))
         return out
 
-    def quarter_ratio(self) -> np.ndarray:
-        """Mean of trace(P_xy) over the last quarter / over the second quarter, per robot (nan for G_RA)."""
+    def quarter_means(self) -> np.ndarray:
+        """Mean of trace(P_xy) over each quarter of the run, (4, N) [m^2]."""
         tr = self.P[:, :, 0, 0] + self.P[:, :, 1, 1]
         K = len(self.t)
-        q2 = tr[K // 4:K // 2].mean(axis=0)
-        q4 = tr[3 * K // 4:].mean(axis=0)
+        return np.array([tr[q * K // 4:(q + 1) * K // 4].mean(axis=0) for q in range(4)])
+
+    def quarter_ratio(self) -> np.ndarray:
+        """Mean of trace(P_xy) over the last quarter / over the second quarter, per robot (nan for G_RA)."""
+        qm = self.quarter_means()
+        q2, q4 = qm[1], qm[3]
         with np.errstate(divide="ignore", invalid="ignore"):
             r = np.where(q2 > 0, q4 / q2, np.nan)
         r[self.advanced] = np.nan
@@ -679,7 +690,8 @@ def _sweep_item(args):
     r = run_coop(sc, label=label)
     g = r.group()
     return dict(label=label, value=value, seed=seed, TPy=g["TPy"], Px=g["Px"], messages=g["messages"],
-                max_quarter_ratio=g["max_quarter_ratio"], nees=g["nees"], rmse=g["rmse"], wall=r.wall_time)
+                max_quarter_ratio=g["max_quarter_ratio"], nees=g["nees"], rmse=g["rmse"], wall=r.wall_time,
+                quarter_means=r.quarter_means()[:, r.limited].tolist())
 
 
 def sweep_items(exp: CoopExperiment, param, values, seeds, overrides=None):
@@ -700,29 +712,40 @@ def _spearman(a, b):
     return float(np.corrcoef(a, b)[0, 1])
 
 
+def ensemble_quarter_ratio(quarter_means) -> np.ndarray:
+    """Per robot, E[mean trace P_xy over the last quarter] / E[... over the second quarter], E over runs
+    (seeds) of one configuration; ``quarter_means`` is a list of (4, N) arrays (:meth:`CoopResult.
+    quarter_means`).  A covariance that diverges grows in expectation; one that is bounded by recurring
+    encounters has a stationary expectation, whatever the length of one run's longest gap."""
+    qm = np.asarray(quarter_means, dtype=float)        # (runs, 4, N)
+    return qm[:, 3].mean(axis=0) / qm[:, 1].mean(axis=0)
+
+
 def sweep_table(param, values, seeds, rows) -> dict:
     by = {}
     for r in rows:
         by.setdefault(r["value"], []).append(r)
-    cm, cs, mm, ms, qr = [], [], [], [], []
+    cm, cs, mm, ms, qr, er = [], [], [], [], [], []
     lines = []
-    head = f"{param:>14}  {'TP_y m^2':>9}  {'sd':>7}  {'T.M.':>9}  {'sd':>8}  {'max q4/q2':>9}  {'NEES':>6}"
+    head = (f"{param:>14}  {'TP_y m^2':>9}  {'sd':>7}  {'T.M.':>9}  {'sd':>8}  {'max q4/q2':>9}  "
+            f"{'E q4/E q2':>9}  {'NEES':>6}")
     for v in values:
         rs = by[float(v)]
         c = np.array([r["TPy"] for r in rs])
         m = np.array([r["messages"] for r in rs], dtype=float)
         q = max(r["max_quarter_ratio"] for r in rs)
+        e = ensemble_quarter_ratio([r["quarter_means"] for r in rs]).max()
         cm.append(float(c.mean())); cs.append(float(c.std())); mm.append(float(m.mean())); ms.append(float(m.std()))
-        qr.append(float(q))
+        qr.append(float(q)); er.append(float(e))
         lines.append(f"{v:>14g}  {c.mean():9.4f}  {c.std():7.4f}  {m.mean():9.0f}  {m.std():8.0f}  {q:9.2f}  "
-                     f"{np.mean([r['nees'] for r in rs]):6.2f}")
+                     f"{e:9.2f}  {np.mean([r['nees'] for r in rs]):6.2f}")
     mono_m = bool(np.all(np.diff(mm) <= 0))
     mono_c = bool(np.all(np.diff(cm) >= 0))
     text = "\n".join([head, "-" * len(head)] + lines)
     text += (f"\nmessages fall monotonically with {param}: {mono_m}; covariance rises monotonically: {mono_c}"
              f"; Spearman (value, T.M.) = {_spearman(values, mm):.3f}, (value, TP_y) = {_spearman(values, cm):.3f}")
     return dict(param=param, values=[float(v) for v in values], seeds=seeds, cov_mean=cm, cov_std=cs,
-                msgs_mean=mm, msgs_std=ms, max_quarter_ratio=qr, monotone_messages=mono_m,
+                msgs_mean=mm, msgs_std=ms, max_quarter_ratio=qr, ensemble_quarter_ratio=er, monotone_messages=mono_m,
                 monotone_covariance=mono_c, text=text, rows=rows)
 
 
