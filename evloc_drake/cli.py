@@ -169,24 +169,37 @@ def cmd_hil(ns):
     return hil_cli.main(ns)
 
 
+def _count(minimum):
+    """argparse type: an integer >= ``minimum``, refused with a message naming the value otherwise."""
+    def parse(text):
+        try:
+            n = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not allowed: expected an integer >= {minimum}") from None
+        if n < minimum:
+            raise argparse.ArgumentTypeError(f"{n} is not allowed: expected an integer >= {minimum}")
+        return n
+    return parse
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="evloc", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run", help="simulate a diagram file and print its result table")
     r.add_argument("file", nargs="?", default=None, help=f"diagram YAML (default: {DEFAULT_DIAGRAM})")
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a field")
-    r.add_argument("--out", default="out", help="folder for PNG plots and results.json")
-    r.add_argument("--jobs", type=int, default=0, help="parallel processes (default: up to 2)")
+    r.add_argument("--out", default="out", help="folder for the PNG plots and results.json (coop_results.json)")
+    r.add_argument("--jobs", type=_count(0), default=0, help="parallel processes (0 = up to 2, one per core)")
     r.set_defaults(fn=cmd_run)
     s = sub.add_parser("sweep", help="run variants of a diagram in parallel and plot the trade-off")
     s.add_argument("file")
     s.add_argument("--param", default=None, help="field to sweep, e.g. trigger.ra_lim")
-    s.add_argument("--values", nargs="+", type=float, default=None)
-    s.add_argument("--seeds", type=int, default=0, help="seeds per value")
-    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    s.add_argument("--jobs", type=int, default=0)
+    s.add_argument("--values", nargs="+", type=float, default=None, help="values of --param (default: the file's sweep:)")
+    s.add_argument("--seeds", type=_count(1), default=None, help="seeds per value (default: the file's sweep:)")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a field of every run")
+    s.add_argument("--jobs", type=_count(0), default=0, help="parallel processes (0 = up to 2, one per core)")
     s.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://127.0.0.1:8786")
-    s.add_argument("--out", default="out")
+    s.add_argument("--out", default="out", help="folder for the trade-off PNG and the sweep JSON")
     s.set_defaults(fn=cmd_sweep)
     h = sub.add_parser("hil", help="hardware-in-the-loop bridge")
     h.add_argument("action", choices=["run", "replay"])

@@ -45,3 +45,30 @@ def test_robot_filter_mismatch_refused():
     with pytest.raises(ConfigError) as e:
         apply_overrides(Scenario(), ["robot.kind=ackermann"])
     assert "KF2s4m" in str(e.value)
+
+
+def test_unknown_override_suggests_the_closest_field_and_lists_the_allowed_ones():
+    with pytest.raises(ConfigError) as e:
+        apply_overrides(Scenario(), ["durration=120"])
+    msg = str(e.value)
+    assert "durration is not a known field" in msg and "did you mean 'duration'" in msg and "trigger" in msg
+    with pytest.raises(ConfigError, match="did you mean 'ra_lim'"):
+        apply_overrides(Scenario(), ["trigger.ralim=2"])
+
+
+@pytest.mark.parametrize("text", ["nan", "inf", "-inf", ".nan", ".inf"])
+def test_non_finite_override_is_refused_as_such(text):
+    with pytest.raises(ConfigError, match="expected a finite number"):
+        apply_overrides(Scenario(), [f"trigger.ra_lim={text}"])
+
+
+def test_cli_counts_are_checked():
+    from evloc_drake import cli
+    p = cli.build_parser()
+    for argv in (["sweep", "f.yaml", "--seeds", "0"], ["sweep", "f.yaml", "--seeds", "-2"],
+                 ["run", "--jobs", "-3"], ["sweep", "f.yaml", "--seeds", "two"]):
+        with pytest.raises(SystemExit) as e:
+            p.parse_args(argv)
+        assert e.value.code == 2
+    assert p.parse_args(["sweep", "f.yaml"]).seeds is None         # the file's sweep: seeds
+    assert p.parse_args(["run", "--jobs", "0"]).jobs == 0             # 0 = one per core

@@ -363,3 +363,15 @@ def test_coop10_trade_off_ends_and_no_divergence():
     # ECLA at the high end is consistent (mean 2-D NEES ~2); at 0.2 it fuses at almost every encounter
     # step and double counts (NEES ~12, README)
     assert hi.group()["nees"] < 3.5
+
+
+def test_a_user_override_of_a_variant_field_is_shown_in_the_label():
+    from pathlib import Path
+    exp = coop.load_coop_experiment(Path(__file__).resolve().parent.parent / COOP5)
+    runs = dict(coop_variants_labels := coop.coop_variants(exp, ["coop.ra_lim=50", "duration=60"]))
+    labels = [label for label, _ in coop_variants_labels]
+    assert "ECLA 3.73 [coop.ra_lim=50]" in labels and "TCLA" in labels     # TCLA sets no ra_lim
+    assert runs["ECLA 3.73 [coop.ra_lim=50]"].coop.ra_lim == 50.0
+    assert all(sc.duration == 60.0 for sc in runs.values())
+    plain = [label for label, _ in coop.coop_variants(exp, ["duration=60"])]
+    assert "ECLA 3.73" in plain

@@ -99,3 +99,19 @@ def test_real_diagram_with_loss(dataset, numpy_runs):
         assert res.messages() == 2 * log.unique_sent - log.lost           # lost = sent, never received
         assert res.messages() < numpy_runs[m].messages()
         assert res.group_rmse() < dr / 2, m
+
+
+def test_bad_replay_and_network_settings_name_the_field(tmp_path):
+    from evloc_drake.scenarios.config import ConfigError
+    with pytest.raises(ConfigError, match=r"ReplayConfig.method = 'ekla' is not allowed; allowed values: dr, tcla, ecla"):
+        mc.ReplayConfig(method="ekla")
+    for kw in (dict(ra_lim=-1.0), dict(Ts=0.0), dict(duration=-5.0)):
+        with pytest.raises(ConfigError, match=f"ReplayConfig.{next(iter(kw))} = "):
+            mc.ReplayConfig(**kw)
+    for kw in (dict(loss=2.0), dict(latency=-0.1), dict(reply_timeout=0.0)):
+        with pytest.raises(ConfigError, match=f"NetworkConfig.{next(iter(kw))} = "):
+            mr.NetworkConfig(**kw)
+    # a folder that holds data sets, not one: every missing file is named, and the sub-folder suggested
+    (tmp_path / "MRCLAM_Dataset9").mkdir()
+    with pytest.raises(FileNotFoundError, match="missing Barcodes.dat.*it holds MRCLAM_Dataset9"):
+        mc.load_mrclam(tmp_path)

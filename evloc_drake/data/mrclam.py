@@ -79,6 +79,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
+from evloc_drake.scenarios.config import ConfigError
 from evloc_drake.estimation import cooperative as co
 from evloc_drake.estimation import messages as mg
 from evloc_drake.models import relative as rel
@@ -164,7 +165,15 @@ def load_mrclam(path, filtered: bool = False) -> MrclamDataset:
     """
     path = Path(path)
     if not path.is_dir():
-        raise FileNotFoundError(f"MRCLAM directory not found: {path}")
+        raise FileNotFoundError(f"MRCLAM directory not found: {path} (expected an MRCLAM_DatasetN folder)")
+    meas_name = "Measurement_x" if filtered else "Measurement"
+    needed = ["Barcodes.dat", "Landmark_Groundtruth.dat"] + [
+        f"Robot{i}_{kind}.dat" for i in ROBOT_IDS for kind in ("Odometry", "Groundtruth", meas_name)]
+    missing = [n for n in needed if not (path / n).is_file()]
+    if missing:
+        subs = sorted(p.name for p in path.glob("MRCLAM_Dataset*") if p.is_dir())
+        hint = f"; it holds {', '.join(subs)}: pass one of them" if subs else ""
+        raise FileNotFoundError(f"{path} is not an MRCLAM data set: missing {', '.join(missing)}{hint}")
     bad: Dict[str, int] = {}
     bc = _read_table(path / "Barcodes.dat", 2, bad).astype(int)
     barcodes = {int(s): int(b) for s, b in bc}
@@ -184,6 +193,10 @@ def load_mrclam(path, filtered: bool = False) -> MrclamDataset:
                 bad[f"Robot{i}_Measurement.dat:unknown_barcode"] = unknown
             meas = meas[subj >= 0]
             meas[:, 1] = subj[subj >= 0]
+        for name, table in (("Odometry", odo), ("Groundtruth", gt)):
+            if len(table) < 2:
+                raise ValueError(f"{path / f'Robot{i}_{name}.dat'}: {len(table)} valid rows "
+                                 f"({bad.get(f'Robot{i}_{name}.dat', 0)} bad lines); at least 2 are needed")
         robots[i] = RobotLog(odo[np.argsort(odo[:, 0], kind="stable")],
                              meas[np.argsort(meas[:, 0], kind="stable")],
                              gt[np.argsort(gt[:, 0], kind="stable")])
@@ -338,6 +351,26 @@ class ReplayConfig:
     P0: tuple = (1e-4, 1e-4, 1e-4)
     seed: int = 0
     keep_log: bool = False
+
+    def __post_init__(self):
+        choices = dict(method=("dr", "tcla", "ecla"), fusion=("kf", "ci"), ecla_model=("batch", "rb", "pose"),
+                       tcla_model=("batch", "thesis"), altruistic=("off", "help_list", "all"),
+                       case2_model=("thesis", "theta_var", "coupled"))
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"ReplayConfig.{name} = {getattr(self, name)!r} is not allowed; "
+                                  f"allowed values: {', '.join(allowed)}")
+        positive = ("ra_lim", "robot_area", "max_range", "Ts", "duration", "sigma_rho", "sigma_phi")
+        nonneg = ("mutual_window", "ecla_window", "ecla_defer", "align_acc", "altruistic_interval",
+                  "travel_distance", "command_lag", "global_rate", "gate", "max_score")
+        for name in positive + nonneg:
+            v = getattr(self, name)
+            ok = isinstance(v, (int, float)) and not math.isnan(v) and (v > 0 if name in positive else v >= 0)
+            if not ok:
+                raise ConfigError(f"ReplayConfig.{name} = {v!r} is not allowed: expected a number "
+                                  f"{'> 0' if name in positive else '>= 0'}")
+        if self.Ts > 1.0:
+            raise ConfigError(f"ReplayConfig.Ts = {self.Ts!r} is not allowed: expected 0 < Ts <= 1 s")
 
     def label(self) -> str:
         if self.method == "ecla":

@@ -7,6 +7,8 @@ time; a bad value raises :class:`ConfigError` naming the field, the value and wh
 
 import copy
 import dataclasses
+import difflib
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -276,8 +278,19 @@ def _resolve(target, part, key):
         except ValueError:
             raise ConfigError(f"{key}: index {rest!r} is not allowed: expected an integer") from None
     if not dataclasses.is_dataclass(target) or name not in {f.name for f in dataclasses.fields(target)}:
-        raise ConfigError(f"{key} is not a known field")
+        raise _unknown_field(key, name, target)
     return name, idx
+
+
+def _unknown_field(key, name, target):
+    """ConfigError for an override key that names no field: the fields allowed there, and the closest."""
+    if not dataclasses.is_dataclass(target):
+        return ConfigError(f"{key} is not a known field: {key.rsplit('.', 1)[0]} has no sub-fields")
+    names = sorted(f.name for f in dataclasses.fields(target))
+    near = difflib.get_close_matches(name, names, n=1)
+    hint = f" (did you mean {near[0]!r}?)" if near else ""
+    return ConfigError(f"{key} is not a known field{hint}; allowed here: {', '.join(names)} "
+                       f"(keys are relative to the file's scenario:, e.g. duration=120)")
 
 
 def assign_overrides(root, assignments, example="trigger.ra_lim=1.0"):
@@ -299,7 +312,7 @@ def assign_overrides(root, assignments, example="trigger.ra_lim=1.0"):
                     raise ConfigError(f"{key}: index {idx} is out of range; the list has {len(target)} items")
                 target = target[idx]
             if not dataclasses.is_dataclass(target):
-                raise ConfigError(f"{key} is not a known field")
+                raise _unknown_field(key, name, target)
         leaf, idx = _resolve(target, parts[-1], key)
         if idx is not None:
             raise ConfigError(f"{key}: cannot assign a whole list item; set one of its fields")
@@ -312,6 +325,9 @@ def coerce_override(key, text, tp):
     value = _parse_value(text)
     if tp is float and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
+    if tp is float and (isinstance(value, float) and not math.isfinite(value) or isinstance(value, str)
+                        and value.strip().lower().lstrip("+-.") in ("nan", "inf", "infinity")):
+        raise ConfigError(f"{key} = {text.strip()!r} is not allowed: expected a finite number")
     if typing.get_origin(tp) in (list, List):
         if not isinstance(value, list):
             raise _type_error(key, value, tp)

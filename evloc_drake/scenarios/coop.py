@@ -289,11 +289,23 @@ def load_coop_experiment(path) -> CoopExperiment:
     return parse_coop_experiment(path.read_text(), source=str(path))
 
 
+def _override_key(item: str) -> str:
+    return item.split("=", 1)[0].strip()
+
+
 def coop_variants(exp: CoopExperiment, extra_overrides=None):
-    """(label, CoopScenario) per variant (the base scenario alone when there are none)."""
+    """(label, CoopScenario) per variant (the base scenario alone when there are none).  The caller's
+    overrides apply after the variant's own; when one replaces a field the variant sets, the label says
+    so (``ECLA 3.73 [coop.ra_lim=50]``), so that no row is shown under a setting it did not run with."""
+    extra = list(extra_overrides or [])
     variants = exp.variants or [Variant(label=exp.scenario.coop.method.upper(), set=[])]
-    return [(v.label, apply_coop_overrides(exp.scenario, list(v.set) + list(extra_overrides or [])))
-            for v in variants]
+    out = []
+    for v in variants:
+        own = {_override_key(o) for o in v.set}
+        clash = [o for o in extra if _override_key(o) in own]
+        label = v.label + (f" [{', '.join(clash)}]" if clash else "")
+        out.append((label, apply_coop_overrides(exp.scenario, list(v.set) + extra)))
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -545,7 +557,7 @@ def format_coop_table(result, others: Sequence = ()) -> str:
 
 def compare_lines(results, reference: str) -> List[str]:
     """Messages and covariance of each variant relative to the reference, and the boundedness check."""
-    ref = next((r for r in results if r.label == reference), None)
+    ref = next((r for r in results if r.label == reference or r.label.startswith(reference + " [")), None)
     lines = []
     for r in results:
         g = r.group()
@@ -596,9 +608,9 @@ def plot_topview(result, path, times=None):
     plt = _plt()
     from matplotlib.patches import Circle, Rectangle
     r = result
-    times = list(times if times is not None else r.scenario.snapshot_times) or [r.t[-1]]
+    times = [t for t in (times if times is not None else r.scenario.snapshot_times) if t <= r.t[-1]] or [r.t[-1]]
     L = r.scenario.arena
-    fig, axes = plt.subplots(1, len(times), figsize=(4.2 * len(times), 4.4), squeeze=False)
+    fig, axes = plt.subplots(1, len(times), figsize=(4.2 * len(times), 4.9), squeeze=False)
     A = r.area()
     for ax, tq in zip(axes[0], times):
         k = int(np.clip(np.searchsorted(r.t, tq), 0, len(r.t) - 1))
@@ -614,7 +626,15 @@ def plot_topview(result, path, times=None):
         ax.set_ylim(-0.3, L + 0.3)
         ax.set_aspect("equal")
         ax.set_title(f"{r.label}, t = {r.t[k]:.0f} s", fontsize=9)
-    fig.tight_layout()
+        ax.set_xlabel("x [m]")
+    axes[0][0].set_ylabel("y [m]")
+    from matplotlib.lines import Line2D
+    handles = [Line2D([], [], marker="o", ls="", mfc="gold", mec="k", label="advanced (G_RA)"),
+               Line2D([], [], marker="o", ls="", mfc="0.85", mec="k", label="limited (G_RL)"),
+               Line2D([], [], marker="o", ls="", mfc="none", mec="tab:blue", label="D_r"),
+               Line2D([], [], marker="o", ls="", mfc="0.25", mec="none", alpha=0.6, label="3σ area (equal-area disc)")]
+    fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -676,11 +696,15 @@ def run_coop_file(path, overrides=None, out_dir="out", jobs=0) -> int:
     for line in compare_lines(results, exp.reference):
         print(line)
     plot_covariance(results, out / "coop_covariance.png")
-    plot_covariance(results, out / "coop_covariance_first_3min.png", max_time=180.0)
+    if runs[0][1].duration > 180.0:
+        plot_covariance(results, out / "coop_covariance_first_3min.png", max_time=180.0)
     for r in results:
         safe = "".join(ch if ch.isalnum() else "_" for ch in r.label)
         plot_topview(r, out / f"coop_topview_{safe}.png")
-    (out / "coop_results.json").write_text(json.dumps([r.summary() for r in results], indent=1))
+    own = {v.label: list(v.set) for v in exp.variants}
+    summaries = [dict(r.summary(), variant_set=own.get(r.label.split(" [")[0], []),
+                      extra_overrides=list(overrides or [])) for r in results]
+    (out / "coop_results.json").write_text(json.dumps(summaries, indent=1))
     print(f"plots and coop_results.json written to {out}/")
     return 0
 
