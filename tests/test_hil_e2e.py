@@ -95,10 +95,13 @@ def gps_scenario(duration):
 
 
 def gps_args(sc, seed):
+    # the simulated GPS (models.sensors.GpsModel) reports a heading too, so the emulated receiver must:
+    # without --heading the bridge never corrects theta, and the 60-s square's mean error was 0.08-0.22 m
+    # (seeds 1-4) against 0.045-0.136 m with it and 0.023-0.107 m in simulation (20 seeds, mean 0.068)
     s = sc.sensors
     return ["--rate", s.gps_rate, "--sigma", s.gps_noise, "--bias", s.gps_bias,
             "--outage-every", 1.0 / s.gps_outage_rate, "--n-sat-mean", s.gps_nsat_mean,
-            "--seed", seed]
+            "--seed", seed, "--heading"]
 
 
 def truth_at(truth_npy, t_wall):
