@@ -12,7 +12,6 @@ whether every robot's ratio is <= 1.5 (the coop5 criterion of issue 3) and the l
     /work/venv/bin/python benchmarks/coop_long_run.py --hours 3 --ra-lims 0.2,7 --seed 2 --jobs 2
 """
 import argparse
-import math
 import shlex
 import sys
 from pathlib import Path
@@ -27,10 +26,8 @@ def _run(item):
     lim, sc = item
     r = coop.run_coop(sc, label=f"ECLA {lim:g}")
     seed = sc.seed
-    tr = r.P[:, :, 0, 0] + r.P[:, :, 1, 1]
-    K = len(r.t)
     L = r.limited
-    qmax = np.array([tr[q * K // 4:(q + 1) * K // 4].max(axis=0) for q in range(4)])[:, L]
+    qmax = r.quarter_trace(np.max)[:, L]
     return dict(lim=lim, robots=[i + 1 for i in range(r.N) if L[i]], qm=r.quarter_means()[:, L],
                 qmax=qmax, rmse=r.position_rmse()[L], nees=r.nees()[L], messages=r.total_messages,
                 TPy=r.group()["TPy"], wall=r.wall_time, hours=sc.duration / 3600.0, seed=seed)

@@ -330,11 +330,6 @@ def _group_quarter_ratio(r):
     return qm[3] / qm[1]
 
 
-def _quarter_minima(r, tr):
-    K = len(r.t)
-    return np.array([tr[q * K // 4:(q + 1) * K // 4].min(axis=0) for q in range(4)])
-
-
 def test_coop10_trade_off_ends_and_no_divergence():
     # the whole 46-min diagram (~30-40 s per run) at both ends of the thesis's range, seed 1, and the same
     # group without cooperation as the case the divergence checks must catch.  Fig. 11.9 (thesis): TP_y
@@ -346,7 +341,8 @@ def test_coop10_trade_off_ends_and_no_divergence():
     dr = coop.run_coop(_coop10(["coop.method=none"]), label="DR")
     assert lo.total_messages > 5 * hi.total_messages > 0
     assert lo.group()["TPy"] < 0.3 * hi.group()["TPy"]
-    tr = {r.label: (r.P[:, :, 0, 0] + r.P[:, :, 1, 1])[:, r.limited] for r in (lo, hi, dr)}
+    tr = {r.label: r.trace_xy()[:, r.limited] for r in (lo, hi, dr)}
+    minima = {r.label: r.quarter_trace(np.min)[:, r.limited] for r in (lo, hi, dr)}
     # bounded: the group's last-quarter mean within 1.5x its second-quarter mean and every robot's trace
     # below 4 m^2 all run long (largest seen: 1.4 m^2 here, 3.0 m^2 in 6-h runs); without cooperation the
     # same checks fail by far
@@ -355,11 +351,11 @@ def test_coop10_trade_off_ends_and_no_divergence():
         assert _group_quarter_ratio(r) <= 1.5, r.quarter_means()
         assert tr[r.label].max() < 4.0, tr[r.label].max(axis=0)
         # every robot is re-localised in every quarter: its trace falls below 0.2 m^2 (sigma ~0.3 m)
-        assert np.all(_quarter_minima(r, tr[r.label]) < 0.2), _quarter_minima(r, tr[r.label])
+        assert np.all(minima[r.label] < 0.2), minima[r.label]
     print("DR group q4/q2", _group_quarter_ratio(dr), "max trace", tr["DR"].max(), "NEES hi", hi.group()["nees"])
     assert _group_quarter_ratio(dr) > 2.0                 # 2.6: it grows without bound
     assert tr["DR"].max() > 10.0
-    assert np.all(_quarter_minima(dr, tr["DR"])[1:] > 0.2)
+    assert np.all(minima["DR"][1:] > 0.2)
     # ECLA at the high end is consistent (mean 2-D NEES ~2); at 0.2 it fuses at almost every encounter
     # step and double counts (NEES ~12, README)
     assert hi.group()["nees"] < 3.5

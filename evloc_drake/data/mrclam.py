@@ -79,7 +79,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from evloc_drake.scenarios.config import ConfigError
+from evloc_drake.scenarios.config import check_fields
 from evloc_drake.estimation import cooperative as co
 from evloc_drake.estimation import messages as mg
 from evloc_drake.models import relative as rel
@@ -312,6 +312,11 @@ def dead_reckoning_rmse(data: MrclamDataset, robots=None, t_end: Optional[float]
 # replay
 # ---------------------------------------------------------------------------------------------------
 
+_REPLAY_CHOICES = dict(method=("dr", "tcla", "ecla"), fusion=("kf", "ci"), ecla_model=("batch", "rb", "pose"),
+                       tcla_model=("batch", "thesis"), altruistic=("off", "help_list", "all"),
+                       case2_model=("thesis", "theta_var", "coupled"))
+
+
 @dataclass
 class ReplayConfig:
     method: str = "ecla"             # "dr" | "tcla" | "ecla"
@@ -353,24 +358,13 @@ class ReplayConfig:
     keep_log: bool = False
 
     def __post_init__(self):
-        choices = dict(method=("dr", "tcla", "ecla"), fusion=("kf", "ci"), ecla_model=("batch", "rb", "pose"),
-                       tcla_model=("batch", "thesis"), altruistic=("off", "help_list", "all"),
-                       case2_model=("thesis", "theta_var", "coupled"))
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise ConfigError(f"ReplayConfig.{name} = {getattr(self, name)!r} is not allowed; "
-                                  f"allowed values: {', '.join(allowed)}")
-        positive = ("ra_lim", "robot_area", "max_range", "Ts", "duration", "sigma_rho", "sigma_phi")
-        nonneg = ("mutual_window", "ecla_window", "ecla_defer", "align_acc", "altruistic_interval",
-                  "travel_distance", "command_lag", "global_rate", "gate", "max_score")
-        for name in positive + nonneg:
-            v = getattr(self, name)
-            ok = isinstance(v, (int, float)) and not math.isnan(v) and (v > 0 if name in positive else v >= 0)
-            if not ok:
-                raise ConfigError(f"ReplayConfig.{name} = {v!r} is not allowed: expected a number "
-                                  f"{'> 0' if name in positive else '>= 0'}")
-        if self.Ts > 1.0:
-            raise ConfigError(f"ReplayConfig.Ts = {self.Ts!r} is not allowed: expected 0 < Ts <= 1 s")
+        pos, nonneg = (0.0, math.inf, False), (0.0, math.inf, True)
+        check_fields(self, _REPLAY_CHOICES, dict(
+            {n: pos for n in ("ra_lim", "robot_area", "max_range", "duration", "sigma_rho", "sigma_phi")},
+            **{n: nonneg for n in ("mutual_window", "ecla_window", "ecla_defer", "align_acc",
+                                   "altruistic_interval", "travel_distance", "command_lag", "global_rate",
+                                   "gate", "max_score")},
+            Ts=(0.0, 1.0, False)), prefix="ReplayConfig.")
 
     def label(self) -> str:
         if self.method == "ecla":

@@ -222,20 +222,21 @@ def _get(obj, path):
     return obj
 
 
-def check_fields(obj, choices, ranges):
+def check_fields(obj, choices, ranges, prefix=""):
     """Check dotted fields of ``obj``: ``choices`` {path: allowed values}, ``ranges``
     {path: (lo, hi, closed)} (closed: lo <= v <= hi, else lo < v <= hi). Raises ConfigError naming
-    the field, the value and what is allowed."""
+    the field (``prefix`` + path), the value and what is allowed."""
     for path, allowed in choices.items():
         v = _get(obj, path)
         if v not in allowed:
-            raise ConfigError(f"{path} = {v!r} is not allowed; allowed values: {', '.join(allowed)}")
+            raise ConfigError(f"{prefix}{path} = {v!r} is not allowed; allowed values: {', '.join(allowed)}")
     for path, (lo, hi, closed) in ranges.items():
         v = _get(obj, path)
-        ok = (lo <= v <= hi) if closed else (lo < v <= hi)
-        if not ok or v != v:
+        number = isinstance(v, (int, float)) and not isinstance(v, bool)
+        ok = number and ((lo <= v <= hi) if closed else (lo < v <= hi))
+        if not ok:
             bracket = "[" if closed else "("
-            raise ConfigError(f"{path} = {v!r} is out of range; allowed {bracket}{lo}, {hi}]")
+            raise ConfigError(f"{prefix}{path} = {v!r} is out of range; allowed {bracket}{lo}, {hi}]")
 
 
 def validate(scenario: Scenario) -> Scenario:
@@ -320,13 +321,19 @@ def assign_overrides(root, assignments, example="trigger.ra_lim=1.0"):
     return root
 
 
+def _non_finite(value) -> bool:
+    """NaN or infinity, parsed (YAML ``.nan``, ``.inf``) or left as text (``nan``, ``-inf``)."""
+    if isinstance(value, float):
+        return not math.isfinite(value)
+    return isinstance(value, str) and value.strip().lower().lstrip("+-.") in ("nan", "inf", "infinity")
+
+
 def coerce_override(key, text, tp):
     """Parse the YAML scalar or list ``text`` of override ``key`` and check it against type ``tp``."""
     value = _parse_value(text)
     if tp is float and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
-    if tp is float and (isinstance(value, float) and not math.isfinite(value) or isinstance(value, str)
-                        and value.strip().lower().lstrip("+-.") in ("nan", "inf", "infinity")):
+    if tp is float and _non_finite(value):
         raise ConfigError(f"{key} = {text.strip()!r} is not allowed: expected a finite number")
     if typing.get_origin(tp) in (list, List):
         if not isinstance(value, list):

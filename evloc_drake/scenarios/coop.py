@@ -438,11 +438,19 @@ class CoopResult:
                 out[i] = float(np.mean(q[ok, i] / det[ok, i]))
         return out
 
+    def trace_xy(self) -> np.ndarray:
+        """trace(P_xy) per sample and robot, (K, N) [m^2]."""
+        return self.P[:, :, 0, 0] + self.P[:, :, 1, 1]
+
+    def quarter_trace(self, reduce=np.mean) -> np.ndarray:
+        """``reduce`` (mean, max, min) of trace(P_xy) over each quarter of the run, (4, N) [m^2]."""
+        tr = self.trace_xy()
+        K = len(self.t)
+        return np.array([reduce(tr[q * K // 4:(q + 1) * K // 4], axis=0) for q in range(4)])
+
     def quarter_means(self) -> np.ndarray:
         """Mean of trace(P_xy) over each quarter of the run, (4, N) [m^2]."""
-        tr = self.P[:, :, 0, 0] + self.P[:, :, 1, 1]
-        K = len(self.t)
-        return np.array([tr[q * K // 4:(q + 1) * K // 4].mean(axis=0) for q in range(4)])
+        return self.quarter_trace(np.mean)
 
     def quarter_ratio(self) -> np.ndarray:
         """Mean of trace(P_xy) over the last quarter / over the second quarter, per robot (nan for G_RA)."""
@@ -557,7 +565,7 @@ def format_coop_table(result, others: Sequence = ()) -> str:
 
 def compare_lines(results, reference: str) -> List[str]:
     """Messages and covariance of each variant relative to the reference, and the boundedness check."""
-    ref = next((r for r in results if r.label == reference or r.label.startswith(reference + " [")), None)
+    ref = next((r for r in results if r.label == reference), None)
     lines = []
     for r in results:
         g = r.group()
@@ -693,7 +701,11 @@ def run_coop_file(path, overrides=None, out_dir="out", jobs=0) -> int:
     print(exp.title)
     print(format_coop_table(results))
     print()
-    for line in compare_lines(results, exp.reference):
+    # the variants in file order; a label may carry the caller's overrides (coop_variants)
+    variant_sets = [list(v.set) for v in exp.variants] or [[]]
+    reference = next((label for (label, _), v in zip(runs, exp.variants) if v.label == exp.reference),
+                     exp.reference)
+    for line in compare_lines(results, reference):
         print(line)
     plot_covariance(results, out / "coop_covariance.png")
     if runs[0][1].duration > 180.0:
@@ -701,9 +713,8 @@ def run_coop_file(path, overrides=None, out_dir="out", jobs=0) -> int:
     for r in results:
         safe = "".join(ch if ch.isalnum() else "_" for ch in r.label)
         plot_topview(r, out / f"coop_topview_{safe}.png")
-    own = {v.label: list(v.set) for v in exp.variants}
-    summaries = [dict(r.summary(), variant_set=own.get(r.label.split(" [")[0], []),
-                      extra_overrides=list(overrides or [])) for r in results]
+    summaries = [dict(r.summary(), variant_set=vs, extra_overrides=list(overrides or []))
+                 for r, vs in zip(results, variant_sets)]
     (out / "coop_results.json").write_text(json.dumps(summaries, indent=1))
     print(f"plots and coop_results.json written to {out}/")
     return 0

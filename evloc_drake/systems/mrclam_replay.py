@@ -36,7 +36,7 @@ from pydrake.systems.primitives import LogVectorOutput
 
 from evloc_drake.data import mrclam as mc
 from evloc_drake.estimation import messages as mg
-from evloc_drake.scenarios.config import ConfigError
+from evloc_drake.scenarios.config import check_fields
 from evloc_drake.systems.group import GroupSpec, Network
 
 __all__ = ["NetworkConfig", "MrclamReplay", "network_spec", "build_mrclam_diagram", "run_mrclam_diagram"]
@@ -54,13 +54,9 @@ class NetworkConfig:
     reply_timeout: float = 1.0     # [s] an ECLA requester gives up this long after its request
 
     def __post_init__(self):
-        limits = dict(latency=(0.0, 60.0), jitter=(0.0, 60.0), loss=(0.0, 1.0), comm_range=(0.0, math.inf),
-                      reply_timeout=(0.0, 600.0))
-        for name, (lo, hi) in limits.items():
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and lo <= v <= hi) or (name in ("comm_range", "reply_timeout") and v <= 0):
-                raise ConfigError(f"NetworkConfig.{name} = {v!r} is not allowed: expected a number in "
-                                  f"{'(' if name in ('comm_range', 'reply_timeout') else '['}{lo:g}, {hi:g}]")
+        check_fields(self, {}, dict(latency=(0.0, 60.0, True), jitter=(0.0, 60.0, True), loss=(0.0, 1.0, True),
+                                    comm_range=(0.0, math.inf, False), reply_timeout=(0.0, 600.0, False)),
+                     prefix="NetworkConfig.")
 
 
 def _hold_gaps(truth, valid, x0):
