@@ -79,7 +79,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from evloc_drake.scenarios.config import check_fields
+from evloc_drake.validation import check_fields
 from evloc_drake.estimation import cooperative as co
 from evloc_drake.estimation import messages as mg
 from evloc_drake.models import relative as rel

@@ -17,9 +17,7 @@ from typing import List, Optional
 import yaml
 from pydrake.common.yaml import yaml_load_typed
 
-
-class ConfigError(ValueError):
-    """A configuration value outside what is allowed; the message names field, value and range."""
+from evloc_drake.validation import ConfigError, check_fields, non_finite as _non_finite
 
 
 @dataclass
@@ -216,29 +214,6 @@ def _scalar_ok(v, tp):
     return True
 
 
-def _get(obj, path):
-    for part in path.split("."):
-        obj = getattr(obj, part)
-    return obj
-
-
-def check_fields(obj, choices, ranges, prefix=""):
-    """Check dotted fields of ``obj``: ``choices`` {path: allowed values}, ``ranges``
-    {path: (lo, hi, closed)} (closed: lo <= v <= hi, else lo < v <= hi). Raises ConfigError naming
-    the field (``prefix`` + path), the value and what is allowed."""
-    for path, allowed in choices.items():
-        v = _get(obj, path)
-        if v not in allowed:
-            raise ConfigError(f"{prefix}{path} = {v!r} is not allowed; allowed values: {', '.join(allowed)}")
-    for path, (lo, hi, closed) in ranges.items():
-        v = _get(obj, path)
-        number = isinstance(v, (int, float)) and not isinstance(v, bool)
-        ok = number and ((lo <= v <= hi) if closed else (lo < v <= hi))
-        if not ok:
-            bracket = "[" if closed else "("
-            raise ConfigError(f"{prefix}{path} = {v!r} is out of range; allowed {bracket}{lo}, {hi}]")
-
-
 def validate(scenario: Scenario) -> Scenario:
     """Check every value against its allowed set or range; raise ConfigError naming the field."""
     check_fields(scenario, _CHOICES, _RANGES)
@@ -319,13 +294,6 @@ def assign_overrides(root, assignments, example="trigger.ra_lim=1.0"):
             raise ConfigError(f"{key}: cannot assign a whole list item; set one of its fields")
         setattr(target, leaf, coerce_override(key, text, typing.get_type_hints(type(target))[leaf]))
     return root
-
-
-def _non_finite(value) -> bool:
-    """NaN or infinity, parsed (YAML ``.nan``, ``.inf``) or left as text (``nan``, ``-inf``)."""
-    if isinstance(value, float):
-        return not math.isfinite(value)
-    return isinstance(value, str) and value.strip().lower().lstrip("+-.") in ("nan", "inf", "infinity")
 
 
 def coerce_override(key, text, tp):

@@ -36,7 +36,7 @@ from pydrake.systems.primitives import LogVectorOutput
 
 from evloc_drake.data import mrclam as mc
 from evloc_drake.estimation import messages as mg
-from evloc_drake.scenarios.config import check_fields
+from evloc_drake.validation import check_fields
 from evloc_drake.systems.group import GroupSpec, Network
 
 __all__ = ["NetworkConfig", "MrclamReplay", "network_spec", "build_mrclam_diagram", "run_mrclam_diagram"]
