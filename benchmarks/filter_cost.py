@@ -32,7 +32,7 @@ def inputs(kernel, rng):
 
 
 def kernel_cost(name, steps):
-    params = P.ACKERMANN_NXT if VARIANTS[name][1].startswith("ackermann") else P.DIFFERENTIAL_NXT
+    params = P.ACKERMANN_NXT if VARIANTS[name].robots == ("ackermann",) else P.DIFFERENTIAL_NXT
     k = make_filter(name, params)
     rng = np.random.default_rng(0)
     u, z = inputs(k, rng)
@@ -50,7 +50,7 @@ def kernel_cost(name, steps):
 
 
 def diagram_cost(name, steps):
-    params = P.ACKERMANN_NXT if VARIANTS[name][1].startswith("ackermann") else P.DIFFERENTIAL_NXT
+    params = P.ACKERMANN_NXT if VARIANTS[name].robots == ("ackermann",) else P.DIFFERENTIAL_NXT
     k = make_filter(name, params)
     rng = np.random.default_rng(0)
     u, z = inputs(k, rng)
@@ -80,7 +80,7 @@ def main(argv=None):
     for name in VARIANTS:
         kc, k = kernel_cost(name, ns.steps)
         dc = diagram_cost(name, ns.steps)
-        rows.append((name, k.algorithm, k.n, k.zv_dim, kc, dc, dc / kc))
+        rows.append((name, VARIANTS[name].algorithm, k.n, k.zv_dim, kc, dc, dc / kc))
     rows.sort(key=lambda r: r[4])
     print(f"per-step cost, {ns.steps} steps, best of 3 (us)")
     print(f"{'filter':<11} {'alg':>3} {'n':>2} {'m':>2} {'kernel':>8} {'diagram':>8} {'ratio':>6}")

@@ -63,6 +63,7 @@ def _jobs(n):
 def cmd_run(ns):
     from evloc_drake.analysis import metrics, plots
     from evloc_drake.scenarios.config import load_experiment, variant_scenarios
+    from evloc_drake.systems.ports import FILTER_STATS
     path = diagram_path(ns.file)
     if _is_coop(path):
         from evloc_drake.scenarios.coop import run_coop_file
@@ -83,9 +84,9 @@ def cmd_run(ns):
     print()
     for r in results:
         print(f"{r.label}: {r.scenario.duration:g} s simulated in {r.wall_time:.2f} s wall "
-              f"({r.realtime_factor:.0f}x real time); rejected z_v {int(r.stats[-1, 1])}, "
-              f"global corrections {int(r.stats[-1, 4])}")
-    lim = runs[0][1].trigger.ra_lim
+              f"({r.realtime_factor:.0f}x real time); rejected z_v {int(r.stats[-1, FILTER_STATS.rejected_z_v])}, "
+              f"global corrections {int(r.stats[-1, FILTER_STATS.global_corrections])}")
+    lim = next((sc.trigger.ra_lim for _, sc in runs if hasattr(sc.trigger, "ra_lim")), None)
     plots.trajectory(results, out / "trajectory.png", max_time=min(r.scenario.duration for r in results))
     plots.trajectory(results, out / "trajectory_first_lap.png", max_time=60.0)
     plots.ra_over_time(results, out / "ra.png", ra_lim=lim, max_time=120.0)

@@ -7,13 +7,13 @@ from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
 
 from evloc_drake.cli import diagram_path
 from evloc_drake.estimation.variants import make_filter
-from evloc_drake.models import params as P
+from evloc_drake.models import params as robot_models
 from evloc_drake.scenarios.builder import run_scenario
 from evloc_drake.models.sensors import GpsModel
 from evloc_drake.scenarios.config import load_experiment, variant_scenarios
 from evloc_drake.scenarios.world import sensor_configs
-from evloc_drake.systems.filters import SI, LocalizationFilter
-from evloc_drake.systems.link import REPLY_SIZE, RI
+from evloc_drake.systems.filters import LocalizationFilter
+from evloc_drake.systems.ports import FILTER_STATS, LINK_STATS, REPLY
 
 LAP = 8.0   # m, one lap of the 2 m square
 
@@ -44,8 +44,8 @@ def test_ebgc_covariance_spd_and_consistent(square_30min):
     Pp = r.pose_cov
     assert np.allclose(Pp, np.transpose(Pp, (0, 2, 1)))
     assert np.linalg.eigvalsh(Pp).min() > 0
-    assert r.stats[-1, SI["rejected_z_v"]] == 0
-    assert r.stats[-1, SI["global_corrections"]] == r.link[-1, 2]   # every delivered reply applied
+    assert r.stats[-1, FILTER_STATS.rejected_z_v] == 0
+    assert r.stats[-1, FILTER_STATS.global_corrections] == r.link[-1, LINK_STATS.delivered]   # every delivered reply applied
 
 
 def test_same_file_same_numbers():
@@ -67,16 +67,16 @@ def test_ackermann_double_square_30min_bounded():
 def test_gps_outdoor_gate_and_no_divergence():
     runs = _runs("ackermann_gps_outdoor.yaml")
     r = run_scenario(runs["KF2e4m GPS EBGC"])
-    corr = np.nonzero(np.diff(r.stats[:, SI["global_corrections"]]) > 0)[0] + 1
+    corr = np.nonzero(np.diff(r.stats[:, FILTER_STATS.global_corrections]) > 0)[0] + 1
     assert len(corr) > 5
     # every applied GPS fix came with N_sat > N_sat,min = 6 (the gate) and a valid fix
-    assert np.all(r.replies[corr, RI["n_sat"]] > 6)
+    assert np.all(r.replies[corr, REPLY.n_sat] > 6)
     # the GPS had outages and low-N_sat periods during the run, and no fix was requested in them
     sc = runs["KF2e4m GPS EBGC"]
     gps = GpsModel(sensor_configs(sc)[5], sc.seed * 7919 + 13)
     n_sat = np.array([gps.n_sat(t) for t in r.t[::20]])
     assert np.mean(n_sat <= 6) > 0.02 and np.any(n_sat < 4)
-    t_req = r.replies[corr, RI["t_reply"]] - r.replies[corr, RI["T_ss"]]
+    t_req = r.replies[corr, REPLY.t_reply] - r.replies[corr, REPLY.T_ss]
     assert all(gps.n_sat(t) > 6 for t in t_req)
     e = np.hypot(*(r.estimate[:, :2] - r.truth[:, :2]).T)
     assert e.max() < 3.0
@@ -102,17 +102,17 @@ class _Glitchy(LeafSystem):
 
 
 def test_bad_measurements_rejected_counted_filter_continues():
-    k = make_filter("KF2s4m", P.DIFFERENTIAL_NXT)
+    k = make_filter("KF2s4m", robot_models.DIFFERENTIAL_NXT)
     b = DiagramBuilder()
     f = b.AddSystem(LocalizationFilter(k, 0.05, np.zeros(5), k.P0))
     bad = list(range(10, 200, 7))
     src = b.AddSystem(_Glitchy([0.1, 0.0, 0.0, 0.0], bad))
     b.Connect(src.get_output_port(), f.GetInputPort("z_v"))
     b.Connect(b.AddSystem(ConstantVectorSource([0.0, 0.0])).get_output_port(), f.GetInputPort("u"))
-    reply = np.zeros(REPLY_SIZE)
-    reply[RI["seq"]] = 1.0
-    reply[RI["x"]] = np.nan                       # a corrupt global reply
-    reply[RI["valid"]] = 1.0
+    reply = np.zeros(REPLY.size)
+    reply[REPLY.seq] = 1.0
+    reply[REPLY.x] = np.nan                       # a corrupt global reply
+    reply[REPLY.valid] = 1.0
     b.Connect(b.AddSystem(ConstantVectorSource(reply)).get_output_port(), f.GetInputPort("global_reply"))
     log = LogVectorOutput(f.GetOutputPort("estimate"), b, 0.05)
     d = b.Build()
@@ -120,8 +120,8 @@ def test_bad_measurements_rejected_counted_filter_continues():
     sim.AdvanceTo(10.0)
     ctx = sim.get_context()
     st = f.GetOutputPort("stats").Eval(f.GetMyContextFromRoot(ctx))
-    assert st[SI["rejected_z_v"]] == len(bad)               # every glitch step, nothing else
-    assert st[SI["rejected_global"]] == 1 and st[SI["global_corrections"]] == 0
+    assert st[FILTER_STATS.rejected_z_v] == len(bad)               # every glitch step, nothing else
+    assert st[FILTER_STATS.rejected_global] == 1 and st[FILTER_STATS.global_corrections] == 0
     x = log.FindLog(ctx).data()
     assert np.all(np.isfinite(x))
     # it kept integrating the good local data: about 0.1 m/s for 10 s

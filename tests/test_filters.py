@@ -10,7 +10,7 @@ from evloc_drake.estimation.filters import (CascadeEKF, CascadeModelsEKF, Cascad
                                             wrap_angle)
 from evloc_drake.estimation.kalman import kf_update
 from evloc_drake.estimation.qr_tables import default_qr
-from evloc_drake.estimation.variants import VARIANTS, make_filter
+from evloc_drake.estimation.variants import VARIANTS, get_variant, make_filter
 from evloc_drake.models import ackermann as ack
 from evloc_drake.models import differential as dif
 from evloc_drake.models.params import ACKERMANN_NXT, DIFFERENTIAL_NXT
@@ -240,12 +240,8 @@ _SIM_OF = {"differential": "differential", "ackermann_slip": "ackermann_slip",
 def test_every_variant_runs_bounded(name):
     kern = make_filter(name)
     assert isinstance(kern, FilterKernel)
-    for attr in ("algorithm", "robot", "u_dim", "zv_dim", "uses_encoders_only"):
-        assert hasattr(kern, attr)
+    assert kern.uses_encoders_only == get_variant(name).uses_encoders_only
     sim = simulate(kern.model.name, 2000, seed=11)
-    if kern.algorithm == 1:
-        # accelerations as states: the "u" of the sim is the accelerometer measurement
-        pass
     x, P, errs, n_ev = run(kern, sim, ra_lim=0.05)
     assert np.all(np.isfinite(x)) and np.all(np.isfinite(P))
     assert errs.max() < 0.25, (name, errs.max())
@@ -265,26 +261,26 @@ def test_invalid_zv_is_skipped(name):
     x, P = kern.initial_state(np.r_[0.1, 0.2, 0.3, 0.1, 0.05, np.zeros(kern.n - 5)])
     u = np.full(kern.u_dim, 0.05)
     ref = kern.local_step(x, P, u, np.full(kern.zv_dim, np.nan))
-    assert kern.last_local_rejected
     for bad in ([np.nan] * kern.zv_dim, [np.inf] + [0.0] * (kern.zv_dim - 1),
                 [0.0] * (kern.zv_dim + 1), [0.0], None, np.full((2, kern.zv_dim), 0.0)):
         xn, Pn = kern.local_step(x, P, u, bad)
-        assert kern.last_local_rejected
         assert np.all(np.isfinite(xn)) and np.all(np.isfinite(Pn))
         np.testing.assert_array_equal(xn, ref[0]); np.testing.assert_array_equal(Pn, ref[1])
     # predict-only result must be what a prediction gives (x,P not corrupted: P grows)
     assert np.trace(ref[1][:3, :3]) >= np.trace(P[:3, :3])
-    xg, Pg = kern.global_correct(x, P, [np.nan, 0.0, 0.0])
-    assert kern.last_global_rejected
-    np.testing.assert_array_equal(xg, x); np.testing.assert_array_equal(Pg, P)
-    xg, Pg = kern.global_correct(x, P, [0.0, 0.0])
-    assert kern.last_global_rejected
+    for bad in ([np.nan, 0.0, 0.0], [0.0, 0.0]):      # a rejected z_p leaves (x, P) as they were
+        xg, Pg = kern.global_correct(x, P, bad)
+        np.testing.assert_array_equal(xg, x); np.testing.assert_array_equal(Pg, P)
     # NaN input u does not corrupt either
     xn, Pn = kern.local_step(x, P, np.full(kern.u_dim, np.nan), np.zeros(kern.zv_dim))
     assert np.all(np.isfinite(xn)) and np.all(np.isfinite(Pn))
-    # a valid step is accepted again
-    kern.local_step(x, P, u, np.zeros(kern.zv_dim))
-    assert not kern.last_local_rejected
+    # a valid z_v is used (the result is not the prediction), and the kernel kept no record of the
+    # rejections: the same valid call before and after gives the same result
+    xv, Pv = kern.local_step(x, P, u, np.zeros(kern.zv_dim))
+    assert not np.array_equal(Pv, ref[1])
+    xv2, Pv2 = kern.local_step(x, P, u, np.zeros(kern.zv_dim))
+    np.testing.assert_array_equal(xv, xv2); np.testing.assert_array_equal(Pv, Pv2)
+    assert not any(a.startswith("last_") for a in vars(kern))
 
 
 def test_global_correct_wraps_angle_and_simplified():

@@ -7,9 +7,9 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
 
-from evloc_drake.systems import triggers as T
-from evloc_drake.systems.link import (MEASUREMENT_SIZE, REPLY_BYTES, REQUEST_BYTES, RI, GlobalSensorLink,
-                                      LinkTiming)
+from evloc_drake.systems import triggers
+from evloc_drake.systems.link import MEASUREMENT_SIZE, REPLY_BYTES, REQUEST_BYTES, GlobalSensorLink, LinkTiming
+from evloc_drake.systems.ports import LINK_STATS, REPLY
 
 
 def _eval(system, inputs, t=0.0, port="request"):
@@ -25,26 +25,26 @@ def test_ellipse_trigger_hand_computed():
     area = 0.148 * 0.220
     P = np.diag([1e-4, 4e-4, 1e-3]).reshape(-1)
     ra = 9 * math.pi * 2e-4 / area
-    trig = T.EllipseAreaTrigger(area, ra_lim=ra * 0.99)
+    trig = triggers.EllipseAreaTrigger(area, ra_lim=ra * 0.99)
     assert _eval(trig, {"pose_covariance": P}, port="ra") == pytest.approx(ra)
     assert _eval(trig, {"pose_covariance": P}) == 1.0
-    assert _eval(T.EllipseAreaTrigger(area, ra_lim=ra * 1.01), {"pose_covariance": P}) == 0.0
+    assert _eval(triggers.EllipseAreaTrigger(area, ra_lim=ra * 1.01), {"pose_covariance": P}) == 0.0
 
 
 def test_trace_gps_and_logic():
     P = np.diag([1e-3, 2e-3, 5.0]).reshape(-1)
-    assert _eval(T.TraceTrigger(2.9e-3), {"pose_covariance": P}) == 1.0
-    assert _eval(T.TraceTrigger(3.1e-3), {"pose_covariance": P}) == 0.0
-    g = T.GpsGate(6)
+    assert _eval(triggers.TraceTrigger(2.9e-3), {"pose_covariance": P}) == 1.0
+    assert _eval(triggers.TraceTrigger(3.1e-3), {"pose_covariance": P}) == 0.0
+    g = triggers.GpsGate(6)
     assert _eval(g, {"request": [1], "n_sat": [7]}) == 1.0
     assert _eval(g, {"request": [1], "n_sat": [6]}) == 0.0   # strict >
     assert _eval(g, {"request": [0], "n_sat": [9]}) == 0.0
-    assert _eval(T.AndTrigger(2), {"request_0": [1], "request_1": [0]}) == 0.0
-    assert _eval(T.OrTrigger(2), {"request_0": [1], "request_1": [0]}) == 1.0
+    assert _eval(triggers.AndTrigger(2), {"request_0": [1], "request_1": [0]}) == 0.0
+    assert _eval(triggers.OrTrigger(2), {"request_0": [1], "request_1": [0]}) == 1.0
 
 
 def test_periodic_trigger_fires_once_per_period():
-    trig = T.PeriodicTrigger(0.5, Ts=0.05)
+    trig = triggers.PeriodicTrigger(0.5, Ts=0.05)
     fires = [_eval(trig, {}, t=k * 0.05) for k in range(40)]
     assert sum(fires) == 4 and fires[0] == 1.0 and fires[10] == 1.0
 
@@ -52,7 +52,7 @@ def test_periodic_trigger_fires_once_per_period():
 def test_abrupt_motion_holdoff_like_fig_9_8():
     """Error above 2 until 6.25 s, then below: the request passes only from 7.25 s on (1 s hold-off)."""
     b = DiagramBuilder()
-    gate = b.AddSystem(T.AbruptMotionInhibit(2.0, 1.0, 0.05))
+    gate = b.AddSystem(triggers.AbruptMotionInhibit(2.0, 1.0, 0.05))
     req = b.AddSystem(ConstantVectorSource([1.0]))
     b.Connect(req.get_output_port(), gate.GetInputPort("request"))
     b.ExportInput(gate.GetInputPort("control_error"), "err")
@@ -96,12 +96,12 @@ def test_link_round_trip_one_outstanding():
     timing = LinkTiming(latency=0.06, jitter=0.0, loss=0.0, bitrate=1e12, timeout=1.0)
     reply, stats = _link_diagram(timing, T_end=3.0)
     t, r = reply.sample_times(), reply.data().T
-    seq = r[:, RI["seq"]]
+    seq = r[:, REPLY.seq]
     # request at 0, reply at 0.12 -> applied at the 0.15 tick; the next request waits one tick (0.20)
     first = t[np.argmax(seq > 0)]
     assert first == pytest.approx(0.15, abs=1e-9)
-    assert r[-1, RI["T_ss"]] == pytest.approx(0.12)
-    assert r[-1, RI["x"]] == 1.0 and r[-1, RI["vx_e"]] == 0.1 and r[-1, RI["valid"]] == 1.0
+    assert r[-1, REPLY.T_ss] == pytest.approx(0.12)
+    assert r[-1, REPLY.x] == 1.0 and r[-1, REPLY.vx_e] == 0.1 and r[-1, REPLY.valid] == 1.0
     # one outstanding, no new request in the tick a reply is applied: a reply every 4 ticks (0.2 s)
     assert seq[-1] == pytest.approx(math.floor(3.0 / 0.2), abs=1)
     s = stats.data().T[-1]
@@ -114,7 +114,7 @@ def test_link_loss_times_out_and_counts():
     reply, stats = _link_diagram(timing, T_end=2.02)
     s = stats.data().T[-1]
     assert s[2] == 0 and s[1] >= 3      # nothing delivered, requests given up after the timeout
-    assert np.all(reply.data()[RI["seq"]] == 0)
+    assert np.all(reply.data()[REPLY.seq] == 0)
 
 
 def test_link_invalid_measurement_is_flagged():
@@ -122,8 +122,8 @@ def test_link_invalid_measurement_is_flagged():
     m[:4] = [np.nan, 0.0, 0.0, 1.0]
     timing = LinkTiming(latency=0.01, jitter=0.0, bitrate=1e12)
     reply, stats = _link_diagram(timing, meas=m, T_end=0.5)
-    assert reply.data().T[-1, RI["valid"]] == 0.0
-    assert stats.data().T[-1, 4] >= 1
+    assert reply.data().T[-1, REPLY.valid] == 0.0
+    assert stats.data().T[-1, LINK_STATS.invalid] >= 1
 
 
 def test_link_presets_and_jitter_determinism():
@@ -135,4 +135,4 @@ def test_link_presets_and_jitter_determinism():
     b, _ = _link_diagram(timing, T_end=2.0, seed=5)
     assert np.array_equal(a.data(), b.data())
     # payload time: 8 + 24 bytes at 115200 bit/s = 2.2 ms on top of latency
-    assert a.data().T[-1, RI["T_ss"]] >= 0.04 + (REQUEST_BYTES + REPLY_BYTES) * 8 / 115200 - 1e-12
+    assert a.data().T[-1, REPLY.T_ss] >= 0.04 + (REQUEST_BYTES + REPLY_BYTES) * 8 / 115200 - 1e-12

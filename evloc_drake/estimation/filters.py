@@ -15,9 +15,10 @@ joint update (``step``), which is the thesis's literal form; with linear H and b
 R, ``local_step`` followed by ``global_correct`` gives the same result (sequential update).
 
 Invalid measurements: ``local_step`` accepts z_v with NaN/inf or the wrong size; it then
-skips the correction (prediction only) and sets ``last_local_rejected``. A non-finite input
-u is replaced by zeros (``last_input_rejected``). ``global_correct`` with an invalid z_p is
-a no-op (``last_global_rejected``). The kernels never raise on bad data.
+skips the correction (prediction only). A non-finite input u is replaced by zeros.
+``global_correct`` with an invalid z_p is a no-op. The kernels never raise on bad data and keep
+no record of what they rejected: the caller checks its inputs and counts the rejections
+(``systems.filters.LocalizationFilter`` on its ``stats`` port).
 
 Models (configuration ``model=``):
 
@@ -59,16 +60,33 @@ def wrap_angle(a: float) -> float:
 
 @runtime_checkable
 class FilterKernel(Protocol):
-    """Protocol shared by every kernel (ARCHITECTURE.md "estimation/")."""
+    """Everything :class:`~evloc_drake.systems.filters.LocalizationFilter`, the simulated world and the
+    bridge call on a kernel; a class with these members can be registered as a variant
+    (``variants.register_variant``). Stateless: ``(x, P)`` live in the caller."""
 
-    n: int
-    pose_index: Tuple[int, int, int]
+    n: int                                  # length of x
+    u_dim: int                              # length of the input u (0: no ``u`` port)
+    zv_dim: int                             # length of the local measurement z_v
+    pose_index: Tuple[int, int, int]        # indices of x, y, theta in x
+    uses_encoders_only: bool                # z_v is the raw wheel-encoder vector z_enc
 
-    def initial_state(self, x0=None, P0=None): ...
-    def local_step(self, x, P, u, z_v): ...
-    def global_correct(self, x, P, z_p, R_p=None): ...
-    def pose_covariance(self, P): ...
-    def velocity_global(self, x): ...
+    def initial_state(self, x0=None, P0=None):
+        """``(x, P)`` to start from."""
+
+    def local_step(self, x, P, u, z_v):
+        """Prediction + local correction, every Ts -> ``(x, P)``; invalid z_v: prediction only."""
+
+    def global_correct(self, x, P, z_p, R_p=None):
+        """Global correction with z_p = [x, y, theta] -> ``(x, P)``; invalid z_p: no-op."""
+
+    def global_correct_simplified(self, x, P, z_p_shifted, P0_p=None):
+        """The simplified correction (8.2): pose replaced, P_p reset to ``P0_p`` -> ``(x, P)``."""
+
+    def pose_covariance(self, P):
+        """3x3 covariance of (x, y, theta)."""
+
+    def velocity_global(self, x):
+        """World-frame velocity ``(vx_W, vy_W)`` for the delay compensation (8.1)."""
 
 
 # ============================================================================ models
@@ -199,8 +217,6 @@ def _joint_update(x, P, z_p, R_p, z_v, R_v, H):
 class _Kernel:
     """Common configuration and protocol pieces."""
 
-    algorithm: int = 0
-    event_algorithm: Optional[int] = None
     uses_encoders_only = False
     pose_index = (0, 1, 2)
 
@@ -220,9 +236,6 @@ class _Kernel:
         self._zero_u = np.zeros(self.u_dim)
         self._H_p_full = np.zeros((3, n_))
         self._H_p_full[0, 0] = self._H_p_full[1, 1] = self._H_p_full[2, 2] = 1.0
-        self.last_local_rejected = False
-        self.last_global_rejected = False
-        self.last_input_rejected = False
 
     # -- protocol ------------------------------------------------------------------
     def initial_state(self, x0=None, P0=None):
@@ -244,21 +257,16 @@ class _Kernel:
     # -- helpers -------------------------------------------------------------------
     def _check_u(self, u):
         if u is not None and valid_measurement(u, self.u_dim):
-            self.last_input_rejected = False
             return np.asarray(u, dtype=float)
-        self.last_input_rejected = True
         return self._zero_u
 
     def _check_zp(self, x, z_p, R_p):
         """Validated z_p with theta moved to the branch nearest x_theta, and R_p."""
         if not valid_measurement(z_p, 3):
-            self.last_global_rejected = True
             return None, None
         R = self.R_p if R_p is None else _as_mat(R_p, 3, "R_p")
         if not np.all(np.isfinite(R)):
-            self.last_global_rejected = True
             return None, None
-        self.last_global_rejected = False
         z = np.array(z_p, dtype=float)
         z[2] = float(x[2]) + wrap_angle(z[2] - float(x[2]))
         return z, R
@@ -279,9 +287,7 @@ class _Kernel:
         (default: this kernel's initial pose covariance) and the pose/velocity
         cross-covariances are zeroed. Velocities are untouched. Invalid z -> no-op."""
         if not valid_measurement(z_p_shifted, 3):
-            self.last_global_rejected = True
             return x, P
-        self.last_global_rejected = False
         xn = np.array(x, dtype=float)
         xn[:3] = np.asarray(z_p_shifted, dtype=float)
         Pn = np.array(P, dtype=float)
@@ -322,8 +328,6 @@ class CascadeEKF(_Kernel):
     (spec §2.10). As Alg 9 the LeafSystem calls ``global_correct`` only on events.
     """
 
-    algorithm = 5
-    event_algorithm = 9
 
     def __init__(self, model="differential", Q=None, R_v=None, R_p=None, P0=None,
                  params=None, Ts: float = TS):
@@ -343,9 +347,7 @@ class CascadeEKF(_Kernel):
         u = self._check_u(u)
         x, P = self._predict(x, P, u)
         if not valid_measurement(z_v, self.zv_dim):
-            self.last_local_rejected = True
             return x, P
-        self.last_local_rejected = False
         x, P, _, _ = kf_update(x, P, np.asarray(z_v, dtype=float), self.H_v_full, self.R_v)
         return x, P
 
@@ -366,8 +368,6 @@ class InputAssignedEKF(CascadeEKF):
     (the protocol, as called by the LeafSystem) apply the same rows sequentially, which
     with linear H and block-diagonal R is mathematically identical (spec §2.10)."""
 
-    algorithm = 3
-    event_algorithm = None
 
     def __init__(self, *a, **k):
         super().__init__(*a, **k)
@@ -379,7 +379,6 @@ class InputAssignedEKF(CascadeEKF):
         u = self._check_u(u)
         x, P = self._predict(x, P, u)
         zv_ok = valid_measurement(z_v, self.zv_dim)
-        self.last_local_rejected = not zv_ok
         zp, R = (None, None) if z_p is None else self._check_zp(x, z_p, R_p)
         if zp is None or not zv_ok:
             if zv_ok:
@@ -407,8 +406,6 @@ class CascadeReducedEKF(CascadeEKF):
     ``literal_cross=True`` reproduces (5.34) verbatim.
     """
 
-    algorithm = 6
-    event_algorithm = 10
 
     def __init__(self, model="differential", Q=None, R_v=None, R_p=None, P0=None,
                  params=None, Ts: float = TS, literal_cross: bool = False):
@@ -432,8 +429,6 @@ class FullEKF(CascadeEKF):
     when time-based (EKF7s9m: ``step`` does the joint 9-row update; ``local_step`` +
     ``global_correct`` give the same result sequentially)."""
 
-    algorithm = 1
-    event_algorithm = None
 
     def __init__(self, model="differential", Q=None, R_v=None, R_p=None, P0=None,
                  params=None, Ts: float = TS):
@@ -467,8 +462,6 @@ class FullEKF(CascadeEKF):
         """Measurement vector and row mask from the valid parts of z_v and u."""
         zv_ok = valid_measurement(z_v, self.sensor_zv_dim)
         u_ok = u is not None and valid_measurement(u, self.u_dim)
-        self.last_local_rejected = not zv_ok
-        self.last_input_rejected = not u_ok
         if zv_ok and u_ok:
             return np.concatenate([np.asarray(z_v, float), np.asarray(u, float)]), None
         if not (zv_ok or u_ok):
@@ -521,7 +514,6 @@ class InputAssignedUKF(_Kernel):
     Full state as Alg 3, u = accelerometers. UKF5s4m (Ch. 9): local z_v only; a
     ``global_correct`` (UKF update with h = pose) is available for z_p."""
 
-    algorithm = 4
 
     def __init__(self, model="differential", Q=None, R_v=None, R_p=None, P0=None,
                  params=None, Ts: float = TS, kappa: Optional[float] = None):
@@ -535,7 +527,6 @@ class InputAssignedUKF(_Kernel):
         m = self.model
         fx = lambda s: m.f_full(s, u)  # noqa: E731
         ok = valid_measurement(z_v, self.zv_dim)
-        self.last_local_rejected = not ok
         H = self.H_v_full
         x, P, _, _ = ukf_step(x, P, fx, lambda s: H @ s, np.asarray(z_v, float) if ok else None,
                               self.Q, self.R_v, self.kappa)
@@ -560,7 +551,6 @@ class FullUKF(_Kernel):
     UKF5s7m. ``global_correct`` is the augmented UKF update with z_p (time-based: every
     step)."""
 
-    algorithm = 2
 
     def __init__(self, model="differential", Q=None, R_v=None, R_p=None, P0=None,
                  params=None, Ts: float = TS, kappa: Optional[float] = None,
@@ -597,7 +587,6 @@ class FullUKF(_Kernel):
                 return out + w
             ok_v = valid_measurement(z_v, self.sensor_zv_dim)
             ok_u = u is not None and valid_measurement(u, self.u_dim)
-            self.last_input_rejected = not ok_u
             ok = ok_v and ok_u
             z = np.concatenate([np.asarray(z_v, float), np.asarray(u, float)]) if ok else None
         else:
@@ -605,7 +594,6 @@ class FullUKF(_Kernel):
             f = lambda s, w: m.f_full(s, uu) + w  # noqa: E731
             ok = valid_measurement(z_v, self.sensor_zv_dim)
             z = np.asarray(z_v, float) if ok else None
-        self.last_local_rejected = not ok
         H = self.H_v_full
         h = lambda s, nn: H @ s + nn  # noqa: E731
         if z is None:
@@ -652,8 +640,6 @@ class CascadeModelsEKF(_PoseOnlyGlobal):
     GLOBAL correction (5.43): pose only, 3x3. No cross-covariances (kept zero in P).
     EKF3e4m (Ackermann slip)."""
 
-    algorithm = 7
-    event_algorithm = 11
 
     def __init__(self, model="ackermann_slip", Q=None, R_v=None, R_p=None, P0=None,
                  params=None, Ts: float = TS, approx_pose_cov: bool = False):
@@ -678,10 +664,7 @@ class CascadeModelsEKF(_PoseOnlyGlobal):
         Pv = Av @ P[3:, 3:] @ Av.T + self.Q_v
         Pv = 0.5 * (Pv + Pv.T)
         if valid_measurement(z_v, self.zv_dim):
-            self.last_local_rejected = False
             xv, Pv, _, _ = kf_update(xv, Pv, np.asarray(z_v, float), self.H_v, self.R_v)
-        else:
-            self.last_local_rejected = True
         pose0 = x[:3]
         pose = m.pose_step(pose0, xv)
         A_p, A_pv = m.pose_jacobians(pose0, xv)
@@ -710,8 +693,6 @@ class CascadeModelsKF(_PoseOnlyGlobal):
     corrected velocity and previous heading (5.39); P_p by (5.42) (exact form, or
     ``approx_pose_cov=True`` to skip A_p); GLOBAL 3x3 pose correction."""
 
-    algorithm = 8
-    event_algorithm = 12
 
     def __init__(self, model="differential", Q=None, R_v=None, R_p=None, P0=None,
                  params=None, Ts: float = TS, approx_pose_cov: bool = False,
@@ -751,10 +732,8 @@ class CascadeModelsKF(_PoseOnlyGlobal):
         if isinstance(u, np.ndarray):
             u = u.tolist()
         if u is None or len(u) != 2 or not math.isfinite(u[0] + u[1]):
-            self.last_input_rejected = True
             u0 = u1 = 0.0
         else:
-            self.last_input_rejected = False
             u0, u1 = float(u[0]), float(u[1])
         B = self._B
         v = X[3] + B[0][0] * u0 + B[0][1] * u1
@@ -772,7 +751,6 @@ class CascadeModelsKF(_PoseOnlyGlobal):
             except (TypeError, ValueError):
                 ok = False
         if ok:
-            self.last_local_rejected = False
             det = a * d - b * b
             J = self._J
             # information matrix Y = P^-1 + H^T R^-1 H
@@ -790,8 +768,6 @@ class CascadeModelsKF(_PoseOnlyGlobal):
                 g0 += HtRi[0][i] * r
                 g1 += HtRi[1][i] * r
             v, w = v + a * g0 + b * g1, w + b * g0 + d * g1
-        else:
-            self.last_local_rejected = True
         # pose (3.11) with the corrected velocity and the previous heading (5.39)
         th = X[2]
         mid = th + 0.5 * Ts * w
@@ -847,8 +823,6 @@ class EncoderKF(CascadeModelsKF):
     (3.13), ``H = [[1, -t/2], [1, t/2]]`` (t = wheel track); pose by (3.11).
     ``u`` is ignored."""
 
-    algorithm = 0
-    event_algorithm = None
     uses_encoders_only = True
 
     def __init__(self, model="differential", Q=None, R_v=None, R_p=None, P0=None,
@@ -862,7 +836,6 @@ class EncoderKF(CascadeModelsKF):
 
     def local_step(self, x, P, u, z_v):
         x, P = super().local_step(x, P, None, z_v)
-        self.last_input_rejected = False
         return x, P
 
 
@@ -873,7 +846,6 @@ class EncoderOdometry(_PoseOnlyGlobal):
     can still be applied (pose-only, like Alg 6). Invalid z_enc: the previous (v, w) are
     held. ``u`` is ignored."""
 
-    algorithm = 0
     uses_encoders_only = True
 
     def __init__(self, model="differential", Q=None, R_v=None, R_p=None, P0=None,
@@ -890,10 +862,8 @@ class EncoderOdometry(_PoseOnlyGlobal):
         Ts = self.Ts
         vw = self._body_velocity(z_v)
         if vw is not None:
-            self.last_local_rejected = False
             v, w = vw
         else:
-            self.last_local_rejected = True
             v, w = float(x[3]), float(x[4])
         th = float(x[2])
         c, s = math.cos(th), math.sin(th)

@@ -38,7 +38,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["TABLE_8_1", "TABLE_8_2", "LENGTH_VARIANCE_SCALE", "default_qr", "VARIANT_QR_KEYS"]
+__all__ = ["TABLE_8_1", "TABLE_8_2", "LENGTH_VARIANCE_SCALE", "QR_COLUMNS", "default_qr", "table_qr",
+           "VARIANT_QR_KEYS"]
 
 #: dm^2 -> m^2
 LENGTH_VARIANCE_SCALE = 1e-2
@@ -70,14 +71,20 @@ _Q_ACC_DIFF = (0.05, 2.0)          # random walk per step
 _R_ACC_ACK = (0.02, 0.02, 0.02)    # u1, u2, u3 [(m/s^2)^2]
 _Q_ACC_ACK = (0.1, 0.1, 0.1)
 
-#: variant name -> (table, column) used
-VARIANT_QR_KEYS = {
-    "KF2s4m": ("8.1", "alg10_12"), "EKF5s4m": ("8.1", "alg10_12"), "EKF5s7m": ("8.1", "alg3"),
-    "EKF7s6m": ("8.1", "alg3"), "EKF7s9m": ("8.1", "alg3"), "UKF5s4m": ("8.1", "alg3"),
-    "CEKF5s4m": ("8.1", "alg3"), "UKF5s7m": ("8.1", "alg3"),
-    "EKF6e7m": ("8.2", "slip"), "EKF6e4m": ("8.2", "slip"), "EKF3e4m": ("8.2", "slip"),
-    "KF2e4m": ("8.2", "noslip"), "ODOMETRY": ("8.1", "encoders"), "ENCODER_KF": ("8.1", "encoders"),
-}
+#: the (table, column) pairs :func:`table_qr` knows: Table 8.1 column of Alg 3 (the full-state filters),
+#: the same with Alg 1's acceleration states, the merged Alg 10/12 cell, and the encoder baselines;
+#: Table 8.2 with and without slip
+QR_COLUMNS = (("8.1", "alg3"), ("8.1", "alg3_accel"), ("8.1", "alg10_12"), ("8.1", "encoders"),
+              ("8.2", "slip"), ("8.2", "noslip"))
+
+
+def __getattr__(name):
+    # VARIANT_QR_KEYS (variant name -> (table, column)) is read from the variant registry, so it includes
+    # variants registered after import
+    if name == "VARIANT_QR_KEYS":
+        from .variants import VARIANTS
+        return {n: spec.qr for n, spec in VARIANTS.items()}
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _diff(column, L):
@@ -92,21 +99,29 @@ def _diff(column, L):
 
 def default_qr(name: str, length_variance_scale: float = LENGTH_VARIANCE_SCALE,
                wheel_track: float = 0.148) -> dict:
-    """SI defaults for a ``variants.make_filter`` name.
+    """SI defaults for a ``variants.make_filter`` name: :func:`table_qr` of its spec's ``qr`` column.
+    ValueError for an unknown name (listing the allowed ones)."""
+    from .variants import get_variant
+    table, column = get_variant(name).qr
+    return table_qr(table, column, length_variance_scale, wheel_track)
+
+
+def table_qr(table: str, column: str, length_variance_scale: float = LENGTH_VARIANCE_SCALE,
+             wheel_track: float = 0.148) -> dict:
+    """SI Q/R/P0 of one (table, column) of :data:`QR_COLUMNS`.
 
     Returns ``dict(Q=(n,n), R_v=(m,m), R_p=(3,3), P0=(n,n))`` with the kernel's state
-    layout (pose first). All matrices are diagonal. For the Alg 1 variants (EKF7s*) R_v
-    covers ``[z_v(4), a, alpha]``; for ODOMETRY/ENCODER_KF R_v is the wheel-speed
+    layout (pose first). All matrices are diagonal. For the Alg 1 column ("alg3_accel", EKF7s*) R_v
+    covers ``[z_v(4), a, alpha]``; for "encoders" (ODOMETRY/ENCODER_KF) R_v is the wheel-speed
     covariance of ``z_enc = [v_L, v_R]`` (ODOMETRY uses Q only for its pose covariance).
     """
-    if name not in VARIANT_QR_KEYS:
-        raise ValueError(f"unknown variant {name!r}; allowed: {sorted(VARIANT_QR_KEYS)}")
+    if (table, column) not in QR_COLUMNS:
+        raise ValueError(f"unknown Q/R column {(table, column)!r}; allowed: {QR_COLUMNS}")
     L = float(length_variance_scale)
-    table, column = VARIANT_QR_KEYS[name]
     if table == "8.1":
-        Q_p, Q_v, R_v, R_p = _diff("alg3" if column == "alg3" else "alg10_12", L)
+        Q_p, Q_v, R_v, R_p = _diff("alg3" if column in ("alg3", "alg3_accel") else "alg10_12", L)
         P0 = list(_P0_POSE) + [_P0_VEL, _P0_VEL]
-        if name in ("EKF7s6m", "EKF7s9m"):
+        if column == "alg3_accel":
             Q = Q_p + Q_v + list(_Q_ACC_DIFF)
             R_v = R_v + list(_R_ACC_DIFF)
             P0 = P0 + [_R_ACC_DIFF[0], _R_ACC_DIFF[1]]

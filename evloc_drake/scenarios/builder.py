@@ -24,24 +24,27 @@ from pydrake.systems.primitives import ConstantVectorSource, DiscreteTimeDelay, 
 from evloc_drake.analysis import metrics
 from evloc_drake.estimation.qr_tables import default_qr
 from evloc_drake.estimation.variants import make_filter
-from evloc_drake.models import params as P
+from evloc_drake.models import params as robot_models
 from evloc_drake.scenarios.config import Scenario
-from evloc_drake.systems.filters import SI, LocalizationFilter
-from evloc_drake.systems.link import MEASUREMENT_SIZE, GlobalSensorLink, LinkTiming
-from evloc_drake.systems import triggers as T
+from evloc_drake.systems.filters import LocalizationFilter
+from evloc_drake.systems.link import GlobalSensorLink, LinkTiming
+from evloc_drake.systems.ports import FILTER_STATS, LINK_STATS, REPLY
+from evloc_drake.systems.triggers import (AbruptMotionInhibit, EllipseAreaTrigger, GpsGate, get_trigger,
+                                          make_trigger)
+from evloc_drake.validation import ConfigError
 
 
 def robot_params(scenario: Scenario, assumed: bool):
     """The true robot (assumed=False) or the robot as its calibration believes it to be."""
-    base = P.DIFFERENTIAL_NXT if scenario.robot.kind == "differential" else P.ACKERMANN_NXT
+    base = robot_models.DIFFERENTIAL_NXT if scenario.robot.kind == "differential" else robot_models.ACKERMANN_NXT
     if not assumed:
         return base
     r = base.wheel_radius * (1.0 + scenario.robot.wheel_radius_error)
     if scenario.robot.kind == "differential":
-        return P.DifferentialParams(body_width=base.body_width, body_length=base.body_length,
+        return robot_models.DifferentialParams(body_width=base.body_width, body_length=base.body_length,
                                     wheel_track=base.wheel_track * (1.0 + scenario.robot.track_error),
                                     wheel_radius=r)
-    return P.AckermannParams(b=base.b, c=base.c, wheelbase=base.wheelbase * (1.0 + scenario.robot.track_error),
+    return robot_models.AckermannParams(b=base.b, c=base.c, wheelbase=base.wheelbase * (1.0 + scenario.robot.track_error),
                              wheel_radius=r, max_steer=base.max_steer)
 
 
@@ -72,37 +75,30 @@ def make_estimator(scenario: Scenario, kernel=None, qr=None):
     b = DiagramBuilder()
     x0 = initial_estimate(scenario, kernel)
     P0 = qr.get("P0") if qr and qr.get("P0") is not None else np.eye(kernel.n) * 1e-6
-    correction = scenario.filter.correction if scenario.global_sensor != "none" else "none"
-    if scenario.trigger.kind == "none":
-        correction = "none"
+    trig = scenario.trigger
+    local_only = get_trigger(trig.kind).local_only
+    correction = "none" if scenario.global_sensor == "none" or local_only else scenario.filter.correction
     filt = b.AddNamedSystem("filter", LocalizationFilter(
         kernel, scenario.Ts, x0, P0, correction=correction,
         delay_compensation=scenario.filter.delay_compensation, R_p=qr.get("R_p") if qr else None))
-    trig = scenario.trigger
     area = robot_params(scenario, assumed=False).area
-    if trig.kind == "ellipse":
-        ev = b.AddNamedSystem("ellipse_event", T.EllipseAreaTrigger(area, trig.ra_lim))
-    elif trig.kind == "trace":
-        ev = b.AddNamedSystem("trace_event", T.TraceTrigger(trig.trace_lim))
-    elif trig.kind == "periodic":
-        ev = b.AddNamedSystem("periodic_event", T.PeriodicTrigger(trig.period, scenario.Ts))
-    else:
-        ev = b.AddNamedSystem("no_event", _Constant0())
-    if trig.kind in ("ellipse", "trace"):
-        b.Connect(filt.GetOutputPort("pose_covariance"), ev.GetInputPort("pose_covariance"))
+    ev = b.AddNamedSystem(f"{trig.kind}_event", make_trigger(trig, robot_area=area, Ts=scenario.Ts))
+    _connect_from_filter(b, filt, ev)
     # the ratio R_A is always reported, whatever fires the request
-    ra = ev if trig.kind == "ellipse" else b.AddNamedSystem("ra_monitor", T.EllipseAreaTrigger(area, 1e300))
-    if ra is not ev:
-        b.Connect(filt.GetOutputPort("pose_covariance"), ra.GetInputPort("pose_covariance"))
+    if ev.HasOutputPort("ra"):
+        ra = ev
+    else:
+        ra = b.AddNamedSystem("ra_monitor", EllipseAreaTrigger(area, 1e300))
+        _connect_from_filter(b, filt, ra)
     request = ev.GetOutputPort("request")
     if scenario.global_sensor == "gps":
-        gate = b.AddNamedSystem("gps_gate", T.GpsGate(trig.n_sat_min))
+        gate = b.AddNamedSystem("gps_gate", GpsGate(trig.n_sat_min))
         b.Connect(request, gate.GetInputPort("request"))
         b.ExportInput(gate.GetInputPort("n_sat"), "n_sat")
         request = gate.GetOutputPort("request")
-    if trig.abrupt_motion and trig.kind != "none":
-        gate = b.AddNamedSystem("abrupt_motion", T.AbruptMotionInhibit(trig.abrupt_threshold,
-                                                                        trig.abrupt_holdoff, scenario.Ts))
+    if trig.abrupt_motion and not local_only:
+        gate = b.AddNamedSystem("abrupt_motion", AbruptMotionInhibit(trig.abrupt_threshold,
+                                                                      trig.abrupt_holdoff, scenario.Ts))
         b.Connect(request, gate.GetInputPort("request"))
         b.ExportInput(gate.GetInputPort("control_error"), "control_error")
         request = gate.GetOutputPort("request")
@@ -119,11 +115,15 @@ def make_estimator(scenario: Scenario, kernel=None, qr=None):
     return d, filt
 
 
-class _Constant0(T.TriggerLogic):
-    """A trigger that never fires (local-only filters)."""
-
-    def __init__(self):
-        super().__init__(0, "or")
+def _connect_from_filter(b, filt, system):
+    """Connect each input of ``system`` to the filter's output of the same name (a trigger reads
+    ``pose_covariance``, ``estimate``, ``stats``, ...); ConfigError naming any input left without one."""
+    for i in range(system.num_input_ports()):
+        port = system.get_input_port(i)
+        if not filt.HasOutputPort(port.get_name()):
+            raise ConfigError(f"trigger input {port.get_name()!r} has no filter output of that name; the filter "
+                              f"outputs {', '.join(filt.get_output_port(j).get_name() for j in range(filt.num_output_ports()))}")
+        b.Connect(filt.GetOutputPort(port.get_name()), port)
 
 
 def initial_estimate(scenario: Scenario, kernel):
@@ -171,8 +171,7 @@ def build_simulation(scenario: Scenario) -> SimulationHandles:
         b.Connect(w.measurement_port, link.GetInputPort("measurement"))
         b.Connect(link.GetOutputPort("global_reply"), est.GetInputPort("global_reply"))
     else:
-        from evloc_drake.systems.link import REPLY_SIZE
-        zero = b.AddNamedSystem("no_global", ConstantVectorSource(np.zeros(REPLY_SIZE)))
+        zero = b.AddNamedSystem("no_global", ConstantVectorSource(REPLY.zeros()))
         b.Connect(zero.get_output_port(), est.GetInputPort("global_reply"))
     lp = scenario.log_period
     # the estimate after the update at t_k is the pose at t_{k-1}, the plant's state the pose at
@@ -205,10 +204,10 @@ class RunResult:
     estimate: np.ndarray       # (N, 5) x, y, theta, vx_W, vy_W
     pose_cov: np.ndarray       # (N, 3, 3)
     ra: np.ndarray             # (N,)
-    stats: np.ndarray          # (N, STATS_SIZE)
-    link: np.ndarray           # (N, 6) or empty
+    stats: np.ndarray          # (N, FILTER_STATS.size)
+    link: np.ndarray           # (N, LINK_STATS.size), zeros without a link
     wall_time: float
-    replies: np.ndarray = None  # (N, REPLY_SIZE) last delivered global reply at each sample
+    replies: np.ndarray = None  # (N, REPLY.size) last delivered global reply at each sample
     metrics: metrics.RunMetrics = None
 
     @property
@@ -228,7 +227,7 @@ class RunResult:
 
     def event_times(self):
         """Times at which a global correction was applied."""
-        c = self.stats[:, SI["global_corrections"]]
+        c = self.stats[:, FILTER_STATS.global_corrections]
         idx = np.nonzero(np.diff(c) > 0)[0] + 1
         return self.t[idx]
 
@@ -266,7 +265,7 @@ def run_scenario(scenario: Scenario, label=None, progress=False, chunks=50) -> R
     _, pc = log("pose_covariance")
     _, ra = log("ra")
     _, st = log("stats")
-    link = log("link")[1] if "link" in h.loggers else np.zeros((len(t), 6))
+    link = log("link")[1] if "link" in h.loggers else np.zeros((len(t), LINK_STATS.size))
     replies = log("reply")[1] if "reply" in h.loggers else None
     # drop the first ESTIMATE_LAG ticks, before the delayed truth holds the initial pose
     from evloc_drake.scenarios.world import ESTIMATE_LAG
@@ -275,8 +274,8 @@ def run_scenario(scenario: Scenario, label=None, progress=False, chunks=50) -> R
     sl = slice(L, n)
     res = RunResult(label, scenario, t[sl], truth[sl], est[sl], pc[sl].reshape(-1, 3, 3), ra[sl, 0], st[sl],
                     link[sl], wall, None if replies is None else replies[sl])
-    queries = int(link[-1, 0]) if len(link) else 0
-    nbytes = int(link[-1, 3]) if len(link) else 0
+    queries = int(link[-1, LINK_STATS.requests]) if len(link) else 0
+    nbytes = int(link[-1, LINK_STATS.bytes]) if len(link) else 0
     origin = (0.0, 0.0)
     res.metrics = metrics.run_metrics(label, res.t, res.truth[:, :3], res.estimate[:, :3], res.pose_cov,
                                       global_queries=queries, link_bytes=nbytes, origin=origin)

@@ -17,6 +17,10 @@ from typing import List, Optional
 import yaml
 from pydrake.common.yaml import yaml_load_typed
 
+from evloc_drake.estimation.variants import ROBOT_KINDS, get_variant, variant_names
+from evloc_drake.systems.filters import CORRECTIONS, DELAY_COMPENSATIONS
+from evloc_drake.systems.triggers import (TRIGGERS, EllipseEvent, RequestGates, TriggerUnion, get_trigger,
+                                          trigger_config)
 from evloc_drake.validation import ConfigError, check_fields, non_finite as _non_finite
 
 
@@ -64,18 +68,6 @@ class FilterConfig:
 
 
 @dataclass
-class TriggerConfig:
-    kind: str = "ellipse"               # ellipse | trace | periodic | none
-    ra_lim: float = 0.5                 # R_A,lim for the ellipse event (6.7)
-    trace_lim: float = 0.01             # m^2 for the trace event (6.1)
-    period: float = 0.05                # s, for the periodic trigger
-    abrupt_motion: bool = True          # inhibit while |PID error| > threshold, then hold off
-    abrupt_threshold: float = 2.0
-    abrupt_holdoff: float = 1.0         # s
-    n_sat_min: int = 6                  # GPS gate N_sat > N_sat,min (outdoor)
-
-
-@dataclass
 class LinkConfig:
     kind: str = "bluetooth"             # bluetooth | usb
     latency: float = 0.025              # s, one way
@@ -105,7 +97,8 @@ class Scenario:
     robot: RobotConfig = field(default_factory=RobotConfig)
     sensors: SensorsConfig = field(default_factory=SensorsConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
-    trigger: TriggerConfig = field(default_factory=TriggerConfig)
+    # one of systems.triggers.TRIGGERS' configs, selected by trigger.kind (ellipse | trace | periodic | none)
+    trigger: TriggerUnion = field(default_factory=EllipseEvent)
     link: LinkConfig = field(default_factory=LinkConfig)
     navigation: NavigationConfig = field(default_factory=NavigationConfig)
 
@@ -133,16 +126,20 @@ class Experiment:
     sweep: SweepConfig = field(default_factory=SweepConfig)
 
 
-FILTER_NAMES = ("KF2s4m", "EKF5s4m", "EKF5s7m", "EKF7s6m", "EKF7s9m", "UKF5s4m", "UKF5s7m", "CEKF5s4m",
-                "EKF6e7m", "EKF6e4m", "EKF3e4m", "KF2e4m", "ODOMETRY", "ENCODER_KF")
+def __getattr__(name):
+    # FILTER_NAMES and TRIGGER_KINDS are read from the registries, so they include later registrations
+    if name == "FILTER_NAMES":
+        return tuple(variant_names())
+    if name == "TRIGGER_KINDS":
+        return tuple(TRIGGERS)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
-# field path -> (check, description of what is allowed)
+
+# field path -> allowed values (filter.name and trigger.kind: the registries, checked in validate)
 _CHOICES = {
-    "robot.kind": ("differential", "ackermann"),
-    "filter.name": FILTER_NAMES,
-    "filter.correction": ("kalman", "simplified", "none"),
-    "filter.delay_compensation": ("thesis", "timestamped", "none"),
-    "trigger.kind": ("ellipse", "trace", "periodic", "none"),
+    "robot.kind": ROBOT_KINDS,
+    "filter.correction": CORRECTIONS,
+    "filter.delay_compensation": DELAY_COMPENSATIONS,
     "link.kind": ("bluetooth", "usb"),
     "global_sensor": ("camera", "gps", "none"),
     "navigation.path": ("square", "double_square", "rectangle", "circle", "lemniscate", "polar_rose",
@@ -153,8 +150,7 @@ _RANGES = {
     "seed": (0, 2**31 - 1, True),
     "robot.wheel_radius_error": (-0.5, 0.5, True), "robot.track_error": (-0.5, 0.5, True),
     "filter.q_scale": (0.0, 1e6, False), "filter.r_scale": (0.0, 1e6, False),
-    "trigger.ra_lim": (0.0, 1e6, False), "trigger.trace_lim": (0.0, 1e6, False),
-    "trigger.period": (1e-4, 1e6, False), "trigger.abrupt_threshold": (0.0, 1e6, False),
+    "trigger.abrupt_threshold": (0.0, 1e6, False),
     "trigger.abrupt_holdoff": (0.0, 60.0, True), "trigger.n_sat_min": (0, 64, True),
     "link.latency": (0.0, 10.0, True), "link.jitter": (0.0, 10.0, True), "link.loss": (0.0, 1.0, True),
     "link.bitrate": (1.0, 1e10, False), "link.timeout": (1e-3, 60.0, False),
@@ -194,12 +190,27 @@ def _check_types(schema, raw, prefix=""):
                     _check_types(item, v, f"{path}[{i}].")
                 elif not _scalar_ok(v, item):
                     raise _type_error(f"{path}[{i}]", v, item)
+        elif origin is typing.Union and isinstance(value, dict) and dataclasses.is_dataclass(typing.get_args(tp)[0]):
+            _check_types(_union_member(tp, value), value, path + ".")
         elif origin is typing.Union:
             args = [a for a in typing.get_args(tp) if a is not type(None)]
             if value is not None and not any(_scalar_ok(value, a) for a in args):
                 raise _type_error(path, value, args[0])
         elif not _scalar_ok(value, tp):
             raise _type_error(path, value, tp)
+
+
+def _union_member(tp, raw):
+    """The dataclass of union ``tp`` that the raw mapping ``raw`` is for: the registered trigger of its
+    ``kind``, else the first member (what an untagged YAML mapping loads as)."""
+    members = typing.get_args(tp)
+    if isinstance(raw, _TaggedMapping):
+        named = [m for m in members if m.__name__ == raw.tag]
+        if not named:
+            raise ConfigError(f"!{raw.tag} is not allowed here; allowed: {', '.join('!' + m.__name__ for m in members)}")
+        return named[0]
+    kind = TRIGGERS.get(raw.get("kind"))
+    return kind.config if kind is not None and kind.config in members else members[0]
 
 
 def _scalar_ok(v, tp):
@@ -216,7 +227,12 @@ def _scalar_ok(v, tp):
 
 def validate(scenario: Scenario) -> Scenario:
     """Check every value against its allowed set or range; raise ConfigError naming the field."""
-    check_fields(scenario, _CHOICES, _RANGES)
+    check_fields(scenario, {**_CHOICES, "filter.name": variant_names(), "trigger.kind": tuple(TRIGGERS)}, _RANGES)
+    trigger = get_trigger(scenario.trigger.kind)
+    if type(scenario.trigger) is not trigger.config:
+        raise ConfigError(f"trigger = {type(scenario.trigger).__name__} is not allowed for trigger.kind = "
+                          f"{scenario.trigger.kind!r}: expected {trigger.config.__name__}")
+    check_fields(scenario.trigger, {}, trigger.ranges, prefix="trigger.")
     if len(scenario.robot.x0) != 3:
         raise ConfigError(f"robot.x0 = {scenario.robot.x0!r} is not allowed: expected 3 numbers [x, y, theta]")
     for name in ("Q", "R_v", "R_p"):
@@ -226,8 +242,7 @@ def validate(scenario: Scenario) -> Scenario:
     if scenario.duration < scenario.Ts:
         raise ConfigError(f"duration = {scenario.duration!r} is out of range; must be >= Ts = {scenario.Ts}")
     kind = scenario.robot.kind
-    ack = scenario.filter.name.endswith("e4m") or scenario.filter.name.endswith("e7m")
-    if (kind == "ackermann") != ack and scenario.filter.name not in ("ODOMETRY", "ENCODER_KF"):
+    if kind not in get_variant(scenario.filter.name).robots:
         raise ConfigError(f"filter.name = {scenario.filter.name!r} is not allowed for robot.kind = {kind!r}")
     return scenario
 
@@ -273,27 +288,91 @@ def assign_overrides(root, assignments, example="trigger.ra_lim=1.0"):
     """A deep copy of dataclass ``root`` with ``key=value`` overrides applied (dotted keys, list items
     as ``name[i]``); not validated. ``example`` is shown when an item has no ``=``."""
     root = copy.deepcopy(root)   # the caller's nested dataclasses stay untouched
-    for item in assignments or []:
+    for item in _discriminators_first(assignments or []):
         if "=" not in item:
             raise ConfigError(f"override {item!r} is not allowed: expected key=value, e.g. {example}")
         key, text = item.split("=", 1)
         key = key.strip()
         parts = key.split(".")
-        target = root
+        target = parent = root
         for p in parts[:-1]:
             name, idx = _resolve(target, p, key)
-            target = getattr(target, name)
+            parent, target = target, getattr(target, name)
             if idx is not None:
                 if not isinstance(target, list) or not (-len(target) <= idx < len(target)):
                     raise ConfigError(f"{key}: index {idx} is out of range; the list has {len(target)} items")
                 target = target[idx]
             if not dataclasses.is_dataclass(target):
                 raise _unknown_field(key, name, target)
+        if isinstance(target, RequestGates) and _other_trigger_field(target, parts[-1], key, text):
+            continue
         leaf, idx = _resolve(target, parts[-1], key)
         if idx is not None:
             raise ConfigError(f"{key}: cannot assign a whole list item; set one of its fields")
-        setattr(target, leaf, coerce_override(key, text, typing.get_type_hints(type(target))[leaf]))
+        value = coerce_override(key, text, typing.get_type_hints(type(target))[leaf])
+        if isinstance(target, RequestGates) and leaf == "kind":
+            setattr(parent, name, trigger_config(value, base=target))   # the kind selects the dataclass
+        else:
+            setattr(target, leaf, value)
     return root
+
+
+def _other_trigger_field(trigger, leaf, key, text):
+    """True when ``leaf`` is a field of another trigger kind and ``trigger`` never requests (kind none):
+    the value is type-checked and unused, so ``--set trigger.ra_lim=1`` applies to every variant of a file
+    whose baselines run without a trigger. For a trigger that requests, ConfigError naming the kind the
+    field belongs to."""
+    names = {f.name for f in dataclasses.fields(trigger)}
+    owners = [k for k in TRIGGERS.values() if leaf in {f.name for f in dataclasses.fields(k.config)}]
+    if leaf in names or not owners:
+        return False
+    if not get_trigger(trigger.kind).local_only:
+        kinds = ", ".join(f"trigger.kind={k.kind}" for k in owners)
+        raise ConfigError(f"{key} is not a field of trigger.kind={trigger.kind}; it belongs to {kinds}")
+    coerce_override(key, text, typing.get_type_hints(owners[0].config)[leaf])
+    return True
+
+
+def _discriminators_first(assignments):
+    """``trigger.kind=...`` before the other overrides, so ``trigger.period=1 trigger.kind=periodic`` sets the
+    period of the periodic trigger."""
+    return sorted(assignments, key=lambda item: not item.split("=", 1)[0].strip().endswith("trigger.kind"))
+
+
+class _TaggedMapping(dict):
+    """A YAML mapping written with a ``!Tag`` (the union member it is for)."""
+
+    def __init__(self, tag, mapping):
+        super().__init__(mapping)
+        self.tag = tag
+
+
+class _TagDumper(yaml.SafeDumper):
+    pass
+
+
+class _TagLoader(yaml.SafeLoader):
+    """safe_load that keeps a ``!Tag {...}`` mapping (a union member) as a :class:`_TaggedMapping`."""
+
+
+_TagDumper.add_representer(_TaggedMapping, lambda d, m: d.represent_mapping("!" + m.tag, dict(m)))
+_TagLoader.add_multi_constructor("!", lambda loader, suffix, node: _TaggedMapping(
+    suffix, loader.construct_mapping(node, deep=True)) if isinstance(node, yaml.MappingNode) else
+    loader.construct_object(node))
+
+
+def _tag_trigger(raw, text):
+    """YAML text in which an untagged ``trigger: {kind: periodic, ...}`` carries the tag of its kind's
+    dataclass (``!PeriodicEvent``), so ``yaml_load_typed`` loads the right member of the union."""
+    trig = (raw.get("scenario") or {}).get("trigger") if isinstance(raw.get("scenario"), dict) else None
+    if not isinstance(trig, dict) or isinstance(trig, _TaggedMapping) or trig.get("kind") not in TRIGGERS:
+        return text
+    cls = TRIGGERS[trig["kind"]].config
+    if cls is typing.get_args(TriggerUnion)[0]:
+        return text
+    raw = copy.deepcopy(raw)
+    raw["scenario"]["trigger"] = _TaggedMapping(cls.__name__, trig)
+    return yaml.dump(raw, Dumper=_TagDumper, sort_keys=False)
 
 
 def coerce_override(key, text, tp):
@@ -323,11 +402,11 @@ def load_experiment(path) -> Experiment:
 
 def parse_experiment(text, source="<string>") -> Experiment:
     try:
-        raw = yaml.safe_load(text) or {}
+        raw = yaml.load(text, Loader=_TagLoader) or {}
     except yaml.YAMLError as e:
         raise ConfigError(f"{source}: not valid YAML: {e}") from None
     _check_types(Experiment, raw)
-    exp = yaml_load_typed(schema=Experiment, data=text, allow_schema_with_no_yaml=True)
+    exp = yaml_load_typed(schema=Experiment, data=_tag_trigger(raw, text), allow_schema_with_no_yaml=True)
     validate(exp.scenario)
     for v in exp.variants:
         apply_overrides(exp.scenario, v.set)

@@ -9,8 +9,9 @@ reaches it (the link samples it then).
 """
 from dataclasses import dataclass
 
+from evloc_drake.estimation.variants import get_variant
 from evloc_drake.models import navigation as nav
-from evloc_drake.models import sensors as S
+from evloc_drake.models import sensors as sensor_models
 from evloc_drake.scenarios.config import Scenario
 from evloc_drake.systems.link import MeasurementLayout
 from evloc_drake.systems.navigation import WaypointNavigator
@@ -29,6 +30,7 @@ class World:
     n_sat_port: object = None
 
     def connect(self, b, est, kernel):
+        """Wire the world to the estimator sub-diagram ``est`` of ``kernel`` (a FilterKernel)."""
         plant, suite, navi = self.systems["plant"], self.systems["sensors"], self.systems["navigator"]
         b.Connect(navi.GetOutputPort("pwm"), plant.GetInputPort("pwm"))
         b.Connect(plant.GetOutputPort("state"), suite.GetInputPort("state"))
@@ -54,17 +56,17 @@ class World:
 
 def sensor_configs(scenario: Scenario):
     s, r = scenario.sensors, scenario.robot
-    enc = S.EncoderConfig(counts_per_rev=s.encoder_counts_per_rev, radius_error=r.wheel_radius_error,
+    enc = sensor_models.EncoderConfig(counts_per_rev=s.encoder_counts_per_rev, radius_error=r.wheel_radius_error,
                           track_error=r.track_error)
-    gyro = S.GyroConfig(sigma=s.gyro_noise, bias=s.gyro_bias, bias_rw=s.gyro_bias_walk)
+    gyro = sensor_models.GyroConfig(sigma=s.gyro_noise, bias=s.gyro_bias, bias_rw=s.gyro_bias_walk)
     deg = 57.29577951308232
-    compass = S.CompassConfig(sigma_deg=s.compass_noise * deg,
+    compass = sensor_models.CompassConfig(sigma_deg=s.compass_noise * deg,
                               distortion_deg=(s.compass_distortion * deg, 0.5 * s.compass_distortion * deg))
     b = s.accel_bias
-    accel = S.AccelConfig(sigma=s.accel_noise, bias=(b, b, b, b))
-    cam = S.CameraConfig(fps=s.camera_fps, sigma_xy=s.camera_noise_xy, sigma_theta=s.camera_noise_theta,
+    accel = sensor_models.AccelConfig(sigma=s.accel_noise, bias=(b, b, b, b))
+    cam = sensor_models.CameraConfig(fps=s.camera_fps, sigma_xy=s.camera_noise_xy, sigma_theta=s.camera_noise_theta,
                          t_cam_mean=s.camera_T_cam, t_cam_jitter=s.camera_T_cam_jitter)
-    gps = S.GpsConfig(rate=s.gps_rate, sigma_xy_ref=s.gps_noise, n_sat_mean=s.gps_nsat_mean,
+    gps = sensor_models.GpsConfig(rate=s.gps_rate, sigma_xy_ref=s.gps_noise, n_sat_mean=s.gps_nsat_mean,
                       outage_every=1.0 / s.gps_outage_rate if s.gps_outage_rate > 0 else 1e12,
                       bias_amp=s.gps_bias)
     return enc, gyro, compass, accel, cam, gps
@@ -86,10 +88,9 @@ def make_world(scenario: Scenario) -> World:
         suite = NxtSensorSuite(true_p, "differential", Ts, seed, encoder=enc, gyro=gyro, compass=compass,
                                accel=accel)
     else:
-        slip = scenario.filter.name in ("EKF6e7m", "EKF6e4m", "EKF3e4m")
         plant = AckermannPlant(true_p, Ts=Ts, initial_pose=x0)
         suite = NxtSensorSuite(true_p, "ackermann", Ts, seed, encoder=enc, gyro=gyro, compass=compass,
-                               accel=accel, slip=slip)
+                               accel=accel, slip=get_variant(scenario.filter.name).slip_sensors)
     navi = WaypointNavigator(path, mode=kind, params=assumed_p, Ts=Ts, v_ref=n.speed, lookahead=n.lookahead,
                              estimate_size=5)
     systems = {"plant": plant, "sensors": suite, "navigator": navi}

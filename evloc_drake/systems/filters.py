@@ -19,12 +19,18 @@ import numpy as np
 from pydrake.systems.framework import LeafSystem
 
 from evloc_drake.estimation import delay
-from evloc_drake.systems.link import REPLY_SIZE, RI
+from evloc_drake.systems.ports import FILTER_STATS, POSE_VELOCITY, REPLY
 
-STATS_FIELDS = ("local_steps", "rejected_z_v", "rejected_u", "rejected_global", "global_corrections",
-                "last_seq")
-STATS_SIZE = len(STATS_FIELDS)
-SI = {name: i for i, name in enumerate(STATS_FIELDS)}
+__all__ = ["LocalizationFilter", "FILTER_STATS", "CORRECTIONS", "DELAY_COMPENSATIONS"]
+
+CORRECTIONS = ("kalman", "simplified", "none")
+DELAY_COMPENSATIONS = ("thesis", "timestamped", "none")
+
+_ST = FILTER_STATS
+_Z_P = REPLY.span("x", "theta")
+_R_DIAG = REPLY.span("R_xx", "R_tt")
+_V_E = REPLY.span("vx_e", "vy_e")
+_XY_EV = REPLY.span("x_ev", "y_ev")
 
 
 def _finite(v):
@@ -36,9 +42,11 @@ class LocalizationFilter(LeafSystem):
     """Drake system over a :class:`evloc_drake.estimation.filters` kernel.
 
     Inputs: ``u`` (kernel.u_dim; absent when 0), ``z_v`` (kernel.zv_dim), ``global_reply``
-    (:data:`evloc_drake.systems.link.REPLY_SIZE`).
+    (:data:`~evloc_drake.systems.ports.REPLY`).
     Outputs: ``estimate`` (x), ``covariance`` (P, n*n row-major), ``pose_covariance`` (9),
-    ``pose_velocity`` ([x, y, theta, vx_W, vy_W]), ``stats`` (:data:`STATS_FIELDS`).
+    ``pose_velocity`` (:data:`~evloc_drake.systems.ports.POSE_VELOCITY`), ``stats``
+    (:data:`~evloc_drake.systems.ports.FILTER_STATS`). Rejections are counted on ``stats``; the kernel
+    keeps no record of them (it is stateless).
 
     ``correction``: "kalman" (kernel.global_correct), "simplified" (eq. 8.2, P_p reset to P0_p) or
     "none" (global replies ignored: local-only filter). ``delay_compensation``: "thesis" (eq. 8.1),
@@ -49,11 +57,11 @@ class LocalizationFilter(LeafSystem):
     def __init__(self, kernel, Ts, x0, P0, correction="kalman", delay_compensation="thesis",
                  R_p=None, name=None):
         super().__init__()
-        if correction not in ("kalman", "simplified", "none"):
-            raise ValueError(f"correction = {correction!r} is not allowed; allowed: kalman, simplified, none")
-        if delay_compensation not in ("thesis", "timestamped", "none"):
+        if correction not in CORRECTIONS:
+            raise ValueError(f"correction = {correction!r} is not allowed; allowed: {', '.join(CORRECTIONS)}")
+        if delay_compensation not in DELAY_COMPENSATIONS:
             raise ValueError(f"delay_compensation = {delay_compensation!r} is not allowed; "
-                             "allowed: thesis, timestamped, none")
+                             f"allowed: {', '.join(DELAY_COMPENSATIONS)}")
         if name:
             self.set_name(name)
         self.kernel = kernel
@@ -64,84 +72,84 @@ class LocalizationFilter(LeafSystem):
         self.n = n = len(x)
         self.P0_p = np.array(kernel.pose_covariance(P), float)
         self.R_p_default = None if R_p is None else np.asarray(R_p, float)
-        self.u_dim = int(getattr(kernel, "u_dim", 0))
+        self.u_dim = int(kernel.u_dim)
         self.zv_dim = int(kernel.zv_dim)
         self._u = self.DeclareVectorInputPort("u", self.u_dim) if self.u_dim > 0 else None
         self._zv = self.DeclareVectorInputPort("z_v", self.zv_dim)
-        self._reply = self.DeclareVectorInputPort("global_reply", REPLY_SIZE)
-        g_x = self.DeclareDiscreteState(x)
-        g_P = self.DeclareDiscreteState(P.reshape(-1))
-        g_pc = self.DeclareDiscreteState(self.P0_p.reshape(-1))
-        g_pv = self.DeclareDiscreteState(self._pose_velocity(x))
-        g_st = self.DeclareDiscreteState(STATS_SIZE)
+        self._reply = self.DeclareVectorInputPort("global_reply", REPLY.size)
+        self._i_x = self.DeclareDiscreteState(x)
+        self._i_P = self.DeclareDiscreteState(P.reshape(-1))
+        self._i_pose_cov = self.DeclareDiscreteState(self.P0_p.reshape(-1))
+        self._i_pose_vel = self.DeclareDiscreteState(self._pose_velocity(x))
+        self._i_stats = self.DeclareDiscreteState(FILTER_STATS.size)
         self.DeclarePeriodicDiscreteUpdateEvent(self.Ts, 0.0, self._update)
-        self.DeclareStateOutputPort("estimate", g_x)
-        self.DeclareStateOutputPort("covariance", g_P)
-        self.DeclareStateOutputPort("pose_covariance", g_pc)
-        self.DeclareStateOutputPort("pose_velocity", g_pv)
-        self.DeclareStateOutputPort("stats", g_st)
+        self.DeclareStateOutputPort("estimate", self._i_x)
+        self.DeclareStateOutputPort("covariance", self._i_P)
+        self.DeclareStateOutputPort("pose_covariance", self._i_pose_cov)
+        self.DeclareStateOutputPort("pose_velocity", self._i_pose_vel)
+        self.DeclareStateOutputPort("stats", self._i_stats)
         self._zero_u = np.zeros(self.u_dim)
 
     def _pose_velocity(self, x):
         i = self.kernel.pose_index
         vx, vy = self.kernel.velocity_global(x)
-        return np.array([x[i[0]], x[i[1]], x[i[2]], vx, vy])
+        return np.array([x[i[0]], x[i[1]], x[i[2]], vx, vy])   # POSE_VELOCITY order
 
     def _update(self, context, xd):
         n = self.n
-        x = context.get_discrete_state(0).get_value()
-        P = context.get_discrete_state(1).get_value().reshape(n, n)
-        st = context.get_discrete_state(4).get_value().copy()
-        st[SI["local_steps"]] += 1.0
+        x = context.get_discrete_state(self._i_x).get_value()
+        P = context.get_discrete_state(self._i_P).get_value().reshape(n, n)
+        st = context.get_discrete_state(self._i_stats).get_value().copy()
+        st[_ST.local_steps] += 1.0
 
         z_v = self._zv.Eval(context)
         if not _finite(z_v):
-            st[SI["rejected_z_v"]] += 1.0
+            st[_ST.rejected_z_v] += 1.0
             z_v = np.full(self.zv_dim, np.nan)      # the kernel predicts only
         if self._u is not None:
             u = self._u.Eval(context)
             if not _finite(u):
-                st[SI["rejected_u"]] += 1.0
+                st[_ST.rejected_u] += 1.0
                 u = self._zero_u                      # constant-velocity prediction
         else:
             u = self._zero_u
         x, P = self.kernel.local_step(x, P, u, z_v)
 
         reply = self._reply.Eval(context)
-        seq = reply[RI["seq"]]
-        if seq > st[SI["last_seq"]] + 0.5:
-            st[SI["last_seq"]] = seq
+        seq = reply[REPLY.seq]
+        if seq > st[_ST.last_seq] + 0.5:
+            st[_ST.last_seq] = seq
             if self.correction != "none":
                 applied = self._global(x, P, reply, context.get_time())
                 if applied is None:
-                    st[SI["rejected_global"]] += 1.0
+                    st[_ST.rejected_global] += 1.0
                 else:
                     x, P = applied
-                    st[SI["global_corrections"]] += 1.0
+                    st[_ST.global_corrections] += 1.0
 
-        xd.get_mutable_vector(0).SetFromVector(x)
-        xd.get_mutable_vector(1).SetFromVector(P.reshape(-1))
-        xd.get_mutable_vector(2).SetFromVector(np.asarray(self.kernel.pose_covariance(P)).reshape(-1))
-        xd.get_mutable_vector(3).SetFromVector(self._pose_velocity(x))
-        xd.get_mutable_vector(4).SetFromVector(st)
+        xd.get_mutable_vector(self._i_x).SetFromVector(x)
+        xd.get_mutable_vector(self._i_P).SetFromVector(P.reshape(-1))
+        xd.get_mutable_vector(self._i_pose_cov).SetFromVector(np.asarray(self.kernel.pose_covariance(P)).reshape(-1))
+        xd.get_mutable_vector(self._i_pose_vel).SetFromVector(self._pose_velocity(x))
+        xd.get_mutable_vector(self._i_stats).SetFromVector(st)
 
     def _global(self, x, P, reply, t):
         """Apply one global reply; None if the reply is invalid (no fix, NaN, bad covariance)."""
-        z = reply[RI["x"]:RI["theta"] + 1]
-        R_diag = reply[RI["R_xx"]:RI["R_tt"] + 1]
-        if reply[RI["valid"]] < 0.5 or not _finite(z) or not _finite(R_diag) or np.any(R_diag < 0):
+        z = reply[_Z_P]
+        R_diag = reply[_R_DIAG]
+        if reply[REPLY.valid] < 0.5 or not _finite(z) or not _finite(R_diag) or np.any(R_diag < 0):
             return None
-        v_e = reply[RI["vx_e"]:RI["vy_e"] + 1]
-        T_cam, T_ss = reply[RI["T_cam"]], reply[RI["T_ss"]]
+        v_e = reply[_V_E]
+        T_cam, T_ss = reply[REPLY.T_cam], reply[REPLY.T_ss]
         if self.correction == "simplified":
             i = self.kernel.pose_index
             pose_kf = (x[i[0]], x[i[1]], x[i[2]])
-            z_s = delay.simplified_correction(pose_kf, reply[RI["x_ev"]:RI["y_ev"] + 1], z, T_cam, T_ss, v_e)
+            z_s = delay.simplified_correction(pose_kf, reply[_XY_EV], z, T_cam, T_ss, v_e)
             return self.kernel.global_correct_simplified(x, P, z_s, self.P0_p)
         if self.delay_compensation == "thesis":
             z = delay.compensate_delay(z, T_cam, T_ss, v_e)
         elif self.delay_compensation == "timestamped":
-            age = t - reply[RI["t_capture"]]
+            age = t - reply[REPLY.t_capture]
             z = np.array([z[0] + v_e[0] * age, z[1] + v_e[1] * age, z[2]])
         # the sensor's own covariance when it sends one (GPS: scaled by N_sat), else the filter's R_p
         R_p = np.diag(R_diag) if np.any(R_diag > 0) else self.R_p_default

@@ -8,7 +8,7 @@ measures the round trip T_ss = d_up + d_down. Each one-way delay is
 ``loss``); the robot then gives up after ``timeout`` and may ask again. One request is outstanding
 at a time.
 
-The link's output ``global_reply`` is the vector laid out by :data:`REPLY_FIELDS`. ``seq`` grows by one
+The link's output ``global_reply`` is the vector laid out by :data:`~evloc_drake.systems.ports.REPLY`. ``seq`` grows by one
 per delivered reply; a filter applies each sequence number once.
 """
 from __future__ import annotations
@@ -19,12 +19,16 @@ from dataclasses import dataclass
 import numpy as np
 from pydrake.systems.framework import LeafSystem
 
+from evloc_drake.layouts import Layout
 from evloc_drake.models.noise import NoiseStream
+from evloc_drake.systems.ports import (CAMERA_FRAME, GPS_FIX, LINK_STATS, MEASUREMENT, POSE_VELOCITY, REPLY,
+                                       REPLY_FIELDS, REPLY_SIZE)
 
-REPLY_FIELDS = ("seq", "x", "y", "theta", "T_cam", "T_ss", "t_reply", "R_xx", "R_yy", "R_tt", "n_sat",
-                "vx_e", "vy_e", "x_ev", "y_ev", "valid", "t_capture")
-REPLY_SIZE = len(REPLY_FIELDS)
-RI = {name: i for i, name in enumerate(REPLY_FIELDS)}
+__all__ = ["GlobalSensorLink", "LinkTiming", "MeasurementLayout", "REPLY", "REPLY_FIELDS", "REPLY_SIZE",
+           "LINK_STATS", "MEASUREMENT", "MEASUREMENT_SIZE", "REQUEST_BYTES", "REPLY_BYTES"]
+
+_POSE = REPLY.span("x", "theta")
+_R_DIAG = REPLY.span("R_xx", "R_tt")
 
 
 @dataclass(frozen=True)
@@ -44,22 +48,34 @@ class MeasurementLayout:
     n_sat: int = None
 
     @staticmethod
+    def from_layout(layout: Layout, **renames):
+        """The link's view of a sensor output laid out by ``layout``: each link field found under its own
+        name, or under the name ``renames`` gives it (``T_proc="T_cam"``); absent fields are None."""
+        def at(name):
+            name = renames.get(name, name)
+            return getattr(layout, name) if name in layout.fields else None
+        R = (at("R_xx"), at("R_yy"), at("R_tt"))
+        return MeasurementLayout(size=layout.size, x=at("x"), y=at("y"), theta=at("theta"), valid=at("valid"),
+                                 t_capture=at("t_capture"), T_proc=at("T_proc"),
+                                 R=None if None in R else R, n_sat=at("n_sat"))
+
+    @staticmethod
     def camera():
-        """:class:`~evloc_drake.systems.sensors.OverheadCamera` ``frame`` = [x, y, theta, T_cam, k, t_frame]."""
-        return MeasurementLayout(size=6, T_proc=3, t_capture=5)
+        """:class:`~evloc_drake.systems.sensors.OverheadCamera` ``frame`` (:data:`~.ports.CAMERA_FRAME`)."""
+        return MeasurementLayout.from_layout(CAMERA_FRAME, T_proc="T_cam", t_capture="t_frame")
 
     @staticmethod
     def gps():
-        """:class:`~evloc_drake.systems.sensors.Gps` ``fix`` = [x, y, theta, n_sat, valid, R_xx, R_yy, R_tt, t_fix]."""
-        return MeasurementLayout(size=9, n_sat=3, valid=4, R=(5, 6, 7), t_capture=8)
+        """:class:`~evloc_drake.systems.sensors.Gps` ``fix`` (:data:`~.ports.GPS_FIX`)."""
+        return MeasurementLayout.from_layout(GPS_FIX, t_capture="t_fix")
 
     @staticmethod
     def generic():
-        """[x, y, theta, valid, t_capture, T_proc, R_xx, R_yy, R_tt, n_sat] (bridge and tests)."""
-        return MeasurementLayout(size=10, valid=3, t_capture=4, T_proc=5, R=(6, 7, 8), n_sat=9)
+        """:data:`~.ports.MEASUREMENT` (bridge and tests)."""
+        return MeasurementLayout.from_layout(MEASUREMENT)
 
 
-MEASUREMENT_SIZE = 10   # size of MeasurementLayout.generic()
+MEASUREMENT_SIZE = MEASUREMENT.size
 
 REQUEST_BYTES = 8          # header (id, seq) + opcode
 REPLY_BYTES = 8 + 4 * 4    # header + x, y, theta, T_cam as float32
@@ -92,9 +108,13 @@ def _uniform_from_normal(n: float) -> float:
     return 0.5 * (1.0 + math.erf(n / math.sqrt(2.0)))
 
 
-# discrete state layout
-_S_PENDING, _S_T_REQ, _S_T_ARR, _S_LOST, _S_NREQ, _S_NLOST, _S_NDELIV, _S_BYTES, _S_NINVALID = range(9)
-_S_SIZE = 9
+#: the link's bookkeeping state: the request in flight and the counters behind ``link_stats``
+LINK_STATE = Layout("LinkState", ("pending", "t_request", "t_arrival", "lost", "requests", "lost_count",
+                                  "delivered", "bytes", "invalid"))
+_S = LINK_STATE
+#: ``link_stats`` slot <- state slot
+_STATS_FROM_STATE = [getattr(_S, f) for f in ("requests", "lost_count", "delivered", "bytes", "invalid", "pending")]
+assert len(_STATS_FROM_STATE) == LINK_STATS.size
 
 
 class GlobalSensorLink(LeafSystem):
@@ -102,8 +122,8 @@ class GlobalSensorLink(LeafSystem):
 
     Inputs: ``request`` (1), ``measurement`` (:data:`MEASUREMENT_SIZE`, sampled lazily when a request
     reaches the server), ``pose_velocity`` (5: the robot's x, y, theta, vx_W, vy_W at request time).
-    Outputs: ``global_reply`` (:data:`REPLY_SIZE`), ``link_stats`` = [requests, lost, delivered, bytes,
-    invalid replies, outstanding].
+    Outputs: ``global_reply`` (:data:`~.ports.REPLY`), ``link_stats`` (:data:`~.ports.LINK_STATS`:
+    requests, lost, delivered, bytes, invalid replies, outstanding).
     """
 
     def __init__(self, timing: LinkTiming, seed: int, Ts: float = 0.05, layout: MeasurementLayout = None):
@@ -114,55 +134,59 @@ class GlobalSensorLink(LeafSystem):
         self._noise = NoiseStream(int(seed), 3)
         self._req = self.DeclareVectorInputPort("request", 1)
         self._meas = self.DeclareVectorInputPort("measurement", self.layout.size)
-        self._pv = self.DeclareVectorInputPort("pose_velocity", 5)
-        self._s = self.DeclareDiscreteState(_S_SIZE)
-        self._pending = self.DeclareDiscreteState(REPLY_SIZE)      # reply in flight
-        self._delivered = self.DeclareDiscreteState(REPLY_SIZE)    # last delivered reply
+        self._pv = self.DeclareVectorInputPort("pose_velocity", POSE_VELOCITY.size)
+        self._i_state = self.DeclareDiscreteState(LINK_STATE.size)
+        self._i_pending = self.DeclareDiscreteState(REPLY.size)      # reply in flight
+        self._i_delivered = self.DeclareDiscreteState(REPLY.size)    # last delivered reply
         self.DeclarePeriodicDiscreteUpdateEvent(self.Ts, 0.0, self._update)
         self.DeclareVectorOutputPort("global_reply", REPLY_SIZE, self._calc_reply,
                                      prerequisites_of_calc={self.time_ticket(), self.xd_ticket()})
-        self.DeclareVectorOutputPort("link_stats", 6, self._calc_stats,
+        self.DeclareVectorOutputPort("link_stats", LINK_STATS.size, self._calc_stats,
                                      prerequisites_of_calc={self.xd_ticket()})
 
-    def _arrived(self, s, t):
-        return s[_S_PENDING] > 0.5 and s[_S_LOST] < 0.5 and t >= s[_S_T_ARR] - 1e-9
+    @staticmethod
+    def _arrived(s, t):
+        return s[_S.pending] > 0.5 and s[_S.lost] < 0.5 and t >= s[_S.t_arrival] - 1e-9
+
+    def _arriving_reply(self, context):
+        """The reply in flight, numbered one past the last delivered one."""
+        reply = context.get_discrete_state(self._i_pending).get_value().copy()
+        reply[REPLY.seq] = context.get_discrete_state(self._i_delivered).GetAtIndex(REPLY.seq) + 1.0
+        return reply
 
     def _calc_reply(self, context, out):
-        s = context.get_discrete_state(0).get_value()
+        s = context.get_discrete_state(self._i_state).get_value()
         if self._arrived(s, context.get_time()):
-            reply = context.get_discrete_state(1).get_value().copy()
-            reply[RI["seq"]] = context.get_discrete_state(2).GetAtIndex(RI["seq"]) + 1.0
-            out.SetFromVector(reply)
+            out.SetFromVector(self._arriving_reply(context))
         else:
-            out.SetFromVector(context.get_discrete_state(2).get_value())
+            out.SetFromVector(context.get_discrete_state(self._i_delivered).get_value())
 
     def _calc_stats(self, context, out):
-        s = context.get_discrete_state(0).get_value()
-        out.SetFromVector([s[_S_NREQ], s[_S_NLOST], s[_S_NDELIV], s[_S_BYTES], s[_S_NINVALID], s[_S_PENDING]])
+        s = context.get_discrete_state(self._i_state).get_value()
+        out.SetFromVector(s[_STATS_FROM_STATE])
 
     def _update(self, context, xd):
         t = context.get_time()
-        s = context.get_discrete_state(0).get_value().copy()
+        s = context.get_discrete_state(self._i_state).get_value().copy()
         delivered = self._arrived(s, t)
         if delivered:
-            reply = context.get_discrete_state(1).get_value().copy()
-            reply[RI["seq"]] = context.get_discrete_state(2).GetAtIndex(RI["seq"]) + 1.0
-            xd.get_mutable_vector(2).SetFromVector(reply)
-            s[_S_PENDING] = 0.0
-            s[_S_NDELIV] += 1.0
-            s[_S_BYTES] += REPLY_BYTES
-            if reply[RI["valid"]] < 0.5:
-                s[_S_NINVALID] += 1.0
-        elif s[_S_PENDING] > 0.5 and s[_S_LOST] > 0.5 and t >= s[_S_T_REQ] + self.timing.timeout - 1e-9:
-            s[_S_PENDING] = 0.0
-            s[_S_NLOST] += 1.0
+            reply = self._arriving_reply(context)
+            xd.get_mutable_vector(self._i_delivered).SetFromVector(reply)
+            s[_S.pending] = 0.0
+            s[_S.delivered] += 1.0
+            s[_S.bytes] += REPLY_BYTES
+            if reply[REPLY.valid] < 0.5:
+                s[_S.invalid] += 1.0
+        elif s[_S.pending] > 0.5 and s[_S.lost] > 0.5 and t >= s[_S.t_request] + self.timing.timeout - 1e-9:
+            s[_S.pending] = 0.0
+            s[_S.lost_count] += 1.0
         # the robot applies a reply before it judges the event again: no new request in the same tick
-        if not delivered and s[_S_PENDING] < 0.5 and self._req.Eval(context)[0] > 0.5:
+        if not delivered and s[_S.pending] < 0.5 and self._req.Eval(context)[0] > 0.5:
             self._start_request(context, xd, s, t)
-        xd.get_mutable_vector(0).SetFromVector(s)
+        xd.get_mutable_vector(self._i_state).SetFromVector(s)
 
     def _start_request(self, context, xd, s, t):
-        k = int(s[_S_NREQ])
+        k = int(s[_S.requests])
         n = self._noise.normal(k)
         d_up = self.timing.one_way(REQUEST_BYTES, n[0])
         d_down = self.timing.one_way(REPLY_BYTES, n[1])
@@ -170,26 +194,26 @@ class GlobalSensorLink(LeafSystem):
         m = self._meas.Eval(context)
         L = self.layout
         pv = self._pv.Eval(context)
-        reply = np.zeros(REPLY_SIZE)
+        reply = np.zeros(REPLY.size)
         pose = (m[L.x], m[L.y], m[L.theta])
-        reply[RI["x"]:RI["theta"] + 1] = pose
-        reply[RI["T_cam"]] = m[L.T_proc] if L.T_proc is not None else 0.0
-        reply[RI["T_ss"]] = d_up + d_down
-        reply[RI["t_reply"]] = t + d_up + d_down
+        reply[_POSE] = pose
+        reply[REPLY.T_cam] = m[L.T_proc] if L.T_proc is not None else 0.0
+        reply[REPLY.T_ss] = d_up + d_down
+        reply[REPLY.t_reply] = t + d_up + d_down
         if L.R is not None:
-            reply[RI["R_xx"]:RI["R_tt"] + 1] = (m[L.R[0]], m[L.R[1]], m[L.R[2]])
-        reply[RI["n_sat"]] = m[L.n_sat] if L.n_sat is not None else 0.0
+            reply[_R_DIAG] = (m[L.R[0]], m[L.R[1]], m[L.R[2]])
+        reply[REPLY.n_sat] = m[L.n_sat] if L.n_sat is not None else 0.0
         valid = (m[L.valid] > 0.5) if L.valid is not None else True
-        reply[RI["vx_e"]] = pv[3]
-        reply[RI["vy_e"]] = pv[4]
-        reply[RI["x_ev"]] = pv[0]
-        reply[RI["y_ev"]] = pv[1]
-        reply[RI["t_capture"]] = m[L.t_capture] if L.t_capture is not None else t
-        reply[RI["valid"]] = 1.0 if (valid and np.all(np.isfinite(pose))) else 0.0
-        xd.get_mutable_vector(1).SetFromVector(reply)
-        s[_S_PENDING] = 1.0
-        s[_S_T_REQ] = t
-        s[_S_T_ARR] = t + d_up + d_down
-        s[_S_LOST] = 1.0 if lost else 0.0
-        s[_S_NREQ] += 1.0
-        s[_S_BYTES] += REQUEST_BYTES
+        reply[REPLY.vx_e] = pv[POSE_VELOCITY.vx_W]
+        reply[REPLY.vy_e] = pv[POSE_VELOCITY.vy_W]
+        reply[REPLY.x_ev] = pv[POSE_VELOCITY.x]
+        reply[REPLY.y_ev] = pv[POSE_VELOCITY.y]
+        reply[REPLY.t_capture] = m[L.t_capture] if L.t_capture is not None else t
+        reply[REPLY.valid] = 1.0 if (valid and np.all(np.isfinite(pose))) else 0.0
+        xd.get_mutable_vector(self._i_pending).SetFromVector(reply)
+        s[_S.pending] = 1.0
+        s[_S.t_request] = t
+        s[_S.t_arrival] = t + d_up + d_down
+        s[_S.lost] = 1.0 if lost else 0.0
+        s[_S.requests] += 1.0
+        s[_S.bytes] += REQUEST_BYTES

@@ -3,15 +3,134 @@
 Each trigger outputs ``request`` (1-vector, 1.0 = ask now). Stateless triggers compute it directly from
 their inputs; the abrupt-motion gate keeps its hold-off clock in discrete state. The math is in
 :mod:`evloc_drake.estimation.events`.
-"""
-from __future__ import annotations
 
+Configuration: one dataclass per trigger kind (:class:`EllipseEvent`, :class:`TraceEvent`,
+:class:`PeriodicEvent`, :class:`NoEvent`), each with its ``kind`` and the request gates every trigger
+shares (:class:`RequestGates`). A scenario's ``trigger`` is a union of them (YAML ``{kind: ellipse,
+ra_lim: 0.5}`` or ``!PeriodicEvent {period: 1.0}``). :data:`TRIGGERS` maps each kind to its dataclass and
+the function that builds its system; :func:`make_trigger` is the one apply function. A new trigger is one
+config dataclass, one system, one :func:`register_trigger` call. Its inputs are connected by name to the
+filter's outputs of the same name (``pose_covariance``, ``estimate``, ``stats``, ...).
+"""
+
+import dataclasses
 import math
+from dataclasses import dataclass
+from typing import Callable, Dict, Optional, Union
 
 import numpy as np
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.framework import LeafSystem
 
 from evloc_drake.estimation import events
+from evloc_drake.validation import ConfigError
+
+__all__ = ["RequestGates", "EllipseEvent", "TraceEvent", "PeriodicEvent", "NoEvent", "TriggerUnion",
+           "TriggerKind", "TRIGGERS", "register_trigger", "get_trigger", "make_trigger", "trigger_config",
+           "PeriodicTrigger", "EllipseAreaTrigger", "TraceTrigger", "NeverTrigger", "GpsGate",
+           "AbruptMotionInhibit", "TriggerLogic", "AndTrigger", "OrTrigger"]
+
+
+# ============================================================================ configuration
+
+@dataclass
+class RequestGates:
+    """Gates every trigger's request passes (the builder adds them after the event)."""
+    abrupt_motion: bool = True          # inhibit while |PID error| > threshold, then hold off
+    abrupt_threshold: float = 2.0
+    abrupt_holdoff: float = 1.0         # s
+    n_sat_min: int = 6                  # GPS gate N_sat > N_sat,min (outdoor)
+
+
+@dataclass
+class EllipseEvent(RequestGates):
+    """The normalised 3-sigma ellipse event R_A > R_A,lim (6.6)-(6.7)."""
+    kind: str = "ellipse"
+    ra_lim: float = 0.5
+
+
+@dataclass
+class TraceEvent(RequestGates):
+    """tr(P_p) > trace_lim (6.1), m^2."""
+    kind: str = "trace"
+    trace_lim: float = 0.01
+
+
+@dataclass
+class PeriodicEvent(RequestGates):
+    """A request every ``period`` s (time-based baseline)."""
+    kind: str = "periodic"
+    period: float = 0.05
+
+
+@dataclass
+class NoEvent(RequestGates):
+    """No requests: the filter runs local-only."""
+    kind: str = "none"
+
+
+#: the YAML schema of a scenario's ``trigger`` (untagged YAML maps load as the first member)
+TriggerUnion = Union[EllipseEvent, TraceEvent, PeriodicEvent, NoEvent]
+
+
+@dataclass(frozen=True)
+class TriggerKind:
+    """A registered trigger: its config dataclass, ``make_system(config, robot_area, Ts)`` -> a system with
+    output ``request`` (and optionally ``ra``), the ranges of its own fields ({field: (lo, hi, closed)}),
+    and ``local_only`` (it never requests: the filter is built without global correction)."""
+    kind: str
+    config: type
+    make_system: Callable[..., LeafSystem]
+    ranges: Dict[str, tuple] = dataclasses.field(default_factory=dict)
+    local_only: bool = False
+
+
+TRIGGERS: Dict[str, TriggerKind] = {}
+
+
+def register_trigger(kind: TriggerKind, replace: bool = False) -> TriggerKind:
+    """Add a trigger kind to :data:`TRIGGERS` (ValueError if taken, unless ``replace``)."""
+    if not (dataclasses.is_dataclass(kind.config) and issubclass(kind.config, RequestGates)):
+        raise ValueError(f"trigger {kind.kind!r}: config must be a RequestGates dataclass")
+    if kind.config().kind != kind.kind:
+        raise ValueError(f"trigger {kind.kind!r}: {kind.config.__name__}.kind defaults to {kind.config().kind!r}")
+    if kind.kind in TRIGGERS and not replace:
+        raise ValueError(f"trigger kind {kind.kind!r} is already registered")
+    TRIGGERS[kind.kind] = kind
+    return kind
+
+
+def unregister_trigger(kind: str) -> None:
+    TRIGGERS.pop(kind, None)
+
+
+def get_trigger(kind: str) -> TriggerKind:
+    try:
+        return TRIGGERS[kind]
+    except KeyError:
+        raise ConfigError(f"trigger.kind = {kind!r} is not allowed; allowed values: {', '.join(TRIGGERS)}") from None
+
+
+def trigger_config(kind: str, base: Optional[RequestGates] = None, **values) -> RequestGates:
+    """The config dataclass of ``kind``, carrying over from ``base`` every field the two share (the
+    gates, and e.g. ``ra_lim`` when both have it), then ``values``."""
+    cls = get_trigger(kind).config
+    names = {f.name for f in dataclasses.fields(cls)} - {"kind"}
+    carried = {} if base is None else {f.name: getattr(base, f.name) for f in dataclasses.fields(base)
+                                       if f.name in names}
+    carried.update(values)
+    return cls(**carried)
+
+
+def make_trigger(config: RequestGates, robot_area: float, Ts: float) -> LeafSystem:
+    """The event system of a trigger config (the one apply function). A config whose ``kind`` was
+    changed by attribute assignment is converted to that kind's dataclass first."""
+    spec = get_trigger(config.kind)
+    if type(config) is not spec.config:
+        config = trigger_config(config.kind, config)
+    return spec.make_system(config, robot_area=robot_area, Ts=Ts)
+
+
+# ============================================================================ systems
 
 
 class PeriodicTrigger(LeafSystem):
@@ -155,3 +274,27 @@ def AndTrigger(n: int = 2):
 
 def OrTrigger(n: int = 2):
     return TriggerLogic(n, "or")
+
+
+class NeverTrigger(LeafSystem):
+    """A trigger that never fires (local-only filters): ``request`` is always 0."""
+
+    def __init__(self):
+        super().__init__()
+        self.DeclareVectorOutputPort("request", 1, self._calc)
+
+    def _calc(self, context, out):
+        out.SetAtIndex(0, 0.0)
+
+
+for _kind in (
+    TriggerKind("ellipse", EllipseEvent, lambda c, robot_area, Ts: EllipseAreaTrigger(robot_area, c.ra_lim),
+                {"ra_lim": (0.0, 1e6, False)}),
+    TriggerKind("trace", TraceEvent, lambda c, robot_area, Ts: TraceTrigger(c.trace_lim),
+                {"trace_lim": (0.0, 1e6, False)}),
+    TriggerKind("periodic", PeriodicEvent, lambda c, robot_area, Ts: PeriodicTrigger(c.period, Ts),
+                {"period": (1e-4, 1e6, False)}),
+    TriggerKind("none", NoEvent, lambda c, robot_area, Ts: NeverTrigger(), local_only=True),
+):
+    register_trigger(_kind)
+del _kind

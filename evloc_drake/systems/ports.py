@@ -1,0 +1,33 @@
+"""Layouts of the vector ports that cross systems (one place; see :mod:`evloc_drake.layouts`).
+
+Readers of logs and ports (``cli.py``, the bridge, tests) index by these names, e.g.
+``r.stats[-1, FILTER_STATS.global_corrections]`` or ``reply[REPLY.T_ss]``.
+"""
+from evloc_drake.layouts import Layout
+
+__all__ = ["REPLY", "REPLY_FIELDS", "REPLY_SIZE", "POSE_VELOCITY", "FILTER_STATS", "LINK_STATS",
+           "MEASUREMENT", "CAMERA_FRAME", "GPS_FIX"]
+
+#: ``global_reply``: the link's last delivered reply; ``seq`` grows by one per delivered reply
+REPLY = Layout("GlobalReply", ("seq", "x", "y", "theta", "T_cam", "T_ss", "t_reply", "R_xx", "R_yy", "R_tt",
+                               "n_sat", "vx_e", "vy_e", "x_ev", "y_ev", "valid", "t_capture"))
+REPLY_FIELDS = REPLY.fields
+REPLY_SIZE = REPLY.size
+
+#: the filter's ``pose_velocity`` output (world-frame velocity, for eq. 8.1 and the navigator)
+POSE_VELOCITY = Layout("PoseVelocity", ("x", "y", "theta", "vx_W", "vy_W"))
+
+#: the filter's ``stats`` output: counters of what it did and rejected, and the last reply it applied
+FILTER_STATS = Layout("FilterStats", ("local_steps", "rejected_z_v", "rejected_u", "rejected_global",
+                                      "global_corrections", "last_seq"))
+
+#: the link's ``link_stats`` output
+LINK_STATS = Layout("LinkStats", ("requests", "lost", "delivered", "bytes", "invalid", "outstanding"))
+
+#: the generic global measurement (bridge and tests): every field a global sensor may send
+MEASUREMENT = Layout("Measurement", ("x", "y", "theta", "valid", "t_capture", "T_proc", "R_xx", "R_yy", "R_tt",
+                                     "n_sat"))
+#: :class:`~evloc_drake.systems.sensors.OverheadCamera` ``frame`` (models.sensors.camera_frame)
+CAMERA_FRAME = Layout("CameraFrame", ("x", "y", "theta", "T_cam", "frame_index", "t_frame"))
+#: :class:`~evloc_drake.systems.sensors.Gps` ``fix`` (models.sensors.GpsModel.fix)
+GPS_FIX = Layout("GpsFix", ("x", "y", "theta", "n_sat", "valid", "R_xx", "R_yy", "R_tt", "t_fix"))
