@@ -10,17 +10,16 @@ the hot paths of the LeafSystems), :meth:`Layout.span` gives the slice over a ru
     REPLY.view(reply).T_ss               # named read (and write) through a view
     stats[:, STATS.global_corrections]   # a column of a log
 
-This module imports nothing from ``evloc_drake`` (it sits at the bottom with ``validation``).
+This module imports nothing from ``evloc_drake`` (it sits at the bottom with ``validation``) and needs
+only numpy unless :meth:`Layout.view` is called.
 """
 from __future__ import annotations
 
 from typing import Iterable
 
-from pydrake.common.containers import namedview
-
 __all__ = ["Layout"]
 
-_RESERVED = frozenset({"name", "fields", "size", "span", "view", "index", "zeros", "View"})
+_RESERVED = frozenset({"name", "fields", "size", "span", "view", "index", "zeros"})
 
 
 class Layout:
@@ -38,7 +37,7 @@ class Layout:
         self.size = len(fields)
         for i, f in enumerate(fields):
             setattr(self, f, i)
-        self.View = namedview(name, fields)
+        self._view = None
 
     def index(self, field: str) -> int:
         """Index of ``field``; ValueError naming the allowed fields for an unknown one."""
@@ -53,7 +52,10 @@ class Layout:
 
     def view(self, array):
         """pydrake ``namedview`` over ``array`` (a 1-d vector of length ``size``; writes go through)."""
-        return self.View(array)
+        if self._view is None:
+            from pydrake.common.containers import namedview   # only here: numpy layers import this module
+            self._view = namedview(self.name, self.fields)
+        return self._view(array)
 
     def zeros(self):
         """A zero vector of this layout (numpy)."""

@@ -17,7 +17,7 @@ from typing import Callable, Dict, Optional, Tuple
 
 from evloc_drake.models.params import TS
 
-from .filters import (AckermannOdometry, CascadeEKF, CascadeModelsEKF, CascadeModelsKF, CascadeReducedEKF,
+from .kernels import (AckermannOdometry, CascadeEKF, CascadeModelsEKF, CascadeModelsKF, CascadeReducedEKF,
                       EncoderKF, EncoderOdometry, FilterKernel, FullEKF, FullUKF, InputAssignedEKF,
                       InputAssignedUKF)
 

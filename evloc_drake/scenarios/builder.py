@@ -11,7 +11,6 @@ Two halves, following the station pattern of Drake's manipulation examples:
 """
 from __future__ import annotations
 
-import math
 import sys
 import time
 from dataclasses import dataclass, field

@@ -190,27 +190,12 @@ def _check_types(schema, raw, prefix=""):
                     _check_types(item, v, f"{path}[{i}].")
                 elif not _scalar_ok(v, item):
                     raise _type_error(f"{path}[{i}]", v, item)
-        elif origin is typing.Union and isinstance(value, dict) and dataclasses.is_dataclass(typing.get_args(tp)[0]):
-            _check_types(_union_member(tp, value), value, path + ".")
         elif origin is typing.Union:
             args = [a for a in typing.get_args(tp) if a is not type(None)]
             if value is not None and not any(_scalar_ok(value, a) for a in args):
                 raise _type_error(path, value, args[0])
         elif not _scalar_ok(value, tp):
             raise _type_error(path, value, tp)
-
-
-def _union_member(tp, raw):
-    """The dataclass of union ``tp`` that the raw mapping ``raw`` is for: the registered trigger of its
-    ``kind``, else the first member (what an untagged YAML mapping loads as)."""
-    members = typing.get_args(tp)
-    if isinstance(raw, _TaggedMapping):
-        named = [m for m in members if m.__name__ == raw.tag]
-        if not named:
-            raise ConfigError(f"!{raw.tag} is not allowed here; allowed: {', '.join('!' + m.__name__ for m in members)}")
-        return named[0]
-    kind = TRIGGERS.get(raw.get("kind"))
-    return kind.config if kind is not None and kind.config in members else members[0]
 
 
 def _scalar_ok(v, tp):
@@ -347,32 +332,39 @@ class _TaggedMapping(dict):
         self.tag = tag
 
 
-class _TagDumper(yaml.SafeDumper):
-    pass
-
-
 class _TagLoader(yaml.SafeLoader):
     """safe_load that keeps a ``!Tag {...}`` mapping (a union member) as a :class:`_TaggedMapping`."""
 
 
-_TagDumper.add_representer(_TaggedMapping, lambda d, m: d.represent_mapping("!" + m.tag, dict(m)))
 _TagLoader.add_multi_constructor("!", lambda loader, suffix, node: _TaggedMapping(
     suffix, loader.construct_mapping(node, deep=True)) if isinstance(node, yaml.MappingNode) else
     loader.construct_object(node))
 
 
-def _tag_trigger(raw, text):
-    """YAML text in which an untagged ``trigger: {kind: periodic, ...}`` carries the tag of its kind's
-    dataclass (``!PeriodicEvent``), so ``yaml_load_typed`` loads the right member of the union."""
-    trig = (raw.get("scenario") or {}).get("trigger") if isinstance(raw.get("scenario"), dict) else None
-    if not isinstance(trig, dict) or isinstance(trig, _TaggedMapping) or trig.get("kind") not in TRIGGERS:
-        return text
-    cls = TRIGGERS[trig["kind"]].config
-    if cls is typing.get_args(TriggerUnion)[0]:
-        return text
-    raw = copy.deepcopy(raw)
-    raw["scenario"]["trigger"] = _TaggedMapping(cls.__name__, trig)
-    return yaml.dump(raw, Dumper=_TagDumper, sort_keys=False)
+def _split_trigger(raw):
+    """``(raw without scenario.trigger, the trigger config it held or None)``. The config's dataclass is the
+    registered one named by the YAML tag (``!PeriodicEvent {...}``), else the one of its ``kind``
+    (``{kind: periodic, ...}``), else :class:`EllipseEvent` (what an untagged mapping is); so a trigger
+    registered after import loads as well as the built-in ones."""
+    scenario = raw.get("scenario")
+    trig = scenario.get("trigger") if isinstance(scenario, dict) else None
+    if trig is None:
+        return raw, None
+    if not isinstance(trig, dict):
+        raise ConfigError(f"scenario.trigger = {trig!r} is not allowed: expected a mapping, e.g. "
+                          "{kind: ellipse, ra_lim: 0.5}")
+    configs = {k.config.__name__: k.config for k in TRIGGERS.values()}
+    if isinstance(trig, _TaggedMapping):
+        if trig.tag not in configs:
+            raise ConfigError(f"scenario.trigger: !{trig.tag} is not allowed; allowed: "
+                              f"{', '.join('!' + name for name in configs)}")
+        cls = configs[trig.tag]
+    else:
+        cls = TRIGGERS[trig["kind"]].config if trig.get("kind") in TRIGGERS else EllipseEvent
+    _check_types(cls, dict(trig), "scenario.trigger.")
+    config = yaml_load_typed(schema=cls, data=yaml.safe_dump(dict(trig)))
+    raw = dict(raw, scenario={k: v for k, v in scenario.items() if k != "trigger"})
+    return raw, config
 
 
 def coerce_override(key, text, tp):
@@ -405,8 +397,12 @@ def parse_experiment(text, source="<string>") -> Experiment:
         raw = yaml.load(text, Loader=_TagLoader) or {}
     except yaml.YAMLError as e:
         raise ConfigError(f"{source}: not valid YAML: {e}") from None
+    raw, trigger = _split_trigger(raw)
     _check_types(Experiment, raw)
-    exp = yaml_load_typed(schema=Experiment, data=_tag_trigger(raw, text), allow_schema_with_no_yaml=True)
+    exp = yaml_load_typed(schema=Experiment, data=text if trigger is None else yaml.safe_dump(raw),
+                          allow_schema_with_no_yaml=True)
+    if trigger is not None:
+        exp.scenario.trigger = trigger
     validate(exp.scenario)
     for v in exp.variants:
         apply_overrides(exp.scenario, v.set)

@@ -19,7 +19,7 @@ import numpy as np
 from pydrake.systems.framework import LeafSystem
 
 from evloc_drake.estimation import delay
-from evloc_drake.systems.ports import FILTER_STATS, POSE_VELOCITY, REPLY
+from evloc_drake.systems.ports import FILTER_STATS, REPLY
 
 __all__ = ["LocalizationFilter", "FILTER_STATS", "CORRECTIONS", "DELAY_COMPENSATIONS"]
 
@@ -69,7 +69,7 @@ class LocalizationFilter(LeafSystem):
         self.correction = correction
         self.delay_compensation = delay_compensation
         x, P = kernel.initial_state(np.asarray(x0, float), np.asarray(P0, float))
-        self.n = n = len(x)
+        self.n = len(x)
         self.P0_p = np.array(kernel.pose_covariance(P), float)
         self.R_p_default = None if R_p is None else np.asarray(R_p, float)
         self.u_dim = int(kernel.u_dim)
