@@ -19,7 +19,7 @@ import numpy as np
 from pydrake.systems.framework import LeafSystem
 
 from evloc_drake.estimation import delay
-from evloc_drake.systems.ports import FILTER_STATS, REPLY
+from evloc_drake.systems.ports import FILTER_STATS, REPLY, declare_state_outputs
 
 __all__ = ["LocalizationFilter", "FILTER_STATS", "CORRECTIONS", "DELAY_COMPENSATIONS"]
 
@@ -77,17 +77,11 @@ class LocalizationFilter(LeafSystem):
         self._u = self.DeclareVectorInputPort("u", self.u_dim) if self.u_dim > 0 else None
         self._zv = self.DeclareVectorInputPort("z_v", self.zv_dim)
         self._reply = self.DeclareVectorInputPort("global_reply", REPLY.size)
-        self._i_x = self.DeclareDiscreteState(x)
-        self._i_P = self.DeclareDiscreteState(P.reshape(-1))
-        self._i_pose_cov = self.DeclareDiscreteState(self.P0_p.reshape(-1))
-        self._i_pose_vel = self.DeclareDiscreteState(self._pose_velocity(x))
-        self._i_stats = self.DeclareDiscreteState(FILTER_STATS.size)
+        # each output port is one discrete-state group; the update reads them by these indices
+        self._i_x, self._i_P, self._i_pose_cov, self._i_pose_vel, self._i_stats = declare_state_outputs(self, (
+            ("estimate", x), ("covariance", P.reshape(-1)), ("pose_covariance", self.P0_p.reshape(-1)),
+            ("pose_velocity", self._pose_velocity(x)), ("stats", FILTER_STATS.zeros())))
         self.DeclarePeriodicDiscreteUpdateEvent(self.Ts, 0.0, self._update)
-        self.DeclareStateOutputPort("estimate", self._i_x)
-        self.DeclareStateOutputPort("covariance", self._i_P)
-        self.DeclareStateOutputPort("pose_covariance", self._i_pose_cov)
-        self.DeclareStateOutputPort("pose_velocity", self._i_pose_vel)
-        self.DeclareStateOutputPort("stats", self._i_stats)
         self._zero_u = np.zeros(self.u_dim)
 
     def _pose_velocity(self, x):

@@ -135,9 +135,9 @@ class GlobalSensorLink(LeafSystem):
         self._req = self.DeclareVectorInputPort("request", 1)
         self._meas = self.DeclareVectorInputPort("measurement", self.layout.size)
         self._pv = self.DeclareVectorInputPort("pose_velocity", POSE_VELOCITY.size)
-        self._i_state = self.DeclareDiscreteState(LINK_STATE.size)
-        self._i_pending = self.DeclareDiscreteState(REPLY.size)      # reply in flight
-        self._i_delivered = self.DeclareDiscreteState(REPLY.size)    # last delivered reply
+        self._i_state = int(self.DeclareDiscreteState(LINK_STATE.size))
+        self._i_pending = int(self.DeclareDiscreteState(REPLY.size))      # reply in flight
+        self._i_delivered = int(self.DeclareDiscreteState(REPLY.size))    # last delivered reply
         self.DeclarePeriodicDiscreteUpdateEvent(self.Ts, 0.0, self._update)
         self.DeclareVectorOutputPort("global_reply", REPLY_SIZE, self._calc_reply,
                                      prerequisites_of_calc={self.time_ticket(), self.xd_ticket()})

@@ -11,18 +11,21 @@ pose for plant/controller tests.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from pydrake.systems.framework import LeafSystem
 
+from evloc_drake.layouts import Layout
 from evloc_drake.models.navigation import (PidGains, lookahead_target, path_spacing,
                                            pid_step_scalar, pure_pursuit_ackermann,
                                            pure_pursuit_differential)
 from evloc_drake.models.params import ACKERMANN_NXT, DIFFERENTIAL_NXT, TS
 from evloc_drake.models.sensors import ACKERMANN_STEER_GEAR
+from evloc_drake.systems.ports import declare_state_outputs
 
-__all__ = ["WaypointNavigator"]
+__all__ = ["WaypointNavigator", "PROGRESS"]
+
+#: the navigator's ``progress`` output: unwrapped waypoint index and the look-ahead target
+PROGRESS = Layout("Progress", ("waypoint", "target_x", "target_y"))
 
 
 class WaypointNavigator(LeafSystem):
@@ -91,16 +94,11 @@ class WaypointNavigator(LeafSystem):
             nw = 3
         self._in_est = self.DeclareVectorInputPort("estimate", int(estimate_size))
         self._in_ws = self.DeclareVectorInputPort("wheel_speed", nw)
-        i_pwm = self.DeclareDiscreteState(2)
-        i_err = self.DeclareDiscreteState(1)
-        i_pe = self.DeclareDiscreteState(2)                 # signed PID errors (= prev error)
-        i_prog = self.DeclareDiscreteState(np.array(
-            [float(initial_index or 0), self.path[0, 0], self.path[0, 1]]))
-        self.DeclareDiscreteState(2)                        # PID integrators
-        self.DeclareStateOutputPort("pwm", i_pwm)
-        self.DeclareStateOutputPort("control_error", i_err)
-        self.DeclareStateOutputPort("pid_error", i_pe)
-        self.DeclareStateOutputPort("progress", i_prog)
+        # pid_error: the signed PID errors (= the previous error of the next step)
+        self._i_pwm, self._i_err, self._i_pid_error, self._i_progress = declare_state_outputs(self, (
+            ("pwm", np.zeros(2)), ("control_error", np.zeros(1)), ("pid_error", np.zeros(2)),
+            ("progress", np.array([float(initial_index or 0), self.path[0, 0], self.path[0, 1]]))))
+        self._i_integrators = int(self.DeclareDiscreteState(2))   # PID integrators
         if initial_index is None:
             self.DeclareInitializationDiscreteUpdateEvent(self._init_index)
         self.DeclarePeriodicDiscreteUpdateEvent(
@@ -111,10 +109,10 @@ class WaypointNavigator(LeafSystem):
         p = self._in_est.Eval(context)
         d = self.path - p[:2]
         j = int(np.argmin(np.einsum("ij,ij->i", d, d)))
-        ds.set_value(3, np.array((float(j), self.path[j, 0], self.path[j, 1])))
+        ds.set_value(self._i_progress, np.array((float(j), self.path[j, 0], self.path[j, 1])))
 
     def _target(self, context, pose):
-        last = int(context.get_discrete_state(3).GetAtIndex(0))
+        last = int(context.get_discrete_state(self._i_progress).GetAtIndex(PROGRESS.waypoint))
         t, idx = lookahead_target(self.path, pose, self.lookahead, last, self._window,
                                   self._spacing)
         return float(t[0]), float(t[1]), idx
@@ -125,16 +123,16 @@ class WaypointNavigator(LeafSystem):
         tx, ty, idx = self._target(context, pose)
         vL, vR = pure_pursuit_differential(pose, (tx, ty), self.v_ref, self._b, self._w_max)
         dst = context.get_discrete_state()
-        iL, iR = dst.get_vector(4).get_value().tolist()
-        eLp, eRp = dst.get_vector(2).get_value().tolist()
+        iL, iR = dst.get_vector(self._i_integrators).get_value().tolist()
+        eLp, eRp = dst.get_vector(self._i_pid_error).get_value().tolist()
         r, g, Ts = self._r, self.gains, self.Ts
         uL, iL, eL = pid_step_scalar(iL, eLp, vL / r, vLm / r, Ts, g)
         uR, iR, eR = pid_step_scalar(iR, eRp, vR / r, vRm / r, Ts, g)
-        ds.set_value(0, np.array((uL, uR)))
-        ds.set_value(1, np.array((max(abs(eL), abs(eR)),)))
-        ds.set_value(2, np.array((eL, eR)))
-        ds.set_value(3, np.array((float(idx), tx, ty)))
-        ds.set_value(4, np.array((iL, iR)))
+        ds.set_value(self._i_pwm, np.array((uL, uR)))
+        ds.set_value(self._i_err, np.array((max(abs(eL), abs(eR)),)))
+        ds.set_value(self._i_pid_error, np.array((eL, eR)))
+        ds.set_value(self._i_progress, np.array((float(idx), tx, ty)))
+        ds.set_value(self._i_integrators, np.array((iL, iR)))
 
     def _update_ack(self, context, ds):
         pose = self._in_est.Eval(context)[:3].tolist()
@@ -145,13 +143,13 @@ class WaypointNavigator(LeafSystem):
         lim = self._wfm
         wf_ref = lim if wf_ref > lim else (-lim if wf_ref < -lim else wf_ref)
         dst = context.get_discrete_state()
-        ir, if_ = dst.get_vector(4).get_value().tolist()
-        erp, efp = dst.get_vector(2).get_value().tolist()
+        ir, if_ = dst.get_vector(self._i_integrators).get_value().tolist()
+        erp, efp = dst.get_vector(self._i_pid_error).get_value().tolist()
         r, g, Ts = self._r, self.gains, self.Ts
         ur, ir, er = pid_step_scalar(ir, erp, v / r, vxm / r, Ts, g)
         uf, if_, ef = pid_step_scalar(if_, efp, wf_ref, wfm, Ts, g)
-        ds.set_value(0, np.array((ur, uf)))
-        ds.set_value(1, np.array((abs(ef),)))
-        ds.set_value(2, np.array((er, ef)))
-        ds.set_value(3, np.array((float(idx), tx, ty)))
-        ds.set_value(4, np.array((ir, if_)))
+        ds.set_value(self._i_pwm, np.array((ur, uf)))
+        ds.set_value(self._i_err, np.array((abs(ef),)))
+        ds.set_value(self._i_pid_error, np.array((er, ef)))
+        ds.set_value(self._i_progress, np.array((float(idx), tx, ty)))
+        ds.set_value(self._i_integrators, np.array((ir, if_)))

@@ -21,11 +21,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.framework import LeafSystem
 
 from evloc_drake.models.params import (ACKERMANN_NXT, DIFFERENTIAL_NXT, NXT_MOTOR, TS,
                                        AckermannParams, DifferentialParams, MotorParams)
 from evloc_drake.models.sensors import ACKERMANN_STEER_GEAR
+from evloc_drake.systems.ports import ACKERMANN_STATE, DIFFERENTIAL_STATE, declare_state_outputs
 
 __all__ = ["DifferentialPlant", "AckermannPlant", "AckermannSlip"]
 
@@ -60,7 +61,7 @@ class DifferentialPlant(LeafSystem):
         initial_pose: [x, y, theta] at t = 0 (the robot starts at rest).
 
     Input port ``pwm`` (2): [left, right] PWM in %, saturated to +-100.
-    Output ports: ``state`` (5) x = [x, y, theta, v, w] (3.24); ``pose`` (3);
+    Output ports: ``state`` (:data:`~.ports.DIFFERENTIAL_STATE`) x = [x, y, theta, v, w] (3.24); ``pose`` (3);
     ``wheel_angles`` (2) [phi_L, phi_R] rad (encoder shafts); ``wheel_accel`` (2) [a_L, a_R] linear
     wheel accelerations (m/s^2, mean over the last period).
     """
@@ -82,30 +83,25 @@ class DifferentialPlant(LeafSystem):
         self._c = (mL.tau * (1.0 - self._e[0]), mR.tau * (1.0 - self._e[1]))
         p0 = np.asarray(initial_pose, dtype=float)
         self._pwm = self.DeclareVectorInputPort("pwm", 2)
-        self._i_state = self.DeclareDiscreteState(np.concatenate([p0, [0.0, 0.0]]))
-        self._i_pose = self.DeclareDiscreteState(p0.copy())
-        self._i_ang = self.DeclareDiscreteState(2)
-        self._i_acc = self.DeclareDiscreteState(2)
-        self.DeclareStateOutputPort("state", self._i_state)
-        self.DeclareStateOutputPort("pose", self._i_pose)
-        self.DeclareStateOutputPort("wheel_angles", self._i_ang)
-        self.DeclareStateOutputPort("wheel_accel", self._i_acc)
+        self._i_state, self._i_pose, self._i_ang, self._i_acc = declare_state_outputs(self, (
+            ("state", np.r_[p0, np.zeros(DIFFERENTIAL_STATE.size - 3)]), ("pose", p0.copy()), ("wheel_angles", np.zeros(2)),
+            ("wheel_accel", np.zeros(2))))
         self.DeclarePeriodicDiscreteUpdateEvent(self.Ts, 0.0, self._update)
 
     def set_initial_pose(self, context, pose):
         """Put the robot at rest at ``pose`` in ``context`` (this system's context)."""
         pose = np.asarray(pose, dtype=float)
-        context.SetDiscreteState(int(self._i_state), np.concatenate([pose, [0.0, 0.0]]))
-        context.SetDiscreteState(int(self._i_pose), pose)
-        context.SetDiscreteState(int(self._i_ang), np.zeros(2))
-        context.SetDiscreteState(int(self._i_acc), np.zeros(2))
+        context.SetDiscreteState(self._i_state, np.concatenate([pose, [0.0, 0.0]]))
+        context.SetDiscreteState(self._i_pose, pose)
+        context.SetDiscreteState(self._i_ang, np.zeros(2))
+        context.SetDiscreteState(self._i_acc, np.zeros(2))
 
     def _update(self, context, discrete_state):
         pwm = self._pwm.Eval(context)
         VL = _clip_pwm(pwm[0])
         VR = _clip_pwm(pwm[1])
-        x, y, th, v, w = context.get_discrete_state(0).get_value().tolist()
-        phL, phR = context.get_discrete_state(2).get_value().tolist()
+        x, y, th, v, w = context.get_discrete_state(self._i_state).get_value().tolist()
+        phL, phR = context.get_discrete_state(self._i_ang).get_value().tolist()
         r, b, h = self._r, self._b, self._h
         eL, eR = self._e
         cL, cR = self._c
@@ -136,10 +132,10 @@ class DifferentialPlant(LeafSystem):
         v1 = 0.5 * r * (wL + wR)
         w1 = r * (wR - wL) / b
         k = r / self.Ts
-        discrete_state.set_value(0, np.array((x, y, th, v1, w1)))
-        discrete_state.set_value(1, np.array((x, y, th)))
-        discrete_state.set_value(2, np.array((phL, phR)))
-        discrete_state.set_value(3, np.array((k * (wL - wL0), k * (wR - wR0))))
+        discrete_state.set_value(self._i_state, np.array((x, y, th, v1, w1)))
+        discrete_state.set_value(self._i_pose, np.array((x, y, th)))
+        discrete_state.set_value(self._i_ang, np.array((phL, phR)))
+        discrete_state.set_value(self._i_acc, np.array((k * (wL - wL0), k * (wR - wR0))))
 
 
 @dataclass(frozen=True)
@@ -172,7 +168,7 @@ class AckermannPlant(LeafSystem):
         slip: :class:`AckermannSlip` (lateral dynamics).
 
     Input port ``pwm`` (2): [rear drive PWM, front steering-motor PWM] in %, saturated to +-100.
-    Output ports: ``state`` (6) x = [x, y, theta, vx, vy, w] (3.51); ``pose`` (3);
+    Output ports: ``state`` (:data:`~.ports.ACKERMANN_STATE`) x = [x, y, theta, vx, vy, w] (3.51); ``pose`` (3);
     ``wheel_angles`` (2) [rear wheel (differential-averaged) angle, front motor angle] rad;
     ``wheel_accel`` (4) [a_fx, a_fy, a_rx, a_ry] body-frame accelerations at the front and rear
     axle centres (m/s^2, mean over the last period, (3.38) + rigid-body terms);
@@ -201,34 +197,27 @@ class AckermannPlant(LeafSystem):
         self._es = math.exp(-h / slip.tau) if slip.tau > 0.0 else 0.0
         p0 = np.asarray(initial_pose, dtype=float)
         self._pwm = self.DeclareVectorInputPort("pwm", 2)
-        self._i_state = self.DeclareDiscreteState(np.concatenate([p0, [0.0, 0.0, 0.0]]))
-        self._i_pose = self.DeclareDiscreteState(p0.copy())
-        self._i_ang = self.DeclareDiscreteState(2)
-        self._i_acc = self.DeclareDiscreteState(4)
-        self._i_steer = self.DeclareDiscreteState(2)
-        self.DeclareStateOutputPort("state", self._i_state)
-        self.DeclareStateOutputPort("pose", self._i_pose)
-        self.DeclareStateOutputPort("wheel_angles", self._i_ang)
-        self.DeclareStateOutputPort("wheel_accel", self._i_acc)
-        self.DeclareStateOutputPort("steer", self._i_steer)
+        self._i_state, self._i_pose, self._i_ang, self._i_acc, self._i_steer = declare_state_outputs(self, (
+            ("state", np.r_[p0, np.zeros(ACKERMANN_STATE.size - 3)]), ("pose", p0.copy()), ("wheel_angles", np.zeros(2)),
+            ("wheel_accel", np.zeros(4)), ("steer", np.zeros(2))))
         self.DeclarePeriodicDiscreteUpdateEvent(self.Ts, 0.0, self._update)
 
     def set_initial_pose(self, context, pose):
         """Put the robot at rest, wheels straight, at ``pose`` in ``context``."""
         pose = np.asarray(pose, dtype=float)
-        context.SetDiscreteState(int(self._i_state), np.concatenate([pose, np.zeros(3)]))
-        context.SetDiscreteState(int(self._i_pose), pose)
-        context.SetDiscreteState(int(self._i_ang), np.zeros(2))
-        context.SetDiscreteState(int(self._i_acc), np.zeros(4))
-        context.SetDiscreteState(int(self._i_steer), np.zeros(2))
+        context.SetDiscreteState(self._i_state, np.concatenate([pose, np.zeros(3)]))
+        context.SetDiscreteState(self._i_pose, pose)
+        context.SetDiscreteState(self._i_ang, np.zeros(2))
+        context.SetDiscreteState(self._i_acc, np.zeros(4))
+        context.SetDiscreteState(self._i_steer, np.zeros(2))
 
     def _update(self, context, discrete_state):
         pwm = self._pwm.Eval(context)
         Vr = _clip_pwm(pwm[0])
         Vf = _clip_pwm(pwm[1])
-        x, y, th, vx, vy, w = context.get_discrete_state(0).get_value().tolist()
-        phr, phf = context.get_discrete_state(2).get_value().tolist()
-        phi, wf = context.get_discrete_state(4).get_value().tolist()
+        x, y, th, vx, vy, w = context.get_discrete_state(self._i_state).get_value().tolist()
+        phr, phf = context.get_discrete_state(self._i_ang).get_value().tolist()
+        phi, wf = context.get_discrete_state(self._i_steer).get_value().tolist()
         r, h, g, ms, l, lr = self._r, self._h, self._g, self._ms, self._l, self._lr
         er, ef = self._e
         cr, cf = self._c
@@ -277,8 +266,8 @@ class AckermannPlant(LeafSystem):
         ay = (vy - vy0) * iT + vx * w
         dw = (w - w0) * iT
         w2 = w * w
-        discrete_state.set_value(0, np.array((x, y, th, vx, vy, w)))
-        discrete_state.set_value(1, np.array((x, y, th)))
-        discrete_state.set_value(2, np.array((phr, phf)))
-        discrete_state.set_value(3, np.array((ax - w2 * lr, ay + dw * lr, ax + w2 * lr, ay - dw * lr)))
-        discrete_state.set_value(4, np.array((phi, wf)))
+        discrete_state.set_value(self._i_state, np.array((x, y, th, vx, vy, w)))
+        discrete_state.set_value(self._i_pose, np.array((x, y, th)))
+        discrete_state.set_value(self._i_ang, np.array((phr, phf)))
+        discrete_state.set_value(self._i_acc, np.array((ax - w2 * lr, ay + dw * lr, ax + w2 * lr, ay - dw * lr)))
+        discrete_state.set_value(self._i_steer, np.array((phi, wf)))

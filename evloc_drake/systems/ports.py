@@ -5,7 +5,8 @@ Readers of logs and ports (``cli.py``, the bridge, tests) index by these names, 
 """
 from evloc_drake.layouts import Layout
 
-__all__ = ["REPLY", "REPLY_FIELDS", "REPLY_SIZE", "POSE_VELOCITY", "FILTER_STATS", "LINK_STATS",
+__all__ = ["declare_state_outputs", "REPLY", "REPLY_FIELDS", "REPLY_SIZE", "POSE_VELOCITY", "FILTER_STATS", "LINK_STATS",
+           "DIFFERENTIAL_STATE", "ACKERMANN_STATE",
            "MEASUREMENT", "CAMERA_FRAME", "GPS_FIX"]
 
 #: ``global_reply``: the link's last delivered reply; ``seq`` grows by one per delivered reply
@@ -24,6 +25,10 @@ FILTER_STATS = Layout("FilterStats", ("local_steps", "rejected_z_v", "rejected_u
 #: the link's ``link_stats`` output
 LINK_STATS = Layout("LinkStats", ("requests", "lost", "delivered", "bytes", "invalid", "outstanding"))
 
+#: the plants' ``state`` outputs (the true x, logged as ``truth``)
+DIFFERENTIAL_STATE = Layout("DifferentialState", ("x", "y", "theta", "v", "w"))
+ACKERMANN_STATE = Layout("AckermannState", ("x", "y", "theta", "vx", "vy", "w"))
+
 #: the generic global measurement (bridge and tests): every field a global sensor may send
 MEASUREMENT = Layout("Measurement", ("x", "y", "theta", "valid", "t_capture", "T_proc", "R_xx", "R_yy", "R_tt",
                                      "n_sat"))
@@ -31,3 +36,15 @@ MEASUREMENT = Layout("Measurement", ("x", "y", "theta", "valid", "t_capture", "T
 CAMERA_FRAME = Layout("CameraFrame", ("x", "y", "theta", "T_cam", "frame_index", "t_frame"))
 #: :class:`~evloc_drake.systems.sensors.Gps` ``fix`` (models.sensors.GpsModel.fix)
 GPS_FIX = Layout("GpsFix", ("x", "y", "theta", "n_sat", "valid", "R_xx", "R_yy", "R_tt", "t_fix"))
+
+
+def declare_state_outputs(system, outputs):
+    """For each ``(name, initial value)``: one discrete-state group of ``system`` and a state output port of
+    that name over it. Returns the groups' indices as ints, in order (an update reads its state through
+    them; a DiscreteStateIndex argument costs ~0.5 us more per call than an int)."""
+    indices = []
+    for name, value in outputs:
+        index = system.DeclareDiscreteState(value)
+        system.DeclareStateOutputPort(name, index)
+        indices.append(int(index))
+    return indices

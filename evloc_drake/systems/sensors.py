@@ -22,20 +22,31 @@ import math
 import numpy as np
 from pydrake.systems.framework import LeafSystem
 
+from evloc_drake.layouts import Layout
 from evloc_drake.models.noise import NoiseStream
-from evloc_drake.models.params import (ACKERMANN_NXT, DIFFERENTIAL_NXT, TS, AckermannParams,
-                                       DifferentialParams)
+from evloc_drake.models.params import DIFFERENTIAL_NXT, TS, DifferentialParams
 from evloc_drake.models.sensors import (ACKERMANN_STEER_GEAR, CAMERA_FRAME_SIZE, GPS_FIX_SIZE,
                                         AccelConfig, CameraConfig, CompassConfig, EncoderConfig,
                                         GpsConfig, GpsModel, GyroConfig, accel_bias,
                                         accel_measure, camera_frame, compass_delta,
                                         compass_reading, encoder_counts)
+from evloc_drake.systems.ports import (ACKERMANN_STATE, CAMERA_FRAME, DIFFERENTIAL_STATE, GPS_FIX,
+                                       declare_state_outputs)
 
-__all__ = ["NxtSensorSuite", "WheelEncoders", "Gyroscope", "Compass", "Accelerometers",
+__all__ = ["SUITE_INTERNAL", "NxtSensorSuite", "WheelEncoders", "Gyroscope", "Compass", "Accelerometers",
            "OverheadCamera", "Gps"]
 
 _TWO_PI = 2.0 * math.pi
 _DEG = math.pi / 180.0
+
+
+#: :class:`NxtSensorSuite`'s internal state: the previous encoder counts (rear/left, front/right), the
+#: previous compass reading (deg), the integrated compass heading (rad), the gyro bias, whether the first
+#: sample was taken, and the front encoder count at start (Ackermann steering zero)
+SUITE_INTERNAL = Layout("SuiteInternal", ("count0", "count1", "compass_prev_deg", "theta_comp", "gyro_bias",
+                                          "initialised", "front_count0"))
+_IN = SUITE_INTERNAL
+assert CAMERA_FRAME.size == CAMERA_FRAME_SIZE and GPS_FIX.size == GPS_FIX_SIZE   # models.sensors' vectors
 
 
 def _step_index(t: float, Ts: float) -> int:
@@ -95,27 +106,21 @@ class NxtSensorSuite(LeafSystem):
         if diff:
             self._b = params.wheel_track * (1.0 + encoder.track_error)
             self._gl = (params.gamma, params.lam)
-            ns, na, nu, ne = 5, 2, 2, 2
+            ns, na, nu, ne = DIFFERENTIAL_STATE.size, 2, 2, 2
         else:
             self._l = params.wheelbase
             self._g = encoder.steer_gear if encoder.steer_gear is not None else steer_gear
             self._vyf = float(vy_factor)
-            ns, na, nu, ne = 6, 4, (3 if self.slip else 2), 3
+            ns, na, nu, ne = ACKERMANN_STATE.size, 4, (3 if self.slip else 2), 3
         self._in_state = self.DeclareVectorInputPort("state", ns)
         self._in_ang = self.DeclareVectorInputPort("wheel_angles", 2)
         self._in_acc = self.DeclareVectorInputPort("wheel_accel", na)
-        i_zv = self.DeclareDiscreteState(4)
-        i_u = self.DeclareDiscreteState(nu)
-        i_ze = self.DeclareDiscreteState(ne)
-        # internal: [count0_prev, count1_prev, compass_prev_deg, theta_comp (rad), gyro_bias,
-        #            initialised, front_count0]
-        i_int = self.DeclareDiscreteState(np.array([0.0, 0.0, 0.0, 0.0, gyro.bias, 0.0, 0.0]))
-        i_th = self.DeclareDiscreteState(1)
-        self.DeclareStateOutputPort("z_v", i_zv)
-        self.DeclareStateOutputPort("u", i_u)
-        self.DeclareStateOutputPort("z_enc", i_ze)
-        self.DeclareStateOutputPort("theta_comp", i_th)
-        self._internal_index = int(i_int)
+        self._i_zv, self._i_u, self._i_zenc = declare_state_outputs(self, (
+            ("z_v", np.zeros(4)), ("u", np.zeros(nu)), ("z_enc", np.zeros(ne))))
+        internal = np.zeros(SUITE_INTERNAL.size)
+        internal[SUITE_INTERNAL.gyro_bias] = gyro.bias
+        self._i_internal = int(self.DeclareDiscreteState(internal))
+        (self._i_theta_comp,) = declare_state_outputs(self, (("theta_comp", np.zeros(1)),))
         self.DeclarePeriodicDiscreteUpdateEvent(
             self.Ts, 0.0, self._update_diff if diff else self._update_ack)
 
@@ -124,17 +129,17 @@ class NxtSensorSuite(LeafSystem):
         """Gyro and compass from the true heading/yaw rate; returns the pieces and new internal."""
         k = _step_index(context.get_time(), self.Ts)
         n = self._noise.normal(k).tolist()
-        it = context.get_discrete_state(3).get_value().tolist()
+        it = context.get_discrete_state(self._i_internal).get_value().tolist()
         g = self.gyro
-        bias = it[4] + g.bias_rw * self._sqrtTs * n[1] if g.bias_rw else it[4]
+        bias = it[_IN.gyro_bias] + g.bias_rw * self._sqrtTs * n[1] if g.bias_rw else it[_IN.gyro_bias]
         w_gyr = (1.0 + g.scale_error) * w + bias + g.sigma * n[0]
         reading = compass_reading(th, n[2], self.compass)
-        if it[5] == 0.0:
+        if it[_IN.initialised] == 0.0:
             d_deg = 0.0
         else:
-            d_deg = compass_delta(it[2], reading)
+            d_deg = compass_delta(it[_IN.compass_prev_deg], reading)
         w_comp = self._comp_sign * d_deg * _DEG / self.Ts
-        theta_comp = it[3] + self._comp_sign * d_deg * _DEG
+        theta_comp = it[_IN.theta_comp] + self._comp_sign * d_deg * _DEG
         return n, it, bias, w_gyr, reading, w_comp, theta_comp
 
     def _update_diff(self, context, ds):
@@ -144,21 +149,21 @@ class NxtSensorSuite(LeafSystem):
         n, it, bias, w_gyr, reading, w_comp, theta_comp = self._common(context, th, w)
         cL = encoder_counts(angL, self._cpr)
         cR = encoder_counts(angR, self._cpr)
-        if it[5] == 0.0:
+        if it[_IN.initialised] == 0.0:
             dL = dR = 0.0
         else:
-            dL, dR = cL - it[0], cR - it[1]
+            dL, dR = cL - it[_IN.count0], cR - it[_IN.count1]
         kv = self._kc * self._r / self.Ts
         vL, vR = dL * kv, dR * kv
         acc = self.accel
         aLm = accel_measure(aL, self._ab[0], n[3], acc)
         aRm = accel_measure(aR, self._ab[1], n[4], acc)
         gam, lam = self._gl
-        ds.set_value(0, np.array((0.5 * (vL + vR), (vR - vL) / self._b, w_gyr, w_comp)))
-        ds.set_value(1, np.array((gam * (aRm + aLm), lam * gam * (aRm - aLm))))   # (3.22)
-        ds.set_value(2, np.array((vL, vR)))
-        ds.set_value(3, np.array((cL, cR, reading, theta_comp, bias, 1.0, 0.0)))
-        ds.set_value(4, np.array((theta_comp,)))
+        ds.set_value(self._i_zv, np.array((0.5 * (vL + vR), (vR - vL) / self._b, w_gyr, w_comp)))
+        ds.set_value(self._i_u, np.array((gam * (aRm + aLm), lam * gam * (aRm - aLm))))   # (3.22)
+        ds.set_value(self._i_zenc, np.array((vL, vR)))
+        ds.set_value(self._i_internal, np.array((cL, cR, reading, theta_comp, bias, 1.0, 0.0)))   # SUITE_INTERNAL
+        ds.set_value(self._i_theta_comp, np.array((theta_comp,)))
 
     def _update_ack(self, context, ds):
         _, _, th, _, _, w = self._in_state.Eval(context).tolist()
@@ -167,12 +172,12 @@ class NxtSensorSuite(LeafSystem):
         n, it, bias, w_gyr, reading, w_comp, theta_comp = self._common(context, th, w)
         cr = encoder_counts(angr, self._cpr)
         cf = encoder_counts(angf, self._cpr)
-        if it[5] == 0.0:
+        if it[_IN.initialised] == 0.0:
             dr = df = 0.0
             cf0 = cf
         else:
-            dr, df = cr - it[0], cf - it[1]
-            cf0 = it[6]
+            dr, df = cr - it[_IN.count0], cf - it[_IN.count1]
+            cf0 = it[_IN.front_count0]
         vx = dr * self._kc * self._r / self.Ts
         phi = self._g * (cf - cf0) * self._kc
         wfe = df * self._kc / self.Ts
@@ -186,14 +191,14 @@ class NxtSensorSuite(LeafSystem):
         mry = accel_measure(ary, ab[3], n[6], acc)
         u1, u2, u3 = mfx + mrx, mfy + mry, mfy - mry     # L3313-3323
         if self.slip:
-            ds.set_value(0, np.array((vx, vy, w_enc, w_gyr)))
-            ds.set_value(1, np.array((u1, u2, u3)))
+            ds.set_value(self._i_zv, np.array((vx, vy, w_enc, w_gyr)))
+            ds.set_value(self._i_u, np.array((u1, u2, u3)))
         else:
-            ds.set_value(0, np.array((vx, w_enc, w_gyr, w_comp)))
-            ds.set_value(1, np.array((u1, u3)))
-        ds.set_value(2, np.array((vx, phi, wfe)))
-        ds.set_value(3, np.array((cr, cf, reading, theta_comp, bias, 1.0, cf0)))
-        ds.set_value(4, np.array((theta_comp,)))
+            ds.set_value(self._i_zv, np.array((vx, w_enc, w_gyr, w_comp)))
+            ds.set_value(self._i_u, np.array((u1, u3)))
+        ds.set_value(self._i_zenc, np.array((vx, phi, wfe)))
+        ds.set_value(self._i_internal, np.array((cr, cf, reading, theta_comp, bias, 1.0, cf0)))   # SUITE_INTERNAL
+        ds.set_value(self._i_theta_comp, np.array((theta_comp,)))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -213,21 +218,21 @@ class WheelEncoders(LeafSystem):
         self._kv = _TWO_PI / cfg.counts_per_rev * params.wheel_radius * (1 + cfg.radius_error) / Ts
         self._b = params.wheel_track * (1.0 + cfg.track_error)
         self._in = self.DeclareVectorInputPort("wheel_angles", 2)
-        self.DeclareStateOutputPort("z_enc", self.DeclareDiscreteState(2))
-        self.DeclareStateOutputPort("v_omega", self.DeclareDiscreteState(2))
-        self.DeclareDiscreteState(3)                   # [count_L, count_R, initialised]
+        self._i_zenc, self._i_v_omega = declare_state_outputs(self, (("z_enc", np.zeros(2)),
+                                                                    ("v_omega", np.zeros(2))))
+        self._i_counts = int(self.DeclareDiscreteState(3))   # [count_L, count_R, initialised]
         self.DeclarePeriodicDiscreteUpdateEvent(self.Ts, 0.0, self._update)
 
     def _update(self, context, ds):
         aL, aR = self._in.Eval(context).tolist()
         cpr = self.cfg.counts_per_rev
         cL, cR = encoder_counts(aL, cpr), encoder_counts(aR, cpr)
-        pL, pR, init = context.get_discrete_state(2).get_value().tolist()
+        pL, pR, init = context.get_discrete_state(self._i_counts).get_value().tolist()
         dL, dR = (cL - pL, cR - pR) if init else (0.0, 0.0)
         vL, vR = dL * self._kv, dR * self._kv
-        ds.set_value(0, np.array((vL, vR)))
-        ds.set_value(1, np.array((0.5 * (vL + vR), (vR - vL) / self._b)))
-        ds.set_value(2, np.array((cL, cR, 1.0)))
+        ds.set_value(self._i_zenc, np.array((vL, vR)))
+        ds.set_value(self._i_v_omega, np.array((0.5 * (vL + vR), (vR - vL) / self._b)))
+        ds.set_value(self._i_counts, np.array((cL, cR, 1.0)))
 
 
 class Gyroscope(LeafSystem):
@@ -241,19 +246,19 @@ class Gyroscope(LeafSystem):
         self._wi = state_size - 1 if w_index is None else int(w_index)
         self._noise = NoiseStream(seed, 2)
         self._in = self.DeclareVectorInputPort("state", state_size)
-        self.DeclareStateOutputPort("w_gyr", self.DeclareDiscreteState(1))
-        self.DeclareDiscreteState(np.array([cfg.bias]))
+        (self._i_w_gyr,) = declare_state_outputs(self, (("w_gyr", np.zeros(1)),))
+        self._i_bias = int(self.DeclareDiscreteState(np.array([cfg.bias])))
         self.DeclarePeriodicDiscreteUpdateEvent(self.Ts, 0.0, self._update)
 
     def _update(self, context, ds):
         w = self._in.Eval(context)[self._wi]
         n = self._noise.normal(_step_index(context.get_time(), self.Ts))
         c = self.cfg
-        bias = context.get_discrete_state(1).get_value()[0]
+        bias = context.get_discrete_state(self._i_bias).get_value()[0]
         if c.bias_rw:
             bias = bias + c.bias_rw * math.sqrt(self.Ts) * n[1]
-        ds.set_value(0, np.array(((1.0 + c.scale_error) * w + bias + c.sigma * n[0],)))
-        ds.set_value(1, np.array((bias,)))
+        ds.set_value(self._i_w_gyr, np.array(((1.0 + c.scale_error) * w + bias + c.sigma * n[0],)))
+        ds.set_value(self._i_bias, np.array((bias,)))
 
 
 class Compass(LeafSystem):
@@ -269,10 +274,9 @@ class Compass(LeafSystem):
         self._s = -1.0 if cfg.clockwise else 1.0
         self._noise = NoiseStream(seed, 1)
         self._in = self.DeclareVectorInputPort("state", state_size)
-        self.DeclareStateOutputPort("w_comp", self.DeclareDiscreteState(1))
-        self.DeclareStateOutputPort("theta_comp", self.DeclareDiscreteState(1))
-        self.DeclareStateOutputPort("reading", self.DeclareDiscreteState(1))
-        self.DeclareDiscreteState(1)                   # initialised flag
+        self._i_w_comp, self._i_theta_comp, self._i_reading = declare_state_outputs(self, (
+            ("w_comp", np.zeros(1)), ("theta_comp", np.zeros(1)), ("reading", np.zeros(1))))
+        self._i_initialised = int(self.DeclareDiscreteState(1))
         self.DeclarePeriodicDiscreteUpdateEvent(self.Ts, 0.0, self._update)
 
     def _update(self, context, ds):
@@ -280,13 +284,13 @@ class Compass(LeafSystem):
         n = self._noise.normal(_step_index(context.get_time(), self.Ts))[0]
         rd = compass_reading(th, n, self.cfg)
         dstate = context.get_discrete_state()
-        init = dstate.get_vector(3).GetAtIndex(0)
-        d = compass_delta(dstate.get_vector(2).GetAtIndex(0), rd) if init else 0.0
+        init = dstate.get_vector(self._i_initialised).GetAtIndex(0)
+        d = compass_delta(dstate.get_vector(self._i_reading).GetAtIndex(0), rd) if init else 0.0
         dth = self._s * d * _DEG
-        ds.set_value(0, np.array((dth / self.Ts,)))
-        ds.set_value(1, np.array((dstate.get_vector(1).GetAtIndex(0) + dth,)))
-        ds.set_value(2, np.array((rd,)))
-        ds.set_value(3, np.array((1.0,)))
+        ds.set_value(self._i_w_comp, np.array((dth / self.Ts,)))
+        ds.set_value(self._i_theta_comp, np.array((dstate.get_vector(self._i_theta_comp).GetAtIndex(0) + dth,)))
+        ds.set_value(self._i_reading, np.array((rd,)))
+        ds.set_value(self._i_initialised, np.array((1.0,)))
 
 
 class Accelerometers(LeafSystem):
@@ -301,8 +305,7 @@ class Accelerometers(LeafSystem):
         self._gl = (params.gamma, params.lam)
         self._noise = NoiseStream(seed, 2)
         self._in = self.DeclareVectorInputPort("wheel_accel", 2)
-        self.DeclareStateOutputPort("u", self.DeclareDiscreteState(2))
-        self.DeclareStateOutputPort("a_meas", self.DeclareDiscreteState(2))
+        self._i_u, self._i_a_meas = declare_state_outputs(self, (("u", np.zeros(2)), ("a_meas", np.zeros(2))))
         self.DeclarePeriodicDiscreteUpdateEvent(self.Ts, 0.0, self._update)
 
     def _update(self, context, ds):
@@ -312,8 +315,8 @@ class Accelerometers(LeafSystem):
         mL = accel_measure(aL, accel_bias(c, 0), n[0], c)
         mR = accel_measure(aR, accel_bias(c, 1), n[1], c)
         g, lam = self._gl
-        ds.set_value(0, np.array((g * (mR + mL), lam * g * (mR - mL))))
-        ds.set_value(1, np.array((mL, mR)))
+        ds.set_value(self._i_u, np.array((g * (mR + mL), lam * g * (mR - mL))))
+        ds.set_value(self._i_a_meas, np.array((mL, mR)))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -336,7 +339,7 @@ class OverheadCamera(LeafSystem):
         self._noise = NoiseStream(seed, 4)
         self._in = self.DeclareVectorInputPort("true_pose", 3)
         self.DeclareVectorOutputPort(
-            "frame", CAMERA_FRAME_SIZE, self._calc,
+            "frame", CAMERA_FRAME.size, self._calc,
             prerequisites_of_calc={self.time_ticket(), self.all_input_ports_ticket()})
 
     def _calc(self, context, output):
@@ -361,7 +364,7 @@ class Gps(LeafSystem):
         self._noise = NoiseStream(seed, 3)
         self._in = self.DeclareVectorInputPort("true_pose", 3)
         tickets = {self.time_ticket(), self.all_input_ports_ticket()}
-        self.DeclareVectorOutputPort("fix", GPS_FIX_SIZE, self._calc_fix,
+        self.DeclareVectorOutputPort("fix", GPS_FIX.size, self._calc_fix,
                                      prerequisites_of_calc=tickets)
         self.DeclareVectorOutputPort("n_sat", 1, self._calc_nsat,
                                      prerequisites_of_calc={self.time_ticket()})

@@ -229,19 +229,19 @@ class AbruptMotionInhibit(LeafSystem):
         self.holdoff = float(holdoff)
         self._req = self.DeclareVectorInputPort("request", 1)
         self._err = self.DeclareVectorInputPort("control_error", 1)
-        self._s = self.DeclareDiscreteState(np.array([-1e9]))
+        self._i_last_above = int(self.DeclareDiscreteState(np.array([-1e9])))   # last time |error| > threshold
         self.DeclarePeriodicDiscreteUpdateEvent(Ts, 0.0, self._update)
         self.DeclareVectorOutputPort("request", 1, self._calc)
         self.DeclareVectorOutputPort("inhibited", 1, self._calc_inhibited)
 
     def _update(self, context, discrete_state):
         if abs(self._err.Eval(context)[0]) > self.threshold:
-            discrete_state.get_mutable_vector(0).SetAtIndex(0, context.get_time())
+            discrete_state.get_mutable_vector(self._i_last_above).SetAtIndex(0, context.get_time())
 
     def _inhibited(self, context):
         if abs(self._err.Eval(context)[0]) > self.threshold:
             return True
-        last = context.get_discrete_state(0).GetAtIndex(0)
+        last = context.get_discrete_state(self._i_last_above).GetAtIndex(0)
         return context.get_time() - last < self.holdoff
 
     def _calc_inhibited(self, context, out):
