@@ -1,5 +1,6 @@
 """Extension points: a new filter is one kernel class plus one ``register_variant``; a new trigger is one
-config dataclass, one system and one ``register_trigger``. Each is run in a diagram built by the builder."""
+config dataclass, one system and one ``register_trigger``; a new global sensor is one system and one
+``register_global_sensor``. Each is run in a diagram built by the builder."""
 import math
 from dataclasses import dataclass
 
@@ -14,7 +15,9 @@ from evloc_drake.estimation.variants import VariantSpec, register_variant, unreg
 from evloc_drake.scenarios.builder import make_estimator, run_scenario
 from evloc_drake.scenarios.config import ConfigError, Scenario, apply_overrides, parse_experiment
 from evloc_drake.scenarios import config
-from evloc_drake.systems.ports import FILTER_STATS, LINK_STATS, REPLY
+from evloc_drake.scenarios.world import GLOBAL_SENSORS, GlobalSensorKind, register_global_sensor
+from evloc_drake.systems.link import MeasurementLayout
+from evloc_drake.systems.ports import FILTER_STATS, LINK_STATS, MEASUREMENT, REPLY
 from evloc_drake.systems.triggers import RequestGates, TriggerKind, register_trigger, unregister_trigger
 
 TS = 0.05
@@ -165,3 +168,44 @@ def test_toy_trigger_loads_from_yaml_and_rejects_bad_values(toy_trigger):
         apply_overrides(Scenario(), ["trigger.kind=step_count", "trigger.every=0"])
     with pytest.raises(ConfigError, match="belongs to trigger.kind=step_count"):
         apply_overrides(Scenario(), ["trigger.every=3"])
+
+
+# ----------------------------------------------------------------------------- a toy global sensor
+
+class OracleSensor(LeafSystem):
+    """The true pose, noise-free, in the generic MEASUREMENT layout with a fixed covariance."""
+
+    R = (4e-6, 9e-6, 1e-6)
+
+    def __init__(self):
+        super().__init__()
+        self._pose = self.DeclareVectorInputPort("true_pose", 3)
+        self.DeclareVectorOutputPort("measurement", MEASUREMENT.size, self._calc,
+                                     prerequisites_of_calc={self.time_ticket(), self.all_input_ports_ticket()})
+
+    def _calc(self, context, out):
+        m = MEASUREMENT.zeros()
+        m[MEASUREMENT.span("x", "theta")] = self._pose.Eval(context)
+        m[MEASUREMENT.valid] = 1.0
+        m[MEASUREMENT.t_capture] = context.get_time()
+        m[MEASUREMENT.span("R_xx", "R_tt")] = self.R
+        out.SetFromVector(m)
+
+
+@pytest.fixture
+def toy_sensor():
+    register_global_sensor(GlobalSensorKind("oracle", lambda sc: OracleSensor(), "measurement",
+                                            MeasurementLayout.generic))
+    yield "oracle"
+    GLOBAL_SENSORS.pop("oracle")
+
+
+def test_toy_global_sensor_reaches_the_filter_through_its_layout(toy_sensor):
+    r = run_scenario(apply_overrides(Scenario(), ["global_sensor=oracle", "duration=30", "trigger.kind=periodic",
+                                                  "trigger.period=2.0", "trigger.abrupt_motion=false"]))
+    corr = np.nonzero(np.diff(r.stats[:, FILTER_STATS.global_corrections]) > 0)[0] + 1
+    assert len(corr) == r.link[-1, LINK_STATS.delivered] == 15
+    np.testing.assert_array_equal(r.replies[corr][:, REPLY.span("R_xx", "R_tt")], np.tile(OracleSensor.R, (len(corr), 1)))
+    assert np.all(r.replies[corr, REPLY.valid] == 1.0) and np.all(r.replies[corr, REPLY.T_cam] == 0.0)
+    with pytest.raises(ConfigError, match="oracle"):
+        apply_overrides(Scenario(), ["global_sensor=oracl"])

@@ -90,7 +90,7 @@ def make_estimator(scenario: Scenario, kernel=None, qr=None):
         ra = b.AddNamedSystem("ra_monitor", EllipseAreaTrigger(area, 1e300))
         _connect_from_filter(b, filt, ra)
     request = ev.GetOutputPort("request")
-    if scenario.global_sensor == "gps":
+    if _gates_on_n_sat(scenario.global_sensor):
         gate = b.AddNamedSystem("gps_gate", GpsGate(trig.n_sat_min))
         b.Connect(request, gate.GetInputPort("request"))
         b.ExportInput(gate.GetInputPort("n_sat"), "n_sat")
@@ -112,6 +112,11 @@ def make_estimator(scenario: Scenario, kernel=None, qr=None):
     d = b.Build()
     d.set_name("estimator")
     return d, filt
+
+
+def _gates_on_n_sat(global_sensor):
+    from evloc_drake.scenarios.world import get_global_sensor
+    return global_sensor != "none" and get_global_sensor(global_sensor).n_sat
 
 
 def _connect_from_filter(b, filt, system):

@@ -92,7 +92,7 @@ class Scenario:
     duration: float = 1800.0            # s
     Ts: float = 0.05                    # s
     seed: int = 1
-    global_sensor: str = "camera"       # camera | gps | none
+    global_sensor: str = "camera"       # camera | gps | none (scenarios.world.GLOBAL_SENSORS)
     log_period: float = 0.05            # s
     robot: RobotConfig = field(default_factory=RobotConfig)
     sensors: SensorsConfig = field(default_factory=SensorsConfig)
@@ -135,13 +135,12 @@ def __getattr__(name):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-# field path -> allowed values (filter.name and trigger.kind: the registries, checked in validate)
+# field path -> allowed values (filter.name, trigger.kind, global_sensor: the registries, checked in validate)
 _CHOICES = {
     "robot.kind": ROBOT_KINDS,
     "filter.correction": CORRECTIONS,
     "filter.delay_compensation": DELAY_COMPENSATIONS,
     "link.kind": ("bluetooth", "usb"),
-    "global_sensor": ("camera", "gps", "none"),
     "navigation.path": ("square", "double_square", "rectangle", "circle", "lemniscate", "polar_rose",
                         "rectangular_spiral", "double_diagonal_square"),
 }
@@ -212,7 +211,9 @@ def _scalar_ok(v, tp):
 
 def validate(scenario: Scenario) -> Scenario:
     """Check every value against its allowed set or range; raise ConfigError naming the field."""
-    check_fields(scenario, {**_CHOICES, "filter.name": variant_names(), "trigger.kind": tuple(TRIGGERS)}, _RANGES)
+    from evloc_drake.scenarios.world import global_sensor_names   # world builds on this module's Scenario
+    check_fields(scenario, {**_CHOICES, "filter.name": variant_names(), "trigger.kind": tuple(TRIGGERS),
+                            "global_sensor": global_sensor_names()}, _RANGES)
     trigger = get_trigger(scenario.trigger.kind)
     if type(scenario.trigger) is not trigger.config:
         raise ConfigError(f"trigger = {type(scenario.trigger).__name__} is not allowed for trigger.kind = "

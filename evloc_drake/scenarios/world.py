@@ -8,6 +8,7 @@ logged truth with it for the metrics. The global sensor sees the true pose at th
 reaches it (the link samples it then).
 """
 from dataclasses import dataclass
+from typing import Callable, Dict
 
 from evloc_drake.estimation.variants import get_variant
 from evloc_drake.models import navigation as nav
@@ -17,6 +18,7 @@ from evloc_drake.systems.link import MeasurementLayout
 from evloc_drake.systems.navigation import WaypointNavigator
 from evloc_drake.systems.plants import AckermannPlant, DifferentialPlant
 from evloc_drake.systems.sensors import Gps, NxtSensorSuite, OverheadCamera
+from evloc_drake.validation import ConfigError
 
 ESTIMATE_LAG = 2
 
@@ -28,6 +30,7 @@ class World:
     measurement_port: object
     layout: MeasurementLayout
     n_sat_port: object = None
+    global_sensor: str = None          # key of the global sensor in ``systems``
 
     def connect(self, b, est, kernel):
         """Wire the world to the estimator sub-diagram ``est`` of ``kernel`` (a FilterKernel)."""
@@ -48,10 +51,8 @@ class World:
             b.Connect(navi.GetOutputPort("control_error"), est.GetInputPort("control_error"))
         if est.HasInputPort("n_sat"):
             b.Connect(self.n_sat_port, est.GetInputPort("n_sat"))
-        if "camera" in self.systems:
-            b.Connect(plant.GetOutputPort("pose"), self.systems["camera"].GetInputPort("true_pose"))
-        if "gps" in self.systems:
-            b.Connect(plant.GetOutputPort("pose"), self.systems["gps"].GetInputPort("true_pose"))
+        if self.global_sensor is not None:
+            b.Connect(plant.GetOutputPort("pose"), self.systems[self.global_sensor].GetInputPort("true_pose"))
 
 
 def sensor_configs(scenario: Scenario):
@@ -76,7 +77,7 @@ def make_world(scenario: Scenario) -> World:
     from evloc_drake.scenarios.builder import robot_params
     true_p = robot_params(scenario, assumed=False)
     assumed_p = robot_params(scenario, assumed=True)
-    enc, gyro, compass, accel, cam, gps = sensor_configs(scenario)
+    enc, gyro, compass, accel, _, _ = sensor_configs(scenario)
     seed = int(scenario.seed)
     n = scenario.navigation
     path = reference_path(scenario)
@@ -94,16 +95,57 @@ def make_world(scenario: Scenario) -> World:
     navi = WaypointNavigator(path, mode=kind, params=assumed_p, Ts=Ts, v_ref=n.speed, lookahead=n.lookahead,
                              estimate_size=5)
     systems = {"plant": plant, "sensors": suite, "navigator": navi}
-    meas, layout, nsat = None, None, None
-    if scenario.global_sensor == "camera":
-        camera = OverheadCamera(seed * 7919 + 11, cam)
-        systems["camera"] = camera
-        meas, layout = camera.GetOutputPort("frame"), MeasurementLayout.camera()
-    elif scenario.global_sensor == "gps":
-        g = Gps(seed * 7919 + 13, gps)
-        systems["gps"] = g
-        meas, layout, nsat = g.GetOutputPort("fix"), MeasurementLayout.gps(), g.GetOutputPort("n_sat")
-    return World(systems, plant.GetOutputPort("state"), meas, layout, nsat)
+    meas, layout, nsat, kind = None, None, None, None
+    if scenario.global_sensor != "none":
+        kind = get_global_sensor(scenario.global_sensor)
+        sensor = kind.make(scenario)
+        systems[kind.name] = sensor
+        meas, layout = sensor.GetOutputPort(kind.output), kind.layout()
+        nsat = sensor.GetOutputPort("n_sat") if kind.n_sat else None
+    return World(systems, plant.GetOutputPort("state"), meas, layout, nsat, kind and kind.name)
+
+
+@dataclass(frozen=True)
+class GlobalSensorKind:
+    """A global pose sensor the link can ask: ``make(scenario)`` -> a system with input ``true_pose`` (3) and
+    output ``output``, laid out as ``layout()`` says; ``n_sat``: it also outputs ``n_sat`` (1), and the
+    estimator then gates its requests on N_sat > trigger.n_sat_min."""
+    name: str
+    make: Callable[[Scenario], object]
+    output: str
+    layout: Callable[[], MeasurementLayout]
+    n_sat: bool = False
+
+
+#: ``global_sensor`` name -> kind ("none" is always allowed: no global sensor, local-only filter)
+GLOBAL_SENSORS: Dict[str, GlobalSensorKind] = {}
+
+
+def register_global_sensor(kind: GlobalSensorKind, replace: bool = False) -> GlobalSensorKind:
+    if kind.name == "none" or (kind.name in GLOBAL_SENSORS and not replace):
+        raise ValueError(f"global sensor {kind.name!r} is already registered")
+    GLOBAL_SENSORS[kind.name] = kind
+    return kind
+
+
+def get_global_sensor(name: str) -> GlobalSensorKind:
+    try:
+        return GLOBAL_SENSORS[name]
+    except KeyError:
+        raise ConfigError(f"global_sensor = {name!r} is not allowed; allowed values: "
+                          f"{', '.join(global_sensor_names())}") from None
+
+
+def global_sensor_names():
+    return tuple(GLOBAL_SENSORS) + ("none",)
+
+
+register_global_sensor(GlobalSensorKind(
+    "camera", lambda sc: OverheadCamera(int(sc.seed) * 7919 + 11, sensor_configs(sc)[4]), "frame",
+    MeasurementLayout.camera))
+register_global_sensor(GlobalSensorKind(
+    "gps", lambda sc: Gps(int(sc.seed) * 7919 + 13, sensor_configs(sc)[5]), "fix", MeasurementLayout.gps,
+    n_sat=True))
 
 
 def reference_path(scenario: Scenario):
