@@ -40,7 +40,7 @@ from evloc_drake.models import differential as dif
 from evloc_drake.models.params import (ACKERMANN_NXT, DIFFERENTIAL_NXT, TS, AckermannParams,
                                        DifferentialParams)
 
-from .kalman import (kf_update, sigma_points, ukf_augmented_step, ukf_augmented_update,
+from .kalman import (kf_update, pose_only_update, sigma_points, ukf_augmented_step, ukf_augmented_update,
                      ukf_step, ukf_update, valid_measurement)
 
 __all__ = [
@@ -292,21 +292,7 @@ class _Kernel:
 
 
 
-def _pose_only_correct(x, P, z, R, update_cross):
-    """Pose-block KF correction (H_p = I_3): K_p = P_p (P_p + R)^-1 via solve."""
-    Pp = P[:3, :3]
-    S = Pp + R
-    Kt = np.linalg.solve(0.5 * (S + S.T), Pp)       # K_p^T
-    xn = np.array(x, dtype=float)
-    xn[:3] = x[:3] + Kt.T @ (z - x[:3])
-    Pn = np.array(P, dtype=float)
-    Ppn = Pp - Kt.T @ Pp
-    Pn[:3, :3] = 0.5 * (Ppn + Ppn.T)
-    if update_cross and P.shape[0] > 3:
-        C = P[:3, 3:] - Kt.T @ P[:3, 3:]           # (I - K_p) P_pv
-        Pn[:3, 3:] = C
-        Pn[3:, :3] = C.T
-    return xn, Pn
+_pose_only_correct = pose_only_update   # kalman.py, shared with the C export (evloc_drake.codegen)
 
 
 # ============================================================================ full-state EKFs

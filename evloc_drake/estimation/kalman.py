@@ -28,6 +28,7 @@ __all__ = [
     "kf_predict",
     "ekf_predict",
     "kf_update",
+    "pose_only_update",
     "sigma_weights",
     "sigma_points",
     "unscented_transform",
@@ -85,12 +86,15 @@ def ekf_predict(x, P, f_x, F, Q) -> Tuple[np.ndarray, np.ndarray]:
     return np.asarray(f_x, dtype=float), 0.5 * (Pn + Pn.T)
 
 
-def kf_update(x, P, z, H, R, hx=None):
+def kf_update(x, P, z, H, R, hx=None, solve=np.linalg.solve):
     """KF/EKF correction (4.8), (4.13), (4.14).
 
     ``nu = z - H x`` (or ``z - hx`` when the predicted measurement ``hx = h(x)`` is given,
     EKF form), ``S = H P H^T + R``, ``K = P H^T S^-1`` (via solve), ``x += K nu``,
     ``P = P - K H P`` symmetrised.
+
+    ``solve(A, B)`` solves ``A X = B``; :mod:`evloc_drake.codegen` passes a symbolic one (and object
+    arrays of symbols) to trace this same correction into C.
 
     Returns ``(x, P, nu, S)``.
     """
@@ -98,10 +102,34 @@ def kf_update(x, P, z, H, R, hx=None):
     S = HP @ H.T + R
     S = 0.5 * (S + S.T)
     nu = z - (H @ x if hx is None else hx)
-    Kt = np.linalg.solve(S, HP)  # = K^T  (P, S symmetric)
+    Kt = solve(S, HP)  # = K^T  (P, S symmetric)
     xn = x + Kt.T @ nu
     Pn = P - Kt.T @ HP
     return xn, 0.5 * (Pn + Pn.T), nu, S
+
+
+def pose_only_update(x, P, z, R, update_cross: bool, solve=np.linalg.solve):
+    """Pose-block correction with H_p = I_3 (Alg 6/7/8 global stage, (5.33)-(5.35), (5.43)/(5.45)):
+    ``K_p = P_p (P_p + R)^-1`` (via solve), ``x_p += K_p (z - x_p)``, ``P_p -= K_p P_p``; the velocity
+    states and P_v are untouched. ``update_cross``: also ``P_pv <- (I - K_p) P_pv`` (the Joseph form of
+    the pose-only gain, see ``filters.CascadeReducedEKF``); else the cross blocks are copied.
+
+    ``solve`` as in :func:`kf_update` (object arrays of symbols keep their dtype).
+    """
+    dtype = object if np.asarray(P).dtype == object else float
+    Pp = P[:3, :3]
+    S = Pp + R
+    Kt = solve(0.5 * (S + S.T), Pp)       # K_p^T
+    xn = np.array(x, dtype=dtype)
+    xn[:3] = x[:3] + Kt.T @ (z - x[:3])
+    Pn = np.array(P, dtype=dtype)
+    Ppn = Pp - Kt.T @ Pp
+    Pn[:3, :3] = 0.5 * (Ppn + Ppn.T)
+    if update_cross and P.shape[0] > 3:
+        C = P[:3, 3:] - Kt.T @ P[:3, 3:]           # (I - K_p) P_pv
+        Pn[:3, 3:] = C
+        Pn[3:, :3] = C.T
+    return xn, Pn
 
 
 # ----------------------------------------------------------------------------- UKF

@@ -3,6 +3,10 @@
 State x = [x, y, theta, v, w] (3.24), input u = [a, alpha] (3.22)/(3.34). Discrete models are
 forward: X_k = f(X_{k-1}, u_{k-1}). Poses, velocities and inputs may be sequences or arrays; the
 functions return new float arrays. Scalar math uses ``math`` for speed (hot path).
+
+The functions used by the exported C filters (``global5_*``, ``half_angle_step``, ``pose_*``) take
+an optional ``math`` namespace (default: the ``math`` module): :mod:`evloc_drake.codegen` passes
+``sympy`` and symbols to trace these same equations into C, so they are written once.
 """
 from __future__ import annotations
 
@@ -40,7 +44,7 @@ def arc_step(pose, v, w, Ts):
     return np.array((p[0] + chord * math.cos(mid), p[1] + chord * math.sin(mid), th + Ts * w))
 
 
-def half_angle_step(pose, v, w, Ts):
+def half_angle_step(pose, v, w, Ts, math=math):
     """First approximation (3.11): x_k = x + Ts v cos(theta + 0.5 Ts w), ..., theta_k = theta + Ts w."""
     p = _seq(pose)
     th = p[2]
@@ -85,7 +89,7 @@ def local_linear_matrices(Ts):
     return _I2.copy(), Ts * _I2
 
 
-def global5_step(x, u, Ts):
+def global5_step(x, u, Ts, math=math):
     """Five-state global dynamic model (3.24): pose by (3.11), velocities by (3.23)."""
     s = _seq(x)
     q = _seq(u)
@@ -96,7 +100,7 @@ def global5_step(x, u, Ts):
                      v + Ts * q[0], w + Ts * q[1]))
 
 
-def global5_jacobian(x, u, Ts):
+def global5_jacobian(x, u, Ts, math=math):
     """Jacobian d f / d x of (3.24) at (x_{k-1}, u_{k-1}) (derived; the Ackermann analogue is (5.12)).
 
     With s, c = sin, cos(theta + 0.5 Ts w):
@@ -117,13 +121,13 @@ def global5_jacobian(x, u, Ts):
                      (0.0, 0.0, 0.0, 0.0, 1.0)))
 
 
-def pose_step(pose, vel, Ts):
+def pose_step(pose, vel, Ts, math=math):
     """Cascade pose model: (3.11) fed with vel = [v, w] (in the cascade, the corrected x_v,k)."""
     q = _seq(vel)
-    return half_angle_step(pose, q[0], q[1], Ts)
+    return half_angle_step(pose, q[0], q[1], Ts, math)
 
 
-def pose_jacobians(pose, vel, Ts):
+def pose_jacobians(pose, vel, Ts, math=math):
     """(A_p 3x3, A_pv 3x2) of pose_step, differential form of (5.40)/(5.42).
 
     With s, c = sin, cos(theta + 0.5 Ts w) and [v, w] = vel:
