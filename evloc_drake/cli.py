@@ -4,6 +4,7 @@
     evloc sweep FILE --param P --values V1 V2 ... [--seeds N] [--jobs N] [--scheduler ADDRESS]
     evloc hil run FILE --can INTERFACE:CHANNEL --mavlink URL
     evloc hil replay FILE --can-log LOG --mavlink-log TLOG
+    evloc export-c NAME --out DIR [--float32]
 """
 from __future__ import annotations
 
@@ -169,6 +170,22 @@ def cmd_hil(ns):
     return hil_cli.main(ns)
 
 
+def cmd_export_c(ns):
+    """``evloc export-c NAME --out DIR [--float32]``: the variant as generated C99 (evloc_drake.codegen)."""
+    from evloc_drake.validation import ConfigError
+    try:
+        from evloc_drake.codegen import export_c, kernel_for
+        kernel = kernel_for(ns.name)
+    except ImportError as e:
+        raise ConfigError(f"export-c needs sympy ({e}); install it with pip install 'evloc-drake[codegen]'") from None
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    gen = export_c(ns.name, ns.out, ns.float32, kernel)
+    for fname in gen.files:
+        print(Path(ns.out) / fname)
+    return 0
+
+
 def _count(minimum):
     """argparse type: an integer >= ``minimum``, refused with a message naming the value otherwise."""
     def parse(text):
@@ -201,6 +218,11 @@ def build_parser():
     s.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://127.0.0.1:8786")
     s.add_argument("--out", default="out", help="folder for the trade-off PNG and the sweep JSON")
     s.set_defaults(fn=cmd_sweep)
+    c = sub.add_parser("export-c", help="write a filter variant as dependency-free C99 (header + source)")
+    c.add_argument("name", help="filter variant, e.g. KF2s4m, KF2e4m, EKF5s4m")
+    c.add_argument("--out", required=True, help="folder for <name>.h and <name>.c")
+    c.add_argument("--float32", action="store_true", help="single precision (float, sinf/cosf/sqrtf/atan2f)")
+    c.set_defaults(fn=cmd_export_c)
     h = sub.add_parser("hil", help="hardware-in-the-loop bridge")
     h.add_argument("action", choices=["run", "replay"])
     h.add_argument("file", nargs="?", default=None)
