@@ -130,9 +130,22 @@ def run_c(cf, rec, u, z, glob):
 
 
 def rel(a, b):
-    """max over steps of ||a_k - b_k||_inf / ||b_k||_inf."""
+    """max over steps of ||a_k - b_k||_inf / ||b_k||_inf (0 where both are 0, inf where only b is)."""
     a, b = a.reshape(len(a), -1), b.reshape(len(b), -1)
-    return float(np.max(np.max(np.abs(a - b), axis=1) / np.max(np.abs(b), axis=1)))
+    num, den = np.max(np.abs(a - b), axis=1), np.max(np.abs(b), axis=1)
+    return float(np.max(np.where(num == 0.0, 0.0, num / np.where(den == 0.0, 1e-300, den))))
+
+
+def block_errors(c, py):
+    """Relative errors (rel) of the pose, the velocities, R_A and each covariance block on its own, so
+    a small block (P_p ~ 1e-5 beside P_v ~ 1e-2) is not hidden by a large one."""
+    P, Q = c["P"], py["P"]
+    err = dict(pose=rel(c["x"][:, :3], py["x"][:, :3]), vel=rel(c["x"][:, 3:], py["x"][:, 3:]),
+               P_p=rel(P[:, :3, :3], Q[:, :3, :3]), P_v=rel(P[:, 3:, 3:], Q[:, 3:, 3:]),
+               R_A=rel(c["ra"], py["ra"]))
+    if np.any(Q[:, :3, 3:] != 0.0):
+        err["P_pv"] = rel(P[:, :3, 3:], Q[:, :3, 3:])
+    return err
 
 
 @functools.lru_cache(maxsize=None)
@@ -185,11 +198,12 @@ def test_replay_reproduces_the_diagram():
 def test_c_matches_numpy_kernel_on_recorded_diagram(name, single, tmp_root):
     rec = recording(name)
     py, c, ev_py = compare(name, single, tmp_root, rec)
-    tol = TOL[single]
-    ex, eP, era = rel(c["x"], py["x"]), rel(c["P"], py["P"]), rel(c["ra"][:, None], py["ra"][:, None])
+    err = block_errors(c, py)
     print(f"{name} {'float32' if single else 'float64'}: {STEPS} steps, {len(rec['glob'])} corrections, "
-          f"{int(ev_py.sum())} event steps; max rel err x {ex:.2e} P {eP:.2e} R_A {era:.2e}")
-    assert ex <= tol and eP <= tol and era <= tol, (ex, eP, era)
+          f"{int(ev_py.sum())} event steps; max rel err " + " ".join(f"{k} {v:.1e}" for k, v in err.items()))
+    assert max(err.values()) <= TOL[single], err
+    if name == "EKF5s4m":
+        assert "P_pv" in err                                     # the cross covariance is carried
     np.testing.assert_array_equal(c["ev"], ev_py)                # identical event steps
     assert ev_py.any() and not ev_py.all()
     np.testing.assert_array_equal(c["flags"], py["flags"])       # same rejected z_v / u steps
@@ -217,7 +231,8 @@ def test_an_injected_sign_flip_is_caught(tmp_root):
     u, z, glob = inputs_with_faults(rec)
     py = run_python(kernel_for(name), rec, u, z, glob)
     c = run_c(cf, rec, u, z, glob)
-    assert rel(c["P"], py["P"]) > 1e-3
+    err = block_errors(c, py)
+    assert err["P_p"] > 1e-3 and err["pose"] > 1e-6, err
 
 
 @needs_cc
