@@ -223,7 +223,7 @@ def test_an_injected_sign_flip_is_caught(tmp_root):
     c_file = src / f"{gen.prefix[6:]}.c"
     text = c_file.read_text()
     # P(0,0) after the z_v-corrected step: P_p(0,0) + (A_pv P_v A_pv^T)(0,0) + ..., flip the '+' of the 2nd term
-    m = re.search(r"(s->P\[0\] = 1\.0\*P0_0) \+ ", text)
+    m = re.search(r"(s->P\[0\] = P0_0) \+ ", text)
     assert m
     c_file.write_text(text[:m.end(1)] + " - " + text[m.end():])
     cf = CFilter(compile_c([c_file], src / "lib.so"), gen)
@@ -277,3 +277,16 @@ def test_cli_export_c(tmp_path, capsys):
         assert main(["export-c", bad, "--out", str(tmp_path)]) == 2
         err = capsys.readouterr().err.strip()
         assert err.count("\n") == 0 and "export-c covers: KF2s4m" in err
+
+
+@needs_cc
+@pytest.mark.parametrize("name", ["CEKF5s4m", "EKF5s7m"])
+def test_other_covered_kernels_match_on_the_differential_recording(name, tmp_root):
+    """CascadeEKF (Alg 5/9) and InputAssignedEKF read sequentially (Alg 3): same model and ports as
+    EKF5s4m, so its recorded inputs drive them too (float64)."""
+    rec = recording("EKF5s4m")
+    py, c, ev_py = compare(name, False, tmp_root, rec)
+    err = block_errors(c, py)
+    assert max(err.values()) <= TOL[False], err
+    np.testing.assert_array_equal(c["ev"], ev_py)
+    np.testing.assert_array_equal(c["flags"], py["flags"])

@@ -106,14 +106,22 @@ def _count(exprs) -> Dict[str, int]:
     return {"flops": flops, "libm": calls}
 
 
+def _tidy(e):
+    """``1.0*a`` (from symmetrising ``0.5*(a + a)``) printed as ``a``: the same number, less to read."""
+    return sp.sympify(e).xreplace({sp.Float(1.0): sp.Integer(1), sp.Float(-1.0): sp.Integer(-1)})
+
+
 def _block(trace, pr: _Printer, real: str, indent: str, counter) -> Tuple[List[str], Dict[str, int]]:
     """C statements of one trace: loads of the inputs it uses, CSE'd temporaries, stores."""
     assigns: List[Tuple[sp.Symbol, sp.Expr]] = []
     for stage in trace.stages:
         syms, exprs = zip(*stage)
-        repl, red = sp.cse(list(exprs), symbols=counter)
+        repl, red = sp.cse([_tidy(e) for e in exprs], symbols=counter)
         assigns += list(repl) + list(zip(syms, red))
-    repl, outs = sp.cse([e for _, e in trace.outputs], symbols=counter)
+    # an output equal to the input it is stored over (the velocity after a pose-only correction) is not stored
+    outputs = [(t, _tidy(e)) for t, e in trace.outputs
+               if not (e.is_Symbol and trace.inputs.get(e.name) == t)]
+    repl, outs = sp.cse([e for _, e in outputs], symbols=counter)
     assigns += list(repl)
     # keep what the outputs need (unused temporaries would warn under -Wall -Werror)
     need = set()
@@ -127,7 +135,7 @@ def _block(trace, pr: _Printer, real: str, indent: str, counter) -> Tuple[List[s
     kept.reverse()
     lines = [f"{indent}const {real} {name} = {lv};" for name, lv in trace.inputs.items() if sp.Symbol(name) in need]
     lines += [f"{indent}const {real} {s} = {pr.doprint(e)};" for s, e in kept]
-    for (target, _), e in zip(trace.outputs, outs):
+    for (target, _), e in zip(outputs, outs):
         lines.append(f"{indent}return {pr.doprint(e)};" if target == "ra" else f"{indent}{target} = {pr.doprint(e)};")
     return lines, _count([e for _, e in kept] + list(outs))
 
