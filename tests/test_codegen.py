@@ -20,7 +20,7 @@ sp = pytest.importorskip("sympy", reason="the C export needs sympy (pip install 
 
 from evloc_drake.codegen import SUPPORTED, export_c, kernel_for  # noqa: E402
 from evloc_drake.codegen.cgen import LIBM_FUNCTIONS  # noqa: E402
-from evloc_drake.codegen.harness import STRICT_FLAGS, CFilter, compile_c, find_cc  # noqa: E402
+from evloc_drake.codegen.harness import CFilter, compile_c, find_cc  # noqa: E402
 from evloc_drake.estimation import events  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -23,7 +23,6 @@ time only; the C needs nothing.
 """
 from __future__ import annotations
 
-from typing import Optional
 
 __all__ = ["SUPPORTED", "export_c", "generate_c", "kernel_for"]
 

@@ -14,7 +14,7 @@ import numpy as np
 import sympy as sp
 from sympy.codegen.ast import float32 as _f32, float64 as _f64, real as _real
 from sympy.printing.c import C99CodePrinter
-from sympy.printing.precedence import PRECEDENCE, precedence
+from sympy.printing.precedence import PRECEDENCE
 
 from .symbolic import kernel_kind, state_layout, trace_kernel
 
@@ -147,7 +147,7 @@ def _array(pr, values):
 def generate_c(kernel, name: str, float32: bool = False) -> GeneratedC:
     """Header and source for ``kernel`` (a CascadeModelsKF, CascadeReducedEKF or CascadeEKF on a model
     whose functions take a math namespace); ``name`` names the files and the C prefix."""
-    kind = kernel_kind(kernel)
+    kernel_kind(kernel)                 # raises ValueError for a kernel the export does not cover
     ident = re.sub(r"[^0-9a-zA-Z]", "_", name).lower()
     prefix = f"evloc_{ident}"
     P_ = prefix.upper()

@@ -27,7 +27,7 @@ common subexpressions of each stage.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Sequence, Tuple
 
 import numpy as np
 import sympy as sp
@@ -96,8 +96,9 @@ class Emitter:
 
     def solve(self, A, B):
         """Symbolic ``solve(A, B)`` (``A X = B``) for the kalman functions: LU on named entries, the
-        solution bound to temporaries. A is symmetric positive definite here (S = H P H^T + R), so LU
-        without pivoting is what LAPACK's pivoted LU does in practice."""
+        solution bound to temporaries. A is symmetric positive definite here (S = H P H^T + R), for
+        which LU without pivoting is stable; its rounding differs from LAPACK's pivoted LU (the numpy
+        kernel's) in the last bits, which the 1e-12 check allows."""
         A = self.bind(A, "s")
         B = self.bind(B, "b")
         X = sp.Matrix(A).LUsolve(sp.Matrix(B))
