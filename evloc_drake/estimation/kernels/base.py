@@ -9,7 +9,7 @@ import numpy as np
 from evloc_drake.layouts import Layout
 from evloc_drake.models.params import TS
 
-from ..kalman import kf_update, valid_measurement
+from ..kalman import kf_update, pose_only_update, valid_measurement
 from .model import make_model
 
 POSE_FIELDS = ("x", "y", "theta")
@@ -134,22 +134,7 @@ class KernelBase:
 
 
 
-def pose_only_correct(x, P, z, R, update_cross):
-    """Pose-block KF correction (H_p = I_3): K_p = P_p (P_p + R)^-1 via solve."""
-    Pp = P[:3, :3]
-    S = Pp + R
-    Kt = np.linalg.solve(0.5 * (S + S.T), Pp)       # K_p^T
-    xn = np.array(x, dtype=float)
-    xn[:3] = x[:3] + Kt.T @ (z - x[:3])
-    Pn = np.array(P, dtype=float)
-    Ppn = Pp - Kt.T @ Pp
-    Pn[:3, :3] = 0.5 * (Ppn + Ppn.T)
-    if update_cross and P.shape[0] > 3:
-        C = P[:3, 3:] - Kt.T @ P[:3, 3:]           # (I - K_p) P_pv
-        Pn[:3, 3:] = C
-        Pn[3:, :3] = C.T
-    return xn, Pn
-
+pose_only_correct = pose_only_update   # kalman.py, shared with the C export (evloc_drake.codegen)
 
 
 class PoseOnlyGlobal(KernelBase):
