@@ -22,6 +22,7 @@ from evloc_drake.codegen import SUPPORTED, export_c, kernel_for  # noqa: E402
 from evloc_drake.codegen.cgen import LIBM_FUNCTIONS  # noqa: E402
 from evloc_drake.codegen.harness import CFilter, compile_c, find_cc  # noqa: E402
 from evloc_drake.estimation import events  # noqa: E402
+from evloc_drake.estimation.kalman import valid_measurement  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 STEPS = 10_000
@@ -105,10 +106,12 @@ def run_python(kernel, rec, u, z, glob):
     out = dict(x=[], P=[], ra=[], flags=[], glob=[])
     for k in range(STEPS):
         x, P = kernel.local_step(x, P, u[k], z[k])
-        out["flags"].append(int(kernel.last_input_rejected) | 2 * int(kernel.last_local_rejected))
+        # the kernels are stateless: a rejection is what the diagram counts (systems/filters.py)
+        out["flags"].append(int(not valid_measurement(u[k], kernel.u_dim))
+                            | 2 * int(not valid_measurement(z[k], kernel.zv_dim)))
         if k in glob:
             x, P = kernel.global_correct(x, P, glob[k][0], np.diag(glob[k][1]))
-            out["glob"].append(int(kernel.last_global_rejected))
+            out["glob"].append(int(not (valid_measurement(glob[k][0], 3) and np.all(np.isfinite(glob[k][1])))))
         out["x"].append(x)
         out["P"].append(P)
         out["ra"].append(events.area_ratio(P[:2, :2], rec["area"]))

@@ -39,7 +39,7 @@ def kernel_for(name: str, params=None):
         raise ValueError(f"{'no C export for' if known else 'unknown filter variant'} {name!r}; "
                          f"export-c covers: {', '.join(SUPPORTED)}")
     if params is None:
-        params = P.ACKERMANN_NXT if VARIANTS[name][1].startswith("ackermann") else P.DIFFERENTIAL_NXT
+        params = P.ACKERMANN_NXT if VARIANTS[name].robots == ("ackermann",) else P.DIFFERENTIAL_NXT
     return make_filter(name, params)
 
 
