@@ -8,8 +8,8 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
 
 from evloc_drake.systems import triggers
-from evloc_drake.systems.link import MEASUREMENT_SIZE, REPLY_BYTES, REQUEST_BYTES, GlobalSensorLink, LinkTiming
-from evloc_drake.systems.ports import LINK_STATS, REPLY
+from evloc_drake.systems.link import REPLY_BYTES, REQUEST_BYTES, GlobalSensorLink, LinkTiming
+from evloc_drake.systems.ports import LINK_STATS, MEASUREMENT, REPLY
 
 
 def _eval(system, inputs, t=0.0, port="request"):
@@ -75,7 +75,7 @@ def test_abrupt_motion_holdoff_like_fig_9_8():
 def _link_diagram(timing, request_value=1.0, meas=None, T_end=3.0, seed=3):
     b = DiagramBuilder()
     link = b.AddSystem(GlobalSensorLink(timing, seed=seed))
-    m = np.zeros(MEASUREMENT_SIZE) if meas is None else np.asarray(meas, float)
+    m = MEASUREMENT.zeros() if meas is None else np.asarray(meas, float)
     if meas is None:
         m[:4] = [1.0, 2.0, 0.3, 1.0]
         m[5] = 0.05
@@ -118,7 +118,7 @@ def test_link_loss_times_out_and_counts():
 
 
 def test_link_invalid_measurement_is_flagged():
-    m = np.zeros(MEASUREMENT_SIZE)
+    m = MEASUREMENT.zeros()
     m[:4] = [np.nan, 0.0, 0.0, 1.0]
     timing = LinkTiming(latency=0.01, jitter=0.0, bitrate=1e12)
     reply, stats = _link_diagram(timing, meas=m, T_end=0.5)

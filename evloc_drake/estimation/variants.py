@@ -16,12 +16,13 @@ from functools import partial
 from typing import Callable, Dict, Optional, Tuple
 
 from evloc_drake.models.params import TS
+from evloc_drake.registry import Registry
 
 from .kernels import (AckermannOdometry, CascadeEKF, CascadeModelsEKF, CascadeModelsKF, CascadeReducedEKF,
                       EncoderKF, EncoderOdometry, FilterKernel, FullEKF, FullUKF, InputAssignedEKF,
                       InputAssignedUKF)
 
-__all__ = ["VariantSpec", "VARIANTS", "register_variant", "get_variant", "variant_names", "make_filter",
+__all__ = ["VariantSpec", "VARIANTS", "register_variant", "unregister_variant", "get_variant", "variant_names", "make_filter",
            "ROBOT_KINDS", "SENSOR_MODELS"]
 
 ROBOT_KINDS = ("differential", "ackermann")
@@ -68,28 +69,22 @@ class VariantSpec:
 
 
 #: name -> spec, in registration order (the order of tables and ``evloc`` help)
-VARIANTS: Dict[str, VariantSpec] = {}
+VARIANTS: Dict[str, VariantSpec] = Registry("filter.name")
 
 
 def register_variant(spec: VariantSpec, replace: bool = False) -> VariantSpec:
     """Add ``spec`` to :data:`VARIANTS` (ValueError if the name is taken, unless ``replace``)."""
-    if spec.name in VARIANTS and not replace:
-        raise ValueError(f"filter variant {spec.name!r} is already registered")
-    VARIANTS[spec.name] = spec
-    return spec
+    return VARIANTS.register(spec.name, spec, replace)
 
 
 def unregister_variant(name: str) -> None:
     """Remove a registered variant (tests that register a toy filter clean up with this)."""
-    VARIANTS.pop(name, None)
+    VARIANTS.unregister(name)
 
 
 def get_variant(name: str) -> VariantSpec:
-    """The spec of ``name``; ValueError listing the allowed names for an unknown one."""
-    try:
-        return VARIANTS[name]
-    except KeyError:
-        raise ValueError(f"unknown filter variant {name!r}; allowed: {', '.join(VARIANTS)}") from None
+    """The spec of ``name``; ConfigError (a ValueError) listing the allowed names for an unknown one."""
+    return VARIANTS.lookup(name)
 
 
 def variant_names():

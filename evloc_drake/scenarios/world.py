@@ -18,7 +18,7 @@ from evloc_drake.systems.link import MeasurementLayout
 from evloc_drake.systems.navigation import WaypointNavigator
 from evloc_drake.systems.plants import AckermannPlant, DifferentialPlant
 from evloc_drake.systems.sensors import Gps, NxtSensorSuite, OverheadCamera
-from evloc_drake.validation import ConfigError
+from evloc_drake.registry import Registry
 
 ESTIMATE_LAG = 2
 
@@ -118,22 +118,17 @@ class GlobalSensorKind:
 
 
 #: ``global_sensor`` name -> kind ("none" is always allowed: no global sensor, local-only filter)
-GLOBAL_SENSORS: Dict[str, GlobalSensorKind] = {}
+GLOBAL_SENSORS: Dict[str, GlobalSensorKind] = Registry("global_sensor")
 
 
 def register_global_sensor(kind: GlobalSensorKind, replace: bool = False) -> GlobalSensorKind:
-    if kind.name == "none" or (kind.name in GLOBAL_SENSORS and not replace):
-        raise ValueError(f"global sensor {kind.name!r} is already registered")
-    GLOBAL_SENSORS[kind.name] = kind
-    return kind
+    if kind.name == "none":
+        raise ValueError("global_sensor 'none' is reserved (no global sensor)")
+    return GLOBAL_SENSORS.register(kind.name, kind, replace)
 
 
 def get_global_sensor(name: str) -> GlobalSensorKind:
-    try:
-        return GLOBAL_SENSORS[name]
-    except KeyError:
-        raise ConfigError(f"global_sensor = {name!r} is not allowed; allowed values: "
-                          f"{', '.join(global_sensor_names())}") from None
+    return GLOBAL_SENSORS.lookup(name)
 
 
 def global_sensor_names():

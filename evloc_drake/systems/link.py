@@ -120,7 +120,7 @@ assert len(_STATS_FROM_STATE) == LINK_STATS.size
 class GlobalSensorLink(LeafSystem):
     """Request/reply link with delay, jitter, loss and payload-dependent time.
 
-    Inputs: ``request`` (1), ``measurement`` (:data:`MEASUREMENT_SIZE`, sampled lazily when a request
+    Inputs: ``request`` (1), ``measurement`` (``layout.size``, sampled lazily when a request
     reaches the server), ``pose_velocity`` (5: the robot's x, y, theta, vx_W, vy_W at request time).
     Outputs: ``global_reply`` (:data:`~.ports.REPLY`), ``link_stats`` (:data:`~.ports.LINK_STATS`:
     requests, lost, delivered, bytes, invalid replies, outstanding).
@@ -139,7 +139,7 @@ class GlobalSensorLink(LeafSystem):
         self._i_pending = int(self.DeclareDiscreteState(REPLY.size))      # reply in flight
         self._i_delivered = int(self.DeclareDiscreteState(REPLY.size))    # last delivered reply
         self.DeclarePeriodicDiscreteUpdateEvent(self.Ts, 0.0, self._update)
-        self.DeclareVectorOutputPort("global_reply", REPLY_SIZE, self._calc_reply,
+        self.DeclareVectorOutputPort("global_reply", REPLY.size, self._calc_reply,
                                      prerequisites_of_calc={self.time_ticket(), self.xd_ticket()})
         self.DeclareVectorOutputPort("link_stats", LINK_STATS.size, self._calc_stats,
                                      prerequisites_of_calc={self.xd_ticket()})

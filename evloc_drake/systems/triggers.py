@@ -22,7 +22,7 @@ import numpy as np
 from pydrake.systems.framework import LeafSystem
 
 from evloc_drake.estimation import events
-from evloc_drake.validation import ConfigError
+from evloc_drake.registry import Registry
 
 __all__ = ["RequestGates", "EllipseEvent", "TraceEvent", "PeriodicEvent", "NoEvent", "TriggerUnion",
            "TriggerKind", "TRIGGERS", "register_trigger", "get_trigger", "make_trigger", "trigger_config",
@@ -84,7 +84,7 @@ class TriggerKind:
     local_only: bool = False
 
 
-TRIGGERS: Dict[str, TriggerKind] = {}
+TRIGGERS: Dict[str, TriggerKind] = Registry("trigger.kind")
 
 
 def register_trigger(kind: TriggerKind, replace: bool = False) -> TriggerKind:
@@ -93,21 +93,15 @@ def register_trigger(kind: TriggerKind, replace: bool = False) -> TriggerKind:
         raise ValueError(f"trigger {kind.kind!r}: config must be a RequestGates dataclass")
     if kind.config().kind != kind.kind:
         raise ValueError(f"trigger {kind.kind!r}: {kind.config.__name__}.kind defaults to {kind.config().kind!r}")
-    if kind.kind in TRIGGERS and not replace:
-        raise ValueError(f"trigger kind {kind.kind!r} is already registered")
-    TRIGGERS[kind.kind] = kind
-    return kind
+    return TRIGGERS.register(kind.kind, kind, replace)
 
 
 def unregister_trigger(kind: str) -> None:
-    TRIGGERS.pop(kind, None)
+    TRIGGERS.unregister(kind)
 
 
 def get_trigger(kind: str) -> TriggerKind:
-    try:
-        return TRIGGERS[kind]
-    except KeyError:
-        raise ConfigError(f"trigger.kind = {kind!r} is not allowed; allowed values: {', '.join(TRIGGERS)}") from None
+    return TRIGGERS.lookup(kind)
 
 
 def trigger_config(kind: str, base: Optional[RequestGates] = None, **values) -> RequestGates:

@@ -151,10 +151,16 @@ def pose_only_correct(x, P, z, R, update_cross):
     return xn, Pn
 
 
-
 class PoseOnlyGlobal(KernelBase):
     """Global stage on the pose alone, ``K_p = P_p (P_p + R_p)^-1`` with H_p = I (5.43)/(5.45):
-    the models-in-cascade filters and the baselines keep no pose-velocity cross-covariance."""
+    the models-in-cascade filters and the baselines keep no pose-velocity cross-covariance (zeroed in the
+    initial P too)."""
+
+    def initial_state(self, x0=None, P0=None):
+        x, P = super().initial_state(x0, P0)
+        P[:3, 3:] = 0.0
+        P[3:, :3] = 0.0
+        return x, P
 
     def global_correct(self, x, P, z_p, R_p=None):
         z, R = self._check_zp(x, z_p, R_p)

@@ -36,12 +36,6 @@ class CascadeModelsEKF(PoseOnlyGlobal):
         self.Q_v = self.Q[3:, 3:].copy()
         self.H_v = self.model.H_v
 
-    def initial_state(self, x0=None, P0=None):
-        x, P = super().initial_state(x0, P0)
-        P[:3, 3:] = 0.0
-        P[3:, :3] = 0.0
-        return x, P
-
     def local_step(self, x, P, u, z_v):
         u = self._check_u(u)
         m = self.model
@@ -104,12 +98,6 @@ class CascadeModelsKF(PoseOnlyGlobal):
         self.Q_p = self.Q[:3, :3].copy()
         self._m = self.zv_dim
         self._Hrows = H_v.tolist()
-
-    def initial_state(self, x0=None, P0=None):
-        x, P = super().initial_state(x0, P0)
-        P[:3, 3:] = 0.0
-        P[3:, :3] = 0.0
-        return x, P
 
     def local_step(self, x, P, u, z_v):
         Ts = self.Ts
