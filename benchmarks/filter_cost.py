@@ -17,7 +17,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource
 
 from evloc_drake.estimation.variants import VARIANTS, make_filter
-from evloc_drake.models import params as P
+from evloc_drake.models import params as robot_models
 from evloc_drake.systems.filters import LocalizationFilter
 from evloc_drake.systems.link import REPLY_SIZE
 
@@ -32,7 +32,7 @@ def inputs(kernel, rng):
 
 
 def kernel_cost(name, steps):
-    params = P.ACKERMANN_NXT if VARIANTS[name].robots == ("ackermann",) else P.DIFFERENTIAL_NXT
+    params = robot_models.ACKERMANN_NXT if VARIANTS[name].robots == ("ackermann",) else robot_models.DIFFERENTIAL_NXT
     k = make_filter(name, params)
     rng = np.random.default_rng(0)
     u, z = inputs(k, rng)
@@ -50,7 +50,7 @@ def kernel_cost(name, steps):
 
 
 def diagram_cost(name, steps):
-    params = P.ACKERMANN_NXT if VARIANTS[name].robots == ("ackermann",) else P.DIFFERENTIAL_NXT
+    params = robot_models.ACKERMANN_NXT if VARIANTS[name].robots == ("ackermann",) else robot_models.DIFFERENTIAL_NXT
     k = make_filter(name, params)
     rng = np.random.default_rng(0)
     u, z = inputs(k, rng)

@@ -26,7 +26,7 @@ __all__ = ["LocalizationFilter", "FILTER_STATS", "CORRECTIONS", "DELAY_COMPENSAT
 CORRECTIONS = ("kalman", "simplified", "none")
 DELAY_COMPENSATIONS = ("thesis", "timestamped", "none")
 
-_ST = FILTER_STATS
+_STATS = FILTER_STATS
 _Z_P = REPLY.span("x", "theta")
 _R_DIAG = REPLY.span("R_xx", "R_tt")
 _V_E = REPLY.span("vx_e", "vy_e")
@@ -94,16 +94,16 @@ class LocalizationFilter(LeafSystem):
         x = context.get_discrete_state(self._i_x).get_value()
         P = context.get_discrete_state(self._i_P).get_value().reshape(n, n)
         st = context.get_discrete_state(self._i_stats).get_value().copy()
-        st[_ST.local_steps] += 1.0
+        st[_STATS.local_steps] += 1.0
 
         z_v = self._zv.Eval(context)
         if not _finite(z_v):
-            st[_ST.rejected_z_v] += 1.0
+            st[_STATS.rejected_z_v] += 1.0
             z_v = np.full(self.zv_dim, np.nan)      # the kernel predicts only
         if self._u is not None:
             u = self._u.Eval(context)
             if not _finite(u):
-                st[_ST.rejected_u] += 1.0
+                st[_STATS.rejected_u] += 1.0
                 u = self._zero_u                      # constant-velocity prediction
         else:
             u = self._zero_u
@@ -111,15 +111,15 @@ class LocalizationFilter(LeafSystem):
 
         reply = self._reply.Eval(context)
         seq = reply[REPLY.seq]
-        if seq > st[_ST.last_seq] + 0.5:
-            st[_ST.last_seq] = seq
+        if seq > st[_STATS.last_seq] + 0.5:
+            st[_STATS.last_seq] = seq
             if self.correction != "none":
                 applied = self._global(x, P, reply, context.get_time())
                 if applied is None:
-                    st[_ST.rejected_global] += 1.0
+                    st[_STATS.rejected_global] += 1.0
                 else:
                     x, P = applied
-                    st[_ST.global_corrections] += 1.0
+                    st[_STATS.global_corrections] += 1.0
 
         xd.get_mutable_vector(self._i_x).SetFromVector(x)
         xd.get_mutable_vector(self._i_P).SetFromVector(P.reshape(-1))

@@ -111,9 +111,9 @@ def _uniform_from_normal(n: float) -> float:
 #: the link's bookkeeping state: the request in flight and the counters behind ``link_stats``
 LINK_STATE = Layout("LinkState", ("pending", "t_request", "t_arrival", "lost", "requests", "lost_count",
                                   "delivered", "bytes", "invalid"))
-_S = LINK_STATE
+_STATE = LINK_STATE
 #: ``link_stats`` slot <- state slot
-_STATS_FROM_STATE = [getattr(_S, f) for f in ("requests", "lost_count", "delivered", "bytes", "invalid", "pending")]
+_STATS_FROM_STATE = [getattr(_STATE, f) for f in ("requests", "lost_count", "delivered", "bytes", "invalid", "pending")]
 assert len(_STATS_FROM_STATE) == LINK_STATS.size
 
 
@@ -146,7 +146,7 @@ class GlobalSensorLink(LeafSystem):
 
     @staticmethod
     def _arrived(s, t):
-        return s[_S.pending] > 0.5 and s[_S.lost] < 0.5 and t >= s[_S.t_arrival] - 1e-9
+        return s[_STATE.pending] > 0.5 and s[_STATE.lost] < 0.5 and t >= s[_STATE.t_arrival] - 1e-9
 
     def _arriving_reply(self, context):
         """The reply in flight, numbered one past the last delivered one."""
@@ -172,21 +172,21 @@ class GlobalSensorLink(LeafSystem):
         if delivered:
             reply = self._arriving_reply(context)
             xd.get_mutable_vector(self._i_delivered).SetFromVector(reply)
-            s[_S.pending] = 0.0
-            s[_S.delivered] += 1.0
-            s[_S.bytes] += REPLY_BYTES
+            s[_STATE.pending] = 0.0
+            s[_STATE.delivered] += 1.0
+            s[_STATE.bytes] += REPLY_BYTES
             if reply[REPLY.valid] < 0.5:
-                s[_S.invalid] += 1.0
-        elif s[_S.pending] > 0.5 and s[_S.lost] > 0.5 and t >= s[_S.t_request] + self.timing.timeout - 1e-9:
-            s[_S.pending] = 0.0
-            s[_S.lost_count] += 1.0
+                s[_STATE.invalid] += 1.0
+        elif s[_STATE.pending] > 0.5 and s[_STATE.lost] > 0.5 and t >= s[_STATE.t_request] + self.timing.timeout - 1e-9:
+            s[_STATE.pending] = 0.0
+            s[_STATE.lost_count] += 1.0
         # the robot applies a reply before it judges the event again: no new request in the same tick
-        if not delivered and s[_S.pending] < 0.5 and self._req.Eval(context)[0] > 0.5:
+        if not delivered and s[_STATE.pending] < 0.5 and self._req.Eval(context)[0] > 0.5:
             self._start_request(context, xd, s, t)
         xd.get_mutable_vector(self._i_state).SetFromVector(s)
 
     def _start_request(self, context, xd, s, t):
-        k = int(s[_S.requests])
+        k = int(s[_STATE.requests])
         n = self._noise.normal(k)
         d_up = self.timing.one_way(REQUEST_BYTES, n[0])
         d_down = self.timing.one_way(REPLY_BYTES, n[1])
@@ -211,9 +211,9 @@ class GlobalSensorLink(LeafSystem):
         reply[REPLY.t_capture] = m[L.t_capture] if L.t_capture is not None else t
         reply[REPLY.valid] = 1.0 if (valid and np.all(np.isfinite(pose))) else 0.0
         xd.get_mutable_vector(self._i_pending).SetFromVector(reply)
-        s[_S.pending] = 1.0
-        s[_S.t_request] = t
-        s[_S.t_arrival] = t + d_up + d_down
-        s[_S.lost] = 1.0 if lost else 0.0
-        s[_S.requests] += 1.0
-        s[_S.bytes] += REQUEST_BYTES
+        s[_STATE.pending] = 1.0
+        s[_STATE.t_request] = t
+        s[_STATE.t_arrival] = t + d_up + d_down
+        s[_STATE.lost] = 1.0 if lost else 0.0
+        s[_STATE.requests] += 1.0
+        s[_STATE.bytes] += REQUEST_BYTES

@@ -45,7 +45,7 @@ _DEG = math.pi / 180.0
 #: sample was taken, and the front encoder count at start (Ackermann steering zero)
 SUITE_INTERNAL = Layout("SuiteInternal", ("count0", "count1", "compass_prev_deg", "theta_comp", "gyro_bias",
                                           "initialised", "front_count0"))
-_IN = SUITE_INTERNAL
+_INTERNAL = SUITE_INTERNAL
 assert CAMERA_FRAME.size == CAMERA_FRAME_SIZE and GPS_FIX.size == GPS_FIX_SIZE   # models.sensors' vectors
 
 
@@ -131,15 +131,15 @@ class NxtSensorSuite(LeafSystem):
         n = self._noise.normal(k).tolist()
         it = context.get_discrete_state(self._i_internal).get_value().tolist()
         g = self.gyro
-        bias = it[_IN.gyro_bias] + g.bias_rw * self._sqrtTs * n[1] if g.bias_rw else it[_IN.gyro_bias]
+        bias = it[_INTERNAL.gyro_bias] + g.bias_rw * self._sqrtTs * n[1] if g.bias_rw else it[_INTERNAL.gyro_bias]
         w_gyr = (1.0 + g.scale_error) * w + bias + g.sigma * n[0]
         reading = compass_reading(th, n[2], self.compass)
-        if it[_IN.initialised] == 0.0:
+        if it[_INTERNAL.initialised] == 0.0:
             d_deg = 0.0
         else:
-            d_deg = compass_delta(it[_IN.compass_prev_deg], reading)
+            d_deg = compass_delta(it[_INTERNAL.compass_prev_deg], reading)
         w_comp = self._comp_sign * d_deg * _DEG / self.Ts
-        theta_comp = it[_IN.theta_comp] + self._comp_sign * d_deg * _DEG
+        theta_comp = it[_INTERNAL.theta_comp] + self._comp_sign * d_deg * _DEG
         return n, it, bias, w_gyr, reading, w_comp, theta_comp
 
     def _update_diff(self, context, ds):
@@ -149,10 +149,10 @@ class NxtSensorSuite(LeafSystem):
         n, it, bias, w_gyr, reading, w_comp, theta_comp = self._common(context, th, w)
         cL = encoder_counts(angL, self._cpr)
         cR = encoder_counts(angR, self._cpr)
-        if it[_IN.initialised] == 0.0:
+        if it[_INTERNAL.initialised] == 0.0:
             dL = dR = 0.0
         else:
-            dL, dR = cL - it[_IN.count0], cR - it[_IN.count1]
+            dL, dR = cL - it[_INTERNAL.count0], cR - it[_INTERNAL.count1]
         kv = self._kc * self._r / self.Ts
         vL, vR = dL * kv, dR * kv
         acc = self.accel
@@ -172,12 +172,12 @@ class NxtSensorSuite(LeafSystem):
         n, it, bias, w_gyr, reading, w_comp, theta_comp = self._common(context, th, w)
         cr = encoder_counts(angr, self._cpr)
         cf = encoder_counts(angf, self._cpr)
-        if it[_IN.initialised] == 0.0:
+        if it[_INTERNAL.initialised] == 0.0:
             dr = df = 0.0
             cf0 = cf
         else:
-            dr, df = cr - it[_IN.count0], cf - it[_IN.count1]
-            cf0 = it[_IN.front_count0]
+            dr, df = cr - it[_INTERNAL.count0], cf - it[_INTERNAL.count1]
+            cf0 = it[_INTERNAL.front_count0]
         vx = dr * self._kc * self._r / self.Ts
         phi = self._g * (cf - cf0) * self._kc
         wfe = df * self._kc / self.Ts
