@@ -24,6 +24,7 @@ from evloc_drake.models.sensors import CameraConfig, EncoderConfig  # noqa: E402
 from evloc_drake.systems.filters import LocalizationFilter  # noqa: E402
 from evloc_drake.systems.link import GlobalSensorLink, LinkTiming, MeasurementLayout  # noqa: E402
 from evloc_drake.systems.navigation import WaypointNavigator  # noqa: E402
+from evloc_drake.systems.ports import FILTER_STATS  # noqa: E402
 from evloc_drake.systems.plants import DifferentialPlant  # noqa: E402
 from evloc_drake.systems.sensors import NxtSensorSuite, OverheadCamera  # noqa: E402
 from evloc_drake.systems.triggers import AbruptMotionInhibit, EllipseAreaTrigger  # noqa: E402
@@ -84,7 +85,7 @@ def main(argv=None):
     p_est = est.FindLog(ctx).data().T
     stats = filt.GetOutputPort("stats").Eval(filt.GetMyContextFromRoot(ctx))
     err = np.hypot(*(p_est[2:, :2] - p_true[:-2, :2]).T)     # two-tick pipeline lag, see scenarios/world.py
-    print(f"{ns.duration:g} s: {int(stats[4])} global corrections, RMSE {np.sqrt(np.mean(err ** 2)):.4f} m")
+    print(f"{ns.duration:g} s: {int(stats[FILTER_STATS.global_corrections])} global corrections, RMSE {np.sqrt(np.mean(err ** 2)):.4f} m")
 
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4.5))
     a1.plot(p_true[:, 0], p_true[:, 1], "0.3", lw=0.8, label="true")
