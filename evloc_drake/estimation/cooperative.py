@@ -216,6 +216,35 @@ def ci_correct(x, P, z, H3, R, idx=POSE, wrap_theta=True, iters=24):
     return x, P, OK, w
 
 
+def kalman_fusion(x, P, z, H3, R, idx=POSE, wrap_theta=True):
+    """Relative-stage fusion kernel ``"kf"``: Kalman correction of the pose block only (cascade-reduced,
+    Alg. 6/10 and Alg. 14, L12338-12341).  Returns ``(x, P, status, nis)``."""
+    return pose_correct(x, P, z, H3, R, idx, wrap_theta=wrap_theta, block_only=True)
+
+
+def ci_fusion(x, P, z, H3, R, idx=POSE, wrap_theta=True):
+    """Relative-stage fusion kernel ``"ci"``: covariance intersection of the pose block
+    (:func:`ci_correct`).  Returns ``(x, P, status, w)``."""
+    return ci_correct(x, P, z, H3, R, idx, wrap_theta=wrap_theta)
+
+
+#: the fusion kernels of the cooperative (relative) correction, by the name a config gives
+#: (``fusion: kf | ci``).  A kernel is ``f(x, P, z, H3, R, idx=POSE, wrap_theta=True) -> (x, P, status,
+#: info)`` with ``z = H3 x_pose + noise(R)``; it must return the state unchanged with a status other
+#: than :data:`OK` when it refuses.  A new fusion (e.g. split CI) is one function and one entry here.
+FUSION_KERNELS = {"kf": kalman_fusion, "ci": ci_fusion}
+
+
+def fusion_kernel(fusion):
+    """The kernel named ``fusion`` (a key of :data:`FUSION_KERNELS`), or ``fusion`` itself if callable."""
+    if callable(fusion):
+        return fusion
+    try:
+        return FUSION_KERNELS[fusion]
+    except KeyError:
+        raise ValueError(f"unknown fusion {fusion!r}; known: {', '.join(FUSION_KERNELS)}") from None
+
+
 # ---------------------------------------------------------------------------------------------------
 # TCLA (Alg. 13)
 # ---------------------------------------------------------------------------------------------------
@@ -378,15 +407,13 @@ def ecla_update(x, P, meas: Iterable[rel.RelativeMeasurement], idx=POSE, fusion=
     and cross terms unchanged, L12338-12341).  ``fusion="ci"``: covariance intersection instead.
     ``gate``: per-row bound on the normalised innovation (Kalman S, for both fusions); refused above it.
     Returns ``(x, P, n_fused, n_refused)``."""
+    fuse = fusion_kernel(fusion)
     n_ok = n_bad = 0
     for m in meas:
         if math.isfinite(gate) and not _innovation_ok(x, P, m.z, m.H, m.R, idx, gate * len(m.z)):
             n_bad += 1
             continue
-        if fusion == "ci":
-            x, P, st, _ = ci_correct(x, P, m.z, m.H, m.R, idx)
-        else:
-            x, P, st, _ = pose_correct(x, P, m.z, m.H, m.R, idx, block_only=True)
+        x, P, st, _ = fuse(x, P, m.z, m.H, m.R, idx)
         if st == OK:
             n_ok += 1
         else:
@@ -411,6 +438,7 @@ def ecla_rb_update(x, P, infos, detections, var_rho, var_phi, idx=POSE, fusion="
     """Variant of the ECLA relative stage with the (7.1) rows instead of z_r: one neighbour at a time
     (sequential, N_D corrections of 2-4 rows), pose block only.  ``fusion="ci"`` uses CI per neighbour
     (CI on the range/bearing rows, linearised at the current estimate)."""
+    fuse = fusion_kernel(fusion)
     n_ok = n_bad = 0
     idx = list(idx)
     for info in infos:
@@ -425,10 +453,7 @@ def ecla_rb_update(x, P, infos, detections, var_rho, var_phi, idx=POSE, fusion="
         if math.isfinite(gate) and not _innovation_ok(x, P, zl, H1, R, idx, gate * len(zl), False):
             n_bad += 1
             continue
-        if fusion == "ci":
-            x, P, st, _ = ci_correct(x, P, zl, H1, R, idx, wrap_theta=False)
-        else:
-            x, P, st, _ = pose_correct(x, P, zl, H1, R, idx, wrap_theta=False, block_only=True)
+        x, P, st, _ = fuse(x, P, zl, H1, R, idx, wrap_theta=False)
         if st == OK:
             n_ok += 1
         else:
@@ -499,6 +524,13 @@ class CooperativeTrigger:
         """Record a completed cooperative correction with ``ids`` (resets E4 for them and E7)."""
         self._contacted |= set(ids)
         self._odometer = 0.0
+
+    def copy(self) -> "CooperativeTrigger":
+        """An independent copy (the mutable sets and counters copied, the config shared)."""
+        c = CooperativeTrigger.__new__(CooperativeTrigger)
+        c.cfg, c._odometer, c._last_xy = self.cfg, self._odometer, self._last_xy
+        c._contacted, c.fired = set(self._contacted), dict(self.fired)
+        return c
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -513,7 +513,8 @@ def run_coop(config: CoopScenario, label: Optional[str] = None, keep_entries: bo
     stats = est_sys.GetOutputPort("stats").Eval(est_sys.GetMyContextFromRoot(ctx)).reshape(N, len(STAT_FIELDS))
     plant = parts["plant"]
     contacts = plant.GetOutputPort("contacts").Eval(plant.GetMyContextFromRoot(ctx))
-    log = net.log
+    net_ctx = net.GetMyContextFromRoot(ctx)
+    log = net.message_log(net_ctx)
     entries = None
     if keep_entries:
         entries = np.array([(e.t, e.robot, 1 if e.direction == "rx" else 0, e.peer, e.kind, e.nbytes)
@@ -524,7 +525,7 @@ def run_coop(config: CoopScenario, label: Optional[str] = None, keep_entries: bo
         truth=truth.reshape(-1, N, 3), advanced=spec.advanced.copy(), detection_range=spec.detection_range.copy(),
         sent=np.array([log.sent[i] for i in range(N)]), received=np.array([log.received[i] for i in range(N)]),
         bytes_sent=np.array([log.bytes_sent[i] for i in range(N)]), lost=int(log.lost),
-        lost_by_reason=dict(net.lost_by_reason), stats={k: stats[:, i].copy() for i, k in enumerate(STAT_FIELDS)},
+        lost_by_reason=dict(net.lost_by_reason(net_ctx)), stats={k: stats[:, i].copy() for i, k in enumerate(STAT_FIELDS)},
         contacts=np.asarray(contacts).copy(), wall_time=wall, steps=int(round(sc.duration / sc.Ts)),
         entries=entries)
 

@@ -26,9 +26,9 @@ about 1 ms per step for everything; one Python system per robot and per agent wo
 ``Network`` -- delivers each message if sender and receiver are on the air (dropout) and within the
     communication range C_r (true distance at transmission), after ``latency`` + half-normal
     ``jitter``, unless lost (probability ``loss``); fault injection for tests.  Every message sent and
-    received is logged with time, sender, receiver, kind and bytes (principle 12) in ``Network.log`` (a
-    :class:`MessageLog`).
-    Inputs: ``outbox`` (abstract), ``true_pose`` (N*3).  Output: ``inbox`` (abstract).
+    received is logged with time, sender, receiver, kind and bytes (principle 12) in the network's state.
+    Inputs: ``outbox`` (abstract), ``true_pose`` (N*3).  Outputs: ``inbox`` (abstract), ``message_log``
+    (abstract, a :class:`MessageLog`) and ``lost_by_reason`` (abstract, {range, loss, dropout: count}).
 
 Timing (Drake convention of ARCHITECTURE.md: after the event at t_k a state holds the values at t_{k+1}).
 The estimator's event at t_k corrects its estimate of pose_k with the detections of t_k, answers and
@@ -37,13 +37,15 @@ feed-through from ``outbox``, so a message sent at t_k with latency <= Ts arrive
 a request/reply round trip is two steps.  Received poses are shifted to the receiver's time with the
 sender's global velocities (spec §2.6.5).
 
-State.  Numeric plant state is discrete state; agents and in-flight messages are abstract state whose
-``__deepcopy__`` copies only what changes (Drake clones abstract state twice per step).  The message
-log is a side record like a log sink: it is cleared by an initialization event, so it always describes
-the last simulation started from a fresh context (re-running gives identical numbers).
+State.  Numeric plant state is discrete state; the agents (one
+:class:`~evloc_drake.estimation.coop_agent.CoopAgent` per robot), the in-flight messages and the message
+log are abstract state whose ``__deepcopy__`` copies only what changes (Drake clones abstract state twice
+per step).  The systems keep nothing on ``self`` that a run changes: re-running from a fresh context
+gives identical numbers.
 """
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 from typing import List, Optional, Sequence, Tuple
@@ -53,6 +55,7 @@ from pydrake.common.value import Value
 from pydrake.systems.framework import LeafSystem
 
 from evloc_drake.estimation import cooperative as co
+from evloc_drake.estimation.coop_agent import CoopAgent
 from evloc_drake.estimation import messages as mg
 from evloc_drake.models import group as gm
 from evloc_drake.models.noise import NoiseStream
@@ -254,22 +257,6 @@ class GroupPlant(LeafSystem):
 # agents and filters
 # ---------------------------------------------------------------------------------------------------
 
-def _copy_validator(v: mg.MessageValidator) -> mg.MessageValidator:
-    c = mg.MessageValidator.__new__(mg.MessageValidator)
-    c.__dict__.update(v.__dict__)
-    c.last_seq = dict(v.last_seq)
-    c.counts = dict(v.counts)
-    return c
-
-
-def _copy_trigger(t: co.CooperativeTrigger) -> co.CooperativeTrigger:
-    c = co.CooperativeTrigger.__new__(co.CooperativeTrigger)
-    c.__dict__.update(t.__dict__)
-    c._contacted = set(t._contacted)
-    c.fired = dict(t.fired)
-    return c
-
-
 def align_neighbour_measurement(info: co.NeighbourInfo, v_own, t) -> None:
     """Refer the neighbour's range/bearing of us (M_R,r, measured at ``info.stamp``) to ``t``, in place.
 
@@ -297,7 +284,8 @@ def align_neighbour_measurement(info: co.NeighbourInfo, v_own, t) -> None:
 
 
 class _Agents:
-    """Abstract state of CooperativeEstimators: every robot's filter and agent (copied cheaply)."""
+    """Abstract state of CooperativeEstimators: every robot's filter state (stacked, for the vectorised
+    prediction) and its :class:`~evloc_drake.estimation.coop_agent.CoopAgent` (copied cheaply)."""
 
     def __init__(self, spec: GroupSpec):
         N = spec.N
@@ -306,58 +294,39 @@ class _Agents:
         for i in range(N):
             if not spec.advanced[i]:
                 self.P[i] = np.diag(spec.P0)
-        self.seq = np.zeros(N, dtype=np.int64)
-        self.waiting = np.zeros(N, dtype=bool)
-        self.deadline = np.zeros(N)
-        self.expected: List[frozenset] = [frozenset()] * N
-        self.last_request = np.full(N, -np.inf)
-        self.help = np.zeros((N, N), dtype=bool)
-        self.last_push = np.full((N, N), -np.inf)
         self.met = np.zeros((N, N), dtype=bool)   # exchanged with j during the current encounter (in D_r)
         self.vprev = np.zeros((N, 3))   # own pose change per second of the last prediction (t_{k-1} -> t_k)
         self.stats = np.zeros((N, len(STAT_FIELDS)))
         ids = list(range(N))
-        self.validators = [mg.MessageValidator(i, ids, detection_range=dict(enumerate(spec.detection_range)),
-                                               max_age=spec.max_age) for i in ids]
         tc = co.TriggerConfig(ra_lim=spec.ra_lim, robot_area=spec.robot_area,
                               new_neighbour=spec.new_neighbour_event, nd_min=spec.nd_min)
-        self.triggers = [co.CooperativeTrigger(tc) for _ in ids]
+        dr = dict(enumerate(spec.detection_range))
+        self.agents: List[CoopAgent] = [CoopAgent(i, ids, tc, fusion=spec.fusion, detection_range=dr,
+                                                  max_age=spec.max_age) for i in ids]
         self.outbox: list = []
 
     # Copy-on-write: Drake clones abstract state twice per step, so the clone is shallow and the
     # update makes the state it receives private (``own``) before changing anything: arrays are
-    # copied once per step, a validator or trigger only when it is used (``validator``/``trigger``).
+    # copied once per step, an agent only when it changes (``agent``); ``agents[i]`` is for reading.
     def __deepcopy__(self, memo):
         c = _Agents.__new__(_Agents)
         c.__dict__.update(self.__dict__)
-        c.expected = list(self.expected)
-        c.validators = list(self.validators)
-        c.triggers = list(self.triggers)
-        c._owned_v = set()
-        c._owned_t = set()
+        c.agents = list(self.agents)
+        c._owned = set()
         return c
 
     def own(self):
-        for name in ("x", "P", "seq", "waiting", "deadline", "last_request", "help", "last_push", "stats",
-                     "vprev", "met"):
+        for name in ("x", "P", "stats", "vprev", "met"):
             setattr(self, name, getattr(self, name).copy())
-        self.expected = list(self.expected)
-        self.validators = list(self.validators)
-        self.triggers = list(self.triggers)
-        self._owned_v = set()
-        self._owned_t = set()
+        self.agents = list(self.agents)
+        self._owned = set()
 
-    def validator(self, i) -> mg.MessageValidator:
-        if i not in self._owned_v:
-            self.validators[i] = _copy_validator(self.validators[i])
-            self._owned_v.add(i)
-        return self.validators[i]
-
-    def trigger(self, i) -> co.CooperativeTrigger:
-        if i not in self._owned_t:
-            self.triggers[i] = _copy_trigger(self.triggers[i])
-            self._owned_t.add(i)
-        return self.triggers[i]
+    def agent(self, i) -> CoopAgent:
+        """Robot i's agent, to be changed (copied first if this state shares it)."""
+        if i not in self._owned:
+            self.agents[i] = self.agents[i].copy()
+            self._owned.add(i)
+        return self.agents[i]
 
 
 class CooperativeEstimators(LeafSystem):
@@ -412,9 +381,8 @@ class CooperativeEstimators(LeafSystem):
 
     # helpers ----------------------------------------------------------------------------------------
     def _send(self, S: _Agents, out, t, kind, snd, rcv, vglob, rho=math.nan, phi=math.nan):
-        S.seq[snd] += 1
-        m = mg.CoopMessage(kind, snd, rcv, int(S.seq[snd]), t, S.x[snd], S.P[snd], vglob[snd], rho, phi, 0.0)
-        out.append((t, snd, rcv, kind, mg.encode(m)))
+        raw = S.agent(snd).message(kind, rcv, t, S.x[snd], S.P[snd], vglob[snd], rho, phi)
+        out.append((t, snd, rcv, kind, raw))
 
     def _fuse(self, S: _Agents, r, infos, rho, phi, valid, t):
         sp = self.spec
@@ -440,7 +408,7 @@ class CooperativeEstimators(LeafSystem):
             meas = co.relative_measurements(x, infos, dets, self._var_rho, self._var_phi,
                                             covariance=sp.covariance_model)
             kept, _ = co.select_measurements(meas, sp.best_only, float(sp.detection_range[r]), sp.max_score)
-            xn, Pn, nf, nb = co.ecla_update(x, P, kept, fusion=sp.fusion, gate=sp.gate)
+            xn, Pn, nf, nb = co.ecla_update(x, P, kept, fusion=S.agents[r].fusion, gate=sp.gate)
             S.stats[r, _S["gated"]] += nb
             ok = nf > 0
         if ok:
@@ -448,7 +416,7 @@ class CooperativeEstimators(LeafSystem):
             S.P[r] = Pn
             S.stats[r, _S["updates"]] += 1
             S.stats[r, _S["fused_meas"]] += nf
-            S.trigger(r).contacted(per.keys())
+            S.agent(r).fused(per.keys())
 
     # the step ---------------------------------------------------------------------------------------
     def _update(self, context, state):
@@ -493,8 +461,7 @@ class CooperativeEstimators(LeafSystem):
             for (snd, rcv, raw) in inbox:
                 if not alive[rcv]:
                     continue
-                val = S.validator(rcv)
-                reason, m = val.check(raw, t)
+                reason, m = S.agent(rcv).accept(raw, t)
                 if m is None:
                     S.stats[rcv, _S["validator_refused"]] += 1
                     S.stats[rcv, _S[_REASON_COL.get(reason, "refused_other")]] += 1
@@ -505,11 +472,9 @@ class CooperativeEstimators(LeafSystem):
                     if active and sp.use_requests:
                         fuse_in.setdefault(rcv, []).append(m.to_info())
                 elif m.kind == mg.REPLY:
-                    waited = S.waiting[rcv] and m.sender in S.expected[rcv]
-                    if waited:
-                        S.expected[rcv] = S.expected[rcv] - {m.sender}
+                    waited = S.agent(rcv).reply_awaited(m.sender)
                     if sp.altruistic and valid[rcv, m.sender]:
-                        S.help[rcv, m.sender] = not m.has_relative
+                        S.agent(rcv).note_reply(m.sender, m.has_relative)
                     if not adv[rcv] and (waited or active):
                         fuse_in.setdefault(rcv, []).append(m.to_info())
                 else:  # PUSH (altruistic): used only if the own event is active
@@ -525,17 +490,16 @@ class CooperativeEstimators(LeafSystem):
                     self._send(S, out, t, mg.REPLY, r, j, vglob)
             # initiate exchanges
             ra = gm.area_ratios(S.P, sp.robot_area)
-            done = S.waiting & ((t >= S.deadline - 1e-9) | np.array([not e for e in S.expected]))
-            for r in np.nonzero(done)[0]:
-                if S.expected[r]:
+            for r in range(N):
+                if S.agents[r].exchange_over(t) and S.agent(r).close_exchange(t):
                     S.stats[r, _S["timeouts"]] += 1
-                S.waiting[r] = False
-                S.expected[r] = frozenset()
             cand = ~adv & alive & valid.any(axis=1)
             opp = np.zeros(N, dtype=bool)
             if not tcla:
                 S.met &= valid                      # an encounter ends when the neighbour leaves D_r
-                cand &= ~S.waiting & (t - S.last_request >= sp.min_request_interval - 1e-9)
+                waiting = np.array([a.waiting for a in S.agents])
+                last_request = np.array([a.last_request for a in S.agents])
+                cand &= ~waiting & (t - last_request >= sp.min_request_interval - 1e-9)
                 if sp.opportunistic_fraction > 0.0:
                     opp = cand & (ra > sp.opportunistic_fraction * sp.ra_lim) & (valid & ~S.met).any(axis=1)
                 if not (sp.new_neighbour_event or sp.nd_min > 0):
@@ -546,22 +510,21 @@ class CooperativeEstimators(LeafSystem):
                     for j in nb:
                         self._send(S, out, t, mg.REQUEST, r, int(j), vglob, float(rho[r, j]), float(phi[r, j]))
                     continue
-                reasons, _ = S.trigger(r).check(S.P[r], nb.tolist(), S.x[r])
+                reasons = S.agent(r).event(S.P[r], nb.tolist(), S.x[r])
                 if not reasons and not opp[r]:
                     continue
                 S.met[r, nb] = True
                 for j in nb:
                     self._send(S, out, t, mg.REQUEST, r, int(j), vglob, float(rho[r, j]), float(phi[r, j]))
-                S.waiting[r] = True
-                S.expected[r] = frozenset(int(j) for j in nb)
-                S.deadline[r] = t + sp.reply_timeout
-                S.last_request[r] = t
+                S.agent(r).open_exchange(nb, t, sp.reply_timeout)
                 S.stats[r, _S["requests_started"]] += 1
             if sp.altruistic:
-                for r, j in zip(*np.nonzero(S.help & valid)):
-                    if alive[r] and t - S.last_push[r, j] >= sp.altruistic_period - 1e-9:
-                        self._send(S, out, t, mg.PUSH, int(r), int(j), vglob, float(rho[r, j]), float(phi[r, j]))
-                        S.last_push[r, j] = t
+                for r in range(N):
+                    if not (alive[r] and S.agents[r].help):
+                        continue
+                    for j in sorted(S.agents[r].help):
+                        if valid[r, j] and S.agent(r).push_due(j, t, sp.altruistic_period):
+                            self._send(S, out, t, mg.PUSH, r, j, vglob, float(rho[r, j]), float(phi[r, j]))
         S.outbox = out
         # local prediction to t_{k+1}
         x, P = gm.odometry_predict(S.x, S.P, odo[:, 0], odo[:, 1], Ts, sp.a_v, sp.b_v, sp.a_w, sp.b_w, sp.q_p)
@@ -582,18 +545,39 @@ class CooperativeEstimators(LeafSystem):
 # network
 # ---------------------------------------------------------------------------------------------------
 
+LOSS_REASONS = ("range", "loss", "dropout")
+
+
 class _NetState:
-    def __init__(self):
+    """Abstract state of Network: the messages in flight, and the run record (counters per robot, losses
+    by reason, and the log entries as an append-only chain of tuples, shared between copies)."""
+
+    def __init__(self, N: int):
         self.queue: list = []         # (deliver_t, sender, receiver, kind, raw)
         self.last_raw: dict = {}      # receiver -> last raw delivered to it
         self.faults_done: frozenset = frozenset()
+        self.counts = mg.MessageLog(range(N), keep_entries=False)
+        self.lost_by_reason = dict.fromkeys(LOSS_REASONS, 0)
+        self.entries = ()             # () or (older chain, tuple of LogEntry)
 
     def __deepcopy__(self, memo):
         c = _NetState.__new__(_NetState)
         c.queue = list(self.queue)
         c.last_raw = dict(self.last_raw)
         c.faults_done = self.faults_done
+        n = c.counts = copy.copy(self.counts)
+        for name in ("sent", "received", "refused", "bytes_sent", "bytes_received"):
+            setattr(n, name, dict(getattr(self.counts, name)))
+        c.lost_by_reason = dict(self.lost_by_reason)
+        c.entries = self.entries
         return c
+
+    def entry_list(self) -> list:
+        chunks, node = [], self.entries
+        while node:
+            node, chunk = node
+            chunks.append(chunk)
+        return [e for chunk in reversed(chunks) for e in chunk]
 
 
 def _craft(kind, raw, own_dr):
@@ -615,7 +599,8 @@ def _craft(kind, raw, own_dr):
 
 
 class Network(LeafSystem):
-    """Message delivery within C_r with latency, jitter, loss and dropout; logs every message."""
+    """Message delivery within C_r with latency, jitter, loss and dropout; logs every message in its
+    state (output ports ``message_log``, a :class:`MessageLog`, and ``lost_by_reason``)."""
 
     def __init__(self, spec: GroupSpec, keep_entries: bool = True):
         super().__init__()
@@ -624,22 +609,38 @@ class Network(LeafSystem):
         self.N = N
         self.Ts = float(spec.Ts)
         self.keep_entries = keep_entries
-        self.log = mg.MessageLog(range(N), keep_entries=keep_entries)
-        self.lost_by_reason = {"range": 0, "loss": 0, "dropout": 0}
         self._maxm = 8 * N * N + 8
         self._rand = NoiseStream(spec.seed * 1000 + 29, self._maxm)
         self._faults = [(float(t), kind, int(r), int(p)) for (t, kind, r, p) in spec.faults
                         if kind != "sensor_beyond_dr"]
         self._out = self.DeclareAbstractInputPort("outbox", Value[object]([]))
         self._pose = self.DeclareVectorInputPort("true_pose", 3 * N)
-        self._i = self.DeclareAbstractState(Value[object](_NetState()))
+        self._i = self.DeclareAbstractState(Value[object](_NetState(N)))
         self.DeclareAbstractOutputPort("inbox", lambda: Value[object]([]), self._calc_inbox)
+        st = {self.all_state_ticket()}
+        self.DeclareAbstractOutputPort("message_log", lambda: Value[object](mg.MessageLog(range(N))),
+                                       self._calc_log, prerequisites_of_calc=st)
+        self.DeclareAbstractOutputPort("lost_by_reason", lambda: Value[object]({}),
+                                       lambda c, out: out.set_value(dict(self._state(c).lost_by_reason)),
+                                       prerequisites_of_calc=st)
         self.DeclarePeriodicUnrestrictedUpdateEvent(self.Ts, 0.0, self._update)
-        self.DeclareInitializationUnrestrictedUpdateEvent(self._init)
 
-    def _init(self, context, state):
-        self.log = mg.MessageLog(range(self.N), keep_entries=self.keep_entries)
-        self.lost_by_reason = {"range": 0, "loss": 0, "dropout": 0}
+    def _state(self, context) -> _NetState:
+        return context.get_abstract_state(self._i).get_value()
+
+    def _calc_log(self, context, out):
+        st = self._state(context)
+        log = copy.deepcopy(st.counts)
+        log.keep_entries = self.keep_entries
+        log.entries = st.entry_list()
+        out.set_value(log)
+
+    def message_log(self, context) -> mg.MessageLog:
+        """Every message sent and received so far in this (sub)context's run."""
+        return self.GetOutputPort("message_log").Eval(context)
+
+    def lost_by_reason(self, context) -> dict:
+        return self.GetOutputPort("lost_by_reason").Eval(context)
 
     def _route(self, context):
         """(delivered now [(snd, rcv, kind, raw)], remaining queue, sent [(ts, snd, rcv, kind, n, lost)],
@@ -699,16 +700,23 @@ class Network(LeafSystem):
         t = context.get_time()
         delivered, remaining, sent, fired = self._route(context)
         S: _NetState = state.get_mutable_abstract_state(self._i).get_mutable_value()
-        log = self.log
+        log = S.counts
+        new = []
         for (ts, snd, rcv, kind, n, lost) in sent:
             log.tx(ts, snd, rcv, kind, n)
+            if self.keep_entries:
+                new.append(mg.LogEntry(ts, snd, "tx", rcv, kind, n))
             if lost is not None:
                 log.lost += 1
-                self.lost_by_reason[lost] += 1
+                S.lost_by_reason[lost] += 1
         for (snd, rcv, kind, raw, genuine) in delivered:
             log.rx(t, rcv, snd, kind, len(raw))
+            if self.keep_entries:
+                new.append(mg.LogEntry(t, rcv, "rx", snd, kind, len(raw), int(mg.Reason.OK)))
             if genuine:
                 S.last_raw[rcv] = raw
+        if new:
+            S.entries = (S.entries, tuple(new))
         S.queue = remaining
         if fired:
             S.faults_done = S.faults_done | frozenset(fired)

@@ -205,7 +205,8 @@ def run_mrclam_diagram(data: mc.MrclamDataset, cfg: mc.ReplayConfig,
     est = logs["estimate"].data()[:, idx].T.reshape(K, N, 3)
     P = logs["covariance"].data()[:, idx].T.reshape(K, N, 3, 3)
     S = d.replay.state(d.replay.GetMyContextFromRoot(ctx))
-    log = _relabel(d.network.log, core.robots) if d.network is not None else S.log
+    log = (_relabel(d.network.message_log(d.network.GetMyContextFromRoot(ctx)), core.robots)
+           if d.network is not None else S.log)
     res = core.result(est, P, log, S)
     res.diagram_truth = logs["truth"].data()[:, idx].T.reshape(K, N, 3)
     return res

@@ -1,0 +1,177 @@
+"""The cooperative agent of one robot: the protocol of thesis §7.1.2 (principles 5-8) and Alg. 13/14.
+
+numpy only, one robot, no knowledge of how many robots there are or how messages travel: the group
+simulation (:mod:`evloc_drake.systems.group`, all robots in one Drake system), the MRCLAM replay
+(:mod:`evloc_drake.estimation.mrclam_replay`, in-process or over a network) and a robot over the bridge
+each hold one :class:`CoopAgent` per robot and call the same phases:
+
+- **event check** (principle 7): :meth:`CoopAgent.event` (the events of §1.3.5 through a
+  :class:`~evloc_drake.estimation.cooperative.CooperativeTrigger`: E2 R_A > R_A,lim (6.7), E4, E5, E7;
+  a request needs a neighbour in D_r), and :meth:`CoopAgent.deferred_event` (the batched ECLA, which keeps
+  observing for a while after the event before it requests);
+- **messages out**: :meth:`CoopAgent.message` numbers and encodes a REQUEST, REPLY or PUSH in the wire
+  format of :mod:`evloc_drake.estimation.messages`; :meth:`CoopAgent.open_exchange` records which
+  neighbours a request awaits, until ``reply_timeout``;
+- **messages in**: :meth:`CoopAgent.accept` runs the receiver's validator (refused messages are counted
+  there by reason); :meth:`CoopAgent.reply_awaited` matches a REPLY to the open exchange;
+  :meth:`CoopAgent.close_exchange` ends an exchange that is complete or timed out;
+  :meth:`CoopAgent.note_reply` keeps the help list (principle 8) and :meth:`CoopAgent.push_due` paces the
+  altruistic pushes;
+- **fusion**: :meth:`CoopAgent.fuse` is the relative correction ``z = H3 x_pose + noise(R)`` through a
+  swappable kernel of :data:`~evloc_drake.estimation.cooperative.FUSION_KERNELS` (``fusion: kf | ci``),
+  and :meth:`CoopAgent.fused` records a completed cooperative correction (resets E4/E7).
+
+The robot's filter state ``(x, P)`` is not part of the agent: it belongs to the robot's local filter and
+is passed in (the group simulation keeps all robots' states stacked for its vectorised prediction).
+Which measurement rows are fused (this step's detections, (7.1) rows or z_r of (7.2)-(7.4), or the
+batched observations of :mod:`evloc_drake.estimation.batch_correction`) is the caller's measurement model.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Iterable, Optional
+
+from evloc_drake.estimation import cooperative as co
+from evloc_drake.estimation import messages as mg
+
+__all__ = ["CoopAgent", "Exchange"]
+
+#: tolerance on times compared with a period (grid times are sums of floats)
+TIME_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class Exchange:
+    """An open request: replies are awaited from ``awaited`` until ``deadline`` [s]."""
+
+    deadline: float
+    awaited: frozenset
+
+
+class CoopAgent:
+    """One robot's side of the cooperative protocol (see the module docstring for the phases).
+
+    ``known``: the robot ids the validator accepts as senders; ``detection_range``: D_r, a number or
+    ``{sender: D_r}`` (a message whose range exceeds the sender's D_r is refused); ``max_age``: older
+    message stamps are refused as stale; ``trigger``: the event configuration
+    (:class:`~evloc_drake.estimation.cooperative.TriggerConfig`); ``fusion``: a key of
+    :data:`~evloc_drake.estimation.cooperative.FUSION_KERNELS` or a kernel function.
+    """
+
+    def __init__(self, robot_id: int, known: Iterable[int], trigger: co.TriggerConfig, fusion="kf",
+                 detection_range=math.inf, max_age=math.inf):
+        self.id = int(robot_id)
+        self.fusion = co.fusion_kernel(fusion)
+        self.validator = mg.MessageValidator(self.id, known, detection_range=detection_range, max_age=max_age)
+        self.trigger = co.CooperativeTrigger(trigger)
+        self.seq = 0
+        self.exchange: Optional[Exchange] = None
+        self.last_request = -math.inf          # time of the last exchange this robot initiated
+        self.pending: Optional[float] = None   # deferred event: time at which the request is due
+        self.help: frozenset = frozenset()     # neighbours we see that do not see us (principle 8)
+        self.last_push: dict = {}              # neighbour -> time of our last altruistic push to it
+
+    def copy(self) -> "CoopAgent":
+        """An independent copy (a Drake abstract state is cloned every step)."""
+        c = CoopAgent.__new__(CoopAgent)
+        c.__dict__.update(self.__dict__)
+        c.validator = self.validator.copy() if hasattr(self.validator, "copy") else _copy_validator(self.validator)
+        c.trigger = self.trigger.copy()
+        c.last_push = dict(self.last_push)
+        return c
+
+    # -- event check ---------------------------------------------------------------------------------
+
+    def ra(self, P) -> float:
+        """R_A of the pose covariance (6.7)."""
+        return self.trigger.ra(P)
+
+    def event(self, P, neighbours, pose=None) -> int:
+        """The events that fire now (bit mask of ``co.EV_*``; 0 = no request).  ``neighbours``: ids in D_r."""
+        return self.trigger.check(P, neighbours, pose)[0]
+
+    def deferred_event(self, P, neighbours, pose, t, defer) -> bool:
+        """The event arms a request ``defer`` s later (the batched ECLA keeps observing meanwhile); True
+        once, when the armed request is due."""
+        if self.pending is None and self.event(P, neighbours, pose):
+            self.pending = t + defer
+        if self.pending is None or t < self.pending - TIME_TOL:
+            return False
+        self.pending = None
+        return True
+
+    # -- messages out --------------------------------------------------------------------------------
+
+    def message(self, kind, receiver, stamp, pose, P, v_global, rho=math.nan, phi=math.nan) -> bytes:
+        """The next message of this robot (sequence number incremented), encoded for the wire."""
+        self.seq += 1
+        return mg.encode(mg.CoopMessage(kind, self.id, int(receiver), self.seq, stamp, pose, P, v_global,
+                                        rho, phi, 0.0))
+
+    def open_exchange(self, targets, t, timeout):
+        """A request went to ``targets`` at ``t``: await their replies for ``timeout`` s."""
+        self.exchange = Exchange(t + timeout, frozenset(int(j) for j in targets))
+        self.last_request = t
+
+    @property
+    def waiting(self) -> bool:
+        return self.exchange is not None
+
+    # -- messages in ---------------------------------------------------------------------------------
+
+    def accept(self, raw: bytes, t):
+        """The receiver's validator (counted by reason): ``(reason, CoopMessage or None)``."""
+        return self.validator.check(raw, t)
+
+    def reply_awaited(self, sender) -> bool:
+        """True if the open exchange awaited a reply from ``sender`` (it then no longer does)."""
+        ex = self.exchange
+        if ex is None or sender not in ex.awaited:
+            return False
+        self.exchange = Exchange(ex.deadline, ex.awaited - {sender})
+        return True
+
+    def exchange_over(self, t) -> bool:
+        """The open exchange is complete (every reply in) or timed out."""
+        ex = self.exchange
+        return ex is not None and (not ex.awaited or t >= ex.deadline - TIME_TOL)
+
+    def close_exchange(self, t) -> Optional[int]:
+        """End the exchange if :meth:`exchange_over`; returns the number of replies that never came
+        (None if nothing was closed)."""
+        if not self.exchange_over(t):
+            return None
+        missing = len(self.exchange.awaited)
+        self.exchange = None
+        return missing
+
+    def note_reply(self, sender, sees_us: bool):
+        """Principle 8: a neighbour whose message carried no measurement of us goes on the help list."""
+        self.help = (self.help - {sender}) if sees_us else (self.help | {sender})
+
+    def push_due(self, peer, t, interval, tol=TIME_TOL) -> bool:
+        """An altruistic push to ``peer`` is due (at most one per ``interval`` s); True marks it sent."""
+        if t - self.last_push.get(peer, -math.inf) < interval - tol:
+            return False
+        self.last_push[peer] = t
+        return True
+
+    # -- fusion --------------------------------------------------------------------------------------
+
+    def fuse(self, x, P, z, H3, R, idx=co.POSE, wrap_theta=True):
+        """One relative correction through this agent's fusion kernel: ``(x, P, status, info)``."""
+        return self.fusion(x, P, z, H3, R, idx, wrap_theta=wrap_theta)
+
+    def fused(self, senders):
+        """A cooperative correction with ``senders`` was made (E4 and E7 restart for them)."""
+        self.trigger.contacted(senders)
+
+
+def _copy_validator(v: mg.MessageValidator) -> mg.MessageValidator:
+    """A copy of a validator's mutable record (its per-sender sequence numbers and counters)."""
+    c = mg.MessageValidator.__new__(mg.MessageValidator)
+    c.__dict__.update(v.__dict__)
+    c.last_seq = dict(v.last_seq)
+    c.counts = dict(v.counts)
+    return c
