@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from evloc_drake.data import mrclam as mc
+from evloc_drake.estimation import mrclam_replay as rp
 
 
 def pareto(points):
@@ -117,17 +118,17 @@ def main(argv=None):
     if data is None:
         return 2
     adv = tuple(int(s) for s in args.advanced.split(",") if s)
-    base = mc.ReplayConfig(advanced=adv, duration=args.duration, gate=args.gate, seed=args.seed,
+    base = rp.ReplayConfig(advanced=adv, duration=args.duration, gate=args.gate, seed=args.seed,
                            global_rate=args.global_rate, best_only=args.best_only,
                            altruistic="off" if args.no_push else "all", altruistic_interval=args.push_interval)
     lims = [float(s) for s in args.ra_lims.split(",") if s]
     ci_lims = [float(s) for s in args.ci_lims.split(",") if s]
-    cfgs = mc.standard_configs(base, lims, ci_lims)
+    cfgs = rp.standard_configs(base, lims, ci_lims)
     t_all = time.time()
     rows = []
     for c in cfgs:
         t = time.time()
-        rows.append((mc.replay(data, c), time.time() - t))
+        rows.append((rp.replay(data, c), time.time() - t))
     res = [r for r, _ in rows]
     robots = res[0].robots
     others = [i for i in robots if i not in adv]

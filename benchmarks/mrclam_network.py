@@ -21,6 +21,7 @@ import time
 from dataclasses import replace
 
 from evloc_drake.data import mrclam as mc
+from evloc_drake.estimation import mrclam_replay as rp
 from evloc_drake.systems import mrclam_replay as mr
 from mrclam_eval import load_data   # benchmarks/ is on sys.path when run as a script
 
@@ -45,7 +46,7 @@ def main(argv=None):
     data = load_data(args.data)
     if data is None:
         return 2
-    base = mc.ReplayConfig(duration=args.duration, seed=args.seed, ra_lim=args.ra_lim,
+    base = rp.ReplayConfig(duration=args.duration, seed=args.seed, ra_lim=args.ra_lim,
                            altruistic_interval=args.push_interval)
     configs = {"TCLA": replace(base, method="tcla"), "ECLA": replace(base, method="ecla")}
     others = tuple(r for r in sorted(data.robots) if r not in base.advanced)
@@ -53,7 +54,7 @@ def main(argv=None):
     rows = []          # (latency, loss, name, result, seconds)
     for name, cfg in configs.items():
         t = time.time()
-        rows.append(("sync", "-", name, mc.replay(data, cfg), time.time() - t))
+        rows.append(("sync", "-", name, rp.replay(data, cfg), time.time() - t))
     for lat in _floats(args.latency):
         for loss in _floats(args.loss):
             net = mr.NetworkConfig(latency=lat, loss=loss, jitter=args.jitter, reply_timeout=args.reply_timeout)

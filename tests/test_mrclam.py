@@ -8,6 +8,9 @@ import numpy as np
 import pytest
 
 from evloc_drake.data import mrclam as mc
+from evloc_drake.estimation import mrclam_replay as rp
+from evloc_drake.estimation import batch_correction as bc
+from evloc_drake.models import relative as rel
 
 HEAD = "# UTIAS Multi-Robot Cooperative Localization and Mapping Dataset\n# comment\n"
 
@@ -76,7 +79,7 @@ def test_integrate_odometry_exact_arc_and_command_in_force():
     x = np.array([1.0, -2.0, 0.3])
     X2 = mc.integrate_odometry(odo, tg, x)
     for k in range(1, len(tg)):
-        x = mc.compose(x, d[k])
+        x = rel.compose(x, d[k])
         assert x[:2] == pytest.approx(X2[k, :2], abs=1e-9)
 
 
@@ -88,19 +91,19 @@ def test_batch_rows_jacobian_and_zero_innovation():
     odo_then, odo_now = np.array([0.0, 0.0, 0.0]), np.array([0.3, 0.05, 0.2])
     info = co.NeighbourInfo(2, np.array([2.0, 1.5, 1.0]), np.diag([0.01, 0.02, 0.003]),
                             v_global=np.array([0.1, -0.05, 0.0]), stamp=10.0)
-    p_then, _ = mc.back_propagate(x, odo_then, odo_now)
+    p_then, _ = bc.back_propagate(x, odo_then, odo_now)
     q_then = info.pose[:2] + info.v_global[:2] * (9.2 - 10.0)
     dx, dy = q_then - p_then[:2]
     rho, phi = math.hypot(dx, dy), math.atan2(dy, dx) - p_then[2]
-    z, h, H, R, brows, groups = mc.batch_rows(x, info, [(9.2, rho, phi, odo_then)], 10.0, odo_now, 0.01, 4e-4, 0.1)
+    z, h, H, R, brows, groups = bc.batch_rows(x, info, [(9.2, rho, phi, odo_then)], 10.0, odo_now, 0.01, 4e-4, 0.1)
     assert h == pytest.approx([rho, phi], abs=1e-12) and groups == [[0, 1]] and brows == [1]
     eps = 1e-6
     for c in range(3):
         xp = x.copy(); xp[c] += eps
-        hp = mc.batch_rows(xp, info, [(9.2, rho, phi, odo_then)], 10.0, odo_now, 0.01, 4e-4)[1]
+        hp = bc.batch_rows(xp, info, [(9.2, rho, phi, odo_then)], 10.0, odo_now, 0.01, 4e-4)[1]
         assert (hp - h) / eps == pytest.approx(H[:, c], abs=1e-4)
     assert np.all(np.linalg.eigvalsh(R) > 0)
-    x2, P2, n, bad = mc.batch_update(x, np.diag([0.04, 0.04, 0.01]), [(info, [(9.2, rho, phi, odo_then)])],
+    x2, P2, n, bad = bc.batch_update(x, np.diag([0.04, 0.04, 0.01]), [(info, [(9.2, rho, phi, odo_then)])],
                                      10.0, odo_now, 0.01, 4e-4)
     assert n == 2 and bad == 0 and x2 == pytest.approx(x, abs=1e-9)     # zero innovation
     assert P2[0, 0] < 0.04
@@ -116,14 +119,14 @@ def test_groundtruth_grid_and_gap_mask():
 
 def test_synthetic_replay_methods(tmp_path):
     d = mc.load_mrclam(_write_synthetic(tmp_path))
-    base = mc.ReplayConfig(t_start=19.0, advanced=(1,), global_rate=2.0, global_sigma=(0.01, 0.01, 0.005))
-    dr = mc.replay(d, replace(base, method="dr"))
+    base = rp.ReplayConfig(t_start=19.0, advanced=(1,), global_rate=2.0, global_sigma=(0.01, 0.01, 0.005))
+    dr = rp.replay(d, replace(base, method="dr"))
     # straight line with exact odometry: dead reckoning is exact, no messages
     assert dr.group_rmse() < 1e-6 and dr.messages() == 0
     per, pooled = mc.dead_reckoning_rmse(d)
     assert pooled < 2e-3      # Vicon ramps at 0.1 m/s from t=20 s, the 67 Hz commands step at 20 s
-    tc = mc.replay(d, replace(base, method="tcla"))
-    ec = mc.replay(d, replace(base, method="ecla", ra_lim=2.0))
+    tc = rp.replay(d, replace(base, method="tcla"))
+    ec = rp.replay(d, replace(base, method="ecla", ra_lim=2.0))
     # TCLA: one request + one reply per detection, both counted at sender and receiver
     n_det = 4 * 80
     assert tc.log.unique_sent == 2 * n_det and tc.messages() == 4 * n_det
@@ -137,20 +140,20 @@ def test_synthetic_replay_methods(tmp_path):
     assert ec.messages() == 2 * ec.log.unique_sent
     for b in (False, True):
         cfg = replace(base, method="ecla", ra_lim=2.0, keep_log=True, altruistic="all" if b else "off")
-        r = mc.replay(d, cfg)
+        r = rp.replay(d, cfg)
         kinds = [e.kind for e in r.log.entries if e.direction == "tx"]
         from evloc_drake.estimation import messages as mg
         assert kinds.count(mg.REQUEST) == kinds.count(mg.REPLY) > 0
         assert (kinds.count(mg.PUSH) > 0) == b
     with pytest.raises(ValueError):
-        mc.replay(d, replace(base, method="nope"))
+        rp.replay(d, replace(base, method="nope"))
 
 
 def test_synthetic_ecla_bounds_covariance_that_dr_lets_grow(tmp_path):
     d = mc.load_mrclam(_write_synthetic(tmp_path))
-    base = mc.ReplayConfig(t_start=19.0, global_rate=2.0)
-    dr = mc.replay(d, replace(base, method="dr"))
-    ec = mc.replay(d, replace(base, method="ecla", ra_lim=2.0))
+    base = rp.ReplayConfig(t_start=19.0, global_rate=2.0)
+    dr = rp.replay(d, replace(base, method="dr"))
+    ec = rp.replay(d, replace(base, method="ecla", ra_lim=2.0))
     assert dr.mean_trace() > 2 * ec.mean_trace()
     # R_A of robot 2 at the end stays near the limit (event cycle), far below dead reckoning's
     from evloc_drake.estimation import events
@@ -180,10 +183,10 @@ def test_real_loader(dataset):
 
 @real
 def test_real_replay_dr_vs_tcla_vs_ecla_first_300s(dataset):
-    base = mc.ReplayConfig(duration=300.0)
-    dr = mc.replay(dataset, replace(base, method="dr"))
-    tc = mc.replay(dataset, replace(base, method="tcla"))
-    ec = mc.replay(dataset, replace(base, method="ecla", ecla_model="rb", best_only=False, ra_lim=4.0))
+    base = rp.ReplayConfig(duration=300.0)
+    dr = rp.replay(dataset, replace(base, method="dr"))
+    tc = rp.replay(dataset, replace(base, method="tcla"))
+    ec = rp.replay(dataset, replace(base, method="ecla", ecla_model="rb", best_only=False, ra_lim=4.0))
     assert dr.group_rmse() > 0.5
     assert tc.group_rmse() < dr.group_rmse() / 3
     assert ec.group_rmse() < dr.group_rmse() / 2
@@ -200,10 +203,10 @@ def test_real_dead_reckoning_about_2_6_m(dataset):
 def test_real_full_run_issue_targets(dataset):
     """Issue 3's MRCLAM targets on the whole common span: TCLA and ECLA (batched, pushes, R_A,lim = 8)
     cut dead reckoning's RMSE >= 5x; ECLA uses <= 10 % of TCLA's messages with RMSE <= 1.5x TCLA's."""
-    base = mc.ReplayConfig()
+    base = rp.ReplayConfig()
     _, dr = mc.dead_reckoning_rmse(dataset, robots=(2, 3, 4, 5))
-    tc = mc.replay(dataset, replace(base, method="tcla"))
-    ec = mc.replay(dataset, replace(base, method="ecla", ra_lim=8.0))
+    tc = rp.replay(dataset, replace(base, method="tcla"))
+    ec = rp.replay(dataset, replace(base, method="ecla", ra_lim=8.0))
     assert tc.group_rmse() < dr / 5 and ec.group_rmse() < dr / 5
     assert ec.messages() <= 0.10 * tc.messages()
     assert ec.group_rmse() <= 1.5 * tc.group_rmse()

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from evloc_drake.data import mrclam as mc
+from evloc_drake.estimation import mrclam_replay as rp
 from evloc_drake.estimation import messages as mg
 from evloc_drake.systems import mrclam_replay as mr
 from test_mrclam import _write_synthetic   # tests/ is on sys.path (rootdir without __init__.py)
@@ -17,14 +18,14 @@ def synthetic(tmp_path_factory):
     return mc.load_mrclam(_write_synthetic(tmp_path_factory.mktemp("mrclam")))
 
 
-SYN = mc.ReplayConfig(t_start=19.0, advanced=(1,), global_rate=2.0, global_sigma=(0.01, 0.01, 0.005))
+SYN = rp.ReplayConfig(t_start=19.0, advanced=(1,), global_rate=2.0, global_sigma=(0.01, 0.01, 0.005))
 
 
 @pytest.mark.parametrize("method", ["tcla", "ecla"])
 def test_synthetic_sync_diagram_equals_numpy_replay(synthetic, method):
     """network=None: the diagram steps ReplayCore with in-process delivery, exactly as replay()."""
     cfg = replace(SYN, method=method, ra_lim=2.0)
-    ref = mc.replay(synthetic, cfg)
+    ref = rp.replay(synthetic, cfg)
     res = mr.run_mrclam_diagram(synthetic, cfg, network=None)
     assert np.array_equal(res.est, ref.est) and np.array_equal(res.P, ref.P)
     assert res.messages() == ref.messages() > 0 and res.updates == ref.updates
@@ -37,7 +38,7 @@ def test_synthetic_network_counts_and_total_loss(synthetic):
     message lost nothing is fused (the estimate is dead reckoning's), exchanges time out and are
     started again, and lost messages count as sent only."""
     cfg = replace(SYN, method="ecla", ra_lim=2.0)
-    dr = mc.replay(synthetic, replace(cfg, method="dr"))
+    dr = rp.replay(synthetic, replace(cfg, method="dr"))
     ok = mr.run_mrclam_diagram(synthetic, replace(cfg, keep_log=True), mr.NetworkConfig(latency=0.1))
     assert ok.log.lost == 0 and ok.messages() == 2 * ok.log.unique_sent > 0
     # robot 5 sees no one, so it only answers robot 4 (ids 1..5 on the log, not the network's indices)
@@ -51,13 +52,13 @@ def test_synthetic_network_counts_and_total_loss(synthetic):
     # TCLA with a 0.6 s round trip: the same exchanges as the synchronous replay, except the replies to
     # the last requests (t = 59.5 s), which are still in the air when the data end
     tc = mr.run_mrclam_diagram(synthetic, replace(cfg, method="tcla"), mr.NetworkConfig(latency=0.3))
-    n_sync = mc.replay(synthetic, replace(cfg, method="tcla")).messages()
+    n_sync = rp.replay(synthetic, replace(cfg, method="tcla")).messages()
     assert tc.group_rmse() < 0.05 and n_sync - 8 <= tc.messages() < n_sync
 
 
 DATA = mc.find_data_dir()
 real = pytest.mark.skipif(DATA is None, reason="MRCLAM_Dataset6 not found (set EVLOC_DATA or place shared/data beside the repo)")
-BASE = mc.ReplayConfig(duration=300.0, ra_lim=8.0)
+BASE = rp.ReplayConfig(duration=300.0, ra_lim=8.0)
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +68,7 @@ def dataset():
 
 @pytest.fixture(scope="module")
 def numpy_runs(dataset):
-    return {m: mc.replay(dataset, replace(BASE, method=m)) for m in ("dr", "tcla", "ecla")}
+    return {m: rp.replay(dataset, replace(BASE, method=m)) for m in ("dr", "tcla", "ecla")}
 
 
 @real
@@ -104,10 +105,10 @@ def test_real_diagram_with_loss(dataset, numpy_runs):
 def test_bad_replay_and_network_settings_name_the_field(tmp_path):
     from evloc_drake.scenarios.config import ConfigError
     with pytest.raises(ConfigError, match=r"ReplayConfig.method = 'ekla' is not allowed; allowed values: dr, tcla, ecla"):
-        mc.ReplayConfig(method="ekla")
+        rp.ReplayConfig(method="ekla")
     for kw in (dict(ra_lim=-1.0), dict(Ts=0.0), dict(duration=-5.0)):
         with pytest.raises(ConfigError, match=f"ReplayConfig.{next(iter(kw))} = "):
-            mc.ReplayConfig(**kw)
+            rp.ReplayConfig(**kw)
     for kw in (dict(loss=2.0), dict(latency=-0.1), dict(reply_timeout=0.0)):
         with pytest.raises(ConfigError, match=f"NetworkConfig.{next(iter(kw))} = "):
             mr.NetworkConfig(**kw)

@@ -32,6 +32,7 @@ full (``full_neighbour_cov=True``, keeps the x2/y2/theta2 cross terms).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -287,3 +288,16 @@ def neighbour_rb_model(pose1, pose2):
 
 def _sym(M):
     return 0.5 * (M + M.T)
+
+
+def compose(x, d) -> np.ndarray:
+    """Pose composition x (+) d with d in the frame of x; heading wrapped."""
+    c, s = math.cos(x[2]), math.sin(x[2])
+    return np.array([x[0] + c * d[0] - s * d[1], x[1] + s * d[0] + c * d[1], float(wrap(x[2] + d[2]))])
+
+
+def relative_motion(a, b) -> np.ndarray:
+    """d with compose(a, d) = b (heading difference unwrapped to (-pi, pi])."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    ex, ey = b[0] - a[0], b[1] - a[1]
+    return np.array([c * ex + s * ey, -s * ex + c * ey, float(wrap(b[2] - a[2]))])

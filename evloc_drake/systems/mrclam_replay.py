@@ -2,7 +2,7 @@
 ground truth for evaluation, messages through :class:`evloc_drake.systems.group.Network` (latency,
 jitter, loss, communication range).
 
-``MrclamReplay`` -- a thin LeafSystem around :class:`evloc_drake.data.mrclam.ReplayCore` (all the math
+``MrclamReplay`` -- a thin LeafSystem around :class:`evloc_drake.estimation.mrclam_replay.ReplayCore` (all the math
     is there): at each periodic event (period Ts) it runs one grid step of dead reckoning, TCLA
     (Alg. 13) or ECLA (Alg. 14) for the five robots on the delivered messages and emits the new ones.
     Input: ``inbox`` (abstract, [(sender index, receiver index, raw)]).  Outputs: ``estimate`` (N*3),
@@ -20,7 +20,7 @@ and so on.  Messages are counted as the thesis does, by the network's log: sent 
 so a lost message counts once (sent only).
 
 ``network=None`` builds the diagram without a Network and with synchronous in-process delivery: it
-reproduces :func:`evloc_drake.data.mrclam.replay` exactly.
+reproduces :func:`evloc_drake.estimation.mrclam_replay.replay` exactly.
 """
 from __future__ import annotations
 
@@ -35,6 +35,7 @@ from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import LogVectorOutput
 
 from evloc_drake.data import mrclam as mc
+from evloc_drake.estimation import mrclam_replay as replay_engine
 from evloc_drake.estimation import messages as mg
 from evloc_drake.validation import check_fields
 from evloc_drake.systems.group import GroupSpec, Network
@@ -73,10 +74,10 @@ def _hold_gaps(truth, valid, x0):
 
 
 class MrclamReplay(LeafSystem):
-    """One grid step of :class:`~evloc_drake.data.mrclam.ReplayCore` per periodic event (see the module
+    """One grid step of :class:`~evloc_drake.estimation.mrclam_replay.ReplayCore` per periodic event (see the module
     docstring for ports and timing)."""
 
-    def __init__(self, core: mc.ReplayCore):
+    def __init__(self, core: replay_engine.ReplayCore):
         super().__init__()
         self.core = core
         N = self.N = core.N
@@ -96,7 +97,7 @@ class MrclamReplay(LeafSystem):
                                        prerequisites_of_calc=st)
         self.DeclarePeriodicUnrestrictedUpdateEvent(self.Ts, 0.0, self._update)
 
-    def state(self, context) -> mc.ReplayState:
+    def state(self, context) -> replay_engine.ReplayState:
         return context.get_abstract_state(self._i).get_value()
 
     def _k(self, context) -> int:
@@ -121,7 +122,7 @@ class MrclamReplay(LeafSystem):
 
     def _update(self, context, state):
         k = int(round(context.get_time() / self.Ts))
-        S: mc.ReplayState = state.get_mutable_abstract_state(self._i).get_mutable_value()
+        S: replay_engine.ReplayState = state.get_mutable_abstract_state(self._i).get_mutable_value()
         if k >= self.core.K or k != S.k + 1:
             S.outbox = []          # past the data (or a repeated event): hold
             return
@@ -132,7 +133,7 @@ class MrclamReplay(LeafSystem):
         self.core.step(S, k, inbox)
 
 
-def network_spec(core: mc.ReplayCore, net: NetworkConfig) -> GroupSpec:
+def network_spec(core: replay_engine.ReplayCore, net: NetworkConfig) -> GroupSpec:
     """The :class:`GroupSpec` of the five MRCLAM robots for :class:`Network` (only the network fields
     and x0/advanced/D_r matter to it); seeded with the replay config's seed."""
     cfg = core.cfg
@@ -146,18 +147,18 @@ def network_spec(core: mc.ReplayCore, net: NetworkConfig) -> GroupSpec:
 @dataclass
 class MrclamDiagram:
     diagram: object
-    core: mc.ReplayCore
+    core: replay_engine.ReplayCore
     replay: MrclamReplay
     network: Optional[Network]
     loggers: dict                  # port name -> VectorLogSink
 
 
-def build_mrclam_diagram(data: mc.MrclamDataset, cfg: mc.ReplayConfig,
+def build_mrclam_diagram(data: mc.MrclamDataset, cfg: replay_engine.ReplayConfig,
                          network: Optional[NetworkConfig] = NetworkConfig()) -> MrclamDiagram:
     """MrclamReplay <-> Network (``network=None``: no network, synchronous delivery), with
     ``LogVectorOutput`` sinks (period Ts) on ``estimate``, ``covariance`` and ``truth``."""
     delivery = "sync" if network is None else "async"
-    core = mc.ReplayCore(data, cfg, delivery=delivery,
+    core = replay_engine.ReplayCore(data, cfg, delivery=delivery,
                          reply_timeout=network.reply_timeout if network is not None else 1.0)
     b = DiagramBuilder()
     rp = b.AddSystem(MrclamReplay(core))
@@ -185,10 +186,10 @@ def _relabel(log: mg.MessageLog, robots) -> mg.MessageLog:
     return out
 
 
-def run_mrclam_diagram(data: mc.MrclamDataset, cfg: mc.ReplayConfig,
-                       network: Optional[NetworkConfig] = NetworkConfig()) -> mc.ReplayResult:
+def run_mrclam_diagram(data: mc.MrclamDataset, cfg: replay_engine.ReplayConfig,
+                       network: Optional[NetworkConfig] = NetworkConfig()) -> replay_engine.ReplayResult:
     """Simulate :func:`build_mrclam_diagram` over the whole grid and return the same
-    :class:`~evloc_drake.data.mrclam.ReplayResult` as :func:`~evloc_drake.data.mrclam.replay` (so
+    :class:`~evloc_drake.estimation.mrclam_replay.ReplayResult` as :func:`~evloc_drake.estimation.mrclam_replay.replay` (so
     ``rmse``, ``group_rmse``, ``messages`` and ``nees_position`` apply).  Messages come from the
     network's log (sent + received; lost = sent only); with ``network=None`` from the in-process log."""
     d = build_mrclam_diagram(data, cfg, network)
