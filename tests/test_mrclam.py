@@ -9,7 +9,7 @@ import pytest
 
 from evloc_drake.data import mrclam as mc
 from evloc_drake.estimation import mrclam_replay as rp
-from evloc_drake.estimation import batch_correction as bc
+from evloc_drake.estimation import batch_correction as batch
 from evloc_drake.models import relative as rel
 
 HEAD = "# UTIAS Multi-Robot Cooperative Localization and Mapping Dataset\n# comment\n"
@@ -91,19 +91,19 @@ def test_batch_rows_jacobian_and_zero_innovation():
     odo_then, odo_now = np.array([0.0, 0.0, 0.0]), np.array([0.3, 0.05, 0.2])
     info = co.NeighbourInfo(2, np.array([2.0, 1.5, 1.0]), np.diag([0.01, 0.02, 0.003]),
                             v_global=np.array([0.1, -0.05, 0.0]), stamp=10.0)
-    p_then, _ = bc.back_propagate(x, odo_then, odo_now)
+    p_then, _ = batch.back_propagate(x, odo_then, odo_now)
     q_then = info.pose[:2] + info.v_global[:2] * (9.2 - 10.0)
     dx, dy = q_then - p_then[:2]
     rho, phi = math.hypot(dx, dy), math.atan2(dy, dx) - p_then[2]
-    z, h, H, R, brows, groups = bc.batch_rows(x, info, [(9.2, rho, phi, odo_then)], 10.0, odo_now, 0.01, 4e-4, 0.1)
+    z, h, H, R, brows, groups = batch.batch_rows(x, info, [(9.2, rho, phi, odo_then)], 10.0, odo_now, 0.01, 4e-4, 0.1)
     assert h == pytest.approx([rho, phi], abs=1e-12) and groups == [[0, 1]] and brows == [1]
     eps = 1e-6
     for c in range(3):
         xp = x.copy(); xp[c] += eps
-        hp = bc.batch_rows(xp, info, [(9.2, rho, phi, odo_then)], 10.0, odo_now, 0.01, 4e-4)[1]
+        hp = batch.batch_rows(xp, info, [(9.2, rho, phi, odo_then)], 10.0, odo_now, 0.01, 4e-4)[1]
         assert (hp - h) / eps == pytest.approx(H[:, c], abs=1e-4)
     assert np.all(np.linalg.eigvalsh(R) > 0)
-    x2, P2, n, bad = bc.batch_update(x, np.diag([0.04, 0.04, 0.01]), [(info, [(9.2, rho, phi, odo_then)])],
+    x2, P2, n, bad = batch.batch_update(x, np.diag([0.04, 0.04, 0.01]), [(info, [(9.2, rho, phi, odo_then)])],
                                      10.0, odo_now, 0.01, 4e-4)
     assert n == 2 and bad == 0 and x2 == pytest.approx(x, abs=1e-9)     # zero innovation
     assert P2[0, 0] < 0.04

@@ -65,6 +65,7 @@ from evloc_drake.data.mrclam import (CREATE_AREA, MrclamDataset, groundtruth_on_
 from evloc_drake.estimation import cooperative as co
 from evloc_drake.estimation import messages as mg
 from evloc_drake.estimation.batch_correction import back_propagate, batch_update
+from evloc_drake.estimation.coop_agent import CoopAgent
 from evloc_drake.models import relative as rel
 from evloc_drake.models.relative import compose
 from evloc_drake.validation import check_fields
@@ -211,39 +212,32 @@ def _shallow_copy(obj):
     return c
 
 
-class _Agent:
-    """Per-robot replay state: filter, trigger, validator, sequence counter, latest detections."""
+class ReplayRobot:
+    """Per-robot replay state: the filter state (x, P), the robot's :class:`CoopAgent` (protocol:
+    trigger, validator, sequence numbers, exchange, help list) and what the batched models keep
+    (latest and buffered detections, odometry pose, measurements already sent)."""
 
     def __init__(self, rid, cfg: ReplayConfig, x0, known):
         self.id = rid
         self.x = np.array(x0, dtype=float)
         self.P = np.diag(cfg.P0).astype(float)
-        self.trigger = co.CooperativeTrigger(co.TriggerConfig(
+        self.agent = CoopAgent(rid, known, co.TriggerConfig(
             ra_lim=cfg.ra_lim, robot_area=cfg.robot_area, new_neighbour=cfg.new_neighbour,
-            nd_min=cfg.nd_min, travel_distance=cfg.travel_distance))
-        self.validator = mg.MessageValidator(rid, known, detection_range=cfg.max_range)
-        self.seq = 0
+            nd_min=cfg.nd_min, travel_distance=cfg.travel_distance), fusion=cfg.fusion,
+            detection_range=cfg.max_range)
         self.last_seen: Dict[int, tuple] = {}   # target -> (t, rho, phi)
         self.v_global = np.zeros(3)
         self.odo_pose = np.zeros(3)             # odometry-only pose (own motion between buffered observations)
         self.buffer: Dict[int, list] = {}       # target -> [(t, rho, phi, odo_pose)] since the last exchange
-        self.pending: Optional[float] = None    # time at which the deferred request is sent
         self.sent_meas: Dict[int, float] = {}   # receiver -> stamp of the last measurement sent to it
-        self.help: set = set()                  # altruistic help list (principle 8)
-        self.last_push: Dict[int, float] = {}
-        self.exchange: Optional[tuple] = None   # async ECLA: (deadline, frozenset of awaited repliers)
 
-    def copy(self) -> "_Agent":
+    def copy(self) -> "ReplayRobot":
         """Independent copy of everything a step mutates (a Drake abstract state is cloned per step)."""
         a = _shallow_copy(self)
         a.x, a.P, a.v_global, a.odo_pose = self.x.copy(), self.P.copy(), self.v_global.copy(), self.odo_pose.copy()
-        tr = a.trigger = _shallow_copy(self.trigger)
-        tr._contacted, tr.fired = set(self.trigger._contacted), dict(self.trigger.fired)
-        va = a.validator = _shallow_copy(self.validator)
-        va.last_seq, va.counts = dict(self.validator.last_seq), dict(self.validator.counts)
-        a.last_seen, a.sent_meas, a.last_push = dict(self.last_seen), dict(self.sent_meas), dict(self.last_push)
+        a.agent = self.agent.copy()
+        a.last_seen, a.sent_meas = dict(self.last_seen), dict(self.sent_meas)
         a.buffer = {s: list(v) for s, v in self.buffer.items()}
-        a.help = set(self.help)
         return a
 
 
@@ -268,7 +262,7 @@ class ReplayState:
     delivery the network logs), the counters, the step index and the messages emitted by the last
     step.  A Drake abstract state; ``__deepcopy__`` copies only the mutable parts."""
 
-    def __init__(self, agents: Dict[int, _Agent], log: Optional[mg.MessageLog], updates, refused):
+    def __init__(self, agents: Dict[int, ReplayRobot], log: Optional[mg.MessageLog], updates, refused):
         self.agents = agents
         self.log = log
         self.updates = updates
@@ -410,7 +404,7 @@ class ReplayCore:
     # -- state -------------------------------------------------------------------------------------
 
     def initial_state(self) -> ReplayState:
-        agents = {r: _Agent(r, self.cfg, self.x0[r], self.robots) for r in self.robots}
+        agents = {r: ReplayRobot(r, self.cfg, self.x0[r], self.robots) for r in self.robots}
         log = mg.MessageLog(self.robots, keep_entries=self.cfg.keep_log) if self.delivery == "sync" else None
         return ReplayState(agents, log, {r: 0 for r in self.robots}, dict(self.refused0))
 
@@ -431,7 +425,7 @@ class ReplayCore:
     def result(self, est, Ps, log: mg.MessageLog, S: ReplayState) -> ReplayResult:
         vc: Dict[int, int] = {}
         for a in S.agents.values():
-            for reason, n in a.validator.counts.items():
+            for reason, n in a.agent.validator.counts.items():
                 vc[int(reason)] = vc.get(int(reason), 0) + n
         return ReplayResult(self.cfg, self.t, self.robots, est, Ps, self.truth, self.valid, log, S.updates,
                             S.refused, vc, self.groundtruth)
@@ -500,13 +494,12 @@ class ReplayCore:
 
     # -- messages ----------------------------------------------------------------------------------
 
-    def send(self, S: ReplayState, kind, a: _Agent, b: _Agent, t, rho=math.nan, phi=math.nan):
+    def send(self, S: ReplayState, kind, a: ReplayRobot, b: ReplayRobot, t, rho=math.nan, phi=math.nan):
         """a -> b.  With the batch models the message carries a's latest measurement of b (if within
         ``mutual_window``) and a's pose at that measurement's time (back-propagated with a's odometry),
         stamped with it.  Sync delivery: through b's validator at once, returns the NeighbourInfo or
         None; async: appended to ``S.outbox``, returns None."""
         cfg = self.cfg
-        a.seq += 1
         stamp, pose = t, a.x
         if self.stamp_at_meas:
             seen = a.last_seen.get(b.id)
@@ -516,17 +509,16 @@ class ReplayCore:
                 a.sent_meas[b.id] = stamp          # each measurement goes to a receiver once
                 pose, _ = back_propagate(a.x, self.odo_fns[a.id](stamp), a.odo_pose)
                 pose[2] = float(rel.wrap(pose[2]))
-        msg = mg.CoopMessage(kind, a.id, b.id, a.seq, stamp, pose, a.P, a.v_global, rho, phi, 0.0)
-        raw = mg.encode(msg)
+        raw = a.agent.message(kind, b.id, stamp, pose, a.P, a.v_global, rho, phi)
         if self.delivery == "async":
             S.outbox.append((a.id, b.id, kind, raw))
             return None
         S.log.tx(t, a.id, b.id, kind, len(raw))
-        reason, m = b.validator.check(raw, t)
+        reason, m = b.agent.accept(raw, t)
         S.log.rx(t, b.id, a.id, kind, len(raw), reason)
         return None if m is None else m.to_info()
 
-    def own_view_of(self, a: _Agent, target, t):
+    def own_view_of(self, a: ReplayRobot, target, t):
         """a's latest measurement of target if recent enough (the relative field of a message)."""
         s = a.last_seen.get(target)
         if s is None or t - s[0] > self.cfg.mutual_window:
@@ -540,14 +532,14 @@ class ReplayCore:
             b = S.agents.get(rcv)
             if b is None:
                 continue
-            _, m = b.validator.check(raw, t)
+            _, m = b.agent.accept(raw, t)
             if m is not None:
                 out.append((b, m.kind, m.to_info()))
         return out
 
     # -- fusion ------------------------------------------------------------------------------------
 
-    def fuse(self, S: ReplayState, a: _Agent, infos, dets, t) -> bool:
+    def fuse(self, S: ReplayState, a: ReplayRobot, infos, dets, t) -> bool:
         cfg = self.cfg
         vr, vp, refused = self.vr, self.vp, S.refused
         if cfg.method == "tcla" and cfg.tcla_model == "batch":
@@ -578,7 +570,7 @@ class ReplayCore:
             n = 0
             for info in infos:
                 obs = [o for o in a.buffer.get(info.sender, []) if t - o[0] <= cfg.ecla_window + cfg.Ts]
-                x, P, nr, nb = batch_update(a.x, a.P, [(info, obs)], t, a.odo_pose, vr, vp, cfg.fusion,
+                x, P, nr, nb = batch_update(a.x, a.P, [(info, obs)], t, a.odo_pose, vr, vp, a.agent.fusion,
                                             cfg.gate, cfg.align_acc, self.odo_fns[a.id])
                 refused["gated"] += nb
                 if nr:
@@ -586,7 +578,7 @@ class ReplayCore:
                     n += 1
                 a.buffer.pop(info.sender, None)
         elif cfg.ecla_model == "rb":
-            x, P, n, nb = co.ecla_rb_update(a.x, a.P, infos, dets, vr, vp, fusion=cfg.fusion, gate=cfg.gate)
+            x, P, n, nb = co.ecla_rb_update(a.x, a.P, infos, dets, vr, vp, fusion=a.agent.fusion, gate=cfg.gate)
             refused["gated"] += nb
             if n:
                 a.x, a.P = x, P
@@ -596,18 +588,18 @@ class ReplayCore:
                 own_var_theta=a.P[2, 2] if cfg.case2_model == "theta_var" else None,
                 case2_heading_coupled=cfg.case2_model == "coupled")
             kept, _ = co.select_measurements(meas, cfg.best_only, cfg.max_range, cfg.max_score)
-            x, P, n, nb = co.ecla_update(a.x, a.P, kept, fusion=cfg.fusion, gate=cfg.gate)
+            x, P, n, nb = co.ecla_update(a.x, a.P, kept, fusion=a.agent.fusion, gate=cfg.gate)
             refused["gated"] += nb
             if n:
                 a.x, a.P = x, P
         if n:
             S.updates[a.id] += 1
-            a.trigger.contacted([i.sender for i in infos])
+            a.agent.fused([i.sender for i in infos])
             return True
         return False
 
-    def _event_active(self, b: _Agent) -> bool:
-        return self.may_fuse[b.id] and b.trigger.ra(b.P) > self.cfg.ra_lim
+    def _event_active(self, b: ReplayRobot) -> bool:
+        return self.may_fuse[b.id] and b.agent.ra(b.P) > self.cfg.ra_lim
 
     @staticmethod
     def _one_per_neighbour(infos):
@@ -618,36 +610,29 @@ class ReplayCore:
                 per[info.sender] = info
         return list(per.values())
 
-    def _on_reply(self, a: _Agent, rp):
+    def _on_reply(self, a: ReplayRobot, rp):
         """Principle 8: a neighbour that we see but that does not see us goes on the help list."""
-        (a.help.discard if rp.sees_us else a.help.add)(rp.sender)
+        a.agent.note_reply(rp.sender, rp.sees_us)
 
-    def _on_request(self, S: ReplayState, b: _Agent, rq, t):
+    def _on_request(self, S: ReplayState, b: ReplayRobot, rq, t):
         """The responder's side of an ECLA request (its reply is already sent): help list, and it fuses
         the request with its own buffered observations if its own event is active (no further message)."""
         if rq.sender in b.buffer:
-            (b.help.discard if rq.sees_us else b.help.add)(rq.sender)
+            b.agent.note_reply(rq.sender, rq.sees_us)
         if self.cfg.use_requests and self._event_active(b):
             self.fuse(S, b, [rq], {}, t)
 
     @staticmethod
-    def _prune_buffer(a: _Agent, t, keep_s):
+    def _prune_buffer(a: ReplayRobot, t, keep_s):
         for s in list(a.buffer):
             a.buffer[s] = [o for o in a.buffer[s] if t - o[0] <= keep_s]
             if not a.buffer[s]:
                 del a.buffer[s]
 
-    def _ecla_request_due(self, a: _Agent, by_obs, t) -> bool:
+    def _ecla_request_due(self, a: ReplayRobot, by_obs, t) -> bool:
         """Alg. 14's event (R_A > R_A,lim or E4/E5/E7, with a detection), then ``ecla_defer`` s of
         observing before the request."""
-        if a.pending is None:
-            reasons, _ = a.trigger.check(a.P, by_obs.get(a.id, {}).keys(), a.x)
-            if reasons:
-                a.pending = t + self.cfg.ecla_defer
-        if a.pending is None or t < a.pending - 1e-9:
-            return False
-        a.pending = None
-        return True
+        return a.agent.deferred_event(a.P, by_obs.get(a.id, {}).keys(), a.x, t, self.cfg.ecla_defer)
 
     def _pushes(self, S: ReplayState, t, by_obs):
         """Altruistic pushes (principle 8): i_T with our measurement to a detected robot; it is used only
@@ -658,11 +643,10 @@ class ReplayCore:
         for r, dets in by_obs.items():
             a = S.agents[r]
             for s in dets:
-                if cfg.altruistic == "help_list" and s not in a.help:
+                if cfg.altruistic == "help_list" and s not in a.agent.help:
                     continue
-                if t - a.last_push.get(s, -math.inf) < cfg.altruistic_interval:
+                if not a.agent.push_due(s, t, cfg.altruistic_interval, tol=0.0):
                     continue
-                a.last_push[s] = t
                 b = S.agents[s]
                 info = self.send(S, mg.PUSH, a, b, t)
                 if info is not None and self._event_active(b):
@@ -722,7 +706,7 @@ class ReplayCore:
             a = A[r]
             if not self.may_fuse[r]:
                 continue
-            reasons, _ = a.trigger.check(a.P, dets.keys(), a.x)
+            reasons = a.agent.event(a.P, dets.keys(), a.x)
             if not reasons:
                 continue
             infos = []
@@ -773,11 +757,9 @@ class ReplayCore:
                 self.send(S, mg.REPLY, b, A[info.sender], t, *self.own_view_of(b, info.sender, t))
                 self._on_request(S, b, info, t)
             elif kind == mg.REPLY:
-                ex = b.exchange
-                if ex is None or info.sender not in ex[1]:
+                if not b.agent.reply_awaited(info.sender):
                     S.refused["late_reply"] += 1
                     continue
-                b.exchange = (ex[0], ex[1] - {info.sender})
                 self._on_reply(b, info)
                 replies.setdefault(b.id, []).append(info)
             elif kind == mg.PUSH and self._event_active(b):
@@ -786,16 +768,16 @@ class ReplayCore:
             a = A[r]
             if r in replies:
                 self.fuse(S, a, replies[r], {}, t)
-            if a.exchange is not None and (not a.exchange[1] or t >= a.exchange[0] - 1e-9):
-                S.refused["reply_timeout"] += len(a.exchange[1])
-                a.exchange = None
-            if a.exchange is not None or not self.may_fuse[r] or not self._ecla_request_due(a, by_obs, t):
+            missing = a.agent.close_exchange(t)
+            if missing is not None:
+                S.refused["reply_timeout"] += missing
+            if a.agent.waiting or not self.may_fuse[r] or not self._ecla_request_due(a, by_obs, t):
                 continue
             targets = sorted(a.buffer)
             for s in targets:
                 self.send(S, mg.REQUEST, a, A[s], t, *self.own_view_of(a, s, t))
             if targets:
-                a.exchange = (t + self.reply_timeout, frozenset(targets))
+                a.agent.open_exchange(targets, t, self.reply_timeout)
         self._pushes(S, t, by_obs)
 
 

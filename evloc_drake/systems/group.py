@@ -48,7 +48,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass, field
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Optional, Tuple
 
 import numpy as np
 from pydrake.common.value import Value
@@ -283,7 +283,7 @@ def align_neighbour_measurement(info: co.NeighbourInfo, v_own, t) -> None:
     info.phi_nb = float(gm.wrap(math.atan2(dy, dx) - (th2 + vn[2] * dt)))
 
 
-class _Agents:
+class _EstimatorState:
     """Abstract state of CooperativeEstimators: every robot's filter state (stacked, for the vectorised
     prediction) and its :class:`~evloc_drake.estimation.coop_agent.CoopAgent` (copied cheaply)."""
 
@@ -309,7 +309,7 @@ class _Agents:
     # update makes the state it receives private (``own``) before changing anything: arrays are
     # copied once per step, an agent only when it changes (``agent``); ``agents[i]`` is for reading.
     def __deepcopy__(self, memo):
-        c = _Agents.__new__(_Agents)
+        c = _EstimatorState.__new__(_EstimatorState)
         c.__dict__.update(self.__dict__)
         c.agents = list(self.agents)
         c._owned = set()
@@ -348,7 +348,7 @@ class CooperativeEstimators(LeafSystem):
         self._odo = self.DeclareVectorInputPort("odometry", 2 * N)
         self._det = self.DeclareVectorInputPort("detections", 2 * N * N)
         self._inbox = self.DeclareAbstractInputPort("inbox", Value[object]([]))
-        self._i = self.DeclareAbstractState(Value[object](_Agents(spec)))
+        self._i = self.DeclareAbstractState(Value[object](_EstimatorState(spec)))
         self.DeclareVectorOutputPort("estimate", 3 * N, self._calc_est,
                                      prerequisites_of_calc={self.all_state_ticket()})
         self.DeclareVectorOutputPort("covariance", 9 * N, self._calc_cov,
@@ -361,7 +361,7 @@ class CooperativeEstimators(LeafSystem):
         self.DeclarePeriodicUnrestrictedUpdateEvent(self.Ts, 0.0, self._update)
 
     # outputs ----------------------------------------------------------------------------------------
-    def _agents(self, context) -> _Agents:
+    def _agents(self, context) -> _EstimatorState:
         return context.get_abstract_state(self._i).get_value()
 
     def _calc_est(self, context, out):
@@ -380,11 +380,11 @@ class CooperativeEstimators(LeafSystem):
         out.set_value(self._agents(context).outbox)
 
     # helpers ----------------------------------------------------------------------------------------
-    def _send(self, S: _Agents, out, t, kind, snd, rcv, vglob, rho=math.nan, phi=math.nan):
+    def _send(self, S: _EstimatorState, out, t, kind, snd, rcv, vglob, rho=math.nan, phi=math.nan):
         raw = S.agent(snd).message(kind, rcv, t, S.x[snd], S.P[snd], vglob[snd], rho, phi)
         out.append((t, snd, rcv, kind, raw))
 
-    def _fuse(self, S: _Agents, r, infos, rho, phi, valid, t):
+    def _fuse(self, S: _EstimatorState, r, infos, rho, phi, valid, t):
         sp = self.spec
         per = {}
         for info in infos:                      # one info per neighbour: prefer one with M_R,r
@@ -424,7 +424,7 @@ class CooperativeEstimators(LeafSystem):
         N = self.N
         Ts = self.Ts
         t = context.get_time()
-        S: _Agents = state.get_mutable_abstract_state(self._i).get_mutable_value()
+        S: _EstimatorState = state.get_mutable_abstract_state(self._i).get_mutable_value()
         S.own()
         Xt = self._true.Eval(context).reshape(N, 5)
         odo = self._odo.Eval(context).reshape(N, 2)
