@@ -210,3 +210,66 @@ def test_real_full_run_issue_targets(dataset):
     assert tc.group_rmse() < dr / 5 and ec.group_rmse() < dr / 5
     assert ec.messages() <= 0.10 * tc.messages()
     assert ec.group_rmse() <= 1.5 * tc.group_rmse()
+
+
+# --- bad input (issue 10): dropped and counted by reason, or a documented error with file and line ---
+
+def test_implausible_odometry_is_dropped_and_counted(tmp_path):
+    d = _write_synthetic(tmp_path)
+    f = d / "Robot2_Odometry.dat"
+    lines = f.read_text().splitlines(True)
+    t_bad = float(lines[500].split()[0]) + 1e-4
+    # v = 1e300 (the fuzz case), a turn rate beyond the Create's 3.9 rad/s, and a valid line (kept)
+    lines[500:500] = [f"{t_bad:.4f} 1e300 0.0\n", f"{t_bad:.4f} 0.1 100.0\n", f"{t_bad:.4f} 0.1 0.0\n"]
+    f.write_text("".join(lines))
+    data = mc.load_mrclam(d)
+    assert data.bad_lines["Robot2_Odometry.dat:implausible"] == 2
+    assert data.bad_lines["Robot2_Odometry.dat"] == 2
+    assert len(data.robots[2].odometry) == len(data.robots[1].odometry) + 1
+    assert np.all(np.abs(data.robots[2].odometry[:, 1]) <= mc.CREATE_MAX_SPEED)
+    per, _ = mc.dead_reckoning_rmse(data)
+    assert per[2] < 2e-3          # as without the bad lines (1.8e298 m when v = 1e300 was kept)
+
+
+def test_unicode_digits_and_underscores_are_not_numbers(tmp_path):
+    d = _write_synthetic(tmp_path)
+    f = d / "Robot3_Odometry.dat"
+    text = f.read_text()
+    # float() accepts both of these; the files are ASCII decimal numbers
+    f.write_text(text + "1_060.0 0.1 0.0\n" + "\u0661\u0660\u0666\u0660.0 0.1 0.0\n")
+    data = mc.load_mrclam(d)
+    assert data.bad_lines["Robot3_Odometry.dat:not_a_number"] == 2
+    assert data.robots[3].odometry[:, 0].max() < 1060.0
+
+
+def test_non_utf8_file_names_file_and_line(tmp_path):
+    d = _write_synthetic(tmp_path)
+    f = d / "Robot4_Measurement.dat"
+    f.write_bytes(f.read_bytes() + b"1030.000 14 1.0 0.5\n1031.0 14 \xff\xfe 0.5\n")
+    n = f.read_bytes().count(b"\n")
+    with pytest.raises(mc.MrclamFormatError, match=rf"Robot4_Measurement\.dat, line {n}: not UTF-8") as e:
+        mc.load_mrclam(d)
+    assert e.value.line == n and e.value.path == f
+
+
+def test_truncated_groundtruth_is_a_clear_error_or_counted(tmp_path):
+    d = _write_synthetic(tmp_path)
+    f = d / "Robot2_Groundtruth.dat"
+    lines = f.read_text().splitlines(True)
+    # cut mid-line inside the record: the partial last line is dropped and counted, the replay runs
+    f.write_text("".join(lines[:4000]) + lines[4000][:7])
+    data = mc.load_mrclam(d)
+    assert data.bad_lines["Robot2_Groundtruth.dat:columns"] == 1
+    r = rp.replay(data, rp.ReplayConfig(method="tcla", t_start=19.0))
+    assert r.t[-1] == pytest.approx(39.95, abs=0.06)       # ends with robot 2's ground truth
+    # cut before the robot's odometry starts: an error naming the file, not an IndexError in the replay
+    f.write_text("".join(lines[:1500]) + lines[1500][:7])
+    with pytest.raises(mc.MrclamFormatError, match=r"Robot2_Groundtruth\.dat: the ground truth .* does not "
+                                                   r"overlap the odometry"):
+        mc.load_mrclam(d)
+
+
+def test_empty_replay_span_is_a_clear_error(tmp_path):
+    data = mc.load_mrclam(_write_synthetic(tmp_path))
+    with pytest.raises(ValueError, match="the replay span is empty"):
+        rp.ReplayCore(data, rp.ReplayConfig(t_start=1e4))

@@ -79,31 +79,75 @@ class MrclamDataset:
         return min(float(r.groundtruth[0, 0]) for r in self.robots.values())
 
 
-def _read_table(path: Path, ncols: int, counter: Dict[str, int]) -> np.ndarray:
-    """Numeric table with '#' comments.  Malformed lines (wrong column count, non-numbers, NaN) are
-    skipped and counted in ``counter[path.name]``, never raised."""
+class MrclamFormatError(ValueError):
+    """A data file that cannot be used: not UTF-8 text, too few valid rows, or a ground-truth record
+    that does not overlap the robot's odometry (truncated).  ``path`` and ``line`` (0 = the whole
+    file) name the place."""
+
+    def __init__(self, path, line: int, message: str):
+        self.path, self.line = Path(path), int(line)
+        super().__init__(f"{path}{f', line {line}' if line else ''}: {message}")
+
+
+#: iRobot Create (the MRCLAM robots): Open Interface velocity limit 0.5 m/s per wheel, wheel track
+#: 0.258 m, so |v| <= 0.5 m/s and |w| <= 2 * 0.5 / 0.258 rad/s.  An odometry line beyond them is dropped.
+CREATE_MAX_SPEED = 0.5
+CREATE_MAX_TURN_RATE = 2 * 0.5 / 0.258
+#: [m] a ground-truth coordinate, landmark coordinate or camera range beyond this is not of a lab
+MAX_COORDINATE = 100.0
+#: [s] plausible stamps (the files use Unix time, about 1.25e9)
+MAX_STAMP = 1e11
+
+_ODOMETRY_LIMITS = {0: (0.0, MAX_STAMP), 1: (-CREATE_MAX_SPEED, CREATE_MAX_SPEED),
+                    2: (-CREATE_MAX_TURN_RATE, CREATE_MAX_TURN_RATE)}
+_GROUNDTRUTH_LIMITS = {0: (0.0, MAX_STAMP), 1: (-MAX_COORDINATE, MAX_COORDINATE),
+                       2: (-MAX_COORDINATE, MAX_COORDINATE), 3: (-4 * math.pi, 4 * math.pi)}
+_MEASUREMENT_LIMITS = {0: (0.0, MAX_STAMP), 2: (0.0, MAX_COORDINATE), 3: (-2 * math.pi, 2 * math.pi)}
+_LANDMARK_LIMITS = {1: (-MAX_COORDINATE, MAX_COORDINATE), 2: (-MAX_COORDINATE, MAX_COORDINATE)}
+
+
+def _read_table(path: Path, ncols: int, counter: Dict[str, int], limits=None) -> np.ndarray:
+    """Numeric table with '#' comments.  A line that cannot be used is dropped and counted, never
+    raised: ``counter[name]`` is the number dropped from the file and ``counter[name + ":" + reason]``
+    the number per reason -- ``columns`` (not ``ncols`` fields), ``not_a_number`` (only ASCII decimal
+    numbers are numbers: no ``1_000``, no non-ASCII digits), ``not_finite`` (NaN, inf, overflow) and
+    ``implausible`` (a value outside ``limits`` = {column: (lo, hi)}).  Raises
+    :class:`MrclamFormatError` (file and line) for a line that is not UTF-8 text."""
     rows = []
-    bad = 0
-    with open(path) as f:
-        for line in f:
+    bad: Dict[str, int] = {}
+    with open(path, "rb") as f:
+        for n, raw in enumerate(f, 1):
+            try:
+                line = raw.decode("utf-8")
+            except UnicodeDecodeError as e:
+                raise MrclamFormatError(path, n, f"not UTF-8 text (byte 0x{raw[e.start]:02x} at column "
+                                        f"{e.start + 1})") from None
             s = line.strip()
             if not s or s.startswith("#"):
                 continue
             parts = s.split()
             if len(parts) != ncols:
-                bad += 1
-                continue
-            try:
-                vals = [float(p) for p in parts]
-            except ValueError:
-                bad += 1
-                continue
-            if not all(math.isfinite(v) for v in vals):
-                bad += 1
-                continue
-            rows.append(vals)
+                reason = "columns"
+            elif not s.isascii() or "_" in s:
+                reason = "not_a_number"
+            else:
+                try:
+                    vals = [float(p) for p in parts]
+                except ValueError:
+                    reason = "not_a_number"
+                else:
+                    if not all(math.isfinite(v) for v in vals):
+                        reason = "not_finite"
+                    elif limits and not all(lo <= vals[c] <= hi for c, (lo, hi) in limits.items()):
+                        reason = "implausible"
+                    else:
+                        rows.append(vals)
+                        continue
+            bad[reason] = bad.get(reason, 0) + 1
     if bad:
-        counter[path.name] = bad
+        counter[path.name] = sum(bad.values())
+        for reason, k in bad.items():
+            counter[f"{path.name}:{reason}"] = k
     return np.array(rows, dtype=float).reshape(-1, ncols)
 
 
@@ -111,8 +155,12 @@ def load_mrclam(path, filtered: bool = False) -> MrclamDataset:
     """Load an ``MRCLAM_DatasetN`` directory.
 
     ``filtered=False`` reads ``RobotN_Measurement.dat`` (barcodes, mapped to subjects with
-    ``Barcodes.dat``; unknown barcodes dropped and counted); ``filtered=True`` reads the distributed
-    ``RobotN_Measurement_x.dat`` (subjects, some outliers removed).  Rows are sorted by time.
+    ``Barcodes.dat``; unknown barcodes dropped and counted as ``"<file>:unknown_barcode"``);
+    ``filtered=True`` reads the distributed ``RobotN_Measurement_x.dat`` (subjects, some outliers
+    removed).  Rows are sorted by time.  Lines dropped while reading are counted in ``bad_lines``
+    (:func:`_read_table`).  Raises FileNotFoundError (no such directory, or files missing) and
+    :class:`MrclamFormatError` (a file not UTF-8, fewer than 2 valid odometry or ground-truth rows, a
+    ground-truth record that does not overlap the robot's odometry).
     """
     path = Path(path)
     if not path.is_dir():
@@ -129,15 +177,15 @@ def load_mrclam(path, filtered: bool = False) -> MrclamDataset:
     bc = _read_table(path / "Barcodes.dat", 2, bad).astype(int)
     barcodes = {int(s): int(b) for s, b in bc}
     to_subject = {b: s for s, b in barcodes.items()}
-    landmarks = _read_table(path / "Landmark_Groundtruth.dat", 5, bad)
+    landmarks = _read_table(path / "Landmark_Groundtruth.dat", 5, bad, _LANDMARK_LIMITS)
     robots = {}
     for i in ROBOT_IDS:
-        odo = _read_table(path / f"Robot{i}_Odometry.dat", 3, bad)
-        gt = _read_table(path / f"Robot{i}_Groundtruth.dat", 4, bad)
+        odo = _read_table(path / f"Robot{i}_Odometry.dat", 3, bad, _ODOMETRY_LIMITS)
+        gt = _read_table(path / f"Robot{i}_Groundtruth.dat", 4, bad, _GROUNDTRUTH_LIMITS)
         if filtered:
-            meas = _read_table(path / f"Robot{i}_Measurement_x.dat", 4, bad)
+            meas = _read_table(path / f"Robot{i}_Measurement_x.dat", 4, bad, _MEASUREMENT_LIMITS)
         else:
-            meas = _read_table(path / f"Robot{i}_Measurement.dat", 4, bad)
+            meas = _read_table(path / f"Robot{i}_Measurement.dat", 4, bad, _MEASUREMENT_LIMITS)
             subj = np.array([to_subject.get(int(b), -1) for b in meas[:, 1]], dtype=float)
             unknown = int((subj < 0).sum())
             if unknown:
@@ -146,8 +194,13 @@ def load_mrclam(path, filtered: bool = False) -> MrclamDataset:
             meas[:, 1] = subj[subj >= 0]
         for name, table in (("Odometry", odo), ("Groundtruth", gt)):
             if len(table) < 2:
-                raise ValueError(f"{path / f'Robot{i}_{name}.dat'}: {len(table)} valid rows "
-                                 f"({bad.get(f'Robot{i}_{name}.dat', 0)} bad lines); at least 2 are needed")
+                raise MrclamFormatError(path / f"Robot{i}_{name}.dat", 0, f"{len(table)} valid rows "
+                                        f"({bad.get(f'Robot{i}_{name}.dat', 0)} bad lines); at least 2 are needed")
+        if gt[:, 0].max() <= odo[:, 0].min() or gt[:, 0].min() >= odo[:, 0].max():
+            raise MrclamFormatError(path / f"Robot{i}_Groundtruth.dat", 0,
+                                    f"the ground truth ({gt[:, 0].min():.3f}-{gt[:, 0].max():.3f} s) does not "
+                                    f"overlap the odometry ({odo[:, 0].min():.3f}-{odo[:, 0].max():.3f} s); "
+                                    "is the file truncated?")
         robots[i] = RobotLog(odo[np.argsort(odo[:, 0], kind="stable")],
                              meas[np.argsort(meas[:, 0], kind="stable")],
                              gt[np.argsort(gt[:, 0], kind="stable")])

@@ -302,6 +302,7 @@ class ReplayCore:
 
     def __init__(self, data: MrclamDataset, cfg: ReplayConfig, delivery: str = "sync",
                  reply_timeout: float = 1.0):
+        """Raises ValueError for an unknown method, model or delivery, and for an empty replay span."""
         if cfg.method not in ("dr", "tcla", "ecla"):
             raise ValueError(f"unknown method {cfg.method!r}")
         if cfg.ecla_model not in ("batch", "rb", "pose"):
@@ -317,6 +318,10 @@ class ReplayCore:
         self.col = col = {r: i for i, r in enumerate(robots)}
         t0 = data.t0
         t_start, t_end = _span(data, cfg)
+        if not t_end > t_start:
+            raise ValueError(f"the replay span is empty: from {t_start:.3f} s (every robot's odometry running, or "
+                             f"t_start) to {t_end:.3f} s (the earliest end of any robot's odometry or ground "
+                             f"truth, or duration), in seconds from the first ground-truth stamp")
         self.t = tg = np.arange(t_start, t_end + 1e-9, cfg.Ts)
         self.K = K = len(tg)
         odom = {}
