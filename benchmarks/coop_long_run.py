@@ -8,8 +8,8 @@ bounded.  A diverging covariance grows with time; a bounded one is stationary, a
 last/second-quarter ratio, the largest trace in each quarter, and the position RMSE and NEES; then
 whether every robot's ratio is <= 1.5 (the coop5 criterion of issue 3) and the largest trace seen.
 
-    /work/venv/bin/python benchmarks/coop_long_run.py                       # 6 h, R_A,lim 0.2 1 3.73 7, seed 1
-    /work/venv/bin/python benchmarks/coop_long_run.py --hours 3 --ra-lims 0.2,7 --seed 2 --jobs 2
+    python benchmarks/coop_long_run.py                       # 6 h, R_A,lim 0.2 1 3.73 7, seed 1
+    python benchmarks/coop_long_run.py --hours 3 --ra-lims 0.2,7 --seed 2 --jobs 2
 """
 import argparse
 import shlex

@@ -1,7 +1,7 @@
 """Wall time of the group diagrams on one core (issue 3: the 10-robot 46-min diagram in <= 60 s).
 
-    /work/venv/bin/python benchmarks/group_speed.py            # coop10 (46 min) and coop5 ECLA + TCLA (20 min)
-    /work/venv/bin/python benchmarks/group_speed.py --quick    # 10 % of the durations
+    python benchmarks/group_speed.py            # coop10 (46 min) and coop5 ECLA + TCLA (20 min)
+    python benchmarks/group_speed.py --quick    # 10 % of the durations
 
 Runs in this process (one core); prints simulated time, wall time, us per 50-ms step and messages.
 """

@@ -5,12 +5,12 @@ ground-truth stamps, improvement over dead reckoning, messages = sent + received
 % of TCLA's, bytes on the medium, mean 2-D position NEES, cooperative corrections), the Pareto front
 (RMSE vs messages) of the ECLA rows, whether the issue's targets are met, and the command.
 
-    /work/venv/bin/python benchmarks/mrclam_eval.py [--data DIR] [--advanced 1] [--ra-lims 0.5,1,2,4,8,16,32]
+    python benchmarks/mrclam_eval.py [--data DIR] [--advanced 1] [--ra-lims 0.5,1,2,4,8,16,32]
         [--ci-lims 2,8] [--push-interval 5] [--no-push] [--duration S] [--per-robot] [--out DIR]
 
 ``--per-robot`` adds per-robot RMSE and messages; ``--out DIR`` writes CoLo-style PNGs (per-robot
 position error and trace(P_xy) over time, one file per method) and the Pareto plot into DIR.
-Parameter choices are documented in :mod:`evloc_drake.data.mrclam` (sigma_phi was set from this data
+Parameter choices are documented in the README's MRCLAM section (sigma_phi was set from this data
 set's camera residuals; everything else is a prior choice or calibrated on the advanced robot only).
 """
 

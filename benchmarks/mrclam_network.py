@@ -8,7 +8,7 @@ the same latency/loss, messages lost, ECLA exchanges given up (reply timeout), m
 wall time.  Reference rows: dead reckoning (exact arcs, as in mrclam_eval) and the synchronous numpy
 replay (no latency or loss).  Then whether the issue's targets hold in every condition, and the command.
 
-    /work/venv/bin/python benchmarks/mrclam_network.py [--data DIR] [--latency 0.02,0.1,0.3]
+    python benchmarks/mrclam_network.py [--data DIR] [--latency 0.02,0.1,0.3]
         [--loss 0,0.1,0.3] [--ra-lim 8] [--push-interval 5] [--reply-timeout 1.0] [--duration S] [--seed 0]
 """
 

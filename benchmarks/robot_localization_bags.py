@@ -1,6 +1,6 @@
 """robot_localization's regression bags replayed into our kernels.
 
-    /work/venv/bin/python benchmarks/robot_localization_bags.py [--data DIR] [--ra-lims 5,10,20,40,80]
+    python benchmarks/robot_localization_bags.py [--data DIR] [--ra-lims 5,10,20,40,80]
         [--window 30] [--gps-variants KF2s3m,EKF5s4m]
 
 Needs the ``rosbags`` package and the bags (``$EVLOC_DATA/robot_localization`` or ``shared/data``

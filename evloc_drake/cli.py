@@ -145,23 +145,20 @@ def cmd_sweep(ns):
 
 
 def sweep_table(values, seeds, results, param):
+    """Table 9.3-style sweep (:func:`evloc_drake.analysis.metrics.sweep_table`): per value, mean and sd of
+    the error % and of the global queries, mean RMSE; Spearman rho of the value with each."""
     from evloc_drake.analysis import metrics
-    by = {}
-    for label, seed, m in results:
-        by.setdefault(label, []).append(m)
-    rows, em, es, qm, qs = [], [], [], [], []
-    for v in values:
-        ms = by[f"{param}={v}"]
-        e = np.array([m["error_pct"] for m in ms])
-        q = np.array([m["global_queries"] for m in ms])
-        rm = np.array([m["rmse"] for m in ms])
-        em.append(float(e.mean())); es.append(float(e.std())); qm.append(float(q.mean())); qs.append(float(q.std()))
-        rows.append(f"{v:>10g}  {e.mean():9.3f}  {e.std():7.3f}  {q.mean():9.1f}  {q.std():7.1f}  {rm.mean():8.4f}")
-    head = f"{param:>10}  {'error %':>9}  {'sd':>7}  {'queries':>9}  {'sd':>7}  {'RMSE m':>8}"
-    text = "\n".join([head, "-" * len(head)] + rows)
-    return dict(text=text, values=[float(v) for v in values], error_mean=em, error_std=es, queries_mean=qm,
-                queries_std=qs, rho_queries=metrics.spearman_rho(values, qm),
-                rho_error=metrics.spearman_rho(values, em), seeds=seeds)
+    value_of = {f"{param}={v}": float(v) for v in values}
+    rows = [dict(m, value=value_of[label]) for label, seed, m in results]
+    col = metrics.column
+    table = metrics.sweep_table(param, values, rows, [
+        ("error_mean", "error %", "9.3f", col("error_pct")), ("error_std", "sd", "7.3f", col("error_pct", np.std)),
+        ("queries_mean", "queries", "9.1f", col("global_queries")),
+        ("queries_std", "sd", "7.1f", col("global_queries", np.std)), ("rmse_mean", "RMSE m", "8.4f", col("rmse"))],
+        value_width=10)
+    table.update(rho_queries=metrics.spearman_rho(values, table["queries_mean"]),
+                 rho_error=metrics.spearman_rho(values, table["error_mean"]), seeds=seeds)
+    return table
 
 
 def cmd_hil(ns):

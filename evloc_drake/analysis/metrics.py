@@ -155,6 +155,37 @@ def spearman_rho(a, b):
     return float(np.sum(ra * rb) / den) if den > 0 else float("nan")
 
 
+def sweep_table(param, values, rows, columns, value_width=14) -> dict:
+    """The table of a parameter sweep: one line per swept value, one column per statistic.
+
+    ``rows``: one dict per run, with the swept value under ``"value"``.  ``columns``: ``(key, head, fmt,
+    stat)`` with ``stat(runs) -> float`` over the runs of one value (:func:`column` builds the usual
+    mean / sd / max of one field).  Returns ``{"values": [...], key: [one per value], ..., "text": str}``.
+    """
+    by = {}
+    for r in rows:
+        by.setdefault(float(r["value"]), []).append(r)
+    out = {"values": [float(v) for v in values]}
+    out.update({key: [] for key, _, _, _ in columns})
+    head = f"{param:>{value_width}}" + "".join(f"  {h:>{int(fmt.split('.')[0])}}" for _, h, fmt, _ in columns)
+    lines = [head, "-" * len(head)]
+    for v in values:
+        runs = by[float(v)]
+        line = f"{v:>{value_width}g}"
+        for key, _, fmt, stat in columns:
+            x = float(stat(runs))
+            out[key].append(x)
+            line += f"  {x:{fmt}}"
+        lines.append(line)
+    out["text"] = "\n".join(lines)
+    return out
+
+
+def column(field, reduce=np.mean):
+    """A :func:`sweep_table` statistic: ``reduce`` (mean, std, max ...) of ``field`` over the runs."""
+    return lambda runs: reduce(np.array([r[field] for r in runs], dtype=float))
+
+
 def format_table(rows, columns=None):
     """Plain-text table of RunMetrics rows, Table 9.3 layout first."""
     columns = columns or ["label", "iae_x", "iae_y", "iae_xy", "error_pct", "improvement_pct", "rmse",

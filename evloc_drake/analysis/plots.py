@@ -1,6 +1,7 @@
 """Matplotlib figures of runs and sweeps, written as PNG files (Agg backend, no screen needed)."""
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import matplotlib
@@ -96,3 +97,87 @@ def sweep(values, error_pct, queries, path, param="trigger.ra_lim", error_std=No
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return Path(path)
+
+
+# --- cooperative group runs (thesis ch. 11) -----------------------------------------------------------
+
+def coop_covariance(results, path, max_time=None):
+    """Coop runs (:class:`~evloc_drake.scenarios.coop.tables.CoopResult`): all robots' P_x over time, one
+    panel per variant."""
+    results = list(results)
+    fig, axes = plt.subplots(len(results), 1, figsize=(10, 2.6 * len(results)), squeeze=False, sharex=True)
+    for ax, r in zip(axes[:, 0], results):
+        sel = slice(None) if max_time is None else r.t <= max_time
+        for i in range(r.N):
+            ax.plot(r.t[sel], r.P[sel, i, 0, 0], lw=0.7, label=f"R{i + 1}" + ("*" if r.advanced[i] else ""))
+        ax.set_ylabel("P_x [m^2]")
+        ax.set_title(f"{r.label}  (T.M. = {r.total_messages})", fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(ncol=min(10, results[0].N), fontsize=7, loc="upper right")
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def coop_topview(result, path, times=None):
+    """Top view of the arena at chosen instants: robots (index, heading line), D_r circles and the 3sigma
+    area drawn as a dark disc of equal area (thesis Figs. 8.7/8.8)."""
+    from matplotlib.patches import Circle, Rectangle
+    r = result
+    times = [t for t in (times if times is not None else r.scenario.snapshot_times) if t <= r.t[-1]] or [r.t[-1]]
+    L = r.scenario.arena
+    fig, axes = plt.subplots(1, len(times), figsize=(4.2 * len(times), 4.9), squeeze=False)
+    A = r.area()
+    for ax, tq in zip(axes[0], times):
+        k = int(np.clip(np.searchsorted(r.t, tq), 0, len(r.t) - 1))
+        ax.add_patch(Rectangle((0, 0), L, L, fill=False, lw=2, color="k"))
+        for i in range(r.N):
+            x, y, th = r.truth[k, i]
+            ax.add_patch(Circle((x, y), math.sqrt(A[k, i] / math.pi), color="0.25", alpha=0.6, lw=0))
+            ax.add_patch(Circle((x, y), r.detection_range[i], fill=False, lw=0.6, color="tab:blue"))
+            ax.add_patch(Circle((x, y), 0.15, color="gold" if r.advanced[i] else "0.85", ec="k", lw=0.5))
+            ax.plot([x, x + 0.3 * math.cos(th)], [y, y + 0.3 * math.sin(th)], color="w", lw=1.2)
+            ax.text(x, y, str(i + 1), ha="center", va="center", fontsize=6)
+        ax.set_xlim(-0.3, L + 0.3)
+        ax.set_ylim(-0.3, L + 0.3)
+        ax.set_aspect("equal")
+        ax.set_title(f"{r.label}, t = {r.t[k]:.0f} s", fontsize=9)
+        ax.set_xlabel("x [m]")
+    axes[0][0].set_ylabel("y [m]")
+    from matplotlib.lines import Line2D
+    handles = [Line2D([], [], marker="o", ls="", mfc="gold", mec="k", label="advanced (G_RA)"),
+               Line2D([], [], marker="o", ls="", mfc="0.85", mec="k", label="limited (G_RL)"),
+               Line2D([], [], marker="o", ls="", mfc="none", mec="tab:blue", label="D_r"),
+               Line2D([], [], marker="o", ls="", mfc="0.25", mec="none", alpha=0.6, label="3σ area (equal-area disc)")]
+    fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def coop_tradeoff(table, path):
+    """Fig. 11.9: total mean covariance TP_y and total messages against R_A,lim, and TP_y vs T.M."""
+    v = np.array(table["values"])
+    c = np.array(table["cov_mean"])
+    cs = np.array(table["cov_std"])
+    m = np.array(table["msgs_mean"])
+    ms = np.array(table["msgs_std"])
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
+    a1.errorbar(v, c, yerr=cs, color="tab:red", marker="o", capsize=3)
+    a1.set_xlabel(table["param"])
+    a1.set_ylabel("TP_y [m^2]", color="tab:red")
+    a1b = a1.twinx()
+    a1b.errorbar(v, m, yerr=ms, color="tab:blue", marker="s", capsize=3)
+    a1b.set_ylabel("total messages T.M.", color="tab:blue")
+    a1.grid(alpha=0.3)
+    a2.errorbar(m, c, xerr=ms, yerr=cs, marker="o", capsize=3)
+    for vi, mi, ci in zip(v, m, c):
+        a2.annotate(f"{vi:g}", (mi, ci), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    a2.set_xlabel("total messages T.M.")
+    a2.set_ylabel("total mean covariance TP_y [m^2]")
+    a2.grid(alpha=0.3)
+    fig.suptitle("accuracy-bandwidth trade-off (thesis Fig. 11.9)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -78,7 +78,8 @@ FAULT_KINDS = ("nan", "unknown_sender", "duplicate", "stale", "beyond_dr", "sens
 
 @dataclass
 class GroupSpec:
-    """Everything the three systems need (built by ``scenarios.coop`` from the typed config)."""
+    """Everything the three systems need (built by ``scenarios.coop`` from the typed config).  Its
+    defaults are the config's (:mod:`evloc_drake.scenarios.coop.config` takes them from here)."""
 
     x0: np.ndarray                         # (N, 3) initial true poses
     advanced: np.ndarray                   # (N,) bool, G_RA
@@ -91,16 +92,16 @@ class GroupSpec:
     speed: np.ndarray = None               # (N,) m/s
     braitenberg: dict = field(default_factory=dict)   # BraitenbergBehaviour keyword arguments
     # sensor noise (densities of OdometryEKF's model, per sqrt(s)) and relative sensor
-    a_v: float = 0.05
-    b_v: float = 0.005
-    a_w: float = 0.05
-    b_w: float = 0.01
+    a_v: float = 0.2
+    b_v: float = 0.01
+    a_w: float = 0.1
+    b_w: float = 0.035
     q_p: Tuple[float, float, float] = (1e-6, 1e-6, 1e-6)
     sigma_rho: float = 0.05
     sigma_phi: float = 0.02
     P0: Tuple[float, float, float] = (1e-4, 1e-4, 1e-4)
     # network
-    comm_range: float = 4.0
+    comm_range: float = 3.0                # C_r [m]; every shipped coop diagram sets 3.0
     latency: float = 0.02
     jitter: float = 0.0
     loss: float = 0.0
