@@ -199,6 +199,30 @@ def test_rerun_from_fresh_context_is_identical():
     np.testing.assert_array_equal(a.messages, b.messages)
 
 
+def test_message_log_is_state_of_its_context_not_of_the_system():
+    """Two simulations of one diagram, each from a fresh context, keep separate message logs (the log is
+    the network's state, read on its output ports), so the first run's record survives the second."""
+    from pydrake.systems.analysis import Simulator
+    sc = _two_robot_scenario(method="tcla", duration=4.0)
+    sc.network.loss = 0.2
+    diagram, parts = coop.build_coop_diagram(sc, keep_entries=True)
+    net = parts["network"]
+    sims = [Simulator(diagram) for _ in range(2)]
+    sims[0].AdvanceTo(4.0)
+    ctx0 = net.GetMyContextFromRoot(sims[0].get_context())
+    log0 = net.message_log(ctx0)
+    n0, lost0 = log0.total_messages, dict(net.lost_by_reason(ctx0))
+    assert n0 > 0 and lost0["loss"] > 0 and log0.lost == sum(lost0.values())
+    assert len(log0.entries) == log0.unique_sent + sum(log0.received.values())
+    sims[1].AdvanceTo(2.0)                 # a second, shorter run of the same systems
+    ctx1 = net.GetMyContextFromRoot(sims[1].get_context())
+    assert 0 < net.message_log(ctx1).total_messages < n0
+    assert net.message_log(ctx0).total_messages == n0 and net.lost_by_reason(ctx0) == lost0
+    # the tx entries are the sender's counts, the rx entries the receiver's
+    tx = [e for e in log0.entries if e.direction == "tx"]
+    assert len(tx) == log0.unique_sent and {e.nbytes for e in tx} == {mg.WIRE_SIZE}
+
+
 def test_advanced_robot_has_true_pose_and_zero_covariance():
     r = coop.run_coop(_two_robot_scenario(duration=5.0))
     np.testing.assert_allclose(r.est[:, 0], r.truth[:, 0], atol=1e-9)
