@@ -100,6 +100,15 @@ def _finite(*arrays) -> bool:
 # Kalman pose corrections
 # ---------------------------------------------------------------------------------------------------
 
+def _innovation(z, H3, xp, wrap_theta=True):
+    """nu = z - H3 x_p, the rows that measure theta wrapped to (-pi, pi] if ``wrap_theta``."""
+    nu = z - H3 @ xp
+    if wrap_theta:
+        th_rows = _theta_rows(H3)
+        nu[th_rows] = rel.wrap(nu[th_rows])
+    return nu
+
+
 def pose_correct(x, P, z, H3, R, idx=POSE, wrap_theta=True, block_only=False, gate=math.inf):
     """Kalman correction of the pose rows with ``z = H3 x_p + noise`` (H3 is m x 3 over the pose).
 
@@ -108,17 +117,12 @@ def pose_correct(x, P, z, H3, R, idx=POSE, wrap_theta=True, block_only=False, ga
     ``x_p`` and ``P_p`` change.  The theta innovation is wrapped when H3 has a theta row.
     Returns ``(x, P, status, nis)`` where nis = nu^T S^-1 nu (nan when refused).
     """
-    z = np.asarray(z, dtype=float)
-    R = np.asarray(R, dtype=float)
-    H3 = np.asarray(H3, dtype=float)
+    z, H3, R = np.asarray(z, dtype=float), np.asarray(H3, dtype=float), np.asarray(R, dtype=float)
     if not _finite(z, R, x, P):
         return x, P, REFUSED_NAN, math.nan
     idx = list(idx)
     xp = x[idx]
-    nu = z - H3 @ xp
-    if wrap_theta:
-        th_rows = _theta_rows(H3)
-        nu[th_rows] = rel.wrap(nu[th_rows])
+    nu = _innovation(z, H3, xp, wrap_theta)
     if block_only:
         Pp = P[np.ix_(idx, idx)]
         HP = H3 @ Pp
@@ -161,18 +165,13 @@ def ci_correct(x, P, z, H3, R, idx=POSE, wrap_theta=True, iters=24):
     between our estimate and the neighbour's (which received our information earlier).
     Only the pose block is changed (cascade-reduced, like ECLA).  Returns ``(x, P, status, w)``.
     """
-    z = np.asarray(z, dtype=float)
-    R = np.asarray(R, dtype=float)
-    H3 = np.asarray(H3, dtype=float)
+    z, H3, R = np.asarray(z, dtype=float), np.asarray(H3, dtype=float), np.asarray(R, dtype=float)
     if not _finite(z, R, x, P):
         return x, P, REFUSED_NAN, math.nan
     idx = list(idx)
     xp = x[idx]
     Pp = P[np.ix_(idx, idx)]
-    nu = z - H3 @ xp
-    if wrap_theta:
-        th_rows = _theta_rows(H3)
-        nu[th_rows] = rel.wrap(nu[th_rows])
+    nu = _innovation(z, H3, xp, wrap_theta)
 
     def fuse(w):
         P1 = Pp / w
@@ -423,10 +422,7 @@ def ecla_update(x, P, meas: Iterable[rel.RelativeMeasurement], idx=POSE, fusion=
 
 def _innovation_ok(x, P, z, H3, R, idx, gate, wrap_theta=True):
     idx = list(idx)
-    nu = np.asarray(z, dtype=float) - H3 @ x[idx]
-    if wrap_theta:
-        r = _theta_rows(H3)
-        nu[r] = rel.wrap(nu[r])
+    nu = _innovation(np.asarray(z, dtype=float), H3, x[idx], wrap_theta)
     S = H3 @ P[np.ix_(idx, idx)] @ H3.T + R
     try:
         return float(nu @ np.linalg.solve(S, nu)) <= gate
