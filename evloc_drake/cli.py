@@ -35,11 +35,12 @@ def diagram_path(name):
 
 
 def _is_coop(path):
-    """A cooperative (group) diagram file carries ``kind: coop`` at its top level."""
-    import yaml
+    """A cooperative (group) diagram file carries ``kind: coop`` at its top level.  A file that cannot
+    be read or parsed is not one; the loader then reports why."""
+    from evloc_drake.scenarios.config import ConfigError, load_yaml, read_config_text
     try:
-        raw = yaml.safe_load(Path(path).read_text()) or {}
-    except (OSError, yaml.YAMLError):
+        raw = load_yaml(read_config_text(path), str(path))
+    except ConfigError:
         return False
     return isinstance(raw, dict) and raw.get("kind") == "coop"
 
@@ -219,13 +220,27 @@ def build_parser():
 
 
 def main(argv=None):
-    from evloc_drake.scenarios.config import ConfigError
+    """Run the command; a user error (bad file, bad ``--set``, missing or damaged data, a port in use)
+    prints one line ``evloc: ...`` and returns 2, never a traceback."""
+    from evloc_drake.validation import ConfigError, DataError
     ns = build_parser().parse_args(argv)
     try:
         return ns.fn(ns)
     except ConfigError as e:
-        print(f"evloc: configuration error: {e}", file=sys.stderr)
-        return 2
+        print(f"evloc: configuration error: {_one_line(e)}", file=sys.stderr)
+    except DataError as e:
+        print(f"evloc: data error: {_one_line(e)}", file=sys.stderr)
+    except OSError as e:
+        where = f" ({e.filename})" if getattr(e, "filename", None) and str(e.filename) not in str(e) else ""
+        print(f"evloc: {_one_line(e)}{where}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("evloc: interrupted", file=sys.stderr)
+        return 130
+    return 2
+
+
+def _one_line(e) -> str:
+    return " ".join(str(e).split()) or type(e).__name__
 
 
 if __name__ == "__main__":

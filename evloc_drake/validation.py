@@ -6,11 +6,16 @@ This is the bottom of the package: it imports nothing from ``evloc_drake``, so `
 """
 import math
 
-__all__ = ["ConfigError", "check_fields", "get_field", "non_finite"]
+__all__ = ["ConfigError", "DataError", "check_fields", "get_field", "non_finite"]
 
 
 class ConfigError(ValueError):
     """A configuration value outside what is allowed; the message names field, value and range."""
+
+
+class DataError(ValueError):
+    """A data file (log, bag, data set) that is missing, damaged or implausible; the message names the
+    file (and line where there is one).  ``evloc`` prints it as one line and exits with code 2."""
 
 
 def get_field(obj, path):

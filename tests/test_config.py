@@ -72,3 +72,156 @@ def test_cli_counts_are_checked():
         assert e.value.code == 2
     assert p.parse_args(["sweep", "f.yaml"]).seeds is None         # the file's sweep: seeds
     assert p.parse_args(["run", "--jobs", "0"]).jobs == 0             # 0 = one per core
+
+
+# --------------------------------------------------------------------------- issue 10: nothing bad gets in
+
+from evloc_drake.scenarios import config as cfgmod  # noqa: E402
+
+
+@pytest.mark.parametrize("text, words", [
+    ("", ["empty"]),                                            # was TypeError
+    ("# only a comment\n", ["empty"]),                          # was RuntimeError
+    ("scenario:\n  filter: ~\n", ["scenario.filter", "mapping"]),   # was AssertionError
+    ("[" * 20000, ["not valid YAML"]),                          # was RecursionError
+    ("scenario: {a: 1, a: 2}\n", ["duplicate", "a"]),
+    ("scenario:\n  seed: *x\n", ["not valid YAML"]),
+    ("scenario:\n  trigger: !Foo {kind: trace}\n", ["trigger"]),
+])
+def test_malformed_documents_are_config_errors(text, words):
+    with pytest.raises(ConfigError) as e:
+        parse_experiment(text)
+    for w in words:
+        assert w in str(e.value)
+    assert "\n" not in str(e.value).strip() or "YAML" in str(e.value)
+
+
+def test_unreadable_files_are_config_errors_naming_the_file(tmp_path):
+    with pytest.raises(ConfigError, match="is a directory"):
+        cfgmod.load_experiment(tmp_path)
+    bad = tmp_path / "latin1.yaml"
+    bad.write_bytes("title: caf\xe9\n".encode("latin-1"))      # was UnicodeDecodeError
+    with pytest.raises(ConfigError) as e:
+        cfgmod.load_experiment(bad)
+    assert "latin1.yaml" in str(e.value) and "UTF-8" in str(e.value)
+
+
+@pytest.mark.parametrize("assignment, words", [
+    ("log_period=[1,2", ["log_period", "[1,2"]),               # raw PyYAML ParserError before
+    ("seed=*a", ["seed", "*a"]),                                # ComposerError
+    ("duration=@", ["duration", "@"]),                          # ScannerError
+    ("filter.Q=[a]", ["filter.Q", "float"]),                    # TypeError
+    ("robot[0].kind=x", ["robot", "not a list"]),               # TypeError
+    ("filter=[1]", ["filter", "section"]),                      # AttributeError
+    ("navigation.origin=[1]", ["navigation.origin", "2 numbers"]),
+    ("robot.x0=[.nan, 0, 0]", ["robot.x0", "finite"]),
+    ("robot.x0=[1e300, 0, 0]", ["robot.x0", "range"]),
+    ("sensors.gyro_noise=-1", ["sensors.gyro_noise", "range"]),
+    ("sensors.accel_noise=1e300", ["sensors.accel_noise", "range"]),
+    ("duration=1:30", ["duration", "1:30"]),                    # sexagesimal: was 90
+    ("duration=1_000", ["duration", "1_000"]),
+    ("duration=" + "9" * 400, ["duration"]),                    # int too large for a float
+    ("trigger.abrupt_motion=yes", ["trigger.abrupt_motion", "bool"]),   # YAML 1.1 bool
+])
+def test_bad_overrides_are_config_errors(assignment, words):
+    with pytest.raises(ConfigError) as e:
+        apply_overrides(Scenario(), [assignment])
+    for w in words:
+        assert w in str(e.value), (w, str(e.value))
+
+
+@pytest.mark.parametrize("section, field, value", [
+    ("sensors", "gyro_noise", ".nan"),      # was accepted, then 1199 of 1200 z_v rejected
+    ("sensors", "accel_noise", ".inf"),     # was accepted, then overflow mid-run
+    ("sensors", "accel_noise", "-.inf"),
+    ("sensors", "camera_noise_xy", "-0.1"),
+    ("robot", "x0", "[.nan, 0, 0]"),        # passed validation, failed at run time
+    ("navigation", "origin", "[1]"),
+    ("filter", "Q", "[.inf, 1, 1, 1]"),
+])
+def test_non_finite_or_implausible_file_values_are_refused(section, field, value):
+    with pytest.raises(ConfigError) as e:
+        parse_experiment(f"scenario:\n  {section}:\n    {field}: {value}\n")
+    assert f"{section}.{field}" in str(e.value)
+
+
+def test_every_float_field_refuses_non_finite_values_in_files_and_overrides():
+    paths = []
+
+    def walk(obj, prefix):
+        import dataclasses as dc
+        for f in dc.fields(obj):
+            v = getattr(obj, f.name)
+            if dc.is_dataclass(v):
+                walk(v, f"{prefix}{f.name}.")
+            elif isinstance(v, float):
+                paths.append(f"{prefix}{f.name}")
+    walk(Scenario(), "")
+    assert len(paths) > 30
+    for p in paths:
+        for text in (".nan", ".inf", "-.inf"):
+            with pytest.raises(ConfigError, match="finite"):
+                apply_overrides(Scenario(), [f"{p}={text}"])
+        *sec, leaf = p.split(".")
+        doc = "scenario:\n" + "".join("  " * (i + 1) + s + ":\n" for i, s in enumerate(sec))
+        doc += "  " * (len(sec) + 1) + f"{leaf}: .nan\n"
+        with pytest.raises(ConfigError, match="finite"):
+            parse_experiment(doc)
+
+
+def test_numbers_are_parsed_as_yaml_1_2():
+    sc = parse_experiment("scenario:\n  duration: 010\n  seed: 010\n").scenario
+    assert sc.duration == 10.0 and sc.seed == 10                # YAML 1.1 read 8 (octal)
+    assert parse_experiment("scenario:\n  duration: 1e3\n").scenario.duration == 1000.0   # was "expected float"
+    assert parse_experiment("scenario:\n  duration: 0x10\n").scenario.duration == 16.0
+    assert apply_overrides(Scenario(), ["duration=1e3"]).duration == 1000.0
+    assert apply_overrides(Scenario(), ["duration=010", "seed=0o17"]).duration == 10.0
+    assert apply_overrides(Scenario(), ["seed=0o17"]).seed == 15
+    with pytest.raises(ConfigError, match="1:30"):
+        parse_experiment("scenario:\n  duration: 1:30\n")         # YAML 1.1 read 90
+    with pytest.raises(ConfigError):
+        parse_experiment("scenario:\n  trigger:\n    abrupt_motion: yes\n")
+    assert parse_experiment("scenario:\n  trigger:\n    abrupt_motion: false\n").scenario.trigger.abrupt_motion is False
+    # strings that look like numbers to YAML 1.1 stay what the schema says
+    exp = parse_experiment("title: '010'\nscenario:\n  filter:\n    name: EKF5s4m\n")
+    assert exp.title == "010" and exp.scenario.filter.name == "EKF5s4m"
+
+
+def test_value_bounds_name_existing_fields():
+    # the extra bounds checked by check_values must name fields of the schema (a rename is caught here)
+    from evloc_drake.validation import get_field
+    for path in cfgmod._VALUE_BOUNDS:
+        get_field(Scenario(), path)
+
+
+def test_good_files_still_load(tmp_path):
+    exp = parse_experiment("title: t\nscenario:\n  duration: 60\n  robot:\n    x0: [0.5, 0.5, 0]\n"
+                           "variants:\n  - label: a\n    set: [trigger.ra_lim=0.8]\n")
+    assert exp.scenario.duration == 60.0 and exp.scenario.robot.x0 == [0.5, 0.5, 0.0]
+    assert exp.variants[0].set == ["trigger.ra_lim=0.8"]
+    with pytest.raises(ConfigError, match="variants\\[0\\]"):
+        parse_experiment("variants:\n  - label: a\n    set: [trigger.ra_lim=-1]\n")
+
+
+@pytest.mark.parametrize("argv_tail, content", [
+    ([], ""), ([], "# nothing\n"), ([], "scenario:\n  filter: ~\n"), ([], "[" * 20000),
+    ([], b"title: caf\xe9\n"), (["--set", "log_period=[1,2"], "title: x\n"), (["--set", "seed=*a"], "title: x\n"),
+    (["--set", "duration=@"], "title: x\n"), (["--set", "filter.Q=[a]"], "title: x\n"),
+    (["--set", "robot[0].kind=x"], "title: x\n"), (["--set", "filter=[1]"], "title: x\n"),
+    (["--set", "sensors.gyro_noise=.nan"], "title: x\n"), (["--set", "navigation.origin=[1]"], "title: x\n"),
+])
+def test_evloc_run_user_errors_are_one_line_exit_2(tmp_path, capsys, argv_tail, content):
+    from evloc_drake import cli
+    f = tmp_path / "d.yaml"
+    f.write_bytes(content if isinstance(content, bytes) else content.encode())
+    assert cli.main(["run", str(f), "--out", str(tmp_path / "o")] + argv_tail) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("evloc: ") and len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def test_evloc_run_directory_and_missing_file_exit_2(tmp_path, capsys):
+    from evloc_drake import cli
+    assert cli.main(["run", str(tmp_path)]) == 2
+    assert cli.main(["run", str(tmp_path / "nope.yaml")]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 2 and all(l.startswith("evloc: ") for l in lines)

@@ -9,6 +9,7 @@ import copy
 import dataclasses
 import difflib
 import math
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -165,58 +166,315 @@ _RANGES = {
 }
 
 
+# ----------------------------------------------------------------------------- YAML 1.2 reading
+#
+# PyYAML resolves plain scalars by YAML 1.1 rules: ``010`` is octal 8, ``1:30`` is sexagesimal 90,
+# ``1_000`` is 1000, ``yes`` is true and ``1e3`` (no dot) is a string.  Diagram files and ``--set``
+# values are read with the YAML 1.2 core schema instead (decimal, ``0o`` octal and ``0x`` hex
+# integers; ``1e3`` is a float; only true/false are booleans; anything else is a string), duplicate
+# keys are refused, and the checked values are handed to Drake's ``yaml_load_typed`` re-emitted in
+# canonical form, so both readers see the same numbers.
+
+_INT12 = re.compile(r"^(?:[-+]?[0-9]+|0o[0-7]+|0x[0-9a-fA-F]+)$")
+_FLOAT12 = re.compile(r"^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?"
+                      r"|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$")
+MAX_FILE_BYTES = 16 * 2**20      # a diagram file is a few kB; refuse anything larger than this
+
+
+class _Tagged(dict):
+    """A mapping written with a local tag (``!Name {...}``), as Drake's loader takes for a variant."""
+
+    def __init__(self, tag, items):
+        super().__init__(items)
+        self.tag = tag
+
+
+class _Loader12(yaml.SafeLoader):
+    """PyYAML's safe loader with the YAML 1.2 core schema's implicit types (see above)."""
+
+
+_Loader12.yaml_implicit_resolvers = {}
+for _tag, _rx, _first in (
+        ("tag:yaml.org,2002:null", r"^(?:~|null|Null|NULL|)$", ["~", "n", "N", ""]),
+        ("tag:yaml.org,2002:bool", r"^(?:true|True|TRUE|false|False|FALSE)$", list("tTfF")),
+        ("tag:yaml.org,2002:int", _INT12.pattern, list("-+0123456789")),
+        ("tag:yaml.org,2002:float", _FLOAT12.pattern, list("-+0123456789.")),):
+    _Loader12.add_implicit_resolver(_tag, re.compile(_rx), _first)
+
+
+def _construct_int12(loader, node):
+    v = loader.construct_scalar(node)
+    if v.startswith("0o"):
+        return int(v[2:], 8)
+    if v.startswith("0x"):
+        return int(v[2:], 16)
+    return int(v, 10)            # "010" is ten (YAML 1.2), not eight
+
+
+def _construct_float12(loader, node):
+    v = loader.construct_scalar(node)
+    if not _FLOAT12.match(v):    # explicitly tagged !!float with a 1.1 form such as 1:30
+        raise yaml.constructor.ConstructorError(None, None, f"{v!r} is not a YAML 1.2 float", node.start_mark)
+    low = v.lower()
+    if low.endswith(".inf"):
+        return -math.inf if low.startswith("-") else math.inf
+    if low == ".nan":
+        return math.nan
+    return float(v)
+
+
+def _construct_bool12(loader, node):
+    return loader.construct_scalar(node).lower() == "true"
+
+
+def _construct_mapping12(loader, node, deep=False):
+    """Mapping constructor that refuses duplicate keys (PyYAML silently keeps the last one)."""
+    loader.flatten_mapping(node)
+    out = {}
+    for key_node, value_node in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        try:
+            hash(key)
+        except TypeError:
+            raise yaml.constructor.ConstructorError(None, None, "a mapping key must be a scalar",
+                                                    key_node.start_mark) from None
+        if key in out:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key {key!r}", key_node.start_mark)
+        out[key] = loader.construct_object(value_node, deep=deep)
+    return out
+
+
+def _construct_map12(loader, node):
+    data = {}
+    yield data
+    data.update(_construct_mapping12(loader, node))
+
+
+def _construct_local_tag(loader, suffix, node):
+    if not isinstance(node, yaml.MappingNode):
+        raise yaml.constructor.ConstructorError(None, None, f"tag !{suffix} is only allowed on a mapping",
+                                                node.start_mark)
+    return _Tagged("!" + suffix, _construct_mapping12(loader, node, deep=True))
+
+
+_Loader12.add_constructor("tag:yaml.org,2002:int", _construct_int12)
+_Loader12.add_constructor("tag:yaml.org,2002:float", _construct_float12)
+_Loader12.add_constructor("tag:yaml.org,2002:bool", _construct_bool12)
+_Loader12.add_constructor("tag:yaml.org,2002:map", _construct_map12)
+for _t in ("timestamp", "binary", "omap", "pairs", "set"):
+    _Loader12.yaml_constructors.pop(f"tag:yaml.org,2002:{_t}", None)
+_Loader12.add_multi_constructor("!", _construct_local_tag)
+
+
+class _Dumper(yaml.SafeDumper):
+    """Canonical re-emission of checked values for ``yaml_load_typed`` (tags kept)."""
+
+
+_Dumper.add_representer(_Tagged, lambda d, data: d.represent_mapping(data.tag, dict(data)))
+
+
+def _one_line(text) -> str:
+    return " ".join(str(text).split())
+
+
+def load_yaml(text, source="<string>"):
+    """Parse YAML ``text`` with the 1.2 core schema; any failure is a one-line :class:`ConfigError`."""
+    try:
+        return yaml.load(text, Loader=_Loader12)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{source}: not valid YAML: {_one_line(e)}") from None
+    except RecursionError:
+        raise ConfigError(f"{source}: not valid YAML: nested too deeply") from None
+
+
+def parse_yaml_value(key, text):
+    """The value of one ``key=value`` override, parsed as a YAML 1.2 flow scalar or list."""
+    try:
+        return yaml.load(text, Loader=_Loader12)
+    except (yaml.YAMLError, RecursionError) as e:
+        why = "nested too deeply" if isinstance(e, RecursionError) else _one_line(getattr(e, "problem", "") or e)
+        raise ConfigError(f"{key} = {text.strip()!r} is not allowed: not a valid value ({why})") from None
+
+
+def read_config_text(path) -> str:
+    """The UTF-8 text of diagram file ``path``; ConfigError (naming the file) when it cannot be read."""
+    path = Path(path)
+    if not path.exists():
+        raise ConfigError(f"diagram file {str(path)!r} does not exist")
+    if path.is_dir():
+        raise ConfigError(f"diagram file {str(path)!r} is a directory")
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read(MAX_FILE_BYTES + 1)
+    except OSError as e:
+        raise ConfigError(f"diagram file {str(path)!r} cannot be read: {e.strerror or e}") from None
+    if len(data) > MAX_FILE_BYTES:
+        raise ConfigError(f"diagram file {str(path)!r} is larger than {MAX_FILE_BYTES} bytes")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"diagram file {str(path)!r} is not UTF-8 text (byte 0x{data[e.start]:02x} "
+                          f"at offset {e.start})") from None
+
+
+def load_typed(schema, raw, source="<string>"):
+    """``schema`` instance from the checked mapping ``raw`` (see :func:`_check_types`) via Drake's
+    ``yaml_load_typed``, fed the values re-emitted in canonical YAML."""
+    _check_types(schema, raw)
+    text = yaml.dump(raw, Dumper=_Dumper, default_flow_style=False, sort_keys=False)
+    try:
+        return yaml_load_typed(schema=schema, data=text, allow_schema_with_no_yaml=True)
+    except (RuntimeError, ValueError, TypeError, AssertionError, OverflowError) as e:
+        raise ConfigError(f"{source}: not allowed: {_one_line(e)}") from None
+
+
 def _type_error(path, value, tp):
-    return ConfigError(f"{path} = {value!r} is not allowed: expected {getattr(tp, '__name__', str(tp))}")
+    name = getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+    return ConfigError(f"{path} = {value!r} is not allowed: expected {name}")
 
 
 def _check_types(schema, raw, prefix=""):
     """Walk raw YAML against a dataclass schema and name the first field whose value has the wrong type."""
-    if raw is None:
-        return
+    if raw is None and not prefix:
+        raise ConfigError("the document is empty: expected a mapping (e.g. scenario: ...)")
     if not isinstance(raw, dict):
-        raise ConfigError(f"{prefix or 'document'} = {raw!r} is not allowed: expected a mapping")
+        raise ConfigError(f"{prefix.rstrip('.') or 'document'} = {raw!r} is not allowed: expected a mapping")
     hints = typing.get_type_hints(schema)
     names = {f.name for f in dataclasses.fields(schema)}
     for key, value in raw.items():
         path = f"{prefix}{key}"
         if key not in names:
             raise ConfigError(f"{path} is not a known field; allowed: {', '.join(sorted(names))}")
-        tp = hints[key]
-        origin = typing.get_origin(tp)
-        if dataclasses.is_dataclass(tp):
-            _check_types(tp, value, path + ".")
-        elif origin in (list, List):
-            (item,) = typing.get_args(tp)
-            if not isinstance(value, list):
-                raise _type_error(path, value, tp)
-            for i, v in enumerate(value):
-                if dataclasses.is_dataclass(item):
-                    _check_types(item, v, f"{path}[{i}].")
-                elif not _scalar_ok(v, item):
-                    raise _type_error(f"{path}[{i}]", v, item)
-        elif origin is typing.Union:
-            args = [a for a in typing.get_args(tp) if a is not type(None)]
-            if value is not None and not any(_scalar_ok(value, a) for a in args):
-                raise _type_error(path, value, args[0])
-        elif not _scalar_ok(value, tp):
+        _check_value(hints[key], value, path)
+
+
+def _check_value(tp, value, path):
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, _Tagged) and value.tag != "!" + tp.__name__:
+            raise ConfigError(f"{path}: tag {value.tag} is not allowed here; allowed: !{tp.__name__}")
+        _check_types(tp, value, path + ".")
+    elif origin in (list, List):
+        (item,) = typing.get_args(tp)
+        if not isinstance(value, list):
             raise _type_error(path, value, tp)
+        for i, v in enumerate(value):
+            _check_value(item, v, f"{path}[{i}]")
+    elif origin is typing.Union:
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None and type(None) in typing.get_args(tp):
+            return
+        classes = [a for a in args if dataclasses.is_dataclass(a)]
+        if classes and isinstance(value, dict):
+            tag = getattr(value, "tag", None)
+            pick = [a for a in classes if tag == "!" + a.__name__] if tag else classes[:1]
+            if not pick:
+                raise ConfigError(f"{path}: tag {tag} is not allowed; allowed: "
+                                  f"{', '.join('!' + a.__name__ for a in classes)}")
+            _check_types(pick[0], value, path + ".")
+        elif not any(_scalar_ok(value, a) for a in args if not dataclasses.is_dataclass(a)):
+            raise _type_error(path, value, args[0])
+    elif not _scalar_ok(value, tp):
+        raise _type_error(path, value, tp)
+    elif tp is float and _non_finite(value):
+        raise ConfigError(f"{path} = {value!r} is not allowed: expected a finite number")
 
 
 def _scalar_ok(v, tp):
     if tp is float:
-        return isinstance(v, (int, float)) and not isinstance(v, bool)
+        if isinstance(v, int) and not isinstance(v, bool):
+            return abs(v) < 1e300          # converts to a float without overflow
+        return isinstance(v, float)
     if tp is int:
         return isinstance(v, int) and not isinstance(v, bool)
     if tp is bool:
         return isinstance(v, bool)
     if tp is str:
         return isinstance(v, str)
-    return True
+    return not dataclasses.is_dataclass(tp) and not isinstance(v, (dict, list))
+
+
+# ----------------------------------------------------------------------------- value checks
+#
+# Bounds on fields that _RANGES does not cover: physical noise figures are >= 0 and below what any
+# real sensor of these robots reports (a gyro of 10 rad/s noise is already meaningless); positions
+# stay within 10 km.  Every float anywhere in the scenario must also be finite.
+
+_POS = 1e4                   # m, largest coordinate accepted for a position
+_VALUE_BOUNDS = {
+    "sensors.gyro_noise": (0.0, 10.0), "sensors.gyro_bias": (-10.0, 10.0),
+    "sensors.gyro_bias_walk": (0.0, 10.0), "sensors.compass_noise": (0.0, math.pi),
+    "sensors.compass_distortion": (0.0, math.pi), "sensors.accel_noise": (0.0, 100.0),
+    "sensors.accel_bias": (-100.0, 100.0), "sensors.camera_noise_xy": (0.0, 100.0),
+    "sensors.camera_noise_theta": (0.0, math.pi), "sensors.camera_T_cam": (0.0, 10.0),
+    "sensors.camera_T_cam_jitter": (0.0, 10.0), "sensors.gps_noise": (0.0, 1e3),
+    "sensors.gps_outage_rate": (0.0, 100.0), "sensors.gps_bias": (0.0, 1e3),
+}
+# list fields: (allowed lengths, lo, hi) of every element
+_LIST_BOUNDS = {
+    "robot.x0": ((3,), -_POS, _POS), "navigation.origin": ((0, 2), -_POS, _POS),
+    "filter.Q": (None, 0.0, 1e6), "filter.R_v": (None, 0.0, 1e6), "filter.R_p": (None, 0.0, 1e6),
+}
+
+
+def _non_finite_fields(obj, prefix=""):
+    """Dotted paths of the float fields (and list items) of dataclass ``obj`` that are not finite."""
+    bad = []
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        path = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(v):
+            bad += _non_finite_fields(v, path + ".")
+        elif isinstance(v, float) and not math.isfinite(v):
+            bad.append((path, v))
+        elif isinstance(v, (list, tuple)):
+            for i, item in enumerate(v):
+                if dataclasses.is_dataclass(item):
+                    bad += _non_finite_fields(item, f"{path}[{i}].")
+                elif isinstance(item, float) and not math.isfinite(item):
+                    bad.append((path, list(v)))
+                    break
+    return bad
+
+
+def _get(obj, path):
+    for part in path.split("."):
+        if not hasattr(obj, part):
+            return _MISSING
+        obj = getattr(obj, part)
+    return obj
+
+
+_MISSING = object()
+
+
+def check_values(scenario) -> None:
+    """Finite numbers everywhere, and the bounds of ``_VALUE_BOUNDS`` / ``_LIST_BOUNDS``; ConfigError
+    naming the field otherwise (called by :func:`validate`, in files and ``--set`` alike)."""
+    for path, v in _non_finite_fields(scenario)[:1]:
+        raise ConfigError(f"{path} = {v!r} is not allowed: expected a finite number")
+    for path, (lo, hi) in _VALUE_BOUNDS.items():
+        v = _get(scenario, path)
+        if v is _MISSING:
+            continue
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and lo <= v <= hi):
+            raise ConfigError(f"{path} = {v!r} is out of range; allowed [{lo:g}, {hi:g}]")
+    for path, (lengths, lo, hi) in _LIST_BOUNDS.items():
+        v = _get(scenario, path)
+        if v is _MISSING:
+            continue
+        if lengths is not None and len(v) not in lengths:
+            want = " or ".join("empty" if n == 0 else f"{n} numbers" for n in lengths)
+            raise ConfigError(f"{path} = {v!r} is not allowed: expected {want}")
+        if not all(isinstance(x, (int, float)) and not isinstance(x, bool) and lo <= x <= hi for x in v):
+            raise ConfigError(f"{path} = {v!r} is out of range; every item in [{lo:g}, {hi:g}]")
 
 
 def validate(scenario: Scenario) -> Scenario:
     """Check every value against its allowed set or range; raise ConfigError naming the field."""
     check_fields(scenario, _CHOICES, _RANGES)
+    check_values(scenario)
     if len(scenario.robot.x0) != 3:
         raise ConfigError(f"robot.x0 = {scenario.robot.x0!r} is not allowed: expected 3 numbers [x, y, theta]")
     for name in ("Q", "R_v", "R_p"):
@@ -232,8 +490,8 @@ def validate(scenario: Scenario) -> Scenario:
     return scenario
 
 
-def _parse_value(text):
-    return yaml.safe_load(text)
+def _parse_value(text, key="value"):
+    return parse_yaml_value(key, text)
 
 
 def apply_overrides(scenario: Scenario, assignments) -> Scenario:
@@ -274,7 +532,7 @@ def assign_overrides(root, assignments, example="trigger.ra_lim=1.0"):
     as ``name[i]``); not validated. ``example`` is shown when an item has no ``=``."""
     root = copy.deepcopy(root)   # the caller's nested dataclasses stay untouched
     for item in assignments or []:
-        if "=" not in item:
+        if not isinstance(item, str) or "=" not in item:
             raise ConfigError(f"override {item!r} is not allowed: expected key=value, e.g. {example}")
         key, text = item.split("=", 1)
         key = key.strip()
@@ -284,7 +542,9 @@ def assign_overrides(root, assignments, example="trigger.ra_lim=1.0"):
             name, idx = _resolve(target, p, key)
             target = getattr(target, name)
             if idx is not None:
-                if not isinstance(target, list) or not (-len(target) <= idx < len(target)):
+                if not isinstance(target, list):
+                    raise ConfigError(f"{key}: {name} is not a list; write {name}.<field>=...")
+                if not (-len(target) <= idx < len(target)):
                     raise ConfigError(f"{key}: index {idx} is out of range; the list has {len(target)} items")
                 target = target[idx]
             if not dataclasses.is_dataclass(target):
@@ -296,41 +556,62 @@ def assign_overrides(root, assignments, example="trigger.ra_lim=1.0"):
     return root
 
 
+def _is_section(tp) -> bool:
+    """A dataclass, a union of dataclasses or a list of dataclasses: set through its fields."""
+    args = typing.get_args(tp)
+    return dataclasses.is_dataclass(tp) or any(dataclasses.is_dataclass(a) for a in args)
+
+
 def coerce_override(key, text, tp):
-    """Parse the YAML scalar or list ``text`` of override ``key`` and check it against type ``tp``."""
-    value = _parse_value(text)
-    if tp is float and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
-    if tp is float and _non_finite(value):
+    """Parse the YAML 1.2 scalar or list ``text`` of override ``key`` and check it against type ``tp``
+    (ints become floats for float fields; NaN and infinity are refused)."""
+    if _is_section(tp):
+        raise ConfigError(f"{key} = {text.strip()!r} is not allowed: {key} is a section; "
+                          f"set one of its fields, e.g. {key}.<field>=...")
+    value = parse_yaml_value(key, text)
+    if isinstance(value, _Tagged):
+        raise _type_error(key, value, tp)
+    if _non_finite(value) and (tp is float or typing.get_origin(tp) is None):
         raise ConfigError(f"{key} = {text.strip()!r} is not allowed: expected a finite number")
     if typing.get_origin(tp) in (list, List):
+        (item,) = typing.get_args(tp)
         if not isinstance(value, list):
             raise _type_error(key, value, tp)
-        return [float(v) if isinstance(v, int) else v for v in value]
+        for i, v in enumerate(value):
+            if not _scalar_ok(v, item):
+                raise _type_error(f"{key}[{i}]", v, item)
+            if item is float and _non_finite(v):
+                raise ConfigError(f"{key} = {text.strip()!r} is not allowed: expected finite numbers")
+        return [float(v) if item is float else v for v in value]
+    if typing.get_origin(tp) is typing.Union:
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None and type(None) in typing.get_args(tp):
+            return None
+        tp = next((a for a in args if _scalar_ok(value, a)), args[0])
     if not _scalar_ok(value, tp):
         raise _type_error(key, value, tp)
+    if tp is float:
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{key} = {text.strip()!r} is not allowed: expected a finite number")
     return value
 
 
 def load_experiment(path) -> Experiment:
-    """Load and validate a diagram file (YAML)."""
-    path = Path(path)
-    if not path.exists():
-        raise ConfigError(f"diagram file {str(path)!r} does not exist")
-    text = path.read_text()
-    return parse_experiment(text, source=str(path))
+    """Load and validate a diagram file (YAML); every failure is a :class:`ConfigError` naming the file."""
+    return parse_experiment(read_config_text(path), source=str(path))
 
 
 def parse_experiment(text, source="<string>") -> Experiment:
-    try:
-        raw = yaml.safe_load(text) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{source}: not valid YAML: {e}") from None
-    _check_types(Experiment, raw)
-    exp = yaml_load_typed(schema=Experiment, data=text, allow_schema_with_no_yaml=True)
+    """Parse and validate a diagram file's text (YAML 1.2 numbers, see :func:`load_yaml`)."""
+    raw = load_yaml(text, source)
+    exp = load_typed(Experiment, raw, source)
     validate(exp.scenario)
-    for v in exp.variants:
-        apply_overrides(exp.scenario, v.set)
+    for i, v in enumerate(exp.variants):
+        try:
+            apply_overrides(exp.scenario, v.set)
+        except ConfigError as e:
+            raise ConfigError(f"variants[{i}] ({v.label}): {e}") from None
     return exp
 
 

@@ -75,12 +75,10 @@ from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
 import numpy as np
-import yaml
-from pydrake.common.yaml import yaml_load_typed
 
 from evloc_drake.scenarios.parallel import default_jobs, run_all
 from evloc_drake.scenarios.config import (ConfigError, SweepConfig, Variant, _check_types, assign_overrides, check_fields, _parse_value,
-                                          _scalar_ok, _type_error)
+                                          _scalar_ok, _type_error, load_typed, load_yaml, read_config_text)
 
 # ---------------------------------------------------------------------------------------------------
 # typed configuration
@@ -268,14 +266,10 @@ def apply_coop_overrides(sc: CoopScenario, assignments) -> CoopScenario:
 
 
 def parse_coop_experiment(text, source="<string>") -> CoopExperiment:
-    try:
-        raw = yaml.safe_load(text) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{source}: not valid YAML: {e}") from None
-    if raw.get("kind", "coop") != "coop":
+    raw = load_yaml(text, source)                # YAML 1.2 numbers; ConfigError on any parse failure
+    if isinstance(raw, dict) and raw.get("kind", "coop") != "coop":
         raise ConfigError(f"kind = {raw.get('kind')!r} is not allowed here; allowed values: coop")
-    _check_types(CoopExperiment, raw)
-    exp = yaml_load_typed(schema=CoopExperiment, data=text, allow_schema_with_no_yaml=True)
+    exp = load_typed(CoopExperiment, raw, source)
     validate_coop(exp.scenario)
     for v in exp.variants:
         apply_coop_overrides(exp.scenario, v.set)
@@ -283,10 +277,7 @@ def parse_coop_experiment(text, source="<string>") -> CoopExperiment:
 
 
 def load_coop_experiment(path) -> CoopExperiment:
-    path = Path(path)
-    if not path.exists():
-        raise ConfigError(f"diagram file {str(path)!r} does not exist")
-    return parse_coop_experiment(path.read_text(), source=str(path))
+    return parse_coop_experiment(read_config_text(path), source=str(path))
 
 
 def _override_key(item: str) -> str:
