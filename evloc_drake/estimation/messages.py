@@ -26,9 +26,18 @@ phi    f32     sender's bearing to the addressee, sender frame
 float32 keeps positions to ~1e-5 m over a 100 m arena, well below any sensor noise.
 
 :class:`MessageValidator` refuses bad input with a reason code and counts it: undecodable bytes, NaN/inf
-anywhere, an unknown sender, a message addressed to someone else, a duplicated or stale sequence
-number, an old stamp, a non-positive-semidefinite covariance, a relative measurement beyond the
-sender's detection range D_r.  :class:`MessageLog` keeps every message sent and received with time and
+anywhere, finite but implausible fields (a pose beyond ``max_position``, a speed beyond ``max_speed``, a
+negative or huge reply time), an unknown sender, a message addressed to someone else, a duplicated,
+stale or far-jumping sequence number, a stamp outside the window of now, a covariance that is not
+positive semidefinite (Cholesky) or has a variance beyond ``max_variance``, a relative measurement
+beyond the sender's detection range D_r.
+
+Sequence numbers are compared with serial-number arithmetic (RFC 1982, 32 bits): ``seq`` is ahead of
+the last accepted one ``last`` when ``d = (seq - last) mod 2^32`` is in ``[1, seq_window]``, a
+duplicate when ``d = 0``, stale when it is at most ``seq_window`` behind (``d >= 2^32 - seq_window``,
+also across the wrap) and a jump (corrupted, or a restarted sender) otherwise.
+One corrupted number (a flipped high bit) is refused alone; ``resync_after`` consecutive numbers that
+agree with each other are taken as the sender's new sequence (a restart, or a corrupted first message).  :class:`MessageLog` keeps every message sent and received with time and
 peer (principle 12) and the per-robot counters.
 """
 
@@ -65,8 +74,11 @@ class Reason(IntEnum):
     WRONG_RECEIVER = 4
     DUPLICATE = 5         # same seq as the last accepted from this sender
     STALE = 6             # older seq, or stamp older than max_age
-    BAD_COVARIANCE = 7    # covariance not positive semidefinite
+    BAD_COVARIANCE = 7    # covariance not positive semidefinite, or a variance beyond max_variance
     OUT_OF_RANGE = 8      # relative measurement beyond the sender's D_r (or negative range)
+    IMPLAUSIBLE = 9       # finite but beyond the physical bounds (pose, speed, bearing, reply time)
+    FUTURE_STAMP = 10     # stamp later than now + max_future
+    SEQ_JUMP = 11         # seq too far ahead of the last accepted (beyond seq_window)
 
 
 @dataclass
@@ -95,16 +107,35 @@ class CoopMessage:
                              stamp=self.stamp, reply_time=self.reply_time)
 
 
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
 def encode(m: CoopMessage) -> bytes:
-    """Pack a message into :data:`WIRE_SIZE` bytes (the 6 unique covariance entries only)."""
+    """Pack a message into :data:`WIRE_SIZE` bytes (the 6 unique covariance entries only).
+
+    Raises ``ValueError`` when a field cannot be carried by the wire format: a pose, covariance,
+    velocity or measurement beyond float32 (|v| > 3.4e38; NaN and inf are carried, the receiver
+    refuses them), an id, kind or sequence number outside its integer field, or a wrong shape."""
     P = np.asarray(m.P, dtype=float)
+    pose = np.asarray(m.pose, dtype=float).ravel()
+    vel = np.asarray(m.v_global, dtype=float).ravel()
+    if P.shape != (3, 3) or pose.shape != (3,) or vel.shape != (3,):
+        raise ValueError(f"cannot encode: pose {pose.shape}, P {P.shape}, v_global {vel.shape}; "
+                         "expected (3,), (3, 3), (3,)")
     has = 1 if m.has_relative else 0
-    return _STRUCT.pack(VERSION, int(m.kind), int(m.sender), int(m.receiver), int(m.seq) & 0xFFFFFFFF,
-                        float(m.stamp), float(m.reply_time),
-                        *(float(v) for v in np.asarray(m.pose, dtype=float)),
-                        *(float(P[i, j]) for i, j in _TRIU),
-                        *(float(v) for v in np.asarray(m.v_global, dtype=float)),
-                        has, float(m.rho) if has else 0.0, float(m.phi) if has else 0.0)
+    f32 = [float(m.reply_time), *pose, *(float(P[i, j]) for i, j in _TRIU), *vel]
+    if has:
+        f32 += [float(m.rho), float(m.phi)]
+    big = [v for v in f32 if math.isfinite(v) and abs(v) > _F32_MAX]
+    if big:
+        raise ValueError(f"cannot encode: {big[0]!r} is beyond float32 (|v| <= {_F32_MAX:.4g})")
+    try:
+        return _STRUCT.pack(VERSION, int(m.kind), int(m.sender), int(m.receiver), int(m.seq) & 0xFFFFFFFF,
+                            float(m.stamp), float(m.reply_time), *pose,
+                            *(float(P[i, j]) for i, j in _TRIU), *vel,
+                            has, float(m.rho) if has else 0.0, float(m.phi) if has else 0.0)
+    except (struct.error, OverflowError) as e:
+        raise ValueError(f"cannot encode: {e} (kind {m.kind}, sender {m.sender}, receiver {m.receiver})") from None
 
 
 def decode(b: bytes) -> CoopMessage:
@@ -125,34 +156,105 @@ def decode(b: bytes) -> CoopMessage:
     return CoopMessage(kind, snd, rcv, seq, stamp, pose, P, vel, rho, phi, reply)
 
 
-def _psd(P) -> bool:
-    if P[0, 0] < 0 or P[1, 1] < 0 or P[2, 2] < 0:
+#: slack on the correlation matrix's diagonal for the Cholesky test: float32 rounding of a PSD
+#: covariance perturbs its correlations by ~1e-7
+_CORR_SLACK = 1e-6
+
+
+def psd(P, max_variance: float = math.inf) -> bool:
+    """Is symmetric ``P`` a covariance: variances in [0, max_variance] and positive semidefinite?
+
+    Tested by Cholesky of the correlation matrix D^-1/2 P D^-1/2 (+ ``_CORR_SLACK`` I), which is
+    scale-free: one huge variance cannot hide a negative eigenvalue of the other block (the old
+    eigenvalue test had a tolerance relative to the trace).  A zero variance needs a zero row."""
+    P = np.asarray(P, dtype=float)
+    if P.shape != (3, 3) or not np.all(np.isfinite(P)):
         return False
+    if np.max(np.abs(P - P.T)) > 1e-9 * (1.0 + np.max(np.abs(P))):
+        return False
+    d = np.diag(P)
+    if np.any(d < 0) or np.any(d > max_variance):
+        return False
+    nz = d > 0
+    if np.any(P[~nz] != 0):
+        return False
+    s = np.sqrt(d[nz])
+    C = P[np.ix_(nz, nz)] / np.outer(s, s)
     try:
-        return bool(np.linalg.eigvalsh(P)[0] >= -1e-9 * max(1.0, float(np.trace(P))))
+        np.linalg.cholesky(C + _CORR_SLACK * np.eye(len(s)))
     except np.linalg.LinAlgError:
         return False
+    return True
+
+
+_psd = psd
+_MOD = 1 << 32
 
 
 class MessageValidator:
     """Receiver-side checks for one robot.  ``check`` returns ``(Reason, message or None)`` and counts.
 
     ``known``: ids of the group members; ``detection_range``: D_r per sender id (or a float for all);
-    ``max_age``: the oldest acceptable stamp relative to ``now`` (inf = no check).
+    ``max_age``: the oldest acceptable stamp relative to ``now`` (inf = only ``stamp_window``);
+    ``stamp_window``: no stamp older than this is ever accepted [s]; ``max_future``: the latest
+    acceptable stamp after ``now`` (clock skew) [s]; ``max_position`` [m] bounds |x|, |y| and ρ;
+    ``max_speed`` [m/s] bounds |ẋ|, |ẏ| (so ``time_align`` moves a pose at most
+    max_speed * stamp_window); ``max_angle`` [rad] bounds |θ| and |φ|, ``max_turn_rate`` [rad/s]
+    |θ̇|; ``max_variance`` the covariance diagonal; ``max_reply_time`` [s] the reply time (>= 0);
+    ``seq_window`` and ``resync_after``: sequence numbers (module docstring).
     """
 
-    def __init__(self, own_id: int, known: Iterable[int], detection_range=math.inf, max_age=math.inf):
+    def __init__(self, own_id: int, known: Iterable[int], detection_range=math.inf, max_age=math.inf,
+                 stamp_window: float = 60.0, max_future: float = 1.0, max_position: float = 1e4,
+                 max_speed: float = 50.0, max_angle: float = 1e3, max_turn_rate: float = 100.0,
+                 max_variance: float = 1e8, max_reply_time: float = 60.0, seq_window: int = 1 << 20,
+                 resync_after: int = 3):
         self.own_id = int(own_id)
         self.known = set(int(k) for k in known)
         self.detection_range = detection_range
         self.max_age = float(max_age)
+        self.stamp_window = float(stamp_window)
+        self.max_future = float(max_future)
+        self.max_position = float(max_position)
+        self.max_speed = float(max_speed)
+        self.max_angle = float(max_angle)
+        self.max_turn_rate = float(max_turn_rate)
+        self.max_variance = float(max_variance)
+        self.max_reply_time = float(max_reply_time)
+        self.seq_window = int(seq_window)
+        self.resync_after = int(resync_after)
         self.last_seq: Dict[int, int] = {}
+        self._resync: Dict[int, tuple] = {}     # sender -> (last refused seq, run length); rebound, never mutated
         self.counts: Dict[Reason, int] = {r: 0 for r in Reason}
 
     def _dr(self, sender):
         if isinstance(self.detection_range, dict):
             return self.detection_range.get(sender, math.inf)
         return float(self.detection_range)
+
+    def _implausible(self, m) -> bool:
+        pose, vel = np.ravel(m.pose), np.ravel(m.v_global)
+        return bool(abs(pose[0]) > self.max_position or abs(pose[1]) > self.max_position
+                    or abs(pose[2]) > self.max_angle or abs(vel[0]) > self.max_speed
+                    or abs(vel[1]) > self.max_speed or abs(vel[2]) > self.max_turn_rate
+                    or not (0.0 <= m.reply_time <= self.max_reply_time)
+                    or (m.has_relative and abs(m.phi) > self.max_angle))
+
+    def _seq_reason(self, sender, seq):
+        """OK / DUPLICATE / STALE / SEQ_JUMP by serial-number arithmetic, with the resync rule."""
+        last = self.last_seq.get(sender)
+        if last is None:
+            return Reason.OK
+        d = (seq - last) % _MOD
+        if 1 <= d <= self.seq_window:
+            return Reason.OK
+        if d == 0:
+            return Reason.DUPLICATE
+        reason = Reason.STALE if d >= _MOD - self.seq_window else Reason.SEQ_JUMP
+        prev = self._resync.get(sender)
+        run = prev[1] + 1 if prev is not None and (seq - prev[0]) % _MOD == 1 else 1
+        self._resync = {**self._resync, sender: (seq, run)}
+        return Reason.OK if run >= self.resync_after else reason
 
     def _reason(self, raw, now):
         if isinstance(raw, (bytes, bytearray, memoryview)):
@@ -162,26 +264,30 @@ class MessageValidator:
                 return Reason.BAD_FORMAT, None
         else:
             m = raw
+            if (np.shape(m.pose) != (3,) or np.shape(m.P) != (3, 3) or np.shape(m.v_global) != (3,)
+                    or not isinstance(m.seq, (int, np.integer))):
+                return Reason.BAD_FORMAT, None
         floats = [m.stamp, m.reply_time, *np.ravel(m.pose), *np.ravel(m.P), *np.ravel(m.v_global)]
         if m.has_relative:
             floats += [m.rho, m.phi]
         if not all(math.isfinite(v) for v in floats):
             return Reason.NAN, m
+        if self._implausible(m):
+            return Reason.IMPLAUSIBLE, m
         if m.sender not in self.known or m.sender == self.own_id:
             return Reason.UNKNOWN_SENDER, m
         if m.receiver != self.own_id:
             return Reason.WRONG_RECEIVER, m
-        last = self.last_seq.get(m.sender)
-        if last is not None:
-            if m.seq == last:
-                return Reason.DUPLICATE, m
-            if m.seq < last:
-                return Reason.STALE, m
-        if now - m.stamp > self.max_age:
+        r = self._seq_reason(m.sender, int(m.seq) % _MOD)
+        if r != Reason.OK:
+            return r, m
+        if now - m.stamp > min(self.max_age, self.stamp_window):
             return Reason.STALE, m
-        if not _psd(np.asarray(m.P, dtype=float)):
+        if m.stamp - now > self.max_future:
+            return Reason.FUTURE_STAMP, m
+        if not psd(m.P, self.max_variance):
             return Reason.BAD_COVARIANCE, m
-        if m.has_relative and not (0.0 <= m.rho <= self._dr(m.sender)):
+        if m.has_relative and not (0.0 <= m.rho <= min(self._dr(m.sender), 2.0 * self.max_position)):
             return Reason.OUT_OF_RANGE, m
         return Reason.OK, m
 
@@ -189,7 +295,9 @@ class MessageValidator:
         r, m = self._reason(raw, now)
         self.counts[r] += 1
         if r == Reason.OK:
-            self.last_seq[m.sender] = m.seq
+            self.last_seq[m.sender] = int(m.seq) % _MOD
+            if m.sender in self._resync:
+                self._resync = {k: v for k, v in self._resync.items() if k != m.sender}
             return r, m
         return r, None
 
