@@ -148,3 +148,106 @@ def test_test1_event_gps_fewer_fixes(bag1):
     assert e20["rmse"] < 0.3 * only["rmse"]
     # the evaluation fixes are never fused
     assert np.all(tb["used_idx"] % 2 == 0)
+
+
+# ----------------------------------------------------------------------------- issue 10: damaged input
+
+needs_rosbags = pytest.mark.skipif(not _HAVE, reason="rosbags not installed")
+
+
+def write_synthetic_bag(path, n_imu=300, nan_imu_cov_at=None, nan_odom_at=None, gyro_at=None):
+    """A ROS 1 bag: IMU at 50 Hz in base_link (yaw rate 0.1 rad/s), odometry at 25 Hz (v = 0.5 m/s,
+    w = 0.1 rad/s), so the endpoint is the arc of radius 5 m."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    T = ts.types
+    Odometry, Imu = T["nav_msgs/msg/Odometry"], T["sensor_msgs/msg/Imu"]
+    H, Time, V, Q = (T["std_msgs/msg/Header"], T["builtin_interfaces/msg/Time"], T["geometry_msgs/msg/Vector3"],
+                     T["geometry_msgs/msg/Quaternion"])
+    with Writer(path) as w:
+        co = w.add_connection("/odom", Odometry.__msgtype__, typestore=ts)
+        ci = w.add_connection("/imu/data", Imu.__msgtype__, typestore=ts)
+        for k in range(n_imu):
+            t = 1.0 + 0.02 * k
+            st = Time(sec=int(t), nanosec=int(round((t % 1) * 1e9)))
+            yaw = 0.1 * t
+            q = Q(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
+            cw = np.zeros(9)
+            cw[8] = np.nan if k == nan_imu_cov_at else 4e-4
+            cyaw = np.zeros(9)
+            cyaw[8] = 1e-3
+            m = Imu(header=H(seq=k, stamp=st, frame_id="base_link"), orientation=q, orientation_covariance=cyaw,
+                    angular_velocity=V(x=0.0, y=0.0, z=1e30 if k == gyro_at else 0.1),
+                    angular_velocity_covariance=cw, linear_acceleration=V(x=0.0, y=0.0, z=9.81),
+                    linear_acceleration_covariance=np.zeros(9))
+            w.write(ci, int(t * 1e9), ts.serialize_ros1(m, Imu.__msgtype__))
+            if k % 2 == 0:
+                cov = np.zeros(36)
+                cov[0], cov[35] = 1e-3, 0.03
+                pose = T["geometry_msgs/msg/PoseWithCovariance"](
+                    pose=T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=0.0),
+                                                     orientation=q), covariance=np.zeros(36))
+                v = np.nan if k == nan_odom_at else 0.5
+                twist = T["geometry_msgs/msg/TwistWithCovariance"](
+                    twist=T["geometry_msgs/msg/Twist"](linear=V(x=v, y=0.0, z=0.0), angular=V(x=0.0, y=0.0, z=0.1)),
+                    covariance=cov)
+                o = Odometry(header=H(seq=k, stamp=st, frame_id="odom"), child_frame_id="base_link",
+                             pose=pose, twist=twist)
+                w.write(co, int(t * 1e9), ts.serialize_ros1(o, Odometry.__msgtype__))
+    return path
+
+
+def _arc_end(v=0.5, w=0.1, theta0=0.1, T=5.98):
+    r = v / w
+    return np.array([r * (math.sin(theta0 + w * T) - math.sin(theta0)), r * (math.cos(theta0) - math.cos(theta0 + w * T))])
+
+
+@needs_rosbags
+def test_synthetic_bag_endpoint_is_the_arc(tmp_path):
+    d = rb.load_odom_imu_gps(write_synthetic_bag(tmp_path / "ok.bag"))
+    assert len(d.imu_t) == 300 and sum(d.dropped.values()) == 0
+    end = rb.fuse(d, "KF2s3m", timing=False)["pose"][-1]
+    assert np.linalg.norm(end[:2] - _arc_end()) < 0.05          # 0.011 m: the first held odometry step
+
+
+@needs_rosbags
+@pytest.mark.parametrize("kw, reason", [(dict(nan_imu_cov_at=100), "imu_non_finite"),
+                                        (dict(nan_odom_at=50), "odom_non_finite"),
+                                        (dict(gyro_at=70), "imu_implausible")])
+def test_one_bad_sample_is_dropped_and_counted_not_spread(tmp_path, kw, reason):
+    # before: one NaN in one IMU covariance made R_v NaN (np.median), and 3060 of 3061 poses NaN on test2
+    d = rb.load_odom_imu_gps(write_synthetic_bag(tmp_path / "bad.bag", **kw))
+    assert d.dropped[reason] == 1 and sum(d.dropped.values()) == 1
+    pose = rb.fuse(d, "KF2s3m", timing=False)["pose"]
+    assert np.all(np.isfinite(pose))
+    assert np.linalg.norm(pose[-1, :2] - _arc_end()) < 0.05
+
+
+@needs_rosbags
+def test_damaged_bags_raise_bag_error_naming_the_file(tmp_path):
+    good = write_synthetic_bag(tmp_path / "src.bag", n_imu=40).read_bytes()
+    rng = np.random.default_rng(7)
+    cases = [b"", b"#ROSBAG V2.0\n", b"garbage" * 100, good[: len(good) // 2], good[:4000], good[:-7]]
+    for _ in range(40):
+        b = bytearray(good)
+        for i in rng.integers(0, len(b), 3):
+            b[i] = rng.integers(0, 256)
+        cases.append(bytes(b))
+    errors = 0
+    for k, data in enumerate(cases):
+        f = tmp_path / f"damaged{k}.bag"
+        f.write_bytes(data)
+        try:
+            d = rb.load_odom_imu_gps(f)
+        except rb.BagError as e:                 # was OSError, AssertionError, KeyError, ...
+            assert f"damaged{k}.bag" in str(e)
+            errors += 1
+            continue
+        for a in (d.odom_v, d.odom_w, d.imu_w, d.imu_var_w, d.imu_yaw):
+            assert np.all(np.isfinite(a))
+        assert np.all(np.abs(d.imu_w) <= rb.MAX_RATE) and np.all(np.abs(d.odom_v) <= rb.MAX_SPEED)
+    assert errors >= 6
+    with pytest.raises(rb.BagError):
+        rb.load_odom_imu_gps(tmp_path)           # a directory is not a bag
+    assert issubclass(rb.BagError, ValueError)

@@ -54,13 +54,31 @@ from typing import Dict, Optional, Sequence
 
 import numpy as np
 
-__all__ = ["BagData", "load_odom_imu_gps", "find_bag", "estimate_base_from_imu", "quat_to_matrix",
+from evloc_drake.validation import DataError
+
+__all__ = ["BagData", "BagError", "load_odom_imu_gps", "find_bag", "estimate_base_from_imu", "quat_to_matrix",
            "lla_to_enu", "rosbags_available"]
 
 #: robot_localization's test1 launch file: static_transform_publisher 0 -0.3 0.52 -1.5708 0 1.5708 base_link imu_link
 TEST1_R_BASE_IMU = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 _AXES = ("x", "y", "z")
+
+
+#: plausibility bounds of a sample (beyond them it is dropped and counted as ``*_implausible``): rates of
+#: a MEMS gyro's widest range (2000 deg/s), accelerations of 16 g, ground-robot speeds, variances up to
+#: 1e6 (ROS marks "unknown" with -1), stamps within a day of the topic's median stamp
+MAX_RATE = 35.0           # rad/s
+MAX_ACCEL = 160.0         # m/s^2
+MAX_SPEED = 50.0          # m/s
+MAX_VARIANCE = 1e6
+MAX_STAMP_SPREAD = 86400.0   # s
+MAX_POSITION = 1e7        # m, odometry pose
+
+
+class BagError(DataError):
+    """A bag that cannot be used: damaged (unreadable, truncated, bad records), or without the topics or
+    messages asked for.  The message names the file."""
 
 
 def rosbags_available() -> bool:
@@ -154,6 +172,9 @@ class BagData:
     imu_frame: str = ""
     topics: Dict[str, str] = field(default_factory=dict)
     mounting: Dict[str, object] = field(default_factory=dict)
+    #: samples dropped by the loader, by reason (``odom_non_finite``, ``imu_non_finite``,
+    #: ``imu_duplicate_stamp``, ``gps_non_finite``): a NaN anywhere in a sample's fields used here
+    dropped: Dict[str, int] = field(default_factory=dict)
 
     @property
     def t0(self) -> float:
@@ -219,8 +240,12 @@ def load_odom_imu_gps(path, odom_topic: Optional[str] = None, imu_topic: str = "
     maps IMU-frame vectors to the base frame); ``None``: identity when the IMU's frame_id is
     ``base_frame``, else estimated from the data (:func:`estimate_base_from_imu`, module docstring).
     ``start``/``stop`` (s, bag time relative to its first message) keep a window.
+    Samples with a non-finite field (stamp, twist and its variances, pose; IMU rates, accelerations,
+    orientation (or a zero quaternion) and the variances used; GPS position and covariance) are dropped
+    and counted in ``BagData.dropped``, as are IMU samples repeating the previous stamp.
     Raises ImportError (with the install hint) when ``rosbags`` is missing, FileNotFoundError for
-    a missing path, ValueError when there is no odometry or IMU topic."""
+    a missing path, :class:`BagError` (naming the file) for a damaged bag or one without an odometry
+    or IMU topic or messages."""
     try:
         from rosbags.highlevel import AnyReader
     except ImportError as e:  # pragma: no cover - exercised only without rosbags
@@ -228,9 +253,101 @@ def load_odom_imu_gps(path, odom_topic: Optional[str] = None, imu_topic: str = "
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(p)
+    try:
+        od, im, gp, imu_frame, topics = _read_bag(AnyReader, p, odom_topic, imu_topic, gps_topic, start, stop)
+    except BagError:
+        raise
+    except (MemoryError, KeyboardInterrupt):
+        raise
+    except Exception as e:          # rosbags raises many types on damaged input (OSError, AssertionError, ...)
+        raise BagError(f"{p}: damaged or unreadable bag ({type(e).__name__}: {' '.join(str(e).split())[:200]})") from e
+    dropped = {}
+    O = _finite_rows(np.array(od, dtype=float).reshape(-1, 8), dropped, "odom_non_finite")
+    O = _plausible_rows(O, (np.abs(O[:, 1]) <= MAX_SPEED) & (np.abs(O[:, 2]) <= MAX_RATE)
+                        & _variance_ok(O[:, 3:5]) & np.all(np.abs(O[:, 5:7]) <= MAX_POSITION, axis=1),
+                        dropped, "odom_implausible")
+    I = np.array(im, dtype=float).reshape(-1, 29)
+    qn = np.linalg.norm(I[:, 7:11], axis=1)
+    keep = np.all(np.isfinite(I[:, :11]), axis=1) & (qn > 1e-6)
+    dropped["imu_non_finite"] = int((~keep).sum())
+    I = I[keep]
+    I = _plausible_rows(I, np.all(np.abs(I[:, 1:4]) <= MAX_RATE, axis=1)
+                        & np.all(np.abs(I[:, 4:7]) <= MAX_ACCEL, axis=1), dropped, "imu_implausible")
+    if len(O) < 1 or len(I) < 2:
+        raise BagError(f"{p}: no usable odometry or IMU messages in the window "
+                       f"({len(O)} odometry, {len(I)} IMU after dropping {dropped})")
+    O = O[np.argsort(O[:, 0], kind="stable")]
+    I = I[np.argsort(I[:, 0], kind="stable")]
+    dup = np.r_[False, np.diff(I[:, 0]) <= 0]
+    dropped["imu_duplicate_stamp"] = int(dup.sum())
+    I = I[~dup]
+    gyro, accel = I[:, 1:4], I[:, 4:7]
+    if R_base_imu is not None:
+        R = np.asarray(R_base_imu, float)
+        mounting = {"source": "given"}
+    elif imu_frame.lstrip("/") == base_frame:
+        R = np.eye(3)
+        mounting = {"source": f"frame_id {imu_frame!r} is the base frame"}
+    else:
+        R, mounting = estimate_base_from_imu(gyro, accel, I[:, 0], O[:, 0], O[:, 1], O[:, 2])
+    Sw = I[:, 11:20].reshape(-1, 3, 3)
+    So = I[:, 20:29].reshape(-1, 3, 3)
+    var_w = np.einsum("j,njk,k->n", R[2], Sw, R[2])
+    var_yaw = np.einsum("j,njk,k->n", R[2], So, R[2])
+    ok = np.isfinite(var_w) & np.isfinite(var_yaw)
+    dropped["imu_non_finite"] += int((~ok).sum())
+    bad = ok & ~(_variance_ok(var_w[:, None]) & _variance_ok(var_yaw[:, None]))
+    dropped["imu_implausible"] += int(bad.sum())
+    ok &= ~bad
+    I, var_w, var_yaw = I[ok], var_w[ok], var_yaw[ok]
+    if len(I) < 2:
+        raise BagError(f"{p}: fewer than 2 usable IMU messages (dropped {dropped})")
+    gyro, accel, quat = I[:, 1:4], I[:, 4:7], I[:, 7:11]
+    w_base = gyro @ R.T
+    Rwb = quat_to_matrix(quat) @ R.T
+    yaw = np.unwrap(np.arctan2(Rwb[:, 1, 0], Rwb[:, 0, 0]))
+    pitch = np.arcsin(np.clip(-Rwb[:, 2, 0], -1.0, 1.0))
+    roll = np.arctan2(Rwb[:, 2, 1], Rwb[:, 2, 2])
+    G = np.array(gp, dtype=float).reshape(-1, 15)
+    G = np.delete(G, np.flatnonzero(~np.all(np.isfinite(G[:, [0, 1, 2, 3, *range(6, 15)]]), axis=1)), axis=0) \
+        if len(G) else G
+    dropped["gps_non_finite"] = len(gp) - len(G)
+    G = _plausible_rows(G, (np.abs(G[:, 1]) <= 90.0) & (np.abs(G[:, 2]) <= 180.0) & (np.abs(G[:, 3]) <= 1e5)
+                        & np.all((G[:, 6:15] >= -MAX_VARIANCE) & (G[:, 6:15] <= MAX_VARIANCE), axis=1),
+                        dropped, "gps_implausible")
+    G = G[np.argsort(G[:, 0], kind="stable")]
+    return BagData(
+        path=p, odom_t=O[:, 0], odom_v=O[:, 1], odom_w=O[:, 2], odom_var_v=O[:, 3], odom_var_w=O[:, 4],
+        odom_pose=O[:, 5:8], imu_t=I[:, 0], imu_w=w_base[:, 2], imu_var_w=var_w, imu_yaw=yaw,
+        imu_var_yaw=var_yaw, imu_pitch=pitch, imu_roll=roll, imu_gyro=gyro, imu_accel=accel,
+        gps_t=G[:, 0], gps_lat=G[:, 1], gps_lon=G[:, 2], gps_alt=G[:, 3], gps_status=G[:, 4].astype(int),
+        gps_cov=G[:, 6:15].reshape(-1, 3, 3), gps_cov_type=G[:, 5].astype(int), R_base_imu=R,
+        imu_frame=imu_frame, topics=topics, mounting=mounting, dropped=dropped)
+
+
+def _variance_ok(V):
+    """Rows of variances each -1 ("unknown" in ROS) or in [0, MAX_VARIANCE]."""
+    return np.all((V == -1.0) | ((V >= 0.0) & (V <= MAX_VARIANCE)), axis=1)
+
+
+def _plausible_rows(A, ok, dropped, reason):
+    """Rows of ``A`` with ``ok`` and a stamp (column 0) within MAX_STAMP_SPREAD of the median stamp."""
+    if len(A):
+        ok = ok & (np.abs(A[:, 0] - np.median(A[:, 0])) <= MAX_STAMP_SPREAD)
+    dropped[reason] = int((~ok).sum())
+    return A[ok]
+
+
+def _finite_rows(A, dropped, reason):
+    keep = np.all(np.isfinite(A), axis=1)
+    dropped[reason] = int((~keep).sum())
+    return A[keep]
+
+
+def _read_bag(AnyReader, p, odom_topic, imu_topic, gps_topic, start, stop):
+    """Raw rows of the odometry, IMU and GPS messages (see :func:`load_odom_imu_gps`)."""
     od, im, gp = [], [], []
     imu_frame = ""
-    topics = {}
     with AnyReader([p]) as reader:
         conns = list(reader.connections)
         if odom_topic is None:
@@ -239,7 +356,7 @@ def load_odom_imu_gps(path, odom_topic: Optional[str] = None, imu_topic: str = "
         sel = [c for c in conns if c.topic in wanted]
         topics = {c.topic: c.msgtype for c in sel}
         if odom_topic not in topics or imu_topic not in topics:
-            raise ValueError(f"{p}: need an odometry and an IMU topic; found {[(c.topic, c.msgtype) for c in conns]}")
+            raise BagError(f"{p}: need an odometry and an IMU topic; found {[(c.topic, c.msgtype) for c in conns]}")
         t_first = reader.start_time * 1e-9
         lo = -math.inf if start is None else t_first + start
         hi = math.inf if stop is None else t_first + stop
@@ -264,39 +381,7 @@ def load_odom_imu_gps(path, odom_topic: Optional[str] = None, imu_topic: str = "
             else:
                 gp.append((st, m.latitude, m.longitude, m.altitude, m.status.status,
                            m.position_covariance_type, *np.asarray(m.position_covariance, float)))
-    if not od or not im:
-        raise ValueError(f"{p}: no odometry or IMU messages in the window")
-    O = np.array(od, dtype=float)
-    I = np.array(im, dtype=float)
-    O = O[np.argsort(O[:, 0], kind="stable")]
-    I = I[np.argsort(I[:, 0], kind="stable")]
-    gyro, accel, quat = I[:, 1:4], I[:, 4:7], I[:, 7:11]
-    if R_base_imu is not None:
-        R = np.asarray(R_base_imu, float)
-        mounting = {"source": "given"}
-    elif imu_frame.lstrip("/") == base_frame:
-        R = np.eye(3)
-        mounting = {"source": f"frame_id {imu_frame!r} is the base frame"}
-    else:
-        R, mounting = estimate_base_from_imu(gyro, accel, I[:, 0], O[:, 0], O[:, 1], O[:, 2])
-    w_base = gyro @ R.T
-    Sw = I[:, 11:20].reshape(-1, 3, 3)
-    So = I[:, 20:29].reshape(-1, 3, 3)
-    var_w = np.einsum("j,njk,k->n", R[2], Sw, R[2])
-    var_yaw = np.einsum("j,njk,k->n", R[2], So, R[2])
-    Rwb = quat_to_matrix(quat) @ R.T
-    yaw = np.unwrap(np.arctan2(Rwb[:, 1, 0], Rwb[:, 0, 0]))
-    pitch = np.arcsin(np.clip(-Rwb[:, 2, 0], -1.0, 1.0))
-    roll = np.arctan2(Rwb[:, 2, 1], Rwb[:, 2, 2])
-    G = np.array(gp, dtype=float).reshape(-1, 15)
-    G = G[np.argsort(G[:, 0], kind="stable")]
-    return BagData(
-        path=p, odom_t=O[:, 0], odom_v=O[:, 1], odom_w=O[:, 2], odom_var_v=O[:, 3], odom_var_w=O[:, 4],
-        odom_pose=O[:, 5:8], imu_t=I[:, 0], imu_w=w_base[:, 2], imu_var_w=var_w, imu_yaw=yaw,
-        imu_var_yaw=var_yaw, imu_pitch=pitch, imu_roll=roll, imu_gyro=gyro, imu_accel=accel,
-        gps_t=G[:, 0], gps_lat=G[:, 1], gps_lon=G[:, 2], gps_alt=G[:, 3], gps_status=G[:, 4].astype(int),
-        gps_cov=G[:, 6:15].reshape(-1, 3, 3), gps_cov_type=G[:, 5].astype(int), R_base_imu=R,
-        imu_frame=imu_frame, topics=topics, mounting=mounting)
+    return od, im, gp, imu_frame, topics
 
 
 # ============================================================================ replay into our kernels
@@ -334,11 +419,11 @@ def imu_grid(data: BagData, rows: str = "3m", project_pitch: bool = True):
         v = v * np.cos(data.imu_pitch)
     wo = np.where(ok, data.odom_w[jj], np.nan)
     cols = [v, wo, data.imu_w]
-    R = [np.median(data.odom_var_v), np.median(data.odom_var_w), np.median(data.imu_var_w)]
+    R = [np.nanmedian(data.odom_var_v), np.nanmedian(data.odom_var_w), np.nanmedian(data.imu_var_w)]
     if rows == "4m":
         wc = np.r_[np.nan, np.diff(data.imu_yaw) / np.diff(t)]
         cols.append(wc)
-        R.append(2.0 * float(np.median(data.imu_var_yaw)) / Ts ** 2)
+        R.append(2.0 * float(np.nanmedian(data.imu_var_yaw)) / Ts ** 2)
     elif rows == "2m":
         cols, R = [cols[0], cols[2]], [R[0], R[2]]
     elif rows != "3m":
