@@ -36,8 +36,9 @@ Sequence numbers are compared with serial-number arithmetic (RFC 1982, 32 bits):
 the last accepted one ``last`` when ``d = (seq - last) mod 2^32`` is in ``[1, seq_window]``, a
 duplicate when ``d = 0``, stale when it is at most ``seq_window`` behind (``d >= 2^32 - seq_window``,
 also across the wrap) and a jump (corrupted, or a restarted sender) otherwise.
-One corrupted number (a flipped high bit) is refused alone; ``resync_after`` consecutive numbers that
-agree with each other are taken as the sender's new sequence (a restart, or a corrupted first message).  :class:`MessageLog` keeps every message sent and received with time and
+One corrupted number (a flipped high bit) is refused alone; ``resync_after`` refused numbers in a row
+from one sender that increase by at most ``resync_gap`` each (lost messages leave gaps) are taken as the
+sender's new sequence (a restart, or a corrupted number accepted before).  :class:`MessageLog` keeps every message sent and received with time and
 peer (principle 12) and the per-robot counters.
 """
 
@@ -189,6 +190,7 @@ def psd(P, max_variance: float = math.inf) -> bool:
 
 _psd = psd
 _MOD = 1 << 32
+_RESYNC_CANDIDATES = 4    # interleaved corrupted numbers do not break a run of the sender's real ones
 
 
 class MessageValidator:
@@ -201,14 +203,14 @@ class MessageValidator:
     ``max_speed`` [m/s] bounds |ẋ|, |ẏ| (so ``time_align`` moves a pose at most
     max_speed * stamp_window); ``max_angle`` [rad] bounds |θ| and |φ|, ``max_turn_rate`` [rad/s]
     |θ̇|; ``max_variance`` the covariance diagonal; ``max_reply_time`` [s] the reply time (>= 0);
-    ``seq_window`` and ``resync_after``: sequence numbers (module docstring).
+    ``seq_window``, ``resync_after`` and ``resync_gap``: sequence numbers (module docstring).
     """
 
     def __init__(self, own_id: int, known: Iterable[int], detection_range=math.inf, max_age=math.inf,
                  stamp_window: float = 60.0, max_future: float = 1.0, max_position: float = 1e4,
                  max_speed: float = 50.0, max_angle: float = 1e3, max_turn_rate: float = 100.0,
                  max_variance: float = 1e8, max_reply_time: float = 60.0, seq_window: int = 1 << 20,
-                 resync_after: int = 3):
+                 resync_after: int = 3, resync_gap: int = 16):
         self.own_id = int(own_id)
         self.known = set(int(k) for k in known)
         self.detection_range = detection_range
@@ -223,8 +225,9 @@ class MessageValidator:
         self.max_reply_time = float(max_reply_time)
         self.seq_window = int(seq_window)
         self.resync_after = int(resync_after)
+        self.resync_gap = int(resync_gap)
         self.last_seq: Dict[int, int] = {}
-        self._resync: Dict[int, tuple] = {}     # sender -> (last refused seq, run length); rebound, never mutated
+        self._resync: Dict[int, tuple] = {}     # sender -> candidate runs (see _seq_reason); rebound, never mutated
         self.counts: Dict[Reason, int] = {r: 0 for r in Reason}
 
     def _dr(self, sender):
@@ -251,9 +254,18 @@ class MessageValidator:
         if d == 0:
             return Reason.DUPLICATE
         reason = Reason.STALE if d >= _MOD - self.seq_window else Reason.SEQ_JUMP
-        prev = self._resync.get(sender)
-        run = prev[1] + 1 if prev is not None and (seq - prev[0]) % _MOD == 1 else 1
-        self._resync = {**self._resync, sender: (seq, run)}
+        # candidate new sequences of this sender: ((last refused seq, run length), ...), newest first; a
+        # refused number extends the candidate it follows by at most resync_gap (a repeat keeps the run)
+        cands = list(self._resync.get(sender, ()))
+        for i, (c_seq, c_run) in enumerate(cands):
+            step = (seq - c_seq) % _MOD
+            if step <= self.resync_gap:
+                del cands[i]
+                run = c_run + (1 if step else 0)
+                break
+        else:
+            run = 1
+        self._resync = {**self._resync, sender: tuple([(seq, run)] + cands[:_RESYNC_CANDIDATES - 1])}
         return Reason.OK if run >= self.resync_after else reason
 
     def _reason(self, raw, now):

@@ -204,6 +204,8 @@ for _tag, _rx, _first in (
 
 def _construct_int12(loader, node):
     v = loader.construct_scalar(node)
+    if not _INT12.match(v):      # explicitly tagged !!int with something else
+        raise yaml.constructor.ConstructorError(None, None, f"{v!r} is not a YAML 1.2 integer", node.start_mark)
     if v.startswith("0o"):
         return int(v[2:], 8)
     if v.startswith("0x"):
@@ -224,7 +226,10 @@ def _construct_float12(loader, node):
 
 
 def _construct_bool12(loader, node):
-    return loader.construct_scalar(node).lower() == "true"
+    v = loader.construct_scalar(node)
+    if v not in ("true", "True", "TRUE", "false", "False", "FALSE"):
+        raise yaml.constructor.ConstructorError(None, None, f"{v!r} is not a YAML 1.2 boolean", node.start_mark)
+    return v.lower() == "true"
 
 
 def _construct_mapping12(loader, node, deep=False):
@@ -278,20 +283,42 @@ def _one_line(text) -> str:
     return " ".join(str(text).split())
 
 
+MAX_FLOW_DEPTH = 32      # PyYAML's scanner is quadratic in the [ { nesting depth (2 s at 2000)
+_BRACKETS = re.compile(r"[\[\]{}]")
+
+
+def _flow_depth(text) -> int:
+    """Largest nesting depth of [ ] { } in ``text`` (quotes ignored: an upper bound)."""
+    if text.count("[") + text.count("{") <= MAX_FLOW_DEPTH:
+        return 0
+    depth = deepest = 0
+    for m in _BRACKETS.finditer(text):
+        depth = depth + 1 if m.group() in "[{" else max(0, depth - 1)
+        deepest = max(deepest, depth)
+    return deepest
+
+
+def _yaml12(text):
+    if _flow_depth(text) > MAX_FLOW_DEPTH:
+        raise RecursionError
+    return yaml.load(text, Loader=_Loader12)
+
+
 def load_yaml(text, source="<string>"):
     """Parse YAML ``text`` with the 1.2 core schema; any failure is a one-line :class:`ConfigError`."""
     try:
-        return yaml.load(text, Loader=_Loader12)
+        return _yaml12(text)
     except yaml.YAMLError as e:
         raise ConfigError(f"{source}: not valid YAML: {_one_line(e)}") from None
     except RecursionError:
-        raise ConfigError(f"{source}: not valid YAML: nested too deeply") from None
+        raise ConfigError(f"{source}: not valid YAML: nested too deeply "
+                          f"(at most {MAX_FLOW_DEPTH} levels of [ ] and {{ }})") from None
 
 
 def parse_yaml_value(key, text):
     """The value of one ``key=value`` override, parsed as a YAML 1.2 flow scalar or list."""
     try:
-        return yaml.load(text, Loader=_Loader12)
+        return _yaml12(text)
     except (yaml.YAMLError, RecursionError) as e:
         why = "nested too deeply" if isinstance(e, RecursionError) else _one_line(getattr(e, "problem", "") or e)
         raise ConfigError(f"{key} = {text.strip()!r} is not allowed: not a valid value ({why})") from None
