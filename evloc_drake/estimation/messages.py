@@ -168,24 +168,45 @@ def psd(P, max_variance: float = math.inf) -> bool:
     Tested by Cholesky of the correlation matrix D^-1/2 P D^-1/2 (+ ``_CORR_SLACK`` I), which is
     scale-free: one huge variance cannot hide a negative eigenvalue of the other block (the old
     eigenvalue test had a tolerance relative to the trace).  A zero variance needs a zero row."""
-    P = np.asarray(P, dtype=float)
-    if P.shape != (3, 3) or not np.all(np.isfinite(P)):
-        return False
-    if np.max(np.abs(P - P.T)) > 1e-9 * (1.0 + np.max(np.abs(P))):
-        return False
-    d = np.diag(P)
-    if np.any(d < 0) or np.any(d > max_variance):
-        return False
-    nz = d > 0
-    if np.any(P[~nz] != 0):
-        return False
-    s = np.sqrt(d[nz])
-    C = P[np.ix_(nz, nz)] / np.outer(s, s)
     try:
-        np.linalg.cholesky(C + _CORR_SLACK * np.eye(len(s)))
-    except np.linalg.LinAlgError:
+        (a, b, c), (b2, d, e), (c2, e2, f) = (tuple(float(x) for x in row) for row in P)
+    except (TypeError, ValueError):
         return False
-    return True
+    vals = (a, b, c, b2, d, e, c2, e2, f)
+    if not all(math.isfinite(x) for x in vals):
+        return False
+    scale = 1.0 + max(abs(x) for x in vals)
+    if abs(b - b2) > 1e-9 * scale or abs(c - c2) > 1e-9 * scale or abs(e - e2) > 1e-9 * scale:
+        return False
+    diag = (a, d, f)
+    if min(diag) < 0.0 or max(diag) > max_variance:
+        return False
+    if min(diag) == 0.0:            # a zero variance: its row must be zero; test the rest
+        M = np.array([[a, b, c], [b, d, e], [c, e, f]])
+        nz = np.array(diag) > 0
+        if np.any(M[~nz] != 0):
+            return False
+        if not nz.any():
+            return True
+        sd = np.sqrt(np.diag(M)[nz])
+        C = M[np.ix_(nz, nz)] / np.outer(sd, sd)
+        try:
+            np.linalg.cholesky(C + _CORR_SLACK * np.eye(len(sd)))
+        except np.linalg.LinAlgError:
+            return False
+        return True
+    # Cholesky of the correlation matrix [[1, r01, r02], [r01, 1, r12], [r02, r12, 1]] + slack I
+    sa, sd_, sf = math.sqrt(a), math.sqrt(d), math.sqrt(f)
+    r01, r02, r12 = b / (sa * sd_), c / (sa * sf), e / (sd_ * sf)
+    one = 1.0 + _CORR_SLACK
+    l00 = math.sqrt(one)
+    l10, l20 = r01 / l00, r02 / l00
+    q11 = one - l10 * l10
+    if not q11 > 0.0:
+        return False
+    l11 = math.sqrt(q11)
+    l21 = (r12 - l20 * l10) / l11
+    return one - l20 * l20 - l21 * l21 > 0.0
 
 
 _psd = psd
