@@ -625,7 +625,7 @@ def bridge_targets():
     return dict(getattr(mod, "TARGETS", {}))
 
 
-def run_targets(n, seed=0, only=None, include_bridge=True):
+def run_targets(n, seed=0, only=None, include_bridge=True, progress=False):
     targets = dict(TARGETS)
     if include_bridge:
         targets.update({k: v for k, v in bridge_targets().items() if k not in targets})
@@ -643,6 +643,10 @@ def run_targets(n, seed=0, only=None, include_bridge=True):
                        examples={"crashes": [traceback.format_exc(limit=3)]})
         res["seconds"] = time.perf_counter() - t0
         rows[name] = res
+        if progress:
+            print(f"{name}: {res.get('inputs', 0)} inputs, {res.get('crashes', 0)} crashes, "
+                  f"{res.get('implausible', 0)} implausible, {res.get('hangs', 0)} hangs "
+                  f"({res['seconds']:.0f} s)", file=sys.stderr, flush=True)
     return rows
 
 
@@ -664,7 +668,7 @@ def main(argv=None):
     ap.add_argument("--only", nargs="*", default=None, help="run only these targets")
     ap.add_argument("--examples", type=int, default=3, help="failure examples printed per kind")
     a = ap.parse_args(argv)
-    rows = run_targets(a.n, a.seed, a.only)
+    rows = run_targets(a.n, a.seed, a.only, progress=True)
     print(format_table(rows))
     for name, r in rows.items():
         for kind, ex in (r.get("examples") or {}).items():
