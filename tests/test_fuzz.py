@@ -12,14 +12,10 @@ fuzz = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(fuzz)
 
 N = {"rosbag": 12}          # one rosbag load costs ~80 ms
-_MRCLAM_PENDING = pytest.mark.xfail(
-    reason="load_mrclam hardening (non-UTF-8, 1e300 speeds, times off the epoch) is done on the coop branch; "
-           "remove this mark once it is merged", strict=False)
-
 
 def _targets():
     names = list(fuzz.TARGETS) + [k for k in fuzz.bridge_targets() if k not in fuzz.TARGETS]
-    return [pytest.param(n, marks=_MRCLAM_PENDING) if n == "mrclam" else n for n in names]
+    return list(names)
 
 
 @pytest.mark.parametrize("name", _targets())

@@ -34,6 +34,7 @@ from typing import Dict, Optional
 import numpy as np
 
 from evloc_drake.models import relative as rel
+from evloc_drake.validation import DataError
 
 ROBOT_IDS = (1, 2, 3, 4, 5)
 #: iRobot Create: 0.34 m diameter disc.  A_Ri for the area event (6.7).
@@ -79,7 +80,7 @@ class MrclamDataset:
         return min(float(r.groundtruth[0, 0]) for r in self.robots.values())
 
 
-class MrclamFormatError(ValueError):
+class MrclamFormatError(DataError):
     """A data file that cannot be used: not UTF-8 text, too few valid rows, or a ground-truth record
     that does not overlap the robot's odometry (truncated).  ``path`` and ``line`` (0 = the whole
     file) name the place."""
@@ -97,6 +98,8 @@ CREATE_MAX_TURN_RATE = 2 * 0.5 / 0.258
 MAX_COORDINATE = 100.0
 #: [s] plausible stamps (the files use Unix time, about 1.25e9)
 MAX_STAMP = 1e11
+#: [s] a stamp further than this from its file's median stamp is off the data set's epoch (a run is < 1 h)
+MAX_STAMP_SPREAD = 86400.0
 
 _ODOMETRY_LIMITS = {0: (0.0, MAX_STAMP), 1: (-CREATE_MAX_SPEED, CREATE_MAX_SPEED),
                     2: (-CREATE_MAX_TURN_RATE, CREATE_MAX_TURN_RATE)}
@@ -111,7 +114,8 @@ def _read_table(path: Path, ncols: int, counter: Dict[str, int], limits=None) ->
     raised: ``counter[name]`` is the number dropped from the file and ``counter[name + ":" + reason]``
     the number per reason -- ``columns`` (not ``ncols`` fields), ``not_a_number`` (only ASCII decimal
     numbers are numbers: no ``1_000``, no non-ASCII digits), ``not_finite`` (NaN, inf, overflow) and
-    ``implausible`` (a value outside ``limits`` = {column: (lo, hi)}).  Raises
+    ``implausible`` (a value outside ``limits`` = {column: (lo, hi)}) and ``off_epoch`` (a stamp more than
+    :data:`MAX_STAMP_SPREAD` from the file's median stamp, when column 0 is a stamp).  Raises
     :class:`MrclamFormatError` (file and line) for a line that is not UTF-8 text."""
     rows = []
     bad: Dict[str, int] = {}
@@ -144,11 +148,18 @@ def _read_table(path: Path, ncols: int, counter: Dict[str, int], limits=None) ->
                         rows.append(vals)
                         continue
             bad[reason] = bad.get(reason, 0) + 1
+    table = np.array(rows, dtype=float).reshape(-1, ncols)
+    if limits and 0 in limits and len(table):
+        # a stamp far from the file's own (median) epoch would stretch the replay over years
+        off = np.abs(table[:, 0] - np.median(table[:, 0])) > MAX_STAMP_SPREAD
+        if off.any():
+            bad["off_epoch"] = int(off.sum())
+            table = table[~off]
     if bad:
         counter[path.name] = sum(bad.values())
         for reason, k in bad.items():
             counter[f"{path.name}:{reason}"] = k
-    return np.array(rows, dtype=float).reshape(-1, ncols)
+    return table
 
 
 def load_mrclam(path, filtered: bool = False) -> MrclamDataset:
@@ -174,7 +185,7 @@ def load_mrclam(path, filtered: bool = False) -> MrclamDataset:
         hint = f"; it holds {', '.join(subs)}: pass one of them" if subs else ""
         raise FileNotFoundError(f"{path} is not an MRCLAM data set: missing {', '.join(missing)}{hint}")
     bad: Dict[str, int] = {}
-    bc = _read_table(path / "Barcodes.dat", 2, bad).astype(int)
+    bc = _read_table(path / "Barcodes.dat", 2, bad, {0: (1, 99), 1: (0, 9999)}).astype(int)
     barcodes = {int(s): int(b) for s, b in bc}
     to_subject = {b: s for s, b in barcodes.items()}
     landmarks = _read_table(path / "Landmark_Groundtruth.dat", 5, bad, _LANDMARK_LIMITS)
