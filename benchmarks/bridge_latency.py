@@ -35,8 +35,8 @@ from pydrake.systems.analysis import Simulator  # noqa: E402
 from pydrake.systems.framework import DiagramBuilder  # noqa: E402
 from pydrake.systems.primitives import ConstantVectorSource, MatrixGain  # noqa: E402
 
-from evloc_drake.bridge.can import (CanInterface, CanPublisher, CanSubscriber,  # noqa: E402
-                                    add_nxt_can_sources, load_dbc)
+from evloc_drake.bridge.can import CanInterface, CanPublisher, CanSubscriber, load_dbc  # noqa: E402
+from evloc_drake.bridge.nxt import add_nxt_can_sources  # noqa: E402
 from evloc_drake.bridge.clock import TaskTimer, advance_wall_clock  # noqa: E402
 from evloc_drake.scenarios.builder import make_estimator  # noqa: E402
 from evloc_drake.scenarios.config import Scenario  # noqa: E402

@@ -11,9 +11,10 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
 
-from evloc_drake.bridge.can import (GLOBAL_REPLY, LINK_STATUS, SUB_STATUS, CanGlobalPoseLink,
-                                    CanInterface, CanPublisher, CanSubscriber,
-                                    NxtDifferentialSensors, add_nxt_can_sources, load_dbc)
+from evloc_drake.bridge.can import (LINK_STATUS, SUB_STATUS, CanInterface, CanPublisher,
+                                    CanSubscriber, load_dbc)
+from evloc_drake.bridge.nxt import (GLOBAL_REPLY, CanGlobalPoseLink, NxtDifferentialSensors,
+                                    add_nxt_can_sources)
 
 DBC = load_dbc()
 _chan = itertools.count()

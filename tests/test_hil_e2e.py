@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from evloc_drake.bridge.can import SUB_STATUS
-from evloc_drake.bridge.clock import load_recorded, replay_hil, run_hil
+from evloc_drake.bridge.station import load_recorded, replay_hil, run_hil
 from evloc_drake.bridge.mavlink import GPS_STATUS, MAV_LINK_STATUS
 from evloc_drake.models import navigation as nav
 from evloc_drake.scenarios.config import Scenario

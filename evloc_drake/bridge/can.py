@@ -10,7 +10,8 @@ The trio mirrors Drake's LCM systems (``LcmInterfaceSystem`` / ``LcmSubscriberSy
   counters into the context, runs the watchdog (a silent link is flagged after ``watchdog_timeout``)
   and surfaces the reader errors on an abstract ``errors`` port.
 * :class:`CanSubscriber` drains its inbox in a periodic unrestricted update, validates every frame
-  (DLC, decode, signal ranges from the DBC, duplicated / out-of-order sender stamps, restarts)
+  (remote frames, DLC, decode, signal ranges from the DBC, duplicated / out-of-order sender
+  stamps, restarts; a run of mutually consistent "out of order" frames re-synchronises)
   and keeps the last accepted signals in state. Each rejection is counted by reason.
 * :class:`CanPublisher` encodes an input vector into a frame, periodically, per step or on change.
 
@@ -19,7 +20,15 @@ With ``record=`` those stamps go to a python-can log (``.asc``, ``.blf``, ...); 
 built with ``replay=`` hands out the same frames at the same polls, so a replay reproduces the live
 estimates exactly (no thread, no wall clock involved).
 
-Frame ids: the DBC holds the base ids of robot 0; robot k uses ``base + k`` (``hil/nxt.dbc``).
+Frame ids: the DBC holds the base ids of robot 0; robot k uses ``base + k`` (``hil/nxt.dbc``);
+:func:`robot_id_range` derives the allowed k from the DBC. Inboxes are keyed by (id, extended):
+a 29-bit frame never reaches an 11-bit subscriber. The NXT adapters (frames -> the core's ports)
+are in :mod:`evloc_drake.bridge.nxt`.
+
+The interface is a context manager (python-can ``Bus`` / ``Notifier`` style)::
+
+    with CanInterface("virtual:evloc") as can_if:
+        ...                      # bus and reader thread closed on exit
 """
 from __future__ import annotations
 
@@ -28,7 +37,7 @@ import logging
 import math
 import os
 import queue
-import threading
+import re
 import time
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -36,15 +45,13 @@ from typing import Iterable, Sequence
 import can
 import cantools
 import numpy as np
-from pydrake.common.value import AbstractValue, Value
-from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
+from pydrake.common.containers import namedview
+from pydrake.common.value import Value
+from pydrake.systems.framework import EventStatus, LeafSystem
 
-from evloc_drake.bridge.clock import timed
-from evloc_drake.models import differential as _diff
-from evloc_drake.models import sensors as _sensors
 from evloc_drake.bridge._replay import TimedQueues, drain
-from evloc_drake.models.params import TS, DifferentialParams
-from evloc_drake.systems.link import REPLY_FIELDS
+from evloc_drake.bridge.clock import timed
+from evloc_drake.models.params import TS
 
 _log = logging.getLogger(__name__)
 
@@ -65,14 +72,26 @@ LOG_MARKER_ID = 0x7FF
 
 STAMP_MODULO = 65536
 RESTART_GAP_S = 2.0
+RESYNC_AFTER = 3
+"""Consecutive "out of order" frames, each a forward step of the one before, after which the
+subscriber re-synchronises on their stamp (one bit flip in T_MS then costs 3 frames, not 40)."""
 
 #: CanInterface ``status`` vector layout.
 LINK_STATUS = ("rx_frames", "unknown_id", "reader_errors", "silent", "silence_s",
                "silences", "tx_frames", "tx_errors", "error_frames")
-#: CanSubscriber ``status`` vector layout.
+#: CanSubscriber ``status`` vector layout: count, age [s], the rejection and event counters,
+#: the sender stamp of the last accepted frame.
 SUB_STATUS = ("count", "age", "wrong_dlc", "out_of_range", "out_of_order", "duplicate",
-              "restarts", "decode_error", "gaps", "last_stamp")
-_SUB_COUNTERS = SUB_STATUS[2:9]
+              "restarts", "decode_error", "gaps", "remote_frame", "resyncs", "last_stamp")
+SUB_COUNTERS = SUB_STATUS[2:-1]
+SubStatus = namedview("SubStatus", SUB_STATUS)
+#: CanInterface discrete state (``status`` has ``silence_s`` where this has ``t_last_rx``).
+LinkState = namedview("CanLinkState", ("rx_frames", "unknown_id", "reader_errors", "silent",
+                                       "t_last_rx", "silences", "tx_frames", "tx_errors",
+                                       "error_frames"))
+#: CanSubscriber discrete state before the decoded values.
+SubState = namedview("CanSubState", ("count", "t_last", *SUB_COUNTERS, "last_stamp", "has_stamp",
+                                     "ooo_run", "ooo_stamp"))
 
 
 def load_dbc(dbc=None) -> cantools.database.can.Database:
@@ -85,6 +104,28 @@ def load_dbc(dbc=None) -> cantools.database.can.Database:
     if "BO_ " in text:
         return cantools.database.load_string(text, database_format="dbc")
     return cantools.database.load_file(text)
+
+
+def robot_id_range(dbc=None) -> range:
+    """The robot ids the DBC's id layout allows: robot k uses ``base + k``, so k must stay below the
+    smallest gap between two base ids (16 for ``hil/nxt.dbc``: 0..15; robot 16's ENCODERS id
+    would be robot 0's ENCODERS_ACK)."""
+    ids = sorted(m.frame_id for m in load_dbc(dbc).messages)
+    gap = min((b - a for a, b in zip(ids, ids[1:])), default=1)
+    return range(0, gap)
+
+
+def check_robot_id(robot_id, dbc=None) -> int:
+    """``robot_id`` as an int, or ValueError naming the range the DBC allows."""
+    ok = robot_id_range(dbc)
+    try:
+        k = int(robot_id)
+    except (TypeError, ValueError):
+        k = None
+    if k is None or k != robot_id or k not in ok:
+        raise ValueError(f"robot id {robot_id!r} is outside {ok.start}..{ok.stop - 1}: robot k uses "
+                         f"the DBC's base id + k and the base ids are {ok.stop} apart")
+    return k
 
 
 def parse_can_spec(spec: str) -> tuple[str, str]:
@@ -140,7 +181,6 @@ class CanInterface(LeafSystem):
         self._n_error_frames = 0
         self._n_tx = 0
         self._n_tx_errors = 0
-        self._lock = threading.Lock()
         self._writer = None
         self._replay = None
         self._notifier = None
@@ -158,8 +198,10 @@ class CanInterface(LeafSystem):
             self._writer.on_message_received(can.Message(
                 timestamp=0.0, arbitration_id=LOG_MARKER_ID, is_extended_id=False, is_rx=False,
                 data=b"EVLOC\x00\x00\x00"))
-        # discrete: [rx, unknown, reader_errors, silent, t_last_rx, silences, tx, tx_err, err_frames]
-        self._xi = self.DeclareDiscreteState(np.array([0, 0, 0, 0, 0.0, 0, 0, 0, 0], float))
+        self.replay_drops: dict = {}
+        if self._replay is not None:
+            self.replay_drops = self._replay.drops
+        self._xi = self.DeclareDiscreteState(np.zeros(len(LinkState.get_fields())))
         self._ai = self.DeclareAbstractState(Value[object](()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(self.poll_period, 0.0,
                                                     timed("read", self._poll))
@@ -180,7 +222,7 @@ class CanInterface(LeafSystem):
             self._n_error_frames += 1
             return
         self._n_rx += 1
-        boxes = self._inboxes.get(msg.arbitration_id)
+        boxes = self._inboxes.get((msg.arbitration_id, bool(msg.is_extended_id)))
         if boxes is None:
             self._n_unknown += 1
             self._unclaimed.put(msg)
@@ -198,16 +240,17 @@ class CanInterface(LeafSystem):
     def replaying(self) -> bool:
         return self._replay is not None
 
-    def subscribe(self, frame_id: int) -> queue.SimpleQueue:
-        """Register an inbox for ``frame_id`` (before the simulation starts)."""
+    def subscribe(self, frame_id: int, extended: bool = False) -> queue.SimpleQueue:
+        """Register an inbox for ``frame_id`` (11-bit unless ``extended``) before the simulation
+        starts."""
         box: queue.SimpleQueue = queue.SimpleQueue()
-        self._inboxes.setdefault(int(frame_id), []).append(box)
+        self._inboxes.setdefault((int(frame_id), bool(extended)), []).append(box)
         return box
 
-    def take(self, box: queue.SimpleQueue, frame_id: int, t: float) -> list:
+    def take(self, box: queue.SimpleQueue, frame_id: int, t: float, extended: bool = False) -> list:
         """Frames for ``frame_id`` consumed at simulated time ``t`` (recorded when recording)."""
         if self._replay is not None:
-            return self._replay.take((frame_id,), t)
+            return self._replay.take(((int(frame_id), bool(extended)),), t)
         out = drain(box)
         if out and self._writer is not None:
             for m in out:
@@ -233,12 +276,13 @@ class CanInterface(LeafSystem):
     def _record(self, msg: can.Message, t: float, is_rx: bool) -> None:
         self._writer.on_message_received(can.Message(
             timestamp=float(t), arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
-            data=bytes(msg.data), dlc=len(msg.data), is_rx=is_rx))
+            data=bytes(msg.data), dlc=msg.dlc if msg.is_remote_frame else len(msg.data),
+            is_remote_frame=msg.is_remote_frame, is_rx=is_rx))
 
     # -- the periodic poll ----------------------------------------------------------------
     def _poll(self, context, state):
         t = context.get_time()
-        x = context.get_discrete_state(self._xi).get_value().copy()
+        x = LinkState(context.get_discrete_state(self._xi).get_value().copy())
         if self._replay is not None:
             ids = self._replay.keys_until(t)
             n_rx, n_unknown = len(ids), sum(1 for i in ids if i not in self._inboxes)
@@ -251,36 +295,39 @@ class CanInterface(LeafSystem):
                     break
                 if self._writer is not None:
                     self._record(m, t, True)
-        if n_rx > x[0]:
-            x[4] = t
-            if x[3] > 0:
-                x[3] = 0.0
-        x[0], x[1] = n_rx, n_unknown
-        x[2] = self._n_reader_errors
-        silent = (t - x[4]) > self.watchdog_timeout
-        if silent and x[3] == 0:
-            x[5] += 1
-        x[3] = 1.0 if silent else 0.0
-        x[6], x[7], x[8] = self._n_tx, self._n_tx_errors, self._n_error_frames
-        state.get_mutable_discrete_state(self._xi).set_value(x)
+        if n_rx > x.rx_frames:
+            x.t_last_rx = t
+        x.rx_frames, x.unknown_id = n_rx, n_unknown
+        x.reader_errors = self._n_reader_errors
+        silent = (t - x.t_last_rx) > self.watchdog_timeout
+        if silent and x.silent == 0:
+            x.silences += 1
+        x.silent = 1.0 if silent else 0.0
+        x.tx_frames, x.tx_errors, x.error_frames = self._n_tx, self._n_tx_errors, self._n_error_frames
+        state.get_mutable_discrete_state(self._xi).set_value(x[:])
         errs = tuple(self._errors)
         state.get_mutable_abstract_state(int(self._ai)).set_value(errs)
         return EventStatus.Succeeded()
 
     def _calc_status(self, context, output):
-        x = context.get_discrete_state(self._xi).get_value().copy()
-        x[4] = context.get_time() - x[4]
-        output.SetFromVector(x)
+        x = LinkState(context.get_discrete_state(self._xi).get_value().copy())
+        x.t_last_rx = context.get_time() - x.t_last_rx      # -> silence_s
+        output.SetFromVector(x[:])
 
     def _calc_watchdog(self, context, output):
-        x = context.get_discrete_state(self._xi).get_value()
-        output.SetFromVector([x[3]])
+        output.SetFromVector([LinkState(context.get_discrete_state(self._xi).get_value()).silent])
 
     def _calc_errors(self, context, output):
         output.set_value(context.get_abstract_state(int(self._ai)).get_value())
 
+    def __enter__(self) -> "CanInterface":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     def close(self) -> None:
-        """Stop the reader thread, shut the bus down and close the recording."""
+        """Stop the reader thread, shut the bus down and close the recording (idempotent)."""
         if self._notifier is not None:
             self._notifier.stop(timeout=1.0)
             self._notifier = None
@@ -296,9 +343,95 @@ class CanInterface(LeafSystem):
 
 
 def _can_replay(path) -> TimedQueues:
-    """Received frames of a recording, by arbitration id (markers and error frames left out)."""
-    return TimedQueues((m.timestamp, m.arbitration_id, m) for m in can.LogReader(str(path))
-                       if m.is_rx and m.arbitration_id != LOG_MARKER_ID and not m.is_error_frame)
+    """Received frames of a recording, by (arbitration id, extended); markers and error frames left
+    out. ``.asc`` goes through :func:`read_asc` (bad lines dropped and counted in ``drops``)."""
+    if str(path).lower().endswith(".asc"):
+        msgs, drops = read_asc(path)
+    else:
+        msgs, drops = list(can.LogReader(str(path))), {}
+    q = TimedQueues((m.timestamp, (m.arbitration_id, bool(m.is_extended_id)), m) for m in msgs
+                    if m.is_rx and m.arbitration_id != LOG_MARKER_ID and not m.is_error_frame)
+    q.drops = dict(drops)
+    return q
+
+
+_ASC_SKIP = re.compile(r"^\s*(date|base|internal|no internal|begin|end|//|$)", re.I)
+_HEX = re.compile(r"^[0-9A-Fa-f]{1,2}$")
+
+
+def read_asc(path) -> tuple[list, dict]:
+    """CAN frames of a Vector ASCII log (the format ``can.Logger("x.asc")`` writes), line by line.
+
+    A line that cannot be read is dropped and counted by reason instead of aborting the file
+    (python-can's ASCReader raises ValueError on one bad hex byte and skips lines with an
+    unparsable time silently): ``bad_time``, ``bad_id``, ``bad_dlc``, ``bad_data``,
+    ``not_a_frame``. Header lines (date, base, Begin/End Triggerblock, comments) are not counted.
+    Returns ``(messages, drops)``; stamps are relative to the file's start as python-can reads them.
+    """
+    drops: collections.Counter = collections.Counter()
+    out = []
+    with open(path, "rb") as f:
+        for raw in f:
+            line = raw.decode("ascii", "replace").strip()
+            if _ASC_SKIP.match(line):
+                continue
+            tok = line.split()
+            try:
+                t = float(tok[0])
+                if not math.isfinite(t):
+                    raise ValueError
+            except ValueError:
+                drops["bad_time"] += 1
+                continue
+            if len(tok) >= 2 and tok[1].lower() == "start":       # "Start of measurement"
+                continue
+            if len(tok) < 3 or tok[2].lower() in ("errorframe",) or tok[1].lower() == "statistic:":
+                if len(tok) >= 3 and tok[2].lower() == "errorframe":
+                    out.append(can.Message(timestamp=t, is_error_frame=True, is_rx=True))
+                else:
+                    drops["not_a_frame"] += 1
+                continue
+            ident = tok[2]
+            ext = ident.lower().endswith("x")
+            try:
+                arb = int(ident[:-1] if ext else ident, 16)
+                if arb < 0 or arb > (0x1FFFFFFF if ext else 0x7FF):
+                    raise ValueError
+            except ValueError:
+                drops["bad_id"] += 1
+                continue
+            rest = [w.lower() for w in tok[3:]]
+            if len(rest) < 2 or rest[0] not in ("rx", "tx"):
+                drops["not_a_frame"] += 1
+                continue
+            is_rx = rest[0] == "rx"
+            kind = rest[1]
+            if kind == "r":
+                try:
+                    dlc = int(rest[2], 16) if len(rest) > 2 else 0
+                except ValueError:
+                    drops["bad_dlc"] += 1
+                    continue
+                out.append(can.Message(timestamp=t, arbitration_id=arb, is_extended_id=ext,
+                                       is_remote_frame=True, dlc=min(dlc, 8), is_rx=is_rx))
+                continue
+            if kind != "d" or len(rest) < 3:
+                drops["not_a_frame"] += 1
+                continue
+            try:
+                dlc = int(rest[2], 16)
+                if not 0 <= dlc <= 8:
+                    raise ValueError
+            except ValueError:
+                drops["bad_dlc"] += 1
+                continue
+            hexes = rest[3:3 + dlc]
+            if len(hexes) != dlc or not all(_HEX.match(h) for h in hexes):
+                drops["bad_data"] += 1
+                continue
+            out.append(can.Message(timestamp=t, arbitration_id=arb, is_extended_id=ext,
+                                   data=bytes(int(h, 16) for h in hexes), is_rx=is_rx))
+    return out, dict(drops)
 
 
 def _keep(context, state) -> None:
@@ -308,10 +441,61 @@ def _keep(context, state) -> None:
     state.get_mutable_abstract_state().SetFrom(context.get_abstract_state())
 
 
-def _stamp_diff(new: float, old: float, modulo: int) -> float:
+def stamp_diff(new: float, old: float, modulo: int = STAMP_MODULO) -> float:
     """Forward difference of a wrapping stamp, in (-modulo/2, modulo/2]."""
     d = (new - old) % modulo
     return d - modulo if d > modulo / 2 else d
+
+
+def check_frame(message, ranges, msg: can.Message, x: SubState, stamp_signal: str | None,
+                restart_gap: float, resync_after: int = RESYNC_AFTER) -> dict | None:
+    """The decoded signals of ``msg``, or None after counting in ``x`` why it was refused.
+
+    ``ranges``: ``(name, min, max)`` of every signal (the DBC's); ``x`` is the subscriber's
+    :data:`SubState` (counters and stamp tracker, updated in place); ``restart_gap`` in stamp
+    units. Refused: remote (RTR) frames, a DLC other than the DBC's, undecodable data, a
+    non-finite or out-of-range signal, a repeated stamp, a stamp up to ``restart_gap`` behind the
+    last one. ``resync_after`` such frames in a row, each a forward step of the one before, are
+    taken as the sender's true clock (counted in ``resyncs``): a single corrupted stamp must not
+    lock out the frames after it. A larger backward jump is a sender restart (counted, accepted)."""
+    if msg.is_remote_frame:
+        x.remote_frame += 1
+        return None
+    if len(msg.data) != message.length:
+        x.wrong_dlc += 1
+        return None
+    try:
+        d = message.decode(bytes(msg.data), decode_choices=False)
+    except Exception:
+        x.decode_error += 1
+        return None
+    for name, lo, hi in ranges:
+        v = d[name]
+        if not math.isfinite(v) or (lo is not None and v < lo) or (hi is not None and v > hi):
+            x.out_of_range += 1
+            return None
+    if stamp_signal is not None:
+        s = d[stamp_signal]
+        if x.has_stamp:
+            diff = stamp_diff(s, x.last_stamp)
+            if diff == 0:
+                x.duplicate += 1
+                return None
+            if diff < 0:
+                if -diff <= restart_gap:
+                    step = stamp_diff(s, x.ooo_stamp)
+                    x.ooo_run = x.ooo_run + 1 if (x.ooo_run > 0 and 0 < step <= restart_gap) else 1
+                    x.ooo_stamp = s
+                    if x.ooo_run < resync_after:
+                        x.out_of_order += 1
+                        return None
+                    x.resyncs += 1
+                else:
+                    x.restarts += 1          # restart: re-sync
+            elif diff > restart_gap:
+                x.gaps += 1
+        x.last_stamp, x.has_stamp, x.ooo_run = s, 1.0, 0.0
+    return d
 
 
 class CanSubscriber(LeafSystem):
@@ -321,20 +505,19 @@ class CanSubscriber(LeafSystem):
     (:data:`SUB_STATUS`: accepted count, age of the last frame [s], rejections by reason,
     sender stamp of the last frame) and the abstract ``message`` (dict of the last frame).
 
-    Rejected frames never change ``value``: wrong DLC, undecodable, any signal outside the DBC
-    [min|max], a duplicated or out-of-order sender stamp (``stamp_signal``, default ``T_MS``).
-    A backward stamp jump of more than ``restart_gap`` seconds is a sender restart: counted and
-    accepted (the stamp tracker re-syncs). A forward jump of more than that is a gap.
+    Rejected frames never change ``value`` (:func:`check_frame` lists the reasons). Only 11-bit
+    frames are taken unless ``extended``.
     """
 
     def __init__(self, iface: CanInterface, message_name: str, *, robot_id: int = 0,
                  signals: Sequence[str] | None = None, stamp_signal: str | None = "T_MS",
                  stamp_scale: float = 0.001, restart_gap: float = RESTART_GAP_S,
-                 initial: Sequence[float] | None = None):
+                 initial: Sequence[float] | None = None, extended: bool = False):
         super().__init__()
         self._iface = iface
         self.message = iface.dbc.get_message_by_name(message_name)
-        self.frame_id = self.message.frame_id + int(robot_id)
+        self.frame_id = self.message.frame_id + check_robot_id(robot_id, iface.dbc)
+        self.extended = bool(extended)
         names = [s.name for s in self.message.signals]
         if stamp_signal not in names:
             stamp_signal = None
@@ -347,15 +530,14 @@ class CanSubscriber(LeafSystem):
                 raise ValueError(f"{message_name} has no signal {s!r}; it has {names}")
         self._ranges = [(s.name, s.minimum, s.maximum) for s in self.message.signals]
         n = len(self.signals)
-        # discrete layout: [count, t_last, counters(7), last_stamp, has_stamp, values(n)]
-        self._layout_values = 2 + len(_SUB_COUNTERS) + 2
-        x0 = np.zeros(self._layout_values + n)
-        x0[1] = -math.inf
+        self._n_head = len(SubState.get_fields())
+        x0 = np.zeros(self._n_head + n)
+        SubState(x0[:self._n_head]).t_last = -math.inf
         if initial is not None:
-            x0[self._layout_values:] = initial
+            x0[self._n_head:] = initial
         self._xi = self.DeclareDiscreteState(x0)
         self._ai = self.DeclareAbstractState(Value[object]({}))
-        self._box = iface.subscribe(self.frame_id)
+        self._box = iface.subscribe(self.frame_id, self.extended)
         self.DeclarePeriodicUnrestrictedUpdateEvent(iface.poll_period, 0.0,
                                                     timed("read", self._update))
         self.DeclareVectorOutputPort("value", n, self._calc_value,
@@ -365,70 +547,43 @@ class CanSubscriber(LeafSystem):
         self.DeclareAbstractOutputPort("message", lambda: Value[object]({}), self._calc_message,
                                        prerequisites_of_calc={self.abstract_state_ticket(self._ai)})
 
-    def _check(self, msg, x) -> dict | None:
-        """The decoded frame, or None after counting why it was rejected."""
-        c0 = 2
-        if len(msg.data) != self.message.length:
-            x[c0 + 0] += 1
-            return None
-        try:
-            d = self.message.decode(bytes(msg.data), decode_choices=False)
-        except Exception:
-            x[c0 + 5] += 1
-            return None
-        for name, lo, hi in self._ranges:
-            v = d[name]
-            if not math.isfinite(v) or (lo is not None and v < lo) or (hi is not None and v > hi):
-                x[c0 + 1] += 1
-                return None
-        if self._stamp is not None:
-            s = d[self._stamp]
-            i_last, i_has = c0 + 7, c0 + 8
-            if x[i_has]:
-                diff = _stamp_diff(s, x[i_last], STAMP_MODULO)
-                if diff == 0:
-                    x[c0 + 3] += 1
-                    return None
-                if diff < 0:
-                    if -diff <= self._restart_gap:
-                        x[c0 + 2] += 1
-                        return None
-                    x[c0 + 4] += 1   # restart: re-sync
-                elif diff > self._restart_gap:
-                    x[c0 + 6] += 1
-            x[i_last], x[i_has] = s, 1.0
-        return d
-
     def _update(self, context, state):
         t = context.get_time()
-        frames = self._iface.take(self._box, self.frame_id, t)
+        frames = self._iface.take(self._box, self.frame_id, t, self.extended)
         if not frames:
             _keep(context, state)
             return EventStatus.DidNothing()
-        x = context.get_discrete_state(self._xi).get_value().copy()
+        xv = context.get_discrete_state(self._xi).get_value().copy()
+        x = SubState(xv[:self._n_head])
         last = None
         for msg in frames:
-            d = self._check(msg, x)
+            d = check_frame(self.message, self._ranges, msg, x, self._stamp, self._restart_gap)
             if d is not None:
                 last = d
-                x[0] += 1
-                x[1] = t
+                x.count += 1
+                x.t_last = t
+        xv[:self._n_head] = x[:]
         if last is not None:
-            x[self._layout_values:] = [last[s] for s in self.signals]
+            xv[self._n_head:] = [last[s] for s in self.signals]
             state.get_mutable_abstract_state(int(self._ai)).set_value(dict(last, _t=t))
         else:
             state.get_mutable_abstract_state(int(self._ai)).set_value(
                 context.get_abstract_state(int(self._ai)).get_value())
-        state.get_mutable_discrete_state(self._xi).set_value(x)
+        state.get_mutable_discrete_state(self._xi).set_value(xv)
         return EventStatus.Succeeded()
 
     def _calc_value(self, context, output):
-        output.SetFromVector(context.get_discrete_state(self._xi).get_value()[self._layout_values:])
+        output.SetFromVector(context.get_discrete_state(self._xi).get_value()[self._n_head:])
 
     def _calc_status(self, context, output):
-        x = context.get_discrete_state(self._xi).get_value()
-        age = context.get_time() - x[1] if x[0] > 0 else math.inf
-        output.SetFromVector(np.concatenate([[x[0], age], x[2:2 + len(_SUB_COUNTERS)], [x[9]]]))
+        x = SubState(context.get_discrete_state(self._xi).get_value()[:self._n_head])
+        st = SubStatus(np.zeros(len(SUB_STATUS)))
+        st.count = x.count
+        st.age = context.get_time() - x.t_last if x.count > 0 else math.inf
+        for name in SUB_COUNTERS:
+            setattr(st, name, getattr(x, name))
+        st.last_stamp = x.last_stamp
+        output.SetFromVector(st[:])
 
     def _calc_message(self, context, output):
         output.set_value(context.get_abstract_state(int(self._ai)).get_value())
@@ -453,7 +608,7 @@ class CanPublisher(LeafSystem):
         super().__init__()
         self._iface = iface
         self.message = iface.dbc.get_message_by_name(message_name)
-        self.frame_id = self.message.frame_id + int(robot_id)
+        self.frame_id = self.message.frame_id + check_robot_id(robot_id, iface.dbc)
         names = [s.name for s in self.message.signals]
         self._stamp = stamp_signal if stamp_signal in names else None
         self._counter = counter_signal if counter_signal in names else None
@@ -532,206 +687,3 @@ class CanPublisher(LeafSystem):
             return EventStatus.DidNothing()
         self._last = v
         return self._send(context, v)
-
-
-# ---------------------------------------------------------------------------------------------
-# NXT-specific adapters: decoded frames <-> the core's ports (z_v, u, z_enc, global_reply)
-# ---------------------------------------------------------------------------------------------
-
-class NxtDifferentialSensors(LeafSystem):
-    """The differential robot's sensor suite rebuilt from CAN: the same ports as the simulated one.
-
-    Inputs: ``encoders`` [ENC_L, ENC_R] counts, ``gyro`` [RATE], ``compass`` [HEADING deg],
-    ``accel_1`` / ``accel_2`` [AX] (over the left / right wheel) and the matching ``*_status``
-    ports of the subscribers. It updates every ``period`` (default: ``Ts``; the station uses the
-    bus poll period so a fresh frame reaches the filter without waiting a whole Ts) and outputs
-    ``z_v`` = [v_enc, w_enc, w_gyr, w_comp],
-    ``u`` = [a, alpha] (3.22) and ``z_enc`` = [v_L, v_R] (encoder preprocessing of L13201-13232:
-    count difference over the sender's own stamps, then (3.13)). Without a fresh frame the last
-    value is held. A sender restart resets the encoder and compass references.
-    """
-
-    def __init__(self, params: DifferentialParams | None = None, Ts: float = TS,
-                 gyro_bias: float = 0.0, compass: _sensors.CompassConfig | None = None,
-                 period: float | None = None):
-        super().__init__()
-        self._p = params or DifferentialParams()
-        self._Ts = Ts
-        self._gyro_bias = gyro_bias
-        self._compass = compass or _sensors.CompassConfig()
-        self._enc = self.DeclareVectorInputPort("encoders", 2)
-        self._gyr = self.DeclareVectorInputPort("gyro", 1)
-        self._cmp = self.DeclareVectorInputPort("compass", 1)
-        self._a1 = self.DeclareVectorInputPort("accel_1", 1)
-        self._a2 = self.DeclareVectorInputPort("accel_2", 1)
-        self._enc_st = self.DeclareVectorInputPort("encoders_status", len(SUB_STATUS))
-        self._cmp_st = self.DeclareVectorInputPort("compass_status", len(SUB_STATUS))
-        # [z_v(4), u(2), z_enc(2), encL, encR, enc_stamp, enc_count, enc_restarts, heading,
-        #  cmp_stamp, cmp_count, cmp_restarts]
-        self._xi = self.DeclareDiscreteState(np.zeros(17))
-        self.DeclarePeriodicDiscreteUpdateEvent(period or Ts, 0.0, timed("read", self._step))
-        self.DeclareVectorOutputPort("z_v", 4, lambda c, o: o.SetFromVector(self._x(c)[0:4]),
-                                     prerequisites_of_calc={self.xd_ticket()})
-        self.DeclareVectorOutputPort("u", 2, lambda c, o: o.SetFromVector(self._x(c)[4:6]),
-                                     prerequisites_of_calc={self.xd_ticket()})
-        self.DeclareVectorOutputPort("z_enc", 2, lambda c, o: o.SetFromVector(self._x(c)[6:8]),
-                                     prerequisites_of_calc={self.xd_ticket()})
-
-    def _x(self, context):
-        return context.get_discrete_state(self._xi).get_value()
-
-    def _step(self, context, discrete_state):
-        x = self._x(context).copy()
-        st = self._enc_st.Eval(context)
-        count, restarts, stamp = st[0], st[6], st[9]
-        if count > x[11]:
-            enc = self._enc.Eval(context)
-            if x[11] == 0 or restarts != x[12]:
-                v_L, v_R = x[6], x[7]   # first frame or sender restart: new reference, hold
-            else:
-                dt = (_stamp_diff(stamp, x[10], STAMP_MODULO) * 1e-3) or self._Ts
-                v_L = _sensors.encoder_speed(enc[0] - x[8], self._p.wheel_radius, dt)
-                v_R = _sensors.encoder_speed(enc[1] - x[9], self._p.wheel_radius, dt)
-            x[8], x[9], x[10], x[11], x[12] = enc[0], enc[1], stamp, count, restarts
-            x[6], x[7] = v_L, v_R
-            x[0], x[1] = _diff.wheels_to_body(v_L, v_R, self._p.wheel_track)
-        x[2] = self._gyr.Eval(context)[0] - self._gyro_bias
-        cst = self._cmp_st.Eval(context)
-        if cst[0] > x[15]:
-            heading = self._cmp.Eval(context)[0]
-            if x[15] == 0 or cst[6] != x[16]:
-                w_comp = x[3]
-            else:
-                dt = (_stamp_diff(cst[9], x[14], STAMP_MODULO) * 1e-3) or self._Ts
-                w_comp = _sensors.compass_rate(x[13], heading, dt, self._compass)
-            x[13], x[14], x[15], x[16] = heading, cst[9], cst[0], cst[6]
-            x[3] = w_comp
-        a_L = self._a1.Eval(context)[0]
-        a_R = self._a2.Eval(context)[0]
-        x[4], x[5] = _diff.accel_two_particle(a_L, a_R, self._p.gamma, self._p.lam)
-        discrete_state.get_mutable_vector(self._xi).SetFromVector(x)
-
-
-#: The core's ``global_reply`` layout (``evloc_drake.systems.link.REPLY_FIELDS``).
-GLOBAL_REPLY = REPLY_FIELDS
-
-
-class CanGlobalPoseLink(LeafSystem):
-    """Event-based global pose over CAN: the same ports as the simulated link.
-
-    Input ``request`` (1 = want a correction): on a rising edge (and again every
-    ``retry_period`` while it stays 1 and nothing came back) a GLOBAL_POSE_REQUEST with a new
-    REQ_SEQ is sent. Inputs ``reply`` / ``reply_meta`` (+ their ``*_status``) come from two
-    CanSubscribers of GLOBAL_POSE_REPLY and GLOBAL_POSE_REPLY_META. When both halves with the same
-    REPLY_SEQ are in, ``global_reply`` (:data:`GLOBAL_REPLY`) gets a new ``seq``; ``T_ss`` is the
-    round trip measured here, ``T_cam`` the responder's processing time. Optional input
-    ``pose_velocity`` [x, y, theta, vx_W, vy_W] is sampled when a request goes out and fills
-    ``x_ev, y_ev, vx_e, vy_e`` for the delay compensation (8.1)/(8.2). Streamed replies (no
-    request outstanding) are delivered too when ``accept_unrequested``.
-    """
-
-    def __init__(self, iface: CanInterface, *, robot_id: int = 0, retry_period: float = 1.0,
-                 accept_unrequested: bool = True, poll_period: float | None = None):
-        super().__init__()
-        self._iface = iface
-        self._req = self.DeclareVectorInputPort("request", 1)
-        self._pose = self.DeclareVectorInputPort("reply", 4)       # X, Y, THETA, REPLY_SEQ
-        self._meta = self.DeclareVectorInputPort("reply_meta", 5)  # SEQ, N_SAT, T_CAM, SXY, STH
-        self._pose_st = self.DeclareVectorInputPort("reply_status", len(SUB_STATUS))
-        self._meta_st = self.DeclareVectorInputPort("reply_meta_status", len(SUB_STATUS))
-        self._msg = iface.dbc.get_message_by_name("GLOBAL_POSE_REQUEST")
-        self._frame_id = self._msg.frame_id + int(robot_id)
-        self._retry = retry_period
-        self._accept_unrequested = accept_unrequested
-        self._pv = self.DeclareVectorInputPort("pose_velocity", 5)
-        # [reply, req_seq, t_req, outstanding, last_req_input, pose_count, meta_count, sent, pv(5)]
-        self._xi = self.DeclareDiscreteState(np.zeros(len(GLOBAL_REPLY) + 12))
-        self.DeclarePeriodicDiscreteUpdateEvent(poll_period or iface.poll_period, 0.0,
-                                                timed("read", self._step))
-        self.DeclareVectorOutputPort(
-            "global_reply", len(GLOBAL_REPLY),
-            lambda c, o: o.SetFromVector(
-                c.get_discrete_state(self._xi).get_value()[:len(GLOBAL_REPLY)]),
-            prerequisites_of_calc={self.xd_ticket()})
-
-    def _step(self, context, discrete_state):
-        t = context.get_time()
-        x = context.get_discrete_state(self._xi).get_value().copy()
-        n = len(GLOBAL_REPLY)
-        req = self._req.Eval(context)[0] > 0.5
-        rising = req and x[n + 3] < 0.5
-        if req and (rising or (x[n + 2] > 0 and t - x[n + 1] >= self._retry - 1e-9)):
-            x[n] = (x[n] + 1) % 256
-            x[n + 1] = t
-            x[n + 2] = 1.0
-            data = self._msg.encode({"REQ_SEQ": int(x[n]), "FLAGS": 0,
-                                     "T_MS": int(round(t * 1000)) % STAMP_MODULO})
-            self._iface.send(can.Message(arbitration_id=self._frame_id, is_extended_id=False,
-                                         data=data), t)
-            x[n + 6] += 1
-            if self._pv.HasValue(context):
-                x[n + 7:n + 12] = self._pv.Eval(context)
-        x[n + 3] = 1.0 if req else 0.0
-        pc, mc = self._pose_st.Eval(context)[0], self._meta_st.Eval(context)[0]
-        if pc > x[n + 4] and mc > x[n + 5]:
-            pose, meta = self._pose.Eval(context), self._meta.Eval(context)
-            if int(pose[3]) == int(meta[0]):
-                x[n + 4], x[n + 5] = pc, mc
-                answered = x[n + 2] > 0 and int(pose[3]) == int(x[n])
-                if answered or self._accept_unrequested:
-                    T_ss = t - x[n + 1] if answered else 0.0
-                    sxy, sth = meta[3], meta[4]
-                    x[0] += 1
-                    x[1:4] = pose[0:3]
-                    x[4], x[5], x[6] = meta[2], T_ss, t
-                    x[7] = x[8] = sxy * sxy
-                    x[9] = sth * sth
-                    x[10] = meta[1]
-                    pv = x[n + 7:n + 12] if answered else np.zeros(5)
-                    x[11:15] = pv[3], pv[4], pv[0], pv[1]
-                    lag = meta[2] + 0.5 * (T_ss - meta[2]) if answered else meta[2]
-                    x[15], x[16] = 1.0, t - lag      # valid, t_capture as in (8.1)
-                    if answered:
-                        x[n + 2] = 0.0
-        discrete_state.get_mutable_vector(self._xi).SetFromVector(x)
-
-
-def add_nxt_can_sources(builder, iface: CanInterface, *, robot_id: int = 0,
-                        params: DifferentialParams | None = None, Ts: float = TS,
-                        gyro_bias: float = 0.0, prefix: str = "") -> dict:
-    """Add the subscribers and adapters of one differential NXT; returns the ports by name.
-
-    Keys: ``z_v``, ``u``, ``z_enc`` (outputs), ``global_reply`` (output), ``request`` (input),
-    ``watchdog``/``link_status`` (interface outputs) and the subscriber systems under ``subs``.
-    """
-    pre = prefix or f"robot{robot_id}_"
-    subs = {}
-    for name, sigs in (("ENCODERS", ["ENC_L", "ENC_R"]), ("GYRO", ["RATE"]),
-                       ("COMPASS", ["HEADING"]), ("ACCEL_1", ["AX"]), ("ACCEL_2", ["AX"]),
-                       ("GLOBAL_POSE_REPLY", ["X", "Y", "THETA", "REPLY_SEQ"]),
-                       ("GLOBAL_POSE_REPLY_META", ["REPLY_SEQ", "N_SAT", "T_CAM", "SIGMA_XY",
-                                                   "SIGMA_THETA"]),
-                       ("NXT_HEARTBEAT", ["UPTIME_MS", "BOOT_COUNT", "STATE", "SEQ", "ERRORS"])):
-        subs[name] = builder.AddNamedSystem(pre + "can_" + name.lower(),
-                                            CanSubscriber(iface, name, robot_id=robot_id,
-                                                          signals=sigs))
-    sens = builder.AddNamedSystem(pre + "can_sensors",
-                                  NxtDifferentialSensors(params, Ts, gyro_bias=gyro_bias,
-                                                         period=iface.poll_period))
-    for port, name in (("encoders", "ENCODERS"), ("gyro", "GYRO"), ("compass", "COMPASS"),
-                       ("accel_1", "ACCEL_1"), ("accel_2", "ACCEL_2")):
-        builder.Connect(subs[name].GetOutputPort("value"), sens.GetInputPort(port))
-    builder.Connect(subs["ENCODERS"].GetOutputPort("status"), sens.GetInputPort("encoders_status"))
-    builder.Connect(subs["COMPASS"].GetOutputPort("status"), sens.GetInputPort("compass_status"))
-    link = builder.AddNamedSystem(pre + "can_global_link", CanGlobalPoseLink(iface, robot_id=robot_id))
-    builder.Connect(subs["GLOBAL_POSE_REPLY"].GetOutputPort("value"), link.GetInputPort("reply"))
-    builder.Connect(subs["GLOBAL_POSE_REPLY"].GetOutputPort("status"),
-                    link.GetInputPort("reply_status"))
-    builder.Connect(subs["GLOBAL_POSE_REPLY_META"].GetOutputPort("value"),
-                    link.GetInputPort("reply_meta"))
-    builder.Connect(subs["GLOBAL_POSE_REPLY_META"].GetOutputPort("status"),
-                    link.GetInputPort("reply_meta_status"))
-    return {"z_v": sens.GetOutputPort("z_v"), "u": sens.GetOutputPort("u"),
-            "z_enc": sens.GetOutputPort("z_enc"), "global_reply": link.GetOutputPort("global_reply"),
-            "request": link.GetInputPort("request"),
-            "pose_velocity": link.GetInputPort("pose_velocity"), "sensors": sens, "link": link, "subs": subs}

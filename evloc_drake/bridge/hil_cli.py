@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evloc_drake.bridge.clock import load_recorded, replay_hil, run_hil
+from evloc_drake.bridge.station import load_recorded, replay_hil, run_hil
 
 
 def _scenario(path):

@@ -12,12 +12,22 @@ world frame W (x east, y north of a :class:`GeoDatum`, optionally rotated); the 
 accuracy, or HDOP times a user range error, gives R. The fix is published on ``global_reply``
 with the ARCHITECTURE.md layout, so the N_sat gate and R scaling of the filters work unchanged.
 
+Every fix passes a plausibility gate first (:func:`check_gps_fix`: fix type, finite fields,
+field ranges of the MAVLink spec, altitude, accuracy, distance from the datum and, against the
+time elapsed and the robot's maximum speed, from the last accepted fix); every refusal is counted
+by reason on the subscriber's ``status``. Set-points with a non-finite used field are refused and
+counted. ``UNKNOWN_<id>`` messages (ids this dialect does not know) count as ``unknown_msg``.
+:func:`read_tlog` reads a tlog record by record and re-synchronises after damaged bytes.
+
 Frames on the wire are MAVLink's: LOCAL_NED (x north, y east, z down, yaw clockwise from north).
 W is x east, y north, theta counter-clockwise from east (the datum's ``yaw`` rotates it).
+
+The interface is a context manager: ``with MavlinkInterface("udpin:127.0.0.1:14550") as mav:``.
 """
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import math
 import os
@@ -26,11 +36,13 @@ import struct
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Sequence
 
 os.environ.setdefault("MAVLINK20", "1")
 
 import numpy as np  # noqa: E402
+from pydrake.common.containers import namedview  # noqa: E402
 from pydrake.common.value import Value  # noqa: E402
 from pydrake.systems.framework import EventStatus, LeafSystem  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
@@ -48,10 +60,16 @@ GPS_TYPES = ("GPS_RAW_INT", "GPS_INPUT", "HIL_GPS")
 NO_HEADING_VAR = 1.0e6
 """R_tt given with a fix that carries no heading: the filter's theta is left alone."""
 RESTART_GAP_S = 2.0
+RESYNC_AFTER = 3
+"""Consecutive fixes refused as a jump, each consistent with the one before, after which the gate
+takes them as the truth (the robot really was moved, or the first fix was the bad one)."""
 
 #: MavlinkInterface ``status`` layout.
 MAV_LINK_STATUS = ("rx_msgs", "bad_crc", "garbage_bytes", "unknown_msg", "seq_lost",
                    "reader_errors", "silent", "silence_s", "silences", "tx_msgs", "tx_errors")
+#: MavlinkInterface discrete state (``status`` has ``silence_s`` where this has ``t_last_rx``).
+MavLinkState = namedview("MavLinkState", tuple("t_last_rx" if f == "silence_s" else f
+                                                for f in MAV_LINK_STATUS))
 #: The core's ``global_reply`` layout (``evloc_drake.systems.link.REPLY_FIELDS``).
 GLOBAL_REPLY = REPLY_FIELDS
 #: MavlinkGpsSubscriber ``fix``: the last fix, valid or not, laid out like the simulated global
@@ -59,10 +77,42 @@ GLOBAL_REPLY = REPLY_FIELDS
 GPS_FIX = ("x", "y", "theta", "valid", "t_capture", "T_proc", "R_xx", "R_yy", "R_tt", "n_sat")
 #: MavlinkGpsSubscriber ``status`` layout.
 GPS_STATUS = ("count", "age", "delivered", "no_fix", "out_of_range", "duplicate", "out_of_order",
-              "restarts", "not_requested", "fix_type", "hdop", "sigma_h", "has_heading")
+              "restarts", "not_requested", "fix_type", "hdop", "sigma_h", "has_heading",
+              "bad_accuracy", "far_from_datum", "jump", "bad_yaw", "resyncs")
+GpsStatus = namedview("GpsStatus", GPS_STATUS)
+GpsFix = namedview("GpsFix", GPS_FIX)
+GlobalReply = namedview("GlobalReply", REPLY_FIELDS)
+_GpsTrack = namedview("GpsTrack", (
+    "last_time_usec", "has_time", "req_prev", "t_req", "x_ev", "y_ev", "theta_ev", "vx_e", "vy_e",
+    "last_x", "last_y", "last_t", "last_sigma", "has_last",
+    "cand_x", "cand_y", "cand_t", "cand_sigma", "cand_run"))
 #: MavlinkSetpointSubscriber ``setpoint`` layout.
 SETPOINT = ("count", "age", "has_position", "x", "y", "has_velocity", "v", "w", "has_yaw",
             "theta", "rejected")
+Setpoint = namedview("Setpoint", SETPOINT)
+#: MavlinkSetpointSubscriber ``status`` layout (``rejected``: a frame or mask it cannot use).
+SETPOINT_STATUS = ("count", "rejected", "non_finite", "other_target")
+_SetpointState = namedview("SetpointState", SETPOINT + SETPOINT_STATUS[2:])
+
+
+@dataclass(frozen=True)
+class GpsLimits:
+    """The GPS plausibility gate (:func:`check_gps_fix`).
+
+    ``min_fix_type`` 2 (2D; a planar robot needs no altitude); ``max_hdop`` 10 and ``max_sigma``
+    20 m: worse is "poor" in every receiver's classification and useless indoors or on a 10 m
+    field; ``min_sigma`` 0.01 m: RTK's floor, below it the fix would be fused as R ~ 0;
+    ``max_alt_offset`` 1000 m from the datum (a ground robot); ``max_datum_distance`` 5 km (the
+    local tangent plane W stays flat to 2 mm there); ``max_speed`` [m/s] the robot's top speed and
+    ``n_sigma`` the fixes' own noise allowance in the jump test."""
+    min_fix_type: int = 2
+    max_hdop: float = 10.0
+    max_sigma: float = 20.0
+    min_sigma: float = 0.01
+    max_alt_offset: float = 1000.0
+    max_datum_distance: float = 5000.0
+    max_speed: float = 1.0
+    n_sigma: float = 4.0
 
 
 # ------------------------------------------------------------------------------------------
@@ -174,14 +224,59 @@ def gps_measurement(msg, datum: GeoDatum, *, uere: float = 1.5, sigma_yaw: float
     else:
         sigma = default_sigma
     yaw_cd = getattr(msg, "yaw", 0) or 0
-    x, y, _ = geodetic_to_local(lat, lon, alt, datum)
-    has_heading = yaw_cd != 0
+    # MAVLink: 0 = no yaw, 36000 = north, UINT16_MAX = configured but unknown; 36001.. invalid
+    bad_yaw = 36000 < yaw_cd < 65535
+    has_heading = 0 < yaw_cd <= 36000
+    finite = all(math.isfinite(v) for v in (lat, lon, alt, sigma, hdop if hdop is not None else 0))
+    x, y, z = geodetic_to_local(lat, lon, alt, datum) if finite and abs(lat) <= 90 \
+        else (math.nan, math.nan, math.nan)
     theta = yaw_ned_to_theta(math.radians(yaw_cd / 100.0), datum) if has_heading else 0.0
-    return {"x": x, "y": y, "theta": theta, "has_heading": has_heading,
+    return {"x": x, "y": y, "z": z, "alt": alt, "theta": theta, "has_heading": has_heading,
+            "bad_yaw": bad_yaw, "finite": finite,
             "n_sat": float(msg.satellites_visible if msg.satellites_visible != 255 else 0),
             "fix_type": float(msg.fix_type), "hdop": float(hdop if hdop is not None else -1.0),
             "sigma_h": float(sigma), "sigma_yaw": sigma_yaw, "time_usec": int(msg.time_usec),
             "lat": lat, "lon": lon}
+
+
+def check_gps_fix(g: dict, t: float, track, limits: GpsLimits, datum: GeoDatum) -> str | None:
+    """Why the fix ``g`` (:func:`gps_measurement`, received at ``t``) must not be fused, or None.
+
+    ``track`` (:data:`_GpsTrack`) holds the last accepted fix and the run of refused jumps; it is
+    updated here. Reasons, in order: ``no_fix`` (fix type below ``min_fix_type``), ``out_of_range``
+    (a non-finite field, lat/lon outside the WGS-84 ranges, altitude more than
+    ``max_alt_offset`` from the datum's), ``bad_accuracy`` (HDOP above ``max_hdop``, sigma_h
+    outside [``min_sigma``, ``max_sigma``]), ``far_from_datum`` (horizontal distance from the
+    datum above ``max_datum_distance``), ``jump`` (farther from the last accepted fix than
+    ``max_speed`` x elapsed + ``n_sigma`` x the two fixes' combined sigma; after
+    :data:`RESYNC_AFTER` mutually consistent jumps the gate re-synchronises on them and sets
+    ``track.cand_run`` to -1 so that the caller can count it). A yaw outside the spec's range
+    only drops the heading (counted by the caller as ``bad_yaw``)."""
+    if g["fix_type"] < limits.min_fix_type:
+        return "no_fix"
+    if not g["finite"] or not (-90 <= g["lat"] <= 90 and -180 <= g["lon"] <= 180) \
+            or abs(g["alt"] - datum.alt_m) > limits.max_alt_offset:
+        return "out_of_range"
+    if g["hdop"] > limits.max_hdop or not limits.min_sigma <= g["sigma_h"] <= limits.max_sigma:
+        return "bad_accuracy"
+    if not math.hypot(g["x"], g["y"]) <= limits.max_datum_distance:
+        return "far_from_datum"
+    x, y, sig = g["x"], g["y"], g["sigma_h"]
+    if track.has_last:
+        allow = limits.max_speed * max(t - track.last_t, 0.0) \
+            + limits.n_sigma * math.hypot(sig, track.last_sigma)
+        if math.hypot(x - track.last_x, y - track.last_y) > allow:
+            c_allow = limits.max_speed * max(t - track.cand_t, 0.0) \
+                + limits.n_sigma * math.hypot(sig, track.cand_sigma)
+            consistent = track.cand_run > 0 and \
+                math.hypot(x - track.cand_x, y - track.cand_y) <= c_allow
+            track.cand_run = track.cand_run + 1 if consistent else 1
+            track.cand_x, track.cand_y, track.cand_t, track.cand_sigma = x, y, t, sig
+            if track.cand_run < RESYNC_AFTER:
+                return "jump"
+            track.cand_run = -1.0
+    track.last_x, track.last_y, track.last_t, track.last_sigma, track.has_last = x, y, t, sig, 1.0
+    return None
 
 
 # ------------------------------------------------------------------------------------------
@@ -217,7 +312,8 @@ class MavlinkInterface(LeafSystem):
         self._inboxes: dict[str, list[queue.SimpleQueue]] = {}
         self._errors: collections.deque = collections.deque(maxlen=keep_errors)
         self._c = collections.Counter()
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()         # pymavlink's connection is not thread-safe
+        self.replay_drops: dict = {}
         self._stop = threading.Event()
         self._thread = None
         self._replay = None
@@ -225,6 +321,7 @@ class MavlinkInterface(LeafSystem):
         self._log = None
         if replay is not None:
             self._replay = _tlog_replay(replay)
+            self.replay_drops = self._replay.drops
             self._mav = mavlink.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
         else:
             self.conn = mavutil.mavlink_connection(_check_url(url), source_system=source_system,
@@ -238,7 +335,6 @@ class MavlinkInterface(LeafSystem):
             hb = self._mav.heartbeat_encode(mavlink.MAV_TYPE_GROUND_ROVER,
                                             mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
             self._write_tlog(hb.pack(self._mav), 0.0)
-        # [rx, bad_crc, garbage, unknown, seq_lost, reader_err, silent, t_last_rx, silences, tx, tx_err]
         self._xi = self.DeclareDiscreteState(np.zeros(len(MAV_LINK_STATUS)))
         self._ai = self.DeclareAbstractState(Value[object](()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(self.poll_period, 0.0,
@@ -247,7 +343,8 @@ class MavlinkInterface(LeafSystem):
                                      prerequisites_of_calc={self.all_state_ticket(),
                                                             self.time_ticket()})
         self.DeclareVectorOutputPort("watchdog", 1,
-                                     lambda c, o: o.SetFromVector([self._x(c)[6]]),
+                                     lambda c, o: o.SetFromVector(
+                                         [MavLinkState(self._x(c)).silent]),
                                      prerequisites_of_calc={self.all_state_ticket()})
         self.DeclareAbstractOutputPort("errors", lambda: Value[object](()),
                                        lambda c, o: o.set_value(
@@ -292,6 +389,9 @@ class MavlinkInterface(LeafSystem):
                 self._c["unknown_msg"] += 1
             else:
                 self._c["garbage_bytes"] += len(getattr(m, "data", b"")) or 1
+            return
+        if kind.startswith("UNKNOWN_"):       # an id this dialect does not know
+            self._c["unknown_msg"] += 1
             return
         self._c["rx"] += 1
         for box in self._inboxes.get(kind, ()):
@@ -341,33 +441,39 @@ class MavlinkInterface(LeafSystem):
 
     def _poll(self, context, state):
         t = context.get_time()
-        x = self._x(context).copy()
+        x = MavLinkState(self._x(context).copy())
         c = self._c
         if self._replay is not None:
             n_rx = self._replay.count(t)
         else:
             n_rx = c["rx"]
-            x[4] = getattr(self.conn, "mav_loss", 0)
-        if n_rx > x[0]:
-            x[7] = t
-        x[0], x[1], x[2], x[3] = n_rx, c["bad_crc"], c["garbage_bytes"], c["unknown_msg"]
-        x[5] = c["reader_errors"]
-        silent = (t - x[7]) > self.watchdog_timeout
-        if silent and x[6] == 0:
-            x[8] += 1
-        x[6] = 1.0 if silent else 0.0
-        x[9], x[10] = c["tx"], c["tx_errors"]
-        state.get_mutable_discrete_state(self._xi).set_value(x)
+            x.seq_lost = getattr(self.conn, "mav_loss", 0)
+        if n_rx > x.rx_msgs:
+            x.t_last_rx = t
+        x.rx_msgs, x.bad_crc, x.garbage_bytes = n_rx, c["bad_crc"], c["garbage_bytes"]
+        x.unknown_msg, x.reader_errors = c["unknown_msg"], c["reader_errors"]
+        silent = (t - x.t_last_rx) > self.watchdog_timeout
+        if silent and x.silent == 0:
+            x.silences += 1
+        x.silent = 1.0 if silent else 0.0
+        x.tx_msgs, x.tx_errors = c["tx"], c["tx_errors"]
+        state.get_mutable_discrete_state(self._xi).set_value(x[:])
         state.get_mutable_abstract_state(int(self._ai)).set_value(tuple(self._errors))
         return EventStatus.Succeeded()
 
     def _calc_status(self, context, output):
-        x = self._x(context).copy()
-        x[7] = context.get_time() - x[7]
-        output.SetFromVector(x)
+        x = MavLinkState(self._x(context).copy())
+        x.t_last_rx = context.get_time() - x.t_last_rx       # -> silence_s
+        output.SetFromVector(x[:])
+
+    def __enter__(self) -> "MavlinkInterface":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def close(self) -> None:
-        """Stop the reader thread, close the connection and the recording."""
+        """Stop the reader thread, close the connection and the recording (idempotent)."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=1.0)
@@ -383,22 +489,81 @@ class MavlinkInterface(LeafSystem):
             self._log = None
 
 
+def read_tlog(path) -> tuple[list, dict, int | None]:
+    """``(records, drops, t0_us)``: ``(t_us, message)`` of every readable record of a tlog, the
+    drops by reason, and the stamp of the first record.
+
+    A tlog is a sequence of records, each an 8-byte big-endian microsecond stamp and one MAVLink
+    packet. A record whose packet does not parse (bad CRC, bad magic, truncated) is dropped and
+    counted (``bad_record``), and the reader re-synchronises on the next byte position where a
+    plausible stamp (within a day of the previous good one) is followed by a MAVLink magic byte;
+    the bytes skipped are counted (``skipped_bytes``). ``UNKNOWN_<id>`` messages are counted as
+    ``unknown_msg`` and left out. The first record's stamp is read even when its packet is
+    damaged, so a damaged marker does not shift the time base."""
+    data = Path(path).read_bytes()
+    mav = mavlink.MAVLink(None)
+    out, drops = [], collections.Counter()
+    i, n, t_prev, first = 0, len(data), None, None
+
+    def packet_len(j):
+        if j >= n:
+            return None
+        if data[j] == 0xFD and j + 3 <= n:
+            return 12 + data[j + 1] + (13 if data[j + 2] & 0x01 else 0)
+        if data[j] == 0xFE and j + 2 <= n:
+            return 8 + data[j + 1]
+        return None
+
+    def plausible(j):
+        if j + 9 > n or data[j + 8] not in (0xFD, 0xFE):
+            return False
+        ts = struct.unpack(">Q", data[j:j + 8])[0]
+        ref = t_prev if t_prev is not None else first
+        return ref is None or abs(ts - ref) <= 86_400_000_000
+
+    while i + 9 <= n:
+        ts = struct.unpack(">Q", data[i:i + 8])[0]
+        if first is None:
+            first = ts
+        L = packet_len(i + 8)
+        msg = None
+        if L is not None and i + 8 + L <= n:
+            try:
+                msg = mav.decode(bytearray(data[i + 8:i + 8 + L]))
+            except Exception:
+                msg = None
+        if msg is None:
+            drops["bad_record"] += 1
+            j = i + 1
+            while j + 9 <= n and not plausible(j):
+                j += 1
+            drops["skipped_bytes"] += min(j, n) - i
+            i = j
+            continue
+        if msg.get_type().startswith("UNKNOWN_"):
+            drops["unknown_msg"] += 1
+        else:
+            msg._timestamp = ts * 1e-6
+            out.append((ts, msg))
+        t_prev = ts
+        i += 8 + L
+    if i < n:
+        drops["skipped_bytes"] += n - i
+    return out, dict(drops), first
+
+
 def _tlog_replay(path) -> TimedQueues:
-    """Messages of a tlog written by :class:`MavlinkInterface`, by type, timed from its marker heartbeat."""
-    conn = mavutil.mavlink_connection(str(path), robust_parsing=True)
-    entries, t0 = [], None
-    while True:
-        m = conn.recv_msg()
-        if m is None:
-            break
-        if m.get_type() == "BAD_DATA":
-            continue
-        if t0 is None:
-            t0 = m._timestamp       # the marker heartbeat at t = 0
-            continue
-        entries.append((round(m._timestamp - t0, 6), m.get_type(), m))
-    conn.close()
-    return TimedQueues(entries)
+    """Messages of a tlog written by :class:`MavlinkInterface`, by type, timed from its first
+    record (the marker heartbeat at t = 0, whose stamp counts even when its packet is damaged)."""
+    recs, drops, t0 = read_tlog(path)
+    entries = []
+    for k, (ts, m) in enumerate(recs):
+        if k == 0 and ts == t0 and m.get_type() == "HEARTBEAT":
+            continue                     # the marker
+        entries.append((round((ts - t0) * 1e-6, 6), m.get_type(), m))
+    q = TimedQueues(entries)
+    q.drops = drops
+    return q
 
 
 # ------------------------------------------------------------------------------------------
@@ -407,25 +572,28 @@ def _tlog_replay(path) -> TimedQueues:
 class MavlinkGpsSubscriber(LeafSystem):
     """GPS fixes (GPS_RAW_INT, GPS_INPUT, HIL_GPS) -> the core's ``global_reply``.
 
-    A fix with ``fix_type < min_fix_type`` or lat/lon outside [-90, 90] x [-180, 180] is counted
-    and never delivered (the estimator goes on with local data). A repeated or older
-    ``time_usec`` is a duplicate / out-of-order fix; a jump back of more than 2 s is a receiver
-    restart (counted, re-synced). R_xx = R_yy = sigma_h^2; R_tt = ``sigma_yaw``^2 when the fix
-    carries a heading, else :data:`NO_HEADING_VAR`. ``T_cam`` = ``gps_delay`` (receiver latency),
+    Every fix passes :func:`check_gps_fix` (``limits``: :class:`GpsLimits`, whose ``max_speed``
+    is replaced by ``max_speed`` when given); a refused fix is counted by reason on ``status`` and
+    never delivered (the estimator goes on with local data). A repeated or older ``time_usec`` is
+    a duplicate / out-of-order fix; a jump back of more than 2 s is a receiver restart (counted,
+    re-synced). R_xx = R_yy = sigma_h^2; R_tt = ``sigma_yaw``^2 when the fix carries a valid
+    heading, else :data:`NO_HEADING_VAR`. ``T_cam`` = ``gps_delay`` (receiver latency),
     ``t_capture`` = receive time - ``gps_delay``.
 
     Inputs (both optional): ``request`` -- when connected, a fix is delivered only while it is 1
     (event-based correction; ``T_ss`` is the time since the request rose), otherwise every valid fix
     is; ``pose_velocity`` [x, y, theta, vx_W, vy_W] -- sampled when the request rises, it fills
     ``x_ev, y_ev, vx_e, vy_e`` for the delay compensation (8.1)/(8.2).
-    Outputs: ``global_reply`` (:data:`GLOBAL_REPLY`), ``fix`` (:data:`GPS_FIX`), ``n_sat`` (1, for
-    the estimator's N_sat gate) and ``status`` (:data:`GPS_STATUS`).
+    Outputs: ``global_reply`` (:data:`GLOBAL_REPLY`), ``fix`` (:data:`GPS_FIX`, the last fix that
+    passed the gate), ``n_sat`` (1, for the estimator's N_sat gate) and ``status``
+    (:data:`GPS_STATUS`).
     """
 
     def __init__(self, iface: MavlinkInterface, datum: GeoDatum, *,
                  message_types: Sequence[str] = GPS_TYPES, sysid: int | None = None,
                  min_fix_type: int = 2, uere: float = 1.5, sigma_yaw: float = 0.05,
-                 gps_delay: float = 0.0):
+                 gps_delay: float = 0.0, limits: GpsLimits | None = None,
+                 max_speed: float | None = None):
         super().__init__()
         for k in message_types:
             if k not in GPS_TYPES:
@@ -434,15 +602,17 @@ class MavlinkGpsSubscriber(LeafSystem):
         self._datum = datum
         self._kinds = tuple(message_types)
         self._sysid = sysid
-        self._min_fix = min_fix_type
+        lim = limits or GpsLimits(min_fix_type=min_fix_type)
+        if max_speed is not None:
+            lim = dataclasses.replace(lim, max_speed=float(max_speed))
+        self.limits = lim
         self._uere, self._sigma_yaw, self._delay = uere, sigma_yaw, gps_delay
         self._box = queue.SimpleQueue()
         for k in self._kinds:
             iface._inboxes.setdefault(k, []).append(self._box)
         n_r, n_f, n_s = len(GLOBAL_REPLY), len(GPS_FIX), len(GPS_STATUS)
-        # [reply, fix, status (t_last at 'age'), last_time_usec, has_t, req_prev, t_req, pv(5)]
         self._o = (0, n_r, n_r + n_f, n_r + n_f + n_s)
-        self._xi = self.DeclareDiscreteState(np.zeros(n_r + n_f + n_s + 9))
+        self._xi = self.DeclareDiscreteState(n_r + n_f + n_s + len(_GpsTrack.get_fields()))
         self._req = self.DeclareVectorInputPort("request", 1)
         self._pv = self.DeclareVectorInputPort("pose_velocity", 5)
         self.DeclarePeriodicUnrestrictedUpdateEvent(iface.poll_period, 0.0,
@@ -465,65 +635,106 @@ class MavlinkGpsSubscriber(LeafSystem):
 
     def _calc_status(self, context, output):
         s0 = self._o[2]
-        st = self._x(context)[s0:s0 + len(GPS_STATUS)].copy()
-        st[1] = context.get_time() - st[1] if st[0] > 0 else math.inf
-        output.SetFromVector(st)
+        st = GpsStatus(self._x(context)[s0:s0 + len(GPS_STATUS)].copy())
+        st.age = context.get_time() - st.age if st.count > 0 else math.inf
+        output.SetFromVector(st[:])
 
     def _update(self, context, state):
         t = context.get_time()
-        x = self._x(context).copy()
+        xv = self._x(context).copy()
         r0, f0, s0, e0 = self._o
+        reply = GlobalReply(xv[r0:f0])
+        fix = GpsFix(xv[f0:s0])
+        st = GpsStatus(xv[s0:e0])
+        tr = _GpsTrack(xv[e0:])
         connected = self._req.HasValue(context)
         req = self._req.Eval(context)[0] > 0.5 if connected else True
-        rising = req and x[e0 + 2] < 0.5
-        if rising:
-            x[e0 + 3] = t
+        if req and tr.req_prev < 0.5:
+            tr.t_req = t
             if self._pv.HasValue(context):
-                x[e0 + 4:e0 + 9] = self._pv.Eval(context)
-        x[e0 + 2] = 1.0 if req else 0.0
-        msgs = self._iface.take(self._box, self._kinds, t)
-        for m in msgs:
+                tr.x_ev, tr.y_ev, tr.theta_ev, tr.vx_e, tr.vy_e = self._pv.Eval(context)
+        tr.req_prev = 1.0 if req else 0.0
+        for m in self._iface.take(self._box, self._kinds, t):
             if self._sysid is not None and m.get_srcSystem() != self._sysid:
                 continue
             g = gps_measurement(m, self._datum, uere=self._uere, sigma_yaw=self._sigma_yaw)
-            st = x[s0:s0 + len(GPS_STATUS)]
             if not (-90 <= g["lat"] <= 90 and -180 <= g["lon"] <= 180):
-                st[4] += 1
+                st.out_of_range += 1
                 continue
-            if x[e0 + 1]:
-                d = g["time_usec"] - x[e0]
+            if tr.has_time:
+                d = g["time_usec"] - tr.last_time_usec
                 if d == 0:
-                    st[5] += 1
+                    st.duplicate += 1
                     continue
                 if d < 0:
                     if -d <= RESTART_GAP_S * 1e6:
-                        st[6] += 1
+                        st.out_of_order += 1
                         continue
-                    st[7] += 1
-            x[e0], x[e0 + 1] = g["time_usec"], 1.0
-            st[0] += 1
-            st[1] = t
-            st[9:13] = g["fix_type"], g["hdop"], g["sigma_h"], float(g["has_heading"])
-            valid = g["fix_type"] >= self._min_fix
+                    st.restarts += 1
+            tr.last_time_usec, tr.has_time = g["time_usec"], 1.0
+            st.count += 1
+            st.age = t                        # time of the last fix; status turns it into an age
+            st.fix_type, st.hdop, st.sigma_h = g["fix_type"], g["hdop"], g["sigma_h"]
+            st.has_heading = float(g["has_heading"])
+            reason = check_gps_fix(g, t, tr, self.limits, self._datum)
+            fix.valid = 0.0
+            if reason is not None:
+                setattr(st, reason, getattr(st, reason) + 1)
+                continue
+            if tr.cand_run < 0:
+                st.resyncs += 1
+                tr.cand_run = 0.0
+            if g["bad_yaw"]:
+                st.bad_yaw += 1
             r_tt = self._sigma_yaw ** 2 if g["has_heading"] else NO_HEADING_VAR
             r_xy = g["sigma_h"] ** 2
             t_cap = t - self._delay
-            x[f0:f0 + len(GPS_FIX)] = (g["x"], g["y"], g["theta"], float(valid), t_cap,
-                                       self._delay, r_xy, r_xy, r_tt, g["n_sat"])
-            if not valid:
-                st[3] += 1
-                continue
+            fix[:] = (g["x"], g["y"], g["theta"], 1.0, t_cap, self._delay, r_xy, r_xy, r_tt,
+                      g["n_sat"])
             if not req:
-                st[8] += 1
+                st.not_requested += 1
                 continue
-            T_ss = t - x[e0 + 3] if connected else 0.0
-            pv = x[e0 + 4:e0 + 9]
-            x[r0:r0 + len(GLOBAL_REPLY)] = (x[r0] + 1, g["x"], g["y"], g["theta"], self._delay,
-                                            T_ss, t, r_xy, r_xy, r_tt, g["n_sat"], pv[3], pv[4],
-                                            pv[0], pv[1], 1.0, t_cap)
-            st[2] += 1
-        state.get_mutable_discrete_state(self._xi).set_value(x)
+            T_ss = t - tr.t_req if connected else 0.0
+            theta = g["theta"]
+            if not g["has_heading"] and self._pv.HasValue(context):
+                theta = self._pv.Eval(context)[2]     # (8.2) replaces theta: keep the estimate's
+            reply[:] = (reply.seq + 1, g["x"], g["y"], theta, self._delay, T_ss, t, r_xy, r_xy,
+                        r_tt, g["n_sat"], tr.vx_e, tr.vy_e, tr.x_ev, tr.y_ev, 1.0, t_cap)
+            st.delivered += 1
+        xv[r0:f0], xv[f0:s0], xv[s0:e0], xv[e0:] = reply[:], fix[:], st[:], tr[:]
+        state.get_mutable_discrete_state(self._xi).set_value(xv)
         return EventStatus.Succeeded()
+
+
+def parse_setpoint(m, datum: GeoDatum, body_frames) -> tuple[str, dict]:
+    """One SET_POSITION_TARGET_LOCAL_NED as ``(verdict, fields)``: verdict ``ok``, ``rejected``
+    (a frame / mask combination it cannot use) or ``non_finite`` (a used field is NaN or inf: a
+    yaw of inf would raise inside the simulation, a NaN velocity would poison the wheel PIDs)."""
+    mask = m.type_mask
+    use_pos = not (mask & 0b11)
+    use_vel = not (mask & 0b11000)
+    use_yaw = not (mask & 1024)
+    use_rate = not (mask & 2048)
+    out = {}
+    if m.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED and (use_pos or use_yaw):
+        used = ([m.x, m.y] if use_pos else []) + ([m.yaw] if use_yaw else [])
+        if not all(math.isfinite(v) for v in used):
+            return "non_finite", out
+        if use_pos:
+            out["has_position"] = 1.0
+            out["x"], out["y"] = ned_to_w(m.x, m.y, datum)
+        if use_yaw:
+            out["has_yaw"], out["theta"] = 1.0, yaw_ned_to_theta(m.yaw, datum)
+    elif m.coordinate_frame in body_frames and (use_vel or use_rate):
+        used = ([m.vx] if use_vel else []) + ([m.yaw_rate] if use_rate else [])
+        if not all(math.isfinite(v) for v in used):
+            return "non_finite", out
+        out["has_velocity"] = 1.0
+        out["v"] = m.vx if use_vel else 0.0
+        out["w"] = -m.yaw_rate if use_rate else 0.0
+    else:
+        return "rejected", out
+    return "ok", out
 
 
 class MavlinkSetpointSubscriber(LeafSystem):
@@ -532,7 +743,9 @@ class MavlinkSetpointSubscriber(LeafSystem):
     Position targets (MAV_FRAME_LOCAL_NED) become (x, y) in W; velocity targets in a body frame
     (BODY_NED, BODY_OFFSET_NED, BODY_FRD) become the forward speed ``v`` and yaw rate ``w``
     (counter-clockwise). ``type_mask`` decides which fields are used; other frames are rejected
-    and counted. Messages for another ``target_system`` are ignored.
+    and counted, and so is a message with a non-finite used field (:func:`parse_setpoint`).
+    Messages for another ``target_system`` are ignored and counted. ``status``:
+    :data:`SETPOINT_STATUS`.
     """
 
     BODY_FRAMES = (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED,
@@ -543,46 +756,42 @@ class MavlinkSetpointSubscriber(LeafSystem):
         super().__init__()
         self._iface, self._datum, self._target = iface, datum, target_system
         self._box = iface.subscribe("SET_POSITION_TARGET_LOCAL_NED")
-        self._xi = self.DeclareDiscreteState(np.zeros(len(SETPOINT)))
+        self._xi = self.DeclareDiscreteState(len(_SetpointState.get_fields()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(iface.poll_period, 0.0,
                                                     timed("read", self._update))
         self.DeclareVectorOutputPort("setpoint", len(SETPOINT), self._calc,
                                      prerequisites_of_calc={self.xd_ticket(), self.time_ticket()})
+        self.DeclareVectorOutputPort("status", len(SETPOINT_STATUS), self._calc_status,
+                                     prerequisites_of_calc={self.xd_ticket()})
 
     def _calc(self, context, output):
-        x = context.get_discrete_state(self._xi).get_value().copy()
-        x[1] = context.get_time() - x[1] if x[0] > 0 else math.inf
-        output.SetFromVector(x)
+        x = Setpoint(context.get_discrete_state(self._xi).get_value()[:len(SETPOINT)].copy())
+        x.age = context.get_time() - x.age if x.count > 0 else math.inf
+        output.SetFromVector(x[:])
+
+    def _calc_status(self, context, output):
+        x = _SetpointState(context.get_discrete_state(self._xi).get_value())
+        output.SetFromVector([x.count, x.rejected, x.non_finite, x.other_target])
 
     def _update(self, context, state):
         msgs = self._iface.take(self._box, ("SET_POSITION_TARGET_LOCAL_NED",), context.get_time())
         if not msgs:
             _keep(context, state)
             return EventStatus.DidNothing()
-        x = context.get_discrete_state(self._xi).get_value().copy()
+        x = _SetpointState(context.get_discrete_state(self._xi).get_value().copy())
         for m in msgs:
             if self._target is not None and m.target_system not in (0, self._target):
+                x.other_target += 1
                 continue
-            mask = m.type_mask
-            use_pos = not (mask & 0b11)
-            use_vel = not (mask & 0b11000)
-            use_yaw = not (mask & 1024)
-            use_rate = not (mask & 2048)
-            if m.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED and (use_pos or use_yaw):
-                if use_pos:
-                    x[2], (x[3], x[4]) = 1.0, ned_to_w(m.x, m.y, self._datum)
-                if use_yaw:
-                    x[8], x[9] = 1.0, yaw_ned_to_theta(m.yaw, self._datum)
-            elif m.coordinate_frame in self.BODY_FRAMES and (use_vel or use_rate):
-                x[5] = 1.0
-                x[6] = m.vx if use_vel else 0.0
-                x[7] = -m.yaw_rate if use_rate else 0.0
-            else:
-                x[10] += 1
+            verdict, fields = parse_setpoint(m, self._datum, self.BODY_FRAMES)
+            if verdict != "ok":
+                setattr(x, verdict, getattr(x, verdict) + 1)
                 continue
-            x[0] += 1
-            x[1] = context.get_time()
-        state.get_mutable_discrete_state(self._xi).set_value(x)
+            for k, v in fields.items():
+                setattr(x, k, v)
+            x.count += 1
+            x.age = context.get_time()        # time of the last set-point; output: its age
+        state.get_mutable_discrete_state(self._xi).set_value(x[:])
         return EventStatus.Succeeded()
 
 
@@ -705,6 +914,7 @@ class SetpointFollower(LeafSystem):
     position set-point is chased with pure pursuit (``models.navigation``) at ``v_ref``. The wheel
     PIDs are ``models.navigation.pid_step``. A set-point older than ``timeout`` stops the robot.
     Inputs ``setpoint``, ``pose`` [x, y, theta], ``wheel_speed`` [v_L, v_R] (m/s); output ``pwm``.
+    A step whose reference or wheel speed is not finite outputs 0 and leaves the PID state alone.
     """
 
     def __init__(self, params=None, Ts: float = TS, v_ref: float = 0.13, timeout: float = 1.0,
@@ -738,7 +948,15 @@ class SetpointFollower(LeafSystem):
                 if math.hypot(sp["x"] - pose[0], sp["y"] - pose[1]) > self._r_arrive:
                     ref = self._N.pure_pursuit_differential(pose, (sp["x"], sp["y"]), self._v,
                                                             self._p.wheel_track)
+        ref = np.asarray(ref, float) / r
+        meas = np.asarray(self._ws.Eval(context), float) / r
+        if not (np.all(np.isfinite(ref)) and np.all(np.isfinite(meas))):
+            # a non-finite reference or wheel speed must not enter the PID integral for good:
+            # stop the wheels this step and keep the integral
+            discrete_state.get_mutable_vector(self._xi).SetFromVector(
+                np.concatenate([[0.0, 0.0], x[2:6]]))
+            return
         st = self._N.PidState(integral=x[2:4].copy(), prev_error=x[4:6].copy())
-        u, st, _ = self._N.pid_step(st, np.asarray(ref) / r, self._ws.Eval(context) / r, self._Ts)
+        u, st, _ = self._N.pid_step(st, ref, meas, self._Ts)
         discrete_state.get_mutable_vector(self._xi).SetFromVector(
             np.concatenate([u, st.integral, st.prev_error]))

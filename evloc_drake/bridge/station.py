@@ -1,0 +1,553 @@
+"""The HIL station: the core's estimator wired to the wire (or to a recording) through transports.
+
+:func:`build_hil` builds the station diagram: the core's estimator
+(``scenarios.builder.make_estimator``, the same ports as in simulation), the core's waypoint
+navigator (or an external controller's set-points), and whatever the registered transports
+offer. A transport is one class with ``open`` and ``add`` (:class:`Transport`) plus one call of
+:func:`register_transport`; CAN (the NXT's sensors, the CAN request/reply global link, the PWM
+and estimate frames) and MAVLink (GPS fixes, set-points, ODOMETRY / LOCAL_POSITION_NED /
+HEARTBEAT) are the two shipped ones. In ``add`` a transport adds its systems and *offers* ports
+for a role of the station (:class:`StationWiring`):
+
+* ``sensors``: ``z_v``, ``u``, ``z_enc`` (to the estimator) and ``wheel_speed`` (to the wheel PIDs);
+* ``global``: the request/reply link of the event-based global correction (``request`` and
+  ``pose_velocity`` inputs, ``global_reply`` and optional ``n_sat`` outputs) for the
+  ``global_sensor`` kinds it can serve; the highest ``priority`` offer wins;
+* ``setpoints``: an external controller's ``setpoint`` (:data:`evloc_drake.bridge.mavlink.SETPOINT`);
+
+and registers outputs with ``on_outputs``, called once the estimator and the controller exist
+(ports ``pose``, ``velocity_W``, ``pose_covariance``, ``pwm``). The station, like the interfaces,
+is a context manager (``with build_hil(...) as station:`` closes every link).
+
+:func:`run_hil` runs it in wall-clock mode and :func:`replay_hil` replays a recording exactly.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from evloc_drake.bridge import clock as _clock
+from evloc_drake.bridge.clock import RealtimeReport, TaskTimer, _TimedKernel, advance_wall_clock
+
+
+class Transport(Protocol):
+    """One link of the HIL station (see the module docstring)."""
+
+    name: str
+    """Registry key; also the keyword of :func:`build_hil`'s ``links``."""
+    log_name: str
+    """File the link records to / replays from inside ``record_dir`` / ``replay_dir``."""
+
+    def open(self, spec, *, record: Path | None, replay: Path | None):
+        """The link's interface system for ``spec`` (or for the recording ``replay``), or None
+        when it needs none. Anything with ``close()`` is closed with the station."""
+
+    def add(self, wiring: "StationWiring", iface) -> None:
+        """Add the link's systems to ``wiring.builder`` and offer ports (``wiring.offer``)."""
+
+
+TRANSPORTS: dict[str, Transport] = {}
+
+
+def register_transport(transport: Transport) -> Transport:
+    """Make ``transport`` available to :func:`build_hil` under ``transport.name``."""
+    TRANSPORTS[transport.name] = transport
+    return transport
+
+
+@dataclass
+class Offer:
+    transport: str
+    role: str
+    ports: dict
+    priority: int = 0
+    kinds: tuple = ()
+
+
+@dataclass
+class StationWiring:
+    """What a transport sees while the station is built: the builder, the scenario (a copy), the
+    station options, and the places to offer ports, add loggers and register outputs."""
+    builder: object
+    scenario: object
+    robot_id: int
+    datum: object
+    setpoints: bool
+    options: dict
+    offers: list = field(default_factory=list)
+    outputs: list = field(default_factory=list)
+    systems: dict = field(default_factory=dict)
+    logged: dict = field(default_factory=dict)
+    ports: dict = field(default_factory=dict)
+    _current: str = ""
+
+    def offer(self, role: str, *, priority: int = 0, kinds=(), **ports) -> None:
+        if role not in ("sensors", "global", "setpoints"):
+            raise ValueError(f"role {role!r}: use sensors, global or setpoints")
+        self.offers.append(Offer(self._current, role, ports, priority, tuple(kinds)))
+
+    def on_outputs(self, fn) -> None:
+        """``fn(wiring)`` is called once ``wiring.ports`` has ``pose``, ``velocity_W``,
+        ``pose_covariance`` and ``pwm``."""
+        self.outputs.append(fn)
+
+    def log(self, name: str, port) -> None:
+        """Log ``port`` every log period under ``name`` (a ``*_status`` name is in the summary)."""
+        self.logged[name] = port
+
+    def best(self, role: str, kind: str | None = None):
+        cands = [o for o in self.offers if o.role == role and (kind is None or kind in o.kinds)]
+        return max(cands, key=lambda o: o.priority, default=None)
+
+
+@dataclass
+class HilStation:
+    """The built station: its diagram, the estimator, the open links by transport name."""
+    diagram: object
+    estimator: object
+    interfaces: dict = field(default_factory=dict)
+    loggers: dict = field(default_factory=dict)
+    systems: dict = field(default_factory=dict)
+
+    @property
+    def can(self):
+        return self.interfaces.get("can")
+
+    @property
+    def mavlink(self):
+        return self.interfaces.get("mavlink")
+
+    def __enter__(self) -> "HilStation":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        for iface in self.interfaces.values():
+            if hasattr(iface, "close"):
+                iface.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# the two shipped transports
+# ---------------------------------------------------------------------------------------------
+
+class CanTransport:
+    """The NXT over CAN (``hil/nxt.dbc``): sensors, the camera / IGEPv2 global link, PWM out,
+    ESTIMATE_POSE / ESTIMATE_COV out. ``spec``: ``INTERFACE:CHANNEL`` or a python-can bus."""
+
+    name = "can"
+    log_name = "can.asc"
+
+    def open(self, spec, *, record, replay):
+        from evloc_drake.bridge.can import CanInterface
+        if replay is not None:
+            return CanInterface(replay=replay)
+        return CanInterface(spec, record=record)
+
+    def add(self, w: StationWiring, iface) -> None:
+        from pydrake.systems.primitives import ConstantVectorSource
+
+        from evloc_drake.bridge import can as C
+        from evloc_drake.bridge.nxt import add_nxt_can_sources
+        from evloc_drake.scenarios.builder import robot_params
+        b = w.builder
+        b.AddNamedSystem("can", iface)
+        sc = w.scenario
+        src = add_nxt_can_sources(b, iface, robot_id=w.robot_id,
+                                  params=robot_params(sc, assumed=True), Ts=sc.Ts)
+        w.systems["sources"] = src
+        w.offer("sensors", priority=1, z_v=src["z_v"], u=src["u"], z_enc=src["z_enc"],
+                wheel_speed=src["wheel_speed"])
+        # the IGEPv2 applies the N_sat gate before it replies: n_sat is "many"
+        many = b.AddNamedSystem("n_sat_from_relay", ConstantVectorSource([99.0]))
+        w.offer("global", priority=1, kinds=("camera", "gps"), request=src["request"],
+                pose_velocity=src["pose_velocity"], global_reply=src["global_reply"],
+                n_sat=many.get_output_port(), request_required=True)
+        w.log("can_status", iface.GetOutputPort("status"))
+        for name, sub in src["subs"].items():
+            w.log(f"{name.lower()}_status", sub.GetOutputPort("status"))
+        w.log("nxt_sensors_status", src["sensors"].GetOutputPort("status"))
+        w.log("can_global_link_status", src["link"].GetOutputPort("status"))
+
+        def outputs(w: StationWiring):
+            Ts, rid = w.scenario.Ts, w.robot_id
+            pwm = b.AddNamedSystem("can_motor_cmd", C.CanPublisher(
+                iface, "MOTOR_CMD", robot_id=rid, signals=["PWM_L", "PWM_R"],
+                constants={"PWM_AUX": 0, "MODE": 1}, period=Ts, offset=0.0))
+            b.Connect(w.ports["pwm"], pwm.GetInputPort("value"))
+            ep = b.AddNamedSystem("can_estimate_pose", C.CanPublisher(
+                iface, "ESTIMATE_POSE", robot_id=rid, signals=["X", "Y", "THETA"],
+                counter_signal="SEQ", period=Ts))
+            b.Connect(w.ports["pose"], ep.GetInputPort("value"))
+            ec = b.AddNamedSystem("can_estimate_cov", C.CanPublisher(
+                iface, "ESTIMATE_COV", robot_id=rid,
+                signals=["SIGMA_X", "SIGMA_Y", "SIGMA_THETA"], constants={"STATUS": 0},
+                counter_signal="SEQ", period=Ts, transform=_sigmas_of_cov9, input_size=9))
+            b.Connect(w.ports["pose_covariance"], ec.GetInputPort("value"))
+            w.systems.update(pwm=pwm, estimate_pose=ep)
+        w.on_outputs(outputs)
+
+
+class MavlinkTransport:
+    """GPS fixes, set-points and the estimate over MAVLink (network URLs only)."""
+
+    name = "mavlink"
+    log_name = "mavlink.tlog"
+
+    def open(self, spec, *, record, replay):
+        from evloc_drake.bridge.mavlink import MavlinkInterface
+        if replay is not None:
+            return MavlinkInterface(replay=replay)
+        return MavlinkInterface(spec, record=record)
+
+    def add(self, w: StationWiring, iface) -> None:
+        from evloc_drake.bridge import mavlink as M
+        b = w.builder
+        b.AddNamedSystem("mavlink", iface)
+        w.log("mavlink_status", iface.GetOutputPort("status"))
+        if w.scenario.global_sensor == "gps":
+            gps = b.AddNamedSystem("gps", M.MavlinkGpsSubscriber(
+                iface, w.datum, gps_delay=w.options.get("gps_delay", 0.0),
+                max_speed=w.options.get("max_speed")))
+            w.offer("global", priority=2, kinds=("gps",), request=gps.GetInputPort("request"),
+                    pose_velocity=gps.GetInputPort("pose_velocity"),
+                    global_reply=gps.GetOutputPort("global_reply"), n_sat=gps.GetOutputPort("n_sat"),
+                    request_required=False)
+            w.systems["gps"] = gps
+            w.log("gps_status", gps.GetOutputPort("status"))
+            w.log("global_reply", gps.GetOutputPort("global_reply"))
+        if w.setpoints:
+            sp = b.AddNamedSystem("setpoints", M.MavlinkSetpointSubscriber(iface, w.datum))
+            w.offer("setpoints", priority=1, setpoint=sp.GetOutputPort("setpoint"))
+            w.systems["setpoints"] = sp
+            w.log("setpoint_status", sp.GetOutputPort("status"))
+
+        def outputs(w: StationWiring):
+            Ts = w.scenario.Ts
+            odo = b.AddNamedSystem("odometry", M.MavlinkOdometryPublisher(iface, w.datum, period=Ts))
+            b.Connect(w.ports["pose"], odo.GetInputPort("pose"))
+            b.Connect(w.ports["pose_covariance"], odo.GetInputPort("pose_covariance"))
+            lpn = b.AddNamedSystem("local_position", M.MavlinkLocalPositionPublisher(
+                iface, w.datum, period=Ts))
+            b.Connect(w.ports["pose"], lpn.GetInputPort("pose"))
+            b.Connect(w.ports["velocity_W"], lpn.GetInputPort("velocity_W"))
+            b.AddNamedSystem("heartbeat", M.MavlinkHeartbeatPublisher(iface))
+            w.systems["odometry"] = odo
+        w.on_outputs(outputs)
+
+
+register_transport(CanTransport())
+register_transport(MavlinkTransport())
+
+
+# ---------------------------------------------------------------------------------------------
+# the station
+# ---------------------------------------------------------------------------------------------
+
+def build_hil(scenario, *, can=None, mavlink=None, links: dict | None = None, robot_id: int = 0,
+              datum=None, setpoints: bool = False, record_dir=None, replay_dir=None,
+              replay_logs: dict | None = None, can_log_name: str | None = None,
+              log_period: float | None = None, gps_delay: float = 0.0,
+              max_speed: float | None = None) -> HilStation:
+    """The estimator diagram of ``scenario`` (copied, never changed) wired to the transports.
+
+    ``links``: transport name -> spec (``can=`` and ``mavlink=`` are the same for the two shipped
+    ones: ``INTERFACE:CHANNEL`` or a python-can bus; a network URL). ``record_dir`` records every
+    open link into its ``log_name``; ``replay_dir`` replays them instead of opening anything
+    (``replay_logs``: name -> file, overriding ``replay_dir / log_name``; ``can_log_name`` is the
+    CAN one's file name inside ``replay_dir``). ``setpoints``: follow an external controller's
+    set-points instead of the scenario's path. ``max_speed`` [m/s] bounds the GPS jump gate
+    (default: the robot's full-PWM wheel speed).
+    """
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput, MatrixGain
+
+    from evloc_drake.bridge.can import check_robot_id
+    from evloc_drake.bridge.mavlink import DEFAULT_DATUM
+    from evloc_drake.models import navigation as nav
+    from evloc_drake.scenarios.builder import make_estimator, make_kernel, robot_params
+    from evloc_drake.systems.link import REPLY_SIZE
+    scenario = copy.deepcopy(scenario)
+    if scenario.robot.kind != "differential":
+        raise ValueError("the HIL station drives the differential NXT (hil/nxt.dbc ENCODERS); "
+                         f"robot.kind = {scenario.robot.kind!r} is not supported over the bridge yet")
+    robot_id = check_robot_id(robot_id)
+    datum = datum or DEFAULT_DATUM
+    Ts = scenario.Ts
+    n = scenario.navigation
+    centre = None if not n.origin else (n.origin[0] + 0.5 * n.size, n.origin[1] + 0.5 * n.size)
+    path = nav.make_path(n.path, size=n.size, centre=centre)
+    if list(scenario.robot.x0) == [0.25, 0.25, 0.0]:   # as in simulation: start on the path
+        scenario.robot.x0 = [float(v) for v in nav.path_start_pose(path)]
+    lp = log_period or scenario.log_period
+    rec = Path(record_dir) if record_dir else None
+    rep = Path(replay_dir) if replay_dir else None
+    if rec:
+        rec.mkdir(parents=True, exist_ok=True)
+    specs = {"can": can, "mavlink": mavlink, **(links or {})}
+    logs = dict(replay_logs or {})
+    if can_log_name and "can" not in logs and rep is not None:
+        logs["can"] = rep / can_log_name
+    for name in specs:
+        if name not in TRANSPORTS:
+            raise ValueError(f"no transport {name!r}; registered: {', '.join(TRANSPORTS)}")
+    assumed = robot_params(scenario, assumed=True)
+    if max_speed is None:
+        from evloc_drake.bridge.nxt import ENCODER_SPEED_MARGIN
+        from evloc_drake.models.params import NXT_MOTOR
+        max_speed = ENCODER_SPEED_MARGIN * NXT_MOTOR.K * 100.0 * assumed.wheel_radius
+
+    b = DiagramBuilder()
+    w = StationWiring(b, scenario, robot_id, datum, setpoints,
+                      {"gps_delay": gps_delay, "max_speed": max_speed})
+    interfaces = {}
+    try:
+        for name, t in TRANSPORTS.items():
+            if rep is not None or logs:
+                path_log = Path(logs[name]) if name in logs else (rep / t.log_name if rep else None)
+                if path_log is None or not path_log.exists():
+                    continue
+                iface = t.open(None, record=None, replay=path_log)
+            else:
+                if specs.get(name) is None:
+                    continue
+                iface = t.open(specs[name], record=rec / t.log_name if rec else None, replay=None)
+            interfaces[name] = iface
+            w._current = name
+            t.add(w, iface)
+        return _wire(w, b, interfaces, path, assumed, lp, make_estimator, make_kernel,
+                     ConstantVectorSource, LogVectorOutput, MatrixGain, REPLY_SIZE)
+    except BaseException:
+        for iface in interfaces.values():
+            if hasattr(iface, "close"):
+                iface.close()
+        raise
+
+
+def _wire(w, b, interfaces, path, assumed, lp, make_estimator, make_kernel,
+          ConstantVectorSource, LogVectorOutput, MatrixGain, REPLY_SIZE) -> HilStation:
+    sc, Ts, n = w.scenario, w.scenario.Ts, w.scenario.navigation
+    kernel, qr = make_kernel(sc)
+    est, filt = make_estimator(sc, _TimedKernel(kernel), qr)
+    est = b.AddNamedSystem("estimator", est)
+    in_names = {est.get_input_port(i).get_name() for i in range(est.num_input_ports())}
+    sensors = w.best("sensors")
+    if sensors is None:
+        raise ValueError("the HIL station needs a transport that offers the robot's sensors "
+                         "(CAN: --can)")
+    b.Connect(sensors.ports["z_v"], est.GetInputPort("z_v"))
+    if "u" in in_names:
+        b.Connect(sensors.ports["u"], est.GetInputPort("u"))
+    # est pose_velocity = [x, y, theta, vx_W, vy_W]
+    pose_sel = b.AddNamedSystem("pose_of_pv", MatrixGain(np.eye(3, 5)))
+    vel_sel = b.AddNamedSystem("vel_of_pv", MatrixGain(np.eye(2, 5, 3)))
+    b.Connect(est.GetOutputPort("pose_velocity"), pose_sel.get_input_port())
+    b.Connect(est.GetOutputPort("pose_velocity"), vel_sel.get_input_port())
+
+    # global pose: the best offer for the scenario's global sensor; the other links stay idle
+    chosen = w.best("global", sc.global_sensor) if sc.global_sensor != "none" else None
+    if chosen is not None:
+        b.Connect(est.GetOutputPort("request"), chosen.ports["request"])
+        b.Connect(est.GetOutputPort("pose_velocity"), chosen.ports["pose_velocity"])
+        b.Connect(chosen.ports["global_reply"], est.GetInputPort("global_reply"))
+        if "n_sat" in in_names and chosen.ports.get("n_sat") is not None:
+            b.Connect(chosen.ports["n_sat"], est.GetInputPort("n_sat"))
+    else:
+        zero = b.AddNamedSystem("no_global", ConstantVectorSource(np.zeros(REPLY_SIZE)))
+        b.Connect(zero.get_output_port(), est.GetInputPort("global_reply"))
+    for o in w.offers:
+        if o.role == "global" and o is not chosen:
+            if o.ports.get("request_required"):
+                idle = b.AddNamedSystem(f"{o.transport}_global_idle", ConstantVectorSource([0.0]))
+                b.Connect(idle.get_output_port(), o.ports["request"])
+            if "pose_velocity" in o.ports:
+                b.Connect(est.GetOutputPort("pose_velocity"), o.ports["pose_velocity"])
+
+    # control: the scenario's path, or an external controller's set-points
+    if w.setpoints:
+        sp = w.best("setpoints")
+        if sp is None:
+            raise ValueError("setpoints need a transport that offers them (MAVLink: --mavlink)")
+        ctl = b.AddNamedSystem("setpoint_follower", _TimedFollower(assumed, Ts, v_ref=n.speed))
+        b.Connect(sp.ports["setpoint"], ctl.GetInputPort("setpoint"))
+        b.Connect(pose_sel.get_output_port(), ctl.GetInputPort("pose"))
+        b.Connect(sensors.ports["wheel_speed"], ctl.GetInputPort("wheel_speed"))
+        if "control_error" in in_names:
+            z = b.AddNamedSystem("no_control_error", ConstantVectorSource([0.0]))
+            b.Connect(z.get_output_port(), est.GetInputPort("control_error"))
+    else:
+        ctl = b.AddNamedSystem("navigator", _timed_navigator()(
+            path, mode="differential", params=assumed, Ts=Ts, v_ref=n.speed,
+            lookahead=n.lookahead, estimate_size=3))
+        b.Connect(pose_sel.get_output_port(), ctl.GetInputPort("estimate"))
+        b.Connect(sensors.ports["wheel_speed"], ctl.GetInputPort("wheel_speed"))
+        if "control_error" in in_names:
+            b.Connect(ctl.GetOutputPort("control_error"), est.GetInputPort("control_error"))
+    w.systems["control"] = ctl
+    w.ports.update(pose=pose_sel.get_output_port(), velocity_W=vel_sel.get_output_port(),
+                   pose_covariance=est.GetOutputPort("pose_covariance"),
+                   pwm=ctl.GetOutputPort("pwm"))
+    for fn in w.outputs:
+        fn(w)
+
+    loggers = {
+        "estimate": LogVectorOutput(est.GetOutputPort("pose_velocity"), b, lp),
+        "pose_covariance": LogVectorOutput(est.GetOutputPort("pose_covariance"), b, lp),
+        "stats": LogVectorOutput(est.GetOutputPort("stats"), b, lp),
+        "request": LogVectorOutput(est.GetOutputPort("request"), b, lp),
+        "z_v": LogVectorOutput(sensors.ports["z_v"], b, lp),
+        "pwm": LogVectorOutput(ctl.GetOutputPort("pwm"), b, lp),
+    }
+    for name, port in w.logged.items():
+        loggers[name] = LogVectorOutput(port, b, lp)
+    d = b.Build()
+    d.set_name("hil_station")
+    w.systems.update(filter=filt)
+    return HilStation(d, est, interfaces, loggers, w.systems)
+
+
+def _sigmas_of_cov9(P):
+    return [math.sqrt(max(P[0], 0.0)), math.sqrt(max(P[4], 0.0)), math.sqrt(max(P[8], 0.0))]
+
+
+def _charge_control(update, context, discrete_state):
+    """Run ``update`` and charge its time to the active timer's 'control' task."""
+    tm = _clock._ACTIVE
+    if tm is None:
+        return update(context, discrete_state)
+    t0 = time.perf_counter()
+    r = update(context, discrete_state)
+    tm.add("control", time.perf_counter() - t0, context.get_time())
+    return r
+
+
+def _timed_navigator():
+    from evloc_drake.systems.navigation import WaypointNavigator
+
+    class TimedNavigator(WaypointNavigator):
+        """The core's navigator with its update charged to the 'control' task."""
+
+        def _update_diff(self, context, discrete_state):
+            return _charge_control(super()._update_diff, context, discrete_state)
+    return TimedNavigator
+
+
+def _TimedFollower(*a, **kw):
+    from evloc_drake.bridge.mavlink import SetpointFollower
+
+    class TimedFollower(SetpointFollower):
+        def _step(self, context, discrete_state):
+            return _charge_control(super()._step, context, discrete_state)
+    return TimedFollower(*a, **kw)
+
+
+@dataclass
+class HilResult:
+    """Logs of one HIL run or replay (arrays are time-major)."""
+    t: np.ndarray
+    estimate: np.ndarray          # (N, 5) x, y, theta, vx_W, vy_W
+    pose_cov: np.ndarray          # (N, 9)
+    logs: dict
+    realtime: RealtimeReport | None
+    timing: dict
+    links: dict                   # final status vectors by name
+
+    def summary(self) -> dict:
+        from evloc_drake.bridge.can import LINK_STATUS, SUB_STATUS
+        from evloc_drake.bridge.mavlink import GPS_STATUS, MAV_LINK_STATUS, SETPOINT_STATUS
+        from evloc_drake.bridge.nxt import GLOBAL_LINK_STATUS, NXT_SENSOR_STATUS
+        names = {"can_status": LINK_STATUS, "mavlink_status": MAV_LINK_STATUS,
+                 "gps_status": GPS_STATUS, "nxt_sensors_status": NXT_SENSOR_STATUS,
+                 "can_global_link_status": GLOBAL_LINK_STATUS,
+                 "setpoint_status": SETPOINT_STATUS}
+        links = {k: dict(zip(names.get(k, SUB_STATUS), map(float, v)))
+                 for k, v in self.links.items()}
+        return {"duration": float(self.t[-1]) if len(self.t) else 0.0,
+                "final_estimate": self.estimate[-1, :3].tolist() if len(self.t) else None,
+                "realtime": self.realtime.as_dict() if self.realtime else None,
+                "timing_ms": self.timing, "links": links}
+
+
+def _collect(station: HilStation, context, realtime, timing) -> HilResult:
+    logs = {}
+    t = None
+    for name, lg in station.loggers.items():
+        log = lg.FindLog(context)
+        logs[name] = log.data().T.copy()
+        if name == "estimate":
+            t = log.sample_times().copy()
+    links = {k: v[-1] for k, v in logs.items() if k.endswith("_status") and len(v)}
+    return HilResult(t, logs["estimate"], logs["pose_covariance"], logs, realtime, timing, links)
+
+
+def run_hil(scenario, *, can=None, mavlink=None, links: dict | None = None,
+            duration: float | None = None, robot_id: int = 0, record_dir=None,
+            setpoints: bool = False, realtime_rate: float = 1.0, datum=None,
+            gps_delay: float = 0.0, on_cycle=None) -> HilResult:
+    """Run the estimator diagram against the wire in wall-clock mode (``realtime_rate`` x real time).
+
+    With ``record_dir`` every link is recorded and ``estimates.npz`` / ``summary.json`` written
+    there, ready for :func:`replay_hil`."""
+    from pydrake.systems.analysis import Simulator
+    duration = float(duration if duration is not None else scenario.duration)
+    with build_hil(scenario, can=can, mavlink=mavlink, links=links, robot_id=robot_id,
+                   datum=datum, setpoints=setpoints, record_dir=record_dir,
+                   gps_delay=gps_delay) as station:
+        sim = Simulator(station.diagram)
+        sim.Initialize()
+        with TaskTimer(scenario.Ts) as tm:
+            rt = advance_wall_clock(sim, duration, scenario.Ts, realtime_rate, on_cycle)
+        res = _collect(station, sim.get_context(), rt, tm.report())
+    if record_dir:
+        _save(Path(record_dir), res)
+    return res
+
+
+def replay_hil(scenario, record_dir=None, *, duration: float | None = None, robot_id: int = 0,
+               setpoints: bool = False, datum=None, gps_delay: float = 0.0,
+               replay_logs: dict | None = None) -> HilResult:
+    """Replay a recorded run into the same diagram, unpaced: the logs in ``record_dir``
+    (``can.asc``, ``mavlink.tlog``) or the files named in ``replay_logs`` (transport name ->
+    file). Lines of a log that cannot be read are dropped and counted in
+    ``res.timing["replay_drops"]``. Compare the result with ``load_recorded(record_dir)``."""
+    from pydrake.systems.analysis import Simulator
+    rec = Path(record_dir) if record_dir else None
+    if rec is None and not replay_logs:
+        raise ValueError("replay needs a recording folder or the log files")
+    if duration is None:
+        summ = rec / "summary.json" if rec else None
+        meta = json.loads(summ.read_text()) if summ is not None and summ.exists() else {}
+        duration = meta.get("duration", scenario.duration)
+    with build_hil(scenario, robot_id=robot_id, datum=datum, setpoints=setpoints,
+                   replay_dir=rec, replay_logs=replay_logs, gps_delay=gps_delay) as station:
+        sim = Simulator(station.diagram)
+        sim.Initialize()
+        w0 = time.perf_counter()
+        with TaskTimer(scenario.Ts) as tm:
+            sim.AdvanceTo(float(duration))
+        wall = time.perf_counter() - w0
+        res = _collect(station, sim.get_context(), None, tm.report())
+        res.timing["replay_wall_s"] = wall
+        res.timing["replay_drops"] = {name: dict(getattr(i, "replay_drops", {}) or {})
+                                      for name, i in station.interfaces.items()}
+    return res
+
+
+def _save(rec: Path, res: HilResult) -> None:
+    np.savez(rec / "estimates.npz", t=res.t, estimate=res.estimate, pose_cov=res.pose_cov)
+    (rec / "summary.json").write_text(json.dumps(res.summary(), indent=1))
+
+
+def load_recorded(record_dir) -> dict:
+    """The estimates a recorded live run produced (``t``, ``estimate``, ``pose_cov``)."""
+    with np.load(Path(record_dir) / "estimates.npz") as z:
+        return {k: z[k] for k in z.files}
