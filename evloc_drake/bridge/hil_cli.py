@@ -2,12 +2,13 @@
 
     evloc hil run FILE --can remote:ws://127.0.0.1:54701/ --mavlink udpin:127.0.0.1:14550 \\
         [--duration 60] [--record DIR]
-    evloc hil replay FILE --record DIR          (or --can-log DIR/can.asc --mavlink-log DIR/mavlink.tlog)
+    evloc hil replay FILE --record DIR          (or --can-log FILE.asc [--mavlink-log FILE.tlog])
 
 The scenario is the file's base scenario (variants are not run over hardware). ``run`` prints
-the summary (real-time rate, missed deadlines, per-cycle timing, link counters) as JSON and
-writes it to ``--out/hil_summary.json``; ``replay`` also reports the largest difference from the
-recorded estimates.
+the summary (real-time rate, missed deadlines, per-cycle timing, link counters with every
+rejection by reason) as JSON and writes it to ``--out/hil_run_summary.json``; ``replay`` also
+reports the largest difference from the recorded estimates and the log lines it dropped.
+A bad ``--robot-id`` or a missing ``--can`` is a user error (one line, exit code 2).
 """
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from evloc_drake.bridge.station import load_recorded, replay_hil, run_hil
+from evloc_drake.validation import ConfigError
 
 
 def _scenario(path):
@@ -24,23 +26,42 @@ def _scenario(path):
     return load_experiment(path).scenario if path else Scenario()
 
 
+def _robot_id(ns) -> int:
+    from evloc_drake.bridge.can import check_robot_id
+    try:
+        return check_robot_id(getattr(ns, "robot_id", 0))
+    except ValueError as e:
+        raise ConfigError(f"--robot-id: {e}") from None
+
+
 def main(ns) -> int:
+    robot_id = _robot_id(ns)
     sc = _scenario(ns.file)
     out = Path(getattr(ns, "out", "out") or "out")
     out.mkdir(parents=True, exist_ok=True)
     if ns.action == "run":
         if not ns.can:
-            raise SystemExit("evloc hil run needs --can INTERFACE:CHANNEL")
+            raise ConfigError("evloc hil run needs --can INTERFACE:CHANNEL")
         res = run_hil(sc, can=ns.can, mavlink=ns.mavlink, duration=ns.duration,
-                      record_dir=ns.record, robot_id=getattr(ns, "robot_id", 0),
+                      record_dir=ns.record, robot_id=robot_id,
                       setpoints=getattr(ns, "setpoints", False))
         summary = res.summary()
     else:
-        rec = ns.record or (str(Path(ns.can_log).parent) if ns.can_log else None)
+        logs = {}
+        if getattr(ns, "can_log", None):
+            logs["can"] = Path(ns.can_log)
+        if getattr(ns, "mavlink_log", None):
+            logs["mavlink"] = Path(ns.mavlink_log)
+        for name, p in logs.items():
+            if not p.is_file():
+                raise ConfigError(f"--{name}-log {p}: no such file")
+        rec = ns.record or (str(Path(ns.can_log).parent) if getattr(ns, "can_log", None) else None)
         if rec is None:
-            raise SystemExit("evloc hil replay needs --record DIR (or --can-log DIR/can.asc)")
-        res = replay_hil(sc, rec, robot_id=getattr(ns, "robot_id", 0), setpoints=getattr(ns, "setpoints", False))
+            raise ConfigError("evloc hil replay needs --record DIR (or --can-log FILE)")
+        res = replay_hil(sc, rec, robot_id=robot_id, setpoints=getattr(ns, "setpoints", False),
+                         replay_logs=logs or None)
         summary = res.summary()
+        summary["replay_drops"] = res.timing.get("replay_drops", {})
         try:
             live = load_recorded(rec)
             n = min(len(live["estimate"]), len(res.estimate))
