@@ -368,69 +368,74 @@ def read_asc(path) -> tuple[list, dict]:
     ``not_a_frame``. Header lines (date, base, Begin/End Triggerblock, comments) are not counted.
     Returns ``(messages, drops)``; stamps are relative to the file's start as python-can reads them.
     """
+    with open(path, "rb") as f:
+        return parse_asc_lines(f)
+
+
+def parse_asc_lines(lines) -> tuple[list, dict]:
+    """:func:`read_asc` on an iterable of lines (bytes or str)."""
     drops: collections.Counter = collections.Counter()
     out = []
-    with open(path, "rb") as f:
-        for raw in f:
-            line = raw.decode("ascii", "replace").strip()
-            if _ASC_SKIP.match(line):
-                continue
-            tok = line.split()
-            try:
-                t = float(tok[0])
-                if not math.isfinite(t):
-                    raise ValueError
-            except ValueError:
-                drops["bad_time"] += 1
-                continue
-            if len(tok) >= 2 and tok[1].lower() == "start":       # "Start of measurement"
-                continue
-            if len(tok) < 3 or tok[2].lower() in ("errorframe",) or tok[1].lower() == "statistic:":
-                if len(tok) >= 3 and tok[2].lower() == "errorframe":
-                    out.append(can.Message(timestamp=t, is_error_frame=True, is_rx=True))
-                else:
-                    drops["not_a_frame"] += 1
-                continue
-            ident = tok[2]
-            ext = ident.lower().endswith("x")
-            try:
-                arb = int(ident[:-1] if ext else ident, 16)
-                if arb < 0 or arb > (0x1FFFFFFF if ext else 0x7FF):
-                    raise ValueError
-            except ValueError:
-                drops["bad_id"] += 1
-                continue
-            rest = [w.lower() for w in tok[3:]]
-            if len(rest) < 2 or rest[0] not in ("rx", "tx"):
+    for raw in lines:
+        line = (raw.decode("ascii", "replace") if isinstance(raw, bytes) else raw).strip()
+        if _ASC_SKIP.match(line):
+            continue
+        tok = line.split()
+        try:
+            t = float(tok[0])
+            if not math.isfinite(t):
+                raise ValueError
+        except ValueError:
+            drops["bad_time"] += 1
+            continue
+        if len(tok) >= 2 and tok[1].lower() == "start":       # "Start of measurement"
+            continue
+        if len(tok) < 3 or tok[2].lower() in ("errorframe",) or tok[1].lower() == "statistic:":
+            if len(tok) >= 3 and tok[2].lower() == "errorframe":
+                out.append(can.Message(timestamp=t, is_error_frame=True, is_rx=True))
+            else:
                 drops["not_a_frame"] += 1
-                continue
-            is_rx = rest[0] == "rx"
-            kind = rest[1]
-            if kind == "r":
-                try:
-                    dlc = int(rest[2], 16) if len(rest) > 2 else 0
-                except ValueError:
-                    drops["bad_dlc"] += 1
-                    continue
-                out.append(can.Message(timestamp=t, arbitration_id=arb, is_extended_id=ext,
-                                       is_remote_frame=True, dlc=min(dlc, 8), is_rx=is_rx))
-                continue
-            if kind != "d" or len(rest) < 3:
-                drops["not_a_frame"] += 1
-                continue
+            continue
+        ident = tok[2]
+        ext = ident.lower().endswith("x")
+        try:
+            arb = int(ident[:-1] if ext else ident, 16)
+            if arb < 0 or arb > (0x1FFFFFFF if ext else 0x7FF):
+                raise ValueError
+        except ValueError:
+            drops["bad_id"] += 1
+            continue
+        rest = [w.lower() for w in tok[3:]]
+        if len(rest) < 2 or rest[0] not in ("rx", "tx"):
+            drops["not_a_frame"] += 1
+            continue
+        is_rx = rest[0] == "rx"
+        kind = rest[1]
+        if kind == "r":
             try:
-                dlc = int(rest[2], 16)
-                if not 0 <= dlc <= 8:
-                    raise ValueError
+                dlc = int(rest[2], 16) if len(rest) > 2 else 0
             except ValueError:
                 drops["bad_dlc"] += 1
                 continue
-            hexes = rest[3:3 + dlc]
-            if len(hexes) != dlc or not all(_HEX.match(h) for h in hexes):
-                drops["bad_data"] += 1
-                continue
             out.append(can.Message(timestamp=t, arbitration_id=arb, is_extended_id=ext,
-                                   data=bytes(int(h, 16) for h in hexes), is_rx=is_rx))
+                                   is_remote_frame=True, dlc=min(dlc, 8), is_rx=is_rx))
+            continue
+        if kind != "d" or len(rest) < 3:
+            drops["not_a_frame"] += 1
+            continue
+        try:
+            dlc = int(rest[2], 16)
+            if not 0 <= dlc <= 8:
+                raise ValueError
+        except ValueError:
+            drops["bad_dlc"] += 1
+            continue
+        hexes = rest[3:3 + dlc]
+        if len(hexes) != dlc or not all(_HEX.match(h) for h in hexes):
+            drops["bad_data"] += 1
+            continue
+        out.append(can.Message(timestamp=t, arbitration_id=arb, is_extended_id=ext,
+                               data=bytes(int(h, 16) for h in hexes), is_rx=is_rx))
     return out, dict(drops)
 
 
