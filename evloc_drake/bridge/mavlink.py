@@ -500,7 +500,11 @@ def read_tlog(path) -> tuple[list, dict, int | None]:
     the bytes skipped are counted (``skipped_bytes``). ``UNKNOWN_<id>`` messages are counted as
     ``unknown_msg`` and left out. The first record's stamp is read even when its packet is
     damaged, so a damaged marker does not shift the time base."""
-    data = Path(path).read_bytes()
+    return parse_tlog_bytes(Path(path).read_bytes())
+
+
+def parse_tlog_bytes(data: bytes) -> tuple[list, dict, int | None]:
+    """:func:`read_tlog` on the bytes of a tlog."""
     mav = mavlink.MAVLink(None)
     out, drops = [], collections.Counter()
     i, n, t_prev, first = 0, len(data), None, None

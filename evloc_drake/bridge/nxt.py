@@ -302,30 +302,46 @@ class CanGlobalPoseLink(LeafSystem):
         discrete_state.get_mutable_vector(self._xi).SetFromVector(xv)
 
     def _accept(self, t, context, reply, x, pose, meta):
-        if not (x.outstanding > 0 and int(pose[3]) == int(x.req_seq)):
-            x.unrequested += 1
-            return
-        n_sat, T_cam, sxy, sth = meta[1], meta[2], meta[3], meta[4]
-        has_heading = sth < self._no_heading
-        if sxy < SIGMA_XY_FLOOR or (has_heading and sth < SIGMA_THETA_FLOOR):
-            x.bad_sigma += 1
+        reason, r = check_global_reply(pose, meta, x.outstanding > 0, int(x.req_seq),
+                                       self._no_heading)
+        if reason is not None:
+            setattr(x, reason, getattr(x, reason) + 1)
             return
         theta = pose[2]
-        if not has_heading:
+        if not r["has_heading"]:
             x.no_heading += 1
             theta = self._pv.Eval(context)[2] if self._pv.HasValue(context) else x.theta_ev
         T_ss = t - x.t_req
         reply.seq += 1
         reply.x, reply.y, reply.theta = pose[0], pose[1], theta
-        reply.T_cam, reply.T_ss, reply.t_reply = T_cam, T_ss, t
-        reply.R_xx = reply.R_yy = sxy * sxy
-        reply.R_tt = sth * sth if has_heading else NO_HEADING_VAR
-        reply.n_sat = n_sat
+        reply.T_cam, reply.T_ss, reply.t_reply = r["T_cam"], T_ss, t
+        reply.R_xx = reply.R_yy = r["R_xy"]
+        reply.R_tt = r["R_tt"]
+        reply.n_sat = r["n_sat"]
         reply.vx_e, reply.vy_e, reply.x_ev, reply.y_ev = x.vx_e, x.vy_e, x.x_ev, x.y_ev
         reply.valid = 1.0
-        reply.t_capture = t - (T_cam + 0.5 * (T_ss - T_cam))      # as in (8.1)
+        reply.t_capture = t - (r["T_cam"] + 0.5 * (T_ss - r["T_cam"]))      # as in (8.1)
         x.replies += 1
         x.outstanding = 0.0
+
+
+def check_global_reply(pose, meta, outstanding: bool, req_seq: int,
+                       no_heading_sigma: float = 6.5) -> tuple[str | None, dict]:
+    """Decide on one GLOBAL_POSE_REPLY [X, Y, THETA, REPLY_SEQ] + META [REPLY_SEQ, N_SAT, T_CAM,
+    SIGMA_XY, SIGMA_THETA] pair: ``(reason, fields)`` with reason ``unrequested`` (no request
+    outstanding, or another REQ_SEQ), ``bad_sigma`` (a sigma below its floor, or a non-finite
+    field) or None; fields ``R_xy``, ``R_tt`` (:data:`NO_HEADING_VAR` without a heading),
+    ``has_heading``, ``T_cam``, ``n_sat``."""
+    if not outstanding or int(pose[3]) != int(req_seq) or int(meta[0]) != int(req_seq):
+        return "unrequested", {}
+    n_sat, T_cam, sxy, sth = (float(v) for v in meta[1:5])
+    if not all(math.isfinite(v) for v in (*pose[:3], n_sat, T_cam, sxy, sth)):
+        return "bad_sigma", {}
+    has_heading = sth < no_heading_sigma
+    if sxy < SIGMA_XY_FLOOR or (has_heading and sth < SIGMA_THETA_FLOOR):
+        return "bad_sigma", {}
+    return None, {"R_xy": sxy * sxy, "R_tt": sth * sth if has_heading else NO_HEADING_VAR,
+                  "has_heading": has_heading, "T_cam": T_cam, "n_sat": n_sat}
 
 
 def add_nxt_can_sources(builder, iface: CanInterface, *, robot_id: int = 0,
