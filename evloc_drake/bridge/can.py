@@ -45,7 +45,7 @@ from typing import Iterable, Sequence
 import can
 import cantools
 import numpy as np
-from pydrake.common.containers import namedview
+from evloc_drake.bridge._layout import namedview
 from pydrake.common.value import Value
 from pydrake.systems.framework import EventStatus, LeafSystem
 
@@ -92,6 +92,7 @@ LinkState = namedview("CanLinkState", ("rx_frames", "unknown_id", "reader_errors
 #: CanSubscriber discrete state before the decoded values.
 SubState = namedview("CanSubState", ("count", "t_last", *SUB_COUNTERS, "last_stamp", "has_stamp",
                                      "ooo_run", "ooo_stamp"))
+assert SubState.get_fields()[:len(SUB_STATUS)] == ("count", "t_last", *SUB_STATUS[2:])
 
 
 def load_dbc(dbc=None) -> cantools.database.can.Database:
@@ -581,14 +582,11 @@ class CanSubscriber(LeafSystem):
         output.SetFromVector(context.get_discrete_state(self._xi).get_value()[self._n_head:])
 
     def _calc_status(self, context, output):
-        x = SubState(context.get_discrete_state(self._xi).get_value()[:self._n_head])
-        st = SubStatus(np.zeros(len(SUB_STATUS)))
-        st.count = x.count
-        st.age = context.get_time() - x.t_last if x.count > 0 else math.inf
-        for name in SUB_COUNTERS:
-            setattr(st, name, getattr(x, name))
-        st.last_stamp = x.last_stamp
-        output.SetFromVector(st[:])
+        # SubState starts with count, t_last, the counters, last_stamp: SUB_STATUS with t_last
+        x = context.get_discrete_state(self._xi).get_value()
+        st = x[:len(SUB_STATUS)].copy()
+        st[1] = context.get_time() - st[1] if st[0] > 0 else math.inf
+        output.SetFromVector(st)
 
     def _calc_message(self, context, output):
         output.set_value(context.get_abstract_state(int(self._ai)).get_value())

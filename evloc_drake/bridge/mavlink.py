@@ -42,7 +42,7 @@ from typing import Sequence
 os.environ.setdefault("MAVLINK20", "1")
 
 import numpy as np  # noqa: E402
-from pydrake.common.containers import namedview  # noqa: E402
+from evloc_drake.bridge._layout import namedview  # noqa: E402
 from pydrake.common.value import Value  # noqa: E402
 from pydrake.systems.framework import EventStatus, LeafSystem  # noqa: E402
 from pymavlink import mavutil  # noqa: E402

@@ -17,7 +17,7 @@ import math
 
 import can
 import numpy as np
-from pydrake.common.containers import namedview
+from evloc_drake.bridge._layout import namedview
 from pydrake.systems.framework import LeafSystem
 
 from evloc_drake.bridge.can import (STAMP_MODULO, SUB_STATUS, CanInterface, CanSubscriber,
@@ -82,11 +82,14 @@ def encoder_wheel_speeds(d_left: float, d_right: float, dt: float, radius: float
     return (_sensors.encoder_speed(d_left, radius, dt), _sensors.encoder_speed(d_right, radius, dt))
 
 
+_AGE = SUB_STATUS.index("age")
+
+
 def _age(port, context) -> float:
     """Age [s] of the frame behind ``port`` (a subscriber's status); 0 when unconnected."""
     if not port.HasValue(context):
         return 0.0
-    return float(SubStatus(port.Eval(context)).age)
+    return float(port.Eval(context)[_AGE])
 
 
 class NxtDifferentialSensors(LeafSystem):
@@ -150,15 +153,18 @@ class NxtDifferentialSensors(LeafSystem):
     def _x(self, context):
         return context.get_discrete_state(self._xi).get_value()
 
+    _STALE_COUNTER = {"enc": "stale_encoders", "gyr": "stale_gyro", "cmp": "stale_compass",
+                      "acc": "stale_accel"}
+
     def _fresh(self, x, name, age):
-        """Track fresh -> stale transitions (counted once per silence) of one sensor."""
+        """Whether sensor ``name`` is fresh; a fresh -> stale transition is counted once per
+        silence."""
         fresh = age <= self._max_age
-        if not fresh and getattr(x, name + "_was_fresh") > 0:
-            setattr(x, "stale_" + {"enc": "encoders", "gyr": "gyro", "cmp": "compass",
-                                   "acc": "accel"}[name],
-                    getattr(x, "stale_" + {"enc": "encoders", "gyr": "gyro", "cmp": "compass",
-                                           "acc": "accel"}[name]) + 1)
-        setattr(x, name + "_was_fresh", 1.0 if fresh else 0.0)
+        was = name + "_was_fresh"
+        if not fresh and getattr(x, was) > 0:
+            counter = self._STALE_COUNTER[name]
+            setattr(x, counter, getattr(x, counter) + 1)
+        setattr(x, was, 1.0 if fresh else 0.0)
         return fresh
 
     def _step(self, context, discrete_state):
