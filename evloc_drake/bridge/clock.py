@@ -140,6 +140,9 @@ def advance_wall_clock(simulator, duration: float, Ts: float = 0.05, rate: float
 
 def _advance(simulator, duration, Ts, rate, on_cycle, t_start):
     n = int(round((duration - t_start) / Ts))
+    # Drake paces against the wall time of Initialize(); restart that reference here, or the time
+    # spent since (gc, a loaded machine) is run off unpaced in a burst at the start
+    simulator.ResetStatistics()
     w0 = time.perf_counter()
     epoch0 = time.time() - t_start / rate
     missed, lags = [], []
