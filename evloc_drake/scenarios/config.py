@@ -218,6 +218,8 @@ def validate(scenario: Scenario) -> Scenario:
         raise ConfigError(f"trigger = {type(scenario.trigger).__name__} is not allowed for trigger.kind = "
                           f"{scenario.trigger.kind!r}: expected {trigger.config.__name__}")
     check_fields(scenario.trigger, {}, trigger.ranges, prefix="trigger.")
+    if trigger.check is not None:
+        trigger.check(scenario.trigger, scenario.Ts)
     if len(scenario.robot.x0) != 3:
         raise ConfigError(f"robot.x0 = {scenario.robot.x0!r} is not allowed: expected 3 numbers [x, y, theta]")
     for name in ("Q", "R_v", "R_p"):

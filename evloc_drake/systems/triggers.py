@@ -76,12 +76,14 @@ TriggerUnion = Union[EllipseEvent, TraceEvent, PeriodicEvent, NoEvent]
 class TriggerKind:
     """A registered trigger: its config dataclass, ``make_system(config, robot_area, Ts)`` -> a system with
     output ``request`` (and optionally ``ra``), the ranges of its own fields ({field: (lo, hi, closed)}),
-    and ``local_only`` (it never requests: the filter is built without global correction)."""
+    ``local_only`` (it never requests: the filter is built without global correction) and ``check(config,
+    Ts)``, raising ConfigError for what ranges cannot say (called when a scenario is validated)."""
     kind: str
     config: type
     make_system: Callable[..., LeafSystem]
     ranges: Dict[str, tuple] = dataclasses.field(default_factory=dict)
     local_only: bool = False
+    check: Optional[Callable[..., None]] = None
 
 
 TRIGGERS: Dict[str, TriggerKind] = {}
@@ -298,3 +300,5 @@ for _kind in (
 ):
     register_trigger(_kind)
 del _kind
+
+from evloc_drake.systems import budget_trigger  # noqa: E402,F401  (registers trigger.kind=budget)

@@ -1,0 +1,105 @@
+"""The budget trigger (``trigger.kind: budget``): the ellipse event R_A > R_A,lim with R_A,lim adapted
+online so the queries meet a budget (:mod:`evloc_drake.estimation.budget` has the controller).
+
+One config dataclass (:class:`BudgetEvent`), one system (:class:`BudgetTrigger`), one registration.
+"""
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+from evloc_drake.estimation import events
+from evloc_drake.estimation.budget import BudgetController, queries_per_min
+from evloc_drake.systems.ports import FILTER_STATS
+from evloc_drake.systems.link import REPLY_BYTES, REQUEST_BYTES
+from evloc_drake.systems.triggers import RequestGates, TriggerKind, register_trigger
+from evloc_drake.validation import ConfigError
+
+__all__ = ["BudgetEvent", "BudgetTrigger", "QUERY_BYTES", "check_budget"]
+
+#: bytes one query costs on the link: the request and its reply (systems.link's message format)
+QUERY_BYTES = float(REQUEST_BYTES + REPLY_BYTES)
+
+
+@dataclass
+class BudgetEvent(RequestGates):
+    """R_A > R_A,lim with R_A,lim adapted to a budget: ``budget_per_min`` queries per minute, or
+    ``budget_bytes_per_s`` bytes per second of link traffic at ``query_bytes`` per query (request + reply;
+    0 = the link's format, :data:`QUERY_BYTES`). Set exactly one budget. ``ra_lim`` is the first R_A,lim."""
+    kind: str = "budget"
+    budget_per_min: float = 0.0
+    budget_bytes_per_s: float = 0.0
+    query_bytes: float = 0.0
+    ra_lim: float = 0.5
+
+    @property
+    def bytes_per_query(self) -> float:
+        return self.query_bytes if self.query_bytes > 0 else QUERY_BYTES
+
+    @property
+    def queries_per_min(self) -> float:
+        return queries_per_min(self.budget_per_min, self.budget_bytes_per_s, self.bytes_per_query)
+
+
+def check_budget(config: BudgetEvent, Ts: float) -> None:
+    """ConfigError (one line) for a budget that is unset, set twice, not finite, <= 0 or above one query
+    per step."""
+    for name in ("budget_per_min", "budget_bytes_per_s", "query_bytes", "ra_lim"):
+        v = getattr(config, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ConfigError(f"trigger.{name} = {v!r} is not allowed: expected a finite number")
+        if v < 0 or (name == "ra_lim" and v == 0):
+            raise ConfigError(f"trigger.{name} = {v!r} is out of range; allowed > 0")
+    per_min, per_s = config.budget_per_min, config.budget_bytes_per_s
+    if per_min > 0 and per_s > 0:
+        raise ConfigError("trigger.kind=budget: set one of trigger.budget_per_min and trigger.budget_bytes_per_s, "
+                          f"not both (got {per_min!r} and {per_s!r})")
+    if per_min == 0 and per_s == 0:
+        raise ConfigError("trigger.kind=budget needs a budget > 0: trigger.budget_per_min (queries per minute) "
+                          "or trigger.budget_bytes_per_s")
+    q = config.queries_per_min
+    if q * Ts / 60.0 > 1.0 + 1e-12:
+        what = (f"trigger.budget_per_min = {per_min!r}" if per_min > 0 else
+                f"trigger.budget_bytes_per_s = {per_s!r} ({q:g} queries per minute at {config.bytes_per_query:g} B)")
+        raise ConfigError(f"{what} is more than one query per step (Ts = {Ts:g} s: at most {60.0 / Ts:g} per minute)")
+
+
+class BudgetTrigger(LeafSystem):
+    """The ellipse event with an adapted limit. Inputs ``pose_covariance`` (9) and ``stats``
+    (:data:`~.ports.FILTER_STATS`: its ``last_seq`` counts the replies the filter has seen, each a spent
+    query); outputs ``request``, ``ra`` (R_A) and ``ra_lim`` (the limit now). The controller's state is
+    discrete state updated every ``Ts``; the outputs are the same pure function of it and the inputs."""
+
+    def __init__(self, robot_area: float, controller: BudgetController, Ts: float = 0.05):
+        super().__init__()
+        if not robot_area > 0:
+            raise ValueError(f"robot_area = {robot_area!r} must be > 0")
+        self.robot_area = float(robot_area)
+        self.controller = controller
+        self._P = self.DeclareVectorInputPort("pose_covariance", 9)
+        self._stats = self.DeclareVectorInputPort("stats", FILTER_STATS.size)
+        self._s = self.DeclareDiscreteState(BasicVector(controller.initial_state()))
+        self.DeclarePeriodicDiscreteUpdateEvent(float(Ts), 0.0, self._update)
+        self.DeclareVectorOutputPort("request", 1, lambda c, out: out.SetAtIndex(0, float(self._step(c)[0])))
+        self.DeclareVectorOutputPort("ra", 1, lambda c, out: out.SetAtIndex(0, self._ra(c)))
+        self.DeclareVectorOutputPort("ra_lim", 1, lambda c, out: out.SetAtIndex(0, self._step(c)[1]))
+
+    def _ra(self, context):
+        p = self._P.Eval(context)
+        return events.area_ratio(np.array([[p[0], p[1]], [p[3], p[4]]]), self.robot_area)
+
+    def _step(self, context):
+        return self.controller.step(context.get_discrete_state(self._s).get_value(), context.get_time(),
+                                    self._ra(context), self._stats.Eval(context)[FILTER_STATS.last_seq])
+
+    def _update(self, context, discrete_state):
+        discrete_state.get_mutable_vector(self._s).SetFromVector(self._step(context)[2])
+
+
+def _make(config: BudgetEvent, robot_area: float, Ts: float) -> BudgetTrigger:
+    check_budget(config, Ts)
+    return BudgetTrigger(robot_area, BudgetController(config.queries_per_min, ra_lim0=config.ra_lim), Ts)
+
+
+register_trigger(TriggerKind("budget", BudgetEvent, _make, check=check_budget))
