@@ -12,10 +12,20 @@ with variance-based triggering", IEEE TAC 59(12)):
   ``[t - W, t]`` leave room for one more; the controller stamps a query when its reply is seen, which is
   no earlier than the request, so the window is met however long the link or a gate delays the request.
   One query is outstanding at a time (the trigger holds its request until the reply is seen).
-- **Rate (token bucket + PI on log R_A,lim).** A bucket gains ``r = B/60`` tokens per second (capped at
-  ``N_w``) and loses one per query. The limit is ``log R_A,lim = mu - k_p (b - 1/2)``: tokens left unspent
+- **Rate (token bucket + PI on log R_A,lim).** A bucket gains ``r = (1 - margin) B/60`` tokens per second
+  (capped at ``N_w``) and loses one per query. The margin (2 %) leaves the window room: at the full rate
+  B the window would fix every query time (B queries in each 60 s) and the event would choose nothing.
+  The bucket starts with half a token, so the first query comes at ``ra_lim0`` (lowered by k_p per token
+  gained while it does not come); that query sets the phase (the bucket restarts at half a token, mu at
+  R_A at that query extrapolated to the target interval as R_A ~ tau^1: the position variance of a random
+  walk grows linearly, so the 3-sigma area ~ sigma_x sigma_y does), so a first limit that was far off does
+  not leave a debt to catch up in bursts. The limit is ``log R_A,lim = mu - k_p (b - 1/2)``: tokens left unspent
   lower the limit, so the next event comes sooner. At each query ``mu <- mu - k_i (b - 1/2)`` (b just before
-  the query): the integral term that makes the queries fall at half a token, i.e. on the target rate. It
+  the query): the integral term that makes the queries fall at half a token, i.e. on the target rate;
+  tokens that overflow a full bucket lower ``mu`` as they would have lowered the limit (k_p per token: the
+  limit keeps falling at the same rate when the bucket is full, so a far too high first limit cannot
+  stall the trigger when the bucket holds one token); neither integrates a lateness the window or a
+  held request caused (conditional integration, the anti-windup). It
   is Lagrangian dual ascent on the rate constraint with the multiplier in log form (the event limit is
   the multiplier of the communication-rate constraint in the relaxed problem: Wu, Jia, Johansson, Shi
   2013, "Event-based sensor data scheduling: trade-off between communication rate and estimation
@@ -38,7 +48,8 @@ WINDOW = 60.0          # s, the budget's window
 B_REF = 0.5            # tokens left when a query is due: queries on the target rate
 
 #: the controller's scalar state (then the window's query stamps, ``window_size`` of them)
-BUDGET_STATE = Layout("BudgetState", ("t_last", "tokens", "mu", "seen", "outstanding", "queries"))
+BUDGET_STATE = Layout("BudgetState", ("t_last", "tokens", "mu", "seen", "outstanding", "queries",
+                                           "blocked", "t_start", "ra_sent", "t_sent"))
 
 
 def window_size(budget_per_min: float):
@@ -60,6 +71,8 @@ class BudgetController:
     ra_lim0: float = 0.5
     k_p: float = 2.0
     k_i: float = 1.0
+    margin: float = 0.02
+    growth_exponent: float = 1.0
     log_lim_range: tuple = (math.log(1e-4), math.log(1e4))
 
     def __post_init__(self):
@@ -71,7 +84,7 @@ class BudgetController:
     @property
     def rate(self) -> float:
         """Target rate, queries per second."""
-        return self.budget_per_min / 60.0
+        return (1.0 - self.margin) * self.budget_per_min / 60.0
 
     @property
     def window(self):
@@ -83,12 +96,20 @@ class BudgetController:
 
     def initial_state(self, t0: float = 0.0) -> np.ndarray:
         s = np.full(self.state_size, -np.inf)
-        s[:BUDGET_STATE.size] = [t0, 0.0, math.log(self.ra_lim0), 0.0, 0.0, 0.0]
+        s[:BUDGET_STATE.size] = [t0, B_REF, math.log(self.ra_lim0), 0.0, 0.0, 0.0, 0.0, t0, 0.0, t0]
         return s
 
     def log_limit(self, mu: float, tokens: float) -> float:
         lo, hi = self.log_lim_range
         return min(max(mu - self.k_p * (tokens - B_REF), lo), hi)
+
+    def first_log_limit(self, ra: float, tau: float) -> float:
+        """log R_A,lim for the target interval 1/r, from the first query's R_A after ``tau`` s: R_A grown
+        like tau^growth_exponent, extrapolated to 1/r (the look-ahead on the predicted R_A growth)."""
+        lo, hi = self.log_lim_range
+        if not (ra > 0 and tau > 0):
+            return math.log(self.ra_lim0)
+        return min(max(math.log(ra) + self.growth_exponent * math.log(1.0 / (self.rate * tau)), lo), hi)
 
     def window_count(self, stamps: np.ndarray, t: float) -> int:
         """Queries stamped in the closed window [t - W, t]."""
@@ -101,11 +122,21 @@ class BudgetController:
         s = np.array(state, float)
         n_w, _ = self.window
         stamps = s[S.size:]
-        tokens = min(s[S.tokens] + self.rate * max(t - s[S.t_last], 0.0), float(n_w))
+        tokens = s[S.tokens] + self.rate * max(t - s[S.t_last], 0.0)
         mu = s[S.mu]
         lo, hi = self.log_lim_range
+        if tokens > n_w:                    # a full bucket: tokens lost, the limit is too high
+            if s[S.blocked] < 0.5 and s[S.outstanding] < 0.5:
+                mu = max(mu - self.k_p * (tokens - n_w), lo)
+            tokens = float(n_w)
         for _ in range(int(round(replies_seen - s[S.seen]))):      # replies seen since the last step
-            mu = min(max(mu - self.k_i * (tokens - B_REF), lo), hi)
+            late = tokens - B_REF
+            if s[S.queries] == 0:               # the first query sets the phase and the limit
+                mu = self.first_log_limit(s[S.ra_sent], s[S.t_sent] - s[S.t_start])
+                tokens = B_REF
+            elif not (s[S.blocked] > 0.5 and late > 0):                # the window made it late
+                mu = min(max(mu - self.k_i * late, lo), hi)
+            s[S.blocked] = 0.0
             tokens -= 1.0
             stamps[np.argmin(stamps)] = t                           # replace the oldest stamp
             s[S.queries] += 1.0
@@ -114,9 +145,12 @@ class BudgetController:
         log_lim = self.log_limit(mu, tokens)
         ra_lim = math.exp(log_lim)
         request = s[S.outstanding] > 0.5
-        if not request and ra > ra_lim and self.window_count(stamps, t) + 1 <= n_w:
-            request = True
-            s[S.outstanding] = 1.0
+        if not request and ra > ra_lim:
+            if self.window_count(stamps, t) + 1 <= n_w:
+                request = True
+                s[S.outstanding], s[S.ra_sent], s[S.t_sent] = 1.0, ra, t
+            else:
+                s[S.blocked] = 1.0
         s[S.t_last], s[S.tokens], s[S.mu] = t, tokens, mu
         s[S.size:] = stamps
         return request, ra_lim, s

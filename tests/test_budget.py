@@ -1,0 +1,183 @@
+"""The budget trigger (trigger.kind=budget): the controller on synthetic R_A ramps against known answers,
+the configuration's refusals, and the 10-min square diagram at B = 0.5 ... 8 queries per minute."""
+import math
+
+import numpy as np
+import pytest
+
+from evloc_drake import cli
+from evloc_drake.estimation.budget import BUDGET_STATE, BudgetController, queries_per_min, window_size
+from evloc_drake.scenarios.config import (ConfigError, Scenario, apply_overrides, load_experiment,
+                                          parse_experiment, variant_scenarios)
+from evloc_drake.systems.budget_trigger import QUERY_BYTES, BudgetEvent
+from evloc_drake.systems.link import REPLY_BYTES, REQUEST_BYTES
+from evloc_drake.systems.triggers import TRIGGERS
+
+TS = 0.05
+DIAGRAM = "diagrams/differential_square_30min.yaml"
+
+
+def simulate(budget, duration=600.0, a=1.5, c=None, ra_lim0=0.5, delay_ticks=2, gate=None):
+    """The controller in a loop with a synthetic R_A and the link's rules: R_A = 0.01 + c tau^a after the
+    last correction (c: R_A = 0.5 at 24 s, the 10-min square at 0.14 m/s); a request is sent when the
+    trigger asks, no request is outstanding, no reply arrives in the tick, and ``gate(t)`` is open; its
+    reply is seen ``delay_ticks`` later. Returns (request times, limits over time, final state)."""
+    c = 0.5 / 24.0 ** a if c is None else c
+    ctl = BudgetController(budget, ra_lim0=ra_lim0)
+    s = ctl.initial_state()
+    seen, t_reset, arrival, sent, limits = 0, 0.0, None, [], []
+    for k in range(int(round(duration / TS)) + 1):
+        t = k * TS
+        delivered = arrival is not None and k >= arrival
+        if delivered:
+            seen, t_reset, arrival = seen + 1, t, None
+        request, lim, s = ctl.step(s, t, 0.01 + c * (t - t_reset) ** a, seen)
+        limits.append(lim)
+        if request and arrival is None and not delivered and (gate is None or gate(t)):
+            sent.append(t)
+            arrival = k + delay_ticks
+    return np.array(sent), np.array(limits), s
+
+
+def max_in_window(times, window):
+    """Most requests in any closed window [t, t + window]."""
+    return max((int(np.count_nonzero((times >= t - 1e-9) & (times <= t + window + 1e-9))) for t in times), default=0)
+
+
+def test_window_size_known_values():
+    assert window_size(8.0) == (8, 60.0)
+    assert window_size(1.0) == (1, 60.0)
+    assert window_size(0.5) == (1, 120.0)
+    n, w = window_size(2.5)
+    assert n == 3 and w == pytest.approx(72.0)
+    assert queries_per_min(budget_bytes_per_s=64.0 / 60.0, query_bytes=32.0) == pytest.approx(2.0)
+    assert QUERY_BYTES == REQUEST_BYTES + REPLY_BYTES == 32.0
+
+
+@pytest.mark.parametrize("a", [1.0, 3.0])
+@pytest.mark.parametrize("budget", [0.5, 1.0, 2.0, 4.0, 8.0])
+def test_controller_meets_the_window_and_the_count_on_a_ramp(budget, a):
+    """R_A growing linearly or cubically: at most ceil(B) requests in any closed 60 s window (and one in
+    any 120 s at B = 0.5). The bucket fills at r = 0.98 B / 60; the first query (at t1) restarts it at
+    half a token and queries are then due at half a token, so n(t) = 1/2 + r (t - t1) to within a query
+    (in 600 s, and within 10 % of 10 B), and within 1.5 queries at every second after t1 + 60 s."""
+    sent, _, s = simulate(budget, a=a)
+    n_w, w = window_size(budget)
+    assert max_in_window(sent, 60.0) <= math.ceil(budget)
+    assert max_in_window(sent, w) <= n_w
+    r = 0.98 * budget / 60.0
+    assert abs(len(sent) - (0.5 + r * (600.0 - sent[0]))) <= 1
+    assert abs(len(sent) - 10 * budget) <= 0.1 * 10 * budget
+    assert s[BUDGET_STATE.queries] == len(sent)
+    t = np.arange(sent[0] + 60.0, 600.0, 1.0)
+    count = np.searchsorted(sent, t, side="right")
+    assert np.max(np.abs(count - (0.5 + r * (t - sent[0])))) <= 1.5
+
+
+@pytest.mark.parametrize("budget", [2.0, 4.0, 8.0])
+def test_controller_converges_to_the_target_rate(budget):
+    """Over an hour, from a first R_A,lim 20x too low or too high: the count is 1/2 + r (t - t1) to within
+    one query, the last 10 intervals are 1 / r = 60 / (0.98 B) to 1 %, and the limit settles: its mean
+    over the last two 10-min blocks agrees to 10 %."""
+    r = 0.98 * budget / 60.0
+    for ra_lim0 in (0.025, 10.0):
+        sent, limits, _ = simulate(budget, duration=3600.0, ra_lim0=ra_lim0)
+        assert abs(len(sent) - (0.5 + r * (3600.0 - sent[0]))) <= 1
+        assert np.diff(sent)[-10:].mean() == pytest.approx(1.0 / r, rel=0.01)
+        last = np.log(limits[-24000:]).reshape(2, -1).mean(axis=1)
+        assert abs(last[1] - last[0]) < 0.1
+
+
+def test_controller_with_the_limit_at_its_floor_queries_as_fast_as_the_window_allows():
+    """R_A far above any limit, B = 1: the first request at the first tick after t = 0, each next one the
+    tick after its predecessor's stamp (the reply, 2 ticks after the request) leaves the closed 60 s
+    window: t_k = 0.05 + 60.15 k."""
+    sent, _, _ = simulate(1.0, duration=300.0, c=1e9)
+    np.testing.assert_allclose(sent, 0.05 + 60.15 * np.arange(5), atol=1e-9)
+
+
+def test_window_holds_when_a_gate_delays_the_requests():
+    """A gate (the abrupt-motion inhibit) closed at random for 0-20 s at a time delays each request after
+    the trigger asks: the window still holds, since a query is stamped when its reply is seen."""
+    rng = np.random.default_rng(3)
+    edges = np.cumsum(rng.uniform(0.0, 20.0, 400))
+    closed = lambda t: np.searchsorted(edges, t) % 2 == 1
+    for budget in (1.0, 4.0, 8.0):
+        sent, _, _ = simulate(budget, gate=lambda t: not closed(t), delay_ticks=5)
+        assert max_in_window(sent, 60.0) <= budget
+        assert len(sent) >= 0.8 * 10 * budget
+
+
+def test_controller_is_a_pure_function_of_its_state():
+    ctl = BudgetController(2.0)
+    s = ctl.initial_state()
+    r1 = ctl.step(s, 1.0, 0.3, 0)
+    r2 = ctl.step(s, 1.0, 0.3, 0)
+    assert r1[0] == r2[0] and r1[1] == r2[1] and np.array_equal(r1[2], r2[2])
+    assert np.all(s[BUDGET_STATE.size:] == -np.inf)             # the input state is not modified
+
+
+# ----------------------------------------------------------------------------- configuration
+
+def test_budget_config_loads_and_carries_the_gates():
+    assert "budget" in TRIGGERS
+    sc = apply_overrides(Scenario(), ["trigger.kind=budget", "trigger.budget_per_min=2", "trigger.ra_lim=0.25"])
+    assert sc.trigger == BudgetEvent(budget_per_min=2.0, ra_lim=0.25)
+    exp = parse_experiment("scenario: {trigger: {kind: budget, budget_bytes_per_s: 3.2, abrupt_motion: false}}")
+    assert exp.scenario.trigger.queries_per_min == pytest.approx(6.0)
+    assert exp.scenario.trigger.abrupt_motion is False
+    exp = parse_experiment("scenario: {trigger: !BudgetEvent {budget_per_min: 4, query_bytes: 64}}")
+    assert exp.scenario.trigger.budget_per_min == 4.0
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["trigger.budget_per_min=0"], "needs a budget > 0"),
+    ([], "needs a budget > 0"),
+    (["trigger.budget_per_min=-1"], r"trigger.budget_per_min = -1.0 is out of range"),
+    (["trigger.budget_per_min=nan"], "expected a finite number"),
+    (["trigger.budget_per_min=inf"], "expected a finite number"),
+    (["trigger.budget_per_min=1200.5"], r"more than one query per step \(Ts = 0.05 s: at most 1200 per minute\)"),
+    (["trigger.budget_bytes_per_s=641"], "1201.88 queries per minute at 32 B"),
+    (["trigger.budget_per_min=2", "trigger.budget_bytes_per_s=10"], "not both"),
+    (["trigger.budget_per_min=2", "trigger.ra_lim=0"], "trigger.ra_lim = 0.0 is out of range"),
+    (["trigger.budget_per_min=2", "Ts=0.1", "trigger.budget_per_min=700"], "at most 600 per minute"),
+])
+def test_bad_budgets_are_refused(overrides, message):
+    with pytest.raises(ConfigError, match=message):
+        apply_overrides(Scenario(), ["trigger.kind=budget"] + overrides)
+
+
+def test_one_query_per_step_is_allowed():
+    assert apply_overrides(Scenario(), ["trigger.kind=budget", "trigger.budget_per_min=1200"]).trigger.budget_per_min == 1200
+
+
+@pytest.mark.parametrize("value", ["0", "-2", "nan", "5000"])
+def test_cli_refuses_a_bad_budget_in_one_line_with_exit_2(value, capsys):
+    rc = cli.main(["run", DIAGRAM, "--set", "duration=600", "--set", "trigger.kind=budget",
+                   "--set", f"trigger.budget_per_min={value}", "--jobs", "1", "--out", "unused"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert len(err.splitlines()) == 1 and err.startswith("evloc: configuration error: trigger.")
+
+
+# ----------------------------------------------------------------------------- the diagram
+
+def test_square_diagram_meets_each_budget_within_10_percent():
+    """The issue's command (evloc run diagrams/differential_square_30min.yaml --set duration=600 --set
+    trigger.kind=budget --set trigger.budget_per_min=B), its KF EBGC variant: 10 B +- 10 % link requests,
+    at most ceil(B) in any closed 60 s window (request times from the replies: t_reply - T_ss)."""
+    from evloc_drake.scenarios.builder import run_scenario
+    from evloc_drake.systems.ports import REPLY
+    exp = load_experiment(DIAGRAM)
+    for budget in (0.5, 1.0, 2.0, 4.0, 8.0):
+        runs = dict(variant_scenarios(exp, ["duration=600", "trigger.kind=budget", f"trigger.budget_per_min={budget:g}"]))
+        sc = runs["KF EBGC"]
+        assert type(sc.trigger) is BudgetEvent and sc.trigger.budget_per_min == budget
+        r = run_scenario(sc)
+        assert abs(r.metrics.global_queries - 10 * budget) <= 0.1 * 10 * budget, (budget, r.metrics.global_queries)
+        seq = r.replies[:, REPLY.seq]
+        first = np.r_[0, np.nonzero(np.diff(seq) > 0)[0] + 1]
+        first = first[seq[first] > 0]
+        sent = r.replies[first, REPLY.t_reply] - r.replies[first, REPLY.T_ss]
+        assert max_in_window(sent, 60.0) <= math.ceil(budget)
+        assert r.metrics.rmse < 0.1
