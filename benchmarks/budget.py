@@ -2,7 +2,7 @@
 differential square and on other paths / speeds, with the Pareto plot (RMSE against queries).
 
     python benchmarks/budget.py [--budgets 0.5,1,2,4,8] [--limits 0.03125,...,32] [--duration 600]
-        [--conditions square,circle,double_square,fast] [--out out/budget] [--reuse]
+        [--conditions square,circle,double_square,fast,q4] [--out out/budget] [--reuse]
 
 For each condition it runs the base scenario of ``diagrams/differential_square_30min.yaml`` (KF EBGC,
 KF2s4m with the simplified correction) with ``trigger.kind=budget`` at each budget B, and with the fixed
@@ -11,7 +11,7 @@ number of queries (linear in log queries / log RMSE between the two neighbouring
 is budget RMSE / that (issue target <= 1.1). "max 60 s" is the most queries in any closed 60 s window
 (request times from the replies: t_reply - T_ss). The last table runs, on every other condition, the
 fixed R_A,lim that meets 10 B queries on the square (interpolated from the square's sweep): one fixed
-limit does not meet the budget elsewhere. Results are cached in OUT/results.json (``--reuse`` re-plots).
+limit does not meet the budget elsewhere. About 100 runs of 600 s: 15-25 min on one core. Results are cached in OUT/results.json (``--reuse`` re-plots).
 """
 from __future__ import annotations
 
@@ -36,6 +36,8 @@ CONDITIONS = {
     # the square at 0.28 m/s: the PID error stays above the abrupt-motion threshold, so that gate would
     # block every request (of any trigger); it is off here, for the fixed and the budget runs alike
     "fast": ["navigation.speed=0.28", "trigger.abrupt_motion=false"],
+    # the square with the filter's process noise Q x 4 (a differently tuned filter): R_A grows faster
+    "q4": ["filter.q_scale=4"],
 }
 BUDGETS = [0.5, 1.0, 2.0, 4.0, 8.0]
 LIMITS = [2.0 ** k for k in range(-5, 6)]
