@@ -1,0 +1,389 @@
+"""Decentralized cooperative localization with factored cross-covariances (beyond the thesis).
+
+Method: Luft, Schubert, Roumeliotis and Burgard, "Recursive decentralized localization for multi-robot
+systems with asynchronous pairwise communication", IJRR 37(10), 2018.  Every robot i keeps its state
+x_i, its covariance P_ii and, for every robot j it has exchanged with, a factor sigma_ij of their
+cross-covariance, ``P_ij = sigma_ij sigma_ji^T`` (sigma_ji is held by j).  numpy only.
+
+- Propagation ``x_i = f(x_i, u)``, ``P_ii = F P_ii F^T + Q``, ``sigma_ij = F sigma_ij`` for every j:
+  exact, as process noise is independent between robots (:meth:`LuftRobot.predict`).
+- Private update (landmark, global pose of an advanced robot): Kalman update of (x_i, P_ii) and
+  ``sigma_ij = (I - K H) sigma_ij``: exact (:meth:`LuftRobot.absolute_update`).
+- Relative update with robot j's message (its pose, P_jj and sigma_ji): the cross-covariance is formed
+  exactly, ``P_ij = sigma_ij sigma_ji^T``, and the measurement ``z = h(x_i, x_j) + v`` is fused with the
+  joint prior [[P_ii, P_ij], [P_ji, P_jj]] (:func:`joint_update`).  The robot that fuses updates its own
+  state (one-sided: x_j is not changed, so no third message is needed); the pair's cross term becomes
+  ``P_ij+ = P_ij - K_i (H_i P_ij + H_j P_jj)``, which i keeps as sigma_ij while j, having sent its
+  factor, set sigma_ji = I (:meth:`LuftRobot.outgoing`).  For 2 robots this is exactly the centralized
+  filter with the same gains (tests).  The cross terms with the robots l outside the pair are not
+  observable without communication; Luft et al.'s approximation ``sigma_il = P_ii+ P_ii^-1 sigma_il``
+  is used (exact when l is uncorrelated with the pair, e.g. before their first exchange).
+- Each measurement must be fused by one robot only (its observer): fusing the same range/bearing at
+  both ends would count its noise twice, which the factors do not represent.
+
+Bookkeeping of the factors (restart, loss).  Every factor has a version, bumped when its owner sends
+it (and replaces it by I); a message carries the factor, its version, the version of the receiver's
+factor it pairs with, the sender's restart epoch and the receiver epoch the factor refers to.  The
+receiver (:meth:`LuftRobot.receive`) checks them:
+
+- the sender restarted (new epoch): our factor refers to its previous life; its new prior is
+  independent of everything, so the cross term is exactly zero: the factor is dropped
+  (``peer_restarted``) and the update goes on;
+- the sender's factor refers to a previous epoch of ours: zero as well (``stale_factor``);
+- versions that do not pair (a lost message, a factor missing at one end): the cross-covariance is
+  unknown.  The update is refused (``factor_mismatch`` / ``factor_missing``), the receiver doubles its
+  covariance and drops the factor; the sender does the same on our next message (it then sees our
+  factor missing).  With both covariances doubled and no cross term the pair's joint covariance is an
+  upper bound of the true one (covariance intersection with w = 1/2), so the pair resumes from zero.
+
+Wire cost (:data:`EXTRA_FIELDS`, :data:`EXTRA_BYTES`): the 3x3 factor as 9 float32 and four uint16
+(factor version, paired version, sender epoch, receiver epoch; version 0xFFFF = no factor):
+44 bytes more than the 79-byte format of :mod:`evloc_drake.estimation.messages`, 123 bytes in all.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass, field
+from typing import Dict, Optional, Sequence
+
+import numpy as np
+
+from evloc_drake.models import relative as rel
+
+OK = "ok"
+REFUSED_NAN = "nan"
+REFUSED_SINGULAR = "singular"
+REFUSED_GATE = "gated"
+REFUSED_MISMATCH = "factor_mismatch"
+REFUSED_MISSING = "factor_missing"
+PEER_RESTARTED = "peer_restarted"
+STALE_FACTOR = "stale_factor"
+
+#: counters kept by every robot
+COUNTERS = ("fused", "absorbed", REFUSED_NAN, REFUSED_SINGULAR, REFUSED_GATE, REFUSED_MISMATCH,
+            REFUSED_MISSING, PEER_RESTARTED, STALE_FACTOR, "restarts", "inflations")
+
+NO_FACTOR = 0xFFFF
+#: fields a Luft message adds to the 79-byte format: (name, struct code)
+EXTRA_FIELDS = (("sigma", "9f"), ("factor_version", "H"), ("paired_version", "H"), ("sender_epoch", "H"),
+                ("receiver_epoch", "H"))
+EXTRA_FORMAT = "<" + "".join(c for _, c in EXTRA_FIELDS)
+EXTRA_BYTES = struct.calcsize(EXTRA_FORMAT)
+
+
+@dataclass
+class FactorMessage:
+    """What a Luft message adds to the pose message (see the module docstring).  ``sigma`` is None when
+    the sender holds no factor for the receiver (never exchanged, or dropped)."""
+
+    sender: int
+    receiver: int
+    sigma: Optional[np.ndarray]
+    version: int               # version of ``sigma`` at the sender (-1 with no factor)
+    paired_version: int        # version of the receiver's factor that ``sigma`` pairs with (-1: any)
+    sender_epoch: int
+    receiver_epoch: int        # epoch of the receiver that ``sigma`` refers to (-1 with no factor)
+
+    def pack(self) -> bytes:
+        """The :data:`EXTRA_BYTES` bytes appended to the pose message."""
+        s = np.zeros(9) if self.sigma is None else np.asarray(self.sigma, float).reshape(-1)
+        enc = lambda v: NO_FACTOR if v < 0 else int(v) & 0xFFFF   # noqa: E731
+        return struct.pack(EXTRA_FORMAT, *(float(v) for v in s), enc(self.version if self.sigma is not None else -1),
+                           enc(self.paired_version), enc(self.sender_epoch), enc(self.receiver_epoch))
+
+    @staticmethod
+    def unpack(b: bytes, sender: int, receiver: int) -> "FactorMessage":
+        f = struct.unpack(EXTRA_FORMAT, b)
+        dec = lambda v: -1 if v == NO_FACTOR else int(v)   # noqa: E731
+        ver = dec(f[9])
+        sigma = None if ver < 0 else np.array(f[:9]).reshape(3, 3)   # the wire format is for 3-D poses
+        return FactorMessage(sender, receiver, sigma, ver, dec(f[10]), dec(f[11]), dec(f[12]))
+
+
+@dataclass
+class Factor:
+    sigma: np.ndarray
+    version: int = 0
+    paired_version: int = -1     # -1: the peer's factor created from our last message (any version)
+    peer_epoch: int = 0
+
+
+def _finite(*arrays) -> bool:
+    """No NaN/inf anywhere (a sum that overflows is refused too)."""
+    return all(math.isfinite(float(np.sum(a))) for a in arrays)
+
+
+def joint_update(Pii, Pjj, Pij, nu, Hi, Hj, R):
+    """Kalman update of a pair with joint prior [[Pii, Pij], [Pij^T, Pjj]] and ``z = Hi x_i + Hj x_j + v``.
+
+    Returns ``dict(Ki, Kj, S, Pii, Pjj, Pij)`` (posterior blocks) or raises ``np.linalg.LinAlgError``
+    when S is not positive definite.  ``nu`` is only used for the NIS (``nis`` in the dict).
+    """
+    Hi = np.atleast_2d(Hi)
+    Hj = np.atleast_2d(Hj)
+    HPi = Hi @ Pii + Hj @ Pij.T          # (H P) columns of i
+    HPj = Hi @ Pij + Hj @ Pjj            # (H P) columns of j
+    S = HPi @ Hi.T + HPj @ Hj.T + R
+    S = 0.5 * (S + S.T)
+    L = np.linalg.cholesky(S)                # raises unless S is positive definite
+    ni = HPi.shape[1]
+    Y = np.linalg.solve(L, np.column_stack([HPi, HPj, nu]))
+    w = Y[:, -1]
+    KT = np.linalg.solve(L.T, Y[:, :-1])
+    Ki, Kj = KT[:, :ni].T, KT[:, ni:].T
+    Pii_n = Pii - Ki @ HPi
+    Pjj_n = Pjj - Kj @ HPj
+    return dict(Ki=Ki, Kj=Kj, S=S, nis=float(w @ w), Pii=0.5 * (Pii_n + Pii_n.T),
+                Pjj=0.5 * (Pjj_n + Pjj_n.T), Pij=Pij - Ki @ HPj)
+
+
+def third_party_gain(P_prior, P_post):
+    """Luft et al.'s factor update for robots outside the pair: ``P_post P_prior^-1`` (pseudo-inverse for
+    a singular prior, e.g. an exactly known advanced robot, whose cross terms are zero anyway)."""
+    try:
+        return np.linalg.solve(P_prior, P_post).T        # P symmetric: (P_prior^-1 P_post)^T
+    except np.linalg.LinAlgError:
+        return P_post @ np.linalg.pinv(P_prior, rcond=1e-12, hermitian=True)
+
+
+@dataclass
+class LuftRobot:
+    """One robot's share of the decentralized filter: state, covariance, factors, counters.
+
+    The state may be longer than the pose; messages carry the pose block ``pose_index`` (the factor is
+    ``n x d``, d = len(pose_index): cross-covariance of the whole own state with the peer's pose).  Own state entries outside
+    the pose are never sent.
+    """
+
+    id: int
+    x: np.ndarray
+    P: np.ndarray
+    pose_index: tuple = (0, 1, 2)
+    angle_index: Optional[int] = 2        # state entry wrapped to (-pi, pi] (None: no angle)
+    epoch: int = 0
+    factors: Dict[int, Factor] = field(default_factory=dict)
+    counts: Dict[str, int] = field(default_factory=lambda: {c: 0 for c in COUNTERS})
+    _dropped: set = field(default_factory=set)
+
+    def __post_init__(self):
+        self.x = np.array(self.x, dtype=float)
+        self.P = np.array(self.P, dtype=float)
+
+    # -- local steps ---------------------------------------------------------------------------------
+
+    def predict(self, F, Q, x_new=None):
+        """``x = x_new`` (or F x), ``P = F P F^T + Q``, every factor ``sigma = F sigma``."""
+        F = np.asarray(F, dtype=float)
+        self.x = F @ self.x if x_new is None else np.array(x_new, dtype=float)
+        P = F @ self.P @ F.T + np.asarray(Q, dtype=float)
+        self.P = 0.5 * (P + P.T)
+        for f in self.factors.values():
+            f.sigma = F @ f.sigma
+
+    def absolute_update(self, nu, H, R, gate=math.inf):
+        """Private Kalman update with innovation ``nu`` (angle rows already wrapped), ``H`` over the own
+        state.  Exact for the factors: ``sigma = (I - K H) sigma``.  Returns ``(status, nis)``."""
+        nu, H, R = np.atleast_1d(np.asarray(nu, float)), np.atleast_2d(np.asarray(H, float)), np.atleast_2d(R)
+        if not _finite(nu, H, R):
+            self.counts[REFUSED_NAN] += 1
+            return REFUSED_NAN, math.nan
+        HP = H @ self.P
+        S = HP @ H.T + R
+        S = 0.5 * (S + S.T)
+        try:
+            L = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:
+            self.counts[REFUSED_SINGULAR] += 1
+            return REFUSED_SINGULAR, math.nan
+        w = np.linalg.solve(L, nu)
+        nis = float(w @ w)
+        if nis > gate * len(nu):
+            self.counts[REFUSED_GATE] += 1
+            return REFUSED_GATE, nis
+        K = np.linalg.solve(S, HP).T
+        self.x = self.x + K @ nu
+        self._wrap()
+        P = self.P - K @ HP
+        self.P = 0.5 * (P + P.T)
+        A = np.eye(len(self.x)) - K @ H
+        for f in self.factors.values():
+            f.sigma = A @ f.sigma
+        return OK, nis
+
+    def restart(self, x, P):
+        """A reboot: fresh state and prior (independent of every other robot), all factors gone, new epoch."""
+        self.x = np.array(x, dtype=float)
+        self.P = np.array(P, dtype=float)
+        self.factors.clear()
+        self._dropped.clear()
+        self.epoch += 1
+        self.counts["restarts"] += 1
+
+    def _wrap(self):
+        if self.angle_index is not None:
+            self.x[self.angle_index] = float(rel.wrap(self.x[self.angle_index]))
+
+    # -- messages ------------------------------------------------------------------------------------
+
+    def pose(self):
+        return self.x[list(self.pose_index)]
+
+    def pose_cov(self):
+        i = list(self.pose_index)
+        return self.P[np.ix_(i, i)]
+
+    def outgoing(self, peer: int) -> FactorMessage:
+        """The factor fields of a message to ``peer`` (sent with the current pose and P).  Our factor is
+        handed over and replaced by the identity on the pose block (``sigma_ij = E_pose``): from now on
+        ``P_ij`` is the receiver's business (it multiplies our old factor into its own)."""
+        f = self.factors.get(peer)
+        n, d = len(self.x), len(self.pose_index)
+        E = np.zeros((n, d))
+        E[list(self.pose_index), list(range(d))] = 1.0
+        if f is None:
+            msg = FactorMessage(self.id, peer, None, -1, -1, self.epoch, -1)
+            self.factors[peer] = Factor(E, 0, -1, -1)
+            return msg
+        pose_rows = f.sigma[list(self.pose_index)]
+        msg = FactorMessage(self.id, peer, pose_rows.copy(), f.version, f.paired_version, self.epoch, f.peer_epoch)
+        self.factors[peer] = Factor(E, (f.version + 1) & 0x7FFF, f.paired_version, f.peer_epoch)
+        return msg
+
+    def cross_covariance(self, m: FactorMessage):
+        """Resolve the cross-covariance of our state with the sender's pose from its message.
+
+        Returns ``(C, status)``: C (n x 3) and OK / PEER_RESTARTED / STALE_FACTOR when it is known
+        (zero in the last two), or ``(None, REFUSED_MISMATCH | REFUSED_MISSING)`` when it is not; then
+        our covariance has been doubled and our factor dropped (see the module docstring)."""
+        s = m.sender
+        f = self.factors.get(s)
+        n = len(self.x)
+        d = len(self.pose_index)
+        status = OK
+        absorbed_ours = (f is not None and m.sigma is not None and m.paired_version == f.version
+                         and m.receiver_epoch == self.epoch)
+        if f is not None and f.peer_epoch >= 0 and m.sender_epoch != f.peer_epoch and not absorbed_ours:
+            # it restarted (and has not taken our latest factor since): its new prior is independent of us
+            del self.factors[s]
+            self._dropped.discard(s)
+            f = None
+            status = PEER_RESTARTED
+        theirs = m.sigma
+        # -1: the sender made its factor by sending to us before it ever heard from us (any epoch of ours
+        # then, so it is stale only if we hold nothing for it, i.e. we restarted since)
+        stale = (m.receiver_epoch != self.epoch if m.receiver_epoch >= 0
+                 else f is None and s not in self._dropped)
+        if theirs is not None and stale:
+            theirs = None                           # it refers to our previous life
+            status = STALE_FACTOR if status == OK else status
+        if f is not None and f.peer_epoch < 0 and f.paired_version < 0 and theirs is None:
+            return np.zeros((n, d)), status         # we handed it a fresh factor; it never had one: zero
+        if f is None and theirs is None:
+            self._dropped.discard(s)
+            return np.zeros((n, d)), status
+        if (f is not None and theirs is not None and (m.paired_version < 0 or m.paired_version == f.version)
+                and (f.paired_version < 0 or f.paired_version == m.version)):
+            return f.sigma @ theirs.T, status
+        # the versions do not pair: the cross-covariance is unknown
+        reason = REFUSED_MISSING if f is None else REFUSED_MISMATCH
+        if f is not None or s not in self._dropped:
+            self.P = 2.0 * self.P
+            self.counts["inflations"] += 1
+        self.factors.pop(s, None)
+        self._dropped.add(s)
+        return None, reason
+
+    def receive(self, m: FactorMessage, peer_pose, peer_P, rows=None, gate=math.inf):
+        """Handle a message from ``m.sender`` (its pose and P, and the factor fields ``m``).
+
+        ``rows``: None to only keep the books (no fusion), or ``(nu, H_own, H_peer, R)`` for our own
+        measurement of the sender: innovation (angles wrapped), Jacobians w.r.t. our state (m x n) and
+        the sender's pose (m x 3), noise.  Returns ``(status, nis)``; on OK with rows the state is
+        updated (one-sided joint update, third-party factors by :func:`third_party_gain`).
+        """
+        s = m.sender
+        if not _finite(peer_pose, peer_P) or (m.sigma is not None and not _finite(m.sigma)):
+            self.counts[REFUSED_NAN] += 1
+            return REFUSED_NAN, math.nan
+        C, status = self.cross_covariance(m)
+        if status in (PEER_RESTARTED, STALE_FACTOR):
+            self.counts[status] += 1
+        if C is None:
+            self.counts[status] += 1
+            return status, math.nan
+        new_factor = C
+        nis = math.nan
+        fused = False
+        if rows is not None:
+            nu, Hi, Hj, R = (np.atleast_1d(np.asarray(rows[0], float)), np.atleast_2d(rows[1]),
+                             np.atleast_2d(rows[2]), np.atleast_2d(rows[3]))
+            if not _finite(nu, Hi, Hj, R):
+                self.counts[REFUSED_NAN] += 1
+                status = REFUSED_NAN
+            else:
+                try:
+                    J = joint_update(self.P, np.asarray(peer_P, float), C, nu, Hi, Hj, R)
+                except np.linalg.LinAlgError:
+                    J = None
+                    self.counts[REFUSED_SINGULAR] += 1
+                    status = REFUSED_SINGULAR
+                if J is not None:
+                    nis = J["nis"]
+                    if nis > gate * len(nu):
+                        self.counts[REFUSED_GATE] += 1
+                        status = REFUSED_GATE
+                    else:
+                        others = [f for l, f in self.factors.items() if l != s]
+                        if others:
+                            G = third_party_gain(self.P, J["Pii"])
+                            for f in others:
+                                f.sigma = G @ f.sigma
+                        self.x = self.x + J["Ki"] @ nu
+                        self._wrap()
+                        self.P = J["Pii"]
+                        new_factor = J["Pij"]
+                        fused = True
+        old = self.factors.get(s)
+        ver = 0 if old is None else old.version
+        self.factors[s] = Factor(new_factor, ver, (m.version + 1) & 0x7FFF if m.sigma is not None else 0,
+                                 m.sender_epoch)
+        self._dropped.discard(s)
+        self.counts["fused" if fused else "absorbed"] += 1
+        return (OK if fused or rows is None else status), nis
+
+
+# ---------------------------------------------------------------------------------------------------
+# measurement rows
+# ---------------------------------------------------------------------------------------------------
+
+def range_bearing_rows(pose_i, pose_j, rho, phi, var_rho, var_phi, n=3, pose_index=(0, 1, 2)):
+    """Robot i's range/bearing (7.1) of robot j as rows for :meth:`LuftRobot.receive`:
+    ``(nu, H_i (2 x n), H_j (2 x 3), R)`` with the bearing innovation wrapped."""
+    h, H1, H2 = rel.own_rb_model(np.asarray(pose_i, float), np.asarray(pose_j, float))
+    nu = np.array([rho - h[0], float(rel.wrap(phi - h[1]))])
+    Hi = np.zeros((2, n))
+    Hi[:, list(pose_index)] = H1
+    return nu, Hi, H2, np.diag([var_rho, var_phi])
+
+
+def centralized_update(x, P, nu, H, R):
+    """Reference: the centralized Kalman update of the stacked team state (tests)."""
+    S = H @ P @ H.T + R
+    K = np.linalg.solve(S, H @ P).T
+    Pn = P - K @ S @ K.T
+    return x + K @ nu, 0.5 * (Pn + Pn.T), K
+
+
+def consider_update(x, P, nu, H, R, rows_updated: Sequence[int]):
+    """Reference for the one-sided update: the centralized filter in which only the state entries
+    ``rows_updated`` are corrected (the optimal gain for them, zero for the rest), with the exact joint
+    covariance of that estimator (Joseph form over the team state)."""
+    S = H @ P @ H.T + R
+    K = np.zeros((P.shape[0], len(nu)))
+    r = list(rows_updated)
+    K[r] = np.linalg.solve(S, H @ P[:, r]).T
+    A = np.eye(P.shape[0]) - K @ H
+    Pn = A @ P @ A.T + K @ R @ K.T
+    return x + K @ nu, 0.5 * (Pn + Pn.T)
