@@ -225,6 +225,50 @@ class LuftRobot:
         if self.angle_index is not None:
             self.x[self.angle_index] = float(rel.wrap(self.x[self.angle_index]))
 
+    def _gate_groups(self, groups, m, peer_P, gate):
+        """Keep the observation groups whose own NIS against the joint prior is <= gate per row; stack
+        them.  Non-finite groups are dropped (counted as NaN).  None when nothing is left."""
+        C = self._peek_cross(m)
+        keep = []
+        for g in groups:
+            nu, Hi, Hj, R = (np.atleast_1d(np.asarray(g[0], float)), np.atleast_2d(g[1]), np.atleast_2d(g[2]),
+                             np.atleast_2d(g[3]))
+            if not _finite(nu, Hi, Hj, R):
+                self.counts[REFUSED_NAN] += 1
+                continue
+            if C is not None and math.isfinite(gate):
+                S = (Hi @ self.P @ Hi.T + Hi @ C @ Hj.T + Hj @ C.T @ Hi.T
+                     + Hj @ np.asarray(peer_P, float) @ Hj.T + R)
+                try:
+                    nis = float(nu @ np.linalg.solve(S, nu))
+                except np.linalg.LinAlgError:
+                    nis = math.inf
+                if not nis <= gate * len(nu):
+                    self.counts[REFUSED_GATE] += 1
+                    continue
+            keep.append((nu, Hi, Hj, R))
+        if not keep:
+            return None
+        m_rows = sum(len(g[0]) for g in keep)
+        R = np.zeros((m_rows, m_rows))
+        o = 0
+        for g in keep:
+            n = len(g[0])
+            R[o:o + n, o:o + n] = g[3]
+            o += n
+        return (np.concatenate([g[0] for g in keep]), np.vstack([g[1] for g in keep]),
+                np.vstack([g[2] for g in keep]), R)
+
+    def _peek_cross(self, m):
+        """The cross-covariance :meth:`cross_covariance` would resolve, without side effects (None if
+        unknown)."""
+        saved = (dict(self.factors), set(self._dropped), self.P, dict(self.counts))
+        try:
+            C, _ = self.cross_covariance(m)
+        finally:
+            self.factors, self._dropped, self.P, self.counts = saved
+        return C
+
     # -- messages ------------------------------------------------------------------------------------
 
     def pose(self):
@@ -300,9 +344,16 @@ class LuftRobot:
 
         ``rows``: None to only keep the books (no fusion), or ``(nu, H_own, H_peer, R)`` for our own
         measurement of the sender: innovation (angles wrapped), Jacobians w.r.t. our state (m x n) and
-        the sender's pose (m x 3), noise.  Returns ``(status, nis)``; on OK with rows the state is
-        updated (one-sided joint update, third-party factors by :func:`third_party_gain`).
+        the sender's pose (m x 3), noise; or a list of such groups (one per observation), each gated on
+        its own NIS against the joint prior (``gated`` counts the dropped groups) and the rest fused in
+        one update.  Returns ``(status, nis)``; on OK with rows the state is updated (one-sided joint
+        update, third-party factors by :func:`third_party_gain`).
         """
+        if isinstance(rows, list):
+            rows = self._gate_groups(rows, m, peer_P, gate)
+            if rows is None:                         # every observation gated: keep the books only
+                st, _ = self.receive(m, peer_pose, peer_P, None)
+                return (REFUSED_GATE if st == OK else st), math.nan
         s = m.sender
         if not _finite(peer_pose, peer_P) or (m.sigma is not None and not _finite(m.sigma)):
             self.counts[REFUSED_NAN] += 1

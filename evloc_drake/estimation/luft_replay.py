@@ -1,0 +1,437 @@
+"""MRCLAM replay with the decentralized fusion of :mod:`evloc_drake.estimation.fusion_luft` (beyond the
+thesis), optionally with the known landmarks.  numpy only, in-process (synchronous) delivery.
+
+Per grid step of ``Ts``:
+
+1. prediction of every robot with its odometry: mean by the exact arc of the commands, covariance (5.42)
+   of :class:`~evloc_drake.estimation.cooperative.OdometryEKF` (its ``Q`` is ``predict`` from ``P = 0``),
+   ``F = A_p`` of :func:`~evloc_drake.models.differential.pose_jacobians`; every factor is propagated;
+2. the advanced robots' global pose (ground truth + seeded noise, ``global_rate`` Hz): private update;
+3. ``landmarks=True``: every landmark observation of the step, a private update with the range/bearing
+   of :mod:`evloc_drake.models.landmark` (the own pose referred to the observation's stamp with the own
+   odometry);
+4. cooperation, with the robots' own camera observations of each other:
+
+   - ``"tcla"`` (Alg. 13's schedule): every robot that observes a neighbour this step exchanges with it
+     (REQUEST, REPLY) and its observations of this step are fused;
+   - ``"ecla"`` (Alg. 14's event): a robot whose R_A (6.7) exceeds ``ra_lim`` while it observes a
+     neighbour keeps observing for ``ecla_defer`` s, then exchanges with every neighbour it observed in
+     the last ``ecla_window`` s and fuses those observations; the responder fuses its own buffered
+     observations of the requester if its own event is active (no further message).
+
+   Each observation is fused once, by one robot: the observer (``fuser="observer"``), or, in TCLA, the
+   more uncertain robot of the pair (``fuser="uncertain"``: the observed robot uses the observation that
+   travels in the request).  Observations are referred to their stamps: the observer's pose through its
+   own odometry, the other robot's by shifting its message pose with its global velocity (§2.6.5).
+
+Every message is the 79-byte pose message of :mod:`evloc_drake.estimation.messages` plus the factor
+fields of :mod:`~evloc_drake.estimation.fusion_luft` (``EXTRA_BYTES``); messages are counted as the
+thesis does (each transmission once by its sender and once by its receiver, an exchange = 4).
+
+Parameters are the replay's priors (odometry noise, camera ``sigma_rho``/``sigma_phi``, global-pose
+noise, gate); nothing here is set from this replay's results.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Dict, Optional
+
+import numpy as np
+
+from evloc_drake.data import landmarks as lmk
+from evloc_drake.data import mrclam as mc
+from evloc_drake.estimation import cooperative as co
+from evloc_drake.estimation import events
+from evloc_drake.estimation import fusion_luft as fl
+from evloc_drake.estimation import messages as mg
+from evloc_drake.models import differential
+from evloc_drake.models import landmark as lmm
+from evloc_drake.models import relative as rel
+from evloc_drake.validation import check_fields
+
+#: message size with the factor fields
+LUFT_WIRE_SIZE = mg.WIRE_SIZE + fl.EXTRA_BYTES
+CREATE_AREA = math.pi * 0.17**2
+
+_CHOICES = dict(method=("dr", "tcla", "ecla"), fuser=("observer", "uncertain"))
+
+
+@dataclass
+class LuftReplayConfig:
+    method: str = "tcla"              # "dr" | "tcla" | "ecla"
+    landmarks: bool = False
+    advanced: tuple = (1,)
+    fuser: str = "observer"           # who fuses an observation (see the module docstring)
+    ra_lim: float = 3.0               # ECLA: R_A,lim (6.7)
+    robot_area: float = CREATE_AREA
+    ecla_window: float = 2.0          # [s]
+    ecla_defer: float = 1.0           # [s]
+    use_requests: bool = True
+    Ts: float = 0.05
+    max_range: float = 6.0
+    gate: float = 20.0
+    global_rate: float = 1.0
+    global_sigma: tuple = (0.05, 0.05, 0.02)
+    sigma_rho: float = 0.12
+    sigma_phi: float = 0.02
+    landmark_sigma_rho: Optional[float] = None   # None: the camera's sigma_rho
+    landmark_sigma_phi: Optional[float] = None
+    odometry: co.OdometryEKF = field(default_factory=lambda: co.OdometryEKF(
+        a_v=0.15, b_v=0.01, a_w=0.15, b_w=0.03, q_p=(1e-5, 1e-5, 1e-5)))
+    P0: tuple = (1e-4, 1e-4, 1e-4)
+    duration: float = math.inf
+    seed: int = 0
+
+    def __post_init__(self):
+        pos, nonneg = (0.0, math.inf, False), (0.0, math.inf, True)
+        check_fields(self, _CHOICES, dict(
+            {n: pos for n in ("ra_lim", "robot_area", "max_range", "duration", "sigma_rho", "sigma_phi")},
+            **{n: nonneg for n in ("ecla_window", "ecla_defer", "global_rate", "gate")},
+            Ts=(0.0, 1.0, False)), prefix="LuftReplayConfig.")
+
+    def label(self) -> str:
+        lm = " +landmarks" if self.landmarks else ""
+        if self.method == "ecla":
+            return f"ECLA-luft R_A,lim={self.ra_lim:g}{lm}"
+        return ("TCLA-luft" if self.method == "tcla" else "DR") + lm
+
+
+@dataclass
+class LuftReplayResult:
+    config: LuftReplayConfig
+    t: np.ndarray
+    robots: tuple
+    est: np.ndarray                  # (K, N, 3)
+    P: np.ndarray                    # (K, N, 3, 3)
+    truth: np.ndarray
+    valid: np.ndarray
+    groundtruth: Dict[int, np.ndarray]
+    log: mg.MessageLog
+    counts: Dict[str, int]           # fusion counters summed over robots, plus the replay's refusals
+
+    def evaluated(self, robots=None):
+        return [r for r in self.robots if r not in self.config.advanced] if robots is None else list(robots)
+
+    def errors_at_groundtruth(self, robot):
+        i = self.robots.index(robot)
+        g = self.groundtruth[robot]
+        m = (g[:, 0] >= self.t[0]) & (g[:, 0] <= self.t[-1])
+        ex = np.interp(g[m, 0], self.t, self.est[:, i, 0]) - g[m, 1]
+        ey = np.interp(g[m, 0], self.t, self.est[:, i, 1]) - g[m, 2]
+        return np.hypot(ex, ey)
+
+    def group_rmse(self, robots=None) -> float:
+        """Position RMSE pooled over the ground-truth samples of the evaluated robots (default: the
+        non-advanced ones)."""
+        e = np.concatenate([self.errors_at_groundtruth(r) for r in self.evaluated(robots)])
+        return float(np.sqrt(np.mean(e**2)))
+
+    def nees_position(self, robots=None) -> float:
+        vals = []
+        for r in self.evaluated(robots):
+            i = self.robots.index(r)
+            e = self.est[:, i, :2] - self.truth[:, i, :2]
+            Pxy = self.P[:, i, :2, :2]
+            q = np.einsum("ki,kij,kj->k", e, np.linalg.inv(Pxy), e)
+            vals.append(q[self.valid[:, i]])
+        return float(np.mean(np.concatenate(vals)))
+
+    def heading_rmse(self, robots=None) -> float:
+        vals = []
+        for r in self.evaluated(robots):
+            i = self.robots.index(r)
+            d = rel.wrap(self.est[:, i, 2] - self.truth[:, i, 2])
+            vals.append(d[self.valid[:, i]])
+        return float(np.sqrt(np.mean(np.concatenate(vals) ** 2)))
+
+    def messages(self) -> int:
+        return self.log.total_messages
+
+
+class _Robot:
+    def __init__(self, rid, x0, cfg):
+        self.f = fl.LuftRobot(rid, np.asarray(x0, float), np.diag(cfg.P0))
+        self.v_global = np.zeros(3)
+        self.odo_now = np.zeros(3)
+        self.buffer: Dict[int, list] = {}     # neighbour -> [(t, rho, phi, odo pose at t)]
+        self.pending: Optional[float] = None
+
+
+def _own_pose_at(x, odo_then, odo_now):
+    """Own pose at an observation's stamp and d(pose)/d(current pose) (3x3): x (-) own motion since."""
+    p, dp_dth = _back_propagate(x, odo_then, odo_now)
+    M = np.eye(3)
+    M[:2, 2] = dp_dth
+    return p, M
+
+
+def _back_propagate(x, odo_then, odo_now):
+    d = mc.relative_motion(odo_then, odo_now) if hasattr(mc, "relative_motion") else rel.relative_motion(odo_then, odo_now)
+    th = x[2] - d[2]
+    c, s = math.cos(th), math.sin(th)
+    p = np.array([x[0] - (c * d[0] - s * d[1]), x[1] - (s * d[0] + c * d[1]), th])
+    return p, -np.array([-s * d[0] - c * d[1], c * d[0] - s * d[1]])
+
+
+def _compose(x, d):
+    return mc.compose(x, d) if hasattr(mc, "compose") else rel.compose(x, d)
+
+
+def observation_rows(obs_pose, M_obs, target_xy, rho, phi, var_rho, var_phi):
+    """One range/bearing observation of a target position: ``(nu, H_obs (2x3, w.r.t. the observer's
+    current pose through M_obs), H_tgt (2x3 w.r.t. the target's pose; heading column zero), R)``."""
+    h, H1, H2 = rel.own_rb_model(obs_pose, np.array([target_xy[0], target_xy[1], 0.0]))
+    nu = np.array([rho - h[0], float(rel.wrap(phi - h[1]))])
+    return nu, H1 @ M_obs, H2, np.diag([var_rho, var_phi])
+
+
+class LuftReplay:
+    """The replay engine (see the module docstring).  ``run()`` returns a :class:`LuftReplayResult`."""
+
+    def __init__(self, data: mc.MrclamDataset, cfg: LuftReplayConfig, landmark_map=None):
+        self.cfg = cfg
+        self.robots = robots = tuple(sorted(data.robots))
+        self.col = {r: i for i, r in enumerate(robots)}
+        t0 = data.t0
+        first_odo = max(float(r.odometry[0, 0]) for r in data.robots.values()) - t0
+        t_end = min(min(float(r.odometry[-1, 0]), float(r.groundtruth[-1, 0])) for r in data.robots.values()) - t0
+        t_end = min(t_end, first_odo + cfg.duration)
+        self.t = tg = np.arange(first_odo, t_end + 1e-9, cfg.Ts)
+        K = len(tg)
+        self.vel = {r: mc.step_average_velocity(data.robots[r].odometry, tg + t0) for r in robots}
+        self.inc = {r: mc.odometry_increments(data.robots[r].odometry, tg + t0) for r in robots}
+        self.truth = np.zeros((K, len(robots), 3))
+        self.valid = np.zeros((K, len(robots)), dtype=bool)
+        self.groundtruth = {}
+        for r in robots:
+            g = data.robots[r].groundtruth
+            self.truth[:, self.col[r]], self.valid[:, self.col[r]] = mc.groundtruth_on_grid(g, tg + t0)
+            self.groundtruth[r] = np.column_stack([g[:, 0] - t0, g[:, 1], g[:, 2]])
+        self.refused = {"beyond_D_r": 0, "self": 0, "gated_landmark": 0, "no_global": 0,
+                        "unknown_landmark": 0, "bad_measurement": 0}
+        if cfg.landmarks:
+            self.lmap = landmark_map if landmark_map is not None else lmk.load_landmarks(data.path)
+        else:
+            self.lmap = None
+        # observations binned per step: step k gets t in (t_{k-1}, t_k]
+        self.rob_obs: Dict[int, list] = {}
+        self.lm_obs: Dict[int, list] = {}
+        stamps = {r: [] for r in robots}
+        for r in robots:
+            meas = data.robots[r].measurements
+            if self.lmap is not None:
+                lm_rows, counts = lmk.landmark_observations(meas, self.lmap, robots)
+                for key, n in counts.items():
+                    self.refused[key] += n
+            else:
+                lm_rows = np.zeros((0, 4))
+            for (t, s, rho, phi), is_lm in [(row, False) for row in meas if int(row[1]) in self.col] + \
+                    [(row, True) for row in lm_rows]:
+                s = int(s)
+                if not is_lm and s == r:
+                    self.refused["self"] += 1
+                    continue
+                if not (0.0 < rho <= cfg.max_range):
+                    self.refused["beyond_D_r"] += 1
+                    continue
+                k = int(math.ceil((t - t0 - cfg.Ts * 1e-9 - tg[0]) / cfg.Ts)) if K else -1
+                if 1 <= k < K:
+                    (self.lm_obs if is_lm else self.rob_obs).setdefault(k, []).append(
+                        (r, s, float(rho), float(phi), float(t - t0)))
+                    stamps[r].append(float(t - t0))
+        # odometry-only poses at the grid times and at the observation stamps
+        self.odo_grid, self.odo_at = {}, {}
+        for r in robots:
+            td = np.unique(np.array(stamps[r], dtype=float))
+            tq = np.union1d(tg, td)
+            X = mc.integrate_odometry(data.robots[r].odometry, tq + t0)
+            self.odo_grid[r] = X[np.searchsorted(tq, tg)]
+            for tt, xx in zip(td, X[np.searchsorted(tq, td)]):
+                self.odo_at[(r, float(tt))] = xx
+        # initial poses: ground truth at the grid start
+        self.x0 = {r: self.truth[0, self.col[r]].copy() for r in robots}
+        # global poses, one seeded generator in step order
+        rng = np.random.default_rng(cfg.seed)
+        self.gstride = max(1, int(round(1.0 / (cfg.global_rate * cfg.Ts)))) if cfg.global_rate > 0 else 0
+        gsig = np.asarray(cfg.global_sigma, float)
+        self.Rg = np.diag(gsig**2)
+        self.global_z = {}
+        for k in range(self.gstride, K if self.gstride else 0, self.gstride or 1):
+            for r in cfg.advanced:
+                if r in self.col:
+                    self.global_z[(k, r)] = (self.truth[k, self.col[r]] + gsig * rng.standard_normal(3)
+                                             if self.valid[k, self.col[r]] else None)
+        self.vr, self.vp = cfg.sigma_rho**2, cfg.sigma_phi**2
+        lr = cfg.sigma_rho if cfg.landmark_sigma_rho is None else cfg.landmark_sigma_rho
+        lp = cfg.sigma_phi if cfg.landmark_sigma_phi is None else cfg.landmark_sigma_phi
+        self.lvr, self.lvp = lr**2, lp**2
+        self.may_fuse = {r: r not in cfg.advanced for r in robots}
+
+    # -- phases --------------------------------------------------------------------------------------
+
+    def _predict(self, R, k):
+        cfg = self.cfg
+        for r in self.robots:
+            a = R[r]
+            v, w = (float(u) for u in self.vel[r][k])
+            x = a.f.x
+            F, _ = differential.pose_jacobians(x, (v, w), cfg.Ts)
+            _, Q = cfg.odometry.predict(x, np.zeros((3, 3)), v, w, cfg.Ts)
+            a.f.predict(F, Q, _compose(x, self.inc[r][k]))
+            a.odo_now = self.odo_grid[r][k]
+            a.v_global = np.array([v * math.cos(a.f.x[2]), v * math.sin(a.f.x[2]), w])
+
+    def _global(self, R, k):
+        if not (self.gstride and k > 0 and k % self.gstride == 0):
+            return
+        for r in self.cfg.advanced:
+            if r not in self.col:
+                continue
+            z = self.global_z[(k, r)]
+            if z is None:
+                self.refused["no_global"] += 1
+                continue
+            f = R[r].f
+            nu = z - f.x
+            nu[2] = float(rel.wrap(nu[2]))
+            f.absolute_update(nu, np.eye(3), self.Rg)
+
+    def _landmarks(self, R, k):
+        for (r, s, rho, phi, tm) in self.lm_obs.get(k, []):
+            a = R[r]
+            p, M = _own_pose_at(a.f.x, self.odo_at[(r, tm)], a.odo_now)
+            try:
+                nu, H, Rm = lmm.landmark_rows(p, self.lmap.position(s), rho, phi, self.lvr, self.lvp,
+                                              self.lmap.covariance(s))
+            except ValueError:
+                self.refused["bad_measurement"] += 1
+                continue
+            st, _ = a.f.absolute_update(nu, H @ M, Rm, gate=self.cfg.gate)
+            if st == fl.REFUSED_GATE:
+                self.refused["gated_landmark"] += 1
+
+    def _send(self, log, t, a: _Robot, b: _Robot, kind):
+        """a -> b: the pose message plus factor fields; returns what b receives."""
+        m = a.f.outgoing(b.f.id)
+        log.tx(t, a.f.id, b.f.id, kind, LUFT_WIRE_SIZE)
+        log.rx(t, b.f.id, a.f.id, kind, LUFT_WIRE_SIZE)
+        return m, a.f.pose().copy(), a.f.pose_cov().copy(), a.v_global.copy()
+
+    def _rows_own(self, a: _Robot, obs, peer_pose, peer_v, t):
+        """a's observations of the peer as row groups (the peer's pose shifted to each stamp)."""
+        groups = []
+        for (tm, rho, phi, odo_then) in obs:
+            p, M = _own_pose_at(a.f.x, odo_then, a.odo_now)
+            q = peer_pose[:2] + peer_v[:2] * (tm - t)
+            if np.hypot(*(q - p[:2])) < 1e-3:
+                continue
+            groups.append(observation_rows(p, M, q, rho, phi, self.vr, self.vp))
+        return groups
+
+    def _rows_of_observer(self, b: _Robot, obs, obs_pose, obs_v, t):
+        """Rows for b fusing the observer's observations of b (the observer's pose shifted to each
+        stamp, b's own pose referred to it through b's odometry)."""
+        groups = []
+        for (tm, rho, phi, _) in obs:
+            po = obs_pose + obs_v * (tm - t)
+            q, M = _own_pose_at(b.f.x, self.odo_at_time(b, tm), b.odo_now)
+            if np.hypot(*(q[:2] - po[:2])) < 1e-3:
+                continue
+            h, H1, H2 = rel.own_rb_model(po, q)
+            nu = np.array([rho - h[0], float(rel.wrap(phi - h[1]))])
+            groups.append((nu, H2 @ M, H1, np.diag([self.vr, self.vp])))
+        return groups
+
+    def odo_at_time(self, b: _Robot, tm):
+        key = (b.f.id, tm)
+        if key in self.odo_at:
+            return self.odo_at[key]
+        og = self.odo_grid[b.f.id]
+        return np.array([np.interp(tm, self.t, og[:, c]) for c in range(3)])
+
+    def _exchange(self, log, t, a: _Robot, b: _Robot, obs_ab, obs_ba, counts):
+        """a requests b.  ``obs_ab``: a's observations of b to fuse; ``obs_ba``: b's own observations of a
+        that b fuses with a's request (ECLA responder).  TCLA with ``fuser="uncertain"``: b fuses a's
+        observations itself when it is the more uncertain one."""
+        cfg = self.cfg
+        m, pose_a, P_a, v_a = self._send(log, t, a, b, mg.REQUEST)
+        b_takes = (cfg.fuser == "uncertain" and obs_ab and self.may_fuse[b.f.id]
+                   and np.trace(b.f.pose_cov()[:2, :2]) > np.trace(P_a[:2, :2]))
+        groups_b = []
+        if b_takes:
+            groups_b += self._rows_of_observer(b, obs_ab, pose_a, v_a, t)
+        if obs_ba and self.may_fuse[b.f.id]:
+            groups_b += self._rows_own(b, obs_ba, pose_a, v_a, t)
+        st, _ = b.f.receive(m, pose_a, P_a, groups_b or None, gate=cfg.gate)
+        counts[st] = counts.get(st, 0) + 1
+        m, pose_b, P_b, v_b = self._send(log, t, b, a, mg.REPLY)
+        groups_a = [] if (b_takes or not self.may_fuse[a.f.id]) else self._rows_own(a, obs_ab, pose_b, v_b, t)
+        st, _ = a.f.receive(m, pose_b, P_b, groups_a or None, gate=cfg.gate)
+        counts[st] = counts.get(st, 0) + 1
+
+    def _ra(self, a: _Robot):
+        return events.area_ratio(a.f.pose_cov()[:2, :2], self.cfg.robot_area)
+
+    def run(self) -> LuftReplayResult:
+        cfg = self.cfg
+        R = {r: _Robot(r, self.x0[r], cfg) for r in self.robots}
+        log = mg.MessageLog(self.robots, keep_entries=False)
+        K, N = len(self.t), len(self.robots)
+        est = np.zeros((K, N, 3))
+        Ps = np.zeros((K, N, 3, 3))
+        counts: Dict[str, int] = {}
+        keep_s = max(cfg.ecla_window, cfg.ecla_defer) + cfg.Ts
+        for k in range(K):
+            t = float(self.t[k])
+            if k > 0:
+                self._predict(R, k)
+            self._global(R, k)
+            if self.lmap is not None:
+                self._landmarks(R, k)
+            seen: Dict[int, Dict[int, list]] = {}
+            for (r, s, rho, phi, tm) in self.rob_obs.get(k, []):
+                seen.setdefault(r, {}).setdefault(s, []).append((tm, rho, phi, self.odo_at[(r, tm)]))
+            if cfg.method == "tcla":
+                for r in sorted(seen):
+                    for s in sorted(seen[r]):
+                        self._exchange(log, t, R[r], R[s], seen[r][s], [], counts)
+            elif cfg.method == "ecla":
+                for r in self.robots:
+                    a = R[r]
+                    for s, obs in seen.get(r, {}).items():
+                        a.buffer.setdefault(s, []).extend(obs)
+                    for s in list(a.buffer):
+                        a.buffer[s] = [o for o in a.buffer[s] if t - o[0] <= keep_s]
+                        if not a.buffer[s]:
+                            del a.buffer[s]
+                for r in self.robots:
+                    a = R[r]
+                    if not self.may_fuse[r]:
+                        continue
+                    if a.pending is None and r in seen and self._ra(a) > cfg.ra_lim:
+                        a.pending = t + cfg.ecla_defer
+                    if a.pending is None or t < a.pending - 1e-9:
+                        continue
+                    a.pending = None
+                    for s in sorted(a.buffer):
+                        b = R[s]
+                        obs = [o for o in a.buffer.pop(s) if t - o[0] <= cfg.ecla_window + cfg.Ts]
+                        obs_ba = []
+                        if cfg.use_requests and self.may_fuse[s] and self._ra(b) > cfg.ra_lim:
+                            obs_ba = [o for o in b.buffer.pop(r, []) if t - o[0] <= cfg.ecla_window + cfg.Ts]
+                        self._exchange(log, t, a, b, obs, obs_ba, counts)
+            for r in self.robots:
+                est[k, self.col[r]] = R[r].f.x
+                Ps[k, self.col[r]] = R[r].f.P
+        total = dict(self.refused)
+        for r in self.robots:
+            for c, n in R[r].f.counts.items():
+                total[c] = total.get(c, 0) + n
+        total.update({f"status_{k}": v for k, v in counts.items()})
+        return LuftReplayResult(cfg, self.t, self.robots, est, Ps, self.truth, self.valid, self.groundtruth,
+                                log, total)
+
+
+def replay(data: mc.MrclamDataset, cfg: LuftReplayConfig) -> LuftReplayResult:
+    return LuftReplay(data, cfg).run()
