@@ -142,6 +142,55 @@ def test_two_robots_equal_the_centralized_filter(seed):
     assert np.abs(team.believed() - Pr).max() < 1e-9
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_two_sided_updates_equal_the_centralized_kalman_filter(seed):
+    """With the third message (the peer applies its half of the joint update), a pairwise update of two
+    robots is exactly the centralized Kalman update of the stacked state; a private update corrects the
+    robot alone (no message), i.e. the centralized filter with a zero gain for the other robot.  For
+    any sequence the two agree to 1e-9."""
+    rng = np.random.default_rng(100 + seed)
+    r0 = fl.LuftRobot(0, 0.1 * rng.standard_normal(3), _spd(rng, 3), angle_index=None)
+    r1 = fl.LuftRobot(1, 0.1 * rng.standard_normal(3), _spd(rng, 3), angle_index=None)
+    X = np.concatenate([r0.x, r1.x])
+    P = np.zeros((6, 6))
+    P[:3, :3], P[3:, 3:] = r0.P, r1.P
+    for _ in range(40):
+        op = rng.integers(3)
+        if op == 0:
+            F0, F1 = (np.eye(3) + 0.1 * rng.standard_normal((3, 3)) for _ in range(2))
+            Q0, Q1 = _spd(rng, 3, 0.1), _spd(rng, 3, 0.1)
+            r0.predict(F0, Q0)
+            r1.predict(F1, Q1)
+            F = np.block([[F0, np.zeros((3, 3))], [np.zeros((3, 3)), F1]])
+            X, P = F @ X, F @ P @ F.T + np.block([[Q0, np.zeros((3, 3))], [np.zeros((3, 3)), Q1]])
+            continue
+        i = int(rng.integers(2))
+        a, b = (r0, r1) if i == 0 else (r1, r0)
+        nu = rng.standard_normal(2)
+        R = _spd(rng, 2, 0.1)
+        H = np.zeros((2, 6))
+        if op == 1:
+            H[:, 3 * i:3 * i + 3] = rng.standard_normal((2, 3))
+            assert a.absolute_update(nu, H[:, 3 * i:3 * i + 3], R)[0] == fl.OK
+        else:
+            Ha, Hb = rng.standard_normal((2, 3)), rng.standard_normal((2, 3))
+            H[:, 3 * i:3 * i + 3], H[:, 3 * (1 - i):3 * (1 - i) + 3] = Ha, Hb
+            pose, Pb = b.pose().copy(), b.P.copy()
+            m = b.outgoing(a.id)
+            assert a.receive(m, pose, Pb, (nu, Ha, Hb, R), peer_update=True)[0] == fl.OK
+            assert b.apply_peer_result(a.id, *a.peer_result) == fl.OK
+        if op == 1:
+            X, P = fl.consider_update(X, P, nu, H, R, range(3 * i, 3 * i + 3))
+        else:
+            X, P, _ = fl.centralized_update(X, P, nu, H, R)
+    B = np.zeros((6, 6))
+    B[:3, :3], B[3:, 3:] = r0.P, r1.P
+    B[:3, 3:] = r0.factors[1].sigma @ r1.factors[0].sigma.T
+    B[3:, :3] = B[:3, 3:].T
+    assert np.abs(B - P).max() < 1e-9
+    assert np.abs(np.concatenate([r0.x, r1.x]) - X).max() < 1e-9
+
+
 def test_joint_update_equals_centralized_kf_three_robots():
     """The pair's joint update (both gains) is the centralized KF's update of the pair's blocks."""
     rng = np.random.default_rng(3)

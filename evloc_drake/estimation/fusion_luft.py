@@ -63,7 +63,7 @@ STALE_FACTOR = "stale_factor"
 
 #: counters kept by every robot
 COUNTERS = ("fused", "absorbed", REFUSED_NAN, REFUSED_SINGULAR, REFUSED_GATE, REFUSED_MISMATCH,
-            REFUSED_MISSING, PEER_RESTARTED, STALE_FACTOR, "restarts", "inflations")
+            REFUSED_MISSING, PEER_RESTARTED, STALE_FACTOR, "restarts", "inflations", "cross_clipped")
 
 NO_FACTOR = 0xFFFF
 #: fields a Luft message adds to the 79-byte format: (name, struct code)
@@ -139,6 +139,24 @@ def joint_update(Pii, Pjj, Pij, nu, Hi, Hj, R):
                 Pjj=0.5 * (Pjj_n + Pjj_n.T), Pij=Pij - Ki @ HPj)
 
 
+def admissible_cross(Pii, Pjj, C, margin=1e-3):
+    """Guard against an indefinite pair prior.  Luft et al.'s third-party approximation does not keep
+    the team's joint covariance positive semidefinite (tests: random linear sequences reach a negative
+    eigenvalue), and an indefinite [[Pii, C], [C^T, Pjj]] can turn the posterior P_ii indefinite.  If the
+    correlation ``||Lii^-1 C Ljj^-T||_2`` (L: Cholesky factors) is >= 1 - margin, C is scaled down to
+    that bound.  Returns ``(C, clipped)``."""
+    try:
+        Li = np.linalg.cholesky(Pii)
+        Lj = np.linalg.cholesky(Pjj)
+    except np.linalg.LinAlgError:
+        return C, False
+    Cn = np.linalg.solve(Lj, np.linalg.solve(Li, C).T).T
+    s = float(np.linalg.norm(Cn, 2))
+    if s < 1.0 - margin:
+        return C, False
+    return C * ((1.0 - margin) / s), True
+
+
 def third_party_gain(P_prior, P_post):
     """Luft et al.'s factor update for robots outside the pair: ``P_post P_prior^-1`` (pseudo-inverse for
     a singular prior, e.g. an exactly known advanced robot, whose cross terms are zero anyway)."""
@@ -166,6 +184,7 @@ class LuftRobot:
     factors: Dict[int, Factor] = field(default_factory=dict)
     counts: Dict[str, int] = field(default_factory=lambda: {c: 0 for c in COUNTERS})
     _dropped: set = field(default_factory=set)
+    peer_result: Optional[tuple] = None   # (pose, P_pose) for the peer after a two-sided update
 
     def __post_init__(self):
         self.x = np.array(self.x, dtype=float)
@@ -212,6 +231,32 @@ class LuftRobot:
             f.sigma = A @ f.sigma
         return OK, nis
 
+    def add_states(self, x_add, P_add) -> list:
+        """Append states independent of everything (e.g. a new sensor bias): zero cross-covariance with
+        our state and, through zero factor rows, with every other robot.  Returns their indices."""
+        x_add = np.atleast_1d(np.asarray(x_add, float))
+        n, m = len(self.x), len(x_add)
+        self.x = np.concatenate([self.x, x_add])
+        P = np.zeros((n + m, n + m))
+        P[:n, :n] = self.P
+        P[n:, n:] = P_add
+        self.P = P
+        for f in self.factors.values():
+            f.sigma = np.vstack([f.sigma, np.zeros((m, f.sigma.shape[1]))])
+        return list(range(n, n + m))
+
+    def remove_states(self, idx):
+        """Marginalize states out (exact for a Gaussian: drop their rows and columns everywhere).  The
+        pose entries cannot be removed."""
+        idx = sorted(set(int(i) for i in idx))
+        if set(idx) & set(self.pose_index):
+            raise ValueError("the pose cannot be marginalized out")
+        keep = [i for i in range(len(self.x)) if i not in idx]
+        self.x = self.x[keep]
+        self.P = self.P[np.ix_(keep, keep)]
+        for f in self.factors.values():
+            f.sigma = f.sigma[keep]
+
     def restart(self, x, P):
         """A reboot: fresh state and prior (independent of every other robot), all factors gone, new epoch."""
         self.x = np.array(x, dtype=float)
@@ -224,6 +269,50 @@ class LuftRobot:
     def _wrap(self):
         if self.angle_index is not None:
             self.x[self.angle_index] = float(rel.wrap(self.x[self.angle_index]))
+
+    def apply_peer_result(self, observer: int, pose_new, P_pose_new):
+        """Apply the pair's joint update computed by ``observer`` (its third message): our pose and pose
+        covariance become ``pose_new``, ``P_pose_new``; the rest of our state follows through its
+        correlation with the pose (``x_r += P_rp P_pp^-1 dx_p``, ``P_rr -= P_rp P_pp^-1 (P_pp - P_pp+) P_pp^-1 P_pr``);
+        third-party factors by :func:`third_party_gain`.  Our factor for the observer stays as sent
+        (the observer holds the joint posterior's cross term).  Returns the status."""
+        pose_new = np.asarray(pose_new, float)
+        P_pose_new = np.asarray(P_pose_new, float)
+        if not _finite(pose_new, P_pose_new):
+            self.counts[REFUSED_NAN] += 1
+            return REFUSED_NAN
+        i = list(self.pose_index)
+        rest = [k for k in range(len(self.x)) if k not in i]
+        dx = pose_new - self.x[i]
+        if self.angle_index is not None:
+            a = i.index(self.angle_index)
+            dx[a] = float(rel.wrap(dx[a]))
+        Ppp = self.P[np.ix_(i, i)]
+        P_new = self.P.copy()
+        x_new = self.x.copy()
+        x_new[i] = self.x[i] + dx
+        if rest:
+            try:
+                A = np.linalg.solve(Ppp, self.P[np.ix_(i, rest)]).T       # P_rp P_pp^-1
+            except np.linalg.LinAlgError:
+                self.counts[REFUSED_SINGULAR] += 1
+                return REFUSED_SINGULAR
+            D = Ppp - P_pose_new
+            x_new[rest] = self.x[rest] + A @ dx
+            P_new[np.ix_(rest, rest)] = self.P[np.ix_(rest, rest)] - A @ D @ A.T
+            P_new[np.ix_(rest, i)] = self.P[np.ix_(rest, i)] - A @ D
+            P_new[np.ix_(i, rest)] = P_new[np.ix_(rest, i)].T
+        P_new[np.ix_(i, i)] = P_pose_new
+        others = [f for l, f in self.factors.items() if l != observer]
+        if others:
+            G = third_party_gain(self.P, P_new)
+            for f in others:
+                f.sigma = G @ f.sigma
+        self.x = x_new
+        self._wrap()
+        self.P = 0.5 * (P_new + P_new.T)
+        self.counts["fused"] += 1
+        return OK
 
     def _gate_groups(self, groups, m, peer_P, gate):
         """Keep the observation groups whose own NIS against the joint prior is <= gate per row; stack
@@ -339,7 +428,7 @@ class LuftRobot:
         self._dropped.add(s)
         return None, reason
 
-    def receive(self, m: FactorMessage, peer_pose, peer_P, rows=None, gate=math.inf):
+    def receive(self, m: FactorMessage, peer_pose, peer_P, rows=None, gate=math.inf, peer_update=False):
         """Handle a message from ``m.sender`` (its pose and P, and the factor fields ``m``).
 
         ``rows``: None to only keep the books (no fusion), or ``(nu, H_own, H_peer, R)`` for our own
@@ -348,7 +437,12 @@ class LuftRobot:
         its own NIS against the joint prior (``gated`` counts the dropped groups) and the rest fused in
         one update.  Returns ``(status, nis)``; on OK with rows the state is updated (one-sided joint
         update, third-party factors by :func:`third_party_gain`).
+
+        ``peer_update=True``: the two-sided joint update.  The sender's posterior pose and covariance
+        (``x_j + K_j nu``, P_jj+) are left in :attr:`peer_result` for a third message to the sender,
+        which applies them with :meth:`apply_peer_result`; our new factor is the joint posterior's P_ij+.
         """
+        self.peer_result = None
         if isinstance(rows, list):
             rows = self._gate_groups(rows, m, peer_P, gate)
             if rows is None:                         # every observation gated: keep the books only
@@ -364,6 +458,9 @@ class LuftRobot:
         if C is None:
             self.counts[status] += 1
             return status, math.nan
+        if rows is not None:
+            C, clipped = admissible_cross(self.P, np.asarray(peer_P, float), C)
+            self.counts["cross_clipped"] += int(clipped)
         new_factor = C
         nis = math.nan
         fused = False
@@ -394,8 +491,14 @@ class LuftRobot:
                         self.x = self.x + J["Ki"] @ nu
                         self._wrap()
                         self.P = J["Pii"]
-                        new_factor = J["Pij"]
                         fused = True
+                        # the same cross term whether or not the peer applies its half (optimal gains)
+                        new_factor = J["Pij"]
+                        if peer_update:
+                            xj = np.asarray(peer_pose, float) + J["Kj"] @ nu
+                            if self.angle_index is not None:
+                                xj[2] = float(rel.wrap(xj[2]))
+                            self.peer_result = (xj, J["Pjj"])
         old = self.factors.get(s)
         ver = 0 if old is None else old.version
         self.factors[s] = Factor(new_factor, ver, (m.version + 1) & 0x7FFF if m.sigma is not None else 0,

@@ -54,7 +54,8 @@ from evloc_drake.validation import check_fields
 LUFT_WIRE_SIZE = mg.WIRE_SIZE + fl.EXTRA_BYTES
 CREATE_AREA = math.pi * 0.17**2
 
-_CHOICES = dict(method=("dr", "tcla", "ecla"), fuser=("observer", "uncertain"))
+_CHOICES = dict(method=("dr", "tcla", "ecla"), fuser=("observer", "uncertain", "joint"),
+                bias_model=("state", "inflate"))
 
 
 @dataclass
@@ -62,12 +63,14 @@ class LuftReplayConfig:
     method: str = "tcla"              # "dr" | "tcla" | "ecla"
     landmarks: bool = False
     advanced: tuple = (1,)
-    fuser: str = "observer"           # who fuses an observation (see the module docstring)
+    fuser: str = "joint"              # who fuses an observation (see the module docstring)
     ra_lim: float = 3.0               # ECLA: R_A,lim (6.7)
     robot_area: float = CREATE_AREA
     ecla_window: float = 2.0          # [s]
     ecla_defer: float = 1.0           # [s]
     use_requests: bool = True
+    altruistic_interval: float = 5.0  # ECLA: [s] push our latest observation to the robot we see at most this often (0: off)
+    align_acc: float = 0.1            # [m/s^2] acceleration std of the velocity shift of a message pose to an observation stamp
     Ts: float = 0.05
     max_range: float = 6.0
     gate: float = 20.0
@@ -81,6 +84,10 @@ class LuftReplayConfig:
         a_v=0.15, b_v=0.01, a_w=0.15, b_w=0.03, q_p=(1e-5, 1e-5, 1e-5)))
     P0: tuple = (1e-4, 1e-4, 1e-4)
     duration: float = math.inf
+    min_interval: float = 0.0        # [s] at most one observation per (observer, target) this often
+    bias_fraction: float = 0.0       # share of the camera error variance that is a slowly varying bias
+    bias_tau: float = 20.0           # [s] its correlation time (first-order Gauss-Markov)
+    bias_model: str = "inflate"      # "state": a bias state per channel | "inflate": see observation_scale
     seed: int = 0
 
     def __post_init__(self):
@@ -156,6 +163,7 @@ class _Robot:
         self.odo_now = np.zeros(3)
         self.buffer: Dict[int, list] = {}     # neighbour -> [(t, rho, phi, odo pose at t)]
         self.pending: Optional[float] = None
+        self.channels: Dict[int, list] = {}   # target -> [first state index of its (range, bearing) bias, last use]
 
 
 def _own_pose_at(x, odo_then, odo_now):
@@ -218,6 +226,7 @@ class LuftReplay:
         self.rob_obs: Dict[int, list] = {}
         self.lm_obs: Dict[int, list] = {}
         stamps = {r: [] for r in robots}
+        last: Dict[tuple, float] = {}
         for r in robots:
             meas = data.robots[r].measurements
             if self.lmap is not None:
@@ -226,8 +235,9 @@ class LuftReplay:
                     self.refused[key] += n
             else:
                 lm_rows = np.zeros((0, 4))
-            for (t, s, rho, phi), is_lm in [(row, False) for row in meas if int(row[1]) in self.col] + \
-                    [(row, True) for row in lm_rows]:
+            rows_all = sorted([(tuple(row), False) for row in meas if int(row[1]) in self.col] +
+                              [(tuple(row), True) for row in lm_rows])
+            for (t, s, rho, phi), is_lm in rows_all:
                 s = int(s)
                 if not is_lm and s == r:
                     self.refused["self"] += 1
@@ -236,6 +246,10 @@ class LuftReplay:
                     self.refused["beyond_D_r"] += 1
                     continue
                 k = int(math.ceil((t - t0 - cfg.Ts * 1e-9 - tg[0]) / cfg.Ts)) if K else -1
+                if cfg.min_interval > 0:
+                    if t - t0 - last.get((r, s), -math.inf) < cfg.min_interval:
+                        continue
+                    last[(r, s)] = t - t0
                 if 1 <= k < K:
                     (self.lm_obs if is_lm else self.rob_obs).setdefault(k, []).append(
                         (r, s, float(rho), float(phi), float(t - t0)))
@@ -267,6 +281,8 @@ class LuftReplay:
         lp = cfg.sigma_phi if cfg.landmark_sigma_phi is None else cfg.landmark_sigma_phi
         self.lvr, self.lvp = lr**2, lp**2
         self.may_fuse = {r: r not in cfg.advanced for r in robots}
+        self.bias_a = math.exp(-cfg.Ts / cfg.bias_tau)
+        self.channel_count: Dict[tuple, tuple] = {}   # (observer, target) -> (weighted count, last stamp)
 
     # -- phases --------------------------------------------------------------------------------------
 
@@ -276,11 +292,81 @@ class LuftReplay:
             a = R[r]
             v, w = (float(u) for u in self.vel[r][k])
             x = a.f.x
-            F, _ = differential.pose_jacobians(x, (v, w), cfg.Ts)
-            _, Q = cfg.odometry.predict(x, np.zeros((3, 3)), v, w, cfg.Ts)
-            a.f.predict(F, Q, _compose(x, self.inc[r][k]))
+            Fp, _ = differential.pose_jacobians(x, (v, w), cfg.Ts)
+            _, Qp = cfg.odometry.predict(x[:3], np.zeros((3, 3)), v, w, cfg.Ts)
+            n = len(x)
+            if n == 3:
+                F, Q, x_new = Fp, Qp, _compose(x, self.inc[r][k])
+            else:
+                F, Q = np.eye(n), np.zeros((n, n))
+                F[:3, :3], Q[:3, :3] = Fp, Qp
+                x_new = x.copy()
+                x_new[:3] = _compose(x[:3], self.inc[r][k])
+                for s, (i0, _) in a.channels.items():
+                    var = self._bias_var(s)
+                    F[i0:i0 + 2, i0:i0 + 2] *= self.bias_a
+                    Q[i0:i0 + 2, i0:i0 + 2] = np.diag(var) * (1.0 - self.bias_a**2)
+                    x_new[i0:i0 + 2] *= self.bias_a
+            a.f.predict(F, Q, x_new)
+            self._drop_channels(a, float(self.t[k]))
             a.odo_now = self.odo_grid[r][k]
             a.v_global = np.array([v * math.cos(a.f.x[2]), v * math.sin(a.f.x[2]), w])
+
+    # -- correlated camera errors: one (range, bearing) bias state per (observer, target) channel ----
+
+    def _bias_var(self, s):
+        c = self.cfg.bias_fraction
+        return c * np.array([self.lvr, self.lvp] if self.lmap is not None and s in self.lmap else [self.vr, self.vp])
+
+    def _white(self, s):
+        """The white part of the camera noise of channel s (variances)."""
+        f = 1.0 - self.cfg.bias_fraction
+        return f * np.array([self.lvr, self.lvp] if self.lmap is not None and s in self.lmap else [self.vr, self.vp])
+
+    def _channel(self, a: _Robot, s, t):
+        """State index of the bias of a's observations of s (created at zero with its prior)."""
+        ch = a.channels.get(s)
+        if ch is None:
+            i0 = a.f.add_states(np.zeros(2), np.diag(self._bias_var(s)))[0]
+            ch = a.channels[s] = [i0, t]
+        ch[1] = t
+        return ch[0]
+
+    def _drop_channels(self, a: _Robot, t):
+        """Marginalize biases not used for 3 correlation times (they are then ~independent of the rest)."""
+        old = [s for s, (_, last) in a.channels.items() if t - last > 3.0 * self.cfg.bias_tau]
+        for s in old:
+            i0 = a.channels.pop(s)[0]
+            a.f.remove_states([i0, i0 + 1])
+            for ch in a.channels.values():
+                if ch[0] > i0:
+                    ch[0] -= 2
+
+    def observation_scale(self, r, s, t):
+        """``bias_model="inflate"``: the variance factor of the observer r's next observation of s,
+        ``1 + c n`` with ``n = sum_j exp(-(t - t_j)/T)`` over its earlier observations of s.  With errors
+        ``bias (share c, correlation time T) + white``, the information fused per correlation time then
+        stays near one observation of the bias, however often the camera reports."""
+        c, T = self.cfg.bias_fraction, self.cfg.bias_tau
+        last = self.channel_count.get((r, s))
+        n = 0.0 if last is None else last[0] * math.exp(-(t - last[1]) / T)
+        self.channel_count[(r, s)] = (n + 1.0, t)
+        return 1.0 + c * n
+
+    def _embed(self, a: _Robot, s, H3, t, var_rho, var_phi):
+        """Rows over a's whole state: the pose columns and, with the bias model, the channel's bias."""
+        if self.cfg.bias_fraction <= 0:
+            return H3, np.diag([var_rho, var_phi])
+        if self.cfg.bias_model == "inflate":
+            n = len(a.f.x)
+            H = np.zeros((2, n))
+            H[:, :3] = H3
+            return H, np.diag([var_rho, var_phi]) * self.observation_scale(a.f.id, s, t)
+        i0 = self._channel(a, s, t)
+        H = np.zeros((2, len(a.f.x)))
+        H[:, :3] = H3
+        H[:, i0:i0 + 2] = np.eye(2)
+        return H, np.diag([var_rho, var_phi]) * (1.0 - self.cfg.bias_fraction)
 
     def _global(self, R, k):
         if not (self.gstride and k > 0 and k % self.gstride == 0):
@@ -293,9 +379,11 @@ class LuftReplay:
                 self.refused["no_global"] += 1
                 continue
             f = R[r].f
-            nu = z - f.x
+            nu = z - f.x[:3]
             nu[2] = float(rel.wrap(nu[2]))
-            f.absolute_update(nu, np.eye(3), self.Rg)
+            H = np.zeros((3, len(f.x)))
+            H[:, :3] = np.eye(3)
+            f.absolute_update(nu, H, self.Rg)
 
     def _landmarks(self, R, k):
         for (r, s, rho, phi, tm) in self.lm_obs.get(k, []):
@@ -307,7 +395,10 @@ class LuftReplay:
             except ValueError:
                 self.refused["bad_measurement"] += 1
                 continue
-            st, _ = a.f.absolute_update(nu, H @ M, Rm, gate=self.cfg.gate)
+            Hn, Rw = self._embed(a, s, H @ M, tm, self.lvr, self.lvp)
+            Rm = Rm - np.diag([self.lvr, self.lvp]) + Rw
+            nu = nu - Hn[:, 3:] @ a.f.x[3:] if len(a.f.x) > 3 else nu
+            st, _ = a.f.absolute_update(nu, Hn, Rm, gate=self.cfg.gate)
             if st == fl.REFUSED_GATE:
                 self.refused["gated_landmark"] += 1
 
@@ -318,18 +409,22 @@ class LuftReplay:
         log.rx(t, b.f.id, a.f.id, kind, LUFT_WIRE_SIZE)
         return m, a.f.pose().copy(), a.f.pose_cov().copy(), a.v_global.copy()
 
-    def _rows_own(self, a: _Robot, obs, peer_pose, peer_v, t):
-        """a's observations of the peer as row groups (the peer's pose shifted to each stamp)."""
+    def _rows_own(self, a: _Robot, s, obs, peer_pose, peer_v, t):
+        """a's observations of the peer s as row groups (the peer's pose shifted to each stamp)."""
         groups = []
         for (tm, rho, phi, odo_then) in obs:
             p, M = _own_pose_at(a.f.x, odo_then, a.odo_now)
             q = peer_pose[:2] + peer_v[:2] * (tm - t)
             if np.hypot(*(q - p[:2])) < 1e-3:
                 continue
-            groups.append(observation_rows(p, M, q, rho, phi, self.vr, self.vp))
+            nu, H3, Hj, _ = observation_rows(p, M, q, rho, phi, self.vr, self.vp)
+            H, Rw = self._embed(a, s, H3, tm, self.vr, self.vp)
+            if H.shape[1] > 3:
+                nu = nu - H[:, 3:] @ a.f.x[3:]
+            groups.append((nu, H, Hj, Rw + self._align_cov(Hj, tm - t)))
         return groups
 
-    def _rows_of_observer(self, b: _Robot, obs, obs_pose, obs_v, t):
+    def _rows_of_observer(self, b: _Robot, obs, obs_pose, obs_v, t, obs_id):
         """Rows for b fusing the observer's observations of b (the observer's pose shifted to each
         stamp, b's own pose referred to it through b's odometry)."""
         groups = []
@@ -340,8 +435,28 @@ class LuftReplay:
                 continue
             h, H1, H2 = rel.own_rb_model(po, q)
             nu = np.array([rho - h[0], float(rel.wrap(phi - h[1]))])
-            groups.append((nu, H2 @ M, H1, np.diag([self.vr, self.vp])))
+            H = np.zeros((2, len(b.f.x)))
+            H[:, :3] = H2 @ M
+            scale = (self.observation_scale(obs_id, b.f.id, tm)
+                     if self.cfg.bias_fraction > 0 and self.cfg.bias_model == "inflate" else 1.0)
+            groups.append((nu, H, H1, np.diag([self.vr, self.vp]) * scale + self._align_cov(H1, tm - t)))
         return groups
+
+    def _align_cov(self, H_moved, dt):
+        """Noise of shifting a message pose by its velocity over dt: std align_acc dt^2 / 2 per axis."""
+        sa = 0.5 * self.cfg.align_acc * dt * dt
+        return (H_moved[:, :2] @ H_moved[:, :2].T) * sa * sa
+
+    def _push(self, log, t, a: _Robot, b: _Robot, obs, counts):
+        """Altruistic push (principle 8): a sends its state and its latest observation of b; b fuses it if
+        its own event is active, else only keeps the books.  The observation is then used up."""
+        m, pose_a, P_a, v_a = self._send(log, t, a, b, mg.PUSH)
+        groups = []
+        if self.may_fuse[b.f.id] and self._ra(b) > self.cfg.ra_lim:
+            groups = self._rows_of_observer(b, obs, pose_a, v_a, t, a.f.id)
+        st, _ = b.f.receive(m, pose_a, P_a, groups or None, gate=self.cfg.gate)
+        counts["push_" + st] = counts.get("push_" + st, 0) + 1
+        return bool(groups) and st == fl.OK
 
     def odo_at_time(self, b: _Robot, tm):
         key = (b.f.id, tm)
@@ -360,21 +475,29 @@ class LuftReplay:
                    and np.trace(b.f.pose_cov()[:2, :2]) > np.trace(P_a[:2, :2]))
         groups_b = []
         if b_takes:
-            groups_b += self._rows_of_observer(b, obs_ab, pose_a, v_a, t)
+            groups_b += self._rows_of_observer(b, obs_ab, pose_a, v_a, t, a.f.id)
         if obs_ba and self.may_fuse[b.f.id]:
-            groups_b += self._rows_own(b, obs_ba, pose_a, v_a, t)
+            groups_b += self._rows_own(b, a.f.id, obs_ba, pose_a, v_a, t)
         st, _ = b.f.receive(m, pose_a, P_a, groups_b or None, gate=cfg.gate)
         counts[st] = counts.get(st, 0) + 1
         m, pose_b, P_b, v_b = self._send(log, t, b, a, mg.REPLY)
-        groups_a = [] if (b_takes or not self.may_fuse[a.f.id]) else self._rows_own(a, obs_ab, pose_b, v_b, t)
-        st, _ = a.f.receive(m, pose_b, P_b, groups_a or None, gate=cfg.gate)
+        groups_a = [] if (b_takes or not self.may_fuse[a.f.id]) else self._rows_own(a, b.f.id, obs_ab, pose_b, v_b, t)
+        joint = cfg.fuser == "joint" and self.may_fuse[b.f.id]
+        st, _ = a.f.receive(m, pose_b, P_b, groups_a or None, gate=cfg.gate, peer_update=joint)
         counts[st] = counts.get(st, 0) + 1
+        if joint and a.f.peer_result is not None:
+            # the third message: b's half of the joint update (pose and covariance, the 79-byte layout)
+            log.tx(t, a.f.id, b.f.id, mg.PUSH, mg.WIRE_SIZE)
+            log.rx(t, b.f.id, a.f.id, mg.PUSH, mg.WIRE_SIZE)
+            st = b.f.apply_peer_result(a.f.id, *a.f.peer_result)
+            counts["result_" + st] = counts.get("result_" + st, 0) + 1
 
     def _ra(self, a: _Robot):
         return events.area_ratio(a.f.pose_cov()[:2, :2], self.cfg.robot_area)
 
     def run(self) -> LuftReplayResult:
         cfg = self.cfg
+        self.channel_count = {}
         R = {r: _Robot(r, self.x0[r], cfg) for r in self.robots}
         log = mg.MessageLog(self.robots, keep_entries=False)
         K, N = len(self.t), len(self.robots)
@@ -382,6 +505,7 @@ class LuftReplay:
         Ps = np.zeros((K, N, 3, 3))
         counts: Dict[str, int] = {}
         keep_s = max(cfg.ecla_window, cfg.ecla_defer) + cfg.Ts
+        last_push: Dict[tuple, float] = {}
         for k in range(K):
             t = float(self.t[k])
             if k > 0:
@@ -421,9 +545,21 @@ class LuftReplay:
                         if cfg.use_requests and self.may_fuse[s] and self._ra(b) > cfg.ra_lim:
                             obs_ba = [o for o in b.buffer.pop(r, []) if t - o[0] <= cfg.ecla_window + cfg.Ts]
                         self._exchange(log, t, a, b, obs, obs_ba, counts)
+                if cfg.altruistic_interval > 0:
+                    for r in sorted(seen):
+                        a = R[r]
+                        for s in sorted(seen[r]):
+                            if s not in a.buffer or t - last_push.get((r, s), -math.inf) < cfg.altruistic_interval:
+                                continue
+                            last_push[(r, s)] = t
+                            latest = a.buffer[s][-1]
+                            if self._push(log, t, a, R[s], [latest], counts):
+                                a.buffer[s].remove(latest)
+                                if not a.buffer[s]:
+                                    del a.buffer[s]
             for r in self.robots:
-                est[k, self.col[r]] = R[r].f.x
-                Ps[k, self.col[r]] = R[r].f.P
+                est[k, self.col[r]] = R[r].f.x[:3]
+                Ps[k, self.col[r]] = R[r].f.P[:3, :3]
         total = dict(self.refused)
         for r in self.robots:
             for c, n in R[r].f.counts.items():
