@@ -63,12 +63,14 @@ class LuftReplayConfig:
     method: str = "tcla"              # "dr" | "tcla" | "ecla"
     landmarks: bool = False
     advanced: tuple = (1,)
-    fuser: str = "joint"              # who fuses an observation (see the module docstring)
-    ra_lim: float = 3.0               # ECLA: R_A,lim (6.7)
+    fuser: str = "uncertain"          # who fuses an observation (see the module docstring)
+    ra_lim: Optional[float] = None    # ECLA: R_A,lim (6.7); None: 9 pi sigma_rho^2 / A_R (see ra_limit)
     robot_area: float = CREATE_AREA
     ecla_window: float = 2.0          # [s]
     ecla_defer: float = 1.0           # [s]
     use_requests: bool = True
+    responder_fuses: str = "event"    # ECLA responder fuses its own observations of the requester: "event" (its event active) | "always"
+    push_only_if_needed: bool = True  # push only to a robot whose last known R_A exceeds R_A,lim
     altruistic_interval: float = 5.0  # ECLA: [s] push our latest observation to the robot we see at most this often (0: off)
     align_acc: float = 0.1            # [m/s^2] acceleration std of the velocity shift of a message pose to an observation stamp
     Ts: float = 0.05
@@ -85,7 +87,7 @@ class LuftReplayConfig:
     P0: tuple = (1e-4, 1e-4, 1e-4)
     duration: float = math.inf
     min_interval: float = 0.0        # [s] at most one observation per (observer, target) this often
-    bias_fraction: float = 0.0       # share of the camera error variance that is a slowly varying bias
+    bias_fraction: float = 0.7       # share of the camera error variance that is a slowly varying bias
     bias_tau: float = 20.0           # [s] its correlation time (first-order Gauss-Markov)
     bias_model: str = "inflate"      # "state": a bias state per channel | "inflate": see observation_scale
     seed: int = 0
@@ -93,14 +95,23 @@ class LuftReplayConfig:
     def __post_init__(self):
         pos, nonneg = (0.0, math.inf, False), (0.0, math.inf, True)
         check_fields(self, _CHOICES, dict(
-            {n: pos for n in ("ra_lim", "robot_area", "max_range", "duration", "sigma_rho", "sigma_phi")},
-            **{n: nonneg for n in ("ecla_window", "ecla_defer", "global_rate", "gate")},
+            {n: pos for n in ("robot_area", "max_range", "duration", "sigma_rho", "sigma_phi", "bias_tau")},
+            **{n: nonneg for n in ("ecla_window", "ecla_defer", "global_rate", "gate", "altruistic_interval",
+                                   "align_acc", "min_interval")},
+            bias_fraction=(0.0, 1.0, True),
+            **({} if self.ra_lim is None else {"ra_lim": pos}),
             Ts=(0.0, 1.0, False)), prefix="LuftReplayConfig.")
+
+    def ra_limit(self) -> float:
+        """R_A,lim: the given one, or from the priors: R_A (6.7) of a circular uncertainty whose sd is the
+        camera's range sd, ``9 pi sigma_rho^2 / A_R`` (a robot asks when it knows its position worse than
+        one observation measures a distance): 4.49 for sigma_rho = 0.12 m and the Create's 0.34 m disc."""
+        return self.ra_lim if self.ra_lim is not None else 9.0 * math.pi * self.sigma_rho**2 / self.robot_area
 
     def label(self) -> str:
         lm = " +landmarks" if self.landmarks else ""
         if self.method == "ecla":
-            return f"ECLA-luft R_A,lim={self.ra_lim:g}{lm}"
+            return f"ECLA-luft R_A,lim={self.ra_limit():.3g}{lm}"
         return ("TCLA-luft" if self.method == "tcla" else "DR") + lm
 
 
@@ -282,6 +293,7 @@ class LuftReplay:
         self.lvr, self.lvp = lr**2, lp**2
         self.may_fuse = {r: r not in cfg.advanced for r in robots}
         self.bias_a = math.exp(-cfg.Ts / cfg.bias_tau)
+        self.ra_lim = cfg.ra_limit()
         self.channel_count: Dict[tuple, tuple] = {}   # (observer, target) -> (weighted count, last stamp)
 
     # -- phases --------------------------------------------------------------------------------------
@@ -404,6 +416,7 @@ class LuftReplay:
 
     def _send(self, log, t, a: _Robot, b: _Robot, kind):
         """a -> b: the pose message plus factor fields; returns what b receives."""
+        self.known_ra[(b.f.id, a.f.id)] = self._ra(a)
         m = a.f.outgoing(b.f.id)
         log.tx(t, a.f.id, b.f.id, kind, LUFT_WIRE_SIZE)
         log.rx(t, b.f.id, a.f.id, kind, LUFT_WIRE_SIZE)
@@ -452,7 +465,7 @@ class LuftReplay:
         its own event is active, else only keeps the books.  The observation is then used up."""
         m, pose_a, P_a, v_a = self._send(log, t, a, b, mg.PUSH)
         groups = []
-        if self.may_fuse[b.f.id] and self._ra(b) > self.cfg.ra_lim:
+        if self.may_fuse[b.f.id] and self._ra(b) > self.ra_lim:
             groups = self._rows_of_observer(b, obs, pose_a, v_a, t, a.f.id)
         st, _ = b.f.receive(m, pose_a, P_a, groups or None, gate=self.cfg.gate)
         counts["push_" + st] = counts.get("push_" + st, 0) + 1
@@ -498,6 +511,7 @@ class LuftReplay:
     def run(self) -> LuftReplayResult:
         cfg = self.cfg
         self.channel_count = {}
+        self.known_ra = {}
         R = {r: _Robot(r, self.x0[r], cfg) for r in self.robots}
         log = mg.MessageLog(self.robots, keep_entries=False)
         K, N = len(self.t), len(self.robots)
@@ -506,6 +520,7 @@ class LuftReplay:
         counts: Dict[str, int] = {}
         keep_s = max(cfg.ecla_window, cfg.ecla_defer) + cfg.Ts
         last_push: Dict[tuple, float] = {}
+        known_ra = self.known_ra          # (robot, peer) -> peer's R_A in its last message to robot
         for k in range(K):
             t = float(self.t[k])
             if k > 0:
@@ -533,7 +548,7 @@ class LuftReplay:
                     a = R[r]
                     if not self.may_fuse[r]:
                         continue
-                    if a.pending is None and r in seen and self._ra(a) > cfg.ra_lim:
+                    if a.pending is None and r in seen and self._ra(a) > self.ra_lim:
                         a.pending = t + cfg.ecla_defer
                     if a.pending is None or t < a.pending - 1e-9:
                         continue
@@ -542,7 +557,8 @@ class LuftReplay:
                         b = R[s]
                         obs = [o for o in a.buffer.pop(s) if t - o[0] <= cfg.ecla_window + cfg.Ts]
                         obs_ba = []
-                        if cfg.use_requests and self.may_fuse[s] and self._ra(b) > cfg.ra_lim:
+                        if cfg.use_requests and self.may_fuse[s] and (cfg.responder_fuses == "always"
+                                                                       or self._ra(b) > self.ra_lim):
                             obs_ba = [o for o in b.buffer.pop(r, []) if t - o[0] <= cfg.ecla_window + cfg.Ts]
                         self._exchange(log, t, a, b, obs, obs_ba, counts)
                 if cfg.altruistic_interval > 0:
@@ -550,6 +566,8 @@ class LuftReplay:
                         a = R[r]
                         for s in sorted(seen[r]):
                             if s not in a.buffer or t - last_push.get((r, s), -math.inf) < cfg.altruistic_interval:
+                                continue
+                            if cfg.push_only_if_needed and known_ra.get((r, s), math.inf) <= self.ra_lim:
                                 continue
                             last_push[(r, s)] = t
                             latest = a.buffer[s][-1]

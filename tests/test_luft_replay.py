@@ -1,0 +1,107 @@
+"""The MRCLAM replay with the Luft fusion on synthetic data sets (known geometry), and its bad input."""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from evloc_drake.data import mrclam as mc
+from evloc_drake.estimation import fusion_luft as fl
+from evloc_drake.estimation import luft_replay as lr
+from evloc_drake.estimation import messages as mg
+from evloc_drake.validation import ConfigError
+
+HEAD = "# UTIAS Multi-Robot Cooperative Localization and Mapping Dataset\n# comment\n"
+BARCODES = {1: 5, 2: 14, 3: 41, 4: 32, 5: 23, 6: 63, 7: 81, 8: 7}
+LANDMARKS = {6: (3.0, -1.0), 8: (3.0, 7.0)}          # subject 7 has a barcode but no position
+
+
+def _write(tmp_path, v_odo=0.1, landmark_every=0.5):
+    """Five robots, robot k drives along +x at 0.1 m/s from (0, k) from t = 20 s (its odometry says
+    ``v_odo``); robot k sees robot k+1 (range 1, bearing +pi/2) every 0.5 s; every robot sees the two
+    landmarks every ``landmark_every`` s (exact range and bearing) and subject 7 once."""
+    (tmp_path / "Barcodes.dat").write_text(HEAD + "".join(f"{s} {b}\n" for s, b in BARCODES.items()))
+    (tmp_path / "Landmark_Groundtruth.dat").write_text(
+        HEAD + "".join(f"{s} {x} {y} 0.0001 0.0001\n" for s, (x, y) in LANDMARKS.items()))
+    T0 = 1000.0
+    for k in range(1, 6):
+        t = np.arange(0.0, 60.0, 0.01)
+        x = lambda ti: 0.1 * max(ti - 20.0, 0.0)      # noqa: E731
+        (tmp_path / f"Robot{k}_Groundtruth.dat").write_text(
+            HEAD + "".join(f"{T0 + ti:.3f} {x(ti):.6f} {float(k):.6f} 0.0\n" for ti in t))
+        to = np.arange(18.0, 60.0, 1 / 67)
+        (tmp_path / f"Robot{k}_Odometry.dat").write_text(
+            HEAD + "".join(f"{T0 + ti:.3f} {v_odo if ti >= 20 else 0.0:.3f} 0.000\n" for ti in to))
+        ms = []
+        if k < 5:
+            ms += [(ti, BARCODES[k + 1], 1.0, math.pi / 2) for ti in np.arange(20.0, 60.0, 0.5)]
+        for s, (lx, ly) in LANDMARKS.items():
+            for ti in np.arange(20.25, 60.0, landmark_every):
+                dx, dy = lx - x(ti), ly - k
+                ms.append((ti, BARCODES[s], math.hypot(dx, dy), math.atan2(dy, dx)))
+        ms.append((31.0, BARCODES[7], 2.0, 0.1))
+        ms.sort()
+        (tmp_path / f"Robot{k}_Measurement.dat").write_text(
+            HEAD + "".join(f"{T0 + ti:.3f} {b} {r:.5f} {p:.5f}\n" for ti, b, r, p in ms))
+    return tmp_path
+
+
+def test_tcla_messages_bytes_and_accuracy(tmp_path):
+    data = mc.load_mrclam(_write(tmp_path, v_odo=0.11))     # odometry 10 % fast: dead reckoning drifts
+    base = lr.LuftReplayConfig(bias_fraction=0.0)          # exact data: white-noise model
+    dr = lr.replay(data, replace(base, method="dr"))
+    tc = lr.replay(data, replace(base, method="tcla"))
+    # every observation step: robot k requests robot k+1, 4 robots, 80 steps with an observation
+    exchanges = 4 * 80
+    assert tc.messages() == 4 * exchanges
+    assert tc.log.total_bytes == 2 * exchanges * (mg.WIRE_SIZE + fl.EXTRA_BYTES)
+    assert lr.LUFT_WIRE_SIZE == 123
+    assert dr.group_rmse() == pytest.approx(0.4 / math.sqrt(3), rel=0.05)   # a ramp to 0.4 m over 40 s
+    assert tc.group_rmse() < 0.5 * dr.group_rmse()
+    assert tc.counts["fused"] > 0 and tc.counts[fl.REFUSED_MISMATCH] == 0
+
+
+def test_ecla_asks_less_than_tcla(tmp_path):
+    data = mc.load_mrclam(_write(tmp_path, v_odo=0.11))
+    tc = lr.replay(data, lr.LuftReplayConfig(method="tcla", bias_fraction=0.0))
+    ec = lr.replay(data, lr.LuftReplayConfig(method="ecla", bias_fraction=0.0))
+    assert 0 < ec.messages() < 0.5 * tc.messages()
+    assert ec.group_rmse() < 0.3
+
+
+def test_landmark_mode_exact_data_and_unknown_landmark_counted(tmp_path):
+    data = mc.load_mrclam(_write(tmp_path, v_odo=0.11))
+    cfg = lr.LuftReplayConfig(method="dr", landmarks=True, advanced=(), bias_fraction=0.0)
+    r = lr.replay(data, cfg)
+    assert r.counts["unknown_landmark"] == 5          # subject 7, once per robot
+    assert r.group_rmse() < 0.05                       # exact landmark data bound the 10 % odometry error
+    assert r.heading_rmse() < 0.02
+    assert r.messages() == 0
+    assert r.evaluated() == [1, 2, 3, 4, 5]
+
+
+def test_landmark_file_missing_is_a_clear_error(tmp_path):
+    data = mc.load_mrclam(_write(tmp_path))
+    (tmp_path / "Landmark_Groundtruth.dat").unlink()
+    with pytest.raises(FileNotFoundError, match="Landmark_Groundtruth.dat: not found"):
+        lr.replay(data, lr.LuftReplayConfig(method="tcla", landmarks=True))
+
+
+def test_config_refuses_bad_values():
+    with pytest.raises(ConfigError, match="fuser"):
+        lr.LuftReplayConfig(fuser="both")
+    with pytest.raises(ConfigError, match="ra_lim"):
+        lr.LuftReplayConfig(ra_lim=-1.0)
+    with pytest.raises(ConfigError, match="bias_fraction"):
+        lr.LuftReplayConfig(bias_fraction=1.5)
+    assert lr.LuftReplayConfig().ra_limit() == pytest.approx(9 * math.pi * 0.12**2 / (math.pi * 0.17**2))
+
+
+def test_observation_scale_counts_the_channel_history(tmp_path):
+    data = mc.load_mrclam(_write(tmp_path))
+    e = lr.LuftReplay(data, lr.LuftReplayConfig(bias_fraction=0.5, bias_tau=10.0))
+    assert e.observation_scale(2, 3, 0.0) == 1.0
+    assert e.observation_scale(2, 3, 0.0) == pytest.approx(1.5)          # one earlier observation
+    assert e.observation_scale(2, 3, 10.0) == pytest.approx(1.0 + 0.5 * 2 * math.exp(-1.0))
+    assert e.observation_scale(3, 2, 10.0) == 1.0                        # another channel
