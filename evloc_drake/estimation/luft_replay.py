@@ -28,8 +28,15 @@ Every message is the 79-byte pose message of :mod:`evloc_drake.estimation.messag
 fields of :mod:`~evloc_drake.estimation.fusion_luft` (``EXTRA_BYTES``); messages are counted as the
 thesis does (each transmission once by its sender and once by its receiver, an exchange = 4).
 
-Parameters are the replay's priors (odometry noise, camera ``sigma_rho``/``sigma_phi``, global-pose
-noise, gate); nothing here is set from this replay's results.
+Camera errors are correlated in time: against robot 1's ground truth (robot 1 is the advanced robot,
+not evaluated), the autocorrelation of its landmark range and bearing residuals at lags 0.5-40 s fits
+``c exp(-lag / T)`` with c = 0.78 and T = 22 s (``bias_fraction``, ``bias_tau``).  Fusing every
+observation as independent then counts the same error many times.  ``bias_model="inflate"`` (default)
+scales the variance of a channel's (observer, target) next observation by ``1 + c n``, n the
+exponentially weighted count of its earlier observations (:meth:`LuftReplay.observation_scale`);
+``"state"`` estimates a Gauss-Markov bias per channel in the observer's state instead (the observer must
+then fuse).  The other parameters are the replay's priors (odometry noise, camera ``sigma_rho`` /
+``sigma_phi``, global-pose noise, gate) and ``R_A,lim`` from them (:meth:`LuftReplayConfig.ra_limit`).
 """
 from __future__ import annotations
 
@@ -80,6 +87,7 @@ class LuftReplayConfig:
     global_sigma: tuple = (0.05, 0.05, 0.02)
     sigma_rho: float = 0.12
     sigma_phi: float = 0.02
+    range_scale: float = 1.0          # camera ranges are divided by this (a scale error measured on the advanced robot)
     landmark_sigma_rho: Optional[float] = None   # None: the camera's sigma_rho
     landmark_sigma_phi: Optional[float] = None
     odometry: co.OdometryEKF = field(default_factory=lambda: co.OdometryEKF(
@@ -87,8 +95,8 @@ class LuftReplayConfig:
     P0: tuple = (1e-4, 1e-4, 1e-4)
     duration: float = math.inf
     min_interval: float = 0.0        # [s] at most one observation per (observer, target) this often
-    bias_fraction: float = 0.7       # share of the camera error variance that is a slowly varying bias
-    bias_tau: float = 20.0           # [s] its correlation time (first-order Gauss-Markov)
+    bias_fraction: float = 0.78      # share of the camera error variance that is a slowly varying bias
+    bias_tau: float = 22.0           # [s] its correlation time (first-order Gauss-Markov)
     bias_model: str = "inflate"      # "state": a bias state per channel | "inflate": see observation_scale
     seed: int = 0
 
@@ -99,7 +107,7 @@ class LuftReplayConfig:
             **{n: nonneg for n in ("ecla_window", "ecla_defer", "global_rate", "gate", "altruistic_interval",
                                    "align_acc", "min_interval")},
             bias_fraction=(0.0, 1.0, True),
-            **({} if self.ra_lim is None else {"ra_lim": pos}),
+            **({} if self.ra_lim is None else {"ra_lim": pos}), range_scale=pos,
             Ts=(0.0, 1.0, False)), prefix="LuftReplayConfig.")
 
     def ra_limit(self) -> float:
@@ -256,6 +264,7 @@ class LuftReplay:
                 if not (0.0 < rho <= cfg.max_range):
                     self.refused["beyond_D_r"] += 1
                     continue
+                rho = rho / cfg.range_scale
                 k = int(math.ceil((t - t0 - cfg.Ts * 1e-9 - tg[0]) / cfg.Ts)) if K else -1
                 if cfg.min_interval > 0:
                     if t - t0 - last.get((r, s), -math.inf) < cfg.min_interval:
