@@ -270,6 +270,32 @@ class LuftRobot:
         if self.angle_index is not None:
             self.x[self.angle_index] = float(rel.wrap(self.x[self.angle_index]))
 
+    def _iterate(self, J, nu0, C, peer_pose, peer_P, relinearize, iterations):
+        """Iterated EKF of :meth:`receive`.  Returns ``(J, nu_eff)`` such that ``x + K_i nu_eff`` is the
+        iterate for our state and J holds the covariance blocks of the last linearisation."""
+        peer_pose = np.asarray(peer_pose, float)
+        peer_P = np.asarray(peer_P, float)
+        xi, xj = self.x.copy(), peer_pose.copy()
+        nu_eff = nu0
+        for _ in range(int(iterations) - 1):
+            xi = self.x + J["Ki"] @ nu_eff
+            xj = peer_pose + J["Kj"] @ nu_eff
+            try:
+                nu, Hi, Hj, R = relinearize(xi, xj)
+            except ValueError:
+                break
+            dxi, dxj = xi - self.x, xj - peer_pose
+            if self.angle_index is not None:
+                dxi[self.angle_index] = float(rel.wrap(dxi[self.angle_index]))
+            dxj[2] = float(rel.wrap(dxj[2]))
+            y = np.asarray(nu, float) + np.atleast_2d(Hi) @ dxi + np.atleast_2d(Hj) @ dxj
+            try:
+                J = joint_update(self.P, peer_P, C, y, Hi, Hj, R)
+            except np.linalg.LinAlgError:
+                break
+            nu_eff = y
+        return J, nu_eff
+
     def apply_peer_result(self, observer: int, pose_new, P_pose_new):
         """Apply the pair's joint update computed by ``observer`` (its third message): our pose and pose
         covariance become ``pose_new``, ``P_pose_new``; the rest of our state follows through its
@@ -428,7 +454,8 @@ class LuftRobot:
         self._dropped.add(s)
         return None, reason
 
-    def receive(self, m: FactorMessage, peer_pose, peer_P, rows=None, gate=math.inf, peer_update=False):
+    def receive(self, m: FactorMessage, peer_pose, peer_P, rows=None, gate=math.inf, peer_update=False,
+                relinearize=None, iterations=1):
         """Handle a message from ``m.sender`` (its pose and P, and the factor fields ``m``).
 
         ``rows``: None to only keep the books (no fusion), or ``(nu, H_own, H_peer, R)`` for our own
@@ -437,6 +464,12 @@ class LuftRobot:
         its own NIS against the joint prior (``gated`` counts the dropped groups) and the rest fused in
         one update.  Returns ``(status, nis)``; on OK with rows the state is updated (one-sided joint
         update, third-party factors by :func:`third_party_gain`).
+
+        ``relinearize(x_own, peer_pose) -> (nu, H_own, H_peer, R)`` with ``iterations`` > 1: iterated EKF
+        (Gauss-Newton on the pair's joint prior): the rows are evaluated again at the joint posterior mean,
+        ``x+ = m + K (nu(x) + H (x - m))``, and the covariance is the one of the last linearisation.  A
+        single EKF step is badly overconfident when a robot with a large covariance fuses a close-range
+        observation (cf. ``co.tcla_update``'s ``iterations``).
 
         ``peer_update=True``: the two-sided joint update.  The sender's posterior pose and covariance
         (``x_j + K_j nu``, P_jj+) are left in :attr:`peer_result` for a third message to the sender,
@@ -482,23 +515,26 @@ class LuftRobot:
                     if nis > gate * len(nu):
                         self.counts[REFUSED_GATE] += 1
                         status = REFUSED_GATE
-                    else:
-                        others = [f for l, f in self.factors.items() if l != s]
-                        if others:
-                            G = third_party_gain(self.P, J["Pii"])
-                            for f in others:
-                                f.sigma = G @ f.sigma
-                        self.x = self.x + J["Ki"] @ nu
-                        self._wrap()
-                        self.P = J["Pii"]
-                        fused = True
-                        # the same cross term whether or not the peer applies its half (optimal gains)
-                        new_factor = J["Pij"]
-                        if peer_update:
-                            xj = np.asarray(peer_pose, float) + J["Kj"] @ nu
-                            if self.angle_index is not None:
-                                xj[2] = float(rel.wrap(xj[2]))
-                            self.peer_result = (xj, J["Pjj"])
+                        J = None
+                if J is not None and relinearize is not None and iterations > 1:
+                    J, nu = self._iterate(J, nu, C, peer_pose, peer_P, relinearize, iterations)
+                if J is not None:
+                    others = [f for l, f in self.factors.items() if l != s]
+                    if others:
+                        G = third_party_gain(self.P, J["Pii"])
+                        for f in others:
+                            f.sigma = G @ f.sigma
+                    self.x = self.x + J["Ki"] @ nu
+                    self._wrap()
+                    self.P = J["Pii"]
+                    fused = True
+                    # the same cross term whether or not the peer applies its half (optimal gains)
+                    new_factor = J["Pij"]
+                    if peer_update:
+                        xj = np.asarray(peer_pose, float) + J["Kj"] @ nu
+                        if self.angle_index is not None:
+                            xj[2] = float(rel.wrap(xj[2]))
+                        self.peer_result = (xj, J["Pjj"])
         old = self.factors.get(s)
         ver = 0 if old is None else old.version
         self.factors[s] = Factor(new_factor, ver, (m.version + 1) & 0x7FFF if m.sigma is not None else 0,
