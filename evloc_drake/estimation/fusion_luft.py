@@ -115,6 +115,19 @@ def _finite(*arrays) -> bool:
     return all(math.isfinite(float(np.sum(a))) for a in arrays)
 
 
+def _stack(groups):
+    """Stack row groups ``(nu, H_own, H_peer, R)`` (R block diagonal)."""
+    m_rows = sum(len(g[0]) for g in groups)
+    R = np.zeros((m_rows, m_rows))
+    o = 0
+    for g in groups:
+        n = len(g[0])
+        R[o:o + n, o:o + n] = g[3]
+        o += n
+    return (np.concatenate([np.atleast_1d(g[0]) for g in groups]), np.vstack([g[1] for g in groups]),
+            np.vstack([g[2] for g in groups]), R)
+
+
 def joint_update(Pii, Pjj, Pij, nu, Hi, Hj, R):
     """Kalman update of a pair with joint prior [[Pii, Pij], [Pij^T, Pjj]] and ``z = Hi x_i + Hj x_j + v``.
 
@@ -344,8 +357,8 @@ class LuftRobot:
         """Keep the observation groups whose own NIS against the joint prior is <= gate per row; stack
         them.  Non-finite groups are dropped (counted as NaN).  None when nothing is left."""
         C = self._peek_cross(m)
-        keep = []
-        for g in groups:
+        keep, kept = [], []
+        for k, g in enumerate(groups):
             nu, Hi, Hj, R = (np.atleast_1d(np.asarray(g[0], float)), np.atleast_2d(g[1]), np.atleast_2d(g[2]),
                              np.atleast_2d(g[3]))
             if not _finite(nu, Hi, Hj, R):
@@ -362,17 +375,8 @@ class LuftRobot:
                     self.counts[REFUSED_GATE] += 1
                     continue
             keep.append((nu, Hi, Hj, R))
-        if not keep:
-            return None
-        m_rows = sum(len(g[0]) for g in keep)
-        R = np.zeros((m_rows, m_rows))
-        o = 0
-        for g in keep:
-            n = len(g[0])
-            R[o:o + n, o:o + n] = g[3]
-            o += n
-        return (np.concatenate([g[0] for g in keep]), np.vstack([g[1] for g in keep]),
-                np.vstack([g[2] for g in keep]), R)
+            kept.append(k)
+        return (_stack(keep) if keep else None), kept
 
     def _peek_cross(self, m):
         """The cross-covariance :meth:`cross_covariance` would resolve, without side effects (None if
@@ -477,7 +481,10 @@ class LuftRobot:
         """
         self.peer_result = None
         if isinstance(rows, list):
-            rows = self._gate_groups(rows, m, peer_P, gate)
+            rows, kept = self._gate_groups(rows, m, peer_P, gate)
+            if isinstance(relinearize, list):           # one function per group: stack the kept ones
+                fns = [relinearize[k] for k in kept]
+                relinearize = (lambda xi, xj: _stack([f(xi, xj) for f in fns])) if fns else None
             if rows is None:                         # every observation gated: keep the books only
                 st, _ = self.receive(m, peer_pose, peer_P, None)
                 return (REFUSED_GATE if st == OK else st), math.nan

@@ -80,6 +80,7 @@ class LuftReplayConfig:
     push_only_if_needed: bool = True  # push only to a robot whose last known R_A exceeds R_A,lim
     altruistic_interval: float = 5.0  # ECLA: [s] push our latest observation to the robot we see at most this often (0: off)
     align_acc: float = 0.1            # [m/s^2] acceleration std of the velocity shift of a message pose to an observation stamp
+    iterations: int = 5               # iterated EKF in each pairwise update (1 = a single EKF step)
     Ts: float = 0.05
     max_range: float = 6.0
     gate: float = 20.0
@@ -432,37 +433,57 @@ class LuftReplay:
         return m, a.f.pose().copy(), a.f.pose_cov().copy(), a.v_global.copy()
 
     def _rows_own(self, a: _Robot, s, obs, peer_pose, peer_v, t):
-        """a's observations of the peer s as row groups (the peer's pose shifted to each stamp)."""
-        groups = []
+        """a's observations of the peer s as row groups (the peer's pose shifted to each stamp), and per
+        group a function of (a's state, the peer's pose) that evaluates it again (iterated EKF; None with
+        bias states)."""
+        groups, fns = [], []
         for (tm, rho, phi, odo_then) in obs:
-            p, M = _own_pose_at(a.f.x, odo_then, a.odo_now)
-            q = peer_pose[:2] + peer_v[:2] * (tm - t)
-            if np.hypot(*(q - p[:2])) < 1e-3:
+            def rows(x_own, x_peer, tm=tm, rho=rho, phi=phi, odo_then=odo_then):
+                p, M = _own_pose_at(x_own, odo_then, a.odo_now)
+                q = x_peer[:2] + peer_v[:2] * (tm - t)
+                if np.hypot(*(q - p[:2])) < 1e-3:
+                    raise ValueError("observer on the target")
+                nu, H3, Hj, _ = observation_rows(p, M, q, rho, phi, self.vr, self.vp)
+                H = np.zeros((2, len(x_own)))
+                H[:, :3] = H3
+                return nu, H, Hj
+            try:
+                nu, H3, Hj = rows(a.f.x, peer_pose)
+            except ValueError:
                 continue
-            nu, H3, Hj, _ = observation_rows(p, M, q, rho, phi, self.vr, self.vp)
-            H, Rw = self._embed(a, s, H3, tm, self.vr, self.vp)
+            H, Rw = self._embed(a, s, H3[:, :3], tm, self.vr, self.vp)
             if H.shape[1] > 3:
                 nu = nu - H[:, 3:] @ a.f.x[3:]
-            groups.append((nu, H, Hj, Rw + self._align_cov(Hj, tm - t)))
-        return groups
+            R = Rw + self._align_cov(Hj, tm - t)
+            groups.append((nu, H, Hj, R))
+            fns.append(None if H.shape[1] > 3 else (lambda xi, xj, f=rows, R=R: (*f(xi, xj), R)))
+        return groups, fns
 
     def _rows_of_observer(self, b: _Robot, obs, obs_pose, obs_v, t, obs_id):
         """Rows for b fusing the observer's observations of b (the observer's pose shifted to each
-        stamp, b's own pose referred to it through b's odometry)."""
-        groups = []
+        stamp, b's own pose referred to it through b's odometry), and their functions (as _rows_own)."""
+        groups, fns = [], []
         for (tm, rho, phi, _) in obs:
-            po = obs_pose + obs_v * (tm - t)
-            q, M = _own_pose_at(b.f.x, self.odo_at_time(b, tm), b.odo_now)
-            if np.hypot(*(q[:2] - po[:2])) < 1e-3:
+            def rows(x_own, x_peer, tm=tm, rho=rho, phi=phi):
+                po = x_peer + obs_v * (tm - t)
+                q, M = _own_pose_at(x_own, self.odo_at_time(b, tm), b.odo_now)
+                if np.hypot(*(q[:2] - po[:2])) < 1e-3:
+                    raise ValueError("observer on the target")
+                h, H1, H2 = rel.own_rb_model(po, q)
+                nu = np.array([rho - h[0], float(rel.wrap(phi - h[1]))])
+                H = np.zeros((2, len(x_own)))
+                H[:, :3] = H2 @ M
+                return nu, H, H1
+            try:
+                nu, H, H1 = rows(b.f.x, obs_pose)
+            except ValueError:
                 continue
-            h, H1, H2 = rel.own_rb_model(po, q)
-            nu = np.array([rho - h[0], float(rel.wrap(phi - h[1]))])
-            H = np.zeros((2, len(b.f.x)))
-            H[:, :3] = H2 @ M
             scale = (self.observation_scale(obs_id, b.f.id, tm)
                      if self.cfg.bias_fraction > 0 and self.cfg.bias_model == "inflate" else 1.0)
-            groups.append((nu, H, H1, np.diag([self.vr, self.vp]) * scale + self._align_cov(H1, tm - t)))
-        return groups
+            R = np.diag([self.vr, self.vp]) * scale + self._align_cov(H1, tm - t)
+            groups.append((nu, H, H1, R))
+            fns.append(None if len(b.f.x) > 3 else (lambda xi, xj, f=rows, R=R: (*f(xi, xj), R)))
+        return groups, fns
 
     def _align_cov(self, H_moved, dt):
         """Noise of shifting a message pose by its velocity over dt: std align_acc dt^2 / 2 per axis."""
@@ -473,10 +494,10 @@ class LuftReplay:
         """Altruistic push (principle 8): a sends its state and its latest observation of b; b fuses it if
         its own event is active, else only keeps the books.  The observation is then used up."""
         m, pose_a, P_a, v_a = self._send(log, t, a, b, mg.PUSH)
-        groups = []
+        groups, fns = [], []
         if self.may_fuse[b.f.id] and self._ra(b) > self.ra_lim:
-            groups = self._rows_of_observer(b, obs, pose_a, v_a, t, a.f.id)
-        st, _ = b.f.receive(m, pose_a, P_a, groups or None, gate=self.cfg.gate)
+            groups, fns = self._rows_of_observer(b, obs, pose_a, v_a, t, a.f.id)
+        st, _ = b.f.receive(m, pose_a, P_a, groups or None, gate=self.cfg.gate, **self._iekf(fns))
         counts["push_" + st] = counts.get("push_" + st, 0) + 1
         return bool(groups) and st == fl.OK
 
@@ -495,17 +516,23 @@ class LuftReplay:
         m, pose_a, P_a, v_a = self._send(log, t, a, b, mg.REQUEST)
         b_takes = (cfg.fuser == "uncertain" and obs_ab and self.may_fuse[b.f.id]
                    and np.trace(b.f.pose_cov()[:2, :2]) > np.trace(P_a[:2, :2]))
-        groups_b = []
+        groups_b, fns_b = [], []
         if b_takes:
-            groups_b += self._rows_of_observer(b, obs_ab, pose_a, v_a, t, a.f.id)
+            g, f = self._rows_of_observer(b, obs_ab, pose_a, v_a, t, a.f.id)
+            groups_b += g
+            fns_b += f
         if obs_ba and self.may_fuse[b.f.id]:
-            groups_b += self._rows_own(b, a.f.id, obs_ba, pose_a, v_a, t)
-        st, _ = b.f.receive(m, pose_a, P_a, groups_b or None, gate=cfg.gate)
+            g, f = self._rows_own(b, a.f.id, obs_ba, pose_a, v_a, t)
+            groups_b += g
+            fns_b += f
+        st, _ = b.f.receive(m, pose_a, P_a, groups_b or None, gate=cfg.gate, **self._iekf(fns_b))
         counts[st] = counts.get(st, 0) + 1
         m, pose_b, P_b, v_b = self._send(log, t, b, a, mg.REPLY)
-        groups_a = [] if (b_takes or not self.may_fuse[a.f.id]) else self._rows_own(a, b.f.id, obs_ab, pose_b, v_b, t)
+        groups_a, fns_a = (([], []) if (b_takes or not self.may_fuse[a.f.id])
+                           else self._rows_own(a, b.f.id, obs_ab, pose_b, v_b, t))
         joint = cfg.fuser == "joint" and self.may_fuse[b.f.id]
-        st, _ = a.f.receive(m, pose_b, P_b, groups_a or None, gate=cfg.gate, peer_update=joint)
+        st, _ = a.f.receive(m, pose_b, P_b, groups_a or None, gate=cfg.gate, peer_update=joint,
+                            **({} if joint else self._iekf(fns_a)))
         counts[st] = counts.get(st, 0) + 1
         if joint and a.f.peer_result is not None:
             # the third message: b's half of the joint update (pose and covariance, the 79-byte layout)
@@ -513,6 +540,12 @@ class LuftReplay:
             log.rx(t, b.f.id, a.f.id, mg.PUSH, mg.WIRE_SIZE)
             st = b.f.apply_peer_result(a.f.id, *a.f.peer_result)
             counts["result_" + st] = counts.get("result_" + st, 0) + 1
+
+    def _iekf(self, fns):
+        """Iterated-EKF arguments for receive (none when a group cannot be evaluated again)."""
+        if self.cfg.iterations <= 1 or not fns or any(f is None for f in fns):
+            return {}
+        return dict(relinearize=list(fns), iterations=self.cfg.iterations)
 
     def _ra(self, a: _Robot):
         return events.area_ratio(a.f.pose_cov()[:2, :2], self.cfg.robot_area)
