@@ -8,14 +8,17 @@ logged truth with it for the metrics. The global sensor sees the true pose at th
 reaches it (the link samples it then).
 """
 from dataclasses import dataclass
+from typing import Callable, Dict
 
+from evloc_drake.estimation.variants import get_variant
 from evloc_drake.models import navigation as nav
-from evloc_drake.models import sensors as S
+from evloc_drake.models import sensors as sensor_models
 from evloc_drake.scenarios.config import Scenario
 from evloc_drake.systems.link import MeasurementLayout
 from evloc_drake.systems.navigation import WaypointNavigator
 from evloc_drake.systems.plants import AckermannPlant, DifferentialPlant
 from evloc_drake.systems.sensors import Gps, NxtSensorSuite, OverheadCamera
+from evloc_drake.validation import ConfigError
 
 ESTIMATE_LAG = 2
 
@@ -27,8 +30,10 @@ class World:
     measurement_port: object
     layout: MeasurementLayout
     n_sat_port: object = None
+    global_sensor: str = None          # key of the global sensor in ``systems``
 
     def connect(self, b, est, kernel):
+        """Wire the world to the estimator sub-diagram ``est`` of ``kernel`` (a FilterKernel)."""
         plant, suite, navi = self.systems["plant"], self.systems["sensors"], self.systems["navigator"]
         b.Connect(navi.GetOutputPort("pwm"), plant.GetInputPort("pwm"))
         b.Connect(plant.GetOutputPort("state"), suite.GetInputPort("state"))
@@ -46,25 +51,23 @@ class World:
             b.Connect(navi.GetOutputPort("control_error"), est.GetInputPort("control_error"))
         if est.HasInputPort("n_sat"):
             b.Connect(self.n_sat_port, est.GetInputPort("n_sat"))
-        if "camera" in self.systems:
-            b.Connect(plant.GetOutputPort("pose"), self.systems["camera"].GetInputPort("true_pose"))
-        if "gps" in self.systems:
-            b.Connect(plant.GetOutputPort("pose"), self.systems["gps"].GetInputPort("true_pose"))
+        if self.global_sensor is not None:
+            b.Connect(plant.GetOutputPort("pose"), self.systems[self.global_sensor].GetInputPort("true_pose"))
 
 
 def sensor_configs(scenario: Scenario):
     s, r = scenario.sensors, scenario.robot
-    enc = S.EncoderConfig(counts_per_rev=s.encoder_counts_per_rev, radius_error=r.wheel_radius_error,
+    enc = sensor_models.EncoderConfig(counts_per_rev=s.encoder_counts_per_rev, radius_error=r.wheel_radius_error,
                           track_error=r.track_error)
-    gyro = S.GyroConfig(sigma=s.gyro_noise, bias=s.gyro_bias, bias_rw=s.gyro_bias_walk)
+    gyro = sensor_models.GyroConfig(sigma=s.gyro_noise, bias=s.gyro_bias, bias_rw=s.gyro_bias_walk)
     deg = 57.29577951308232
-    compass = S.CompassConfig(sigma_deg=s.compass_noise * deg,
+    compass = sensor_models.CompassConfig(sigma_deg=s.compass_noise * deg,
                               distortion_deg=(s.compass_distortion * deg, 0.5 * s.compass_distortion * deg))
     b = s.accel_bias
-    accel = S.AccelConfig(sigma=s.accel_noise, bias=(b, b, b, b))
-    cam = S.CameraConfig(fps=s.camera_fps, sigma_xy=s.camera_noise_xy, sigma_theta=s.camera_noise_theta,
+    accel = sensor_models.AccelConfig(sigma=s.accel_noise, bias=(b, b, b, b))
+    cam = sensor_models.CameraConfig(fps=s.camera_fps, sigma_xy=s.camera_noise_xy, sigma_theta=s.camera_noise_theta,
                          t_cam_mean=s.camera_T_cam, t_cam_jitter=s.camera_T_cam_jitter)
-    gps = S.GpsConfig(rate=s.gps_rate, sigma_xy_ref=s.gps_noise, n_sat_mean=s.gps_nsat_mean,
+    gps = sensor_models.GpsConfig(rate=s.gps_rate, sigma_xy_ref=s.gps_noise, n_sat_mean=s.gps_nsat_mean,
                       outage_every=1.0 / s.gps_outage_rate if s.gps_outage_rate > 0 else 1e12,
                       bias_amp=s.gps_bias)
     return enc, gyro, compass, accel, cam, gps
@@ -74,7 +77,7 @@ def make_world(scenario: Scenario) -> World:
     from evloc_drake.scenarios.builder import robot_params
     true_p = robot_params(scenario, assumed=False)
     assumed_p = robot_params(scenario, assumed=True)
-    enc, gyro, compass, accel, cam, gps = sensor_configs(scenario)
+    enc, gyro, compass, accel, _, _ = sensor_configs(scenario)
     seed = int(scenario.seed)
     n = scenario.navigation
     path = reference_path(scenario)
@@ -86,23 +89,63 @@ def make_world(scenario: Scenario) -> World:
         suite = NxtSensorSuite(true_p, "differential", Ts, seed, encoder=enc, gyro=gyro, compass=compass,
                                accel=accel)
     else:
-        slip = scenario.filter.name in ("EKF6e7m", "EKF6e4m", "EKF3e4m")
         plant = AckermannPlant(true_p, Ts=Ts, initial_pose=x0)
         suite = NxtSensorSuite(true_p, "ackermann", Ts, seed, encoder=enc, gyro=gyro, compass=compass,
-                               accel=accel, slip=slip)
+                               accel=accel, slip=get_variant(scenario.filter.name).slip_sensors)
     navi = WaypointNavigator(path, mode=kind, params=assumed_p, Ts=Ts, v_ref=n.speed, lookahead=n.lookahead,
                              estimate_size=5)
     systems = {"plant": plant, "sensors": suite, "navigator": navi}
-    meas, layout, nsat = None, None, None
-    if scenario.global_sensor == "camera":
-        camera = OverheadCamera(seed * 7919 + 11, cam)
-        systems["camera"] = camera
-        meas, layout = camera.GetOutputPort("frame"), MeasurementLayout.camera()
-    elif scenario.global_sensor == "gps":
-        g = Gps(seed * 7919 + 13, gps)
-        systems["gps"] = g
-        meas, layout, nsat = g.GetOutputPort("fix"), MeasurementLayout.gps(), g.GetOutputPort("n_sat")
-    return World(systems, plant.GetOutputPort("state"), meas, layout, nsat)
+    meas, layout, nsat, kind = None, None, None, None
+    if scenario.global_sensor != "none":
+        kind = get_global_sensor(scenario.global_sensor)
+        sensor = kind.make(scenario)
+        systems[kind.name] = sensor
+        meas, layout = sensor.GetOutputPort(kind.output), kind.layout()
+        nsat = sensor.GetOutputPort("n_sat") if kind.n_sat else None
+    return World(systems, plant.GetOutputPort("state"), meas, layout, nsat, kind and kind.name)
+
+
+@dataclass(frozen=True)
+class GlobalSensorKind:
+    """A global pose sensor the link can ask: ``make(scenario)`` -> a system with input ``true_pose`` (3) and
+    output ``output``, laid out as ``layout()`` says; ``n_sat``: it also outputs ``n_sat`` (1), and the
+    estimator then gates its requests on N_sat > trigger.n_sat_min."""
+    name: str
+    make: Callable[[Scenario], object]
+    output: str
+    layout: Callable[[], MeasurementLayout]
+    n_sat: bool = False
+
+
+#: ``global_sensor`` name -> kind ("none" is always allowed: no global sensor, local-only filter)
+GLOBAL_SENSORS: Dict[str, GlobalSensorKind] = {}
+
+
+def register_global_sensor(kind: GlobalSensorKind, replace: bool = False) -> GlobalSensorKind:
+    if kind.name == "none" or (kind.name in GLOBAL_SENSORS and not replace):
+        raise ValueError(f"global sensor {kind.name!r} is already registered")
+    GLOBAL_SENSORS[kind.name] = kind
+    return kind
+
+
+def get_global_sensor(name: str) -> GlobalSensorKind:
+    try:
+        return GLOBAL_SENSORS[name]
+    except KeyError:
+        raise ConfigError(f"global_sensor = {name!r} is not allowed; allowed values: "
+                          f"{', '.join(global_sensor_names())}") from None
+
+
+def global_sensor_names():
+    return tuple(GLOBAL_SENSORS) + ("none",)
+
+
+register_global_sensor(GlobalSensorKind(
+    "camera", lambda sc: OverheadCamera(int(sc.seed) * 7919 + 11, sensor_configs(sc)[4]), "frame",
+    MeasurementLayout.camera))
+register_global_sensor(GlobalSensorKind(
+    "gps", lambda sc: Gps(int(sc.seed) * 7919 + 13, sensor_configs(sc)[5]), "fix", MeasurementLayout.gps,
+    n_sat=True))
 
 
 def reference_path(scenario: Scenario):
