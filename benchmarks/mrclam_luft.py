@@ -1,6 +1,6 @@
 """MRCLAM 6 with the decentralized fusion of Luft et al. (estimation/fusion_luft.py, estimation/luft_replay.py).
 
-    python benchmarks/mrclam_luft.py [--data DIR] [--quick] [--grid]
+    python benchmarks/mrclam_luft.py [--data DIR] [--quick] [--grid] [--iterations N]
 
 Rows: dead reckoning, TCLA and ECLA with the Luft fusion (robot 1 advanced), then the landmark mode (every
 robot fuses landmark range/bearing, no advanced robot, full pose).  Columns: team position RMSE of the
@@ -17,8 +17,8 @@ from evloc_drake.data import mrclam as mc
 from evloc_drake.estimation import luft_replay as lr
 
 
-def rows(quick=False, grid=False):
-    base = lr.LuftReplayConfig(duration=300.0 if quick else float("inf"))
+def rows(quick=False, grid=False, iterations=5):
+    base = lr.LuftReplayConfig(duration=300.0 if quick else float("inf"), iterations=iterations)
     lm = replace(base, landmarks=True, advanced=())
     out = [replace(base, method="dr"), replace(base, method="tcla"), replace(base, method="ecla")]
     if grid:     # information only: the default R_A,lim comes from the priors, not from this grid
@@ -31,6 +31,7 @@ def main(argv=None):
     ap.add_argument("--data", help="an MRCLAM_DatasetN folder (default: shared/data/mrclam/MRCLAM_Dataset6)")
     ap.add_argument("--quick", action="store_true", help="first 300 s only")
     ap.add_argument("--grid", action="store_true", help="also ECLA at R_A,lim 2, 3, 6, 8 (information only)")
+    ap.add_argument("--iterations", type=int, default=5, help="iterated EKF steps per pairwise update (1 = EKF)")
     a = ap.parse_args(argv)
     path = a.data or mc.find_data_dir()
     if path is None:
@@ -43,7 +44,7 @@ def main(argv=None):
         return 2
     print(f"{'row':34s} {'RMSE m':>7s} {'NEES':>6s} {'head rad':>8s} {'msgs':>6s} {'bytes':>8s} {'wall s':>6s}")
     tcla_msgs = {}
-    for cfg in rows(a.quick, a.grid):
+    for cfg in rows(a.quick, a.grid, a.iterations):
         t0 = time.perf_counter()
         r = lr.replay(data, cfg)
         wall = time.perf_counter() - t0
