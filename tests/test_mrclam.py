@@ -8,6 +8,9 @@ import numpy as np
 import pytest
 
 from evloc_drake.data import mrclam as mc
+from evloc_drake.estimation import mrclam_replay as rp
+from evloc_drake.estimation import batch_correction as batch
+from evloc_drake.models import relative as rel
 
 HEAD = "# UTIAS Multi-Robot Cooperative Localization and Mapping Dataset\n# comment\n"
 
@@ -76,7 +79,7 @@ def test_integrate_odometry_exact_arc_and_command_in_force():
     x = np.array([1.0, -2.0, 0.3])
     X2 = mc.integrate_odometry(odo, tg, x)
     for k in range(1, len(tg)):
-        x = mc.compose(x, d[k])
+        x = rel.compose(x, d[k])
         assert x[:2] == pytest.approx(X2[k, :2], abs=1e-9)
 
 
@@ -88,19 +91,19 @@ def test_batch_rows_jacobian_and_zero_innovation():
     odo_then, odo_now = np.array([0.0, 0.0, 0.0]), np.array([0.3, 0.05, 0.2])
     info = co.NeighbourInfo(2, np.array([2.0, 1.5, 1.0]), np.diag([0.01, 0.02, 0.003]),
                             v_global=np.array([0.1, -0.05, 0.0]), stamp=10.0)
-    p_then, _ = mc.back_propagate(x, odo_then, odo_now)
+    p_then, _ = batch.back_propagate(x, odo_then, odo_now)
     q_then = info.pose[:2] + info.v_global[:2] * (9.2 - 10.0)
     dx, dy = q_then - p_then[:2]
     rho, phi = math.hypot(dx, dy), math.atan2(dy, dx) - p_then[2]
-    z, h, H, R, brows, groups = mc.batch_rows(x, info, [(9.2, rho, phi, odo_then)], 10.0, odo_now, 0.01, 4e-4, 0.1)
+    z, h, H, R, brows, groups = batch.batch_rows(x, info, [(9.2, rho, phi, odo_then)], 10.0, odo_now, 0.01, 4e-4, 0.1)
     assert h == pytest.approx([rho, phi], abs=1e-12) and groups == [[0, 1]] and brows == [1]
     eps = 1e-6
     for c in range(3):
         xp = x.copy(); xp[c] += eps
-        hp = mc.batch_rows(xp, info, [(9.2, rho, phi, odo_then)], 10.0, odo_now, 0.01, 4e-4)[1]
+        hp = batch.batch_rows(xp, info, [(9.2, rho, phi, odo_then)], 10.0, odo_now, 0.01, 4e-4)[1]
         assert (hp - h) / eps == pytest.approx(H[:, c], abs=1e-4)
     assert np.all(np.linalg.eigvalsh(R) > 0)
-    x2, P2, n, bad = mc.batch_update(x, np.diag([0.04, 0.04, 0.01]), [(info, [(9.2, rho, phi, odo_then)])],
+    x2, P2, n, bad = batch.batch_update(x, np.diag([0.04, 0.04, 0.01]), [(info, [(9.2, rho, phi, odo_then)])],
                                      10.0, odo_now, 0.01, 4e-4)
     assert n == 2 and bad == 0 and x2 == pytest.approx(x, abs=1e-9)     # zero innovation
     assert P2[0, 0] < 0.04
@@ -116,14 +119,14 @@ def test_groundtruth_grid_and_gap_mask():
 
 def test_synthetic_replay_methods(tmp_path):
     d = mc.load_mrclam(_write_synthetic(tmp_path))
-    base = mc.ReplayConfig(t_start=19.0, advanced=(1,), global_rate=2.0, global_sigma=(0.01, 0.01, 0.005))
-    dr = mc.replay(d, replace(base, method="dr"))
+    base = rp.ReplayConfig(t_start=19.0, advanced=(1,), global_rate=2.0, global_sigma=(0.01, 0.01, 0.005))
+    dr = rp.replay(d, replace(base, method="dr"))
     # straight line with exact odometry: dead reckoning is exact, no messages
     assert dr.group_rmse() < 1e-6 and dr.messages() == 0
     per, pooled = mc.dead_reckoning_rmse(d)
     assert pooled < 2e-3      # Vicon ramps at 0.1 m/s from t=20 s, the 67 Hz commands step at 20 s
-    tc = mc.replay(d, replace(base, method="tcla"))
-    ec = mc.replay(d, replace(base, method="ecla", ra_lim=2.0))
+    tc = rp.replay(d, replace(base, method="tcla"))
+    ec = rp.replay(d, replace(base, method="ecla", ra_lim=2.0))
     # TCLA: one request + one reply per detection, both counted at sender and receiver
     n_det = 4 * 80
     assert tc.log.unique_sent == 2 * n_det and tc.messages() == 4 * n_det
@@ -137,20 +140,20 @@ def test_synthetic_replay_methods(tmp_path):
     assert ec.messages() == 2 * ec.log.unique_sent
     for b in (False, True):
         cfg = replace(base, method="ecla", ra_lim=2.0, keep_log=True, altruistic="all" if b else "off")
-        r = mc.replay(d, cfg)
+        r = rp.replay(d, cfg)
         kinds = [e.kind for e in r.log.entries if e.direction == "tx"]
         from evloc_drake.estimation import messages as mg
         assert kinds.count(mg.REQUEST) == kinds.count(mg.REPLY) > 0
         assert (kinds.count(mg.PUSH) > 0) == b
     with pytest.raises(ValueError):
-        mc.replay(d, replace(base, method="nope"))
+        rp.replay(d, replace(base, method="nope"))
 
 
 def test_synthetic_ecla_bounds_covariance_that_dr_lets_grow(tmp_path):
     d = mc.load_mrclam(_write_synthetic(tmp_path))
-    base = mc.ReplayConfig(t_start=19.0, global_rate=2.0)
-    dr = mc.replay(d, replace(base, method="dr"))
-    ec = mc.replay(d, replace(base, method="ecla", ra_lim=2.0))
+    base = rp.ReplayConfig(t_start=19.0, global_rate=2.0)
+    dr = rp.replay(d, replace(base, method="dr"))
+    ec = rp.replay(d, replace(base, method="ecla", ra_lim=2.0))
     assert dr.mean_trace() > 2 * ec.mean_trace()
     # R_A of robot 2 at the end stays near the limit (event cycle), far below dead reckoning's
     from evloc_drake.estimation import events
@@ -180,10 +183,10 @@ def test_real_loader(dataset):
 
 @real
 def test_real_replay_dr_vs_tcla_vs_ecla_first_300s(dataset):
-    base = mc.ReplayConfig(duration=300.0)
-    dr = mc.replay(dataset, replace(base, method="dr"))
-    tc = mc.replay(dataset, replace(base, method="tcla"))
-    ec = mc.replay(dataset, replace(base, method="ecla", ecla_model="rb", best_only=False, ra_lim=4.0))
+    base = rp.ReplayConfig(duration=300.0)
+    dr = rp.replay(dataset, replace(base, method="dr"))
+    tc = rp.replay(dataset, replace(base, method="tcla"))
+    ec = rp.replay(dataset, replace(base, method="ecla", ecla_model="rb", best_only=False, ra_lim=4.0))
     assert dr.group_rmse() > 0.5
     assert tc.group_rmse() < dr.group_rmse() / 3
     assert ec.group_rmse() < dr.group_rmse() / 2
@@ -200,10 +203,73 @@ def test_real_dead_reckoning_about_2_6_m(dataset):
 def test_real_full_run_issue_targets(dataset):
     """Issue 3's MRCLAM targets on the whole common span: TCLA and ECLA (batched, pushes, R_A,lim = 8)
     cut dead reckoning's RMSE >= 5x; ECLA uses <= 10 % of TCLA's messages with RMSE <= 1.5x TCLA's."""
-    base = mc.ReplayConfig()
+    base = rp.ReplayConfig()
     _, dr = mc.dead_reckoning_rmse(dataset, robots=(2, 3, 4, 5))
-    tc = mc.replay(dataset, replace(base, method="tcla"))
-    ec = mc.replay(dataset, replace(base, method="ecla", ra_lim=8.0))
+    tc = rp.replay(dataset, replace(base, method="tcla"))
+    ec = rp.replay(dataset, replace(base, method="ecla", ra_lim=8.0))
     assert tc.group_rmse() < dr / 5 and ec.group_rmse() < dr / 5
     assert ec.messages() <= 0.10 * tc.messages()
     assert ec.group_rmse() <= 1.5 * tc.group_rmse()
+
+
+# --- bad input (issue 10): dropped and counted by reason, or a documented error with file and line ---
+
+def test_implausible_odometry_is_dropped_and_counted(tmp_path):
+    d = _write_synthetic(tmp_path)
+    f = d / "Robot2_Odometry.dat"
+    lines = f.read_text().splitlines(True)
+    t_bad = float(lines[500].split()[0]) + 1e-4
+    # v = 1e300 (the fuzz case), a turn rate beyond the Create's 3.9 rad/s, and a valid line (kept)
+    lines[500:500] = [f"{t_bad:.4f} 1e300 0.0\n", f"{t_bad:.4f} 0.1 100.0\n", f"{t_bad:.4f} 0.1 0.0\n"]
+    f.write_text("".join(lines))
+    data = mc.load_mrclam(d)
+    assert data.bad_lines["Robot2_Odometry.dat:implausible"] == 2
+    assert data.bad_lines["Robot2_Odometry.dat"] == 2
+    assert len(data.robots[2].odometry) == len(data.robots[1].odometry) + 1
+    assert np.all(np.abs(data.robots[2].odometry[:, 1]) <= mc.CREATE_MAX_SPEED)
+    per, _ = mc.dead_reckoning_rmse(data)
+    assert per[2] < 2e-3          # as without the bad lines (1.8e298 m when v = 1e300 was kept)
+
+
+def test_unicode_digits_and_underscores_are_not_numbers(tmp_path):
+    d = _write_synthetic(tmp_path)
+    f = d / "Robot3_Odometry.dat"
+    text = f.read_text()
+    # float() accepts both of these; the files are ASCII decimal numbers
+    f.write_text(text + "1_060.0 0.1 0.0\n" + "\u0661\u0660\u0666\u0660.0 0.1 0.0\n")
+    data = mc.load_mrclam(d)
+    assert data.bad_lines["Robot3_Odometry.dat:not_a_number"] == 2
+    assert data.robots[3].odometry[:, 0].max() < 1060.0
+
+
+def test_non_utf8_file_names_file_and_line(tmp_path):
+    d = _write_synthetic(tmp_path)
+    f = d / "Robot4_Measurement.dat"
+    f.write_bytes(f.read_bytes() + b"1030.000 14 1.0 0.5\n1031.0 14 \xff\xfe 0.5\n")
+    n = f.read_bytes().count(b"\n")
+    with pytest.raises(mc.MrclamFormatError, match=rf"Robot4_Measurement\.dat, line {n}: not UTF-8") as e:
+        mc.load_mrclam(d)
+    assert e.value.line == n and e.value.path == f
+
+
+def test_truncated_groundtruth_is_a_clear_error_or_counted(tmp_path):
+    d = _write_synthetic(tmp_path)
+    f = d / "Robot2_Groundtruth.dat"
+    lines = f.read_text().splitlines(True)
+    # cut mid-line inside the record: the partial last line is dropped and counted, the replay runs
+    f.write_text("".join(lines[:4000]) + lines[4000][:7])
+    data = mc.load_mrclam(d)
+    assert data.bad_lines["Robot2_Groundtruth.dat:columns"] == 1
+    r = rp.replay(data, rp.ReplayConfig(method="tcla", t_start=19.0))
+    assert r.t[-1] == pytest.approx(39.95, abs=0.06)       # ends with robot 2's ground truth
+    # cut before the robot's odometry starts: an error naming the file, not an IndexError in the replay
+    f.write_text("".join(lines[:1500]) + lines[1500][:7])
+    with pytest.raises(mc.MrclamFormatError, match=r"Robot2_Groundtruth\.dat: the ground truth .* does not "
+                                                   r"overlap the odometry"):
+        mc.load_mrclam(d)
+
+
+def test_empty_replay_span_is_a_clear_error(tmp_path):
+    data = mc.load_mrclam(_write_synthetic(tmp_path))
+    with pytest.raises(ValueError, match="the replay span is empty"):
+        rp.ReplayCore(data, rp.ReplayConfig(t_start=1e4))

@@ -100,6 +100,15 @@ def _finite(*arrays) -> bool:
 # Kalman pose corrections
 # ---------------------------------------------------------------------------------------------------
 
+def _innovation(z, H3, xp, wrap_theta=True):
+    """nu = z - H3 x_p, the rows that measure theta wrapped to (-pi, pi] if ``wrap_theta``."""
+    nu = z - H3 @ xp
+    if wrap_theta:
+        th_rows = _theta_rows(H3)
+        nu[th_rows] = rel.wrap(nu[th_rows])
+    return nu
+
+
 def pose_correct(x, P, z, H3, R, idx=POSE, wrap_theta=True, block_only=False, gate=math.inf):
     """Kalman correction of the pose rows with ``z = H3 x_p + noise`` (H3 is m x 3 over the pose).
 
@@ -108,17 +117,12 @@ def pose_correct(x, P, z, H3, R, idx=POSE, wrap_theta=True, block_only=False, ga
     ``x_p`` and ``P_p`` change.  The theta innovation is wrapped when H3 has a theta row.
     Returns ``(x, P, status, nis)`` where nis = nu^T S^-1 nu (nan when refused).
     """
-    z = np.asarray(z, dtype=float)
-    R = np.asarray(R, dtype=float)
-    H3 = np.asarray(H3, dtype=float)
+    z, H3, R = np.asarray(z, dtype=float), np.asarray(H3, dtype=float), np.asarray(R, dtype=float)
     if not _finite(z, R, x, P):
         return x, P, REFUSED_NAN, math.nan
     idx = list(idx)
     xp = x[idx]
-    nu = z - H3 @ xp
-    if wrap_theta:
-        th_rows = _theta_rows(H3)
-        nu[th_rows] = rel.wrap(nu[th_rows])
+    nu = _innovation(z, H3, xp, wrap_theta)
     if block_only:
         Pp = P[np.ix_(idx, idx)]
         HP = H3 @ Pp
@@ -161,18 +165,13 @@ def ci_correct(x, P, z, H3, R, idx=POSE, wrap_theta=True, iters=24):
     between our estimate and the neighbour's (which received our information earlier).
     Only the pose block is changed (cascade-reduced, like ECLA).  Returns ``(x, P, status, w)``.
     """
-    z = np.asarray(z, dtype=float)
-    R = np.asarray(R, dtype=float)
-    H3 = np.asarray(H3, dtype=float)
+    z, H3, R = np.asarray(z, dtype=float), np.asarray(H3, dtype=float), np.asarray(R, dtype=float)
     if not _finite(z, R, x, P):
         return x, P, REFUSED_NAN, math.nan
     idx = list(idx)
     xp = x[idx]
     Pp = P[np.ix_(idx, idx)]
-    nu = z - H3 @ xp
-    if wrap_theta:
-        th_rows = _theta_rows(H3)
-        nu[th_rows] = rel.wrap(nu[th_rows])
+    nu = _innovation(z, H3, xp, wrap_theta)
 
     def fuse(w):
         P1 = Pp / w
@@ -214,6 +213,35 @@ def ci_correct(x, P, z, H3, R, idx=POSE, wrap_theta=True, iters=24):
     x[idx[2]] = float(rel.wrap(x[idx[2]]))
     P[np.ix_(idx, idx)] = Pn
     return x, P, OK, w
+
+
+def kalman_fusion(x, P, z, H3, R, idx=POSE, wrap_theta=True):
+    """Relative-stage fusion kernel ``"kf"``: Kalman correction of the pose block only (cascade-reduced,
+    Alg. 6/10 and Alg. 14, L12338-12341).  Returns ``(x, P, status, nis)``."""
+    return pose_correct(x, P, z, H3, R, idx, wrap_theta=wrap_theta, block_only=True)
+
+
+def ci_fusion(x, P, z, H3, R, idx=POSE, wrap_theta=True):
+    """Relative-stage fusion kernel ``"ci"``: covariance intersection of the pose block
+    (:func:`ci_correct`).  Returns ``(x, P, status, w)``."""
+    return ci_correct(x, P, z, H3, R, idx, wrap_theta=wrap_theta)
+
+
+#: the fusion kernels of the cooperative (relative) correction, by the name a config gives
+#: (``fusion: kf | ci``).  A kernel is ``f(x, P, z, H3, R, idx=POSE, wrap_theta=True) -> (x, P, status,
+#: info)`` with ``z = H3 x_pose + noise(R)``; it must return the state unchanged with a status other
+#: than :data:`OK` when it refuses.  A new fusion (e.g. split CI) is one function and one entry here.
+FUSION_KERNELS = {"kf": kalman_fusion, "ci": ci_fusion}
+
+
+def fusion_kernel(fusion):
+    """The kernel named ``fusion`` (a key of :data:`FUSION_KERNELS`), or ``fusion`` itself if callable."""
+    if callable(fusion):
+        return fusion
+    try:
+        return FUSION_KERNELS[fusion]
+    except KeyError:
+        raise ValueError(f"unknown fusion {fusion!r}; known: {', '.join(FUSION_KERNELS)}") from None
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -378,15 +406,13 @@ def ecla_update(x, P, meas: Iterable[rel.RelativeMeasurement], idx=POSE, fusion=
     and cross terms unchanged, L12338-12341).  ``fusion="ci"``: covariance intersection instead.
     ``gate``: per-row bound on the normalised innovation (Kalman S, for both fusions); refused above it.
     Returns ``(x, P, n_fused, n_refused)``."""
+    fuse = fusion_kernel(fusion)
     n_ok = n_bad = 0
     for m in meas:
         if math.isfinite(gate) and not _innovation_ok(x, P, m.z, m.H, m.R, idx, gate * len(m.z)):
             n_bad += 1
             continue
-        if fusion == "ci":
-            x, P, st, _ = ci_correct(x, P, m.z, m.H, m.R, idx)
-        else:
-            x, P, st, _ = pose_correct(x, P, m.z, m.H, m.R, idx, block_only=True)
+        x, P, st, _ = fuse(x, P, m.z, m.H, m.R, idx)
         if st == OK:
             n_ok += 1
         else:
@@ -396,10 +422,7 @@ def ecla_update(x, P, meas: Iterable[rel.RelativeMeasurement], idx=POSE, fusion=
 
 def _innovation_ok(x, P, z, H3, R, idx, gate, wrap_theta=True):
     idx = list(idx)
-    nu = np.asarray(z, dtype=float) - H3 @ x[idx]
-    if wrap_theta:
-        r = _theta_rows(H3)
-        nu[r] = rel.wrap(nu[r])
+    nu = _innovation(np.asarray(z, dtype=float), H3, x[idx], wrap_theta)
     S = H3 @ P[np.ix_(idx, idx)] @ H3.T + R
     try:
         return float(nu @ np.linalg.solve(S, nu)) <= gate
@@ -411,6 +434,7 @@ def ecla_rb_update(x, P, infos, detections, var_rho, var_phi, idx=POSE, fusion="
     """Variant of the ECLA relative stage with the (7.1) rows instead of z_r: one neighbour at a time
     (sequential, N_D corrections of 2-4 rows), pose block only.  ``fusion="ci"`` uses CI per neighbour
     (CI on the range/bearing rows, linearised at the current estimate)."""
+    fuse = fusion_kernel(fusion)
     n_ok = n_bad = 0
     idx = list(idx)
     for info in infos:
@@ -425,10 +449,7 @@ def ecla_rb_update(x, P, infos, detections, var_rho, var_phi, idx=POSE, fusion="
         if math.isfinite(gate) and not _innovation_ok(x, P, zl, H1, R, idx, gate * len(zl), False):
             n_bad += 1
             continue
-        if fusion == "ci":
-            x, P, st, _ = ci_correct(x, P, zl, H1, R, idx, wrap_theta=False)
-        else:
-            x, P, st, _ = pose_correct(x, P, zl, H1, R, idx, wrap_theta=False, block_only=True)
+        x, P, st, _ = fuse(x, P, zl, H1, R, idx, wrap_theta=False)
         if st == OK:
             n_ok += 1
         else:
@@ -499,6 +520,13 @@ class CooperativeTrigger:
         """Record a completed cooperative correction with ``ids`` (resets E4 for them and E7)."""
         self._contacted |= set(ids)
         self._odometer = 0.0
+
+    def copy(self) -> "CooperativeTrigger":
+        """An independent copy (the mutable sets and counters copied, the config shared)."""
+        c = CooperativeTrigger.__new__(CooperativeTrigger)
+        c.cfg, c._odometer, c._last_xy = self.cfg, self._odometer, self._last_xy
+        c._contacted, c.fired = set(self._contacted), dict(self.fired)
+        return c
 
 
 # ---------------------------------------------------------------------------------------------------
