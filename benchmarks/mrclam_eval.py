@@ -7,8 +7,10 @@ ground-truth stamps, improvement over dead reckoning, messages = sent + received
 
     python benchmarks/mrclam_eval.py [--data DIR] [--advanced 1] [--ra-lims 0.5,1,2,4,8,16,32]
         [--ci-lims 2,8] [--push-interval 5] [--no-push] [--duration S] [--per-robot] [--out DIR]
+        [--landmarks] [--no-luft]
 
-``--per-robot`` adds per-robot RMSE and messages; ``--out DIR`` writes CoLo-style PNGs (per-robot
+``--landmarks`` replays DR, TCLA and ECLA with fusion='luft' and the landmark mode (``--advanced ''`` for
+none); ``--no-luft`` leaves the fusion='luft' rows out.  ``--per-robot`` adds per-robot RMSE and messages; ``--out DIR`` writes CoLo-style PNGs (per-robot
 position error and trace(P_xy) over time, one file per method) and the Pareto plot into DIR.
 Parameter choices are documented in the README's MRCLAM section (sigma_phi was set from this data
 set's camera residuals; everything else is a prior choice or calibrated on the advanced robot only).
@@ -112,6 +114,9 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--per-robot", action="store_true", help="print per-robot RMSE and messages")
     ap.add_argument("--out", default=None, help="folder for CoLo-style PNGs (error and trace(P) per robot)")
+    ap.add_argument("--landmarks", action="store_true",
+                    help="landmark mode (fusion luft only): DR, TCLA, ECLA with landmark range/bearing")
+    ap.add_argument("--no-luft", action="store_true", help="without the fusion='luft' rows")
     args = ap.parse_args(argv)
 
     data = load_data(args.data)
@@ -123,7 +128,11 @@ def main(argv=None):
                            altruistic="off" if args.no_push else "all", altruistic_interval=args.push_interval)
     lims = [float(s) for s in args.ra_lims.split(",") if s]
     ci_lims = [float(s) for s in args.ci_lims.split(",") if s]
-    cfgs = rp.standard_configs(base, lims, ci_lims)
+    cfgs = rp.standard_configs(base, lims, ci_lims, luft_rows=not args.no_luft)
+    if args.landmarks:
+        lm = replace(base, fusion="luft", landmarks=True)
+        luft_ecla = rp.standard_configs(base, lims, ci_lims, thesis_rows=False)[-1]
+        cfgs = [replace(lm, method="dr"), replace(lm, method="tcla"), replace(luft_ecla, landmarks=True)]
     t_all = time.time()
     rows = []
     for c in cfgs:
@@ -170,6 +179,15 @@ def main(argv=None):
               f"{dr_rmse / b:.1f}x better than DR -> {'met' if b <= 1.5 * tc_rmse and dr_rmse / b >= 5 else 'NOT met'}")
     else:
         print("target 2: no ECLA row within 10 % of TCLA's messages -> NOT met")
+    luft = {r.config.method: r for r in res if r.config.fusion == "luft"}
+    if "tcla" in luft and "ecla" in luft:
+        lt, le = luft["tcla"], luft["ecla"]
+        frac, ratio = le.messages() / tc_msgs, le.group_rmse() / tc_rmse
+        print(f"issue 11 (fusion luft): TCLA-luft RMSE {lt.group_rmse():.3f} m = {lt.group_rmse() / tc_rmse:.2f}x "
+              f"TCLA's, NEES {lt.nees_position():.2f}; ECLA-luft {100 * frac:.1f} % of TCLA's messages at "
+              f"{ratio:.2f}x TCLA's RMSE, NEES {le.nees_position():.2f} -> messages/RMSE "
+              f"{'met' if frac <= 0.1 and ratio <= 1.3 else 'NOT met'}, NEES <= 3 "
+              f"{'met' if max(lt.nees_position(), le.nees_position()) <= 3 else 'NOT met'}")
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)

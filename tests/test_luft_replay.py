@@ -105,3 +105,23 @@ def test_observation_scale_counts_the_channel_history(tmp_path):
     assert e.observation_scale(2, 3, 0.0) == pytest.approx(1.5)          # one earlier observation
     assert e.observation_scale(2, 3, 10.0) == pytest.approx(1.0 + 0.5 * 2 * math.exp(-1.0))
     assert e.observation_scale(3, 2, 10.0) == 1.0                        # another channel
+
+
+def test_replay_config_fusion_luft_dispatches_and_refuses_what_it_cannot(tmp_path):
+    from evloc_drake.estimation import mrclam_replay as rp
+    data = mc.load_mrclam(_write(tmp_path, v_odo=0.11))
+    cfg = rp.ReplayConfig(method="tcla", fusion="luft", altruistic="off")
+    r = rp.replay(data, cfg)
+    direct = lr.replay(data, lr.config_from(cfg))
+    assert isinstance(r, rp.ReplayResult) and r.config is cfg
+    assert r.group_rmse() == pytest.approx(direct.group_rmse(), rel=1e-12)
+    assert r.messages() == direct.messages() and cfg.label() == "TCLA-luft"
+    assert sum(r.updates.values()) == direct.counts["fused"]
+    lm = rp.replay(data, rp.ReplayConfig(method="dr", fusion="luft", landmarks=True, advanced=()))
+    assert lm.refused["unknown_landmark"] == 5
+    with pytest.raises(ConfigError, match="landmarks = True needs fusion = 'luft'"):
+        rp.ReplayConfig(landmarks=True)
+    with pytest.raises(ConfigError, match="without command_lag"):
+        rp.replay(data, rp.ReplayConfig(fusion="luft", command_lag=0.1))
+    with pytest.raises(ValueError, match="in-process delivery only"):
+        rp.ReplayCore(data, cfg, delivery="async")

@@ -52,6 +52,7 @@ from evloc_drake.estimation import cooperative as co
 from evloc_drake.estimation import events
 from evloc_drake.estimation import fusion_luft as fl
 from evloc_drake.estimation import messages as mg
+from evloc_drake.estimation.batch_correction import back_propagate
 from evloc_drake.models import differential
 from evloc_drake.models import landmark as lmm
 from evloc_drake.models import relative as rel
@@ -136,6 +137,7 @@ class LuftReplayResult:
     groundtruth: Dict[int, np.ndarray]
     log: mg.MessageLog
     counts: Dict[str, int]           # fusion counters summed over robots, plus the replay's refusals
+    updates: Dict[int, int] = field(default_factory=dict)   # cooperative corrections per robot
 
     def evaluated(self, robots=None):
         return [r for r in self.robots if r not in self.config.advanced] if robots is None else list(robots)
@@ -188,22 +190,10 @@ class _Robot:
 
 def _own_pose_at(x, odo_then, odo_now):
     """Own pose at an observation's stamp and d(pose)/d(current pose) (3x3): x (-) own motion since."""
-    p, dp_dth = _back_propagate(x, odo_then, odo_now)
+    p, dp_dth = back_propagate(x, odo_then, odo_now)
     M = np.eye(3)
     M[:2, 2] = dp_dth
     return p, M
-
-
-def _back_propagate(x, odo_then, odo_now):
-    d = mc.relative_motion(odo_then, odo_now) if hasattr(mc, "relative_motion") else rel.relative_motion(odo_then, odo_now)
-    th = x[2] - d[2]
-    c, s = math.cos(th), math.sin(th)
-    p = np.array([x[0] - (c * d[0] - s * d[1]), x[1] - (s * d[0] + c * d[1]), th])
-    return p, -np.array([-s * d[0] - c * d[1], c * d[0] - s * d[1]])
-
-
-def _compose(x, d):
-    return mc.compose(x, d) if hasattr(mc, "compose") else rel.compose(x, d)
 
 
 def observation_rows(obs_pose, M_obs, target_xy, rho, phi, var_rho, var_phi):
@@ -318,12 +308,12 @@ class LuftReplay:
             _, Qp = cfg.odometry.predict(x[:3], np.zeros((3, 3)), v, w, cfg.Ts)
             n = len(x)
             if n == 3:
-                F, Q, x_new = Fp, Qp, _compose(x, self.inc[r][k])
+                F, Q, x_new = Fp, Qp, rel.compose(x, self.inc[r][k])
             else:
                 F, Q = np.eye(n), np.zeros((n, n))
                 F[:3, :3], Q[:3, :3] = Fp, Qp
                 x_new = x.copy()
-                x_new[:3] = _compose(x[:3], self.inc[r][k])
+                x_new[:3] = rel.compose(x[:3], self.inc[r][k])
                 for s, (i0, _) in a.channels.items():
                     var = self._bias_var(s)
                     F[i0:i0 + 2, i0:i0 + 2] *= self.bias_a
@@ -625,9 +615,42 @@ class LuftReplay:
             for c, n in R[r].f.counts.items():
                 total[c] = total.get(c, 0) + n
         total.update({f"status_{k}": v for k, v in counts.items()})
+        updates = {r: R[r].f.counts["fused"] for r in self.robots}
         return LuftReplayResult(cfg, self.t, self.robots, est, Ps, self.truth, self.valid, self.groundtruth,
-                                log, total)
+                                log, total, updates)
 
 
 def replay(data: mc.MrclamDataset, cfg: LuftReplayConfig) -> LuftReplayResult:
     return LuftReplay(data, cfg).run()
+
+
+# ---------------------------------------------------------------------------------------------------
+# the replay's ``fusion="luft"`` (estimation.mrclam_replay.ReplayConfig)
+# ---------------------------------------------------------------------------------------------------
+
+def config_from(cfg) -> LuftReplayConfig:
+    """The :class:`LuftReplayConfig` of a ``mrclam_replay.ReplayConfig`` with ``fusion="luft"`` (its
+    common fields; pushes off when ``altruistic="off"``).  ``command_lag`` and ``t_start`` are not
+    supported (ConfigError)."""
+    from evloc_drake.validation import ConfigError
+    if cfg.command_lag != 0.0 or cfg.t_start is not None or not cfg.end_at_groundtruth:
+        raise ConfigError("fusion = 'luft' replays from every robot's odometry start to the end of the ground "
+                          "truth, without command_lag")
+    return LuftReplayConfig(
+        method=cfg.method, landmarks=cfg.landmarks, advanced=tuple(cfg.advanced), ra_lim=cfg.ra_lim,
+        robot_area=cfg.robot_area, ecla_window=cfg.ecla_window, ecla_defer=cfg.ecla_defer,
+        use_requests=cfg.use_requests,
+        altruistic_interval=0.0 if cfg.altruistic == "off" else cfg.altruistic_interval,
+        align_acc=cfg.align_acc, Ts=cfg.Ts, max_range=cfg.max_range, gate=cfg.gate, global_rate=cfg.global_rate,
+        global_sigma=tuple(cfg.global_sigma), sigma_rho=cfg.sigma_rho, sigma_phi=cfg.sigma_phi,
+        odometry=cfg.odometry, P0=tuple(cfg.P0), duration=cfg.duration, seed=cfg.seed)
+
+
+def replay_as_result(data: mc.MrclamDataset, cfg):
+    """Run :class:`LuftReplay` for a ``mrclam_replay.ReplayConfig`` and return a ``ReplayResult`` (same
+    metrics as the other rows of the MRCLAM benchmarks)."""
+    from evloc_drake.estimation import mrclam_replay as rp
+    r = LuftReplay(data, config_from(cfg)).run()
+    refused = {k: v for k, v in r.counts.items() if k not in ("fused", "absorbed") and not k.startswith("status_")}
+    return rp.ReplayResult(cfg, r.t, r.robots, r.est, r.P, r.truth, r.valid, r.log, r.updates, refused, {},
+                           r.groundtruth)

@@ -68,14 +68,14 @@ from evloc_drake.estimation.batch_correction import back_propagate, batch_update
 from evloc_drake.estimation.coop_agent import CoopAgent
 from evloc_drake.models import relative as rel
 from evloc_drake.models.relative import compose
-from evloc_drake.validation import check_fields
+from evloc_drake.validation import ConfigError, check_fields
 
 
 # ---------------------------------------------------------------------------------------------------
 # replay
 # ---------------------------------------------------------------------------------------------------
 
-_REPLAY_CHOICES = dict(method=("dr", "tcla", "ecla"), fusion=("kf", "ci"), ecla_model=("batch", "rb", "pose"),
+_REPLAY_CHOICES = dict(method=("dr", "tcla", "ecla"), fusion=("kf", "ci", "luft"), ecla_model=("batch", "rb", "pose"),
                        tcla_model=("batch", "thesis"), altruistic=("off", "help_list", "all"),
                        case2_model=("thesis", "theta_var", "coupled"))
 
@@ -83,7 +83,8 @@ _REPLAY_CHOICES = dict(method=("dr", "tcla", "ecla"), fusion=("kf", "ci"), ecla_
 @dataclass
 class ReplayConfig:
     method: str = "ecla"             # "dr" | "tcla" | "ecla"
-    fusion: str = "kf"               # "kf" | "ci"   (ECLA relative update)
+    fusion: str = "kf"               # "kf" | "ci" (ECLA relative update) | "luft": TCLA and ECLA by estimation.luft_replay
+    landmarks: bool = False          # every robot also fuses landmark range/bearing (fusion="luft" only)
     ecla_model: str = "batch"        # "batch" (buffered (7.1) rows, see module doc) | "rb" | "pose" (z_r of (7.2)-(7.4))
     ra_lim: float = 3.0
     robot_area: float = CREATE_AREA
@@ -128,8 +129,14 @@ class ReplayConfig:
                                    "altruistic_interval", "travel_distance", "command_lag", "global_rate",
                                    "gate", "max_score")},
             Ts=(0.0, 1.0, False)), prefix="ReplayConfig.")
+        if self.landmarks and self.fusion != "luft":
+            raise ConfigError("ReplayConfig.landmarks = True needs fusion = 'luft' (the landmark mode is "
+                              "estimation.luft_replay's)")
 
     def label(self) -> str:
+        if self.fusion == "luft":
+            from evloc_drake.estimation import luft_replay
+            return luft_replay.config_from(self).label()
         if self.method == "ecla":
             f = "-CI" if self.fusion == "ci" else ""
             m = "" if self.ecla_model == "batch" else "-" + self.ecla_model
@@ -303,6 +310,9 @@ class ReplayCore:
     def __init__(self, data: MrclamDataset, cfg: ReplayConfig, delivery: str = "sync",
                  reply_timeout: float = 1.0):
         """Raises ValueError for an unknown method, model or delivery, and for an empty replay span."""
+        if cfg.fusion == "luft":
+            raise ValueError("fusion 'luft' is replayed by estimation.luft_replay (replay() dispatches to it; "
+                             "in-process delivery only)")
         if cfg.method not in ("dr", "tcla", "ecla"):
             raise ValueError(f"unknown method {cfg.method!r}")
         if cfg.ecla_model not in ("batch", "rb", "pose"):
@@ -788,7 +798,10 @@ class ReplayCore:
 
 def replay(data: MrclamDataset, cfg: ReplayConfig) -> ReplayResult:
     """Run one method over the data set with synchronous in-process delivery (no latency or loss).
-    Deterministic for a given ``cfg.seed``."""
+    Deterministic for a given ``cfg.seed``.  ``fusion="luft"``: :func:`evloc_drake.estimation.luft_replay.replay_as_result`."""
+    if cfg.fusion == "luft":
+        from evloc_drake.estimation import luft_replay
+        return luft_replay.replay_as_result(data, cfg)
     core = ReplayCore(data, cfg, delivery="sync")
     S = core.initial_state()
     est = np.zeros((core.K, core.N, 3))
@@ -804,10 +817,11 @@ def run_methods(data: MrclamDataset, configs: Sequence[ReplayConfig]) -> List[Re
 
 
 def standard_configs(base: Optional[ReplayConfig] = None, ra_lims=(1.0, 3.0, 6.0, 12.0), ci_lims=None,
-                     thesis_rows=True):
+                     thesis_rows=True, luft_rows=True):
     """Dead reckoning, TCLA, ECLA at several R_A,lim, ECLA-CI (at ``ci_lims``, default the same),
-    and (``thesis_rows``) the thesis-form references: TCLA with co.tcla_update and ECLA-rb without
-    batching or pushes at the first limit."""
+    (``thesis_rows``) the thesis-form references: TCLA with co.tcla_update and ECLA-rb without
+    batching or pushes at the first limit, and (``luft_rows``) TCLA and ECLA with ``fusion="luft"`` (ECLA
+    at the R_A,lim of its priors, :meth:`~evloc_drake.estimation.luft_replay.LuftReplayConfig.ra_limit`)."""
     base = base or ReplayConfig()
     out = [replace(base, method="dr"), replace(base, method="tcla")]
     out += [replace(base, method="ecla", ra_lim=r) for r in ra_lims]
@@ -815,4 +829,8 @@ def standard_configs(base: Optional[ReplayConfig] = None, ra_lims=(1.0, 3.0, 6.0
     if thesis_rows:
         out += [replace(base, method="tcla", tcla_model="thesis"),
                 replace(base, method="ecla", ecla_model="rb", altruistic="off", ra_lim=ra_lims[0])]
+    if luft_rows:
+        from evloc_drake.estimation import luft_replay
+        lim = luft_replay.LuftReplayConfig(sigma_rho=base.sigma_rho, robot_area=base.robot_area).ra_limit()
+        out += [replace(base, method="tcla", fusion="luft"), replace(base, method="ecla", fusion="luft", ra_lim=lim)]
     return out
