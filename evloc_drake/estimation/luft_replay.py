@@ -19,9 +19,10 @@ Per grid step of ``Ts``:
      the last ``ecla_window`` s and fuses those observations; the responder fuses its own buffered
      observations of the requester if its own event is active (no further message).
 
-   Each observation is fused once, by one robot: the observer (``fuser="observer"``), or, in TCLA, the
-   more uncertain robot of the pair (``fuser="uncertain"``: the observed robot uses the observation that
-   travels in the request).  Observations are referred to their stamps: the observer's pose through its
+   Each observation is fused once, by one robot: the more uncertain robot of the pair (trace of P_xy,
+   ``fuser="uncertain"``, default: the observed robot then uses the observation that travels in the
+   request), the observer (``"observer"``), or the observer with the two-sided joint update and a third
+   message carrying the peer's half (``"joint"``).  Pairwise updates are iterated EKFs (``iterations``).  Observations are referred to their stamps: the observer's pose through its
    own odometry, the other robot's by shifting its message pose with its global velocity (§2.6.5).
 
 Every message is the 79-byte pose message of :mod:`evloc_drake.estimation.messages` plus the factor
