@@ -419,11 +419,10 @@ class CooperativeEstimators(LeafSystem):
             S.stats[r, _S["fused_meas"]] += nf
             S.agent(r).fused(per.keys())
 
-    # the step ---------------------------------------------------------------------------------------
+    # the step: phases of every robot's agent (estimation.coop_agent), vectorised where the group allows --
     def _update(self, context, state):
         sp = self.spec
         N = self.N
-        Ts = self.Ts
         t = context.get_time()
         S: _EstimatorState = state.get_mutable_abstract_state(self._i).get_mutable_value()
         S.own()
@@ -432,102 +431,139 @@ class CooperativeEstimators(LeafSystem):
         det = self._det.Eval(context)
         rho = det[:N * N].reshape(N, N)
         phi = det[N * N:].reshape(N, N)
-        inbox = self._inbox.Eval(context)
-        alive = t < sp.dropout
+        valid = self._own_detections(S, rho, phi)
         adv = sp.advanced
-        # own detections: NaN = not detected; a finite reading outside (0, D_r] is refused and counted
-        finite = np.isfinite(rho) & np.isfinite(phi)
-        valid = finite & (rho > 0.0) & (rho <= sp.detection_range[:, None])
-        bad = finite & ~valid
-        if bad.any():
-            S.stats[:, _S["sensor_refused"]] += bad.sum(axis=1)
         # advanced robots: true pose, zero covariance (thesis L13699)
         S.x[adv] = Xt[adv, :3]
         S.P[adv] = 0.0
-        coop = sp.method != "none"
         out: list = []
-        if coop:
-            vglob = np.empty((N, 3))
-            vglob[:, 0] = odo[:, 0] * np.cos(S.x[:, 2])
-            vglob[:, 1] = odo[:, 0] * np.sin(S.x[:, 2])
-            vglob[:, 2] = odo[:, 1]
-            if adv.any():
-                vglob[adv, 0] = Xt[adv, 3] * np.cos(Xt[adv, 2])
-                vglob[adv, 1] = Xt[adv, 3] * np.sin(Xt[adv, 2])
-                vglob[adv, 2] = Xt[adv, 4]
-            ra = gm.area_ratios(S.P, sp.robot_area)
-            tcla = sp.method == "tcla"
-            fuse_in = {}
-            replies = []
-            for (snd, rcv, raw) in inbox:
-                if not alive[rcv]:
-                    continue
-                reason, m = S.agent(rcv).accept(raw, t)
-                if m is None:
-                    S.stats[rcv, _S["validator_refused"]] += 1
-                    S.stats[rcv, _S[_REASON_COL.get(reason, "refused_other")]] += 1
-                    continue
-                active = (not adv[rcv]) and (tcla or ra[rcv] > sp.ra_lim)
-                if m.kind == mg.REQUEST:
-                    replies.append((rcv, m.sender))
-                    if active and sp.use_requests:
-                        fuse_in.setdefault(rcv, []).append(m.to_info())
-                elif m.kind == mg.REPLY:
-                    waited = S.agent(rcv).reply_awaited(m.sender)
-                    if sp.altruistic and valid[rcv, m.sender]:
-                        S.agent(rcv).note_reply(m.sender, m.has_relative)
-                    if not adv[rcv] and (waited or active):
-                        fuse_in.setdefault(rcv, []).append(m.to_info())
-                else:  # PUSH (altruistic): used only if the own event is active
-                    if active:
-                        fuse_in.setdefault(rcv, []).append(m.to_info())
+        if sp.method != "none":
+            step = _Step(t, rho, phi, valid, t < sp.dropout, self._global_velocities(S, odo, Xt), out)
+            fuse_in, replies = self._receive(S, step, self._inbox.Eval(context))
             for r, infos in fuse_in.items():
                 self._fuse(S, r, infos, rho, phi, valid, t)
-            # always answer a request (principle 7), with our measurement of the requester if in D_r
-            for (r, j) in replies:
-                if valid[r, j]:
-                    self._send(S, out, t, mg.REPLY, r, j, vglob, float(rho[r, j]), float(phi[r, j]))
-                else:
-                    self._send(S, out, t, mg.REPLY, r, j, vglob)
-            # initiate exchanges
-            ra = gm.area_ratios(S.P, sp.robot_area)
-            for r in range(N):
-                if S.agents[r].exchange_over(t) and S.agent(r).close_exchange(t):
-                    S.stats[r, _S["timeouts"]] += 1
-            cand = ~adv & alive & valid.any(axis=1)
-            opp = np.zeros(N, dtype=bool)
+            self._answer(S, step, replies)
+            self._initiate(S, step)
+            if sp.altruistic:
+                self._push(S, step)
+        S.outbox = out
+        self._predict(S, odo, Xt)
+
+    def _own_detections(self, S: _EstimatorState, rho, phi):
+        """Valid own detections (N, N): NaN = not detected; a finite reading outside (0, D_r] is refused
+        and counted."""
+        finite = np.isfinite(rho) & np.isfinite(phi)
+        valid = finite & (rho > 0.0) & (rho <= self.spec.detection_range[:, None])
+        bad = finite & ~valid
+        if bad.any():
+            S.stats[:, _S["sensor_refused"]] += bad.sum(axis=1)
+        return valid
+
+    def _global_velocities(self, S: _EstimatorState, odo, Xt):
+        """Each robot's global velocity (vx_W, vy_W, w) sent with its messages (§2.6.5); the advanced
+        robots' from their true state."""
+        adv = self.spec.advanced
+        vglob = np.empty((self.N, 3))
+        vglob[:, 0] = odo[:, 0] * np.cos(S.x[:, 2])
+        vglob[:, 1] = odo[:, 0] * np.sin(S.x[:, 2])
+        vglob[:, 2] = odo[:, 1]
+        if adv.any():
+            vglob[adv, 0] = Xt[adv, 3] * np.cos(Xt[adv, 2])
+            vglob[adv, 1] = Xt[adv, 3] * np.sin(Xt[adv, 2])
+            vglob[adv, 2] = Xt[adv, 4]
+        return vglob
+
+    def _receive(self, S: _EstimatorState, step: "_Step", inbox):
+        """Every delivered message through its receiver's validator; returns ({receiver: infos to fuse},
+        [(responder, requester)]).  A request is always answered (principle 7) and fused if the
+        responder's event is active; a reply is fused if awaited (or the event is active); a push only
+        if the event is active."""
+        sp = self.spec
+        adv = sp.advanced
+        tcla = sp.method == "tcla"
+        ra = gm.area_ratios(S.P, sp.robot_area)
+        fuse_in, replies = {}, []
+        for (snd, rcv, raw) in inbox:
+            if not step.alive[rcv]:
+                continue
+            reason, m = S.agent(rcv).accept(raw, step.t)
+            if m is None:
+                S.stats[rcv, _S["validator_refused"]] += 1
+                S.stats[rcv, _S[_REASON_COL.get(reason, "refused_other")]] += 1
+                continue
+            active = (not adv[rcv]) and (tcla or ra[rcv] > sp.ra_lim)
+            if m.kind == mg.REQUEST:
+                replies.append((rcv, m.sender))
+                if active and sp.use_requests:
+                    fuse_in.setdefault(rcv, []).append(m.to_info())
+            elif m.kind == mg.REPLY:
+                waited = S.agent(rcv).reply_awaited(m.sender)
+                if sp.altruistic and step.valid[rcv, m.sender]:
+                    S.agent(rcv).note_reply(m.sender, m.has_relative)
+                if not adv[rcv] and (waited or active):
+                    fuse_in.setdefault(rcv, []).append(m.to_info())
+            elif active:  # PUSH (altruistic): used only if the own event is active
+                fuse_in.setdefault(rcv, []).append(m.to_info())
+        return fuse_in, replies
+
+    def _request_to(self, S: _EstimatorState, step: "_Step", kind, r, j):
+        """A message r -> j carrying r's measurement of j (if j is in r's D_r)."""
+        if step.valid[r, j]:
+            self._send(S, step.out, step.t, kind, r, j, step.vglob, float(step.rho[r, j]), float(step.phi[r, j]))
+        else:
+            self._send(S, step.out, step.t, kind, r, j, step.vglob)
+
+    def _answer(self, S: _EstimatorState, step: "_Step", replies):
+        """Always answer a request (principle 7), with our measurement of the requester if in D_r."""
+        for (r, j) in replies:
+            self._request_to(S, step, mg.REPLY, r, j)
+
+    def _initiate(self, S: _EstimatorState, step: "_Step"):
+        """Close exchanges that are complete or timed out, then start the ones whose event fires: TCLA
+        (Alg. 13) requests every neighbour in D_r at every step; ECLA (Alg. 14) when R_A > R_A,lim (or
+        E4/E5, or the opportunistic exchange) and no exchange of its own is open."""
+        sp = self.spec
+        N, t, valid = self.N, step.t, step.valid
+        tcla = sp.method == "tcla"
+        ra = gm.area_ratios(S.P, sp.robot_area)
+        for r in range(N):
+            if S.agents[r].exchange_over(t) and S.agent(r).close_exchange(t):
+                S.stats[r, _S["timeouts"]] += 1
+        cand = ~sp.advanced & step.alive & valid.any(axis=1)
+        opp = np.zeros(N, dtype=bool)
+        if not tcla:
+            S.met &= valid                      # an encounter ends when the neighbour leaves D_r
+            waiting = np.array([a.waiting for a in S.agents])
+            last_request = np.array([a.last_request for a in S.agents])
+            cand &= ~waiting & (t - last_request >= sp.min_request_interval - 1e-9)
+            if sp.opportunistic_fraction > 0.0:
+                opp = cand & (ra > sp.opportunistic_fraction * sp.ra_lim) & (valid & ~S.met).any(axis=1)
+            if not (sp.new_neighbour_event or sp.nd_min > 0):
+                cand &= (ra > sp.ra_lim) | opp  # only E2 (+ opportunistic) configured
+        for r in np.nonzero(cand)[0]:
+            nb = np.nonzero(valid[r])[0]
             if not tcla:
-                S.met &= valid                      # an encounter ends when the neighbour leaves D_r
-                waiting = np.array([a.waiting for a in S.agents])
-                last_request = np.array([a.last_request for a in S.agents])
-                cand &= ~waiting & (t - last_request >= sp.min_request_interval - 1e-9)
-                if sp.opportunistic_fraction > 0.0:
-                    opp = cand & (ra > sp.opportunistic_fraction * sp.ra_lim) & (valid & ~S.met).any(axis=1)
-                if not (sp.new_neighbour_event or sp.nd_min > 0):
-                    cand &= (ra > sp.ra_lim) | opp  # only E2 (+ opportunistic) configured
-            for r in np.nonzero(cand)[0]:
-                nb = np.nonzero(valid[r])[0]
-                if tcla:
-                    for j in nb:
-                        self._send(S, out, t, mg.REQUEST, r, int(j), vglob, float(rho[r, j]), float(phi[r, j]))
-                    continue
-                reasons = S.agent(r).event(S.P[r], nb.tolist(), S.x[r])
-                if not reasons and not opp[r]:
+                if not S.agent(r).event(S.P[r], nb.tolist(), S.x[r]) and not opp[r]:
                     continue
                 S.met[r, nb] = True
-                for j in nb:
-                    self._send(S, out, t, mg.REQUEST, r, int(j), vglob, float(rho[r, j]), float(phi[r, j]))
+            for j in nb:
+                self._request_to(S, step, mg.REQUEST, r, int(j))
+            if not tcla:
                 S.agent(r).open_exchange(nb, t, sp.reply_timeout)
                 S.stats[r, _S["requests_started"]] += 1
-            if sp.altruistic:
-                for r in range(N):
-                    if not (alive[r] and S.agents[r].help):
-                        continue
-                    for j in sorted(S.agents[r].help):
-                        if valid[r, j] and S.agent(r).push_due(j, t, sp.altruistic_period):
-                            self._send(S, out, t, mg.PUSH, r, j, vglob, float(rho[r, j]), float(phi[r, j]))
-        S.outbox = out
-        # local prediction to t_{k+1}
+
+    def _push(self, S: _EstimatorState, step: "_Step"):
+        """Altruistic pushes (principle 8) to the neighbours on a robot's help list that it sees."""
+        for r in range(self.N):
+            if not (step.alive[r] and S.agents[r].help):
+                continue
+            for j in sorted(S.agents[r].help):
+                if step.valid[r, j] and S.agent(r).push_due(j, step.t, self.spec.altruistic_period):
+                    self._request_to(S, step, mg.PUSH, r, j)
+
+    def _predict(self, S: _EstimatorState, odo, Xt):
+        """Local prediction to t_{k+1}: the odometry EKF for every robot, the advanced robots' true motion."""
+        sp, Ts, adv = self.spec, self.Ts, self.spec.advanced
         x, P = gm.odometry_predict(S.x, S.P, odo[:, 0], odo[:, 1], Ts, sp.a_v, sp.b_v, sp.a_w, sp.b_w, sp.q_p)
         if adv.any():
             th = Xt[adv, 2]
@@ -540,6 +576,20 @@ class CooperativeEstimators(LeafSystem):
         S.vprev[:, 2] = gm.wrap(x[:, 2] - S.x[:, 2]) / Ts
         S.x = x
         S.P = P
+
+
+@dataclass
+class _Step:
+    """What one step's phases share: time, own detections (rho, phi, valid), who is on the air, the
+    global velocities sent with the messages, and the outbox being filled."""
+
+    t: float
+    rho: np.ndarray
+    phi: np.ndarray
+    valid: np.ndarray
+    alive: np.ndarray
+    vglob: np.ndarray
+    out: list
 
 
 # ---------------------------------------------------------------------------------------------------
