@@ -1,0 +1,208 @@
+"""Out-of-sequence (delayed) global measurement: fuse it at its capture time and re-predict to now.
+
+The thesis shifts a delayed pose by velocity x delay ((8.1)) or corrects the current estimate by the
+difference at the event ((8.2)), and rejects the exact alternative (roll back, fuse, re-propagate,
+refs [18, 151], L10543-10552) for the memory it needs. This module is that alternative, the one
+robot_localization (filter history replay) and PX4 EKF2 (delayed fusion horizon) use:
+
+* every local step pushes ``(t, x, P, u, z_v)`` (the posterior at ``t`` and the inputs that produced
+  it) into a fixed-size ring buffer;
+* a global measurement captured at ``t_cap`` is fused into the stored posterior of the step nearest
+  to ``t_cap`` (its position moved by the step's own velocity over the remaining fraction of a step),
+  and the local steps after it are re-run with their stored ``u, z_v``, giving the current estimate.
+
+For a linear-Gaussian model this is exactly the Kalman filter that had the measurement at ``t_cap``
+(the test checks it to 1e-9). Bad input is rejected with a reason (:data:`REASONS`), counted in
+``rejected``, and leaves the history and the filter untouched.
+
+Memory on the robot: see :func:`robot_bytes` (KF2s4m, 2 s horizon at 50 ms: 3 360 B in float32,
+5 % of the NXT's 64 KB RAM).
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable, Optional
+
+import numpy as np
+
+__all__ = ["REASONS", "DelayedFusionHistory", "robot_bytes"]
+
+#: rejection reasons, in the order of :attr:`DelayedFusionHistory.rejected`
+REASONS = ("nan", "future", "negative_delay", "too_old", "overflow", "empty", "push_out_of_order",
+           "correction_failed")
+
+
+def robot_bytes(n: int, u_dim: int, zv_dim: int, capacity: int, float_bytes: int = 4,
+                cascade_blocks: Optional[tuple] = (3, 2)) -> int:
+    """Bytes one robot needs for the history: ``capacity`` entries of t, x, P, u, z_v.
+
+    ``cascade_blocks=(3, 2)`` stores only the two diagonal blocks of P the cascade filters keep
+    (pose 3x3 and velocity 2x2, upper triangles); ``None`` stores the full upper triangle of P.
+    KF2s4m (n 5, u 2, z_v 4), 40 entries (2 s at 50 ms), float32: 40 * (1 + 5 + 9 + 2 + 4) * 4 = 3 360 B.
+    """
+    if cascade_blocks:
+        p = sum(b * (b + 1) // 2 for b in cascade_blocks)
+    else:
+        p = n * (n + 1) // 2
+    return int(capacity) * (1 + n + p + u_dim + zv_dim) * int(float_bytes)
+
+
+class DelayedFusionHistory:
+    """Ring buffer of filter posteriors with delayed fusion by replay.
+
+    ``kernel``: a :class:`~evloc_drake.estimation.filters.FilterKernel` (``local_step`` is used for
+    the replay, ``global_correct`` for the fusion unless ``fuse`` gets ``correct=``).
+    ``capacity``: entries kept (``ceil(horizon / Ts) + 1``). ``max_age``: oldest acceptable
+    measurement age [s] (default: the capacity's span); a measurement older than the oldest entry is
+    ``overflow`` if its age is within ``max_age`` (the ring was too short) and ``too_old`` otherwise.
+    ``velocity``: ``x -> (vx_W, vy_W)`` used for the sub-step alignment (default
+    ``kernel.velocity_global``; ``False`` disables the alignment).
+    """
+
+    def __init__(self, kernel, capacity: int, Ts: float, max_age: Optional[float] = None,
+                 velocity=None, u_dim: Optional[int] = None, zv_dim: Optional[int] = None):
+        capacity = int(capacity)
+        if capacity < 1:
+            raise ValueError("capacity must be >= 1")
+        if not (math.isfinite(Ts) and Ts > 0):
+            raise ValueError("Ts must be a positive number")
+        self.kernel = kernel
+        self.Ts = float(Ts)
+        self.capacity = capacity
+        self.max_age = float(max_age) if max_age is not None else capacity * self.Ts
+        n = int(kernel.n)
+        self.n = n
+        self.u_dim = int(u_dim if u_dim is not None else getattr(kernel, "u_dim", 0))
+        self.zv_dim = int(zv_dim if zv_dim is not None else kernel.zv_dim)
+        self._t = np.full(capacity, np.nan)
+        self._x = np.zeros((capacity, n))
+        self._P = np.zeros((capacity, n, n))
+        self._u = np.zeros((capacity, self.u_dim))
+        self._z = np.zeros((capacity, self.zv_dim))
+        self._head = -1        # index of the newest entry
+        self._count = 0
+        if velocity is None:
+            velocity = getattr(kernel, "velocity_global", None)
+        self._velocity = velocity or None
+        self.rejected = dict.fromkeys(REASONS, 0)
+        self.fused = 0
+        self.replayed_steps = 0
+
+    # ------------------------------------------------------------------ buffer
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the buffers in this (float64) implementation."""
+        return int(self._t.nbytes + self._x.nbytes + self._P.nbytes + self._u.nbytes + self._z.nbytes)
+
+    def __len__(self):
+        return self._count
+
+    def clear(self):
+        self._count = 0
+        self._head = -1
+
+    def _index(self, age_rank: int) -> int:
+        """Ring index of the entry ``age_rank`` steps before the newest (0 = newest)."""
+        return (self._head - age_rank) % self.capacity
+
+    def oldest_time(self) -> float:
+        return float(self._t[self._index(self._count - 1)]) if self._count else math.nan
+
+    def newest_time(self) -> float:
+        return float(self._t[self._head]) if self._count else math.nan
+
+    def push(self, t: float, x, P, u, z_v) -> bool:
+        """Store the posterior ``(x, P)`` at ``t`` and the ``u, z_v`` its local step consumed.
+
+        A time not after the newest entry (``push_out_of_order``) clears the history (it cannot be
+        replayed across) and is counted; the entry is then stored as the first one."""
+        t = float(t)
+        ok = True
+        if not math.isfinite(t):
+            self.rejected["nan"] += 1
+            return False
+        if self._count and t <= self._t[self._head] + 1e-12:
+            self.rejected["push_out_of_order"] += 1
+            self.clear()
+            ok = False
+        self._head = (self._head + 1) % self.capacity
+        i = self._head
+        self._t[i] = t
+        self._x[i] = x
+        self._P[i] = P
+        if self.u_dim:
+            self._u[i] = np.nan if u is None else u
+        self._z[i] = np.nan if z_v is None else z_v
+        self._count = min(self._count + 1, self.capacity)
+        return ok
+
+    def step(self, t: float, x, P, u, z_v):
+        """``kernel.local_step`` and :meth:`push` in one call; returns the new ``(x, P)``."""
+        x, P = self.kernel.local_step(x, P, u, z_v)
+        self.push(t, x, P, u, z_v)
+        return x, P
+
+    # ------------------------------------------------------------------ fusion
+    def _reject(self, reason):
+        self.rejected[reason] += 1
+        return None, reason
+
+    def fuse(self, z_p, t_now: float, t_cap: Optional[float] = None, delay: Optional[float] = None,
+             R_p=None, correct: Optional[Callable] = None):
+        """Fuse global measurement ``z_p`` captured at ``t_cap`` (or ``delay`` before ``t_now``).
+
+        ``correct(x, P, z, R_p) -> (x, P)`` defaults to ``kernel.global_correct``. Returns
+        ``((x, P), "ok")`` with the re-predicted newest posterior (also stored), or ``(None, reason)``
+        with ``reason`` in :data:`REASONS` (counted; nothing changed).
+        """
+        if (t_cap is None) == (delay is None):
+            raise ValueError("give exactly one of t_cap and delay")
+        t_now = float(t_now)
+        z = np.asarray(z_p, dtype=float).reshape(-1) if z_p is not None else None
+        if delay is not None:
+            delay = float(delay)
+            if not math.isfinite(delay):
+                return self._reject("nan")
+            if delay < 0.0:
+                return self._reject("negative_delay")
+            t_cap = t_now - delay
+        t_cap = float(t_cap)
+        if (z is None or z.shape[0] != 3 or not math.isfinite(float(z.sum())) or not math.isfinite(t_cap)
+                or not math.isfinite(t_now)):
+            return self._reject("nan")
+        if R_p is not None and not np.all(np.isfinite(R_p)):
+            return self._reject("nan")
+        if not self._count:
+            return self._reject("empty")
+        half = 0.5 * self.Ts + 1e-9
+        if t_cap > max(t_now, self.newest_time()) + half:
+            return self._reject("future")
+        t_old = self.oldest_time()
+        if t_cap < t_old - half:
+            return self._reject("overflow" if t_now - t_cap <= self.max_age + 1e-9 else "too_old")
+        # entry nearest to t_cap (times are increasing, spacing ~Ts)
+        rank = 0
+        while rank + 1 < self._count and self._t[self._index(rank)] - t_cap > half:
+            rank += 1
+        i = self._index(rank)
+        x, P = self._x[i].copy(), self._P[i].copy()
+        dt = float(self._t[i]) - t_cap            # |dt| <= Ts/2: move z to the entry's time
+        if self._velocity is not None and dt != 0.0:
+            vx, vy = self._velocity(x)
+            z = z.copy()
+            z[0] += vx * dt
+            z[1] += vy * dt
+        fn = correct if correct is not None else self.kernel.global_correct
+        x, P = fn(x, P, z, R_p)
+        x, P = np.asarray(x, dtype=float), np.asarray(P, dtype=float)
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):
+            return self._reject("correction_failed")
+        self._x[i], self._P[i] = x, P
+        for r in range(rank - 1, -1, -1):          # re-predict to now with the stored inputs
+            j = self._index(r)
+            u = self._u[j] if self.u_dim else None
+            x, P = self.kernel.local_step(x, P, u, self._z[j])
+            self._x[j], self._P[j] = x, P
+        self.replayed_steps += rank
+        self.fused += 1
+        return (self._x[self._head].copy(), self._P[self._head].copy()), "ok"
