@@ -1,0 +1,190 @@
+"""Odometry error model of the NXT robots: the pose covariance that grows with distance and turning.
+
+A step's motion is an arc: distance ``ds`` and heading change ``dth`` measured by the encoders;
+the pose advances by (3.11) ``x += ds cos(theta + dth/2)``, ``y += ds sin(theta + dth/2)``,
+``theta += dth``. Two kinds of error (Borenstein & Feng 1996; Chong & Kleeman 1997, "Accurate
+odometry and error modelling for a mobile robot", ICRA):
+
+* **non-systematic** (slip, floor, backlash): independent per step, each wheel's distance variance
+  proportional to the distance it rolls, ``k_wheel |ds_wheel|`` (Chong & Kleeman's model); for the
+  Ackermann robot a white steering-angle noise ``sigma_steer`` as well;
+* **systematic** (calibration, the [121] method is never perfect): the relative errors of the wheel
+  radius ``eps_r`` and of the track / wheelbase ``eps_b``, and for the Ackermann robot a
+  steering offset ``phi_0``. They are constant over a run, so their effect on the pose is fully
+  correlated between steps: the error grows with distance, not with its square root. They are
+  carried as *consider* parameters (Schmidt-Kalman filter, Schmidt 1966): the pose's sensitivity
+  ``S = d pose / d c`` to the calibration vector ``c ~ N(0, diag(sigma_c^2))`` is propagated, and
+  the pose covariance is ``P = P_white + S Sigma_c S^T``.
+
+The encoder quantisation (one count = 2 pi r / 360 = 0.49 mm of wheel travel) does *not*
+accumulate in the pose: the count is a floor of the total wheel angle, so its errors telescope
+over steps (the pose error it causes stays below one count). It is a velocity measurement noise,
+``encoder_speed_variance`` = (q / Ts)^2 / 6 (the difference of two uniform rounding errors), not a
+process noise.
+
+:func:`step_noise` gives, for one step, the pose Jacobian ``A``, the white increment covariance
+``Q_white`` and the calibration sensitivity ``J_c``; :class:`ConsiderOdometry` propagates
+``(P, S)`` and returns the step's process noise ``Q = P_k - A P_{k-1} A^T`` that a filter adds.
+Numbers (not in the thesis): the defaults below are priors for a LEGO wheel on a lab floor
+(k_wheel 1e-5 m: 3 mm of wheel-travel std per metre rolled) and the library's default calibration
+errors (radius 1 %, track 2 %, ``RobotConfig``).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["DifferentialOdometryError", "AckermannOdometryError", "arc_jacobians", "step_noise",
+           "ConsiderOdometry", "encoder_speed_variance"]
+
+
+def encoder_speed_variance(wheel_radius: float, Ts: float, counts_per_rev: int = 360) -> float:
+    """Variance of one wheel's speed from a count difference: (q/Ts)^2/6 with q = 2 pi r / cpr."""
+    q = 2.0 * math.pi * wheel_radius / counts_per_rev
+    return (q / Ts) ** 2 / 6.0
+
+
+def arc_jacobians(theta: float, ds: float, dth: float):
+    """``(A, G)`` of the (3.11) pose increment: ``A = d pose_k / d pose_{k-1}`` (3x3) and
+    ``G = d pose_k / d (ds, dth)`` (3x2)."""
+    m = theta + 0.5 * dth
+    c, s = math.cos(m), math.sin(m)
+    A = np.array(((1.0, 0.0, -ds * s), (0.0, 1.0, ds * c), (0.0, 0.0, 1.0)))
+    G = np.array(((c, -0.5 * ds * s), (s, 0.5 * ds * c), (0.0, 1.0)))
+    return A, G
+
+
+@dataclass(frozen=True)
+class DifferentialOdometryError:
+    """Differential drive. Motion = measured wheel distances ``(ds_L, ds_R)`` of one step.
+
+    ``k_wheel`` [m]: wheel-distance variance per metre rolled (non-systematic);
+    ``sigma_radius``, ``sigma_track``: 1-sigma relative calibration errors of the (common) wheel
+    radius and of the track, as the simulated robot has them (``EncoderConfig``: the robot converts
+    counts with r (1 + eps_r) and b (1 + eps_b)). Calibration vector ``c = (eps_r, eps_b)``."""
+    track: float = 0.148
+    k_wheel: float = 1e-5
+    sigma_radius: float = 0.01
+    sigma_track: float = 0.02
+
+    @property
+    def sigma_c(self) -> np.ndarray:
+        return np.array((self.sigma_radius, self.sigma_track))
+
+    def arc(self, motion):
+        ds_L, ds_R = float(motion[0]), float(motion[1])
+        return 0.5 * (ds_L + ds_R), (ds_R - ds_L) / self.track
+
+    def white(self, motion) -> np.ndarray:
+        """2x2 covariance of the measured ``(ds, dth)`` from independent wheel noise."""
+        ds_L, ds_R = float(motion[0]), float(motion[1])
+        vl, vr = self.k_wheel * abs(ds_L), self.k_wheel * abs(ds_R)
+        b = self.track
+        return np.array(((0.25 * (vl + vr), 0.5 * (vr - vl) / b),
+                         (0.5 * (vr - vl) / b, (vl + vr) / (b * b))))
+
+    def calibration(self, motion) -> np.ndarray:
+        """2x2 ``d (ds, dth)_true / d c``: true ds = ds_meas / (1 + eps_r),
+        true dth = dth_meas (1 + eps_b) / (1 + eps_r), linearised at c = 0."""
+        ds, dth = self.arc(motion)
+        return np.array(((-ds, 0.0), (-dth, dth)))
+
+
+@dataclass(frozen=True)
+class AckermannOdometryError:
+    """Car-like robot. Motion = ``(ds, phi)``: rear-wheel distance of one step and steering angle;
+    ``dth = ds tan(phi) / l`` (3.39).
+
+    ``k_wheel`` [m]: rear-wheel distance variance per metre; ``sigma_steer`` [rad]: white steering
+    noise per step; ``sigma_radius``, ``sigma_wheelbase``: relative calibration errors;
+    ``sigma_steer_offset`` [rad]: constant steering offset. ``c = (eps_r, eps_l, phi_0)``."""
+    wheelbase: float = 0.167
+    k_wheel: float = 1e-5
+    sigma_steer: float = 0.005
+    sigma_radius: float = 0.01
+    sigma_wheelbase: float = 0.02
+    sigma_steer_offset: float = 0.01
+
+    @property
+    def sigma_c(self) -> np.ndarray:
+        return np.array((self.sigma_radius, self.sigma_wheelbase, self.sigma_steer_offset))
+
+    def arc(self, motion):
+        ds, phi = float(motion[0]), float(motion[1])
+        return ds, ds * math.tan(phi) / self.wheelbase
+
+    def _dth_dphi(self, ds, phi):
+        c = math.cos(phi)
+        return ds / (self.wheelbase * c * c)
+
+    def white(self, motion) -> np.ndarray:
+        ds, phi = float(motion[0]), float(motion[1])
+        vs = self.k_wheel * abs(ds)
+        g = math.tan(phi) / self.wheelbase          # d dth / d ds
+        h = self._dth_dphi(ds, phi)                 # d dth / d phi
+        return np.array(((vs, g * vs), (g * vs, g * g * vs + h * h * self.sigma_steer ** 2)))
+
+    def calibration(self, motion) -> np.ndarray:
+        """``d (ds, dth)_true / d c``: ds_true = ds/(1+eps_r), l_true = l/(1+eps_l) ... linearised:
+        d ds = -ds eps_r; d dth = dth (eps_l - eps_r) + (d dth / d phi) phi_0."""
+        ds, phi = float(motion[0]), float(motion[1])
+        dth = ds * math.tan(phi) / self.wheelbase
+        return np.array(((-ds, 0.0, 0.0), (-dth, dth, self._dth_dphi(ds, phi))))
+
+
+def step_noise(model, theta: float, motion):
+    """One step of the odometry error model at heading ``theta`` (before the step).
+
+    Returns ``(A, Q_white, J_c)``: the pose Jacobian, the 3x3 covariance of the step's independent
+    errors ``G W G^T`` and the 3 x n_c sensitivity of the pose increment to the calibration
+    vector ``G C``."""
+    ds, dth = model.arc(motion)
+    A, G = arc_jacobians(theta, ds, dth)
+    Qw = G @ model.white(motion) @ G.T
+    return A, 0.5 * (Qw + Qw.T), G @ model.calibration(motion)
+
+
+class ConsiderOdometry:
+    """Pose covariance of odometry with the calibration errors as consider parameters.
+
+    State: ``P`` (3x3, the *total* pose covariance, what a filter holds) and ``S`` (3 x n_c, the
+    pose's sensitivity to the calibration vector). :meth:`step` advances both and returns the
+    process noise ``Q`` the filter adds on top of ``A P A^T`` this step (it grows with the distance
+    travelled and with the turning since the last correction). After a Kalman correction with pose
+    gain ``K`` (x+ = x + K (z - x) on the pose), :meth:`corrected` gives ``S+ = (I - K) S``; after a
+    reset of the pose to a fix (eq. (8.2)), ``S = 0``.
+    """
+
+    def __init__(self, model):
+        self.model = model
+        self.Sigma_c = np.diag(np.asarray(model.sigma_c, dtype=float) ** 2)
+        self.n_c = self.Sigma_c.shape[0]
+
+    def zero_sensitivity(self) -> np.ndarray:
+        return np.zeros((3, self.n_c))
+
+    def process_noise(self, S, theta: float, motion):
+        """``(Q, S_next, A)`` for one step: ``Q = Q_white + S' Sigma S'^T - (A S) Sigma (A S)^T``
+        with ``S' = A S + J_c`` (so ``A P A^T + Q`` is the consider-filter covariance)."""
+        A, Qw, Jc = step_noise(self.model, theta, motion)
+        AS = A @ S
+        Sn = AS + Jc
+        Q = Qw + Sn @ self.Sigma_c @ Sn.T - AS @ self.Sigma_c @ AS.T
+        return 0.5 * (Q + Q.T), Sn, A
+
+    def step(self, P, S, theta: float, motion):
+        """``(P_next, S_next)`` after one step of the given motion."""
+        Q, Sn, A = self.process_noise(S, theta, motion)
+        Pn = A @ P @ A.T + Q
+        return 0.5 * (Pn + Pn.T), Sn
+
+    @staticmethod
+    def corrected(S, K_p) -> np.ndarray:
+        """Sensitivity after a pose correction with gain ``K_p`` (3x3): ``(I - K_p) S``."""
+        return S - np.asarray(K_p) @ S
+
+    def systematic_part(self, S) -> np.ndarray:
+        """``S Sigma_c S^T``: the part of P due to the calibration errors."""
+        return S @ self.Sigma_c @ S.T
