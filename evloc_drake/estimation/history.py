@@ -29,7 +29,7 @@ __all__ = ["REASONS", "DelayedFusionHistory", "robot_bytes"]
 
 #: rejection reasons, in the order of :attr:`DelayedFusionHistory.rejected`
 REASONS = ("nan", "future", "negative_delay", "too_old", "overflow", "empty", "push_out_of_order",
-           "correction_failed")
+           "correction_failed", "declined")
 
 
 def robot_bytes(n: int, u_dim: int, zv_dim: int, capacity: int, float_bytes: int = 4,
@@ -151,7 +151,8 @@ class DelayedFusionHistory:
              R_p=None, correct: Optional[Callable] = None):
         """Fuse global measurement ``z_p`` captured at ``t_cap`` (or ``delay`` before ``t_now``).
 
-        ``correct(x, P, z, R_p) -> (x, P)`` defaults to ``kernel.global_correct``. Returns
+        ``correct(x, P, z, R_p) -> (x, P)`` defaults to ``kernel.global_correct``; it may return None to
+        decline the fix (an innovation gate: reason ``declined``). Returns
         ``((x, P), "ok")`` with the re-predicted newest posterior (also stored), or ``(None, reason)``
         with ``reason`` in :data:`REASONS` (counted; nothing changed).
         """
@@ -193,8 +194,10 @@ class DelayedFusionHistory:
             z[0] += vx * dt
             z[1] += vy * dt
         fn = correct if correct is not None else self.kernel.global_correct
-        x, P = fn(x, P, z, R_p)
-        x, P = np.asarray(x, dtype=float), np.asarray(P, dtype=float)
+        out = fn(x, P, z, R_p)
+        if out is None:
+            return self._reject("declined")
+        x, P = np.asarray(out[0], dtype=float), np.asarray(out[1], dtype=float)
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):
             return self._reject("correction_failed")
         self._x[i], self._P[i] = x, P
