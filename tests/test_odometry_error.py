@@ -169,3 +169,18 @@ def test_encoder_quantisation_is_a_speed_noise_not_a_pose_drift():
     assert np.var(speed - true_speed) == pytest.approx(encoder_speed_variance(r, Ts, cpr), rel=0.05)
     # summed over 20 000 steps the distance error stays within one count
     assert abs(np.sum(speed - true_speed) * Ts) <= q + 1e-12
+
+
+def test_fused_yaw_weights_and_gyro_bias_column():
+    from evloc_drake.models.odometry_error import fused_yaw_weights
+    w_enc, w_gyr = fused_yaw_weights([0.004, 0.015, 0.023, 0.088])      # KF2s4m's R_v
+    inv = np.array([1 / 0.015, 1 / 0.023, 1 / 0.088])
+    assert w_enc == pytest.approx(inv[0] / inv.sum()) and w_gyr == pytest.approx(inv[1] / inv.sum())
+    # straight line, no wheel noise: the heading variance is (w_g sigma_bg N Ts)^2 exactly
+    model = DifferentialOdometryError(k_wheel=0.0, sigma_radius=0.0, sigma_track=0.0, heading_weight=w_enc,
+                                      gyro_weight=w_gyr, gyro_bias_sigma=0.001)
+    P, co, S = _propagate(model, [(0.007, 0.007)] * 400)
+    assert P[2, 2] == pytest.approx((w_gyr * 0.001 * 400 * 0.05) ** 2, rel=1e-9)
+    # standing still, the gyro bias still turns the heading (a time-based error, as it should be)
+    P0, _, _ = _propagate(model, [(0.0, 0.0)] * 400)
+    assert P0[2, 2] == pytest.approx(P[2, 2], rel=1e-9) and P0[0, 0] == 0.0

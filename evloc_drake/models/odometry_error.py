@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["DifferentialOdometryError", "AckermannOdometryError", "arc_jacobians", "step_noise",
+__all__ = ["DifferentialOdometryError", "AckermannOdometryError", "arc_jacobians", "step_noise", "fused_yaw_weights",
            "ConsiderOdometry", "encoder_speed_variance"]
 
 
@@ -63,15 +63,24 @@ class DifferentialOdometryError:
     ``k_wheel`` [m]: wheel-distance variance per metre rolled (non-systematic);
     ``sigma_radius``, ``sigma_track``: 1-sigma relative calibration errors of the (common) wheel
     radius and of the track, as the simulated robot has them (``EncoderConfig``: the robot converts
-    counts with r (1 + eps_r) and b (1 + eps_b)). Calibration vector ``c = (eps_r, eps_b)``."""
+    counts with r (1 + eps_r) and b (1 + eps_b)). Calibration vector ``c = (eps_r, eps_b, b_g)``.
+
+    For a filter that fuses the encoder yaw rate with other yaw-rate sensors, ``heading_weight`` is
+    the encoder's share of the fused yaw rate (1: pure odometry) and ``gyro_weight`` the gyro's, whose
+    residual bias ``b_g ~ N(0, gyro_bias_sigma^2)`` turns the heading by ``gyro_weight b_g Ts`` per
+    step (:func:`fused_yaw_weights`). With ``gyro_bias_sigma = 0`` that column is zero."""
     track: float = 0.148
     k_wheel: float = 1e-5
     sigma_radius: float = 0.01
     sigma_track: float = 0.02
+    heading_weight: float = 1.0
+    gyro_weight: float = 0.0
+    gyro_bias_sigma: float = 0.0
+    Ts: float = 0.05
 
     @property
     def sigma_c(self) -> np.ndarray:
-        return np.array((self.sigma_radius, self.sigma_track))
+        return np.array((self.sigma_radius, self.sigma_track, self.gyro_bias_sigma))
 
     def arc(self, motion):
         ds_L, ds_R = float(motion[0]), float(motion[1])
@@ -89,7 +98,8 @@ class DifferentialOdometryError:
         """2x2 ``d (ds, dth)_true / d c``: true ds = ds_meas / (1 + eps_r),
         true dth = dth_meas (1 + eps_b) / (1 + eps_r), linearised at c = 0."""
         ds, dth = self.arc(motion)
-        return np.array(((-ds, 0.0), (-dth, dth)))
+        w = self.heading_weight
+        return np.array(((-ds, 0.0, 0.0), (-w * dth, w * dth, self.gyro_weight * self.Ts)))
 
 
 @dataclass(frozen=True)
@@ -99,17 +109,22 @@ class AckermannOdometryError:
 
     ``k_wheel`` [m]: rear-wheel distance variance per metre; ``sigma_steer`` [rad]: white steering
     noise per step; ``sigma_radius``, ``sigma_wheelbase``: relative calibration errors;
-    ``sigma_steer_offset`` [rad]: constant steering offset. ``c = (eps_r, eps_l, phi_0)``."""
+    ``sigma_steer_offset`` [rad]: constant steering offset. ``c = (eps_r, eps_l, phi_0, b_g)``;
+    ``heading_weight``, ``gyro_weight``, ``gyro_bias_sigma`` as for the differential robot."""
     wheelbase: float = 0.167
     k_wheel: float = 1e-5
     sigma_steer: float = 0.005
     sigma_radius: float = 0.01
     sigma_wheelbase: float = 0.02
     sigma_steer_offset: float = 0.01
+    heading_weight: float = 1.0
+    gyro_weight: float = 0.0
+    gyro_bias_sigma: float = 0.0
+    Ts: float = 0.05
 
     @property
     def sigma_c(self) -> np.ndarray:
-        return np.array((self.sigma_radius, self.sigma_wheelbase, self.sigma_steer_offset))
+        return np.array((self.sigma_radius, self.sigma_wheelbase, self.sigma_steer_offset, self.gyro_bias_sigma))
 
     def arc(self, motion):
         ds, phi = float(motion[0]), float(motion[1])
@@ -131,7 +146,20 @@ class AckermannOdometryError:
         d ds = -ds eps_r; d dth = dth (eps_l - eps_r) + (d dth / d phi) phi_0."""
         ds, phi = float(motion[0]), float(motion[1])
         dth = ds * math.tan(phi) / self.wheelbase
-        return np.array(((-ds, 0.0, 0.0), (-dth, dth, self._dth_dphi(ds, phi))))
+        w = self.heading_weight
+        return np.array(((-ds, 0.0, 0.0, 0.0),
+                         (-w * dth, w * dth, w * self._dth_dphi(ds, phi), self.gyro_weight * self.Ts)))
+
+
+def fused_yaw_weights(R_v, yaw_rows=(1, 2, 3), encoder_row=1, gyro_row=2):
+    """Shares ``(encoder, gyro)`` of the fused yaw rate for measurement variances ``R_v`` (diagonal or
+    vector): inverse-variance weights over the yaw-rate rows of z_v (``[v_enc, w_enc, w_gyr, w_comp]``
+    for KF2s4m/KF2e4m), what a Kalman filter with little yaw-rate process noise converges to."""
+    r = np.asarray(R_v, dtype=float)
+    r = np.diag(r) if r.ndim == 2 else r
+    inv = {i: 1.0 / r[i] for i in yaw_rows}
+    tot = sum(inv.values())
+    return inv[encoder_row] / tot, inv[gyro_row] / tot
 
 
 def step_noise(model, theta: float, motion):

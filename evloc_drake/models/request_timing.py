@@ -52,7 +52,8 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["RequestTiming", "camera_request", "gps_request", "age_at_reception",
-           "capture_after_request", "thesis_age", "thesis_capture_after_request", "PoseHistory"]
+           "capture_after_request", "thesis_age", "thesis_capture_after_request", "PoseHistory",
+           "ring_size", "ring_push", "ring_at"]
 
 PROTOCOLS = ("latest", "on_request")
 
@@ -150,59 +151,85 @@ def thesis_capture_after_request(T_cam: float, T_ss: float) -> float:
     return 0.5 * (T_ss - T_cam)
 
 
+def ring_size(capacity: int, dim: int = 3) -> int:
+    """Length of a flat pose ring: ``[head, count, t(capacity), pose(capacity * dim)]``."""
+    return 2 + int(capacity) * (1 + int(dim))
+
+
+def ring_push(buf: np.ndarray, t: float, pose, dim: int = 3) -> None:
+    """Append ``(t, pose)`` to the flat ring ``buf`` in place (same ``t`` overwrites; an earlier
+    ``t`` starts the ring over)."""
+    cap = (buf.shape[0] - 2) // (1 + dim)
+    head, count = int(buf[0]), int(buf[1])
+    ts = buf[2:2 + cap]
+    ps = buf[2 + cap:].reshape(cap, dim)
+    if count and t <= ts[head]:
+        if t == ts[head]:
+            ps[head] = pose
+            return
+        count = 0
+    head = (head + 1) % cap if count else 0
+    ts[head] = t
+    ps[head] = pose
+    buf[0], buf[1] = head, min(count + 1, cap)
+
+
+def ring_at(buf: np.ndarray, t: float, dim: int = 3, angle_index=2):
+    """Pose at ``t`` interpolated from the flat ring, or None outside its span / for a non-finite t."""
+    cap = (buf.shape[0] - 2) // (1 + dim)
+    head, count = int(buf[0]), int(buf[1])
+    if not count or not math.isfinite(t):
+        return None
+    ts = buf[2:2 + cap]
+    ps = buf[2 + cap:].reshape(cap, dim)
+    oldest = (head - count + 1) % cap
+    if t < ts[oldest] - 1e-9 or t > ts[head] + 1e-9:
+        return None
+    r = 0
+    i = head
+    while r < count - 1 and ts[i] > t + 1e-12:
+        r += 1
+        i = (head - r) % cap
+    if r == 0:
+        return ps[i].copy()
+    j = (i + 1) % cap
+    a = (t - ts[i]) / (ts[j] - ts[i])
+    p = ps[i] + a * (ps[j] - ps[i])
+    if angle_index is not None:
+        k = angle_index
+        d = (ps[j, k] - ps[i, k] + math.pi) % (2.0 * math.pi) - math.pi
+        p[k] = ps[i, k] + a * d
+    return p
+
+
 class PoseHistory:
     """Ring buffer of ``(t, pose)`` so a sensor can see the pose at its capture instant.
 
     :meth:`at` interpolates linearly between the stored samples (theta along the shorter arc);
-    outside the stored span it returns None (the caller counts it)."""
+    outside the stored span it returns None (the caller counts it). The storage is one flat vector
+    (:func:`ring_size`), so a LeafSystem can keep it in its discrete state."""
 
     def __init__(self, capacity: int, dim: int = 3, angle_index: int = 2):
         if int(capacity) < 2:
             raise ValueError("capacity must be >= 2")
         self.capacity = int(capacity)
-        self._t = np.full(self.capacity, np.nan)
-        self._p = np.zeros((self.capacity, int(dim)))
-        self._head = -1
-        self._count = 0
+        self.dim = int(dim)
         self.angle_index = angle_index
+        self.buf = np.zeros(ring_size(capacity, dim))
 
     def __len__(self):
-        return self._count
+        return int(self.buf[1])
 
     def push(self, t: float, pose) -> None:
-        if self._count and t <= self._t[self._head]:
-            if t == self._t[self._head]:            # same instant: overwrite
-                self._p[self._head] = pose
-                return
-            self._count = 0                          # time went back (a new run): start over
-        self._head = (self._head + 1) % self.capacity
-        self._t[self._head] = t
-        self._p[self._head] = pose
-        self._count = min(self._count + 1, self.capacity)
+        ring_push(self.buf, float(t), pose, self.dim)
 
     def span(self):
-        if not self._count:
+        cap, head, count = self.capacity, int(self.buf[0]), int(self.buf[1])
+        if not count:
             return (math.nan, math.nan)
-        return (float(self._t[(self._head - self._count + 1) % self.capacity]), float(self._t[self._head]))
+        ts = self.buf[2:2 + cap]
+        return (float(ts[(head - count + 1) % cap]), float(ts[head]))
 
     def at(self, t: float):
         """Pose at ``t`` or None if ``t`` is outside the stored span (or not finite)."""
-        if not self._count or not math.isfinite(t):
-            return None
-        t0, t1 = self.span()
-        if t < t0 - 1e-9 or t > t1 + 1e-9:
-            return None
-        for r in range(self._count):
-            i = (self._head - r) % self.capacity
-            if self._t[i] <= t + 1e-12:
-                break
-        if r == 0:
-            return self._p[i].copy()
-        j = (i + 1) % self.capacity
-        a = (t - self._t[i]) / (self._t[j] - self._t[i])
-        p = self._p[i] + a * (self._p[j] - self._p[i])
-        k = self.angle_index
-        if k is not None:
-            d = (self._p[j, k] - self._p[i, k] + math.pi) % (2.0 * math.pi) - math.pi
-            p[k] = self._p[i, k] + a * d
-        return p
+        return ring_at(self.buf, float(t), self.dim, self.angle_index)
