@@ -114,7 +114,7 @@ def test_consider_correction_matches_monte_carlo():
 
 
 def test_ackermann_covariance_matches_monte_carlo():
-    model = AckermannOdometryError()
+    model = AckermannOdometryError(lateral_offset_sigma=0.05)
     rng = np.random.default_rng(2)
     steps = [(0.007, 0.0)] * 80 + [(0.007, 0.35)] * 60 + [(0.007, -0.2)] * 60
     P, co, S = _propagate(model, steps)
@@ -122,6 +122,7 @@ def test_ackermann_covariance_matches_monte_carlo():
     er = rng.normal(0, model.sigma_radius, N_RUNS)
     el = rng.normal(0, model.sigma_wheelbase, N_RUNS)
     p0 = rng.normal(0, model.sigma_steer_offset, N_RUNS)
+    lat = rng.normal(0, model.lateral_offset_sigma, N_RUNS)       # sideways motion lat * dth in turns
     est, tru = np.zeros((N_RUNS, 3)), np.zeros((N_RUNS, 3))
     for ds, phi in steps:
         dth = ds * math.tan(phi) / l
@@ -131,7 +132,8 @@ def test_ackermann_covariance_matches_monte_carlo():
         tphi = phi + p0 + rng.normal(0, model.sigma_steer, N_RUNS)
         tdth = tds * np.tan(tphi) / (l / (1 + el))
         m = tru[:, 2] + 0.5 * tdth
-        tru = tru + np.column_stack([tds * np.cos(m), tds * np.sin(m), tdth])
+        tru = tru + np.column_stack([tds * np.cos(m) - lat * tdth * np.sin(m), tds * np.sin(m) + lat * tdth * np.cos(m),
+                                     tdth])
     C = np.cov((tru - est).T)
     assert _rel(P, C) < 0.06
     np.testing.assert_allclose(np.diag(P), np.diag(C), rtol=0.08)

@@ -110,7 +110,12 @@ class AckermannOdometryError:
     ``k_wheel`` [m]: rear-wheel distance variance per metre; ``sigma_steer`` [rad]: white steering
     noise per step; ``sigma_radius``, ``sigma_wheelbase``: relative calibration errors;
     ``sigma_steer_offset`` [rad]: constant steering offset. ``c = (eps_r, eps_l, phi_0, b_g)``;
-    ``heading_weight``, ``gyro_weight``, ``gyro_bias_sigma`` as for the differential robot."""
+    ``heading_weight``, ``gyro_weight``, ``gyro_bias_sigma`` as for the differential robot.
+
+    ``lateral_offset_sigma`` [m]: the no-slip model (3.52) moves the tracked point along the heading,
+    but the body centre of a car-like robot also moves sideways by ``l_r dth`` in a turn (l_r: rear
+    axle to the tracked point; kinematic bicycle) plus the tyres' side slip. That lateral offset is a
+    further consider parameter with this 1-sigma (the rear-axle distance is a natural prior)."""
     wheelbase: float = 0.167
     k_wheel: float = 1e-5
     sigma_steer: float = 0.005
@@ -120,11 +125,22 @@ class AckermannOdometryError:
     heading_weight: float = 1.0
     gyro_weight: float = 0.0
     gyro_bias_sigma: float = 0.0
+    lateral_offset_sigma: float = 0.0
     Ts: float = 0.05
 
     @property
     def sigma_c(self) -> np.ndarray:
-        return np.array((self.sigma_radius, self.sigma_wheelbase, self.sigma_steer_offset, self.gyro_bias_sigma))
+        return np.array((self.sigma_radius, self.sigma_wheelbase, self.sigma_steer_offset, self.gyro_bias_sigma,
+                         self.lateral_offset_sigma))
+
+    def pose_sensitivity(self, theta: float, motion) -> np.ndarray:
+        """3 x n_c direct pose-increment sensitivities (the lateral offset: ``dth`` along the body y axis
+        at the midpoint heading); zero for the other parameters."""
+        ds, dth = self.arc(motion)
+        m = theta + 0.5 * dth
+        J = np.zeros((3, 5))
+        J[0, 4], J[1, 4] = -math.sin(m) * dth, math.cos(m) * dth
+        return J
 
     def arc(self, motion):
         ds, phi = float(motion[0]), float(motion[1])
@@ -147,8 +163,8 @@ class AckermannOdometryError:
         ds, phi = float(motion[0]), float(motion[1])
         dth = ds * math.tan(phi) / self.wheelbase
         w = self.heading_weight
-        return np.array(((-ds, 0.0, 0.0, 0.0),
-                         (-w * dth, w * dth, w * self._dth_dphi(ds, phi), self.gyro_weight * self.Ts)))
+        return np.array(((-ds, 0.0, 0.0, 0.0, 0.0),
+                         (-w * dth, w * dth, w * self._dth_dphi(ds, phi), self.gyro_weight * self.Ts, 0.0)))
 
 
 def fused_yaw_weights(R_v, yaw_rows=(1, 2, 3), encoder_row=1, gyro_row=2):
@@ -171,7 +187,11 @@ def step_noise(model, theta: float, motion):
     ds, dth = model.arc(motion)
     A, G = arc_jacobians(theta, ds, dth)
     Qw = G @ model.white(motion) @ G.T
-    return A, 0.5 * (Qw + Qw.T), G @ model.calibration(motion)
+    Jc = G @ model.calibration(motion)
+    extra = getattr(model, "pose_sensitivity", None)
+    if extra is not None:
+        Jc = Jc + extra(theta, motion)
+    return A, 0.5 * (Qw + Qw.T), Jc
 
 
 class ConsiderOdometry:
