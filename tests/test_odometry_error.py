@@ -186,3 +186,22 @@ def test_fused_yaw_weights_and_gyro_bias_column():
     # standing still, the gyro bias still turns the heading (a time-based error, as it should be)
     P0, _, _ = _propagate(model, [(0.0, 0.0)] * 400)
     assert P0[2, 2] == pytest.approx(P[2, 2], rel=1e-9) and P0[0, 0] == 0.0
+
+
+@pytest.mark.parametrize("model, motions", [
+    (DifferentialOdometryError(heading_weight=0.55, gyro_weight=0.36, gyro_bias_sigma=0.001),
+     [(0.007, 0.007), (0.0, 0.01), (-0.003, 0.008), (0.01, 0.004)] * 5),
+    (AckermannOdometryError(heading_weight=0.25, gyro_weight=0.7, gyro_bias_sigma=0.001, lateral_offset_sigma=0.08),
+     [(0.007, 0.0), (0.007, 0.3), (0.005, -0.2), (-0.004, 0.1)] * 5),
+])
+def test_float_hot_path_equals_matrix_form(model, motions):
+    co = ConsiderOdometry(model)
+    S = co.zero_sensitivity()
+    Sf = [list(r) for r in S]
+    th = 0.4
+    for m in motions:
+        Q, S, _ = co.process_noise(S, th, m)
+        q, Sf = co.process_noise_floats(Sf, th, m)
+        np.testing.assert_allclose([Q[0, 0], Q[0, 1], Q[0, 2], Q[1, 1], Q[1, 2], Q[2, 2]], q, rtol=1e-10, atol=1e-18)
+        np.testing.assert_allclose(np.array(Sf), S, rtol=1e-12, atol=1e-18)
+        th += model.arc(m)[1]

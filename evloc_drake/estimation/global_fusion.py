@@ -196,8 +196,12 @@ class MotionNoiseKernel:
         self._k = kernel
         self.error_model = error_model
         self.consider = odo.ConsiderOdometry(error_model)
-        self.S = self.consider.zero_sensitivity()
         self._diff = isinstance(error_model, odo.DifferentialOdometryError)
+        self._S = [[0.0] * self.consider.n_c for _ in range(3)]
+        self._Ts = float(kernel.Ts)
+        self._ith = int(kernel.pose_index[2])
+        if tuple(kernel.pose_index) != (0, 1, 2):
+            raise ValueError("MotionNoiseKernel needs the pose at indices (0, 1, 2)")
 
     def __getattr__(self, name):
         return getattr(self._k, name)
@@ -206,8 +210,17 @@ class MotionNoiseKernel:
     def wrapped(self):
         return self._k
 
+    @property
+    def S(self) -> np.ndarray:
+        """Consider sensitivity (3 x n_c)."""
+        return np.array(self._S, dtype=float)
+
+    @S.setter
+    def S(self, value):
+        self._S = [list(map(float, row)) for row in np.asarray(value, dtype=float)]
+
     def motion(self, v: float, w: float):
-        Ts = self._k.Ts
+        Ts = self._Ts
         ds, dth = v * Ts, w * Ts
         if self._diff:
             h = 0.5 * self.error_model.track * dth
@@ -216,12 +229,19 @@ class MotionNoiseKernel:
         return (ds, phi)
 
     def local_step(self, x, P, u, z_v):
-        theta0 = float(x[self._k.pose_index[2]])
+        theta0 = float(x[self._ith])
         x, P = self._k.local_step(x, P, u, z_v)
-        i = list(self._k.pose_index)
-        Q, self.S, _ = self.consider.process_noise(self.S, theta0, self.motion(float(x[3]), float(x[4])))
-        P = np.array(P, dtype=float)
-        P[np.ix_(i, i)] += Q
+        q, self._S = self.consider.process_noise_floats(self._S, theta0, self.motion(float(x[3]), float(x[4])))
+        P = np.array(P, dtype=float, copy=True)
+        P[0, 0] += q[0]
+        P[1, 1] += q[3]
+        P[2, 2] += q[5]
+        P[0, 1] += q[1]
+        P[1, 0] += q[1]
+        P[0, 2] += q[2]
+        P[2, 0] += q[2]
+        P[1, 2] += q[4]
+        P[2, 1] += q[4]
         return x, P
 
     def corrected(self, K_p):

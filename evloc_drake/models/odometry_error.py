@@ -94,6 +94,17 @@ class DifferentialOdometryError:
         return np.array(((0.25 * (vl + vr), 0.5 * (vr - vl) / b),
                          (0.5 * (vr - vl) / b, (vl + vr) / (b * b))))
 
+    def white_floats(self, ds_L, ds_R):
+        """:meth:`white` as ``(w00, w01, w11)`` floats (hot path)."""
+        k, b = self.k_wheel, self.track
+        vl, vr = k * abs(ds_L), k * abs(ds_R)
+        return 0.25 * (vl + vr), 0.5 * (vr - vl) / b, (vl + vr) / (b * b)
+
+    def calibration_floats(self, ds, dth):
+        """:meth:`calibration` rows as two tuples (hot path)."""
+        w = self.heading_weight
+        return (-ds, 0.0, 0.0), (-w * dth, w * dth, self.gyro_weight * self.Ts)
+
     def calibration(self, motion) -> np.ndarray:
         """2x2 ``d (ds, dth)_true / d c``: true ds = ds_meas / (1 + eps_r),
         true dth = dth_meas (1 + eps_b) / (1 + eps_r), linearised at c = 0."""
@@ -149,6 +160,17 @@ class AckermannOdometryError:
     def _dth_dphi(self, ds, phi):
         c = math.cos(phi)
         return ds / (self.wheelbase * c * c)
+
+    def white_floats(self, ds, phi):
+        vs = self.k_wheel * abs(ds)
+        g = math.tan(phi) / self.wheelbase
+        h = self._dth_dphi(ds, phi)
+        return vs, g * vs, g * g * vs + h * h * self.sigma_steer ** 2
+
+    def calibration_floats(self, ds, dth, phi):
+        w = self.heading_weight
+        return ((-ds, 0.0, 0.0, 0.0, 0.0),
+                (-w * dth, w * dth, w * self._dth_dphi(ds, phi), self.gyro_weight * self.Ts, 0.0))
 
     def white(self, motion) -> np.ndarray:
         ds, phi = float(motion[0]), float(motion[1])
@@ -209,9 +231,60 @@ class ConsiderOdometry:
         self.model = model
         self.Sigma_c = np.diag(np.asarray(model.sigma_c, dtype=float) ** 2)
         self.n_c = self.Sigma_c.shape[0]
+        self._sig2 = [float(v) for v in np.diag(self.Sigma_c)]
 
     def zero_sensitivity(self) -> np.ndarray:
         return np.zeros((3, self.n_c))
+
+    def process_noise_floats(self, S, theta: float, motion):
+        """:meth:`process_noise` in plain floats (the filter's hot path; equal to it to round-off).
+
+        ``S``: 3 rows of n_c floats. Returns ``((q00, q01, q02, q11, q12, q22), S_next rows)``."""
+        mdl = self.model
+        a, b = float(motion[0]), float(motion[1])
+        ds, dth = mdl.arc((a, b))
+        m = theta + 0.5 * dth
+        c, s = math.cos(m), math.sin(m)
+        hs, hc = 0.5 * ds * s, 0.5 * ds * c
+        w00, w01, w11 = mdl.white_floats(a, b)
+        # G = [[c, -hs], [s, hc], [0, 1]]; Qw = G W G^T
+        r0 = (c * w00 - hs * w01, c * w01 - hs * w11)
+        r1 = (s * w00 + hc * w01, s * w01 + hc * w11)
+        q = [r0[0] * c - r0[1] * hs, r0[0] * s + r0[1] * hc, r0[1],
+             r1[0] * s + r1[1] * hc, r1[1], w11]
+        if isinstance(mdl, DifferentialOdometryError):
+            C0, C1 = mdl.calibration_floats(ds, dth)
+            lat = None
+        else:
+            C0, C1 = mdl.calibration_floats(ds, dth, b)
+            lat = (-s * dth, c * dth)
+        sig = self._sig2
+        a02, a12 = -2.0 * hs, 2.0 * hc            # A = [[1, 0, -ds s], [0, 1, ds c], [0, 0, 1]]
+        S0, S1, S2 = S
+        n0, n1, n2 = [], [], []
+        for j in range(self.n_c):
+            as0 = S0[j] + a02 * S2[j]
+            as1 = S1[j] + a12 * S2[j]
+            as2 = S2[j]
+            j0 = c * C0[j] - hs * C1[j]
+            j1 = s * C0[j] + hc * C1[j]
+            j2 = C1[j]
+            if lat is not None and j == 4:
+                j0 += lat[0]
+                j1 += lat[1]
+            s0, s1, s2 = as0 + j0, as1 + j1, as2 + j2
+            v = sig[j]
+            if v:
+                q[0] += v * (s0 * s0 - as0 * as0)
+                q[1] += v * (s0 * s1 - as0 * as1)
+                q[2] += v * (s0 * s2 - as0 * as2)
+                q[3] += v * (s1 * s1 - as1 * as1)
+                q[4] += v * (s1 * s2 - as1 * as2)
+                q[5] += v * (s2 * s2 - as2 * as2)
+            n0.append(s0)
+            n1.append(s1)
+            n2.append(s2)
+        return tuple(q), [n0, n1, n2]
 
     def process_noise(self, S, theta: float, motion):
         """``(Q, S_next, A)`` for one step: ``Q = Q_white + S' Sigma S'^T - (A S) Sigma (A S)^T``
