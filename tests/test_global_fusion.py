@@ -120,3 +120,28 @@ def test_motion_noise_grows_with_distance_not_time():
     # after 1.4 m straight with a 1 % radius prior, the along-track std is at least 1.4 cm
     assert math.sqrt(P2[0, 0]) > 0.014
     assert np.any(k.S != 0)
+
+
+def test_adaptive_noise_kernel_learns_a_noisier_gyro():
+    from evloc_drake.estimation.global_fusion import AdaptiveNoiseKernel
+    base = make_filter("KF2s4m")
+    k = AdaptiveNoiseKernel(base, forgetting=0.995)
+    rng = np.random.default_rng(0)
+    R_assumed = np.diag(base.R_v).copy()
+    sig = np.sqrt(R_assumed)
+    sig[2] *= 5.0                                    # the gyro is 5x noisier than configured
+    x, P = k.initial_state(np.zeros(5))
+    v, w = 0.14, 0.3
+    qv = np.sqrt(np.diag(base.Q)[3:])                # the truth moves as the filter's model says
+    hist = []
+    for i in range(6000):
+        v += qv[0] * rng.standard_normal()
+        w += qv[1] * rng.standard_normal()
+        z = np.array([v, w, w, w]) + sig * rng.standard_normal(4)
+        x, P = k.local_step(x, P, np.zeros(2), z)
+        hist.append(k.adapter.r.copy())
+    r = np.mean(hist[-2000:], axis=0)
+    np.testing.assert_allclose(r, sig ** 2, rtol=0.2)
+    np.testing.assert_allclose(np.diag(base.R_v), r * 0 + hist[-1], rtol=1e-12)   # the kernel uses it
+    with pytest.raises(ValueError):
+        AdaptiveNoiseKernel(make_filter("EKF5s4m"))

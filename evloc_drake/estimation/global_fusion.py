@@ -250,3 +250,56 @@ class MotionNoiseKernel:
 
     def reset(self):
         self.S = self.consider.zero_sensitivity()
+
+
+def set_measurement_noise(kernel, R_v) -> None:
+    """Replace a kernel's local R_v (and what it precomputed from it). Uses ``kernel.set_R_v`` when the
+    kernel has one; else handles :class:`~evloc_drake.estimation.filters.CascadeModelsKF`'s cached
+    information-form terms, and plain ``R_v`` attributes of the other kernels."""
+    if hasattr(kernel, "set_R_v"):
+        kernel.set_R_v(R_v)
+        return
+    R = np.diag(np.asarray(R_v, dtype=float)) if np.ndim(R_v) == 1 else np.asarray(R_v, dtype=float)
+    kernel.R_v = R
+    if hasattr(kernel, "_HtRi"):
+        H = np.asarray(kernel.H_v, dtype=float)
+        HtRi = H.T @ np.linalg.inv(R)
+        kernel._HtRi = [list(r) for r in HtRi.tolist()]
+        kernel._J = (HtRi @ H).tolist()
+
+
+class AdaptiveNoiseKernel:
+    """A linear-local cascade kernel (KF2s4m, KF2e4m) whose local R_v adapts to the innovations
+    (:class:`~evloc_drake.estimation.adaptive.SageHusaR`); ``filter.adaptive_noise: true``.
+
+    Before each local step the prior ``x_v^- = x_v + B_v u``, ``P_v^- = P_v + Q_v`` (A_v = I) gives the
+    innovation ``nu = z_v - H_v x_v^-`` and ``H_v P_v^- H_v^T``; the adapter's R is then used for this
+    step's correction. The adapter's ``r`` is state the caller saves and restores (``R_diag``)."""
+
+    def __init__(self, kernel, forgetting: float = 0.995, floor: float = 0.05, ceil: float = 1e4):
+        from .adaptive import SageHusaR
+        if not getattr(getattr(kernel, "model", None), "linear_local", False) or not hasattr(kernel, "B_v"):
+            raise ValueError("adaptive_noise needs a linear-local cascade kernel (KF2s4m, KF2e4m)")
+        self._k = kernel
+        self.adapter = SageHusaR(np.diag(kernel.R_v), forgetting, floor, ceil)
+        self._H = np.asarray(kernel.H_v, dtype=float)
+        self._B = np.asarray(kernel.B_v, dtype=float)
+        self._Qv = np.asarray(kernel.Q[3:, 3:], dtype=float)
+
+    def __getattr__(self, name):
+        return getattr(self._k, name)
+
+    @property
+    def wrapped(self):
+        return self._k
+
+    def local_step(self, x, P, u, z_v):
+        z = np.asarray(z_v, dtype=float) if z_v is not None else None
+        if z is not None and z.shape == (self._H.shape[0],) and np.all(np.isfinite(z)):
+            uu = np.zeros(self._B.shape[1]) if u is None or not np.all(np.isfinite(u)) else np.asarray(u, float)
+            xv = np.asarray(x[3:5], dtype=float) + self._B @ uu
+            Pv = np.asarray(P, dtype=float)[3:5, 3:5] + self._Qv
+            nu = z - self._H @ xv
+            r = self.adapter.update(nu, np.einsum("ij,jk,ik->i", self._H, Pv, self._H))
+            set_measurement_noise(self._k, r)
+        return self._k.local_step(x, P, u, z_v)
