@@ -63,3 +63,15 @@ def test_lap_means():
     t = np.arange(0, 120, 1.0)
     e = np.where(t < 60, 1.0, 3.0)
     assert np.allclose(metrics.lap_mean_errors(t, None, e, 60.0), [1.0, 3.0])
+
+
+def test_nees_band_fraction_of_consistent_and_overconfident_filters():
+    rng = np.random.default_rng(3)
+    P = np.array([[4e-4, 1e-4], [1e-4, 2e-4]])
+    e = rng.multivariate_normal([0, 0], P, 20000)
+    v = metrics.nees(e, np.broadcast_to(P, (20000, 2, 2)))
+    assert metrics.nees_in_band(v) == pytest.approx(0.95, abs=0.006)
+    assert metrics.nees_in_band(v * 9.0) < 0.6           # covariance 9x too small
+    lo, hi = metrics.NEES_BAND_95_2D
+    assert lo == pytest.approx(0.050636, abs=1e-5) and hi == pytest.approx(7.377759, abs=1e-5)
+    assert np.isnan(metrics.nees_in_band([np.nan]))

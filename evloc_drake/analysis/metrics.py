@@ -68,6 +68,20 @@ def nees(err, P):
     return out
 
 
+#: two-sided 95 % interval of a chi-square variable with 2 degrees of freedom (2-D position NEES):
+#: [-2 ln 0.975, -2 ln 0.025]
+NEES_BAND_95_2D = (-2.0 * np.log(0.975), -2.0 * np.log(0.025))
+
+
+def nees_in_band(values, band=NEES_BAND_95_2D) -> float:
+    """Fraction of the finite per-step NEES values inside ``band`` (0.95 for a consistent filter)."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    if not v.size:
+        return float("nan")
+    return float(np.mean((v >= band[0]) & (v <= band[1])))
+
+
 def wrap_angle(a):
     return (np.asarray(a, float) + np.pi) % (2.0 * np.pi) - np.pi
 
@@ -87,6 +101,7 @@ class RunMetrics:
     global_queries: int
     link_bytes: int
     improvement_pct: float = float("nan")
+    nees_in_band: float = float("nan")     # fraction of steps with the 2-D NEES in its chi2 95 % band
 
     def as_dict(self):
         return asdict(self)
@@ -104,14 +119,15 @@ def run_metrics(label, t, p_true, p_est, P_pose=None, global_queries=0, link_byt
     ey = iae(t, p_est[:, 1] - p_true[:, 1])
     _, _, pct = error_percent(t, p_true, p_est, origin=origin)
     e = position_errors(p_true, p_est)
-    mean_nees = float("nan")
+    mean_nees = in_band = float("nan")
     if P_pose is not None:
         P_pose = np.asarray(P_pose, float)
         vals = nees(p_est[:, :2] - p_true[:, :2], P_pose[:, :2, :2])
         if np.any(np.isfinite(vals)):
             mean_nees = float(np.nanmean(vals))
+            in_band = nees_in_band(vals)
     return RunMetrics(label, ex, ey, 0.5 * (ex + ey), pct, rmse(e), float(np.max(e)) if e.size else 0.0,
-                      mean_nees, int(global_queries), int(link_bytes))
+                      mean_nees, int(global_queries), int(link_bytes), nees_in_band=in_band)
 
 
 def add_improvement(rows, reference_label):
@@ -158,10 +174,11 @@ def spearman_rho(a, b):
 def format_table(rows, columns=None):
     """Plain-text table of RunMetrics rows, Table 9.3 layout first."""
     columns = columns or ["label", "iae_x", "iae_y", "iae_xy", "error_pct", "improvement_pct", "rmse",
-                          "max_error", "mean_nees", "global_queries", "link_bytes"]
+                          "max_error", "mean_nees", "nees_in_band", "global_queries", "link_bytes"]
     heads = {"label": "method", "iae_x": "IAE x [m s]", "iae_y": "IAE y [m s]", "iae_xy": "IAE xy",
              "error_pct": "error %", "improvement_pct": "improv. %", "rmse": "RMSE [m]",
-             "max_error": "max [m]", "mean_nees": "NEES xy", "global_queries": "queries",
+             "max_error": "max [m]", "mean_nees": "NEES xy", "nees_in_band": "in 95% band",
+             "global_queries": "queries",
              "link_bytes": "bytes"}
 
     def fmt(v):
@@ -176,7 +193,7 @@ def format_table(rows, columns=None):
     cells = [[heads.get(c, c) for c in columns]]
     for r in rows:
         d = r.as_dict() if hasattr(r, "as_dict") else dict(r)
-        cells.append([fmt(d[c]) for c in columns])
+        cells.append([fmt(d.get(c, float("nan"))) for c in columns])
     widths = [max(len(row[i]) for row in cells) for i in range(len(columns))]
     lines = []
     for j, row in enumerate(cells):

@@ -54,12 +54,13 @@ def ra_over_time(results, path, ra_lim=None, max_time=None):
     fig, ax = plt.subplots(figsize=(8, 3.5))
     for r in results:
         sel = slice(None) if max_time is None else r.t <= max_time
-        ax.plot(r.t[sel], r.ra[sel], lw=0.8, label=r.label)
+        ra = np.where(r.ra[sel] > 0, r.ra[sel], np.nan)     # log axis: R_A = 0 (exact pose) not drawn
+        ax.plot(r.t[sel], ra, lw=0.8, label=r.label)
     if ra_lim is not None:
         ax.axhline(ra_lim, color="k", ls="--", lw=0.8, label="R_A,lim")
     ax.set_xlabel("t [s]")
     ax.set_ylabel("R_A")
-    ax.set_yscale("symlog", linthresh=1e-2)
+    ax.set_yscale("log")              # R_A > 0: a log axis (symlog drew negative ticks)
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
