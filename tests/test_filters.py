@@ -246,10 +246,20 @@ def test_every_variant_runs_bounded(name):
     if kern.algorithm == 1:
         # accelerations as states: the "u" of the sim is the accelerometer measurement
         pass
-    x, P, errs, n_ev = run(kern, sim, ra_lim=0.05)
+    # R_A,lim = 0.5 (the thesis's Table 9.3 level; 0.05 corrects nearly every step)
+    x, P, errs, n_ev = run(kern, sim, ra_lim=0.5)
     assert np.all(np.isfinite(x)) and np.all(np.isfinite(P))
-    assert errs.max() < 0.25, (name, errs.max())
     assert n_ev > 0
+    if getattr(kern, "time_based_global", False):
+        assert n_ev == len(errs)                    # time-based: corrected at every step
+        assert errs.max() < 0.1, (name, errs.max())
+        return
+    assert n_ev < 0.5 * len(errs), (name, n_ev)      # event-based: the event fires, but not every step
+    _, _, e_loc, _ = run(make_filter(name), sim, ra_lim=None, check_spd=False)
+    # bounded, and better than the same filter without global corrections over the second half
+    assert errs.max() < 0.35, (name, errs.max())
+    half = len(errs) // 2
+    assert errs[half:].mean() < 0.8 * e_loc[half:].mean(), (name, errs[half:].mean(), e_loc[half:].mean())
 
 
 def test_unknown_variant():
