@@ -8,7 +8,8 @@ scenario:
   seed: 2
   global_sensor: camera
   robot: {kind: ackermann}
-  filter: {name: KF2e4m, correction: kalman}
+  profile: thesis                 # (8.1) + Kalman correction, Table 8.2 noise
+  filter: {name: KF2e4m}
   trigger: {kind: ellipse, ra_lim: 1.2}
   navigation: {path: double_square, size: 1.2, speed: 0.14}
 variants:

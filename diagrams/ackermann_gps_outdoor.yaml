@@ -9,7 +9,8 @@ scenario:
   seed: 3
   global_sensor: gps
   robot: {kind: ackermann}
-  filter: {name: KF2e4m, correction: kalman}
+  profile: thesis
+  filter: {name: KF2e4m}
   trigger: {kind: ellipse, ra_lim: 400.0, n_sat_min: 6}   # R_A,lim not stated for this run (L14983); 400 = a 3-sigma ellipse of ~10 m^2, about twice what a GPS fix leaves
   link: {kind: usb}
   navigation: {path: rectangle, size: 8.0, speed: 0.14}

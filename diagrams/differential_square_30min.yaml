@@ -10,8 +10,9 @@ scenario:
   seed: 1
   global_sensor: camera
   robot: {kind: differential}
-  filter: {name: KF2s4m, correction: simplified}
-  trigger: {kind: ellipse, ra_lim: 0.5, abrupt_motion: true}
+  profile: thesis                 # (8.2) simplified correction, Table 8.1 noise, abrupt-motion guard
+  filter: {name: KF2s4m}
+  trigger: {kind: ellipse, ra_lim: 0.5}
   link: {kind: bluetooth}
   navigation: {path: square, size: 2.0, speed: 0.14}
 variants:

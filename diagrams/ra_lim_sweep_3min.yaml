@@ -7,7 +7,8 @@ scenario:
   seed: 1
   global_sensor: camera
   robot: {kind: differential}
-  filter: {name: KF2s4m, correction: simplified}
+  profile: thesis
+  filter: {name: KF2s4m}
   trigger: {kind: ellipse, ra_lim: 0.5}
   navigation: {path: square, size: 2.0, speed: 0.14}
 sweep:

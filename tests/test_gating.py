@@ -89,3 +89,15 @@ def test_non_finite_is_rejected_not_raised():
         InnovationGate(components=(3,))
     with pytest.raises(ValueError):
         InnovationGate(threshold=-1.0)
+
+
+def test_gate_run_state_round_trips():
+    P, R = np.eye(3) * 1e-3, np.eye(3) * 2.5e-5
+    far = [0.0, 1.0, 0.0]
+    a = InnovationGate(recover_after=3, warn=False)
+    a.check(far, np.zeros(3), P, R)
+    a.check(far, np.zeros(3), P, R)
+    b = InnovationGate(recover_after=3, warn=False)
+    b.set_state(a.get_state())
+    assert b.check(far, np.zeros(3), P, R) == REINIT
+    assert a.get_state().shape == (a.state_size,) and InnovationGate().get_state()[0] == 0

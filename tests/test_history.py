@@ -189,4 +189,19 @@ def test_memory_per_robot():
     assert robot_bytes(5, 2, 4, 40) / 65536 < 0.06
     assert robot_bytes(5, 2, 4, 40, cascade_blocks=None) == 40 * (1 + 5 + 15 + 2 + 4) * 4
     h = DelayedFusionHistory(make_filter("KF2s4m"), capacity=40, Ts=TS)
-    assert h.nbytes == 40 * (1 + 5 + 25 + 2 + 4) * 8
+    assert h.nbytes == (2 + 40 * (1 + 5 + 25 + 2 + 4)) * 8
+
+
+def test_history_state_round_trips_through_a_flat_vector():
+    k = LinearCV()
+    u, z, zg = _stream(30)
+    a = DelayedFusionHistory(k, 20, TS)
+    x, P = np.zeros(5), np.eye(5) * 1e-3
+    for i in range(30):
+        x, P = a.step((i + 1) * TS, x, P, u[i], z[i])
+    b = DelayedFusionHistory(k, 20, TS)
+    b.load(a.buf.copy())
+    ra, _ = a.fuse(zg, 1.5, t_cap=1.2)
+    rb, _ = b.fuse(zg, 1.5, t_cap=1.2)
+    np.testing.assert_array_equal(ra[0], rb[0])
+    np.testing.assert_array_equal(a.buf, b.buf)

@@ -64,5 +64,18 @@ class SageHusaR:
         return self.r
 
     @property
+    def state_size(self) -> int:
+        return self.r.shape[0] + 2
+
+    def get_state(self) -> np.ndarray:
+        return np.concatenate([self.r, [self._bk, self.steps]])
+
+    def set_state(self, v) -> None:
+        v = np.asarray(v, dtype=float)
+        m = self.r.shape[0]
+        self.r = v[:m].copy()
+        self._bk, self.steps = float(v[m]), int(v[m + 1])
+
+    @property
     def R(self) -> np.ndarray:
         return np.diag(self.r)

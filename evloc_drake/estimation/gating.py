@@ -147,5 +147,27 @@ class InnovationGate:
         P[np.ix_(i, i)] = np.asarray(R_p, dtype=float)
         return x, P
 
+    # the run of gated fixes as a flat vector (so a LeafSystem keeps it in its state): agreement is
+    # tested against the run's first fix only, so the run is (length, nu_0, R_0)
+    @property
+    def state_size(self) -> int:
+        d = len(self.components)
+        return 1 + d + d * d
+
+    def get_state(self) -> np.ndarray:
+        d = len(self.components)
+        v = np.zeros(self.state_size)
+        if self._run:
+            v[0] = len(self._run)
+            v[1:1 + d] = self._run[0][0]
+            v[1 + d:] = np.asarray(self._run[0][1]).reshape(-1)
+        return v
+
+    def set_state(self, v) -> None:
+        d = len(self.components)
+        v = np.asarray(v, dtype=float)
+        n = int(v[0])
+        self._run = [(v[1:1 + d].copy(), v[1 + d:].reshape(d, d).copy())] * n
+
     def counts(self) -> dict:
         return {"gate_accepted": self.accepted, "gate_rejected": self.rejected, "gate_reinit": self.reinit}

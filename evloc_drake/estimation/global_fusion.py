@@ -52,7 +52,7 @@ class GlobalReply:
     T_ss: float
     t_rx: float                        # when the reply arrived (robot clock)
     t_capture: float = math.nan        # true capture instant (only "timestamped" may use it)
-    T_age: float = math.nan            # server stamp: measurement age when sent (nan: unknown)
+    T_age: float = math.nan            # server stamp: measurement age when sent (nan or 0: unknown)
     T_hold: float = math.nan           # server stamp: time it held the request (nan: unknown)
     valid: bool = True
 
@@ -68,7 +68,7 @@ class GlobalReply:
 
     def age_estimate(self) -> float:
         """Age at reception the robot can compute; falls back to (8.1)'s dT without server stamps."""
-        if math.isfinite(self.T_age):
+        if math.isfinite(self.T_age) and self.T_age > 0.0:       # 0 / nan: the server did not stamp it
             return age_at_reception(self.T_ss, self.T_age, self.T_hold if math.isfinite(self.T_hold) else 0.0)
         return delay.delay_interval(self.T_cam, self.T_ss)
 

@@ -25,7 +25,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-__all__ = ["REASONS", "DelayedFusionHistory", "robot_bytes"]
+__all__ = ["REASONS", "DelayedFusionHistory", "robot_bytes", "history_state_size"]
 
 #: rejection reasons, in the order of :attr:`DelayedFusionHistory.rejected`
 REASONS = ("nan", "future", "negative_delay", "too_old", "overflow", "empty", "push_out_of_order",
@@ -45,6 +45,11 @@ def robot_bytes(n: int, u_dim: int, zv_dim: int, capacity: int, float_bytes: int
     else:
         p = n * (n + 1) // 2
     return int(capacity) * (1 + n + p + u_dim + zv_dim) * int(float_bytes)
+
+
+def history_state_size(capacity: int, n: int, u_dim: int, zv_dim: int) -> int:
+    """Length of the flat history vector: head, count and ``capacity`` entries of t, x, P, u, z_v."""
+    return 2 + int(capacity) * (1 + n + n * n + u_dim + zv_dim)
 
 
 class DelayedFusionHistory:
@@ -74,13 +79,16 @@ class DelayedFusionHistory:
         self.n = n
         self.u_dim = int(u_dim if u_dim is not None else getattr(kernel, "u_dim", 0))
         self.zv_dim = int(zv_dim if zv_dim is not None else kernel.zv_dim)
-        self._t = np.full(capacity, np.nan)
-        self._x = np.zeros((capacity, n))
-        self._P = np.zeros((capacity, n, n))
-        self._u = np.zeros((capacity, self.u_dim))
-        self._z = np.zeros((capacity, self.zv_dim))
-        self._head = -1        # index of the newest entry
-        self._count = 0
+        self.state_size = history_state_size(capacity, n, self.u_dim, self.zv_dim)
+        self.buf = np.zeros(self.state_size)        # [head, count, t, x, P, u, z_v]: one flat vector
+        o = 2
+        views = []
+        for shape in ((capacity,), (capacity, n), (capacity, n, n), (capacity, self.u_dim), (capacity, self.zv_dim)):
+            size = int(np.prod(shape))
+            views.append(self.buf[o:o + size].reshape(shape))
+            o += size
+        self._t, self._x, self._P, self._u, self._z = views
+        self.clear()
         if velocity is None:
             velocity = getattr(kernel, "velocity_global", None)
         self._velocity = velocity or None
@@ -92,10 +100,31 @@ class DelayedFusionHistory:
     @property
     def nbytes(self) -> int:
         """Bytes of the buffers in this (float64) implementation."""
-        return int(self._t.nbytes + self._x.nbytes + self._P.nbytes + self._u.nbytes + self._z.nbytes)
+        return int(self.buf.nbytes)
 
     def __len__(self):
         return self._count
+
+    # head and count live in the flat buffer, so a LeafSystem can keep the whole history in its state
+    @property
+    def _head(self) -> int:
+        return int(self.buf[0])
+
+    @_head.setter
+    def _head(self, v):
+        self.buf[0] = v
+
+    @property
+    def _count(self) -> int:
+        return int(self.buf[1])
+
+    @_count.setter
+    def _count(self, v):
+        self.buf[1] = v
+
+    def load(self, state) -> None:
+        """Take the history from a flat state vector (e.g. a LeafSystem's discrete state)."""
+        np.copyto(self.buf, state)
 
     def clear(self):
         self._count = 0

@@ -25,9 +25,14 @@ from evloc_drake.estimation.qr_tables import default_qr
 from evloc_drake.estimation.variants import make_filter
 from evloc_drake.models import params as robot_models
 from evloc_drake.scenarios.config import Scenario
+from evloc_drake.estimation.gating import InnovationGate
+from evloc_drake.estimation.global_fusion import AdaptiveNoiseKernel, MotionNoiseKernel
+from evloc_drake.scenarios.profiles import resolve_profile
+from evloc_drake.scenarios.world import ESTIMATE_LAG
 from evloc_drake.systems.filters import LocalizationFilter
-from evloc_drake.systems.link import GlobalSensorLink, LinkTiming
+from evloc_drake.systems.link import LinkTiming
 from evloc_drake.systems.ports import FILTER_STATS, LINK_STATS, REPLY
+from evloc_drake.systems.timed_link import TimedGlobalLink
 from evloc_drake.systems.triggers import (AbruptMotionInhibit, EllipseAreaTrigger, GpsGate, get_trigger,
                                           make_trigger)
 from evloc_drake.validation import ConfigError
@@ -48,7 +53,9 @@ def robot_params(scenario: Scenario, assumed: bool):
 
 
 def make_kernel(scenario: Scenario):
-    """The filter kernel named in the scenario, with Table 8.1/8.2 Q/R and the YAML overrides."""
+    """The filter kernel named in the scenario, with Table 8.1/8.2 Q/R and the YAML overrides, wrapped
+    for the motion process noise (``filter.process_noise: motion``) and the adaptive R_v."""
+    scenario = resolve_profile(scenario)
     f = scenario.filter
     qr = default_qr(f.name)
     qr = {k: (np.array(v, float) if v is not None else None) for k, v in qr.items()}
@@ -63,12 +70,49 @@ def make_kernel(scenario: Scenario):
     for k in ("R_v", "R_p"):
         if qr.get(k) is not None:
             qr[k] = qr[k] * f.r_scale
-    kernel = make_filter(f.name, robot_params(scenario, assumed=True), scenario.Ts, qr)
+    motion = f.process_noise == "motion"
+    if motion and qr.get("Q") is not None:
+        # the pose noise comes from the odometry error model; keep the table's x, y value as a small
+        # time-based floor for theta too (Table 8.1's theta term is the time-growing part it replaces)
+        Q = np.array(qr["Q"], float)
+        Q = np.diag(Q) if Q.ndim == 1 else Q.copy()
+        Q[2, 2] = Q[0, 0]
+        qr["Q"] = Q
+    assumed = robot_params(scenario, assumed=True)
+    kernel = make_filter(f.name, assumed, scenario.Ts, qr)
+    if f.adaptive_noise:
+        kernel = AdaptiveNoiseKernel(kernel)
+    if motion:
+        kernel = MotionNoiseKernel(kernel, odometry_error_model(scenario, kernel, assumed))
     return kernel, qr
+
+
+#: priors of the odometry error model (not the simulated robot's true errors): calibration by ref. [121]
+#: to about 1 % in radius and 2 % in track / wheelbase, the gyro's residual bias after the static test
+#: of §8.1.3 about 0.06 deg/s
+RADIUS_PRIOR, TRACK_PRIOR, GYRO_BIAS_PRIOR = 0.01, 0.02, 0.001
+
+
+def odometry_error_model(scenario: Scenario, kernel, assumed):
+    """The :mod:`~evloc_drake.models.odometry_error` model of the robot for ``kernel``: the encoder's and
+    the gyro's shares of the fused yaw rate come from the kernel's R_v."""
+    from evloc_drake.models import odometry_error as odo
+    zv = np.asarray(getattr(kernel, "R_v", np.zeros((0, 0))))
+    if zv.shape == (4, 4):
+        w_enc, w_gyr = odo.fused_yaw_weights(zv)
+    else:                                     # encoder-only baselines: pure odometry
+        w_enc, w_gyr = 1.0, 0.0
+    common = dict(k_wheel=1e-5, sigma_radius=RADIUS_PRIOR, heading_weight=w_enc, gyro_weight=w_gyr,
+                  gyro_bias_sigma=GYRO_BIAS_PRIOR if w_gyr > 0 else 0.0, Ts=scenario.Ts)
+    if scenario.robot.kind == "differential":
+        return odo.DifferentialOdometryError(track=assumed.wheel_track, sigma_track=TRACK_PRIOR, **common)
+    return odo.AckermannOdometryError(wheelbase=assumed.wheelbase, sigma_wheelbase=TRACK_PRIOR,
+                                      lateral_offset_sigma=0.5 * assumed.wheelbase, **common)
 
 
 def make_estimator(scenario: Scenario, kernel=None, qr=None):
     """The estimator sub-diagram: filter + event trigger chain (see module docstring for ports)."""
+    scenario = resolve_profile(scenario)
     if kernel is None:
         kernel, qr = make_kernel(scenario)
     b = DiagramBuilder()
@@ -77,9 +121,13 @@ def make_estimator(scenario: Scenario, kernel=None, qr=None):
     trig = scenario.trigger
     local_only = get_trigger(trig.kind).local_only
     correction = "none" if scenario.global_sensor == "none" or local_only else scenario.filter.correction
+    f = scenario.filter
+    innovation_gate = None
+    if f.gate == "chi2" and correction != "none":
+        innovation_gate = InnovationGate(prob=f.gate_prob, recover_after=f.gate_recover_after)
     filt = b.AddNamedSystem("filter", LocalizationFilter(
-        kernel, scenario.Ts, x0, P0, correction=correction,
-        delay_compensation=scenario.filter.delay_compensation, R_p=qr.get("R_p") if qr else None))
+        kernel, scenario.Ts, x0, P0, correction=correction, delay_compensation=f.delay_compensation,
+        R_p=qr.get("R_p") if qr else None, gate=innovation_gate, history_horizon=f.history_horizon))
     area = robot_params(scenario, assumed=False).area
     ev = b.AddNamedSystem(f"{trig.kind}_event", make_trigger(trig, robot_area=area, Ts=scenario.Ts))
     _connect_from_filter(b, filt, ev)
@@ -150,6 +198,7 @@ def _world_systems(scenario: Scenario):
 
 
 def build_simulation(scenario: Scenario) -> SimulationHandles:
+    scenario = resolve_profile(scenario)
     kernel, qr = make_kernel(scenario)
     b = DiagramBuilder()
     est_diagram, filt = make_estimator(scenario, kernel, qr)
@@ -163,11 +212,13 @@ def build_simulation(scenario: Scenario) -> SimulationHandles:
         timing = LinkTiming.preset(scenario.link.kind, latency=scenario.link.latency, jitter=scenario.link.jitter,
                                    loss=scenario.link.loss, bitrate=scenario.link.bitrate,
                                    timeout=scenario.link.timeout)
-        link = b.AddNamedSystem("link", GlobalSensorLink(timing, seed=scenario.seed * 1000 + 7, Ts=scenario.Ts,
-                                                               layout=w.layout))
+        # the sensor is sampled at its capture instant from the true-pose history (systems/timed_link.py)
+        link = b.AddNamedSystem("link", TimedGlobalLink(timing, w.sampler, seed=scenario.seed * 1000 + 7,
+                                                        Ts=scenario.Ts, request_lag_steps=ESTIMATE_LAG,
+                                                        apply_lag_steps=ESTIMATE_LAG - 1))
         b.Connect(est.GetOutputPort("request"), link.GetInputPort("request"))
         b.Connect(est.GetOutputPort("pose_velocity"), link.GetInputPort("pose_velocity"))
-        b.Connect(w.measurement_port, link.GetInputPort("measurement"))
+        b.Connect(w.systems["plant"].GetOutputPort("pose"), link.GetInputPort("true_pose"))
         b.Connect(link.GetOutputPort("global_reply"), est.GetInputPort("global_reply"))
     else:
         zero = b.AddNamedSystem("no_global", ConstantVectorSource(REPLY.zeros()))
@@ -176,7 +227,6 @@ def build_simulation(scenario: Scenario) -> SimulationHandles:
     # the estimate after the update at t_k is the pose at t_{k-1}, the plant's state the pose at
     # t_{k+1}. A one-step DiscreteTimeDelay (C++, no Python cost) outputs after t_k what it sampled at
     # t_{k-1}, i.e. the pose at t_{k-1}: ESTIMATE_LAG = 2 logged samples, aligned at any log period
-    from evloc_drake.scenarios.world import ESTIMATE_LAG
     n_truth = w.truth_port.size()
     lag = b.AddNamedSystem("truth_delay", DiscreteTimeDelay(scenario.Ts, ESTIMATE_LAG - 1, n_truth))
     b.Connect(w.truth_port, lag.get_input_port())
@@ -239,20 +289,31 @@ def _progress(label, frac, t0, stream):
     stream.flush()
 
 
+def _is_terminal(stream) -> bool:
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):
+        return False
+
+
 def run_scenario(scenario: Scenario, label=None, progress=False, chunks=50) -> RunResult:
     """Simulate one scenario with Drake's Simulator; progress bar on stderr when asked."""
     label = label or scenario.name
+    scenario = resolve_profile(scenario)
     h = build_simulation(scenario)
     sim = Simulator(h.diagram)
     sim.Initialize()
     t0 = time.perf_counter()
+    bar = progress and _is_terminal(sys.stderr)       # no \r frames into pipes and log files
     for i in range(1, chunks + 1):
         sim.AdvanceTo(scenario.duration * i / chunks)
-        if progress:
+        if bar:
             _progress(label, i / chunks, t0, sys.stderr)
     wall = time.perf_counter() - t0
-    if progress:
+    if bar:
         sys.stderr.write("\n")
+    elif progress:
+        sys.stderr.write(f"{label}: {scenario.duration:.0f} s simulated in {wall:.1f} s\n")
     ctx = sim.get_context()
 
     def log(name):
@@ -267,7 +328,6 @@ def run_scenario(scenario: Scenario, label=None, progress=False, chunks=50) -> R
     link = log("link")[1] if "link" in h.loggers else np.zeros((len(t), LINK_STATS.size))
     replies = log("reply")[1] if "reply" in h.loggers else None
     # drop the first ESTIMATE_LAG ticks, before the delayed truth holds the initial pose
-    from evloc_drake.scenarios.world import ESTIMATE_LAG
     L = int(np.searchsorted(t, ESTIMATE_LAG * scenario.Ts - 1e-9))
     n = min(len(t), len(est))
     sl = slice(L, n)

@@ -21,6 +21,7 @@ from evloc_drake.estimation.variants import ROBOT_KINDS, get_variant, variant_na
 from evloc_drake.systems.filters import CORRECTIONS, DELAY_COMPENSATIONS
 from evloc_drake.systems.triggers import (TRIGGERS, EllipseEvent, RequestGates, TriggerUnion, get_trigger,
                                           trigger_config)
+from evloc_drake.scenarios.profiles import PROFILES, adaptive_noise_supported, motion_noise_supported
 from evloc_drake.validation import ConfigError, check_fields, non_finite as _non_finite
 
 
@@ -58,8 +59,15 @@ class SensorsConfig:
 @dataclass
 class FilterConfig:
     name: str = "KF2s4m"
-    correction: str = "kalman"          # kalman | simplified (eq. 8.2 with P reset) | none
-    delay_compensation: str = "thesis"  # thesis (eq. 8.1) | timestamped | none
+    # "auto": from the scenario's profile (scenarios/profiles.py)
+    correction: str = "auto"            # auto | kalman | simplified (eq. 8.2 with P reset) | none
+    delay_compensation: str = "auto"    # auto | thesis (eq. 8.1) | timestamped | none | history
+    process_noise: str = "auto"         # auto | time (Tables 8.1/8.2) | motion (odometry error model)
+    gate: str = "auto"                  # auto | chi2 (innovation gate + kidnap recovery) | none
+    gate_prob: float = 0.997            # chi-square gate probability on the (x, y) innovation
+    gate_recover_after: int = 3         # gated fixes in a row that agree -> re-initialise (0: never)
+    adaptive_noise: bool = False        # Sage-Husa adaptation of the local R_v
+    history_horizon: float = 2.0        # s of filter history kept for delay_compensation = history
     q_scale: float = 1.0
     r_scale: float = 1.0
     Q: List[float] = field(default_factory=list)      # optional diagonal override
@@ -93,6 +101,7 @@ class Scenario:
     Ts: float = 0.05                    # s
     seed: int = 1
     global_sensor: str = "camera"       # camera | gps | none
+    profile: str = "default"            # default (issue #9's honest filter) | thesis (scenarios/profiles.py)
     log_period: float = 0.05            # s
     robot: RobotConfig = field(default_factory=RobotConfig)
     sensors: SensorsConfig = field(default_factory=SensorsConfig)
@@ -138,8 +147,11 @@ def __getattr__(name):
 # field path -> allowed values (filter.name and trigger.kind: the registries, checked in validate)
 _CHOICES = {
     "robot.kind": ROBOT_KINDS,
-    "filter.correction": CORRECTIONS,
-    "filter.delay_compensation": DELAY_COMPENSATIONS,
+    "filter.correction": ("auto",) + CORRECTIONS,
+    "filter.delay_compensation": ("auto",) + DELAY_COMPENSATIONS,
+    "filter.process_noise": ("auto", "time", "motion"),
+    "filter.gate": ("auto", "chi2", "none"),
+    "profile": PROFILES,
     "link.kind": ("bluetooth", "usb"),
     "global_sensor": ("camera", "gps", "none"),
     "navigation.path": ("square", "double_square", "rectangle", "circle", "lemniscate", "polar_rose",
@@ -150,6 +162,8 @@ _RANGES = {
     "seed": (0, 2**31 - 1, True),
     "robot.wheel_radius_error": (-0.5, 0.5, True), "robot.track_error": (-0.5, 0.5, True),
     "filter.q_scale": (0.0, 1e6, False), "filter.r_scale": (0.0, 1e6, False),
+    "filter.gate_prob": (0.5, 1.0 - 1e-12, False), "filter.gate_recover_after": (0, 1000, True),
+    "filter.history_horizon": (0.05, 60.0, False),
     "trigger.abrupt_threshold": (0.0, 1e6, False),
     "trigger.abrupt_holdoff": (0.0, 60.0, True), "trigger.n_sat_min": (0, 64, True),
     "link.latency": (0.0, 10.0, True), "link.jitter": (0.0, 10.0, True), "link.loss": (0.0, 1.0, True),
@@ -229,6 +243,14 @@ def validate(scenario: Scenario) -> Scenario:
     kind = scenario.robot.kind
     if kind not in get_variant(scenario.filter.name).robots:
         raise ConfigError(f"filter.name = {scenario.filter.name!r} is not allowed for robot.kind = {kind!r}")
+    if scenario.filter.process_noise == "motion" and not motion_noise_supported(scenario.filter.name):
+        ok = [n for n in variant_names() if motion_noise_supported(n)]
+        raise ConfigError(f"filter.process_noise = 'motion' is not allowed for filter.name = {scenario.filter.name!r}; "
+                          f"allowed filters: {', '.join(ok)}")
+    if scenario.filter.adaptive_noise and not adaptive_noise_supported(scenario.filter.name):
+        ok = [n for n in variant_names() if adaptive_noise_supported(n)]
+        raise ConfigError(f"filter.adaptive_noise = true is not allowed for filter.name = {scenario.filter.name!r}; "
+                          f"allowed filters: {', '.join(ok)}")
     return scenario
 
 

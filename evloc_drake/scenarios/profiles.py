@@ -15,9 +15,30 @@ A field set explicitly in the file or with ``--set`` wins over the profile.
 from __future__ import annotations
 
 import copy
+from functools import lru_cache
 
 PROFILES = ("default", "thesis")
 AUTO = "auto"
+
+
+@lru_cache(maxsize=None)
+def motion_noise_supported(name: str) -> bool:
+    """The odometry error model needs the pose at (0, 1, 2) and the velocities [v, w] at (3, 4): the
+    differential and the no-slip Ackermann models (read from the variant's kernel)."""
+    from evloc_drake.estimation.variants import make_filter
+    k = make_filter(name)
+    return tuple(k.pose_index) == (0, 1, 2) and getattr(getattr(k, "model", None), "name", None) in (
+        "differential", "ackermann_noslip")
+
+
+@lru_cache(maxsize=None)
+def adaptive_noise_supported(name: str) -> bool:
+    """The Sage-Husa adaptation needs a linear local model with x_v = [v, w] (KF2s4m, KF2e4m)."""
+    from evloc_drake.estimation.variants import make_filter
+    k = make_filter(name)
+    m = getattr(k, "model", None)
+    return bool(getattr(m, "linear_local", False)) and getattr(m, "nv", 0) == 2 and hasattr(k, "B_v") \
+        and not getattr(k, "uses_encoders_only", False)
 
 
 def _thesis(scenario):
@@ -27,7 +48,8 @@ def _thesis(scenario):
 
 
 def _default(scenario):
-    return {"correction": "kalman", "delay_compensation": "history", "process_noise": "motion",
+    motion = motion_noise_supported(scenario.filter.name)
+    return {"correction": "kalman", "delay_compensation": "history", "process_noise": "motion" if motion else "time",
             "gate": "chi2", "abrupt_motion": False}
 
 

@@ -4,8 +4,12 @@ Pipeline timing: every system updates at t_k = k Ts. The plant's state after its
 the pose at t_{k+1}; the sensor suite latches, at t_k, what the robot's sensors read over
 [t_{k-1}, t_k]; the filter, at t_k, fuses what the suite latched one tick earlier. The filter's
 estimate after t_k is therefore the pose at t_{k-1}, and :data:`ESTIMATE_LAG` (2 samples) aligns the
-logged truth with it for the metrics. The global sensor sees the true pose at the time the request
-reaches it (the link samples it then).
+logged truth with it for the metrics. During an update at t_k every system reading the plant sees the
+pose at t_k. The global sensor sees the true pose at its capture instant t_cap (the newest camera frame
+processed when the request reaches the server, or the GPS fix epoch): the link records the plant pose
+every tick and samples the sensor's ``sampler`` at t_cap (:mod:`evloc_drake.systems.timed_link`; timing
+diagram in :mod:`evloc_drake.models.request_timing`). A request decided at tick t_k rests on the
+estimate of t_{k-2} (``ESTIMATE_LAG``), which is the request's instant t_req.
 """
 from dataclasses import dataclass
 
@@ -17,6 +21,7 @@ from evloc_drake.systems.link import MeasurementLayout
 from evloc_drake.systems.navigation import WaypointNavigator
 from evloc_drake.systems.plants import AckermannPlant, DifferentialPlant
 from evloc_drake.systems.sensors import Gps, NxtSensorSuite, OverheadCamera
+from evloc_drake.systems.timed_link import CameraSampler, GpsSampler
 
 ESTIMATE_LAG = 2
 
@@ -28,6 +33,7 @@ class World:
     measurement_port: object
     layout: MeasurementLayout
     n_sat_port: object = None
+    sampler: object = None          # CameraSampler / GpsSampler for the causal link (same seeds and noise)
 
     def connect(self, b, est, kernel):
         """Wire the world to the estimator sub-diagram ``est`` of ``kernel`` (a FilterKernel)."""
@@ -94,16 +100,18 @@ def make_world(scenario: Scenario) -> World:
     navi = WaypointNavigator(path, mode=kind, params=assumed_p, Ts=Ts, v_ref=n.speed, lookahead=n.lookahead,
                              estimate_size=5)
     systems = {"plant": plant, "sensors": suite, "navigator": navi}
-    meas, layout, nsat = None, None, None
+    meas, layout, nsat, sampler = None, None, None, None
     if scenario.global_sensor == "camera":
         camera = OverheadCamera(seed * 7919 + 11, cam)
         systems["camera"] = camera
         meas, layout = camera.GetOutputPort("frame"), MeasurementLayout.camera()
+        sampler = CameraSampler(cam, seed * 7919 + 11, protocol="latest")
     elif scenario.global_sensor == "gps":
         g = Gps(seed * 7919 + 13, gps)
         systems["gps"] = g
         meas, layout, nsat = g.GetOutputPort("fix"), MeasurementLayout.gps(), g.GetOutputPort("n_sat")
-    return World(systems, plant.GetOutputPort("state"), meas, layout, nsat)
+        sampler = GpsSampler(gps, seed * 7919 + 13)
+    return World(systems, plant.GetOutputPort("state"), meas, layout, nsat, sampler)
 
 
 def reference_path(scenario: Scenario):

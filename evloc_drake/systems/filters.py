@@ -3,13 +3,16 @@
 Every ``Ts`` a periodic discrete update runs the kernel's local step (prediction + local correction,
 thesis Algorithms 1-12) and, when a new global reply has arrived, the global correction: with a
 Kalman gain (Algs. 9-12, EBGC) or the simplified correction of eq. (8.2) with P_p reset. The reply's
-delay is compensated by eq. (8.1) before it is used. While a request is outstanding the filter simply
-runs local-only, as on the NXT.
+delay is handled by eq. (8.1), by its true age, or by fusing it at its capture instant from a history
+of the filter (``history``); an innovation gate may refuse it (and re-localize a kidnapped robot).
+The math is in :mod:`evloc_drake.estimation.global_fusion`. While a request is outstanding the filter
+simply runs local-only, as on the NXT.
 
 Bad input never stops the filter: a NaN/inf or wrong-sized ``z_v`` or ``u`` is rejected and counted
-(the step then predicts only), a bad global reply is rejected and counted.
+(the step then predicts only), a bad or gated global reply is rejected and counted.
 
-All outputs are state output ports, so reading them costs no Python callback.
+All outputs are state output ports, so reading them costs no Python callback. Everything the filter
+remembers (history, consider sensitivities, adapted R, the gate's run) is discrete state too.
 """
 from __future__ import annotations
 
@@ -18,19 +21,17 @@ import math
 import numpy as np
 from pydrake.systems.framework import LeafSystem
 
-from evloc_drake.estimation import delay
+from evloc_drake.estimation.global_fusion import CORRECTIONS, DELAY_MODES, GlobalFusion, GlobalReply
+from evloc_drake.estimation.history import DelayedFusionHistory
 from evloc_drake.systems.ports import FILTER_STATS, REPLY
 
 __all__ = ["LocalizationFilter", "FILTER_STATS", "CORRECTIONS", "DELAY_COMPENSATIONS"]
 
-CORRECTIONS = ("kalman", "simplified", "none")
-DELAY_COMPENSATIONS = ("thesis", "timestamped", "none")
+DELAY_COMPENSATIONS = DELAY_MODES
 
 _ST = FILTER_STATS
 _Z_P = REPLY.span("x", "theta")
 _R_DIAG = REPLY.span("R_xx", "R_tt")
-_V_E = REPLY.span("vx_e", "vy_e")
-_XY_EV = REPLY.span("x_ev", "y_ev")
 
 
 def _finite(v):
@@ -38,24 +39,41 @@ def _finite(v):
     return math.isfinite(float(v.dot(v))) if v.ndim == 1 else bool(np.all(np.isfinite(v)))
 
 
+def _find(kernel, attr):
+    """The kernel or the wrapper in its chain (wrappers keep the inner kernel in ``_k``) whose own
+    attributes include ``attr``, or None."""
+    k = kernel
+    while k is not None:
+        d = getattr(k, "__dict__", {})
+        if attr in d:
+            return k
+        k = d.get("_k")
+    return None
+
+
 class LocalizationFilter(LeafSystem):
-    """Drake system over a :class:`evloc_drake.estimation.filters` kernel.
+    """Drake system over a :class:`evloc_drake.estimation.filters` kernel (or a wrapper of one:
+    :class:`~evloc_drake.estimation.global_fusion.MotionNoiseKernel`,
+    :class:`~evloc_drake.estimation.global_fusion.AdaptiveNoiseKernel`).
 
     Inputs: ``u`` (kernel.u_dim; absent when 0), ``z_v`` (kernel.zv_dim), ``global_reply``
     (:data:`~evloc_drake.systems.ports.REPLY`).
     Outputs: ``estimate`` (x), ``covariance`` (P, n*n row-major), ``pose_covariance`` (9),
     ``pose_velocity`` (:data:`~evloc_drake.systems.ports.POSE_VELOCITY`), ``stats``
-    (:data:`~evloc_drake.systems.ports.FILTER_STATS`). Rejections are counted on ``stats``; the kernel
-    keeps no record of them (it is stateless).
+    (:data:`~evloc_drake.systems.ports.FILTER_STATS`). Rejections are counted on ``stats``.
 
     ``correction``: "kalman" (kernel.global_correct), "simplified" (eq. 8.2, P_p reset to P0_p) or
     "none" (global replies ignored: local-only filter). ``delay_compensation``: "thesis" (eq. 8.1),
     "timestamped" (shift by the measurement's true age, now - t_capture; needs clocks synchronised
-    with the global sensor, which the NXT did not have) or "none".
+    with the global sensor, which the NXT did not have), "none", or "history" (fused at the capture
+    instant and re-predicted, :class:`~evloc_drake.estimation.history.DelayedFusionHistory`).
+    ``gate``: an :class:`~evloc_drake.estimation.gating.InnovationGate` or None. ``estimate_lag``: how
+    much older than the tick the estimate is (the pipeline's sensor latch, one Ts; history entries are
+    stamped with ``t - estimate_lag``).
     """
 
     def __init__(self, kernel, Ts, x0, P0, correction="kalman", delay_compensation="thesis",
-                 R_p=None, name=None):
+                 R_p=None, name=None, gate=None, history_horizon=2.0, estimate_lag=None):
         super().__init__()
         if correction not in CORRECTIONS:
             raise ValueError(f"correction = {correction!r} is not allowed; allowed: {', '.join(CORRECTIONS)}")
@@ -68,10 +86,17 @@ class LocalizationFilter(LeafSystem):
         self.Ts = float(Ts)
         self.correction = correction
         self.delay_compensation = delay_compensation
+        self.estimate_lag = self.Ts if estimate_lag is None else float(estimate_lag)
         x, P = kernel.initial_state(np.asarray(x0, float), np.asarray(P0, float))
         self.n = len(x)
         self.P0_p = np.array(kernel.pose_covariance(P), float)
         self.R_p_default = None if R_p is None else np.asarray(R_p, float)
+        self.history = None
+        if delay_compensation == "history":
+            self.history = DelayedFusionHistory(kernel, int(math.ceil(history_horizon / self.Ts)) + 1, self.Ts)
+        self.gate = gate
+        self.fusion = GlobalFusion(kernel, correction, delay_compensation, P0_p=self.P0_p,
+                                   R_p_default=self.R_p_default, gate=gate, history=self.history)
         self.u_dim = int(kernel.u_dim)
         self.zv_dim = int(kernel.zv_dim)
         self._u = self.DeclareVectorInputPort("u", self.u_dim) if self.u_dim > 0 else None
@@ -82,6 +107,17 @@ class LocalizationFilter(LeafSystem):
         self._i_pose_cov = self.DeclareDiscreteState(self.P0_p.reshape(-1))
         self._i_pose_vel = self.DeclareDiscreteState(self._pose_velocity(x))
         self._i_stats = self.DeclareDiscreteState(FILTER_STATS.size)
+        self._motion = _find(kernel, "_S")
+        self._adaptive = _find(kernel, "adapter")
+        self._i_hist = self._i_S = self._i_ad = self._i_gate = None
+        if self.history is not None:
+            self._i_hist = self.DeclareDiscreteState(self.history.buf.copy())
+        if self._motion is not None:
+            self._i_S = self.DeclareDiscreteState(self._motion.S.reshape(-1))
+        if self._adaptive is not None:
+            self._i_ad = self.DeclareDiscreteState(self._adaptive.adapter.get_state())
+        if gate is not None:
+            self._i_gate = self.DeclareDiscreteState(gate.get_state())
         self.DeclarePeriodicDiscreteUpdateEvent(self.Ts, 0.0, self._update)
         self.DeclareStateOutputPort("estimate", self._i_x)
         self.DeclareStateOutputPort("covariance", self._i_P)
@@ -101,6 +137,10 @@ class LocalizationFilter(LeafSystem):
         P = context.get_discrete_state(self._i_P).get_value().reshape(n, n)
         st = context.get_discrete_state(self._i_stats).get_value().copy()
         st[_ST.local_steps] += 1.0
+        if self._i_S is not None:
+            self._motion.S = context.get_discrete_state(self._i_S).get_value().reshape(3, -1)
+        if self._i_ad is not None:
+            self._adaptive.adapter.set_state(context.get_discrete_state(self._i_ad).get_value())
 
         z_v = self._zv.Eval(context)
         if not _finite(z_v):
@@ -114,46 +154,46 @@ class LocalizationFilter(LeafSystem):
         else:
             u = self._zero_u
         x, P = self.kernel.local_step(x, P, u, z_v)
+        tau = context.get_time() - self.estimate_lag   # the instant this estimate is of
+        if self.history is not None:
+            self.history.load(context.get_discrete_state(self._i_hist).get_value())
+            self.history.push(tau, x, P, u, z_v)
 
         reply = self._reply.Eval(context)
         seq = reply[REPLY.seq]
         if seq > st[_ST.last_seq] + 0.5:
             st[_ST.last_seq] = seq
-            if self.correction != "none":
-                applied = self._global(x, P, reply, context.get_time())
-                if applied is None:
-                    st[_ST.rejected_global] += 1.0
-                else:
-                    x, P = applied
-                    st[_ST.global_corrections] += 1.0
+            if self.gate is not None:
+                self.gate.set_state(context.get_discrete_state(self._i_gate).get_value())
+            x, P = self._global(x, P, reply, tau, st)
+            if self.gate is not None:
+                xd.get_mutable_vector(self._i_gate).SetFromVector(self.gate.get_state())
 
         xd.get_mutable_vector(self._i_x).SetFromVector(x)
         xd.get_mutable_vector(self._i_P).SetFromVector(P.reshape(-1))
         xd.get_mutable_vector(self._i_pose_cov).SetFromVector(np.asarray(self.kernel.pose_covariance(P)).reshape(-1))
         xd.get_mutable_vector(self._i_pose_vel).SetFromVector(self._pose_velocity(x))
         xd.get_mutable_vector(self._i_stats).SetFromVector(st)
+        if self.history is not None:
+            xd.get_mutable_vector(self._i_hist).SetFromVector(self.history.buf)
+        if self._i_S is not None:
+            xd.get_mutable_vector(self._i_S).SetFromVector(self._motion.S.reshape(-1))
+        if self._i_ad is not None:
+            xd.get_mutable_vector(self._i_ad).SetFromVector(self._adaptive.adapter.get_state())
 
-    def _global(self, x, P, reply, t):
-        """Apply one global reply; None if the reply is invalid (no fix, NaN, bad covariance)."""
-        z = reply[_Z_P]
-        R_diag = reply[_R_DIAG]
-        if reply[REPLY.valid] < 0.5 or not _finite(z) or not _finite(R_diag) or np.any(R_diag < 0):
-            return None
-        v_e = reply[_V_E]
-        T_cam, T_ss = reply[REPLY.T_cam], reply[REPLY.T_ss]
-        if self.correction == "simplified":
-            i = self.kernel.pose_index
-            pose_kf = (x[i[0]], x[i[1]], x[i[2]])
-            z_s = delay.simplified_correction(pose_kf, reply[_XY_EV], z, T_cam, T_ss, v_e)
-            return self.kernel.global_correct_simplified(x, P, z_s, self.P0_p)
-        if self.delay_compensation == "thesis":
-            z = delay.compensate_delay(z, T_cam, T_ss, v_e)
-        elif self.delay_compensation == "timestamped":
-            age = t - reply[REPLY.t_capture]
-            z = np.array([z[0] + v_e[0] * age, z[1] + v_e[1] * age, z[2]])
-        # the sensor's own covariance when it sends one (GPS: scaled by N_sat), else the filter's R_p
-        R_p = np.diag(R_diag) if np.any(R_diag > 0) else self.R_p_default
-        x2, P2 = self.kernel.global_correct(x, P, z, R_p)
-        if not (_finite(x2) and _finite(P2)):
-            return None
-        return x2, P2
+    def _global(self, x, P, r, tau, st):
+        """Apply one global reply (:class:`GlobalFusion`) and count the outcome in ``st``."""
+        rep = GlobalReply(r[_Z_P].copy(), r[_R_DIAG].copy(), (r[REPLY.vx_e], r[REPLY.vy_e]),
+                          (r[REPLY.x_ev], r[REPLY.y_ev]), r[REPLY.T_cam], r[REPLY.T_ss], r[REPLY.t_reply],
+                          r[REPLY.t_capture], r[REPLY.T_age], r[REPLY.T_hold], r[REPLY.valid] > 0.5)
+        x2, P2, outcome = self.fusion.apply(x, P, rep, tau)
+        if outcome in ("applied", "reinit"):
+            st[_ST.global_corrections] += 1.0
+            if outcome == "reinit":
+                st[_ST.reinit] += 1.0
+            return x2, P2
+        if outcome == "gated":
+            st[_ST.gated] += 1.0
+        elif outcome != "ignored":
+            st[_ST.rejected_global] += 1.0
+        return x, P

@@ -1,5 +1,11 @@
 """The request/reply link between the robot and its global sensor (camera server or IGEPv2 + GPS).
 
+This link samples its ``measurement`` input when the request is *sent* (the reply then carries a pose
+that is ``T_ss`` old at reception whatever the sensor's own timing). The simulation uses
+:class:`~evloc_drake.systems.timed_link.TimedGlobalLink`, which samples the sensor at its capture
+instant; this one stays for measurements produced outside (tests, replays) and leaves the server's
+stamps ``T_age``/``T_hold`` at 0 ("not stamped": the filter then uses (8.1)'s age).
+
 Timing model (thesis Ch. 8, L13340-13403): on a request the robot stores its global velocity and
 pose and starts a timer; the request travels one way in ``d_up``; the server answers at once with
 the latest processed measurement (pose, T_cam); the reply travels back in ``d_down``. The robot

@@ -8,18 +8,21 @@ from evloc_drake.layouts import Layout
 __all__ = ["REPLY", "REPLY_FIELDS", "REPLY_SIZE", "POSE_VELOCITY", "FILTER_STATS", "LINK_STATS",
            "MEASUREMENT", "CAMERA_FRAME", "GPS_FIX"]
 
-#: ``global_reply``: the link's last delivered reply; ``seq`` grows by one per delivered reply
+#: ``global_reply``: the link's last delivered reply; ``seq`` grows by one per delivered reply. ``T_age``
+#: (measurement age when the reply leaves the server) and ``T_hold`` (how long the server held the
+#: request) are the server's stamps (models/request_timing.py); 0 means "not stamped"
 REPLY = Layout("GlobalReply", ("seq", "x", "y", "theta", "T_cam", "T_ss", "t_reply", "R_xx", "R_yy", "R_tt",
-                               "n_sat", "vx_e", "vy_e", "x_ev", "y_ev", "valid", "t_capture"))
+                               "n_sat", "vx_e", "vy_e", "x_ev", "y_ev", "valid", "t_capture", "T_age", "T_hold"))
 REPLY_FIELDS = REPLY.fields
 REPLY_SIZE = REPLY.size
 
 #: the filter's ``pose_velocity`` output (world-frame velocity, for eq. 8.1 and the navigator)
 POSE_VELOCITY = Layout("PoseVelocity", ("x", "y", "theta", "vx_W", "vy_W"))
 
-#: the filter's ``stats`` output: counters of what it did and rejected, and the last reply it applied
+#: the filter's ``stats`` output: counters of what it did and rejected, and the last reply it applied;
+#: ``gated``: global fixes refused by the innovation gate, ``reinit``: kidnap re-initialisations
 FILTER_STATS = Layout("FilterStats", ("local_steps", "rejected_z_v", "rejected_u", "rejected_global",
-                                      "global_corrections", "last_seq"))
+                                      "global_corrections", "last_seq", "gated", "reinit"))
 
 #: the link's ``link_stats`` output
 LINK_STATS = Layout("LinkStats", ("requests", "lost", "delivered", "bytes", "invalid", "outstanding"))

@@ -29,14 +29,14 @@ from pydrake.systems.framework import LeafSystem
 from evloc_drake.models import request_timing as rt
 from evloc_drake.models import sensors as S
 from evloc_drake.models.noise import NoiseStream
-from evloc_drake.systems.link import REPLY_BYTES, REPLY_FIELDS, REQUEST_BYTES, LinkTiming, _uniform_from_normal
+from evloc_drake.systems.link import REPLY_BYTES, REQUEST_BYTES, LinkTiming, _uniform_from_normal
+from evloc_drake.systems.ports import LINK_STATS, POSE_VELOCITY, REPLY
 
-#: the reply of :class:`TimedGlobalLink`: the classic fields plus the server's time stamps
-TIMED_REPLY_FIELDS = REPLY_FIELDS + ("T_age", "T_hold")
-TIMED_REPLY_SIZE = len(TIMED_REPLY_FIELDS)
+#: the reply of :class:`TimedGlobalLink` is :data:`~evloc_drake.systems.ports.REPLY` (with the server's
+#: stamps T_age, T_hold); ``TRI`` maps its field names to indices
+TIMED_REPLY_FIELDS = REPLY.fields
+TIMED_REPLY_SIZE = REPLY.size
 TRI = {name: i for i, name in enumerate(TIMED_REPLY_FIELDS)}
-
-LINK_STATS_FIELDS = ("requests", "lost", "delivered", "bytes", "invalid", "outstanding", "truth_missing")
 
 
 class CameraSampler:
@@ -104,8 +104,9 @@ class TimedGlobalLink(LeafSystem):
     """Request/reply link with delay, jitter, loss, and the sensor sampled at its capture instant.
 
     Inputs: ``request`` (1), ``true_pose`` (3, the plant pose), ``pose_velocity`` (5: the robot's
-    estimate x, y, theta, vx_W, vy_W). Outputs: ``global_reply`` (:data:`TIMED_REPLY_FIELDS`) and
-    ``link_stats`` (:data:`LINK_STATS_FIELDS`).
+    estimate x, y, theta, vx_W, vy_W). Outputs: ``global_reply`` (:data:`~evloc_drake.systems.ports.REPLY`)
+    and ``link_stats`` (:data:`~evloc_drake.systems.ports.LINK_STATS`; a reply whose capture instant the
+    pose history no longer holds is delivered invalid and counted in ``invalid``).
     """
 
     def __init__(self, timing: LinkTiming, sampler, seed: int, Ts: float = 0.05, request_lag_steps: int = 2,
@@ -132,7 +133,7 @@ class TimedGlobalLink(LeafSystem):
         self.DeclarePeriodicDiscreteUpdateEvent(Ts, 0.0, self._update)
         self.DeclareVectorOutputPort("global_reply", TIMED_REPLY_SIZE, self._calc_reply,
                                      prerequisites_of_calc={self.time_ticket(), self.xd_ticket()})
-        self.DeclareVectorOutputPort("link_stats", len(LINK_STATS_FIELDS), self._calc_stats,
+        self.DeclareVectorOutputPort("link_stats", LINK_STATS.size, self._calc_stats,
                                      prerequisites_of_calc={self.xd_ticket()})
 
     # ------------------------------------------------------------------ helpers
@@ -165,7 +166,7 @@ class TimedGlobalLink(LeafSystem):
 
     def _calc_stats(self, context, out):
         s = context.get_discrete_state(0).get_value()
-        out.SetFromVector([s[_NREQ], s[_NLOST], s[_NDELIV], s[_BYTES], s[_NINVALID], s[_PENDING], s[_NMISSING]])
+        out.SetFromVector([s[_NREQ], s[_NLOST], s[_NDELIV], s[_BYTES], s[_NINVALID], s[_PENDING]])   # LINK_STATS
 
     # ------------------------------------------------------------------ update
     def _update(self, context, xd):
@@ -208,8 +209,8 @@ class TimedGlobalLink(LeafSystem):
         reply[TRI["T_cam"]] = T_proc
         reply[TRI["T_ss"]] = t_rx - t_req
         reply[TRI["t_reply"]] = t_rx
-        reply[TRI["vx_e"]], reply[TRI["vy_e"]] = pv[3], pv[4]
-        reply[TRI["x_ev"]], reply[TRI["y_ev"]] = pv[0], pv[1]
+        reply[TRI["vx_e"]], reply[TRI["vy_e"]] = pv[POSE_VELOCITY.vx_W], pv[POSE_VELOCITY.vy_W]
+        reply[TRI["x_ev"]], reply[TRI["y_ev"]] = pv[POSE_VELOCITY.x], pv[POSE_VELOCITY.y]
         reply[TRI["t_capture"]] = t_cap
         reply[TRI["T_age"]] = t_send - t_cap
         reply[TRI["T_hold"]] = t_send - t_srv

@@ -35,7 +35,8 @@ __all__ = ["RequestGates", "EllipseEvent", "TraceEvent", "PeriodicEvent", "NoEve
 @dataclass
 class RequestGates:
     """Gates every trigger's request passes (the builder adds them after the event)."""
-    abrupt_motion: bool = True          # inhibit while |PID error| > threshold, then hold off
+    abrupt_motion: Optional[bool] = None   # inhibit while |PID error| > threshold, then hold off;
+    #                                        None: from the scenario's profile (thesis: on, default: off)
     abrupt_threshold: float = 2.0
     abrupt_holdoff: float = 1.0         # s
     n_sat_min: int = 6                  # GPS gate N_sat > N_sat,min (outdoor)
