@@ -59,12 +59,12 @@ class CameraSampler:
         """``(t_cap, t_send, T_proc, key)`` for a request reaching the server at ``t_srv``."""
         fps = self.cfg.fps
         if self.protocol == "latest":
-            k = int(math.floor(t_srv * fps + 1e-9))
+            k = max(0, int(math.floor(t_srv * fps + 1e-9)))
             while k > 0 and k / fps + self._T_cam(k) > t_srv + 1e-12:
                 k -= 1
             T = self._T_cam(k)
             return k / fps, t_srv, T, k
-        k = int(math.ceil(t_srv * fps - 1e-9))
+        k = max(0, int(math.ceil(t_srv * fps - 1e-9)))
         T = self._T_cam(k)
         return k / fps, k / fps + T, T, k
 
@@ -200,7 +200,7 @@ class TimedGlobalLink(LeafSystem):
         d_up = self.timing.one_way(REQUEST_BYTES, n[0])
         d_down = self.timing.one_way(REPLY_BYTES, n[1])
         lost = _uniform_from_normal(n[2]) < self.timing.loss
-        t_req = t - self.request_lag
+        t_req = max(0.0, t - self.request_lag)           # the run starts at 0: nothing before it
         t_srv = t_req + d_up
         t_cap, t_send, T_proc, key = self.sampler.capture(t_srv)
         t_rx = t_send + d_down
