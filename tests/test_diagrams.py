@@ -32,6 +32,11 @@ def square_30min():
 def test_table_9_3_ordering_and_bounded_ebgc(square_30min):
     odo, kf, eb = (square_30min[k].metrics for k in ("odometry", "KF (local)", "KF EBGC"))
     assert odo.error_pct > kf.error_pct > eb.error_pct
+    # pinned magnitudes (thesis profile, seed 1, causal link): 52.45 / 17.94 / 1.485 % (the thesis
+    # printed 46.06 / 20.73 / 3.27 %)
+    assert odo.error_pct == pytest.approx(52.45, rel=0.25)
+    assert kf.error_pct == pytest.approx(17.94, rel=0.25)
+    assert eb.error_pct == pytest.approx(1.485, rel=0.25)
     laps = square_30min["KF EBGC"].lap_errors(LAP)[:-1]      # complete laps only
     assert len(laps) >= 25
     assert laps[-5:].mean() <= 1.5 * laps[:5].mean()
