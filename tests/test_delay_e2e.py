@@ -5,7 +5,7 @@ from pydrake.systems.analysis import Simulator
 
 from evloc_drake.scenarios.builder import build_simulation, run_scenario
 from evloc_drake.scenarios.config import Scenario, apply_overrides
-from evloc_drake.systems.filters import SI
+from evloc_drake.systems.ports import FILTER_STATS
 
 V = 0.14
 # a 30 m square: the first 40 s are a straight line at constant speed; a fix every 2 s over a
@@ -17,7 +17,7 @@ STRAIGHT = ["duration=40", "seed=3", "navigation.path=square", "navigation.size=
 
 def _errors_after_fixes(sets):
     r = run_scenario(apply_overrides(Scenario(), STRAIGHT + sets))
-    c = r.stats[:, SI["global_corrections"]]
+    c = r.stats[:, FILTER_STATS.global_corrections]
     idx = np.nonzero(np.diff(c) > 0)[0] + 1
     idx = idx[r.t[idx] > 10.0]                       # past the start transient
     e = np.hypot(*(r.estimate[idx, :2] - r.truth[idx, :2]).T)
@@ -69,10 +69,10 @@ def test_kidnapped_robot_is_gated_then_relocalised():
     tr = h.loggers["truth"].FindLog(ctx).data().T
     es = h.loggers["estimate"].FindLog(ctx).data().T
     e = np.hypot(*(es[:, :2] - tr[:, :2]).T)
-    assert st[-1, SI["reinit"]] == 1
-    assert st[-1, SI["gated"]] >= 2                     # the first fixes after the kidnap were refused
-    t_gate = t[np.argmax(st[:, SI["gated"]] > 0)]
-    t_reinit = t[np.argmax(st[:, SI["reinit"]] > 0)]
+    assert st[-1, FILTER_STATS.reinit] == 1
+    assert st[-1, FILTER_STATS.gated] >= 2                     # the first fixes after the kidnap were refused
+    t_gate = t[np.argmax(st[:, FILTER_STATS.gated] > 0)]
+    t_reinit = t[np.argmax(st[:, FILTER_STATS.reinit] > 0)]
     assert t_k < t_gate < t_reinit <= t_gate + 5.0
     # before: fine; right after the kidnap: ~1 m off; within 5 s of the first refused fix: back
     assert e[(t > 20) & (t < t_k)].max() < 0.05
