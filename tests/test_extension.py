@@ -142,7 +142,8 @@ def toy_trigger():
 
 def test_toy_trigger_fires_at_the_known_steps(toy_trigger):
     """every = 40: the filter has made k updates by t = k Ts, so requests start at t = 2, 4, 6, 8 s
-    (9-s run); each reply's t_reply - T_ss is its request time."""
+    (9-s run); each reply's t_reply - T_ss is its request time, the instant of the estimate the request
+    was decided on (2 Ts before the link's tick, systems/timed_link.py)."""
     sc = apply_overrides(Scenario(), ["duration=9", "trigger.kind=step_count", "trigger.every=40",
                                       "trigger.abrupt_motion=false"])
     assert type(sc.trigger) is StepCountEvent and sc.trigger.every == 40
@@ -152,7 +153,7 @@ def test_toy_trigger_fires_at_the_known_steps(toy_trigger):
     first = np.r_[0, np.nonzero(np.diff(seq) > 0)[0] + 1]
     first = first[seq[first] > 0]
     t_request = r.replies[first, REPLY.t_reply] - r.replies[first, REPLY.T_ss]
-    np.testing.assert_allclose(t_request, [2.0, 4.0, 6.0, 8.0], atol=1e-9)
+    np.testing.assert_allclose(t_request, np.array([2.0, 4.0, 6.0, 8.0]) - 2 * 0.05, atol=1e-9)
     assert r.stats[-1, FILTER_STATS.global_corrections] == 4
 
 
