@@ -104,13 +104,16 @@ def _sweep_point(args):
 
 
 def sweep_runs(exp, param, values, seeds, extra=None):
+    """(label, scenario) for every variant of the file (or its base scenario), value and seed."""
     from evloc_drake.scenarios.config import apply_overrides
+    variants = [(v.label, list(v.set)) for v in exp.variants] or [("", [])]
     items = []
-    for v in values:
-        for s in range(seeds):
-            sc = apply_overrides(exp.scenario, list(extra or []) + [f"{param}={v}",
-                                                                      f"seed={exp.scenario.seed + s}"])
-            items.append((f"{param}={v}", sc))
+    for vlabel, vset in variants:
+        for v in values:
+            for s in range(seeds):
+                sc = apply_overrides(exp.scenario, vset + list(extra or []) + [f"{param}={v}",
+                                                                             f"seed={exp.scenario.seed + s}"])
+                items.append(((vlabel + " " if vlabel else "") + f"{param}={v}", sc))
     return items
 
 
@@ -146,23 +149,39 @@ def cmd_sweep(ns):
 
 
 def sweep_table(values, seeds, results, param):
+    """Mean and sd over seeds of error %, queries, RMSE, mean 2-D NEES and the fraction of steps in the
+    NEES 95 % band, per variant and value. The returned curves are those of the first variant."""
     from evloc_drake.analysis import metrics
-    by = {}
+    by, order = {}, []
     for label, seed, m in results:
         by.setdefault(label, []).append(m)
-    rows, em, es, qm, qs = [], [], [], [], []
-    for v in values:
-        ms = by[f"{param}={v}"]
-        e = np.array([m["error_pct"] for m in ms])
-        q = np.array([m["global_queries"] for m in ms])
-        rm = np.array([m["rmse"] for m in ms])
-        em.append(float(e.mean())); es.append(float(e.std())); qm.append(float(q.mean())); qs.append(float(q.std()))
-        rows.append(f"{v:>10g}  {e.mean():9.3f}  {e.std():7.3f}  {q.mean():9.1f}  {q.std():7.1f}  {rm.mean():8.4f}")
-    head = f"{param:>10}  {'error %':>9}  {'sd':>7}  {'queries':>9}  {'sd':>7}  {'RMSE m':>8}"
+        prefix = label.rsplit(" ", 1)[0] if " " in label else ""
+        if prefix not in order:
+            order.append(prefix)
+    rows, curves = [], {}
+    wide = max([len(p) for p in order] + [7])
+    for prefix in order:
+        em, es, qm, qs = [], [], [], []
+        for v in values:
+            ms = by[(prefix + " " if prefix else "") + f"{param}={v}"]
+            e = np.array([m["error_pct"] for m in ms])
+            q = np.array([m["global_queries"] for m in ms])
+            rm = np.array([m["rmse"] for m in ms])
+            ne = np.array([m["mean_nees"] for m in ms], dtype=float)
+            band = np.array([m.get("nees_in_band", float("nan")) for m in ms], dtype=float)
+            em.append(float(e.mean())); es.append(float(e.std())); qm.append(float(q.mean())); qs.append(float(q.std()))
+            rows.append(f"{prefix:<{wide}}  {v:>10g}  {e.mean():9.3f}  {e.std():7.3f}  {q.mean():9.1f}  {q.std():7.1f}  "
+                        f"{rm.mean():8.4f}  {np.nanmean(ne):8.2f}  {np.nanmean(band):7.3f}")
+        curves[prefix] = (em, es, qm, qs)
+    head = (f"{'variant':<{wide}}  {param:>10}  {'error %':>9}  {'sd':>7}  {'queries':>9}  {'sd':>7}  {'RMSE m':>8}  "
+            f"{'NEES xy':>8}  {'in band':>7}")
     text = "\n".join([head, "-" * len(head)] + rows)
+    em, es, qm, qs = curves[order[0]]
     return dict(text=text, values=[float(v) for v in values], error_mean=em, error_std=es, queries_mean=qm,
                 queries_std=qs, rho_queries=metrics.spearman_rho(values, qm),
-                rho_error=metrics.spearman_rho(values, em), seeds=seeds)
+                rho_error=metrics.spearman_rho(values, em), seeds=seeds,
+                variants={p: dict(error_mean=c[0], error_std=c[1], queries_mean=c[2], queries_std=c[3])
+                          for p, c in curves.items()})
 
 
 def cmd_hil(ns):
