@@ -30,7 +30,7 @@ from evloc_drake.estimation.global_fusion import AdaptiveNoiseKernel, MotionNois
 from evloc_drake.scenarios.profiles import resolve_profile
 from evloc_drake.scenarios.world import ESTIMATE_LAG
 from evloc_drake.systems.filters import LocalizationFilter
-from evloc_drake.systems.link import LinkTiming
+from evloc_drake.systems.link import GlobalSensorLink, LinkTiming
 from evloc_drake.systems.ports import FILTER_STATS, LINK_STATS, REPLY
 from evloc_drake.systems.timed_link import TimedGlobalLink
 from evloc_drake.systems.triggers import (AbruptMotionInhibit, EllipseAreaTrigger, GpsGate, get_trigger,
@@ -138,7 +138,7 @@ def make_estimator(scenario: Scenario, kernel=None, qr=None):
         ra = b.AddNamedSystem("ra_monitor", EllipseAreaTrigger(area, 1e300))
         _connect_from_filter(b, filt, ra)
     request = ev.GetOutputPort("request")
-    if scenario.global_sensor == "gps":
+    if _gates_on_n_sat(scenario.global_sensor):
         gate = b.AddNamedSystem("gps_gate", GpsGate(trig.n_sat_min))
         b.Connect(request, gate.GetInputPort("request"))
         b.ExportInput(gate.GetInputPort("n_sat"), "n_sat")
@@ -160,6 +160,11 @@ def make_estimator(scenario: Scenario, kernel=None, qr=None):
     d = b.Build()
     d.set_name("estimator")
     return d, filt
+
+
+def _gates_on_n_sat(global_sensor):
+    from evloc_drake.scenarios.world import get_global_sensor
+    return global_sensor != "none" and get_global_sensor(global_sensor).n_sat
 
 
 def _connect_from_filter(b, filt, system):
@@ -212,13 +217,19 @@ def build_simulation(scenario: Scenario) -> SimulationHandles:
         timing = LinkTiming.preset(scenario.link.kind, latency=scenario.link.latency, jitter=scenario.link.jitter,
                                    loss=scenario.link.loss, bitrate=scenario.link.bitrate,
                                    timeout=scenario.link.timeout)
-        # the sensor is sampled at its capture instant from the true-pose history (systems/timed_link.py)
-        link = b.AddNamedSystem("link", TimedGlobalLink(timing, w.sampler, seed=scenario.seed * 1000 + 7,
-                                                        Ts=scenario.Ts, request_lag_steps=ESTIMATE_LAG,
-                                                        apply_lag_steps=ESTIMATE_LAG - 1))
+        if w.sampler is not None:
+            # the sensor is sampled at its capture instant from the true-pose history (systems/timed_link.py)
+            link = b.AddNamedSystem("link", TimedGlobalLink(timing, w.sampler, seed=scenario.seed * 1000 + 7,
+                                                            Ts=scenario.Ts, request_lag_steps=ESTIMATE_LAG,
+                                                            apply_lag_steps=ESTIMATE_LAG - 1))
+            b.Connect(w.systems["plant"].GetOutputPort("pose"), link.GetInputPort("true_pose"))
+        else:
+            # a registered sensor without a sampler: its output is sampled when the request is sent
+            link = b.AddNamedSystem("link", GlobalSensorLink(timing, seed=scenario.seed * 1000 + 7, Ts=scenario.Ts,
+                                                             layout=w.layout))
+            b.Connect(w.measurement_port, link.GetInputPort("measurement"))
         b.Connect(est.GetOutputPort("request"), link.GetInputPort("request"))
         b.Connect(est.GetOutputPort("pose_velocity"), link.GetInputPort("pose_velocity"))
-        b.Connect(w.systems["plant"].GetOutputPort("pose"), link.GetInputPort("true_pose"))
         b.Connect(link.GetOutputPort("global_reply"), est.GetInputPort("global_reply"))
     else:
         zero = b.AddNamedSystem("no_global", ConstantVectorSource(REPLY.zeros()))
