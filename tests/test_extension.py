@@ -202,8 +202,11 @@ def toy_sensor():
 
 
 def test_toy_global_sensor_reaches_the_filter_through_its_layout(toy_sensor):
+    # thesis profile: no innovation gate (this sensor is sampled when the request is sent, so under the
+    # default profile's gate its 2-3 mm covariance refuses fixes a round trip old)
     r = run_scenario(apply_overrides(Scenario(), ["global_sensor=oracle", "duration=30", "trigger.kind=periodic",
-                                                  "trigger.period=2.0", "trigger.abrupt_motion=false"]))
+                                                  "trigger.period=2.0", "trigger.abrupt_motion=false",
+                                                  "profile=thesis"]))
     corr = np.nonzero(np.diff(r.stats[:, FILTER_STATS.global_corrections]) > 0)[0] + 1
     assert len(corr) == r.link[-1, LINK_STATS.delivered] == 15
     np.testing.assert_array_equal(r.replies[corr][:, REPLY.span("R_xx", "R_tt")], np.tile(OracleSensor.R, (len(corr), 1)))
