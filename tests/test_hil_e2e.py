@@ -18,6 +18,7 @@ from evloc_drake.bridge.clock import load_recorded, replay_hil, run_hil
 from evloc_drake.bridge.mavlink import GPS_STATUS, MAV_LINK_STATUS
 from evloc_drake.models import navigation as nav
 from evloc_drake.scenarios.config import Scenario
+from evloc_drake.systems.ports import FILTER_STATS
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -89,7 +90,8 @@ def square_start(sc):
 
 
 def gps_scenario(duration):
-    sc = Scenario(name="hil_square", duration=duration, global_sensor="gps")
+    # thesis profile: the numbers below (and the README's HIL/simulation ratio) were measured with it
+    sc = Scenario(name="hil_square", duration=duration, global_sensor="gps", profile="thesis")
     sc.filter.name = "KF2s4m"          # KF EBGC: Alg. 12 with the event-based global correction
     return sc
 
@@ -142,7 +144,7 @@ def test_square_60s_wall_clock_kf_ebgc_within_2x_of_simulation(tmp_path):
     assert all(0 <= k <= D / sc.Ts + 1 and lag > 0.0 for k, lag in missed)
     gps = res.logs["gps_status"][-1]
     assert gps[GS["delivered"]] > 10                    # EBGC closed the loop over MAVLink
-    assert res.logs["stats"][-1][-1] > 10                # global corrections applied
+    assert res.logs["stats"][-1][FILTER_STATS.global_corrections] > 10   # global corrections applied
     assert res.logs["can_status"][res.t > 1.0, 3].max() == 0   # the CAN link never went silent
     assert np.all(np.isfinite(res.estimate))
     assert err_hil.mean() <= 2.0 * err_sim.mean(), (err_hil.mean(), err_sim.mean())
