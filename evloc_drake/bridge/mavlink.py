@@ -520,7 +520,7 @@ class MavlinkGpsSubscriber(LeafSystem):
             pv = x[e0 + 4:e0 + 9]
             x[r0:r0 + len(GLOBAL_REPLY)] = (x[r0] + 1, g["x"], g["y"], g["theta"], self._delay,
                                             T_ss, t, r_xy, r_xy, r_tt, g["n_sat"], pv[3], pv[4],
-                                            pv[0], pv[1], 1.0, t_cap)
+                                            pv[0], pv[1], 1.0, t_cap, 0.0, 0.0)   # T_age, T_hold: not stamped
             st[2] += 1
         state.get_mutable_discrete_state(self._xi).set_value(x)
         return EventStatus.Succeeded()
