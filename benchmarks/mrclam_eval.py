@@ -5,12 +5,12 @@ ground-truth stamps, improvement over dead reckoning, messages = sent + received
 % of TCLA's, bytes on the medium, mean 2-D position NEES, cooperative corrections), the Pareto front
 (RMSE vs messages) of the ECLA rows, whether the issue's targets are met, and the command.
 
-    /work/venv/bin/python benchmarks/mrclam_eval.py [--data DIR] [--advanced 1] [--ra-lims 0.5,1,2,4,8,16,32]
+    python benchmarks/mrclam_eval.py [--data DIR] [--advanced 1] [--ra-lims 0.5,1,2,4,8,16,32]
         [--ci-lims 2,8] [--push-interval 5] [--no-push] [--duration S] [--per-robot] [--out DIR]
 
 ``--per-robot`` adds per-robot RMSE and messages; ``--out DIR`` writes CoLo-style PNGs (per-robot
 position error and trace(P_xy) over time, one file per method) and the Pareto plot into DIR.
-Parameter choices are documented in :mod:`evloc_drake.data.mrclam` (sigma_phi was set from this data
+Parameter choices are documented in the README's MRCLAM section (sigma_phi was set from this data
 set's camera residuals; everything else is a prior choice or calibrated on the advanced robot only).
 """
 
@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from evloc_drake.data import mrclam as mc
+from evloc_drake.estimation import mrclam_replay as rp
 
 
 def pareto(points):
@@ -117,17 +118,17 @@ def main(argv=None):
     if data is None:
         return 2
     adv = tuple(int(s) for s in args.advanced.split(",") if s)
-    base = mc.ReplayConfig(advanced=adv, duration=args.duration, gate=args.gate, seed=args.seed,
+    base = rp.ReplayConfig(advanced=adv, duration=args.duration, gate=args.gate, seed=args.seed,
                            global_rate=args.global_rate, best_only=args.best_only,
                            altruistic="off" if args.no_push else "all", altruistic_interval=args.push_interval)
     lims = [float(s) for s in args.ra_lims.split(",") if s]
     ci_lims = [float(s) for s in args.ci_lims.split(",") if s]
-    cfgs = mc.standard_configs(base, lims, ci_lims)
+    cfgs = rp.standard_configs(base, lims, ci_lims)
     t_all = time.time()
     rows = []
     for c in cfgs:
         t = time.time()
-        rows.append((mc.replay(data, c), time.time() - t))
+        rows.append((rp.replay(data, c), time.time() - t))
     res = [r for r, _ in rows]
     robots = res[0].robots
     others = [i for i in robots if i not in adv]

@@ -150,39 +150,30 @@ def cmd_sweep(ns):
 
 
 def sweep_table(values, seeds, results, param):
-    """Mean and sd over seeds of error %, queries, RMSE, mean 2-D NEES and the fraction of steps in the
-    NEES 95 % band, per variant and value. The returned curves are those of the first variant."""
+    """Table 9.3-style sweep (:func:`evloc_drake.analysis.metrics.sweep_table`) per variant of the file: per
+    value, mean and sd of the error % and of the global queries, mean RMSE, mean 2-D NEES and the fraction
+    of steps in its 95 % band; Spearman rho of the value with each (first variant)."""
     from evloc_drake.analysis import metrics
-    by, order = {}, []
+    col = metrics.column
+    columns = [
+        ("error_mean", "error %", "9.3f", col("error_pct")), ("error_std", "sd", "7.3f", col("error_pct", np.std)),
+        ("queries_mean", "queries", "9.1f", col("global_queries")),
+        ("queries_std", "sd", "7.1f", col("global_queries", np.std)), ("rmse_mean", "RMSE m", "8.4f", col("rmse")),
+        ("nees_mean", "NEES xy", "8.2f", col("mean_nees", np.nanmean)),
+        ("nees_in_band_mean", "in band", "7.3f", col("nees_in_band", np.nanmean))]
+    groups = {}
     for label, seed, m in results:
-        by.setdefault(label, []).append(m)
-        prefix = label.rsplit(" ", 1)[0] if " " in label else ""
-        if prefix not in order:
-            order.append(prefix)
-    rows, curves = [], {}
-    wide = max([len(p) for p in order] + [7])
-    for prefix in order:
-        em, es, qm, qs = [], [], [], []
-        for v in values:
-            ms = by[(prefix + " " if prefix else "") + f"{param}={v}"]
-            e = np.array([m["error_pct"] for m in ms])
-            q = np.array([m["global_queries"] for m in ms])
-            rm = np.array([m["rmse"] for m in ms])
-            ne = np.array([m["mean_nees"] for m in ms], dtype=float)
-            band = np.array([m.get("nees_in_band", float("nan")) for m in ms], dtype=float)
-            em.append(float(e.mean())); es.append(float(e.std())); qm.append(float(q.mean())); qs.append(float(q.std()))
-            rows.append(f"{prefix:<{wide}}  {v:>10g}  {e.mean():9.3f}  {e.std():7.3f}  {q.mean():9.1f}  {q.std():7.1f}  "
-                        f"{rm.mean():8.4f}  {np.nanmean(ne):8.2f}  {np.nanmean(band):7.3f}")
-        curves[prefix] = (em, es, qm, qs)
-    head = (f"{'variant':<{wide}}  {param:>10}  {'error %':>9}  {'sd':>7}  {'queries':>9}  {'sd':>7}  {'RMSE m':>8}  "
-            f"{'NEES xy':>8}  {'in band':>7}")
-    text = "\n".join([head, "-" * len(head)] + rows)
-    em, es, qm, qs = curves[order[0]]
-    return dict(text=text, values=[float(v) for v in values], error_mean=em, error_std=es, queries_mean=qm,
-                queries_std=qs, rho_queries=metrics.spearman_rho(values, qm),
-                rho_error=metrics.spearman_rho(values, em), seeds=seeds,
-                variants={p: dict(error_mean=c[0], error_std=c[1], queries_mean=c[2], queries_std=c[3])
-                          for p, c in curves.items()})
+        prefix, _, value = label.rpartition(" ")
+        groups.setdefault(prefix, []).append(dict(m, value=float(value.split("=", 1)[1])))
+    tables = {p: metrics.sweep_table(param, values, rows, columns, value_width=10) for p, rows in groups.items()}
+    first = next(iter(tables))
+    table = dict(tables[first])
+    if len(tables) > 1 or first:
+        table["text"] = "\n\n".join(f"{p}:\n{t['text']}" for p, t in tables.items())
+        table["variants"] = {p: {k: v for k, v in t.items() if k != "text"} for p, t in tables.items()}
+    table.update(rho_queries=metrics.spearman_rho(values, table["queries_mean"]),
+                 rho_error=metrics.spearman_rho(values, table["error_mean"]), seeds=seeds)
+    return table
 
 
 def cmd_hil(ns):

@@ -29,7 +29,7 @@ __all__ = ["LocalizationFilter", "FILTER_STATS", "CORRECTIONS", "DELAY_COMPENSAT
 
 DELAY_COMPENSATIONS = DELAY_MODES
 
-_ST = FILTER_STATS
+_STATS = FILTER_STATS
 _Z_P = REPLY.span("x", "theta")
 _R_DIAG = REPLY.span("R_xx", "R_tt")
 
@@ -131,7 +131,7 @@ class LocalizationFilter(LeafSystem):
         x = context.get_discrete_state(self._i_x).get_value()
         P = context.get_discrete_state(self._i_P).get_value().reshape(n, n)
         st = context.get_discrete_state(self._i_stats).get_value().copy()
-        st[_ST.local_steps] += 1.0
+        st[_STATS.local_steps] += 1.0
         if self._i_S is not None:
             self._motion.S = context.get_discrete_state(self._i_S).get_value().reshape(3, -1)
         if self._i_ad is not None:
@@ -139,12 +139,12 @@ class LocalizationFilter(LeafSystem):
 
         z_v = self._zv.Eval(context)
         if not _finite(z_v):
-            st[_ST.rejected_z_v] += 1.0
+            st[_STATS.rejected_z_v] += 1.0
             z_v = np.full(self.zv_dim, np.nan)      # the kernel predicts only
         if self._u is not None:
             u = self._u.Eval(context)
             if not _finite(u):
-                st[_ST.rejected_u] += 1.0
+                st[_STATS.rejected_u] += 1.0
                 u = self._zero_u                      # constant-velocity prediction
         else:
             u = self._zero_u
@@ -156,8 +156,8 @@ class LocalizationFilter(LeafSystem):
 
         reply = self._reply.Eval(context)
         seq = reply[REPLY.seq]
-        if seq > st[_ST.last_seq] + 0.5:
-            st[_ST.last_seq] = seq
+        if seq > st[_STATS.last_seq] + 0.5:
+            st[_STATS.last_seq] = seq
             if self.gate is not None:
                 self.gate.set_state(context.get_discrete_state(self._i_gate).get_value())
             x, P = self._global(x, P, reply, tau, st)
@@ -183,12 +183,12 @@ class LocalizationFilter(LeafSystem):
                           r[REPLY.t_capture], r[REPLY.T_age], r[REPLY.T_hold], r[REPLY.valid] > 0.5)
         x2, P2, outcome = self.fusion.apply(x, P, rep, tau)
         if outcome in ("applied", "reinit"):
-            st[_ST.global_corrections] += 1.0
+            st[_STATS.global_corrections] += 1.0
             if outcome == "reinit":
-                st[_ST.reinit] += 1.0
+                st[_STATS.reinit] += 1.0
             return x2, P2
         if outcome == "gated":
-            st[_ST.gated] += 1.0
+            st[_STATS.gated] += 1.0
         elif outcome != "ignored":
-            st[_ST.rejected_global] += 1.0
+            st[_STATS.rejected_global] += 1.0
         return x, P
