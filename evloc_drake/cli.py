@@ -149,6 +149,15 @@ def cmd_sweep(ns):
     return 0
 
 
+def _finite_mean(field):
+    """Mean of ``field`` over the runs that report a finite value (nan if none does)."""
+    def stat(runs):
+        v = np.array([r.get(field, np.nan) for r in runs], dtype=float)
+        v = v[np.isfinite(v)]
+        return float(v.mean()) if v.size else float("nan")
+    return stat
+
+
 def sweep_table(values, seeds, results, param):
     """Table 9.3-style sweep (:func:`evloc_drake.analysis.metrics.sweep_table`) per variant of the file: per
     value, mean and sd of the error % and of the global queries, mean RMSE, mean 2-D NEES and the fraction
@@ -159,8 +168,8 @@ def sweep_table(values, seeds, results, param):
         ("error_mean", "error %", "9.3f", col("error_pct")), ("error_std", "sd", "7.3f", col("error_pct", np.std)),
         ("queries_mean", "queries", "9.1f", col("global_queries")),
         ("queries_std", "sd", "7.1f", col("global_queries", np.std)), ("rmse_mean", "RMSE m", "8.4f", col("rmse")),
-        ("nees_mean", "NEES xy", "8.2f", col("mean_nees", np.nanmean)),
-        ("nees_in_band_mean", "in band", "7.3f", col("nees_in_band", np.nanmean))]
+        ("nees_mean", "NEES xy", "8.2f", _finite_mean("mean_nees")),
+        ("nees_in_band_mean", "in band", "7.3f", _finite_mean("nees_in_band"))]
     groups = {}
     for label, seed, m in results:
         prefix, _, value = label.rpartition(" ")

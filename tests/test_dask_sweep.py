@@ -51,7 +51,9 @@ def test_one_sweep_table_known_answer():
     assert t["error_mean"] == [2.0, 5.0] and t["error_std"] == [1.0, 0.0]
     assert t["queries_mean"] == [15.0, 4.0] and t["rmse_mean"] == pytest.approx([0.2, 0.5])
     assert t["rho_queries"] == pytest.approx(-1.0) and t["rho_error"] == pytest.approx(1.0)
-    assert t["text"].splitlines()[2] == f"{1.0:>10g}  {2.0:9.3f}  {1.0:7.3f}  {15.0:9.1f}  {5.0:7.1f}  {0.2:8.4f}"
+    nan = float("nan")      # no NEES in these runs
+    assert t["text"].splitlines()[2] == (f"{1.0:>10g}  {2.0:9.3f}  {1.0:7.3f}  {15.0:9.1f}  {5.0:7.1f}  {0.2:8.4f}"
+                                         f"  {nan:8.2f}  {nan:7.3f}")
     rows = [dict(value=v, TPy=tp, messages=m, max_quarter_ratio=q, nees=2.0,
                  quarter_means=np.array([[1.0], [1.0], [1.0], [q4]]))
             for v, tp, m, q, q4 in [(1.0, 0.1, 100, 1.1, 1.2), (1.0, 0.3, 300, 1.4, 0.8), (2.0, 0.5, 50, 1.0, 1.0)]]
