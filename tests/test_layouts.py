@@ -28,8 +28,9 @@ def test_layout_indices_spans_and_views():
 
 def test_port_layouts_have_the_documented_slots():
     assert ports.REPLY.fields == ("seq", "x", "y", "theta", "T_cam", "T_ss", "t_reply", "R_xx", "R_yy", "R_tt",
-                                  "n_sat", "vx_e", "vy_e", "x_ev", "y_ev", "valid", "t_capture")
-    assert ports.REPLY_SIZE == 17 and ports.REPLY_FIELDS == ports.REPLY.fields
+                                  "n_sat", "vx_e", "vy_e", "x_ev", "y_ev", "valid", "t_capture", "T_age", "T_hold")
+    assert ports.REPLY_SIZE == 19 and ports.REPLY_FIELDS == ports.REPLY.fields
+    assert ports.FILTER_STATS.fields[-2:] == ("gated", "reinit")
     assert (ports.FILTER_STATS.rejected_z_v, ports.FILTER_STATS.global_corrections) == (1, 4)
     assert (ports.LINK_STATS.requests, ports.LINK_STATS.bytes) == (0, 3)
     assert (ports.POSE_VELOCITY.vx_W, ports.GPS_FIX.t_fix, ports.CAMERA_FRAME.T_cam) == (3, 8, 3)
