@@ -93,6 +93,7 @@ def gps_scenario(duration):
     # thesis profile: the numbers below (and the README's HIL/simulation ratio) were measured with it
     sc = Scenario(name="hil_square", duration=duration, global_sensor="gps", profile="thesis")
     sc.filter.name = "KF2s4m"          # KF EBGC: Alg. 12 with the event-based global correction
+    sc.filter.correction = "kalman"    # as measured (the thesis profile would give (8.2) on this robot)
     return sc
 
 
