@@ -105,13 +105,16 @@ def _sweep_point(args):
 
 
 def sweep_runs(exp, param, values, seeds, extra=None):
+    """(label, scenario) for every variant of the file (or its base scenario), value and seed."""
     from evloc_drake.scenarios.config import apply_overrides
+    variants = [(v.label, list(v.set)) for v in exp.variants] or [("", [])]
     items = []
-    for v in values:
-        for s in range(seeds):
-            sc = apply_overrides(exp.scenario, list(extra or []) + [f"{param}={v}",
-                                                                      f"seed={exp.scenario.seed + s}"])
-            items.append((f"{param}={v}", sc))
+    for vlabel, vset in variants:
+        for v in values:
+            for s in range(seeds):
+                sc = apply_overrides(exp.scenario, vset + list(extra or []) + [f"{param}={v}",
+                                                                             f"seed={exp.scenario.seed + s}"])
+                items.append(((vlabel + " " if vlabel else "") + f"{param}={v}", sc))
     return items
 
 
@@ -146,18 +149,37 @@ def cmd_sweep(ns):
     return 0
 
 
+def _finite_mean(field):
+    """Mean of ``field`` over the runs that report a finite value (nan if none does)."""
+    def stat(runs):
+        v = np.array([r.get(field, np.nan) for r in runs], dtype=float)
+        v = v[np.isfinite(v)]
+        return float(v.mean()) if v.size else float("nan")
+    return stat
+
+
 def sweep_table(values, seeds, results, param):
-    """Table 9.3-style sweep (:func:`evloc_drake.analysis.metrics.sweep_table`): per value, mean and sd of
-    the error % and of the global queries, mean RMSE; Spearman rho of the value with each."""
+    """Table 9.3-style sweep (:func:`evloc_drake.analysis.metrics.sweep_table`) per variant of the file: per
+    value, mean and sd of the error % and of the global queries, mean RMSE, mean 2-D NEES and the fraction
+    of steps in its 95 % band; Spearman rho of the value with each (first variant)."""
     from evloc_drake.analysis import metrics
-    value_of = {f"{param}={v}": float(v) for v in values}
-    rows = [dict(m, value=value_of[label]) for label, seed, m in results]
     col = metrics.column
-    table = metrics.sweep_table(param, values, rows, [
+    columns = [
         ("error_mean", "error %", "9.3f", col("error_pct")), ("error_std", "sd", "7.3f", col("error_pct", np.std)),
         ("queries_mean", "queries", "9.1f", col("global_queries")),
-        ("queries_std", "sd", "7.1f", col("global_queries", np.std)), ("rmse_mean", "RMSE m", "8.4f", col("rmse"))],
-        value_width=10)
+        ("queries_std", "sd", "7.1f", col("global_queries", np.std)), ("rmse_mean", "RMSE m", "8.4f", col("rmse")),
+        ("nees_mean", "NEES xy", "8.2f", _finite_mean("mean_nees")),
+        ("nees_in_band_mean", "in band", "7.3f", _finite_mean("nees_in_band"))]
+    groups = {}
+    for label, seed, m in results:
+        prefix, _, value = label.rpartition(" ")
+        groups.setdefault(prefix, []).append(dict(m, value=float(value.split("=", 1)[1])))
+    tables = {p: metrics.sweep_table(param, values, rows, columns, value_width=10) for p, rows in groups.items()}
+    first = next(iter(tables))
+    table = dict(tables[first])
+    if len(tables) > 1 or first:
+        table["text"] = "\n\n".join(f"{p}:\n{t['text']}" for p, t in tables.items())
+        table["variants"] = {p: {k: v for k, v in t.items() if k != "text"} for p, t in tables.items()}
     table.update(rho_queries=metrics.spearman_rho(values, table["queries_mean"]),
                  rho_error=metrics.spearman_rho(values, table["error_mean"]), seeds=seeds)
     return table

@@ -703,7 +703,8 @@ class MavlinkGpsSubscriber(LeafSystem):
             if not g["has_heading"] and self._pv.HasValue(context):
                 theta = self._pv.Eval(context)[2]     # (8.2) replaces theta: keep the estimate's
             reply[:] = (reply.seq + 1, g["x"], g["y"], theta, self._delay, T_ss, t, r_xy, r_xy,
-                        r_tt, g["n_sat"], tr.vx_e, tr.vy_e, tr.x_ev, tr.y_ev, 1.0, t_cap)
+                        r_tt, g["n_sat"], tr.vx_e, tr.vy_e, tr.x_ev, tr.y_ev, 1.0, t_cap,
+                        0.0, 0.0)   # T_age, T_hold: not stamped
             st.delivered += 1
         xv[r0:f0], xv[f0:s0], xv[s0:e0], xv[e0:] = reply[:], fix[:], st[:], tr[:]
         state.get_mutable_discrete_state(self._xi).set_value(xv)

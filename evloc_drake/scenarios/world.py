@@ -4,8 +4,12 @@ Pipeline timing: every system updates at t_k = k Ts. The plant's state after its
 the pose at t_{k+1}; the sensor suite latches, at t_k, what the robot's sensors read over
 [t_{k-1}, t_k]; the filter, at t_k, fuses what the suite latched one tick earlier. The filter's
 estimate after t_k is therefore the pose at t_{k-1}, and :data:`ESTIMATE_LAG` (2 samples) aligns the
-logged truth with it for the metrics. The global sensor sees the true pose at the time the request
-reaches it (the link samples it then).
+logged truth with it for the metrics. During an update at t_k every system reading the plant sees the
+pose at t_k. The global sensor sees the true pose at its capture instant t_cap (the newest camera frame
+processed when the request reaches the server, or the GPS fix epoch): the link records the plant pose
+every tick and samples the sensor's ``sampler`` at t_cap (:mod:`evloc_drake.systems.timed_link`; timing
+diagram in :mod:`evloc_drake.models.request_timing`). A request decided at tick t_k rests on the
+estimate of t_{k-2} (``ESTIMATE_LAG``), which is the request's instant t_req.
 """
 from dataclasses import dataclass
 from typing import Callable, Dict
@@ -19,6 +23,7 @@ from evloc_drake.systems.navigation import WaypointNavigator
 from evloc_drake.systems.plants import AckermannPlant, DifferentialPlant
 from evloc_drake.systems.sensors import Gps, NxtSensorSuite, OverheadCamera
 from evloc_drake.registry import Registry
+from evloc_drake.systems.timed_link import CameraSampler, GpsSampler
 
 ESTIMATE_LAG = 2
 
@@ -31,6 +36,7 @@ class World:
     layout: MeasurementLayout
     n_sat_port: object = None
     global_sensor: str = None          # key of the global sensor in ``systems``
+    sampler: object = None             # the sensor sampled at a capture instant (the causal link), or None
 
     def connect(self, b, est, kernel):
         """Wire the world to the estimator sub-diagram ``est`` of ``kernel`` (a FilterKernel)."""
@@ -102,19 +108,26 @@ def make_world(scenario: Scenario) -> World:
         systems[kind.name] = sensor
         meas, layout = sensor.GetOutputPort(kind.output), kind.layout()
         nsat = sensor.GetOutputPort("n_sat") if kind.n_sat else None
-    return World(systems, plant.GetOutputPort("state"), meas, layout, nsat, kind and kind.name)
+        sampler = kind.sampler(scenario) if kind.sampler is not None else None
+    else:
+        sampler = None
+    return World(systems, plant.GetOutputPort("state"), meas, layout, nsat, kind and kind.name, sampler)
 
 
 @dataclass(frozen=True)
 class GlobalSensorKind:
     """A global pose sensor the link can ask: ``make(scenario)`` -> a system with input ``true_pose`` (3) and
     output ``output``, laid out as ``layout()`` says; ``n_sat``: it also outputs ``n_sat`` (1), and the
-    estimator then gates its requests on N_sat > trigger.n_sat_min."""
+    estimator then gates its requests on N_sat > trigger.n_sat_min. ``sampler(scenario)``: the same sensor
+    as an object with ``capture(t_srv)`` and ``measure(pose, t_cap, key)``
+    (:class:`~evloc_drake.systems.timed_link.CameraSampler`), so the link samples it at its capture
+    instant; without one the link samples ``output`` when the request is sent."""
     name: str
     make: Callable[[Scenario], object]
     output: str
     layout: Callable[[], MeasurementLayout]
     n_sat: bool = False
+    sampler: Callable[[Scenario], object] = None
 
 
 #: ``global_sensor`` name -> kind ("none" is always allowed: no global sensor, local-only filter)
@@ -135,12 +148,14 @@ def global_sensor_names():
     return tuple(GLOBAL_SENSORS) + ("none",)
 
 
+# the samplers use the same seeds and noise streams as the systems (same numbers)
 register_global_sensor(GlobalSensorKind(
     "camera", lambda sc: OverheadCamera(int(sc.seed) * 7919 + 11, sensor_configs(sc)[4]), "frame",
-    MeasurementLayout.camera))
+    MeasurementLayout.camera,
+    sampler=lambda sc: CameraSampler(sensor_configs(sc)[4], int(sc.seed) * 7919 + 11, protocol="latest")))
 register_global_sensor(GlobalSensorKind(
     "gps", lambda sc: Gps(int(sc.seed) * 7919 + 13, sensor_configs(sc)[5]), "fix", MeasurementLayout.gps,
-    n_sat=True))
+    n_sat=True, sampler=lambda sc: GpsSampler(sensor_configs(sc)[5], int(sc.seed) * 7919 + 13)))
 
 
 def reference_path(scenario: Scenario):
