@@ -2,8 +2,9 @@
 
     evloc run [FILE] [--set key=value ...] [--out DIR] [--jobs N]
     evloc sweep FILE --param P --values V1 V2 ... [--seeds N] [--jobs N] [--scheduler ADDRESS]
-    evloc hil run FILE --can INTERFACE:CHANNEL --mavlink URL
-    evloc hil replay FILE --can-log LOG --mavlink-log TLOG
+    evloc hil demo [FILE] [--duration S] [--out DIR] [--set key=value ...]
+    evloc hil run FILE --can INTERFACE:CHANNEL --mavlink URL [--set key=value ...]
+    evloc hil replay FILE --record DIR
     evloc export-c NAME --out DIR [--float32]
 """
 from __future__ import annotations
@@ -221,20 +222,8 @@ def build_parser():
     c.add_argument("--out", required=True, help="folder for <name>.h and <name>.c")
     c.add_argument("--float32", action="store_true", help="single precision (float, sinf/cosf/sqrtf/atan2f)")
     c.set_defaults(fn=cmd_export_c)
-    h = sub.add_parser("hil", help="hardware-in-the-loop bridge")
-    h.add_argument("action", choices=["run", "replay"])
-    h.add_argument("file", nargs="?", default=None)
-    h.add_argument("--can", default=None, help="INTERFACE:CHANNEL, e.g. remote:ws://127.0.0.1:54701/")
-    h.add_argument("--mavlink", default=None, help="pymavlink URL, e.g. udpin:127.0.0.1:14550")
-    h.add_argument("--duration", type=float, default=60.0)
-    h.add_argument("--record", default=None, help="folder to record the CAN log and MAVLink tlog into")
-    h.add_argument("--can-log", default=None)
-    h.add_argument("--mavlink-log", default=None)
-    h.add_argument("--robot-id", type=int, default=0, help="CAN id offset of the robot (base id + k)")
-    h.add_argument("--setpoints", action="store_true",
-                   help="follow an external controller's SET_POSITION_TARGET_LOCAL_NED instead of the path")
-    h.add_argument("--out", default="out")
-    h.set_defaults(fn=cmd_hil)
+    from evloc_drake.bridge.hil_args import add_hil_parser
+    add_hil_parser(sub, cmd_hil)
     return p
 
 

@@ -3,6 +3,7 @@
     evloc hil run FILE --can remote:ws://127.0.0.1:54701/ --mavlink udpin:127.0.0.1:14550 \\
         [--duration 60] [--record DIR]
     evloc hil replay FILE --record DIR          (or --can-log FILE.asc [--mavlink-log FILE.tlog])
+    evloc hil demo [FILE] [--duration S] [--out DIR] [--set k=v ...]     (bridge.demo)
 
 The scenario is the file's base scenario (variants are not run over hardware). ``run`` prints
 the summary (real-time rate, missed deadlines, per-cycle timing, link counters with every
@@ -21,9 +22,15 @@ from evloc_drake.bridge.station import load_recorded, replay_hil, run_hil
 from evloc_drake.validation import ConfigError
 
 
-def _scenario(path):
-    from evloc_drake.scenarios.config import Scenario, load_experiment
-    return load_experiment(path).scenario if path else Scenario()
+def _scenario(path, overrides=()):
+    """The diagram file's base scenario (or the default one) with the ``--set`` overrides applied."""
+    from evloc_drake.scenarios.config import Scenario, apply_overrides, load_experiment
+    if path:
+        from evloc_drake.cli import diagram_path
+        sc = load_experiment(diagram_path(path)).scenario
+    else:
+        sc = Scenario()
+    return apply_overrides(sc, list(overrides)) if overrides else sc
 
 
 def _robot_id(ns) -> int:
@@ -36,7 +43,10 @@ def _robot_id(ns) -> int:
 
 def main(ns) -> int:
     robot_id = _robot_id(ns)
-    sc = _scenario(ns.file)
+    if ns.action == "demo":
+        from evloc_drake.bridge.demo import main as demo_main
+        return demo_main(ns)
+    sc = _scenario(ns.file, getattr(ns, "set", ()))
     out = Path(getattr(ns, "out", "out") or "out")
     out.mkdir(parents=True, exist_ok=True)
     if ns.action == "run":
@@ -58,8 +68,9 @@ def main(ns) -> int:
         rec = ns.record or (str(Path(ns.can_log).parent) if getattr(ns, "can_log", None) else None)
         if rec is None:
             raise ConfigError("evloc hil replay needs --record DIR (or --can-log FILE)")
-        res = replay_hil(sc, rec, robot_id=robot_id, setpoints=getattr(ns, "setpoints", False),
-                         replay_logs=logs or None)
+        res = replay_hil(sc, rec, robot_id=robot_id,
+                         setpoints=getattr(ns, "setpoints", False), replay_logs=logs or None,
+                         duration=getattr(ns, "duration", None))
         summary = res.summary()
         summary["replay_drops"] = res.timing.get("replay_drops", {})
         try:

@@ -1,1 +1,1 @@
-"""Device emulators that speak only CAN and MAVLink: ``python -m hil.devices.<name> --help``."""
+"""Device emulators that speak only CAN and MAVLink: ``python -m evloc_drake.hil.devices.<name> --help``."""

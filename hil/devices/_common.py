@@ -56,10 +56,15 @@ class Pacer:
         return time.monotonic() - self.t0
 
 
-def base_parser(desc: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=desc)
+class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The module docstring kept as written, every option's default shown."""
+
+
+def base_parser(desc: str, prog: str | None = None) -> argparse.ArgumentParser:
+    """``desc``: the emulator's module docstring; ``prog``: ``python -m evloc_drake.hil.devices.X``."""
+    p = argparse.ArgumentParser(prog=prog, description=desc, formatter_class=HelpFormatter)
     p.add_argument("--duration", type=float, default=0.0, help="seconds to run (0: until SIGTERM)")
-    p.add_argument("--summary", default=None, help="write a JSON summary here at exit")
+    p.add_argument("--summary", default=None, help="write a JSON summary here at exit (also printed to stderr)")
     return p
 
 

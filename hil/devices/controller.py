@@ -6,7 +6,7 @@ ODOMETRY it receives (a companion computer or ground station driving the robot o
 point when the received ODOMETRY is within ``--radius``. ``--record FILE.npy`` stores
 [t_wall, time_usec, x_W, y_W, theta_W, var_x, var_y, var_theta] per ODOMETRY.
 
-    python -m hil.devices.controller --mavlink udpout:127.0.0.1:14550 --mode velocity --v 0.1
+    python -m evloc_drake.hil.devices.controller --mavlink udpout:127.0.0.1:14550 --mode velocity --v 0.1
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ import numpy as np  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
 from evloc_drake.bridge.mavlink import GeoDatum, ned_to_w, w_to_ned, yaw_ned_to_theta  # noqa: E402
-from hil.devices._common import Stop, base_parser, write_summary  # noqa: E402
+from ._common import Stop, base_parser, write_summary  # noqa: E402
 
 mav = mavutil.mavlink
 POS_ONLY = 0b110111111000
@@ -29,16 +29,16 @@ VEL_RATE = 0b010111000111
 
 
 def main(argv=None) -> int:
-    p = base_parser(__doc__.splitlines()[0])
-    p.add_argument("--mavlink", required=True)
-    p.add_argument("--mode", choices=("velocity", "waypoints"), default="velocity")
-    p.add_argument("--v", type=float, default=0.1)
-    p.add_argument("--w", type=float, default=0.0)
-    p.add_argument("--points", type=float, nargs="*", default=())
-    p.add_argument("--radius", type=float, default=0.1)
-    p.add_argument("--rate", type=float, default=10.0)
-    p.add_argument("--target-system", type=int, default=1)
-    p.add_argument("--record", default=None)
+    p = base_parser(__doc__, prog="python -m evloc_drake.hil.devices.controller")
+    p.add_argument("--mavlink", required=True, help="MAVLink URL the set-points go to and the ODOMETRY comes from, e.g. udpout:127.0.0.1:14550")
+    p.add_argument("--mode", choices=("velocity", "waypoints"), default="velocity", help="velocity: body-frame (--v, --w); waypoints: position set-points (--points)")
+    p.add_argument("--v", type=float, default=0.1, help="forward speed set-point [m/s] (velocity mode)")
+    p.add_argument("--w", type=float, default=0.0, help="yaw rate set-point, CCW [rad/s] (velocity mode)")
+    p.add_argument("--points", type=float, nargs="*", default=(), help="waypoints x1 y1 x2 y2 ... in W [m] (waypoints mode)")
+    p.add_argument("--radius", type=float, default=0.1, help="switch to the next waypoint within this distance [m]")
+    p.add_argument("--rate", type=float, default=10.0, help="set-point rate [Hz]")
+    p.add_argument("--target-system", type=int, default=1, help="MAVLink system id of the bridge")
+    p.add_argument("--record", default=None, help="store the received ODOMETRY here (.npy)")
     a = p.parse_args(argv)
 
     conn = mavutil.mavlink_connection(a.mavlink, source_system=190,

@@ -6,7 +6,7 @@ position comes from the NXT emulator's LOCAL_POSITION_NED (``--truth udpin:...``
 ``--x0``. Fixes go out as GPS_INPUT, GPS_RAW_INT or HIL_GPS (``--msg``), in WGS-84 around the datum.
 Fault injection: ``--garbage-every N`` / ``--bad-crc-every N`` / ``--duplicate-every N`` fixes.
 
-    python -m hil.devices.gps --mavlink udpout:127.0.0.1:14550 --truth udpin:127.0.0.1:14551
+    python -m evloc_drake.hil.devices.gps --mavlink udpout:127.0.0.1:14550 --truth udpin:127.0.0.1:14551
 """
 from __future__ import annotations
 
@@ -22,30 +22,30 @@ from pymavlink import mavutil  # noqa: E402
 from evloc_drake.bridge.mavlink import GeoDatum, local_to_geodetic, ned_to_w  # noqa: E402
 from evloc_drake.models.noise import NoiseStream  # noqa: E402
 from evloc_drake.models.sensors import GpsConfig, GpsModel  # noqa: E402
-from hil.devices._common import Pacer, Stop, base_parser, write_summary  # noqa: E402
+from ._common import Pacer, Stop, base_parser, write_summary  # noqa: E402
 
 mav = mavutil.mavlink
 
 
 def main(argv=None) -> int:
-    p = base_parser(__doc__.splitlines()[0])
+    p = base_parser(__doc__, prog="python -m evloc_drake.hil.devices.gps")
     p.add_argument("--mavlink", required=True, help="where fixes go (udpout:/tcp:/udpin:/tcpin:)")
     p.add_argument("--truth", default=None, help="MAVLink URL where the true pose arrives")
-    p.add_argument("--x0", type=float, nargs=2, default=(0.0, 0.0))
+    p.add_argument("--x0", type=float, nargs=2, default=(0.0, 0.0), help="position [m] while no --truth arrives")
     p.add_argument("--datum", type=float, nargs=3, default=(41.3851, 2.1734, 12.0),
-                   metavar=("LAT", "LON", "ALT"))
-    p.add_argument("--rate", type=float, default=4.0)
-    p.add_argument("--msg", choices=("GPS_INPUT", "GPS_RAW_INT", "HIL_GPS"), default="GPS_INPUT")
-    p.add_argument("--sysid", type=int, default=20)
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--sigma", type=float, default=None, help="sigma_xy at the reference N_sat")
-    p.add_argument("--bias", type=float, default=None, help="bias amplitude [m]")
-    p.add_argument("--outage-every", type=float, default=None, help="mean gap between outages")
-    p.add_argument("--n-sat-mean", type=float, default=None)
+                   metavar=("LAT", "LON", "ALT"), help="WGS-84 origin of the local frame")
+    p.add_argument("--rate", type=float, default=4.0, help="fix rate [Hz]")
+    p.add_argument("--msg", choices=("GPS_INPUT", "GPS_RAW_INT", "HIL_GPS"), default="GPS_INPUT", help="MAVLink message the fixes go out as")
+    p.add_argument("--sysid", type=int, default=20, help="MAVLink system id of the receiver")
+    p.add_argument("--seed", type=int, default=1, help="seed of N_sat, outages, bias and noise")
+    p.add_argument("--sigma", type=float, default=None, help="sigma_xy at the reference N_sat [m] (None: GpsConfig's)")
+    p.add_argument("--bias", type=float, default=None, help="bias amplitude [m] (None: GpsConfig's)")
+    p.add_argument("--outage-every", type=float, default=None, help="mean gap between outages [s] (None: GpsConfig's)")
+    p.add_argument("--n-sat-mean", type=float, default=None, help="mean number of satellites (None: GpsConfig's)")
     p.add_argument("--heading", action="store_true", help="send the (noisy) heading too")
-    p.add_argument("--garbage-every", type=int, default=0)
-    p.add_argument("--bad-crc-every", type=int, default=0)
-    p.add_argument("--duplicate-every", type=int, default=0)
+    p.add_argument("--garbage-every", type=int, default=0, help="write garbage bytes after every N-th fix (0: never)")
+    p.add_argument("--bad-crc-every", type=int, default=0, help="corrupt the CRC of every N-th fix (0: never)")
+    p.add_argument("--duplicate-every", type=int, default=0, help="send every N-th fix twice (0: never)")
     a = p.parse_args(argv)
 
     cfg = GpsConfig(rate=a.rate)

@@ -6,7 +6,7 @@ GLOBAL_POSE_REPLY + GLOBAL_POSE_REPLY_META (REPLY_SEQ = REQ_SEQ, T_CAM = age of 
 SIGMA_XY from the receiver's accuracy or HDOP, N_SAT). Fixes with N_SAT <= ``--n-sat-min`` or no
 fix are not sent (counted). ``--stream`` forwards every fix as it arrives instead.
 
-    python -m hil.devices.igep --mavlink udpin:127.0.0.1:14552 --can remote:ws://127.0.0.1:54701/
+    python -m evloc_drake.hil.devices.igep --mavlink udpin:127.0.0.1:14552 --can remote:ws://127.0.0.1:54701/
 """
 from __future__ import annotations
 
@@ -20,18 +20,18 @@ from pymavlink import mavutil  # noqa: E402
 
 from evloc_drake.bridge.can import load_dbc  # noqa: E402
 from evloc_drake.bridge.mavlink import GPS_TYPES, GeoDatum, gps_measurement  # noqa: E402
-from hil.devices._common import Stop, base_parser, frame, open_can, write_summary  # noqa: E402
+from ._common import Stop, base_parser, frame, open_can, write_summary  # noqa: E402
 
 
 def main(argv=None) -> int:
-    p = base_parser(__doc__.splitlines()[0])
-    p.add_argument("--mavlink", required=True)
-    p.add_argument("--can", required=True)
-    p.add_argument("--robot-id", type=int, default=0)
-    p.add_argument("--datum", type=float, nargs=3, default=(41.3851, 2.1734, 12.0))
-    p.add_argument("--n-sat-min", type=int, default=6)
-    p.add_argument("--stream", action="store_true")
-    p.add_argument("--boot-count", type=int, default=1)
+    p = base_parser(__doc__, prog="python -m evloc_drake.hil.devices.igep")
+    p.add_argument("--mavlink", required=True, help="MAVLink URL the GPS fixes arrive on, e.g. udpin:127.0.0.1:14552")
+    p.add_argument("--can", required=True, help="INTERFACE:CHANNEL of the robot's CAN bus, e.g. remote:ws://127.0.0.1:54701/")
+    p.add_argument("--robot-id", type=int, default=0, help="CAN id offset of the robot served (base id + k)")
+    p.add_argument("--datum", type=float, nargs=3, default=(41.3851, 2.1734, 12.0), help="WGS-84 origin LAT LON ALT of the local frame")
+    p.add_argument("--n-sat-min", type=int, default=6, help="fixes with N_sat <= this are not forwarded (counted)")
+    p.add_argument("--stream", action="store_true", help="forward every fix as it arrives instead of answering requests")
+    p.add_argument("--boot-count", type=int, default=1, help="BOOT_COUNT in IGEP_HEARTBEAT")
     a = p.parse_args(argv)
 
     db = load_dbc()

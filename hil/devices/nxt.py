@@ -11,7 +11,7 @@ overhead camera server (true pose + noise, T_CAM = 50 ms); ``--truth-log`` write
 Fault injection for tests: ``--bad-every N`` sends a wrong-DLC, an unknown-id, an out-of-range,
 a duplicated and an out-of-order (late) frame every N cycles; ``--silence START DUR`` stops all traffic for DUR s from START.
 
-    python -m hil.devices.nxt --can remote:ws://127.0.0.1:54701/ --duration 60
+    python -m evloc_drake.hil.devices.nxt --can remote:ws://127.0.0.1:54701/ --duration 60
 """
 from __future__ import annotations
 
@@ -31,27 +31,27 @@ from evloc_drake.models import motor as M  # noqa: E402
 from evloc_drake.models import sensors as S  # noqa: E402
 from evloc_drake.models.noise import NoiseStream  # noqa: E402
 from evloc_drake.models.params import DIFFERENTIAL_NXT, NXT_MOTOR  # noqa: E402
-from hil.devices._common import Pacer, Stop, base_parser, frame, open_can, write_summary  # noqa: E402
+from ._common import Pacer, Stop, base_parser, frame, open_can, write_summary  # noqa: E402
 
 G = 9.80665
 
 
 def main(argv=None) -> int:
-    p = base_parser(__doc__.splitlines()[0])
-    p.add_argument("--can", required=True, help="INTERFACE:CHANNEL")
-    p.add_argument("--robot-id", type=int, default=0)
+    p = base_parser(__doc__, prog="python -m evloc_drake.hil.devices.nxt")
+    p.add_argument("--can", required=True, help="INTERFACE:CHANNEL, e.g. remote:ws://127.0.0.1:54701/")
+    p.add_argument("--robot-id", type=int, default=0, help="CAN id offset of this brick (base id + k)")
     p.add_argument("--rate", type=float, default=20.0, help="sensor rate [Hz]")
     p.add_argument("--substeps", type=int, default=5,
                    help="physics steps per sensor period (commands apply at the next one)")
-    p.add_argument("--x0", type=float, nargs=3, default=(0.25, 0.25, 0.0))
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--boot-count", type=int, default=1)
-    p.add_argument("--cmd-timeout", type=float, default=0.5)
+    p.add_argument("--x0", type=float, nargs=3, default=(0.25, 0.25, 0.0), help="start pose x y theta [m, m, rad]")
+    p.add_argument("--seed", type=int, default=1, help="seed of the sensor noise")
+    p.add_argument("--boot-count", type=int, default=1, help="BOOT_COUNT in NXT_HEARTBEAT (a restart increments it)")
+    p.add_argument("--cmd-timeout", type=float, default=0.5, help="stop the motors when MOTOR_CMD is older than this [s]")
     p.add_argument("--truth", default=None, help="MAVLink URL for the true pose (GPS emulator)")
     p.add_argument("--truth-log", default=None, help="write t_wall, x, y, theta here (.npy)")
     p.add_argument("--camera", action="store_true", help="answer GLOBAL_POSE_REQUEST")
-    p.add_argument("--bad-every", type=int, default=0)
-    p.add_argument("--silence", type=float, nargs=2, default=None, metavar=("START", "DUR"))
+    p.add_argument("--bad-every", type=int, default=0, help="inject bad frames every N sensor cycles (0: never)")
+    p.add_argument("--silence", type=float, nargs=2, default=None, metavar=("START", "DUR"), help="stop all traffic for DUR s from START s (None: never)")
     a = p.parse_args(argv)
 
     db = load_dbc()
