@@ -41,6 +41,20 @@ def _robot_id(ns) -> int:
         raise ConfigError(f"--robot-id: {e}") from None
 
 
+def run_checked(sc, *, can, mavlink, **kw):
+    """:func:`run_hil` with its endpoints checked first and a link error made one line
+    (:mod:`evloc_drake.bridge.endpoints`)."""
+    from evloc_drake.bridge.endpoints import check_endpoints, explain
+    check_endpoints(can, mavlink)
+    try:
+        return run_hil(sc, can=can, mavlink=mavlink, **kw)
+    except Exception as e:
+        err = explain(e, can, mavlink)
+        if err is None:
+            raise
+        raise err from None
+
+
 def main(ns) -> int:
     robot_id = _robot_id(ns)
     if ns.action == "demo":
@@ -52,9 +66,9 @@ def main(ns) -> int:
     if ns.action == "run":
         if not ns.can:
             raise ConfigError("evloc hil run needs --can INTERFACE:CHANNEL")
-        res = run_hil(sc, can=ns.can, mavlink=ns.mavlink, duration=ns.duration,
-                      record_dir=ns.record, robot_id=robot_id,
-                      setpoints=getattr(ns, "setpoints", False))
+        res = run_checked(sc, can=ns.can, mavlink=ns.mavlink, duration=ns.duration,
+                          record_dir=ns.record, robot_id=robot_id,
+                          setpoints=getattr(ns, "setpoints", False))
         summary = res.summary()
     else:
         logs = {}

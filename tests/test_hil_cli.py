@@ -1,0 +1,80 @@
+"""`evloc hil` as a user meets it: help with defaults, --set, and one-line errors (exit code 2, no
+traceback) for bad endpoints, a refused connection and a port in use. Subprocesses, bounded time."""
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+
+
+def evloc(*args, timeout=90, cwd=None):
+    return subprocess.run([PY, "-m", "evloc_drake.cli", *map(str, args)], cwd=cwd or ROOT,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def one_line_error(r, *needles):
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, r.stderr
+    assert "Traceback" not in r.stderr
+    for n in needles:
+        assert n in lines[0], lines[0]
+    return lines[0]
+
+
+@pytest.mark.parametrize("args, needles", [
+    (["--can", "foo:bar"], ["--can 'foo:bar'", "no interface 'foo'", "remote:ws://"]),
+    (["--can", "foobar"], ["--can 'foobar'", "INTERFACE:CHANNEL"]),
+    (["--can", "remote:ws://127.0.0.1:1/"], ["127.0.0.1:1", "connection refused", "python -m can_remote"]),
+    (["--can", "virtual:x", "--mavlink", "serial:/dev/ttyUSB0"], ["--mavlink 'serial:/dev/ttyUSB0'", "udpin:"]),
+    (["--can", "virtual:x", "--mavlink", "udpin:127.0.0.1:notaport"], ["HOST:PORT"]),
+    (["--can", "virtual:x", "--mavlink", "tcp:127.0.0.1:1"], ["tcp:127.0.0.1:1", "connection refused"]),
+    (["--can", "virtual:x", "--set", "nosuchfield=1"], ["nosuchfield"]),
+])
+def test_bad_endpoint_is_one_line_exit_2(tmp_path, args, needles):
+    one_line_error(evloc("hil", "run", *args, "--duration", 0.3, "--out", tmp_path), *needles)
+
+
+def test_mavlink_port_in_use_is_named(tmp_path):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        # the holder uses SO_REUSEADDR as pymavlink does: the bridge must still not share the port
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        r = evloc("hil", "run", "--can", "virtual:x", "--mavlink", f"udpin:127.0.0.1:{port}",
+                  "--duration", 0.3, "--out", tmp_path)
+    one_line_error(r, f"udpin:127.0.0.1:{port}", "already in use")
+
+
+def test_set_is_not_taken_for_setpoints_and_applies(tmp_path):
+    # --set used to be parsed as an abbreviation of --setpoints ("unrecognized arguments")
+    r = evloc("hil", "run", "--can", "virtual:hilcli", "--set", "global_sensor=gps", "--set", "Ts=0.1",
+              "--duration", 0.5, "--out", tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (tmp_path / "hil_run_summary.json").exists()
+    one_line_error(evloc("hil", "run", "--can", "virtual:x", "--set", "global_sensor=sonar",
+                         "--duration", 0.3, "--out", tmp_path), "global_sensor")
+
+
+def test_help_of_hil_subcommands_and_emulators_shows_defaults():
+    r = evloc("hil", "run", "--help", timeout=60)
+    assert r.returncode == 0 and "evloc hil run" in r.stdout and "--can" in r.stdout
+    assert "export-c" not in r.stdout                 # not the general help
+    for opt in ("--duration", "--set", "--robot-id", "--out"):
+        assert opt in r.stdout
+    assert "(default: 60.0)" in r.stdout
+    d = evloc("hil", "demo", "--help", timeout=60)
+    assert d.returncode == 0 and "(default: differential_gps_hil.yaml)" in d.stdout
+    # every emulator, as a module of the installed package, from a folder that is not the repo
+    for name in ("nxt", "gps", "igep", "controller"):
+        e = subprocess.run([PY, "-m", f"evloc_drake.hil.devices.{name}", "--help"], cwd="/",
+                           capture_output=True, text=True, timeout=60)
+        assert e.returncode == 0, e.stderr[-1000:]
+        opts = [ln for ln in e.stdout.splitlines() if ln.strip().startswith("--")]
+        assert opts
+        # ArgumentDefaultsHelpFormatter adds the default to every option that has help text
+        assert e.stdout.count("(default:") >= len(opts) - 1, (name, e.stdout)
