@@ -1,0 +1,75 @@
+"""`evloc hil demo` end to end, as a user runs it: one command starts a can_remote server, the NXT
+and GPS emulators and the bridge on 127.0.0.1, stops them all, and compares with the simulation of
+the same diagram and seed. Subprocesses with bounded time; the machine is loaded, so the bounds on
+pacing are loose and the error bound is relative to the paired simulation."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+
+
+def gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    # a zombie is gone as far as the user is concerned (its parent exited)
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
+    except OSError:
+        return True
+
+
+def test_demo_20s_corrects_and_tracks_the_simulation(tmp_path):
+    out = tmp_path / "demo"
+    # R_A,lim 0.1 so the first GPS correction comes at ~7 s rather than ~24 s (the 60-s default run)
+    r = subprocess.run([PY, "-m", "evloc_drake.cli", "hil", "demo", "diagrams/differential_gps_hil.yaml",
+                        "--duration", "20", "--out", str(out), "--set", "trigger.ra_lim=0.1"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads((out / "hil_summary.json").read_text())
+    print(json.dumps({k: v for k, v in s.items() if k not in ("bridge", "devices")}, indent=1))
+    assert s["global_corrections"] > 0
+    assert s["sim_global_corrections"] > 0
+    assert s["cycles"] == 400
+    assert s["mean_error_m"] <= max(2.0 * s["sim_mean_error_m"], s["sim_mean_error_m"] + 0.05), s
+    assert s["missed_deadlines"] <= 0.25 * s["cycles"]
+    assert s["overrides"] == ["trigger.ra_lim=0.1"]
+    assert s["devices"]["gps"]["fixes"] > 40 and s["devices"]["nxt"]["commands"] > 300
+    assert set(s["pids"]) == {"can_remote", "gps", "nxt"}
+    assert all(gone(p) for p in s["pids"].values()), s["pids"]
+    for f in ("can.asc", "mavlink.tlog", "estimates.npz"):
+        assert (out / "rec" / f).stat().st_size > 0
+    assert "HIL bridge" in r.stdout and "simulation" in r.stdout and str(out / "rec") in r.stdout
+
+
+def test_demo_sigterm_stops_everything_and_still_writes_the_summary(tmp_path):
+    out = tmp_path / "demo"
+    p = subprocess.Popen([PY, "-m", "evloc_drake.cli", "hil", "demo", "--duration", "120", "--out", str(out)],
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True)
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and not (out / "rec" / "can.asc").exists():
+            time.sleep(0.2)
+        time.sleep(6.0)
+        p.send_signal(signal.SIGTERM)
+        so, se = p.communicate(timeout=180)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(10)
+    assert p.returncode == 0, se[-3000:]
+    s = json.loads((out / "hil_summary.json").read_text())
+    assert s["stopped_by"] == "SIGTERM"
+    assert 3.0 < s["duration_s"] < 60.0
+    assert all(gone(q) for q in s["pids"].values())
+    assert (out / "rec" / "mavlink.tlog").stat().st_size > 0
+    assert (out / "rec" / "can.asc").read_text().rstrip().endswith("End TriggerBlock")
+    assert (out / "rec" / "estimates.npz").exists()
