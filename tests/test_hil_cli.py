@@ -78,3 +78,29 @@ def test_help_of_hil_subcommands_and_emulators_shows_defaults():
         assert opts
         # ArgumentDefaultsHelpFormatter adds the default to every option that has help text
         assert e.stdout.count("(default:") >= len(opts) - 1, (name, e.stdout)
+
+
+def test_recording_manifest_replays_itself_and_refuses_a_mismatch(tmp_path):
+    rec = tmp_path / "rec"
+    r = evloc("hil", "run", "diagrams/differential_gps_hil.yaml", "--can", "virtual:manifest",
+              "--set", "trigger.ra_lim=0.3", "--duration", 1.0, "--record", rec, "--out", tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    import json
+    m = json.loads((rec / "manifest.json").read_text())
+    assert m["overrides"] == ["trigger.ra_lim=0.3"] and m["scenario"]["trigger"]["ra_lim"] == 0.3
+    assert m["flags"]["can"] == "virtual:manifest" and (rec / "diagram.yaml").is_file()
+    # no FILE: the recorded diagram and overrides are used, and the replay is exact
+    ok = evloc("hil", "replay", "--record", rec, "--out", tmp_path)
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    assert json.loads((tmp_path / "hil_replay_summary.json").read_text())["max_abs_diff_vs_recorded"] == 0.0
+    # the same diagram and overrides given explicitly are accepted
+    same = evloc("hil", "replay", "diagrams/differential_gps_hil.yaml", "--set", "trigger.ra_lim=0.3",
+                 "--record", rec, "--out", tmp_path)
+    assert same.returncode == 0, same.stderr[-2000:]
+    # another diagram, a missing override or another robot id is refused, naming what differs
+    one_line_error(evloc("hil", "replay", "diagrams/differential_square_30min.yaml", "--record", rec,
+                         "--out", tmp_path), "global_sensor", "recorded 'gps'", "without FILE")
+    one_line_error(evloc("hil", "replay", "diagrams/differential_gps_hil.yaml", "--record", rec,
+                         "--out", tmp_path), "trigger.ra_lim", "recorded 0.3")
+    one_line_error(evloc("hil", "replay", "--record", rec, "--robot-id", 3, "--out", tmp_path),
+                   "--robot-id 3 (recorded 0)")

@@ -175,8 +175,10 @@ class Status:
             self.stream.flush()
 
 
-def run_bridge(sc, *, can, mavlink, duration, record_dir, status: Status, signals: _Signals):
-    """``station.run_hil`` with a live status line and a clean stop on a signal."""
+def run_bridge(sc, *, can, mavlink, duration, record_dir, status: Status, signals: _Signals,
+               robot_id: int = 0, setpoints: bool = False):
+    """``station.run_hil`` with a live status line and a clean stop on a signal (the loop ends,
+    the logs are closed and the estimates and summary written as after a full run)."""
     from pydrake.systems.analysis import Simulator
 
     from evloc_drake.bridge.can import LINK_STATUS
@@ -185,7 +187,8 @@ def run_bridge(sc, *, can, mavlink, duration, record_dir, status: Status, signal
     from evloc_drake.systems.ports import FILTER_STATS
     i_corr = FILTER_STATS.global_corrections
     i_silent, i_silences = LINK_STATUS.index("silent"), LINK_STATUS.index("silences")
-    with build_hil(sc, can=can, mavlink=mavlink, record_dir=record_dir) as station:
+    with build_hil(sc, can=can, mavlink=mavlink, record_dir=record_dir, robot_id=robot_id,
+                   setpoints=setpoints) as station:
         sim = Simulator(station.diagram)
         sim.Initialize()
         ctx = sim.get_context()
@@ -207,7 +210,8 @@ def run_bridge(sc, *, can, mavlink, duration, record_dir, status: Status, signal
             rt = advance_wall_clock(sim, duration, sc.Ts, 1.0, on_cycle)
         status.end()
         res = _collect(station, ctx, rt, tm.report())
-    _save(Path(record_dir), res)
+    if record_dir:
+        _save(Path(record_dir), res)
     return res
 
 
@@ -254,6 +258,10 @@ def main(ns) -> int:
                                "--summary", logs / "gps.json", *gps_args(sc))
             wait_for_port(p_can, children)
             children.start("nxt", *nxt)
+            from evloc_drake.bridge.manifest import write_manifest
+            write_manifest(rec, diagram=path, overrides=getattr(ns, "set", ()), scenario=sc,
+                           flags={"robot_id": 0, "setpoints": False, "can": can_url, "mavlink": mav_url,
+                                  "duration": duration, "demo": True})
             time.sleep(float(ns.startup))          # the emulators import numpy / cantools / pymavlink
             children.check_alive()
             res = run_bridge(sc, can=can_url, mavlink=mav_url, duration=duration, record_dir=rec,
@@ -320,5 +328,5 @@ def report(sc, path, res, out, rec, logs, truth_npy, duration, stopped_by, overr
     (out / "hil_summary.json").write_text(json.dumps(summary, indent=1))
     print(f"recordings (can.asc, mavlink.tlog, estimates.npz) in {rec}/; emulator logs in {logs}/; "
           f"summary {out / 'hil_summary.json'}")
-    print(f"replay: evloc hil replay {path} --record {rec}" + "".join(f" --set {o}" for o in overrides))
+    print(f"replay: evloc hil replay --record {rec}   (manifest.json holds the diagram, overrides and flags)")
     return 0

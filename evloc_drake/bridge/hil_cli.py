@@ -44,10 +44,15 @@ def _robot_id(ns) -> int:
 def run_checked(sc, *, can, mavlink, **kw):
     """:func:`run_hil` with its endpoints checked first and a link error made one line
     (:mod:`evloc_drake.bridge.endpoints`)."""
+    from evloc_drake.bridge.demo import Status, _Signals, run_bridge
     from evloc_drake.bridge.endpoints import check_endpoints, explain
     check_endpoints(can, mavlink)
     try:
-        return run_hil(sc, can=can, mavlink=mavlink, **kw)
+        with _Signals() as signals:
+            res = run_bridge(sc, can=can, mavlink=mavlink, status=Status(kw["duration"]),
+                             signals=signals, **kw)
+        res.stopped_by = signals.flag
+        return res
     except Exception as e:
         err = explain(e, can, mavlink)
         if err is None:
@@ -61,15 +66,22 @@ def main(ns) -> int:
         from evloc_drake.bridge.demo import main as demo_main
         return demo_main(ns)
     sc = _scenario(ns.file, getattr(ns, "set", ()))
+    flags = {"robot_id": robot_id, "setpoints": bool(getattr(ns, "setpoints", False))}
     out = Path(getattr(ns, "out", "out") or "out")
     out.mkdir(parents=True, exist_ok=True)
     if ns.action == "run":
         if not ns.can:
             raise ConfigError("evloc hil run needs --can INTERFACE:CHANNEL")
+        if ns.record:
+            from evloc_drake.bridge.manifest import write_manifest
+            from evloc_drake.cli import diagram_path
+            write_manifest(ns.record, diagram=diagram_path(ns.file) if ns.file else None,
+                           overrides=getattr(ns, "set", ()), scenario=sc,
+                           flags=dict(flags, can=ns.can, mavlink=ns.mavlink, duration=ns.duration))
         res = run_checked(sc, can=ns.can, mavlink=ns.mavlink, duration=ns.duration,
-                          record_dir=ns.record, robot_id=robot_id,
-                          setpoints=getattr(ns, "setpoints", False))
+                          record_dir=ns.record, **flags)
         summary = res.summary()
+        summary["stopped_by"] = getattr(res, "stopped_by", None)
     else:
         logs = {}
         if getattr(ns, "can_log", None):
@@ -82,6 +94,12 @@ def main(ns) -> int:
         rec = ns.record or (str(Path(ns.can_log).parent) if getattr(ns, "can_log", None) else None)
         if rec is None:
             raise ConfigError("evloc hil replay needs --record DIR (or --can-log FILE)")
+        from evloc_drake.bridge.manifest import load_manifest, replay_scenario
+        manifest = load_manifest(rec)
+        if manifest is not None:
+            sc, flags = replay_scenario(rec, manifest, sc, ns.file, getattr(ns, "set", ()), flags)
+            robot_id = flags["robot_id"]
+            ns.setpoints = flags["setpoints"]
         res = replay_hil(sc, rec, robot_id=robot_id,
                          setpoints=getattr(ns, "setpoints", False), replay_logs=logs or None,
                          duration=getattr(ns, "duration", None))
