@@ -326,7 +326,8 @@ def report(sc, path, res, out, rec, logs, truth_npy, duration, stopped_by, overr
                "achieved_rate": res.realtime.achieved_rate, "record_dir": str(rec), "logs_dir": str(logs),
                "overrides": list(overrides), "devices": dev, "pids": dict(pids or {}), "bridge": res.summary()}
     (out / "hil_summary.json").write_text(json.dumps(summary, indent=1))
-    print(f"recordings (can.asc, mavlink.tlog, estimates.npz) in {rec}/; emulator logs in {logs}/; "
+    files = ", ".join(p.name for p in sorted(rec.iterdir()) if p.is_file())
+    print(f"recordings ({files}) in {rec}/; emulator logs in {logs}/; "
           f"summary {out / 'hil_summary.json'}")
     print(f"replay: evloc hil replay --record {rec}   (manifest.json holds the diagram, overrides and flags)")
     return 0
