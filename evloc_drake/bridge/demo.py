@@ -226,6 +226,10 @@ def main(ns) -> int:
     if sc.global_sensor not in ("gps", "camera", "none"):
         raise ConfigError(f"{path.name}: global_sensor = {sc.global_sensor!r} has no emulator; "
                           "use gps, camera or none")
+    if getattr(ns, "setpoints", False):
+        raise ConfigError("evloc hil demo starts no external controller; use evloc hil run --setpoints "
+                          "with python -m evloc_drake.hil.devices.controller")
+    robot_id = int(getattr(ns, "robot_id", 0))
     duration = float(ns.duration)
     if not duration > 0:
         raise ConfigError(f"--duration {ns.duration}: must be > 0 s")
@@ -248,7 +252,7 @@ def main(ns) -> int:
             children.start("can_remote", "-m", "can_remote", "-i", "virtual", "-c", f"demo{p_can}",
                            "-H", "127.0.0.1", "-p", p_can)
             nxt = ["-m", f"{DEVICES}.nxt", "--can", can_url, "--x0", *x0, "--seed", int(sc.seed),
-                   "--rate", 1.0 / sc.Ts, "--truth-log", truth_npy, "--summary", logs / "nxt.json"]
+                   "--rate", 1.0 / sc.Ts, "--robot-id", robot_id, "--truth-log", truth_npy, "--summary", logs / "nxt.json"]
             if sc.global_sensor == "camera":
                 nxt.append("--camera")
             if sc.global_sensor == "gps":
@@ -260,12 +264,12 @@ def main(ns) -> int:
             children.start("nxt", *nxt)
             from evloc_drake.bridge.manifest import write_manifest
             write_manifest(rec, diagram=path, overrides=getattr(ns, "set", ()), scenario=sc,
-                           flags={"robot_id": 0, "setpoints": False, "can": can_url, "mavlink": mav_url,
+                           flags={"robot_id": robot_id, "setpoints": False, "can": can_url, "mavlink": mav_url,
                                   "duration": duration, "demo": True})
             time.sleep(float(ns.startup))          # the emulators import numpy / cantools / pymavlink
             children.check_alive()
             res = run_bridge(sc, can=can_url, mavlink=mav_url, duration=duration, record_dir=rec,
-                             status=Status(duration), signals=signals)
+                             status=Status(duration), signals=signals, robot_id=robot_id)
         finally:
             children.close()
         stopped_by = signals.flag

@@ -2,14 +2,16 @@
 
     evloc hil run FILE --can remote:ws://127.0.0.1:54701/ --mavlink udpin:127.0.0.1:14550 \\
         [--duration 60] [--record DIR]
-    evloc hil replay FILE --record DIR          (or --can-log FILE.asc [--mavlink-log FILE.tlog])
+    evloc hil replay [FILE] --record DIR        (or --can-log FILE.asc [--mavlink-log FILE.tlog])
     evloc hil demo [FILE] [--duration S] [--out DIR] [--set k=v ...]     (bridge.demo)
 
 The scenario is the file's base scenario (variants are not run over hardware). ``run`` prints
 the summary (real-time rate, missed deadlines, per-cycle timing, link counters with every
 rejection by reason) as JSON and writes it to ``--out/hil_run_summary.json``; ``replay`` also
-reports the largest difference from the recorded estimates and the log lines it dropped.
-A bad ``--robot-id`` or a missing ``--can`` is a user error (one line, exit code 2).
+reports the largest difference from the recorded estimates and the log lines it dropped; with a
+``manifest.json`` in DIR (:mod:`evloc_drake.bridge.manifest`) FILE may be left out, and a FILE,
+``--set`` or flag that does not match the recording is refused. A bad ``--robot-id``, a missing
+``--can`` or a bad endpoint is a user error (one line, exit code 2).
 """
 from __future__ import annotations
 
@@ -18,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evloc_drake.bridge.station import load_recorded, replay_hil, run_hil
+from evloc_drake.bridge.station import load_recorded, replay_hil
 from evloc_drake.validation import ConfigError
 
 
@@ -42,8 +44,9 @@ def _robot_id(ns) -> int:
 
 
 def run_checked(sc, *, can, mavlink, **kw):
-    """:func:`run_hil` with its endpoints checked first and a link error made one line
-    (:mod:`evloc_drake.bridge.endpoints`)."""
+    """The station in wall-clock mode (:func:`evloc_drake.bridge.demo.run_bridge`: ``run_hil`` with a
+    status line and a clean stop on Ctrl-C / SIGTERM), its endpoints checked first and a link error
+    made one line (:mod:`evloc_drake.bridge.endpoints`)."""
     from evloc_drake.bridge.demo import Status, _Signals, run_bridge
     from evloc_drake.bridge.endpoints import check_endpoints, explain
     check_endpoints(can, mavlink)
