@@ -2,13 +2,16 @@
 
     evloc hil run FILE --can remote:ws://127.0.0.1:54701/ --mavlink udpin:127.0.0.1:14550 \\
         [--duration 60] [--record DIR]
-    evloc hil replay FILE --record DIR          (or --can-log FILE.asc [--mavlink-log FILE.tlog])
+    evloc hil replay [FILE] --record DIR        (or --can-log FILE.asc [--mavlink-log FILE.tlog])
+    evloc hil demo [FILE] [--duration S] [--out DIR] [--set k=v ...]     (bridge.demo)
 
 The scenario is the file's base scenario (variants are not run over hardware). ``run`` prints
 the summary (real-time rate, missed deadlines, per-cycle timing, link counters with every
 rejection by reason) as JSON and writes it to ``--out/hil_run_summary.json``; ``replay`` also
-reports the largest difference from the recorded estimates and the log lines it dropped.
-A bad ``--robot-id`` or a missing ``--can`` is a user error (one line, exit code 2).
+reports the largest difference from the recorded estimates and the log lines it dropped; with a
+``manifest.json`` in DIR (:mod:`evloc_drake.bridge.manifest`) FILE may be left out, and a FILE,
+``--set`` or flag that does not match the recording is refused. A bad ``--robot-id``, a missing
+``--can`` or a bad endpoint is a user error (one line, exit code 2).
 """
 from __future__ import annotations
 
@@ -17,13 +20,19 @@ from pathlib import Path
 
 import numpy as np
 
-from evloc_drake.bridge.station import load_recorded, replay_hil, run_hil
+from evloc_drake.bridge.station import load_recorded, replay_hil
 from evloc_drake.validation import ConfigError
 
 
-def _scenario(path):
-    from evloc_drake.scenarios.config import Scenario, load_experiment
-    return load_experiment(path).scenario if path else Scenario()
+def _scenario(path, overrides=()):
+    """The diagram file's base scenario (or the default one) with the ``--set`` overrides applied."""
+    from evloc_drake.scenarios.config import Scenario, apply_overrides, load_experiment
+    if path:
+        from evloc_drake.cli import diagram_path
+        sc = load_experiment(diagram_path(path)).scenario
+    else:
+        sc = Scenario()
+    return apply_overrides(sc, list(overrides)) if overrides else sc
 
 
 def _robot_id(ns) -> int:
@@ -34,18 +43,48 @@ def _robot_id(ns) -> int:
         raise ConfigError(f"--robot-id: {e}") from None
 
 
+def run_checked(sc, *, can, mavlink, **kw):
+    """The station in wall-clock mode (:func:`evloc_drake.bridge.demo.run_bridge`: ``run_hil`` with a
+    status line and a clean stop on Ctrl-C / SIGTERM), its endpoints checked first and a link error
+    made one line (:mod:`evloc_drake.bridge.endpoints`)."""
+    from evloc_drake.bridge.demo import Status, _Signals, run_bridge
+    from evloc_drake.bridge.endpoints import check_endpoints, explain
+    check_endpoints(can, mavlink)
+    try:
+        with _Signals() as signals:
+            res = run_bridge(sc, can=can, mavlink=mavlink, status=Status(kw["duration"]),
+                             signals=signals, **kw)
+        res.stopped_by = signals.flag
+        return res
+    except Exception as e:
+        err = explain(e, can, mavlink)
+        if err is None:
+            raise
+        raise err from None
+
+
 def main(ns) -> int:
     robot_id = _robot_id(ns)
-    sc = _scenario(ns.file)
+    if ns.action == "demo":
+        from evloc_drake.bridge.demo import main as demo_main
+        return demo_main(ns)
+    sc = _scenario(ns.file, getattr(ns, "set", ()))
+    flags = {"robot_id": robot_id, "setpoints": bool(getattr(ns, "setpoints", False))}
     out = Path(getattr(ns, "out", "out") or "out")
     out.mkdir(parents=True, exist_ok=True)
     if ns.action == "run":
         if not ns.can:
             raise ConfigError("evloc hil run needs --can INTERFACE:CHANNEL")
-        res = run_hil(sc, can=ns.can, mavlink=ns.mavlink, duration=ns.duration,
-                      record_dir=ns.record, robot_id=robot_id,
-                      setpoints=getattr(ns, "setpoints", False))
+        if ns.record:
+            from evloc_drake.bridge.manifest import write_manifest
+            from evloc_drake.cli import diagram_path
+            write_manifest(ns.record, diagram=diagram_path(ns.file) if ns.file else None,
+                           overrides=getattr(ns, "set", ()), scenario=sc,
+                           flags=dict(flags, can=ns.can, mavlink=ns.mavlink, duration=ns.duration))
+        res = run_checked(sc, can=ns.can, mavlink=ns.mavlink, duration=ns.duration,
+                          record_dir=ns.record, **flags)
         summary = res.summary()
+        summary["stopped_by"] = getattr(res, "stopped_by", None)
     else:
         logs = {}
         if getattr(ns, "can_log", None):
@@ -58,8 +97,15 @@ def main(ns) -> int:
         rec = ns.record or (str(Path(ns.can_log).parent) if getattr(ns, "can_log", None) else None)
         if rec is None:
             raise ConfigError("evloc hil replay needs --record DIR (or --can-log FILE)")
-        res = replay_hil(sc, rec, robot_id=robot_id, setpoints=getattr(ns, "setpoints", False),
-                         replay_logs=logs or None)
+        from evloc_drake.bridge.manifest import load_manifest, replay_scenario
+        manifest = load_manifest(rec)
+        if manifest is not None:
+            sc, flags = replay_scenario(rec, manifest, sc, ns.file, getattr(ns, "set", ()), flags)
+            robot_id = flags["robot_id"]
+            ns.setpoints = flags["setpoints"]
+        res = replay_hil(sc, rec, robot_id=robot_id,
+                         setpoints=getattr(ns, "setpoints", False), replay_logs=logs or None,
+                         duration=getattr(ns, "duration", None))
         summary = res.summary()
         summary["replay_drops"] = res.timing.get("replay_drops", {})
         try:
