@@ -212,6 +212,13 @@ def load_mrclam(path, filtered: bool = False) -> MrclamDataset:
                                     f"the ground truth ({gt[:, 0].min():.3f}-{gt[:, 0].max():.3f} s) does not "
                                     f"overlap the odometry ({odo[:, 0].min():.3f}-{odo[:, 0].max():.3f} s); "
                                     "is the file truncated?")
+        # a measurement stamped outside the robot's own odometry span is of another epoch (never replayed)
+        outside = (meas[:, 0] < odo[:, 0].min() - MAX_STAMP_SPREAD) | (meas[:, 0] > odo[:, 0].max() + MAX_STAMP_SPREAD)
+        if outside.any():
+            name = f"Robot{i}_Measurement{'_x' if filtered else ''}.dat"
+            bad[name] = bad.get(name, 0) + int(outside.sum())
+            bad[f"{name}:off_epoch"] = bad.get(f"{name}:off_epoch", 0) + int(outside.sum())
+            meas = meas[~outside]
         robots[i] = RobotLog(odo[np.argsort(odo[:, 0], kind="stable")],
                              meas[np.argsort(meas[:, 0], kind="stable")],
                              gt[np.argsort(gt[:, 0], kind="stable")])
