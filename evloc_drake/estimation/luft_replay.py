@@ -54,6 +54,7 @@ from evloc_drake.estimation import events
 from evloc_drake.estimation import fusion_luft as fl
 from evloc_drake.estimation import messages as mg
 from evloc_drake.estimation.batch_correction import back_propagate
+from evloc_drake.estimation.mrclam_replay import due_global_fixes
 from evloc_drake.models import differential
 from evloc_drake.models import landmark as lmm
 from evloc_drake.models import relative as rel
@@ -382,15 +383,7 @@ class LuftReplay:
         return H, np.diag([var_rho, var_phi]) * (1.0 - self.cfg.bias_fraction)
 
     def _global(self, R, k):
-        if not (self.gstride and k > 0 and k % self.gstride == 0):
-            return
-        for r in self.cfg.advanced:
-            if r not in self.col:
-                continue
-            z = self.global_z[(k, r)]
-            if z is None:
-                self.refused["no_global"] += 1
-                continue
+        for r, z in due_global_fixes(self, k, self.refused):
             f = R[r].f
             nu = z - f.x[:3]
             nu[2] = float(rel.wrap(nu[2]))

@@ -212,6 +212,24 @@ class ReplayResult:
         return self.log.total_messages if robot is None else self.log.messages(robot)
 
 
+def due_global_fixes(core, k: int, refused: Dict[str, int]):
+    """``[(robot, z)]``: the advanced robots' global fixes due at step ``k`` (every ``core.gstride`` steps);
+    a robot with no fix there is counted in ``refused["no_global"]``. Shared by :class:`ReplayCore` and
+    ``luft_replay.LuftReplay``."""
+    if not (core.gstride and k > 0 and k % core.gstride == 0):
+        return []
+    fixes = []
+    for r in core.cfg.advanced:
+        if r not in core.col:
+            continue
+        z = core.global_z[(k, r)]
+        if z is None:
+            refused["no_global"] += 1
+            continue
+        fixes.append((r, z))
+    return fixes
+
+
 def _shallow_copy(obj):
     """A new instance sharing ``obj``'s attribute values (faster than copy.copy)."""
     c = object.__new__(type(obj))
@@ -463,15 +481,7 @@ class ReplayCore:
 
     def global_pose(self, S: ReplayState, k: int):
         """Global pose (ground truth + noise, ``global_rate`` Hz) for the advanced robots (G_RA)."""
-        if not (self.gstride and k > 0 and k % self.gstride == 0):
-            return
-        for r in self.cfg.advanced:
-            if r not in self.col:
-                continue
-            z = self.global_z[(k, r)]
-            if z is None:
-                S.refused["no_global"] += 1
-                continue
+        for r, z in due_global_fixes(self, k, S.refused):
             a = S.agents[r]
             a.x, a.P, _, _ = co.pose_correct(a.x, a.P, z, np.eye(3), self.Rg)
 
