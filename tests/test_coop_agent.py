@@ -114,8 +114,8 @@ def test_group_and_mrclam_replay_drive_the_same_agent_and_kernel(monkeypatch, tm
     from evloc_drake.data import mrclam as mc
     from evloc_drake.estimation import mrclam_replay as rp
     from evloc_drake.systems.group import CooperativeEstimators
-    from tests.test_group import _two_robot_scenario
-    from tests.test_mrclam import _write_synthetic
+    from test_group import _two_robot_scenario   # tests/ is on sys.path (rootdir without __init__.py)
+    from test_mrclam import _write_synthetic
 
     calls = {"n": 0}
     kalman = co.FUSION_KERNELS["kf"]

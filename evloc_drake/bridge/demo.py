@@ -56,8 +56,10 @@ class Children:
     def start(self, name: str, *args) -> subprocess.Popen:
         log = open(self.log_dir / f"{name}.log", "w")
         try:
+            # cwd = the log folder: from a source checkout's root, ``python -m`` would find the checkout's
+            # evloc_drake/ (without the hil/ package the wheel maps into it) before the installed one
             p = subprocess.Popen([sys.executable, *map(str, args)], stdout=log, stderr=subprocess.STDOUT,
-                                 stdin=subprocess.DEVNULL, start_new_session=True)
+                                 stdin=subprocess.DEVNULL, start_new_session=True, cwd=str(self.log_dir))
         finally:
             log.close()
         self.procs[name] = p
@@ -233,7 +235,7 @@ def main(ns) -> int:
     duration = float(ns.duration)
     if not duration > 0:
         raise ConfigError(f"--duration {ns.duration}: must be > 0 s")
-    out = Path(ns.out)
+    out = Path(ns.out).resolve()     # absolute: the children run in out/logs
     rec = out / "rec"
     logs = out / "logs"
     for d in (rec, logs):

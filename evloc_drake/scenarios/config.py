@@ -656,7 +656,8 @@ def _split_trigger(raw):
                               f"{', '.join('!' + name for name in configs)}")
         cls = configs[trig.tag.lstrip("!")]
     else:
-        cls = TRIGGERS[trig["kind"]].config if trig.get("kind") in TRIGGERS else EllipseEvent
+        kind = trig.get("kind")
+        cls = TRIGGERS[kind].config if isinstance(kind, str) and kind in TRIGGERS else EllipseEvent
     _check_types(cls, dict(trig), "scenario.trigger.")
     config = yaml_load_typed(schema=cls, data=yaml.safe_dump(dict(trig)))
     raw = dict(raw, scenario={k: v for k, v in scenario.items() if k != "trigger"})
