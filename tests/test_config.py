@@ -225,3 +225,17 @@ def test_evloc_run_directory_and_missing_file_exit_2(tmp_path, capsys):
     assert cli.main(["run", str(tmp_path / "nope.yaml")]) == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 2 and all(l.startswith("evloc: ") for l in lines)
+
+
+def test_user_overrides_keep_each_variants_own_fields():
+    """``evloc run FILE --set trigger.kind=budget``: the local-only and odometry rows keep their own
+    ``trigger.kind=none`` / ``filter.name=ODOMETRY``; the EBGC row gets the user's value."""
+    from evloc_drake.scenarios.config import load_experiment, variant_scenarios
+    from pathlib import Path
+    exp = load_experiment(Path(__file__).resolve().parent.parent / "diagrams" / "differential_square_30min.yaml")
+    runs = dict(variant_scenarios(exp, ["trigger.kind=budget", "trigger.budget_per_min=2",
+                                        "filter.name=EKF5s4m", "duration=60"]))
+    assert runs["odometry"].trigger.kind == "none" and runs["odometry"].filter.name == "ODOMETRY"
+    assert runs["KF (local)"].trigger.kind == "none" and runs["KF (local)"].filter.name == "EKF5s4m"
+    assert runs["KF EBGC"].trigger.kind == "budget" and runs["KF EBGC"].trigger.budget_per_min == 2
+    assert all(sc.duration == 60 for sc in runs.values())

@@ -727,8 +727,19 @@ def parse_experiment(text, source="<string>") -> Experiment:
     return exp
 
 
+def _override_key(item) -> str:
+    return item.split("=", 1)[0].strip() if isinstance(item, str) else ""
+
+
 def variant_scenarios(exp: Experiment, extra_overrides=None):
-    """(label, Scenario) for each variant (or the base scenario when there are none)."""
+    """(label, Scenario) for each variant (or the base scenario when there are none). The user's
+    ``extra_overrides`` apply to every variant except where the variant sets the same key itself: the
+    odometry row of Table 9.3 stays odometry under ``--set filter.name=EKF5s4m``, and the local-only rows
+    stay local under ``--set trigger.kind=budget``."""
     variants = exp.variants or [Variant(label=exp.scenario.filter.name, set=[])]
-    return [(v.label, apply_overrides(exp.scenario, list(v.set) + list(extra_overrides or [])))
-            for v in variants]
+    out = []
+    for v in variants:
+        own = {_override_key(item) for item in v.set}
+        extra = [item for item in (extra_overrides or []) if _override_key(item) not in own]
+        out.append((v.label, apply_overrides(exp.scenario, list(v.set) + extra)))
+    return out
