@@ -10,11 +10,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from evloc_drake.analysis.metrics import json_text
 
 DEFAULT_DIAGRAM = "differential_square_30min.yaml"
 
@@ -93,7 +94,7 @@ def cmd_run(ns):
     plots.trajectory(results, out / "trajectory_first_lap.png", max_time=60.0)
     plots.ra_over_time(results, out / "ra.png", ra_lim=lim, max_time=120.0)
     plots.error_over_time(results, out / "error.png")
-    (out / "results.json").write_text(json.dumps([r.metrics.as_dict() for r in results], indent=1))
+    (out / "results.json").write_text(json_text([r.metrics.as_dict() for r in results]))
     print(f"plots and results.json written to {out}/")
     return 0
 
@@ -145,7 +146,7 @@ def cmd_sweep(ns):
     out.mkdir(parents=True, exist_ok=True)
     plots.sweep(table["values"], table["error_mean"], table["queries_mean"], out / "sweep.png", param=param,
                 error_std=table["error_std"], query_std=table["queries_std"])
-    (out / "sweep.json").write_text(json.dumps({k: v for k, v in table.items() if k != "text"}, indent=1))
+    (out / "sweep.json").write_text(json_text({k: v for k, v in table.items() if k != "text"}))
     print(f"Spearman rho (value, queries) = {table['rho_queries']:.3f}; (value, error %) = "
           f"{table['rho_error']:.3f}")
     print(f"plot written to {out}/sweep.png")

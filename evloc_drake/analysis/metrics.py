@@ -232,3 +232,22 @@ def format_table(rows, columns=None):
         if j == 0:
             lines.append("  ".join("-" * w for w in widths))
     return "\n".join(lines)
+
+
+def json_text(obj) -> str:
+    """Strict JSON of ``obj`` (dicts, lists, numbers, numpy scalars): NaN and infinities become ``null``
+    (Python's ``json`` would write bare ``NaN``, which other readers refuse)."""
+    import json
+    import math
+
+    def clean(v):
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        if isinstance(v, (float, np.floating)):
+            return float(v) if math.isfinite(v) else None
+        if isinstance(v, np.integer):
+            return int(v)
+        return v
+    return json.dumps(clean(obj), indent=1, allow_nan=False)

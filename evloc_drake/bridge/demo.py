@@ -22,6 +22,8 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+
+from evloc_drake.analysis.metrics import json_text
 import os
 import signal
 import socket
@@ -331,7 +333,7 @@ def report(sc, path, res, out, rec, logs, truth_npy, duration, stopped_by, overr
                "missed_deadlines": missed, "cycles": cycles, "silences": silences,
                "achieved_rate": res.realtime.achieved_rate, "record_dir": str(rec), "logs_dir": str(logs),
                "overrides": list(overrides), "devices": dev, "pids": dict(pids or {}), "bridge": res.summary()}
-    (out / "hil_summary.json").write_text(json.dumps(summary, indent=1))
+    (out / "hil_summary.json").write_text(json_text(summary))
     files = ", ".join(p.name for p in sorted(rec.iterdir()) if p.is_file())
     print(f"recordings ({files}) in {rec}/; emulator logs in {logs}/; "
           f"summary {out / 'hil_summary.json'}")

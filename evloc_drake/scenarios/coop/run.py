@@ -2,7 +2,6 @@
 (:func:`run_coop_file`, ``evloc run``) and a parameter sweep (:func:`sweep_coop_file`, ``evloc sweep``),
 in local processes or on a Dask cluster (:func:`evloc_drake.scenarios.parallel.run_all`)."""
 import copy
-import json
 import sys
 import time
 from pathlib import Path
@@ -16,6 +15,7 @@ from evloc_drake.scenarios.coop.diagram import build_coop_diagram
 from evloc_drake.scenarios.coop.tables import CoopResult, compare_lines, format_coop_table, sweep_table
 from evloc_drake.scenarios.parallel import default_jobs, run_all
 from evloc_drake.validation import ConfigError
+from evloc_drake.analysis.metrics import json_text
 
 
 def run_coop(config: CoopScenario, label: Optional[str] = None, keep_entries: bool = False) -> CoopResult:
@@ -95,7 +95,7 @@ def run_coop_file(path, overrides=None, out_dir="out", jobs=0) -> int:
         plots.coop_topview(r, out / f"coop_topview_{safe}.png")
     summaries = [dict(r.summary(), variant_set=vs, extra_overrides=list(overrides or []))
                  for r, vs in zip(results, variant_sets)]
-    (out / "coop_results.json").write_text(json.dumps(summaries, indent=1))
+    (out / "coop_results.json").write_text(json_text(summaries))
     print(f"plots and coop_results.json written to {out}/")
     return 0
 
@@ -139,6 +139,6 @@ def sweep_coop_file(path, param=None, values=None, seeds=None, overrides=None, o
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     plots.coop_tradeoff(table, out / "coop_tradeoff.png")
-    (out / "coop_sweep.json").write_text(json.dumps({k: v for k, v in table.items() if k != "text"}, indent=1))
+    (out / "coop_sweep.json").write_text(json_text({k: v for k, v in table.items() if k != "text"}))
     print(f"plot written to {out}/coop_tradeoff.png")
     return 0
