@@ -13,6 +13,7 @@ import numpy as np
 from evloc_drake.cli import diagram_path
 from evloc_drake.scenarios.builder import run_scenario
 from evloc_drake.scenarios.config import load_experiment, variant_scenarios
+from evloc_drake.systems.ports import FILTER_STATS
 
 
 def main(argv=None):
@@ -37,7 +38,8 @@ def main(argv=None):
           f"-> {best.realtime_factor:.0f}x real time (best of {1 if ns.hours else ns.repeats})")
     print(f"pose covariance over {len(P)} logged steps: max |P - P^T| = {asym:.2e}, min eigenvalue = {min_eig:.3e}")
     print(f"error % {best.metrics.error_pct:.3f}, RMSE {best.metrics.rmse:.4f} m, "
-          f"global corrections {int(best.stats[-1, 4])}, rejected z_v {int(best.stats[-1, 1])}")
+          f"global corrections {int(best.stats[-1, FILTER_STATS.global_corrections])}, "
+          f"rejected z_v {int(best.stats[-1, FILTER_STATS.rejected_z_v])}")
 
 
 if __name__ == "__main__":
