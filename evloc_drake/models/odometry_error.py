@@ -88,11 +88,8 @@ class DifferentialOdometryError:
 
     def white(self, motion) -> np.ndarray:
         """2x2 covariance of the measured ``(ds, dth)`` from independent wheel noise."""
-        ds_L, ds_R = float(motion[0]), float(motion[1])
-        vl, vr = self.k_wheel * abs(ds_L), self.k_wheel * abs(ds_R)
-        b = self.track
-        return np.array(((0.25 * (vl + vr), 0.5 * (vr - vl) / b),
-                         (0.5 * (vr - vl) / b, (vl + vr) / (b * b))))
+        w00, w01, w11 = self.white_floats(float(motion[0]), float(motion[1]))
+        return np.array(((w00, w01), (w01, w11)))
 
     def white_floats(self, ds_L, ds_R):
         """:meth:`white` as ``(w00, w01, w11)`` floats (hot path)."""
@@ -108,9 +105,7 @@ class DifferentialOdometryError:
     def calibration(self, motion) -> np.ndarray:
         """2x2 ``d (ds, dth)_true / d c``: true ds = ds_meas / (1 + eps_r),
         true dth = dth_meas (1 + eps_b) / (1 + eps_r), linearised at c = 0."""
-        ds, dth = self.arc(motion)
-        w = self.heading_weight
-        return np.array(((-ds, 0.0, 0.0), (-w * dth, w * dth, self.gyro_weight * self.Ts)))
+        return np.array(self.calibration_floats(*self.arc(motion)))
 
 
 @dataclass(frozen=True)
