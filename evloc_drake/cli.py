@@ -108,15 +108,13 @@ def _sweep_point(args):
 
 def sweep_runs(exp, param, values, seeds, extra=None):
     """(label, scenario) for every variant of the file (or its base scenario), value and seed."""
-    from evloc_drake.scenarios.config import _override_key, apply_overrides
+    from evloc_drake.scenarios.config import apply_overrides, variant_overrides
     variants = [(v.label, list(v.set)) for v in exp.variants] or [("", [])]
     items = []
     for vlabel, vset in variants:
         for v in values:
             for s in range(seeds):
-                own = {_override_key(item) for item in vset}
-                user = [item for item in (extra or []) if _override_key(item) not in own]
-                sc = apply_overrides(exp.scenario, vset + user + [f"{param}={v}",
+                sc = apply_overrides(exp.scenario, variant_overrides(vset, extra) + [f"{param}={v}",
                                                                              f"seed={exp.scenario.seed + s}"])
                 items.append(((vlabel + " " if vlabel else "") + f"{param}={v}", sc))
     return items

@@ -630,11 +630,14 @@ def _other_trigger_field(trigger, leaf, key, text):
     return True
 
 
+def _override_key(item) -> str:
+    return item.split("=", 1)[0].strip() if isinstance(item, str) else ""
+
+
 def _discriminators_first(assignments):
     """``trigger.kind=...`` before the other overrides, so ``trigger.period=1 trigger.kind=periodic`` sets the
     period of the periodic trigger."""
-    return sorted(assignments, key=lambda item: not (isinstance(item, str)
-                                                     and item.split("=", 1)[0].strip().endswith("trigger.kind")))
+    return sorted(assignments, key=lambda item: not _override_key(item).endswith("trigger.kind"))
 
 
 def _split_trigger(raw):
@@ -727,19 +730,17 @@ def parse_experiment(text, source="<string>") -> Experiment:
     return exp
 
 
-def _override_key(item) -> str:
-    return item.split("=", 1)[0].strip() if isinstance(item, str) else ""
-
-
 def variant_scenarios(exp: Experiment, extra_overrides=None):
     """(label, Scenario) for each variant (or the base scenario when there are none). The user's
     ``extra_overrides`` apply to every variant except where the variant sets the same key itself: the
     odometry row of Table 9.3 stays odometry under ``--set filter.name=EKF5s4m``, and the local-only rows
     stay local under ``--set trigger.kind=budget``."""
     variants = exp.variants or [Variant(label=exp.scenario.filter.name, set=[])]
-    out = []
-    for v in variants:
-        own = {_override_key(item) for item in v.set}
-        extra = [item for item in (extra_overrides or []) if _override_key(item) not in own]
-        out.append((v.label, apply_overrides(exp.scenario, list(v.set) + extra)))
-    return out
+    return [(v.label, apply_overrides(exp.scenario, variant_overrides(v.set, extra_overrides)))
+            for v in variants]
+
+
+def variant_overrides(own, extra):
+    """A variant's own ``key=value`` list followed by the user's, less the user's keys the variant sets."""
+    keys = {_override_key(item) for item in own}
+    return list(own) + [item for item in (extra or []) if _override_key(item) not in keys]

@@ -14,7 +14,7 @@ import math
 from dataclasses import dataclass, field
 from typing import List
 
-from evloc_drake.scenarios.config import (ConfigError, SweepConfig, Variant, assign_overrides,
+from evloc_drake.scenarios.config import (ConfigError, SweepConfig, Variant, _override_key, assign_overrides,
                                           check_fields, load_typed, load_yaml, read_config_text)
 from evloc_drake.systems.group import FAULT_KINDS, GroupSpec as _SPEC
 
@@ -211,10 +211,6 @@ def parse_coop_experiment(text, source="<string>") -> CoopExperiment:
 
 def load_coop_experiment(path) -> CoopExperiment:
     return parse_coop_experiment(read_config_text(path), source=str(path))
-
-
-def _override_key(item: str) -> str:
-    return item.split("=", 1)[0].strip()
 
 
 def coop_variants(exp: CoopExperiment, extra_overrides=None):
