@@ -269,6 +269,10 @@ def main(ns) -> int:
     from evloc_drake.bridge.hil_cli import _scenario
     from evloc_drake.cli import diagram_path
     path = diagram_path(ns.file)
+    from evloc_drake.cli import _is_coop
+    if _is_coop(path):      # several robots: bridge/coop_demo.py
+        from evloc_drake.bridge.coop_demo import main as coop_main
+        return coop_main(ns, path)
     sc = _scenario(str(path), getattr(ns, "set", ()))
     if sc.global_sensor not in ("gps", "camera", "none"):
         raise ConfigError(f"{path.name}: global_sensor = {sc.global_sensor!r} has no emulator; "

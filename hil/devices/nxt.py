@@ -15,8 +15,9 @@ MOTOR_CMD drives it, so the bridge starts its estimate there. With ``--state FIL
 pose and boot count every second and at exit, and a restart resumes from the saved pose (``--x0`` is
 then ignored) with the boot count incremented, as a real robot stays where it stopped.
 
-Optional: ``--truth URL`` sends the true pose as MAVLink LOCAL_POSITION_NED (sysid 250) to the GPS
-emulator, which needs the robot's position; ``--camera`` answers GLOBAL_POSE_REQUEST like the
+Optional: ``--truth URL`` sends the true pose as MAVLink LOCAL_POSITION_NED and ATTITUDE (sysid 250)
+to the GPS emulator, which needs the robot's position, or to the arena of ``evloc hil demo`` with
+several robots (:mod:`evloc_drake.bridge.coop_world`); ``--camera`` answers GLOBAL_POSE_REQUEST like the
 overhead camera server (true pose + noise, T_CAM = 50 ms); ``--truth-log`` writes the true pose.
 Fault injection for tests: ``--bad-every N`` sends a wrong-DLC, an unknown-id, an out-of-range,
 a duplicated and an out-of-order (late) frame every N cycles; ``--silence START DUR`` stops all traffic for DUR s from START.
@@ -278,6 +279,9 @@ def main(argv=None) -> int:
                 truth_conn.mav.local_position_ned_send(int(t * 1000) & 0xFFFFFFFF, pose[1], pose[0],
                                                        0.0, body.v * math.sin(pose[2]),
                                                        body.v * math.cos(pose[2]), 0.0)
+                # the heading (NED yaw = pi/2 - theta) and yaw rate, for the arena of several robots
+                truth_conn.mav.attitude_send(int(t * 1000) & 0xFFFFFFFF, 0.0, 0.0, wrap(math.pi / 2 - pose[2]),
+                                             0.0, 0.0, -body.w)
             silent = a.silence is not None and a.silence[0] <= t < a.silence[0] + a.silence[1]
             if silent:
                 continue

@@ -1,0 +1,208 @@
+"""One robot of a cooperative group over the bridge: its CAN brick, its ECLA/TCLA agent, UDP to its peers.
+
+``python -m evloc_drake.bridge.coop_bridge DIAGRAM --robot I --can remote:ws://127.0.0.1:P/ --port Q
+--peers 0=Q0,1=Q1,.. --arena-port A --go FILE --duration S --out DIR``
+
+Every Ts (wall clock, from the shared start time in ``--go``; a late cycle is run at once and counted as
+a missed deadline, so the filter never skips a step):
+
+1. the brick's ENCODERS frames (robot I's CAN ids, ``hil/nxt.dbc``) give the measured body velocities
+   [v, w] (§8.1.3, count differences over the frames' T_MS; an implausible jump is refused and
+   counted); with no new frame the last ones are used and the cycle is counted as stale;
+2. the arena frame (:mod:`evloc_drake.bridge.coop_world`) gives this robot's detections of the others
+   (7.1), its true state (the advanced robot's global pose; the error) and the behaviour's PWM, which
+   goes to the brick as MOTOR_CMD;
+3. the messages that came over UDP (:class:`~evloc_drake.bridge.coop_link.CoopUdpLink`) and the inputs
+   above step the simulation's own ``CooperativeEstimators`` (:mod:`evloc_drake.systems.group`) with this
+   robot's rows only: the other robots' rows see no detections and no messages, so they never act;
+   robot I's agent (:class:`~evloc_drake.estimation.coop_agent.CoopAgent`) receives, fuses, answers,
+   requests and predicts exactly as in simulation;
+4. the messages it sent (79 bytes each) go to their receivers' ports (the peer table).
+
+``DIR`` gets ``coop_bridge.npz`` (t, estimate, covariance, true state per cycle) and
+``coop_bridge.json`` (messages, stats, deadlines), and ``status.json`` every second while running.
+SIGTERM / SIGINT end the loop and write them. "ready" on stderr once the links are open.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+from evloc_drake.bridge import coop_link as cl
+
+
+class EncoderOdometry:
+    """Body velocities [v, w] from the brick's cumulative encoder counts (§8.1.3, (3.13))."""
+
+    def __init__(self, params, dt_nominal: float):
+        from evloc_drake.bridge.nxt import max_encoder_step
+        self.r, self.track = params.wheel_radius, params.wheel_track
+        self.max_step = max_encoder_step
+        self.prev = None                  # (ENC_L, ENC_R, T_MS) of the last frame used
+        self.vw = np.zeros(2)
+        self.refused = 0
+        self.frames = 0
+
+    def frame(self, enc_l, enc_r, t_ms) -> None:
+        from evloc_drake.bridge.nxt import encoder_wheel_speeds
+        self.frames += 1
+        if self.prev is not None:
+            dt = ((t_ms - self.prev[2]) % 65536) / 1000.0
+            if dt <= 0:
+                self.refused += 1
+                return
+            sp = encoder_wheel_speeds(enc_l - self.prev[0], enc_r - self.prev[1], dt, self.r, self.max_step(dt))
+            if sp is None:
+                self.refused += 1
+            else:
+                vl, vr = sp
+                self.vw = np.array([0.5 * (vl + vr), (vr - vl) / self.track])
+        self.prev = (enc_l, enc_r, t_ms)
+
+
+def main(argv=None) -> int:
+    import can
+    from pydrake.common.value import Value
+    from pydrake.systems.analysis import Simulator
+
+    from evloc_drake.bridge.can import load_dbc
+    from evloc_drake.bridge.coop_world import load_spec, wait_go
+    from evloc_drake.hil.devices._common import Stop, open_can
+    from evloc_drake.models.params import DIFFERENTIAL_NXT
+    from evloc_drake.systems.group import STAT_FIELDS, CooperativeEstimators
+
+    p = argparse.ArgumentParser(prog="python -m evloc_drake.bridge.coop_bridge", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("diagram", help="the coop diagram file")
+    p.add_argument("--set", action="append", default=[], help="override, as evloc run --set (repeatable)")
+    p.add_argument("--robot", type=int, required=True, help="this robot's index (0-based) and CAN id offset")
+    p.add_argument("--can", required=True, help="INTERFACE:CHANNEL of this robot's brick")
+    p.add_argument("--port", type=int, required=True, help="UDP port of this robot's cooperative messages")
+    p.add_argument("--peers", required=True, help="peer table ID=PORT,ID=PORT (every robot, this one included)")
+    p.add_argument("--arena-port", type=int, required=True, help="UDP port where the arena frames arrive")
+    p.add_argument("--go", required=True, help="file where the demo writes the shared start time")
+    p.add_argument("--duration", type=float, default=60.0, help="seconds to run after the start")
+    p.add_argument("--out", default=".", help="folder for coop_bridge.npz / .json and status.json")
+    p.add_argument("--udp-loss", type=float, default=0.0,
+                   help="fault injection: drop this fraction of the outgoing messages (seeded)")
+    a = p.parse_args(argv)
+    stop = Stop()
+    sc, spec = load_spec(a.diagram, a.set)
+    N, Ts, r = spec.N, float(spec.Ts), int(a.robot)
+    if not 0 <= r < N:
+        print(f"coop_bridge: --robot {r} is outside 0..{N - 1}", file=sys.stderr)
+        return 2
+    os.makedirs(a.out, exist_ok=True)
+    est = CooperativeEstimators(spec)
+    sim = Simulator(est)
+    ctx = sim.get_context()
+    ports = {n: est.GetInputPort(n) for n in ("true_state", "odometry", "detections", "inbox")}
+    out_ports = {n: est.GetOutputPort(n) for n in ("estimate", "covariance", "outbox", "stats")}
+    peers = cl.PeerTable.parse(a.peers)
+    link = cl.CoopUdpLink(r, a.port, peers, loss=a.udp_loss, seed=int(spec.seed) * 101 + r)
+    arena_sock = cl.bind_udp(a.arena_port, f"robot {r}'s arena")
+    ast = cl.arena_struct(N)
+    bus = open_can(a.can)
+    db = load_dbc()
+    enc_msg, cmd_msg = db.get_message_by_name("ENCODERS"), db.get_message_by_name("MOTOR_CMD")
+    enc_id = enc_msg.frame_id + r
+    odo = EncoderOdometry(DIFFERENTIAL_NXT, Ts)
+    Xt = np.zeros(5 * N)
+    Xt[5 * r:5 * r + 3] = spec.x0[r]
+    det = np.full(2 * N * N, np.nan)
+    pwm = np.zeros(2)
+    arena = None
+    sim.Initialize()
+    print(f"coop_bridge: ready (robot {r} of {N}, CAN {a.can}, udp {cl.HOST}:{a.port}, peers {peers.text()})",
+          file=sys.stderr, flush=True)
+    t0 = wait_go(a.go, stop)
+    log_t, log_x, log_P, log_true = [], [], [], []
+    k = missed = stale = no_arena = arena_frames = 0
+    last_status = -math.inf
+    K = int(round(a.duration / Ts))
+    try:
+        while not stop.flag and k < K:
+            target = t0 + k * Ts
+            now = time.time()
+            if now < target:
+                time.sleep(target - now)
+            elif now - target > Ts:
+                missed += 1
+            n_frames = odo.frames
+            while (m := bus.recv(0.0)) is not None:
+                if m.arbitration_id == enc_id and len(m.data) == enc_msg.length:
+                    d = enc_msg.decode(m.data, decode_choices=False)
+                    odo.frame(int(d["ENC_L"]), int(d["ENC_R"]), int(d["T_MS"]))
+            stale += int(odo.frames == n_frames)
+            got = False
+            for raw, _ in cl.drain(arena_sock):
+                f = cl.unpack_arena(ast, N, r, raw)
+                if f is not None and (arena is None or f.k >= arena.k):
+                    arena, got = f, True
+            arena_frames += int(got)
+            no_arena += int(not got)
+            if arena is not None:
+                Xt[5 * r:5 * r + 5] = arena.state
+                det[r * N:(r + 1) * N] = arena.rho
+                det[N * N + r * N:N * N + (r + 1) * N] = arena.phi
+                pwm = arena.pwm
+            t = k * Ts
+            mode = 1 if arena is not None else 0
+            bus.send(can.Message(arbitration_id=cmd_msg.frame_id + r, is_extended_id=False, data=cmd_msg.encode(
+                {"PWM_L": int(round(pwm[0])), "PWM_R": int(round(pwm[1])), "PWM_AUX": 0, "MODE": mode,
+                 "T_MS": int(round(t * 1000)) % 65536})))
+            # the estimate at t_k before this step's event (as the simulation's loggers see it)
+            log_t.append(t)
+            log_x.append(out_ports["estimate"].Eval(ctx)[3 * r:3 * r + 3].copy())
+            log_P.append(out_ports["covariance"].Eval(ctx)[9 * r:9 * r + 9].copy())
+            log_true.append(Xt[5 * r:5 * r + 5].copy())
+            vw = np.zeros(2 * N)
+            vw[2 * r:2 * r + 2] = odo.vw
+            ports["true_state"].FixValue(ctx, Xt)
+            ports["odometry"].FixValue(ctx, vw)
+            ports["detections"].FixValue(ctx, det)
+            ports["inbox"].FixValue(ctx, Value[object](link.receive()))
+            sim.AdvanceTo((k + 1) * Ts)
+            for (_, snd, rcv, kind, raw) in out_ports["outbox"].Eval(ctx):
+                if snd == r:
+                    link.send(rcv, kind, raw)
+            k += 1
+            if time.time() - last_status >= 1.0:
+                last_status = time.time()
+                e = np.hypot(*(log_x[-1][:2] - log_true[-1][:2]))
+                stats = out_ports["stats"].Eval(ctx).reshape(N, len(STAT_FIELDS))[r]
+                _write_json(os.path.join(a.out, "status.json"),
+                            dict(t=t, error=float(e), updates=int(stats[STAT_FIELDS.index("updates")]),
+                                 missed=missed, **link.counts.as_dict()))
+    finally:
+        stats = out_ports["stats"].Eval(ctx).reshape(N, len(STAT_FIELDS))[r]
+        bus.shutdown()
+        link.close()
+        arena_sock.close()
+        np.savez(os.path.join(a.out, "coop_bridge.npz"), t=np.asarray(log_t), est=np.asarray(log_x).reshape(-1, 3),
+                 P=np.asarray(log_P).reshape(-1, 3, 3), truth=np.asarray(log_true).reshape(-1, 5))
+        _write_json(os.path.join(a.out, "coop_bridge.json"), dict(
+            robot=r, cycles=k, missed_deadlines=missed, stale_odometry_cycles=stale, refused_encoder=odo.refused,
+            encoder_frames=odo.frames, arena_frames=arena_frames, cycles_without_arena_frame=no_arena,
+            link=link.counts.as_dict(), stats={n: int(v) for n, v in zip(STAT_FIELDS, stats)},
+            stopped_by_signal=bool(stop.flag)))
+        print(f"coop_bridge {r}: {k} cycles, {link.counts.sent} sent, {link.counts.received} received",
+              file=sys.stderr, flush=True)
+    return 0
+
+
+def _write_json(path, d) -> None:
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(d, f, indent=1)
+    os.replace(tmp, path)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
