@@ -109,6 +109,7 @@ def main(argv=None) -> int:
     else:
         beh = gm.BraitenbergBehaviour(arena=spec.arena, speed=spec.speed, **spec.braitenberg)
     to_goal = np.ones(N, dtype=bool)
+    gain_ratio = gm.wheel_speed_gain(Ts, NXT_MOTOR) / NXT_MOTOR.K
     wander, turn = np.zeros(N), np.zeros(N)
     print(f"coop_world: ready ({N} robots, truth on {truth_ports}, arena frames to {arena_ports})",
           file=sys.stderr, flush=True)
@@ -134,7 +135,10 @@ def main(argv=None) -> int:
                 if beh.wander_sigma > 0:
                     c = math.exp(-Ts / beh.wander_tau)
                     wander = c * wander + beh.wander_sigma * math.sqrt(1 - c * c) * n[2 * N + 2 * N * N:]
-            V = gm.pwm_for(v, w, X, Ts, DIFFERENTIAL_NXT, NXT_MOTOR)
+            # GroupPlant's wheel-speed law, its gain made the brick's: the emulated motor is the ZOH of (3.54),
+            # steady wheel speed K per % PWM, where GroupPlant's (3.57) has wheel_speed_gain (0.155 vs 0.128
+            # rad/s/%: without this the bricks run at 88 % of the diagram's speeds)
+            V = np.clip(gm.pwm_for(v, w, X, Ts, DIFFERENTIAL_NXT, NXT_MOTOR) * gain_ratio, -100.0, 100.0)
             t = k * Ts
             for i in range(N):
                 raw = cl.pack_arena(st, i, k, t, X[i], rho[i], phi[i], V[i])
