@@ -8,7 +8,11 @@ a missed deadline, so the filter never skips a step):
 
 1. the brick's ENCODERS frames (robot I's CAN ids, ``hil/nxt.dbc``) give the measured body velocities
    [v, w] (§8.1.3, count differences over the frames' T_MS; an implausible jump is refused and
-   counted); with no new frame the last ones are used and the cycle is counted as stale;
+   counted); with no new frame the last ones are used and the cycle is counted as stale. The emulated
+   brick's encoders are exact (no wheel slip), so by default (``--odometry-noise diagram``) the diagram's
+   odometry noise, the one the filter models (``a_v |v| + b_v``, ``a_w |w| + b_w`` per sqrt(s),
+   ``models.group.velocity_noise_std``), is added to them from ``GroupPlant``'s noise stream and indices:
+   the bridge's filter then sees the errors of the paired simulation (``none``: the encoders alone);
 2. the arena frame (:mod:`evloc_drake.bridge.coop_world`) gives this robot's detections of the others
    (7.1), its true state (the advanced robot's global pose; the error) and the behaviour's PWM, which
    goes to the brick as MOTOR_CMD;
@@ -74,6 +78,8 @@ def main(argv=None) -> int:
     from evloc_drake.bridge.can import load_dbc
     from evloc_drake.bridge.coop_world import load_spec, wait_go
     from evloc_drake.hil.devices._common import Stop, open_can
+    from evloc_drake.models import group as gm
+    from evloc_drake.models.noise import NoiseStream
     from evloc_drake.models.params import DIFFERENTIAL_NXT
     from evloc_drake.systems.group import STAT_FIELDS, CooperativeEstimators
 
@@ -89,6 +95,8 @@ def main(argv=None) -> int:
     p.add_argument("--go", required=True, help="file where the demo writes the shared start time")
     p.add_argument("--duration", type=float, default=60.0, help="seconds to run after the start")
     p.add_argument("--out", default=".", help="folder for coop_bridge.npz / .json and status.json")
+    p.add_argument("--odometry-noise", choices=("diagram", "none"), default="diagram",
+                   help="add the diagram's odometry noise (GroupPlant's stream) to the encoder speeds, or not")
     p.add_argument("--udp-loss", type=float, default=0.0,
                    help="fault injection: drop this fraction of the outgoing messages (seeded)")
     a = p.parse_args(argv)
@@ -113,6 +121,7 @@ def main(argv=None) -> int:
     enc_msg, cmd_msg = db.get_message_by_name("ENCODERS"), db.get_message_by_name("MOTOR_CMD")
     enc_id = enc_msg.frame_id + r
     odo = EncoderOdometry(DIFFERENTIAL_NXT, Ts)
+    noise = NoiseStream(spec.seed * 1000 + 17, 2 * N + 2 * N * N + N) if a.odometry_noise == "diagram" else None
     Xt = np.zeros(5 * N)
     Xt[5 * r:5 * r + 3] = spec.x0[r]
     det = np.full(2 * N * N, np.nan)
@@ -164,6 +173,11 @@ def main(argv=None) -> int:
             log_true.append(Xt[5 * r:5 * r + 5].copy())
             vw = np.zeros(2 * N)
             vw[2 * r:2 * r + 2] = odo.vw
+            if noise is not None:          # GroupPlant._calc_odometry's noise for robot r at step k
+                n = noise.normal(k)
+                sv, sw = gm.velocity_noise_std(odo.vw[0], odo.vw[1], spec.a_v, spec.b_v, spec.a_w, spec.b_w, Ts)
+                vw[2 * r] += sv * n[r]
+                vw[2 * r + 1] += sw * n[N + r]
             ports["true_state"].FixValue(ctx, Xt)
             ports["odometry"].FixValue(ctx, vw)
             ports["detections"].FixValue(ctx, det)
@@ -190,7 +204,7 @@ def main(argv=None) -> int:
         _write_json(os.path.join(a.out, "coop_bridge.json"), dict(
             robot=r, cycles=k, missed_deadlines=missed, stale_odometry_cycles=stale, refused_encoder=odo.refused,
             encoder_frames=odo.frames, arena_frames=arena_frames, cycles_without_arena_frame=no_arena,
-            link=link.counts.as_dict(), stats={n: int(v) for n, v in zip(STAT_FIELDS, stats)},
+            link=link.counts.as_dict(), odometry_noise=a.odometry_noise, stats={n: int(v) for n, v in zip(STAT_FIELDS, stats)},
             stopped_by_signal=bool(stop.flag)))
         print(f"coop_bridge {r}: {k} cycles, {link.counts.sent} sent, {link.counts.received} received",
               file=sys.stderr, flush=True)

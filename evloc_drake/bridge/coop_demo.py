@@ -8,7 +8,8 @@ For a ``kind: coop`` diagram with N robots it starts, all on 127.0.0.1 with free
 * the arena (:mod:`evloc_drake.bridge.coop_world`): detections (7.1) and the behaviour's PWM per robot;
 * N bridge processes (:mod:`evloc_drake.bridge.coop_bridge`), one per robot, each with the robot's
   ECLA/TCLA agent, exchanging the 79-byte messages with the others over UDP through a peer table
-  (one port per robot, no multicast).
+  (one port per robot, no multicast). The emulated encoders are exact; the bridges add the diagram's
+  odometry noise from the simulation's stream (``odometry_noise="diagram"``), so the comparison is paired.
 
 Every process says "ready"; the demo then writes the shared start time, and all clocks run from it.
 A status line shows time, real-time rate, messages, mean error and corrections; at the end a table gives
@@ -121,8 +122,10 @@ def _status(out: Path, N: int):
 
 
 def run_coop_demo(path, overrides=(), *, duration: float, out, startup: float = 60.0, udp_loss: float = 0.0,
-                  stream=None) -> dict:
-    """Start everything, run ``duration`` s, stop everything, compare with the simulation; the summary."""
+                  odometry_noise: str = "diagram", stream=None) -> dict:
+    """Start everything, run ``duration`` s, stop everything, compare with the simulation; the summary.
+    ``odometry_noise``: the bridges add the diagram's odometry noise to the exact emulated encoders
+    (``diagram``, paired with the simulation) or not (``none``); ``udp_loss``: fault injection."""
     from evloc_drake.scenarios.coop import make_spec, run_coop
     stream = stream or sys.stderr
     path = Path(path)
@@ -171,7 +174,8 @@ def run_coop_demo(path, overrides=(), *, duration: float, out, startup: float = 
                 children.start(f"bridge_{i}", "-m", "evloc_drake.bridge.coop_bridge", path.resolve(), *sets,
                                "--robot", i, "--can", urls[i], "--port", p_coop[i], "--peers", peers,
                                "--arena-port", p_arena[i], "--go", go, "--duration", duration,
-                               "--out", out / f"robot_{i}", "--udp-loss", udp_loss)
+                               "--out", out / f"robot_{i}", "--udp-loss", udp_loss,
+                               "--odometry-noise", odometry_noise)
             wait_ready(children, [n for n in children.procs if not n.startswith("can_remote")], startup)
             t_go = time.time() + GO_DELAY
             go.write_text(repr(t_go))
@@ -223,6 +227,7 @@ def run_coop_demo(path, overrides=(), *, duration: float, out, startup: float = 
                    Px_mean=tot["Px_mean"], sim_Px_mean=stot["Px_mean"], nees=tot["nees"], sim_nees=stot["nees"],
                    global_corrections=tot["corrections"], sim_corrections=stot["corrections"],
                    missed_deadlines=missed, cycles=cycles * N, udp_loss_injected=udp_loss,
+                   odometry_noise=odometry_noise,
                    total=tot, sim_total=stot, per_robot=rows, sim_per_robot=srows, bridges=raw,
                    logs_dir=str(logs), results_dir=str(out))
     (out / "hil_summary.json").write_text(json_text(summary))

@@ -1,0 +1,175 @@
+"""Several robots over the bridge (issue 12 item 9): the UDP link, the arena frames, the encoder odometry,
+and across processes: N NXT emulators, the arena and N bridge processes exchanging the 79-byte messages
+over UDP on 127.0.0.1, compared with the simulation of the same diagram and seed."""
+import math
+import socket
+import textwrap
+
+import numpy as np
+import pytest
+
+from evloc_drake.bridge import coop_link as cl
+from evloc_drake.bridge.coop_bridge import EncoderOdometry
+from evloc_drake.bridge.demo import free_port
+from evloc_drake.estimation import messages as mg
+from evloc_drake.models.params import DIFFERENTIAL_NXT
+from evloc_drake.validation import ConfigError
+
+
+def _msg(sender, receiver, seq=1):
+    return mg.encode(mg.CoopMessage(mg.REQUEST, sender, receiver, seq, 1.0, np.array([1.0, 2.0, 0.1]),
+                                    np.eye(3) * 1e-2, np.zeros(3), math.nan, math.nan, 0.0))
+
+
+def test_peer_table_parse_and_errors():
+    t = cl.PeerTable.parse("0=40001,1=40002,2=40003")
+    assert t.address(1) == ("127.0.0.1", 40002) and t.by_port[40003] == 2
+    assert cl.PeerTable.parse(t.text()).ports == t.ports
+    for bad in ("0:40001", "a=1", "0=0", "0=70000"):
+        with pytest.raises(ConfigError, match="--peers"):
+            cl.PeerTable.parse(bad)
+
+
+def test_udp_link_carries_messages_and_counts_refusals():
+    p0, p1 = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
+    while p1 == p0:
+        p1 = free_port(socket.SOCK_DGRAM)
+    peers = cl.PeerTable({0: p0, 1: p1})
+    a, b = cl.CoopUdpLink(0, p0, peers), cl.CoopUdpLink(1, p1, peers)
+    stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        raw = _msg(0, 1)
+        assert len(raw) == 79
+        a.send(1, mg.REQUEST, raw)
+        a.send(1, mg.REQUEST, _msg(0, 1, 2))
+        stranger.sendto(raw, ("127.0.0.1", p1))              # not in the peer table
+        a.sock.sendto(b"\x00" * 10, ("127.0.0.1", p1))      # wrong size
+        inbox = []
+        for _ in range(100):
+            inbox += b.receive()
+            if len(inbox) == 2 and sum(b.counts.refused.values()) == 2:
+                break
+            import time
+            time.sleep(0.01)
+        assert [(s, r) for s, r, _ in inbox] == [(0, 1), (0, 1)]
+        assert inbox[0][2] == raw
+        assert b.counts.received == 2 and b.counts.bytes_received == 158
+        assert b.counts.refused == {"size": 1, "unknown_peer": 1}
+        assert a.counts.sent == 2 and a.counts.sent_by_kind["request"] == 2 and a.counts.bytes_sent == 158
+        assert a.counts.as_dict()["messages"] == 2
+    finally:
+        a.close(), b.close(), stranger.close()
+
+
+def test_udp_link_loss_fault_drops_but_counts_sent():
+    p = free_port(socket.SOCK_DGRAM)
+    link = cl.CoopUdpLink(0, p, cl.PeerTable({0: p, 1: free_port(socket.SOCK_DGRAM)}), loss=1.0)
+    try:
+        for k in range(5):
+            link.send(1, mg.REPLY, _msg(0, 1, k + 1))
+        assert link.counts.sent == 5 and link.counts.dropped_fault == 5
+    finally:
+        link.close()
+
+
+def test_bind_in_use_is_one_line_error():
+    p = free_port(socket.SOCK_DGRAM)
+    s = cl.bind_udp(p, "first")
+    try:
+        with pytest.raises(ConfigError, match=f"udp 127.0.0.1:{p}: already in use"):
+            cl.bind_udp(p, "second")
+    finally:
+        s.close()
+
+
+def test_arena_frame_round_trip():
+    st = cl.arena_struct(3)
+    raw = cl.pack_arena(st, 2, 7, 0.35, [1, 2, 0.5, 0.15, -0.1], [0.8, math.nan, math.nan],
+                        [0.1, math.nan, math.nan], [30.0, 31.0])
+    f = cl.unpack_arena(st, 3, 2, raw)
+    assert f.k == 7 and f.t == 0.35
+    np.testing.assert_array_equal(f.state, [1, 2, 0.5, 0.15, -0.1])
+    assert f.rho[0] == 0.8 and np.isnan(f.rho[1]) and f.phi[0] == 0.1
+    np.testing.assert_array_equal(f.pwm, [30, 31])
+    assert cl.unpack_arena(st, 3, 1, raw) is None          # another robot's frame
+    assert cl.unpack_arena(st, 3, 2, raw[:-1]) is None
+
+
+def test_encoder_odometry_hand_computed():
+    """10 counts left, 20 right over 50 ms: v_L = 10 * 2pi/360 * 0.028 / 0.05 = 0.09774 m/s,
+    v_R = 0.19548, v = 0.14661, w = 0.09774 / 0.148 = 0.66041 rad/s."""
+    o = EncoderOdometry(DIFFERENTIAL_NXT, 0.05)
+    o.frame(100, 200, 65530)
+    np.testing.assert_array_equal(o.vw, [0.0, 0.0])        # the first frame only sets the reference
+    o.frame(110, 220, 44)                                   # T_MS wraps at 65536
+    vl = 10 * 2 * math.pi / 360 * 0.028 / 0.05
+    assert o.vw[0] == pytest.approx(1.5 * vl, rel=1e-12)
+    assert o.vw[1] == pytest.approx(vl / 0.148, rel=1e-12)
+    o.frame(110 + 500, 220, 94)                             # 500 counts in 50 ms: refused, speeds kept
+    assert o.refused == 1 and o.vw[0] == pytest.approx(1.5 * vl)
+
+
+COOP3 = textwrap.dedent("""\
+    kind: coop
+    title: "3 robots crossing within D_r (test)"
+    scenario:
+      name: coop3_test
+      duration: 20.0
+      Ts: 0.05
+      seed: 1
+      arena: 6.0
+      detection_range: 1.5
+      log_period: 0.1
+      behaviour: {kind: linear, speed: 0.15}
+      noise: {a_v: 0.2, b_v: 0.01, a_w: 0.1, b_w: 0.035, sigma_rho: 0.05, sigma_phi: 0.02}
+      network: {comm_range: 3.0, latency: 0.02, loss: 0.0, reply_timeout: 0.5, max_age: 1.0}
+      coop: {method: tcla, fusion: kf, ra_lim: 3.73, robot_area: 0.9136}
+      robots:
+        - {x0: [1.0, 3.0, 0.0], goal: [5.0, 3.0], speed: 0.15, advanced: true}
+        - {x0: [4.0, 2.0, 3.14159], goal: [1.0, 2.0], speed: 0.15}
+        - {x0: [1.5, 4.0, 0.0], goal: [5.0, 4.0], speed: 0.15}
+    """)
+
+
+@pytest.fixture(scope="module")
+def coop3(tmp_path_factory):
+    d = tmp_path_factory.mktemp("coop3")
+    path = d / "coop3.yaml"
+    path.write_text(COOP3)
+    return path
+
+
+def _demo(path, out, **kw):
+    from evloc_drake.bridge.coop_demo import run_coop_demo
+    return run_coop_demo(path, duration=12.0, out=out, startup=90.0, **kw)
+
+
+def test_three_robots_over_udp_match_the_simulation(coop3, tmp_path):
+    """Across processes: every robot's messages cross UDP; the total (sent + received) is within 10 % of
+    the simulation's (TCLA: every step, every neighbour in D_r, so the count is the encounters' length);
+    the limited robots' mean error stays within 3x the simulation's + 2 cm."""
+    s = _demo(coop3, tmp_path / "ok")
+    assert s["robots"] == 3 and s["duration_s"] == pytest.approx(12.0)
+    assert s["sim_messages"] > 500
+    assert all(r["received"] > 0 and r["sent"] > 0 for r in s["per_robot"])
+    assert s["udp_messages_received"] == sum(r["received"] for r in s["per_robot"])
+    assert abs(s["message_ratio"] - 1.0) <= 0.10 and s["messages_within_10pct"]
+    assert s["mean_error_m"] <= 3 * s["sim_mean_error_m"] + 0.02
+    assert s["global_corrections"] > 0
+    assert (tmp_path / "ok" / "hil_summary.json").exists()
+
+
+def test_dropped_udp_fails_the_comparison(coop3, tmp_path):
+    """The injected bug: every outgoing datagram dropped. Nothing is received, no request is answered,
+    and the message count falls far outside the band (so the test above can fail)."""
+    s = _demo(coop3, tmp_path / "lost", udp_loss=1.0)
+    assert s["udp_messages_received"] == 0
+    assert s["global_corrections"] == 0
+    assert not s["messages_within_10pct"] and s["message_ratio"] < 0.6
+
+
+def test_coop_demo_refuses_single_robot_flags(coop3):
+    import argparse
+    from evloc_drake.bridge.coop_demo import main
+    with pytest.raises(ConfigError, match="--x0 and --setpoints"):
+        main(argparse.Namespace(set=[], duration=1.0, out="x", x0=[0, 0, 0], setpoints=False), coop3)
