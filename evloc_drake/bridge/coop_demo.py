@@ -104,6 +104,7 @@ def totals(rows, advanced) -> dict:
                 corrections=int(sum(r["corrections"] for r in rows)),
                 mean_error_m=float(np.mean([r["mean_error_m"] for r in lim])),
                 Px_mean=float(np.mean([r["Px_mean"] for r in lim])),
+                mean_sigma_m=float(np.mean([r["mean_sigma_m"] for r in lim])),
                 nees=float(np.nanmean([r["nees"] for r in lim])))
 
 
@@ -134,6 +135,11 @@ def run_coop_demo(path, overrides=(), *, duration: float, out, startup: float = 
     N, Ts = spec.N, float(spec.Ts)
     if not duration > 0:
         raise ConfigError(f"--duration {duration}: must be > 0 s")
+    from evloc_drake.bridge.can import check_robot_id
+    try:
+        check_robot_id(N - 1)
+    except ValueError as e:
+        raise ConfigError(f"{path.name}: {N} robots over the bridge: {e}") from None
     out = Path(out).resolve()
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -197,6 +203,7 @@ def run_coop_demo(path, overrides=(), *, duration: float, out, startup: float = 
             status.end()
             stopped_by = signals.flag
         finally:
+            pids = {name: q.pid for name, q in children.procs.items()}
             for i in range(N):           # the bridges first: they write their results on SIGTERM
                 children.stop(f"bridge_{i}", 10.0)
             children.close()
@@ -224,12 +231,14 @@ def run_coop_demo(path, overrides=(), *, duration: float, out, startup: float = 
                    messages=tot["messages"], sim_messages=stot["messages"], message_ratio=ratio,
                    messages_within_10pct=bool(within), udp_messages_received=udp_in,
                    mean_error_m=tot["mean_error_m"], sim_mean_error_m=stot["mean_error_m"],
-                   Px_mean=tot["Px_mean"], sim_Px_mean=stot["Px_mean"], nees=tot["nees"], sim_nees=stot["nees"],
+                   Px_mean=tot["Px_mean"], sim_Px_mean=stot["Px_mean"], Px_ratio=tot["Px_mean"] / stot["Px_mean"],
+                   mean_sigma_m=tot["mean_sigma_m"], sim_mean_sigma_m=stot["mean_sigma_m"],
+                   nees=tot["nees"], sim_nees=stot["nees"],
                    global_corrections=tot["corrections"], sim_corrections=stot["corrections"],
                    missed_deadlines=missed, cycles=cycles * N, udp_loss_injected=udp_loss,
                    odometry_noise=odometry_noise,
                    total=tot, sim_total=stot, per_robot=rows, sim_per_robot=srows, bridges=raw,
-                   logs_dir=str(logs), results_dir=str(out))
+                   logs_dir=str(logs), results_dir=str(out), pids=pids)
     (out / "hil_summary.json").write_text(json_text(summary))
     _print_table(summary, sc, adv)
     print(f"per-robot results in {out}/robot_*/ (coop_bridge.npz, coop_bridge.json); arena and emulator logs "
@@ -260,6 +269,7 @@ def _print_table(s, sc, adv) -> None:
           "G_R row over the limited robots, messages summed over all)")
     print(f"messages: {s['messages']} over the bridge vs {s['sim_messages']} simulated ({100 * s['message_ratio']:.1f} %, "
           f"{'within' if s['messages_within_10pct'] else 'NOT within'} {100 * MESSAGE_TOLERANCE:.0f} %); "
+          f"group P_x x{s['Px_ratio']:.2f} of the simulation's; "
           f"{s['udp_messages_received']} crossed UDP; missed deadlines {s['missed_deadlines']} of {s['cycles']} "
           f"robot-cycles")
 
