@@ -57,6 +57,8 @@ def test_udp_link_carries_messages_and_counts_refusals():
         assert b.counts.refused == {"size": 1, "unknown_peer": 1}
         assert a.counts.sent == 2 and a.counts.sent_by_kind["request"] == 2 and a.counts.bytes_sent == 158
         assert a.counts.as_dict()["messages"] == 2
+        assert [e[2] for e in b.entries] == [1, 1] and b.entries[0][3:] == (0, mg.REQUEST, 79)
+        assert [e[2] for e in a.entries] == [0, 0] and a.entries[1][3] == 1
     finally:
         a.close(), b.close(), stranger.close()
 

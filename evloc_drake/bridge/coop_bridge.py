@@ -181,11 +181,11 @@ def main(argv=None) -> int:
             ports["true_state"].FixValue(ctx, Xt)
             ports["odometry"].FixValue(ctx, vw)
             ports["detections"].FixValue(ctx, det)
-            ports["inbox"].FixValue(ctx, Value[object](link.receive()))
+            ports["inbox"].FixValue(ctx, Value[object](link.receive(t)))
             sim.AdvanceTo((k + 1) * Ts)
             for (_, snd, rcv, kind, raw) in out_ports["outbox"].Eval(ctx):
                 if snd == r:
-                    link.send(rcv, kind, raw)
+                    link.send(rcv, kind, raw, t)
             k += 1
             if time.time() - last_status >= 1.0:
                 last_status = time.time()
@@ -200,7 +200,8 @@ def main(argv=None) -> int:
         link.close()
         arena_sock.close()
         np.savez(os.path.join(a.out, "coop_bridge.npz"), t=np.asarray(log_t), est=np.asarray(log_x).reshape(-1, 3),
-                 P=np.asarray(log_P).reshape(-1, 3, 3), truth=np.asarray(log_true).reshape(-1, 5))
+                 P=np.asarray(log_P).reshape(-1, 3, 3), truth=np.asarray(log_true).reshape(-1, 5),
+                 messages=np.asarray(link.entries, dtype=float).reshape(-1, 6))
         _write_json(os.path.join(a.out, "coop_bridge.json"), dict(
             robot=r, cycles=k, missed_deadlines=missed, stale_odometry_cycles=stale, refused_encoder=odo.refused,
             encoder_frames=odo.frames, arena_frames=arena_frames, cycles_without_arena_frame=no_arena,

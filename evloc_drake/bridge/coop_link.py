@@ -145,9 +145,11 @@ class CoopUdpLink:
         self.loss = float(loss)
         self._rng = np.random.default_rng(seed)
         self.counts = LinkCounts()
+        self.entries: list = []            # (t, robot, rx 1 / tx 0, peer, kind, nbytes), as the simulation's log
 
-    def send(self, receiver: int, kind: int, raw: bytes) -> None:
+    def send(self, receiver: int, kind: int, raw: bytes, t: float = float("nan")) -> None:
         c = self.counts
+        self.entries.append((t, self.robot, 0, int(receiver), int(kind), len(raw)))
         c.sent += 1
         c.bytes_sent += len(raw)
         c.sent_by_kind[_KIND_NAME.get(kind, "request")] += 1
@@ -159,8 +161,9 @@ class CoopUdpLink:
         except OSError:
             c.send_errors += 1
 
-    def receive(self) -> list:
-        """[(sender, receiver, raw)] of the messages that arrived, as the group estimator's inbox."""
+    def receive(self, t: float = float("nan")) -> list:
+        """[(sender, receiver, raw)] of the messages that arrived, as the group estimator's inbox (``t``:
+        the receiver's time, for the log)."""
         out = []
         c = self.counts
         for raw, (_, port) in drain(self.sock):
@@ -171,6 +174,7 @@ class CoopUdpLink:
                 c.refused["unknown_peer"] += 1
             else:
                 out.append((sender, self.robot, raw))
+                self.entries.append((t, self.robot, 1, int(sender), int(raw[1]), len(raw)))   # byte 1: the kind
                 c.received += 1
                 c.bytes_received += len(raw)
         return out
