@@ -63,6 +63,26 @@ def test_udp_link_carries_messages_and_counts_refusals():
         a.close(), b.close(), stranger.close()
 
 
+def test_udp_link_keeps_the_diagrams_latency():
+    """A message stamped 1.0 s with latency 0.02 s is given at the receiver's first cycle at or after
+    1.02 s (the 1.05-s one), as the simulation's Network delivers it; before that it is held, not lost."""
+    import time
+    p0, p1 = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
+    while p1 == p0:
+        p1 = free_port(socket.SOCK_DGRAM)
+    peers = cl.PeerTable({0: p0, 1: p1})
+    a, b = cl.CoopUdpLink(0, p0, peers), cl.CoopUdpLink(1, p1, peers, latency=0.02)
+    try:
+        a.send(1, mg.REQUEST, _msg(0, 1), 1.0)            # _msg stamps 1.0 s
+        time.sleep(0.05)
+        assert b.receive(1.0) == [] and len(b.held) == 1 and b.counts.received == 0
+        got = b.receive(1.05)
+        assert len(got) == 1 and b.held == [] and b.counts.received == 1
+        assert b.entries == [(1.05, 1, 1, 0, mg.REQUEST, 79)]
+    finally:
+        a.close(), b.close()
+
+
 def test_udp_link_loss_fault_drops_but_counts_sent():
     p = free_port(socket.SOCK_DGRAM)
     link = cl.CoopUdpLink(0, p, cl.PeerTable({0: p, 1: free_port(socket.SOCK_DGRAM)}), loss=1.0)

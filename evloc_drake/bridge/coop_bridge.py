@@ -113,7 +113,8 @@ def main(argv=None) -> int:
     ports = {n: est.GetInputPort(n) for n in ("true_state", "odometry", "detections", "inbox")}
     out_ports = {n: est.GetOutputPort(n) for n in ("estimate", "covariance", "outbox", "stats")}
     peers = cl.PeerTable.parse(a.peers)
-    link = cl.CoopUdpLink(r, a.port, peers, loss=a.udp_loss, seed=int(spec.seed) * 101 + r)
+    link = cl.CoopUdpLink(r, a.port, peers, loss=a.udp_loss, seed=int(spec.seed) * 101 + r,
+                          latency=spec.latency)
     arena_sock = cl.bind_udp(a.arena_port, f"robot {r}'s arena")
     ast = cl.arena_struct(N)
     bus = open_can(a.can)

@@ -11,7 +11,10 @@ Two kinds of datagrams, both on 127.0.0.1 only, one port per receiver (no multic
   robot's true state (for the advanced robot's global pose and for the error), its range/bearing
   detections of the others (7.1) and the PWM of the diagram's behaviour (:data:`ARENA`).
 
-A fault ``loss`` drops that fraction of the outgoing messages (seeded), for tests.
+The diagram's ``network.latency`` is kept as in the simulation's Network: a message stamped t_s is given
+to the agent at its first cycle with t >= t_s + latency (UDP on 127.0.0.1 is faster than a step; a
+datagram that comes later is given when it comes). A fault ``loss`` drops that fraction of the outgoing
+messages (seeded), for tests.
 """
 from __future__ import annotations
 
@@ -128,6 +131,8 @@ class LinkCounts:
                     refused=dict(self.refused), sent_by_kind=dict(self.sent_by_kind))
 
 
+_STAMP = struct.Struct("<d")
+_STAMP_AT = struct.calcsize("<BBHHI")        # the stamp follows version, kind, sender, receiver, seq
 _KIND_NAME = {mg.REQUEST: "request", mg.REPLY: "reply", mg.PUSH: "push"}
 
 
@@ -138,8 +143,11 @@ class CoopUdpLink:
     it, as the simulation's Network counts a lost message as sent) and as received when it reaches
     the agent, the thesis's count (principle 12)."""
 
-    def __init__(self, robot: int, port: int, peers: PeerTable, loss: float = 0.0, seed: int = 0):
+    def __init__(self, robot: int, port: int, peers: PeerTable, loss: float = 0.0, seed: int = 0,
+                 latency: float = 0.0):
         self.robot = int(robot)
+        self.latency = float(latency)
+        self.held: list = []               # (due time, sender, raw): arrived, not yet due
         self.peers = peers
         self.sock = bind_udp(port, f"robot {robot}'s cooperative link")
         self.loss = float(loss)
@@ -162,9 +170,8 @@ class CoopUdpLink:
             c.send_errors += 1
 
     def receive(self, t: float = float("nan")) -> list:
-        """[(sender, receiver, raw)] of the messages that arrived, as the group estimator's inbox (``t``:
-        the receiver's time, for the log)."""
-        out = []
+        """[(sender, receiver, raw)] of the messages due at ``t`` (the receiver's time), as the group
+        estimator's inbox; the others arrived early and are held."""
         c = self.counts
         for raw, (_, port) in drain(self.sock):
             sender = self.peers.by_port.get(port)
@@ -173,10 +180,18 @@ class CoopUdpLink:
             elif sender is None:
                 c.refused["unknown_peer"] += 1
             else:
-                out.append((sender, self.robot, raw))
-                self.entries.append((t, self.robot, 1, int(sender), int(raw[1]), len(raw)))   # byte 1: the kind
-                c.received += 1
-                c.bytes_received += len(raw)
+                stamp = _STAMP.unpack_from(raw, _STAMP_AT)[0]
+                due = stamp + self.latency if np.isfinite(stamp) else -np.inf   # a NaN stamp: the validator's
+                self.held.append((due, sender, raw))
+        now = t if np.isfinite(t) else np.inf
+        ready = sorted((h for h in self.held if h[0] <= now + 1e-9), key=lambda h: h[0])
+        self.held = [h for h in self.held if h[0] > now + 1e-9]
+        out = []
+        for _, sender, raw in ready:
+            out.append((sender, self.robot, raw))
+            c.received += 1
+            c.bytes_received += len(raw)
+            self.entries.append((t, self.robot, 1, int(sender), int(raw[1]), len(raw)))   # byte 1: the kind
         return out
 
     def close(self) -> None:
