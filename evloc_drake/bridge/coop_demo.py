@@ -222,7 +222,7 @@ def run_coop_demo(path, overrides=(), *, duration: float, out, startup: float = 
     srows = sim_rows(res)
     adv = list(spec.advanced)
     tot, stot = totals(rows, adv), totals(srows, adv)
-    ratio = tot["messages"] / max(stot["messages"], 1)
+    ratio = tot["messages"] / stot["messages"] if stot["messages"] else float("nan")
     within = abs(tot["messages"] - stot["messages"]) <= MESSAGE_TOLERANCE * stot["messages"]
     missed = sum(js["missed_deadlines"] for js in raw)
     udp_in = sum(js["link"]["received"] for js in raw)
@@ -267,7 +267,8 @@ def _print_table(s, sc, adv) -> None:
           f"{t['corrections']:6d}{m['corrections']:6d}")
     print("(* = advanced robot; messages = sent + received; P_x [m^2], error [m] and NEES averaged over time, "
           "G_R row over the limited robots, messages summed over all)")
-    print(f"messages: {s['messages']} over the bridge vs {s['sim_messages']} simulated ({100 * s['message_ratio']:.1f} %, "
+    pct = f"{100 * s['message_ratio']:.1f} %" if np.isfinite(s["message_ratio"]) else "none in simulation"
+    print(f"messages: {s['messages']} over the bridge vs {s['sim_messages']} simulated ({pct}, "
           f"{'within' if s['messages_within_10pct'] else 'NOT within'} {100 * MESSAGE_TOLERANCE:.0f} %); "
           f"group P_x x{s['Px_ratio']:.2f} of the simulation's; "
           f"{s['udp_messages_received']} crossed UDP; missed deadlines {s['missed_deadlines']} of {s['cycles']} "

@@ -71,8 +71,11 @@ def add_hil_parser(sub, fn) -> argparse.ArgumentParser:
                         description="One command: a can_remote server, the emulators the diagram needs (NXT, "
                                     "GPS, camera answering) and the bridge, on 127.0.0.1 with free ports; "
                                     "prints a status line, then the bridge's error beside a pure simulation "
-                                    "of the same diagram and seed.\n\n"
-                                    "  evloc hil demo diagrams/differential_gps_hil.yaml --duration 60",
+                                    "of the same diagram and seed. A kind: coop diagram runs N NXT emulators and "
+                                    "N bridge processes whose agents exchange their messages over UDP "
+                                    "(bridge/coop_demo.py).\n\n"
+                                    "  evloc hil demo diagrams/differential_gps_hil.yaml --duration 60\n"
+                                    "  evloc hil demo diagrams/coop5_linear.yaml --duration 120",
                         formatter_class=HelpFormatter, allow_abbrev=False)
     _common(d, "differential_gps_hil.yaml")
     d.set_defaults(out="hil_demo")
