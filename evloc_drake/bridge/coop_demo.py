@@ -279,6 +279,12 @@ def main(ns, path) -> int:
     if getattr(ns, "setpoints", False) or getattr(ns, "x0", None):
         raise ConfigError("a coop diagram over the bridge starts each robot at its diagram pose and drives it "
                           "by the diagram's behaviour; --x0 and --setpoints are for one robot")
+    if int(getattr(ns, "robot_id", 0) or 0) != 0:
+        raise ConfigError("a coop diagram over the bridge gives robot i the CAN ids base + i (i = 0..N-1); "
+                          "--robot-id is for one robot")
+    if getattr(ns, "meshcat", False):
+        print("warning: --meshcat draws one robot over the bridge; the coop demo runs without it "
+              "(evloc run --meshcat draws the simulated group)", file=sys.stderr)
     run_coop_demo(path, getattr(ns, "set", ()), duration=float(ns.duration), out=ns.out,
                   startup=max(float(getattr(ns, "startup", 30.0)), 60.0))
     return 0
