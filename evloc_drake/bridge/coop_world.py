@@ -32,6 +32,11 @@ import numpy as np  # noqa: E402
 
 from evloc_drake.bridge import coop_link as cl  # noqa: E402
 
+#: the arena's tick k runs this many periods before the bridges' cycle k, so that its frame is there when
+#: they read (at the same instant, a bridge missed about a quarter of the frames by a few ms and used the
+#: previous one)
+ARENA_LEAD = 0.5
+
 
 def wait_go(path: str, stop) -> float:
     """The shared start time (wall clock, ``time.time()``) once the demo wrote it to ``path``."""
@@ -118,7 +123,7 @@ def main(argv=None) -> int:
     truth_msgs = missed = k = 0
     try:
         while not stop.flag and k * Ts < a.duration + 1e-9:
-            target = t0 + k * Ts
+            target = t0 + (k - ARENA_LEAD) * Ts
             now = time.time()
             if now < target:
                 time.sleep(target - now)
