@@ -231,3 +231,58 @@ def test_sigint_stops_every_process_and_writes_the_summary(coop3, tmp_path):
             os.kill(pid, 0)
     assert all(b["stopped_by_signal"] for b in s["bridges"])
     assert "G_R" in so and "messages:" in so
+
+
+@pytest.mark.parametrize("method", ["ecla", "tcla"])
+def test_robot_agents_reproduce_the_group_simulation(coop3, method):
+    """The decomposition the bridges rely on: N RobotAgents (one robot's rows of CooperativeEstimators
+    each), fed the simulation's own inputs and passing each other the messages with the Network's delivery
+    rule (due at stamp + latency), give the group simulation's estimates and covariances to 1e-9, and the
+    same messages."""
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import LogVectorOutput
+
+    from evloc_drake.bridge.coop_bridge import RobotAgent
+    from evloc_drake.bridge.coop_demo import load_coop
+    from evloc_drake.scenarios.coop import make_spec
+    from evloc_drake.systems.group import CooperativeEstimators, GroupPlant, Network
+    sc = load_coop(coop3, [f"coop.method={method}", "coop.ra_lim=0.2"])
+    spec = make_spec(sc)
+    N, Ts, K = spec.N, spec.Ts, 600
+    b = DiagramBuilder()
+    plant, est, net = b.AddSystem(GroupPlant(spec)), b.AddSystem(CooperativeEstimators(spec)), b.AddSystem(Network(spec))
+    for src, dst in (("state", "true_state"), ("odometry", "odometry"), ("detections", "detections")):
+        b.Connect(plant.GetOutputPort(src), est.GetInputPort(dst))
+    b.Connect(net.GetOutputPort("inbox"), est.GetInputPort("inbox"))
+    b.Connect(est.GetOutputPort("outbox"), net.GetInputPort("outbox"))
+    b.Connect(plant.GetOutputPort("pose"), net.GetInputPort("true_pose"))
+    logs = {n: LogVectorOutput(plant.GetOutputPort(n), b, Ts) for n in ("state", "odometry", "detections")}
+    logs["estimate"] = LogVectorOutput(est.GetOutputPort("estimate"), b, Ts)
+    logs["covariance"] = LogVectorOutput(est.GetOutputPort("covariance"), b, Ts)
+    d = b.Build()
+    sim = Simulator(d)
+    sim.Initialize()
+    sim.AdvanceTo((K - 0.5) * Ts)
+    ctx = sim.get_context()
+    L = {n: lg.FindLog(ctx).data().T for n, lg in logs.items()}
+    sim_log = net.message_log(net.GetMyContextFromRoot(ctx))
+    agents = [RobotAgent(spec, r) for r in range(N)]
+    queue, sent = [], 0
+    for k in range(K):
+        t = k * Ts
+        X, odo = L["state"][k].reshape(N, 5), L["odometry"][k].reshape(N, 2)
+        det = L["detections"][k]
+        rho, phi = det[:N * N].reshape(N, N), det[N * N:].reshape(N, N)
+        due = sorted((q for q in queue if q[0] <= t + 1e-9), key=lambda q: q[0])
+        queue = [q for q in queue if q[0] > t + 1e-9]
+        out = []
+        for r, ag in enumerate(agents):
+            x, P = ag.estimate()
+            np.testing.assert_allclose(x, L["estimate"][k][3 * r:3 * r + 3], atol=1e-9, err_msg=f"k {k} r {r}")
+            np.testing.assert_allclose(P.ravel(), L["covariance"][k][9 * r:9 * r + 9], atol=1e-12)
+            inbox = [(s, rcv, raw) for (_, s, rcv, raw) in due if rcv == r]
+            out += [(t + spec.latency, r, rcv, raw) for (rcv, _, raw) in ag.step(k, X[r], odo[r], rho[r], phi[r], inbox)]
+        sent += len(out) if k < K - 1 else 0      # the Network logs a message at the step after it was sent
+        queue += out
+    assert sent == sum(sim_log.sent.values()) > 10

@@ -41,6 +41,54 @@ import numpy as np
 from evloc_drake.bridge import coop_link as cl
 
 
+class RobotAgent:
+    """Robot ``robot``'s agent and filter: the simulation's ``CooperativeEstimators`` with this robot's
+    rows fed and the others left without detections or messages (they only predict, never act).
+
+    :meth:`step` runs the event at t_k = k Ts with the robot's true state (used for the advanced robot's
+    pose, as in simulation), measured [v, w], detections (rho, phi per robot, NaN = none) and the messages
+    due (``[(sender, receiver, raw)]``), and returns the messages it sent, ``[(receiver, kind, raw)]``."""
+
+    def __init__(self, spec, robot: int):
+        from pydrake.systems.analysis import Simulator
+
+        from evloc_drake.systems.group import CooperativeEstimators
+        self.N, self.r, self.Ts = spec.N, int(robot), float(spec.Ts)
+        self.system = CooperativeEstimators(spec)
+        self.sim = Simulator(self.system)
+        self.ctx = self.sim.get_context()
+        self._in = {n: self.system.GetInputPort(n) for n in ("true_state", "odometry", "detections", "inbox")}
+        self._out = {n: self.system.GetOutputPort(n) for n in ("estimate", "covariance", "outbox", "stats")}
+        self.sim.Initialize()
+
+    def estimate(self):
+        """(x (3,), P (3, 3)) of this robot now."""
+        r = self.r
+        return (self._out["estimate"].Eval(self.ctx)[3 * r:3 * r + 3].copy(),
+                self._out["covariance"].Eval(self.ctx)[9 * r:9 * r + 9].reshape(3, 3).copy())
+
+    def stats(self):
+        from evloc_drake.systems.group import STAT_FIELDS
+        return self._out["stats"].Eval(self.ctx).reshape(self.N, len(STAT_FIELDS))[self.r]
+
+    def step(self, k: int, true_state, vw, rho, phi, inbox) -> list:
+        from pydrake.common.value import Value
+        N, r = self.N, self.r
+        Xt = np.zeros(5 * N)
+        Xt[5 * r:5 * r + 5] = true_state
+        odo = np.zeros(2 * N)
+        odo[2 * r:2 * r + 2] = vw
+        det = np.full(2 * N * N, np.nan)
+        det[r * N:(r + 1) * N] = rho
+        det[N * N + r * N:N * N + (r + 1) * N] = phi
+        self._in["true_state"].FixValue(self.ctx, Xt)
+        self._in["odometry"].FixValue(self.ctx, odo)
+        self._in["detections"].FixValue(self.ctx, det)
+        self._in["inbox"].FixValue(self.ctx, Value[object](list(inbox)))
+        self.sim.AdvanceTo((k + 1) * self.Ts)
+        return [(rcv, kind, raw) for (_, snd, rcv, kind, raw) in self._out["outbox"].Eval(self.ctx) if snd == r]
+
+
 class EncoderOdometry:
     """Body velocities [v, w] from the brick's cumulative encoder counts (§8.1.3, (3.13))."""
 
@@ -72,8 +120,6 @@ class EncoderOdometry:
 
 def main(argv=None) -> int:
     import can
-    from pydrake.common.value import Value
-    from pydrake.systems.analysis import Simulator
 
     from evloc_drake.bridge.can import load_dbc
     from evloc_drake.bridge.coop_world import load_spec, wait_go
@@ -81,7 +127,7 @@ def main(argv=None) -> int:
     from evloc_drake.models import group as gm
     from evloc_drake.models.noise import NoiseStream
     from evloc_drake.models.params import DIFFERENTIAL_NXT
-    from evloc_drake.systems.group import STAT_FIELDS, CooperativeEstimators
+    from evloc_drake.systems.group import STAT_FIELDS
 
     p = argparse.ArgumentParser(prog="python -m evloc_drake.bridge.coop_bridge", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -107,11 +153,7 @@ def main(argv=None) -> int:
         print(f"coop_bridge: --robot {r} is outside 0..{N - 1}", file=sys.stderr)
         return 2
     os.makedirs(a.out, exist_ok=True)
-    est = CooperativeEstimators(spec)
-    sim = Simulator(est)
-    ctx = sim.get_context()
-    ports = {n: est.GetInputPort(n) for n in ("true_state", "odometry", "detections", "inbox")}
-    out_ports = {n: est.GetOutputPort(n) for n in ("estimate", "covariance", "outbox", "stats")}
+    agent = RobotAgent(spec, r)
     peers = cl.PeerTable.parse(a.peers)
     link = cl.CoopUdpLink(r, a.port, peers, loss=a.udp_loss, seed=int(spec.seed) * 101 + r,
                           latency=spec.latency)
@@ -123,12 +165,9 @@ def main(argv=None) -> int:
     enc_id = enc_msg.frame_id + r
     odo = EncoderOdometry(DIFFERENTIAL_NXT, Ts)
     noise = NoiseStream(spec.seed * 1000 + 17, 2 * N + 2 * N * N + N) if a.odometry_noise == "diagram" else None
-    Xt = np.zeros(5 * N)
-    Xt[5 * r:5 * r + 3] = spec.x0[r]
-    det = np.full(2 * N * N, np.nan)
+    state, rho, phi = np.r_[spec.x0[r], 0.0, 0.0], np.full(N, np.nan), np.full(N, np.nan)
     pwm = np.zeros(2)
     arena = None
-    sim.Initialize()
     print(f"coop_bridge: ready (robot {r} of {N}, CAN {a.can}, udp {cl.HOST}:{a.port}, peers {peers.text()})",
           file=sys.stderr, flush=True)
     t0 = wait_go(a.go, stop)
@@ -158,45 +197,34 @@ def main(argv=None) -> int:
             arena_frames += int(got)
             no_arena += int(not got)
             if arena is not None:
-                Xt[5 * r:5 * r + 5] = arena.state
-                det[r * N:(r + 1) * N] = arena.rho
-                det[N * N + r * N:N * N + (r + 1) * N] = arena.phi
-                pwm = arena.pwm
+                state, rho, phi, pwm = arena.state, arena.rho, arena.phi, arena.pwm
             t = k * Ts
             mode = 1 if arena is not None else 0
             bus.send(can.Message(arbitration_id=cmd_msg.frame_id + r, is_extended_id=False, data=cmd_msg.encode(
                 {"PWM_L": int(round(pwm[0])), "PWM_R": int(round(pwm[1])), "PWM_AUX": 0, "MODE": mode,
                  "T_MS": int(round(t * 1000)) % 65536})))
-            # the estimate at t_k before this step's event (as the simulation's loggers see it)
-            log_t.append(t)
-            log_x.append(out_ports["estimate"].Eval(ctx)[3 * r:3 * r + 3].copy())
-            log_P.append(out_ports["covariance"].Eval(ctx)[9 * r:9 * r + 9].copy())
-            log_true.append(Xt[5 * r:5 * r + 5].copy())
-            vw = np.zeros(2 * N)
-            vw[2 * r:2 * r + 2] = odo.vw
+            vw = odo.vw.copy()
             if noise is not None:          # GroupPlant._calc_odometry's noise for robot r at step k
                 n = noise.normal(k)
                 sv, sw = gm.velocity_noise_std(odo.vw[0], odo.vw[1], spec.a_v, spec.b_v, spec.a_w, spec.b_w, Ts)
-                vw[2 * r] += sv * n[r]
-                vw[2 * r + 1] += sw * n[N + r]
-            ports["true_state"].FixValue(ctx, Xt)
-            ports["odometry"].FixValue(ctx, vw)
-            ports["detections"].FixValue(ctx, det)
-            ports["inbox"].FixValue(ctx, Value[object](link.receive(t)))
-            sim.AdvanceTo((k + 1) * Ts)
-            for (_, snd, rcv, kind, raw) in out_ports["outbox"].Eval(ctx):
-                if snd == r:
-                    link.send(rcv, kind, raw, t)
+                vw += (sv * n[r], sw * n[N + r])
+            x_k, P_k = agent.estimate()     # at t_k before this step's event (as the simulation's loggers)
+            log_t.append(t)
+            log_x.append(x_k)
+            log_P.append(P_k)
+            log_true.append(np.array(state, float))
+            for (rcv, kind, raw) in agent.step(k, state, vw, rho, phi, link.receive(t)):
+                link.send(rcv, kind, raw, t)
             k += 1
             if time.time() - last_status >= 1.0:
                 last_status = time.time()
                 e = np.hypot(*(log_x[-1][:2] - log_true[-1][:2]))
-                stats = out_ports["stats"].Eval(ctx).reshape(N, len(STAT_FIELDS))[r]
+                stats = agent.stats()
                 _write_json(os.path.join(a.out, "status.json"),
                             dict(t=t, error=float(e), updates=int(stats[STAT_FIELDS.index("updates")]),
                                  missed=missed, **link.counts.as_dict()))
     finally:
-        stats = out_ports["stats"].Eval(ctx).reshape(N, len(STAT_FIELDS))[r]
+        stats = agent.stats()
         bus.shutdown()
         link.close()
         arena_sock.close()
