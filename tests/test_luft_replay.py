@@ -49,7 +49,7 @@ def _write(tmp_path, v_odo=0.1, landmark_every=0.5):
 
 def test_tcla_messages_bytes_and_accuracy(tmp_path):
     data = mc.load_mrclam(_write(tmp_path, v_odo=0.11))     # odometry 10 % fast: dead reckoning drifts
-    base = lr.LuftReplayConfig(bias_fraction=0.0)          # exact data: white-noise model
+    base = lr.LuftReplayConfig(bias_fraction=0.0, speed_scale=0.0)   # exact data, the 10 % drift left in
     dr = lr.replay(data, replace(base, method="dr"))
     tc = lr.replay(data, replace(base, method="tcla"))
     # every observation step: robot k requests robot k+1, 4 robots, 80 steps with an observation
@@ -64,8 +64,8 @@ def test_tcla_messages_bytes_and_accuracy(tmp_path):
 
 def test_ecla_asks_less_than_tcla(tmp_path):
     data = mc.load_mrclam(_write(tmp_path, v_odo=0.11))
-    tc = lr.replay(data, lr.LuftReplayConfig(method="tcla", bias_fraction=0.0))
-    ec = lr.replay(data, lr.LuftReplayConfig(method="ecla", bias_fraction=0.0))
+    tc = lr.replay(data, lr.LuftReplayConfig(method="tcla", bias_fraction=0.0, speed_scale=0.0))
+    ec = lr.replay(data, lr.LuftReplayConfig(method="ecla", bias_fraction=0.0, speed_scale=0.0))
     assert 0 < ec.messages() < 0.5 * tc.messages()
     assert ec.group_rmse() < 0.3
 
@@ -125,3 +125,52 @@ def test_replay_config_fusion_luft_dispatches_and_refuses_what_it_cannot(tmp_pat
         rp.replay(data, rp.ReplayConfig(fusion="luft", command_lag=0.1))
     with pytest.raises(ValueError, match="in-process delivery only"):
         rp.ReplayCore(data, cfg, delivery="async")
+
+
+def test_speed_scale_measured_on_the_advanced_robots_fixes_corrects_every_robot(tmp_path):
+    """The odometry says 0.11 m/s, the robots drive 0.1: scale error 0.1/0.11 - 1 = -0.0909.  From the
+    ground truth exactly; from robot 1's noisy 1-Hz fixes (0.05 m) within their telescoped noise
+    (sqrt(2) 0.05 m over 4 m: 0.018); corrected, dead reckoning of robots 2-5 loses its 0.23-m ramp."""
+    data = mc.load_mrclam(_write(tmp_path, v_odo=0.11))
+    r1 = data.robots[1]
+    assert lr.speed_scale_error(r1.odometry, r1.groundtruth) == pytest.approx(0.1 / 0.11 - 1, abs=0.002)
+    e = lr.LuftReplay(data, lr.LuftReplayConfig(method="dr", bias_fraction=0.0))
+    assert e.speed_scale == pytest.approx(0.1 / 0.11 - 1, abs=0.03)
+    dr = e.run()
+    assert dr.group_rmse() < 0.06                                     # 0.23 m uncorrected
+    assert lr.LuftReplay(data, lr.LuftReplayConfig(method="dr", advanced=())).speed_scale == 0.0
+    with pytest.raises(ValueError, match="never moved"):
+        still = np.column_stack([r1.groundtruth[:1500:10, 0], np.zeros((150, 2))])    # the first 15 s: at rest
+        lr.speed_scale_error(still, r1.groundtruth[:1500])
+
+
+def test_speed_noise_carries_the_scale_error_at_the_horizon():
+    """a_v^2 v^2 H = a_0^2 v^2 H + (sd v H)^2: the white noise's variance at H equals the prior's plus the
+    scale error's; prior 0.15, sd 0.045, H 22 s -> 0.259."""
+    a = lr.speed_noise_with_scale_error(0.15, 0.045, 22.0)
+    v, H = 0.07, 22.0
+    assert (a * v) ** 2 * H == pytest.approx((0.15 * v) ** 2 * H + (0.045 * v * H) ** 2, rel=1e-12)
+    assert a == pytest.approx(0.2589, abs=1e-4)
+    assert lr.LuftReplayConfig().odometry.a_v == pytest.approx(a)
+    assert lr.speed_noise_with_scale_error(0.15, 0.0, 22.0) == 0.15
+
+
+def test_ecla_skips_the_reply_that_carries_nothing(tmp_path):
+    """Robot k observes k+1.  When the requested robot is the more uncertain one it fuses the request's
+    observations itself; ECLA then sends no reply (TCLA keeps Alg. 13's request + reply)."""
+    data = mc.load_mrclam(_write(tmp_path, v_odo=0.11))
+    cfg = lr.LuftReplayConfig(method="ecla", bias_fraction=0.0, speed_scale=0.0)   # robot 1 pushes to 2
+    ec = lr.replay(data, cfg)
+    full = lr.replay(data, replace(cfg, reply_only_if_informative=False))
+    skipped = ec.counts.get("status_reply_skipped", 0)
+    assert skipped > 0 and full.counts.get("status_reply_skipped", 0) == 0
+    assert ec.messages() < full.messages()
+    # without pushes (which use the R_A a reply reports) the skipped reply only kept the books: the same
+    # estimates, two messages (sent + received) fewer per skipped reply
+    ec, full = (lr.replay(data, replace(cfg, altruistic_interval=0.0, reply_only_if_informative=skip))
+                for skip in (None, False))
+    skipped = ec.counts.get("status_reply_skipped", 0)
+    assert skipped > 0 and full.messages() - ec.messages() == 2 * skipped
+    assert np.allclose(ec.est, full.est, atol=1e-9) and np.allclose(ec.P, full.P, atol=1e-12)
+    tc = lr.replay(data, replace(cfg, method="tcla"))
+    assert tc.counts.get("status_reply_skipped", 0) == 0

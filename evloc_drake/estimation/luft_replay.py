@@ -64,8 +64,57 @@ from evloc_drake.validation import check_fields
 LUFT_WIRE_SIZE = mg.WIRE_SIZE + fl.EXTRA_BYTES
 CREATE_AREA = math.pi * 0.17**2
 
+#: the odometry-noise prior of the thesis-form replay (estimation.mrclam_replay): a_v = 0.15 per unit speed
+PRIOR_A_V = 0.15
+#: sd of a Create's systematic speed-scale error (commanded speed against the speed it drives): the advanced
+#: robot's own value, sum of its along-track displacement / commanded distance - 1 = -0.045 on dataset 6
+#: (:func:`speed_scale_error`), within the few-% wheel/floor calibration errors of differential robots
+SPEED_SCALE_SD = 0.045
+#: [s] the horizon over which the filter carries an error before independent relative information arrives:
+#: the camera errors' correlation time (``bias_tau``, fitted on the advanced robot's landmark residuals)
+SYSTEMATIC_HORIZON = 22.0
+
+
+def speed_noise_with_scale_error(a_v: float = PRIOR_A_V, scale_sd: float = SPEED_SCALE_SD,
+                                 horizon: float = SYSTEMATIC_HORIZON) -> float:
+    """The white speed-noise coefficient a_v [1/sqrt(Hz)] that also carries a systematic speed-scale error.
+
+    The commanded speed v is what the Create is told, not what it drives: a scale error eps (wheel radius,
+    floor, acceleration lag) makes an along-track error eps d that grows with the distance d, not with its
+    square root.  A white velocity noise (a_v |v|)^2 per second (the (5.42) form of OdometryEKF) cannot
+    grow like that; it matches the scale error's variance ``scale_sd^2 v^2 H^2`` at the horizon H when
+    ``a_v^2 = a_v,prior^2 + scale_sd^2 H``.  With the prior 0.15, sd 0.045 and H = 22 s: 0.259."""
+    return math.sqrt(a_v * a_v + scale_sd * scale_sd * horizon)
+
+
+def speed_scale_error(odometry: np.ndarray, poses: np.ndarray, window: float = 1.0) -> float:
+    """Systematic speed-scale error of one robot from a track of its poses (rows t, x, y, theta): the
+    along-track displacement over windows of ``window`` s (in the heading at the window start), summed,
+    divided by the commanded distance over the same windows, minus 1.  Pose noise telescopes in the sum, so
+    a robot with a noisy global pose (the advanced robot's) can measure it."""
+    t0, t1 = max(odometry[0, 0], poses[0, 0]), min(odometry[-1, 0], poses[-1, 0])
+    tg = np.arange(t0, t1 + 1e-9, window)
+    if len(tg) < 3:
+        raise ValueError("speed_scale_error needs at least two windows of poses and odometry")
+    th = np.unwrap(poses[:, 3])
+    x, y, h = (np.interp(tg, poses[:, 0], c) for c in (poses[:, 1], poses[:, 2], th))
+    along = np.cos(h[:-1]) * np.diff(x) + np.sin(h[:-1]) * np.diff(y)
+    cmd = mc.step_average_velocity(odometry, tg)[1:, 0] * window
+    dist = float(np.sum(np.abs(cmd)))
+    if dist <= 0.0:
+        raise ValueError("speed_scale_error: the robot never moved")
+    return float(np.sum(along * np.sign(cmd)) / dist - 1.0)
+
+
+def mrclam_luft_odometry() -> co.OdometryEKF:
+    """The Luft replay's odometry noise: the prior with the speed-scale error (see
+    :func:`speed_noise_with_scale_error`); turn-rate terms are the prior's (the advanced robot's heading
+    errors stay inside them: segment NEES of the heading 0.4-0.7 over 1-40 s)."""
+    return co.OdometryEKF(a_v=speed_noise_with_scale_error(), b_v=0.01, a_w=0.15, b_w=0.03, q_p=(1e-5, 1e-5, 1e-5))
+
+
 _CHOICES = dict(method=("dr", "tcla", "ecla"), fuser=("observer", "uncertain", "joint"),
-                bias_model=("state", "inflate"))
+                ecla_peers=("all", "best", "better"), bias_model=("state", "inflate"))
 
 
 @dataclass
@@ -79,6 +128,12 @@ class LuftReplayConfig:
     ecla_window: float = 2.0          # [s]
     ecla_defer: float = 1.0           # [s]
     use_requests: bool = True
+    #: no REPLY when the responder fused the observations itself (it would carry no information);
+    #: None: ECLA yes, TCLA no (Alg. 13's request + reply, the baseline of "% of TCLA's messages")
+    reply_only_if_informative: Optional[bool] = None
+    #: ECLA requests: the "best" neighbour observed in the window (Alg. 14: the lowest R_A last heard) |
+    #: "all" of them | "better": the best one if it knows its position better than we do
+    ecla_peers: str = "best"
     responder_fuses: str = "event"    # ECLA responder fuses its own observations of the requester: "event" (its event active) | "always"
     push_only_if_needed: bool = True  # push only to a robot whose last known R_A exceeds R_A,lim
     altruistic_interval: float = 5.0  # ECLA: [s] push our latest observation to the robot we see at most this often (0: off)
@@ -94,9 +149,11 @@ class LuftReplayConfig:
     range_scale: float = 1.0          # camera ranges are divided by this (a scale error measured on the advanced robot)
     landmark_sigma_rho: Optional[float] = None   # None: the camera's sigma_rho
     landmark_sigma_phi: Optional[float] = None
-    odometry: co.OdometryEKF = field(default_factory=lambda: co.OdometryEKF(
-        a_v=0.15, b_v=0.01, a_w=0.15, b_w=0.03, q_p=(1e-5, 1e-5, 1e-5)))
+    odometry: co.OdometryEKF = field(default_factory=mrclam_luft_odometry)
     P0: tuple = (1e-4, 1e-4, 1e-4)
+    #: commanded speeds are multiplied by 1 + speed_scale; None: measured on the advanced robots' global
+    #: fixes (LuftReplay.measured_speed_scale; 0 without an advanced robot)
+    speed_scale: Optional[float] = None
     duration: float = math.inf
     min_interval: float = 0.0        # [s] at most one observation per (observer, target) this often
     bias_fraction: float = 0.78      # share of the camera error variance that is a slowly varying bias
@@ -219,10 +276,6 @@ class LuftReplay:
         t_end = min(t_end, first_odo + cfg.duration)
         self.t = tg = np.arange(first_odo, t_end + 1e-9, cfg.Ts)
         K = len(tg)
-        self.vel = {r: mc.step_average_velocity(data.robots[r].odometry, tg + t0) for r in robots}
-        self.inc = {r: mc.odometry_increments(data.robots[r].odometry, tg + t0) for r in robots}
-        self.vel_list = {r: self.vel[r].tolist() for r in robots}     # python floats: the step loop's fast path
-        self.inc_list = {r: self.inc[r].tolist() for r in robots}
         self.truth = np.zeros((K, len(robots), 3))
         self.valid = np.zeros((K, len(robots)), dtype=bool)
         self.groundtruth = {}
@@ -230,6 +283,27 @@ class LuftReplay:
             g = data.robots[r].groundtruth
             self.truth[:, self.col[r]], self.valid[:, self.col[r]] = mc.groundtruth_on_grid(g, tg + t0)
             self.groundtruth[r] = np.column_stack([g[:, 0] - t0, g[:, 1], g[:, 2]])
+        # global poses, one seeded generator in step order
+        rng = np.random.default_rng(cfg.seed)
+        self.gstride = max(1, int(round(1.0 / (cfg.global_rate * cfg.Ts)))) if cfg.global_rate > 0 else 0
+        gsig = np.asarray(cfg.global_sigma, float)
+        self.Rg = np.diag(gsig**2)
+        self.global_z = {}
+        for k in range(self.gstride, K if self.gstride else 0, self.gstride or 1):
+            for r in cfg.advanced:
+                if r in self.col:
+                    self.global_z[(k, r)] = (self.truth[k, self.col[r]] + gsig * rng.standard_normal(3)
+                                             if self.valid[k, self.col[r]] else None)
+        # the commanded speeds, corrected by the speed-scale error measured on the advanced robots' fixes
+        self.speed_scale = self.measured_speed_scale(data) if cfg.speed_scale is None else cfg.speed_scale
+        odom = {}
+        for r in robots:
+            o = odom[r] = data.robots[r].odometry.copy()
+            o[:, 1] *= 1.0 + self.speed_scale
+        self.vel = {r: mc.step_average_velocity(odom[r], tg + t0) for r in robots}
+        self.inc = {r: mc.odometry_increments(odom[r], tg + t0) for r in robots}
+        self.vel_list = {r: self.vel[r].tolist() for r in robots}     # python floats: the step loop's fast path
+        self.inc_list = {r: self.inc[r].tolist() for r in robots}
         self.refused = {"beyond_D_r": 0, "self": 0, "gated_landmark": 0, "no_global": 0,
                         "unknown_landmark": 0, "bad_measurement": 0}
         if cfg.landmarks:
@@ -274,23 +348,12 @@ class LuftReplay:
         for r in robots:
             td = np.unique(np.array(stamps[r], dtype=float))
             tq = np.union1d(tg, td)
-            X = mc.integrate_odometry(data.robots[r].odometry, tq + t0)
+            X = mc.integrate_odometry(odom[r], tq + t0)
             self.odo_grid[r] = X[np.searchsorted(tq, tg)]
             for tt, xx in zip(td, X[np.searchsorted(tq, td)]):
                 self.odo_at[(r, float(tt))] = xx
         # initial poses: ground truth at the grid start
         self.x0 = {r: self.truth[0, self.col[r]].copy() for r in robots}
-        # global poses, one seeded generator in step order
-        rng = np.random.default_rng(cfg.seed)
-        self.gstride = max(1, int(round(1.0 / (cfg.global_rate * cfg.Ts)))) if cfg.global_rate > 0 else 0
-        gsig = np.asarray(cfg.global_sigma, float)
-        self.Rg = np.diag(gsig**2)
-        self.global_z = {}
-        for k in range(self.gstride, K if self.gstride else 0, self.gstride or 1):
-            for r in cfg.advanced:
-                if r in self.col:
-                    self.global_z[(k, r)] = (self.truth[k, self.col[r]] + gsig * rng.standard_normal(3)
-                                             if self.valid[k, self.col[r]] else None)
         self.vr, self.vp = cfg.sigma_rho**2, cfg.sigma_phi**2
         lr = cfg.sigma_rho if cfg.landmark_sigma_rho is None else cfg.landmark_sigma_rho
         lp = cfg.sigma_phi if cfg.landmark_sigma_phi is None else cfg.landmark_sigma_phi
@@ -301,6 +364,24 @@ class LuftReplay:
         self.q_p_dt = np.diag(cfg.odometry.q_p) * cfg.Ts
         self.odo_interp: Dict[tuple, np.ndarray] = {}
         self.channel_count: Dict[tuple, tuple] = {}   # (observer, target) -> (weighted count, last stamp)
+
+    def measured_speed_scale(self, data) -> float:
+        """The advanced robots' speed-scale error from their own noisy global fixes (the fixes, not the
+        ground truth, :func:`speed_scale_error` pooled by distance); 0 without an advanced robot."""
+        num = den = 0.0
+        for r in self.cfg.advanced:
+            if r not in self.col:
+                continue
+            ks = sorted(k for (k, rr), z in self.global_z.items() if rr == r and z is not None)
+            if len(ks) < 3:
+                continue
+            fixes = np.array([[self.t[k] + data.t0, *self.global_z[(k, r)]] for k in ks])
+            odo = data.robots[r].odometry
+            dist = float(np.sum(np.abs(mc.step_average_velocity(odo, fixes[:, 0])[1:, 0]
+                                       * np.diff(fixes[:, 0]))))
+            num += speed_scale_error(odo, fixes, window=1.0 / self.cfg.global_rate) * dist
+            den += dist
+        return num / den if den > 0 else 0.0
 
     # -- phases --------------------------------------------------------------------------------------
 
@@ -530,6 +611,12 @@ class LuftReplay:
             fns_b += f
         st, _ = b.f.receive(m, pose_a, P_a, groups_b or None, gate=cfg.gate, **self._iekf(fns_b))
         counts[st] = counts.get(st, 0) + 1
+        skip = cfg.method == "ecla" if cfg.reply_only_if_informative is None else cfg.reply_only_if_informative
+        if skip and b_takes and cfg.fuser != "joint":
+            # b fused the observations itself: a has nothing to fuse, and the pair's cross term is b's
+            # factor with a's identity (one-sided update), so a reply would carry no information
+            counts["reply_skipped"] = counts.get("reply_skipped", 0) + 1
+            return
         m, pose_b, P_b, v_b = self._send(log, t, b, a, mg.REPLY)
         groups_a, fns_a = (([], []) if (b_takes or not self.may_fuse[a.f.id])
                            else self._rows_own(a, b.f.id, obs_ab, pose_b, v_b, t))
@@ -598,7 +685,13 @@ class LuftReplay:
                     if a.pending is None or t < a.pending - 1e-9:
                         continue
                     a.pending = None
-                    for s in sorted(a.buffer):
+                    peers = sorted(a.buffer)
+                    if cfg.ecla_peers != "all" and peers:
+                        # Alg. 14: the neighbour with the lowest R_A (as last heard; unknown ones last)
+                        peers = [min(peers, key=lambda s: (known_ra.get((r, s), math.inf), s))]
+                        if cfg.ecla_peers == "better" and known_ra.get((r, peers[0]), 0.0) >= self._ra(a):
+                            peers = []        # it knows its position no better than we do (unknown: ask)
+                    for s in peers:
                         b = R[s]
                         obs = [o for o in a.buffer.pop(s) if t - o[0] <= cfg.ecla_window + cfg.Ts]
                         obs_ba = []
@@ -656,7 +749,8 @@ def config_from(cfg) -> LuftReplayConfig:
         altruistic_interval=0.0 if cfg.altruistic == "off" else cfg.altruistic_interval,
         align_acc=cfg.align_acc, Ts=cfg.Ts, max_range=cfg.max_range, gate=cfg.gate, global_rate=cfg.global_rate,
         global_sigma=tuple(cfg.global_sigma), sigma_rho=cfg.sigma_rho, sigma_phi=cfg.sigma_phi,
-        odometry=cfg.odometry, P0=tuple(cfg.P0), duration=cfg.duration, seed=cfg.seed)
+        odometry=mrclam_luft_odometry() if cfg.luft_odometry is None else cfg.luft_odometry,
+        P0=tuple(cfg.P0), duration=cfg.duration, seed=cfg.seed)
 
 
 def replay_as_result(data: mc.MrclamDataset, cfg):

@@ -119,6 +119,9 @@ class ReplayConfig:
     sigma_phi: float = 0.02          # camera residuals against Vicon here: robust sd 0.005-0.012 rad (see module doc)
     odometry: co.OdometryEKF = field(default_factory=lambda: co.OdometryEKF(
         a_v=0.15, b_v=0.01, a_w=0.15, b_w=0.03, q_p=(1e-5, 1e-5, 1e-5)))
+    #: fusion="luft": its odometry noise; None: luft_replay.mrclam_luft_odometry() (the prior with the
+    #: speed-scale error); the kf/ci forms keep ``odometry``
+    luft_odometry: Optional[co.OdometryEKF] = None
     P0: tuple = (1e-4, 1e-4, 1e-4)
     seed: int = 0
     keep_log: bool = False
