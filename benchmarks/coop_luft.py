@@ -1,11 +1,14 @@
 """coop5 (thesis §11.1) with the decentralized fusion of Luft et al. on the group plant's recorded data.
 
     python benchmarks/coop_luft.py [--seeds 1 2 3] [--duration S] [--reference]
+    python benchmarks/coop_luft.py --diagram diagrams/coop10_braitenberg.yaml --ra-lims 0.2 7 --seeds 1
 
 For each seed: the group plant of diagrams/coop5_linear.yaml is simulated alone and its outputs (true
 state, measured odometry, detections) recorded at every step; TCLA and ECLA (R_A,lim 3.73, the diagram's)
 with the Luft fusion run on them (estimation/luft_group.py; exchanges delivered within the step; ECLA with
 the diagram's opportunistic exchange, f = 0.1).
+``--diagram`` another coop diagram (coop10: the sweep's ends with ``--ra-lims 0.2 7``; ECLA then with that
+diagram's opportunistic fraction, 0, and with every detected neighbour, not only the best).
 ``--reference`` also runs the diagram's thesis TCLA (kalman) on the same seed, through its network.
 Columns: group RMSE (root mean of the limited robots' RMSE^2), mean position NEES of the limited robots,
 messages (sent + received), bytes.
@@ -55,10 +58,14 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--duration", type=float, default=None, help="seconds (default: the diagram's)")
     ap.add_argument("--reference", action="store_true", help="also the diagram's thesis TCLA")
+    ap.add_argument("--diagram", type=Path, default=DIAGRAM, help="a coop diagram (default coop5_linear)")
+    ap.add_argument("--ra-lims", type=float, nargs="+", default=None,
+                    help="ECLA R_A,lim values (default: the diagram's coop.ra_lim)")
     a = ap.parse_args(argv)
     from dataclasses import replace
     from evloc_drake.scenarios.coop import load_coop_experiment, run_coop
-    exp = load_coop_experiment(DIAGRAM)
+    exp = load_coop_experiment(a.diagram)
+    ra_lims = a.ra_lims or [exp.scenario.coop.ra_lim]
     print(f"{'seed':>4s} {'row':22s} {'RMSE m':>7s} {'NEES':>7s} {'msgs':>7s} {'bytes':>9s} {'wall s':>6s}")
     for seed in a.seeds:
         sc = replace(exp.scenario, seed=seed)
@@ -69,10 +76,11 @@ def main(argv=None):
         print(f"{seed:4d} {'(plant recorded)':22s} {'':7s} {'':7s} {'':7s} {'':9s} {time.perf_counter() - t0:6.1f}",
               flush=True)
         tcla_msgs = None
-        for label, cfg in (("TCLA-luft", lg.LuftGroupConfig(method="tcla")),
-                           ("ECLA-luft 3.73", lg.LuftGroupConfig(
-                               method="ecla", ra_lim=3.73, robot_area=spec.robot_area,
-                               opportunistic_fraction=spec.opportunistic_fraction))):
+        rows = [("TCLA-luft", lg.LuftGroupConfig(method="tcla"))] + [
+            (f"ECLA-luft {lim:g}", lg.LuftGroupConfig(method="ecla", ra_lim=lim, robot_area=spec.robot_area,
+                                                       opportunistic_fraction=spec.opportunistic_fraction))
+            for lim in ra_lims]
+        for label, cfg in rows:
             t0 = time.perf_counter()
             g = lg.run(rec, cfg).group()
             tcla_msgs = g["messages"] if cfg.method == "tcla" else tcla_msgs

@@ -174,3 +174,23 @@ def test_ecla_skips_the_reply_that_carries_nothing(tmp_path):
     assert np.allclose(ec.est, full.est, atol=1e-9) and np.allclose(ec.P, full.P, atol=1e-12)
     tc = lr.replay(data, replace(cfg, method="tcla"))
     assert tc.counts.get("status_reply_skipped", 0) == 0
+
+
+DATA = mc.find_data_dir()
+
+
+@pytest.mark.skipif(DATA is None, reason="MRCLAM_Dataset6 not found (set EVLOC_DATA or shared/data beside the repo)")
+def test_real_full_run_consistency_and_message_goals():
+    """MRCLAM 6, robots 2-5, robot 1 advanced, the whole run (issue 11's goals: NEES <= 3, TCLA RMSE <= 1.1 x
+    0.246 m, ECLA <= 10 % of TCLA's messages at <= 1.3 x its RMSE).  Measured: TCLA 0.202 m NEES 2.22, 14 716
+    messages; ECLA 0.240 m NEES 2.29, 1 426 messages (9.7 %).  Before the speed-scale correction and noise:
+    TCLA 0.228 m NEES 3.44, ECLA 0.305 m NEES 3.94 at 1 454; the correction with the prior noise a_v 0.15
+    alone: TCLA NEES 2.86 (ECLA with all neighbours and every reply: 3.35)."""
+    data = mc.load_mrclam(DATA)
+    tc = lr.replay(data, lr.LuftReplayConfig(method="tcla"))
+    ec = lr.replay(data, lr.LuftReplayConfig(method="ecla"))
+    assert tc.group_rmse() == pytest.approx(0.202, rel=0.05) and tc.nees_position() == pytest.approx(2.22, rel=0.05)
+    assert ec.group_rmse() == pytest.approx(0.240, rel=0.05) and ec.nees_position() == pytest.approx(2.29, rel=0.05)
+    assert tc.messages() == 14716 and ec.messages() == 1426
+    assert max(tc.nees_position(), ec.nees_position()) <= 3.0 and tc.group_rmse() <= 1.1 * 0.246
+    assert ec.messages() <= 0.10 * tc.messages() and ec.group_rmse() <= 1.3 * tc.group_rmse()

@@ -88,10 +88,11 @@ real = pytest.mark.skipif(DATA is None and not os.environ.get("CI"),
 
 @real
 def test_evloc_run_mrclam6_first_60_s(tmp_path):
-    """The shipped file on the real data, first 60 s.  Measured: DR 0.406 m, TCLA 0.122 m (NEES 2.98,
-    1284 messages), ECLA 0.222 m at 60 messages (4.7 % of TCLA's); with ``--set fusion=kf`` TCLA 0.097 m
+    """The shipped file on the real data, first 60 s.  Measured: DR 0.376 m, TCLA 0.104 m (NEES 1.81,
+    1284 messages), ECLA 0.189 m at 70 messages (5.5 % of TCLA's); with ``--set fusion=kf`` TCLA 0.097 m
     NEES 9.1 (the thesis fusion double counts).  Tolerances 5 % on RMSE, exact message counts
-    (deterministic)."""
+    (deterministic).  (Before the speed-scale correction and noise of luft_replay.mrclam_luft_odometry:
+    DR 0.406, TCLA 0.122 NEES 2.98, ECLA 0.222 at 60.)"""
     assert DATA is not None, "MRCLAM_Dataset6 not found and CI is set"
     out = tmp_path / "out"
     assert cli.main(["run", str(DIAGRAM), "--set", "duration=60", "--set", f"data={DATA}", "--out", str(out)]) == 0
@@ -99,11 +100,11 @@ def test_evloc_run_mrclam6_first_60_s(tmp_path):
     assert list(rows) == ["DR", "TCLA", "ECLA"]
     for r in rows.values():
         assert {"label", "rmse", "messages", "nees"} <= set(r) and r["span_s"] == pytest.approx(60.0, abs=0.06)
-    assert rows["DR"]["rmse"] == pytest.approx(0.406, rel=0.05) and rows["DR"]["messages"] == 0
-    assert rows["TCLA"]["rmse"] == pytest.approx(0.122, rel=0.05) and rows["TCLA"]["messages"] == 1284
-    assert rows["TCLA"]["nees"] == pytest.approx(2.98, rel=0.05)
-    assert rows["ECLA"]["rmse"] == pytest.approx(0.222, rel=0.05) and rows["ECLA"]["messages"] == 60
-    assert rows["ECLA"]["percent_of_reference"] == pytest.approx(100 * 60 / 1284)
+    assert rows["DR"]["rmse"] == pytest.approx(0.376, rel=0.05) and rows["DR"]["messages"] == 0
+    assert rows["TCLA"]["rmse"] == pytest.approx(0.104, rel=0.05) and rows["TCLA"]["messages"] == 1284
+    assert rows["TCLA"]["nees"] == pytest.approx(1.81, rel=0.05)
+    assert rows["ECLA"]["rmse"] == pytest.approx(0.189, rel=0.05) and rows["ECLA"]["messages"] == 70
+    assert rows["ECLA"]["percent_of_reference"] == pytest.approx(100 * 70 / 1284)
     assert cli.main(["run", str(DIAGRAM), "--set", "duration=60", "--set", "fusion=kf", "--out", str(out)]) == 0
     kf = {r["label"]: r for r in json.loads((out / "results.json").read_text())}
     assert kf["TCLA"]["rmse"] == pytest.approx(0.097, rel=0.05) and kf["TCLA"]["nees"] > 6
@@ -112,13 +113,13 @@ def test_evloc_run_mrclam6_first_60_s(tmp_path):
 @real
 def test_evloc_run_mrclam6_landmark_mode_no_advanced_robot(tmp_path):
     """``--set landmarks=true --set advanced=[]``: every robot evaluated, landmark observations fused.
-    First 60 s, measured: DR 0.280 m, TCLA 0.146 m, ECLA 0.184 m at 50 messages (3.9 % of TCLA's)."""
+    First 60 s, measured: DR 0.285 m, TCLA 0.151 m, ECLA 0.179 m at 50 messages (3.9 % of TCLA's)."""
     out = tmp_path / "out"
     argv = ["run", str(DIAGRAM), "--set", "duration=60", "--set", "landmarks=true", "--set", "advanced=[]"]
     assert cli.main(argv + ["--set", "fusion=kf", "--out", str(out)]) == 2      # landmarks need luft
     assert cli.main(argv + ["--out", str(out)]) == 0
     rows = {r["label"]: r for r in json.loads((out / "results.json").read_text())}
     assert all(r["evaluated"] == [1, 2, 3, 4, 5] and r["settings"]["landmarks"] for r in rows.values())
-    assert rows["DR"]["rmse"] == pytest.approx(0.280, rel=0.05)
-    assert rows["TCLA"]["rmse"] == pytest.approx(0.146, rel=0.05)
-    assert rows["ECLA"]["rmse"] == pytest.approx(0.184, rel=0.05) and rows["ECLA"]["messages"] == 50
+    assert rows["DR"]["rmse"] == pytest.approx(0.285, rel=0.05)
+    assert rows["TCLA"]["rmse"] == pytest.approx(0.151, rel=0.05)
+    assert rows["ECLA"]["rmse"] == pytest.approx(0.179, rel=0.05) and rows["ECLA"]["messages"] == 50
