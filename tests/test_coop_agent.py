@@ -156,6 +156,11 @@ def test_retry_schedule_is_bounded_with_backoff():
     assert b.retry_due(0.3) == {2, 3} and b.reply_awaited(2)
     assert not b.retry_due(0.6) and b.retry_due(0.9) == {3}      # 0.3 + 0.6; then 0.9 + 1.2 > deadline
     assert not any(b.retry_due(t) for t in (0.95, 1.0, 2.1)) and b.retries_sent == 3
+    w = CoopAgent(1, [1, 2, 3], TRIGGER, retry=RetryPolicy(retries=2, after=0.3, backoff=1.5))
+    w.open_exchange([2, 3], 0.0, 1.0)                             # only 3 is still worth a retry
+    assert w.retry_due(0.3, wanted={3}) == {3} and w.exchange.awaited == {2, 3} and w.retries_sent == 1
+    assert w.retry_due(0.75, wanted=()) == frozenset() and w.exchange.tries == 3       # the retry slot is used
+    assert w.close_exchange(0.8) is None and w.close_exchange(1.0) == 2                # both still missing
     c = CoopAgent(1, [1, 2, 3], TRIGGER)                          # default: no retry (thesis)
     c.open_exchange([2], 0.0, 1.0)
     assert not any(c.retry_due(t) for t in np.arange(0.0, 2.0, 0.05)) and c.exchange.tries == 1

@@ -150,16 +150,19 @@ class CoopAgent:
         self.exchange = Exchange(t + timeout, frozenset(int(j) for j in targets), 1, t + self.retry.wait(1))
         self.last_request = t
 
-    def retry_due(self, t) -> frozenset:
+    def retry_due(self, t, wanted=None) -> frozenset:
         """The awaited neighbours the request goes to again now (empty if no retry is due, none is left,
-        or the exchange is past its deadline); the retry is then marked sent."""
+        or the exchange is past its deadline); the retry is then marked sent.  ``wanted``: only these
+        neighbours are worth a retry (the caller's rule, e.g. a reply we would still fuse); the others stay
+        awaited (a late reply is still taken) but are not sent the request again."""
         ex = self.exchange
         if ex is None or not ex.awaited or t < ex.next_retry - TIME_TOL or t >= ex.deadline - TIME_TOL:
             return frozenset()
+        targets = ex.awaited if wanted is None else ex.awaited & frozenset(wanted)
         tries = ex.tries + 1
         self.exchange = replace(ex, tries=tries, next_retry=t + self.retry.wait(tries))
-        self.retries_sent += len(ex.awaited)
-        return ex.awaited
+        self.retries_sent += len(targets)
+        return targets
 
     @property
     def waiting(self) -> bool:

@@ -128,6 +128,7 @@ class ReplayConfig:
     retries: int = 0                 # async ECLA: a request whose reply has not come is sent again at most this often
     retry_after: float = 0.3         # [s] wait before the first retry (then x retry_backoff), within reply_timeout
     retry_backoff: float = 1.5
+    retry_if_needed: bool = True     # retry only while the reply would still be fused (see ReplayCore._retry_wanted)
 
     def __post_init__(self):
         pos, nonneg = (0.0, math.inf, False), (0.0, math.inf, True)
@@ -662,6 +663,13 @@ class ReplayCore:
                 per[info.sender] = info
         return list(per.values())
 
+    def _retry_wanted(self, a: ReplayRobot):
+        """``retry_if_needed``: the awaited neighbours worth a retry: the reply would still be fused (our
+        event is active: R_A > R_A,lim, after the replies that did come) with observations we still hold."""
+        if not self._event_active(a):
+            return frozenset()
+        return frozenset(s for s, obs in a.buffer.items() if obs)
+
     def _on_reply(self, a: ReplayRobot, rp):
         """Principle 8: a neighbour that we see but that does not see us goes on the help list."""
         a.agent.note_reply(rp.sender, rp.sees_us)
@@ -824,8 +832,8 @@ class ReplayCore:
             if missing is not None:
                 S.refused["reply_timeout"] += missing
                 S.exchanges["partial" if missing else "complete"] += 1
-            for s in sorted(a.agent.retry_due(t)):      # a lost request or reply: the request again
-                self.send(S, mg.REQUEST, a, A[s], t, *self.own_view_of(a, s, t))
+            for s in sorted(a.agent.retry_due(t, self._retry_wanted(a) if self.cfg.retry_if_needed else None)):
+                self.send(S, mg.REQUEST, a, A[s], t, *self.own_view_of(a, s, t))   # a lost request or reply
                 S.exchanges["retried"] += 1
             if a.agent.waiting or not self.may_fuse[r] or not self._ecla_request_due(a, by_obs, t):
                 continue
