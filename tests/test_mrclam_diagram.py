@@ -139,3 +139,21 @@ def test_synthetic_retries_complete_more_exchanges_at_30_percent_loss(synthetic)
     # 1 - 0.51^3 = 0.87 (measured 11/24 and 14/17)
     done = {n: r.exchanges["complete"] / r.exchanges["opened"] for n, r in runs.items()}
     assert done[0] == pytest.approx(0.49, abs=0.1) and done[2] == pytest.approx(0.87, abs=0.1), done
+
+
+def test_push_only_to_robots_that_may_need_it(synthetic):
+    """``push_if_needed``: no altruistic push to a robot that told us, within two push intervals, that its
+    R_A is within R_A,lim (it would not fuse it); an older or larger R_A is pushed to.  Fewer pushes, the
+    same requests' protocol."""
+    cfg = replace(SYN, method="ecla", ra_lim=2.0, keep_log=True, altruistic_interval=2.0)
+    core = rp.ReplayCore(synthetic, replace(cfg, push_if_needed=True))
+    a = core.initial_state().agents[2]
+    a.heard[3] = (10.0, 1.5)                                   # R_A 1.5 <= 2 at t = 10 s
+    assert core._needs_no_push(a, 3, 13.9) and not core._needs_no_push(a, 3, 14.1)   # 2 x 2 s
+    a.heard[3] = (10.0, 2.5)
+    assert not core._needs_no_push(a, 3, 11.0) and not core._needs_no_push(a, 4, 11.0)   # needs it / unknown
+    pushes = {}
+    for flag in (False, True):
+        res = rp.replay(synthetic, replace(cfg, push_if_needed=flag))
+        pushes[flag] = sum(1 for e in res.log.entries if e.direction == "tx" and e.kind == mg.PUSH)
+    assert 0 < pushes[True] < pushes[False]

@@ -128,7 +128,8 @@ class ReplayConfig:
     retries: int = 0                 # async ECLA: a request whose reply has not come is sent again at most this often
     retry_after: float = 0.3         # [s] wait before the first retry (then x retry_backoff), within reply_timeout
     retry_backoff: float = 1.5
-    retry_if_needed: bool = True     # retry only while the reply would still be fused (see ReplayCore._retry_wanted)
+    push_if_needed: bool = False     # batch ECLA: no push to a robot that said R_A <= R_A,lim lately (_needs_no_push)
+    retry_if_needed: bool = True     # retry only if the reply would still be fused (ReplayCore._retry_wanted)
 
     def __post_init__(self):
         pos, nonneg = (0.0, math.inf, False), (0.0, math.inf, True)
@@ -271,13 +272,14 @@ class ReplayRobot:
         self.odo_pose = np.zeros(3)             # odometry-only pose (own motion between buffered observations)
         self.buffer: Dict[int, list] = {}       # target -> [(t, rho, phi, odo_pose)] since the last exchange
         self.sent_meas: Dict[int, float] = {}   # receiver -> stamp of the last measurement sent to it
+        self.heard: Dict[int, tuple] = {}       # sender -> (t, its R_A) of its last message to us
 
     def copy(self) -> "ReplayRobot":
         """Independent copy of everything a step mutates (a Drake abstract state is cloned per step)."""
         a = _shallow_copy(self)
         a.x, a.P, a.v_global, a.odo_pose = self.x.copy(), self.P.copy(), self.v_global.copy(), self.odo_pose.copy()
         a.agent = self.agent.copy()
-        a.last_seen, a.sent_meas = dict(self.last_seen), dict(self.sent_meas)
+        a.last_seen, a.sent_meas, a.heard = dict(self.last_seen), dict(self.sent_meas), dict(self.heard)
         a.buffer = {s: list(v) for s, v in self.buffer.items()}
         return a
 
@@ -569,7 +571,10 @@ class ReplayCore:
         S.log.tx(t, a.id, b.id, kind, len(raw))
         reason, m = b.agent.accept(raw, t)
         S.log.rx(t, b.id, a.id, kind, len(raw), reason)
-        return None if m is None else m.to_info()
+        if m is None:
+            return None
+        b.heard[a.id] = (t, b.agent.ra(np.asarray(m.P)))
+        return m.to_info()
 
     def own_view_of(self, a: ReplayRobot, target, t):
         """a's latest measurement of target if recent enough (the relative field of a message)."""
@@ -587,6 +592,7 @@ class ReplayCore:
                 continue
             _, m = b.agent.accept(raw, t)
             if m is not None:
+                b.heard[snd] = (t, b.agent.ra(np.asarray(m.P)))
                 out.append((b, m.kind, m.to_info()))
         return out
 
@@ -663,11 +669,17 @@ class ReplayCore:
                 per[info.sender] = info
         return list(per.values())
 
+    def _needs_no_push(self, a: ReplayRobot, s, t) -> bool:
+        """``push_if_needed``: s told us within the last two push intervals that its R_A is within
+        R_A,lim; it would not fuse a push (its event is off) unless its covariance grew since."""
+        heard = a.heard.get(s)
+        return (heard is not None and t - heard[0] <= 2.0 * self.cfg.altruistic_interval
+                and heard[1] <= self.cfg.ra_lim)
+
     def _retry_wanted(self, a: ReplayRobot):
-        """``retry_if_needed``: the awaited neighbours worth a retry: the reply would still be fused (our
-        event is active: R_A > R_A,lim, after the replies that did come) with observations we still hold."""
-        if not self._event_active(a):
-            return frozenset()
+        """``retry_if_needed``: the awaited neighbours worth a retry: those whose reply would still be fused
+        with observations we hold (a reply to an exchange is fused whether or not our event is still
+        active)."""
         return frozenset(s for s, obs in a.buffer.items() if obs)
 
     def _on_reply(self, a: ReplayRobot, rp):
@@ -704,6 +716,8 @@ class ReplayCore:
             a = S.agents[r]
             for s in dets:
                 if cfg.altruistic == "help_list" and s not in a.agent.help:
+                    continue
+                if cfg.push_if_needed and self._needs_no_push(a, s, t):
                     continue
                 if not a.agent.push_due(s, t, cfg.altruistic_interval, tol=0.0):
                     continue
