@@ -10,11 +10,13 @@ replay (no latency or loss).  Then whether the issue's targets hold in every con
 
     python benchmarks/mrclam_network.py [--data DIR] [--latency 0.02,0.1,0.3]
         [--loss 0,0.1,0.3] [--ra-lim 8] [--push-interval 5] [--reply-timeout 1.0] [--duration S] [--seed 0]
-        [--retries 2] [--retry-after 0.3] [--retry-backoff 1.5]
+        [--retries 2] [--retry-after 0.3] [--retry-backoff 1.5] [--push-if-needed]
 
 ``--retries N``: a requester whose reply has not come sends the request again, at most N times per
 neighbour, ``--retry-after`` s after the request and then x``--retry-backoff`` (within the reply timeout;
-every retry is a message).  The "done" column is the fraction of ECLA exchanges that got every reply.
+every retry is a message; a retry goes only to a neighbour whose reply would still be fused).  The "done"
+column is the fraction of ECLA exchanges that got every reply.  ``--push-if-needed``: no altruistic push
+to a robot that reported R_A <= R_A,lim within the last two push intervals (ReplayConfig.push_if_needed).
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ def main(argv=None):
     ap.add_argument("--retries", type=int, default=0, help="ECLA retries per neighbour within an exchange")
     ap.add_argument("--retry-after", type=float, default=0.3, help="[s] wait before the first retry")
     ap.add_argument("--retry-backoff", type=float, default=1.5, help="factor on each further wait")
+    ap.add_argument("--push-if-needed", action="store_true", help="push only to robots that may need it")
     args = ap.parse_args(argv)
 
     data = load_data(args.data)
@@ -56,7 +59,8 @@ def main(argv=None):
         return 2
     base = rp.ReplayConfig(duration=args.duration, seed=args.seed, ra_lim=args.ra_lim,
                            altruistic_interval=args.push_interval, retries=args.retries,
-                           retry_after=args.retry_after, retry_backoff=args.retry_backoff)
+                           retry_after=args.retry_after, retry_backoff=args.retry_backoff,
+                           push_if_needed=args.push_if_needed)
     configs = {"TCLA": replace(base, method="tcla"), "ECLA": replace(base, method="ecla")}
     others = tuple(r for r in sorted(data.robots) if r not in base.advanced)
     t_all = time.time()
