@@ -12,6 +12,9 @@
 # kf and ci are the thesis's relative updates (estimation/mrclam_replay.py), which also run over a
 # network (network.latency > 0 or network.loss > 0: the Drake diagram of systems/mrclam_replay.py).
 # ra_lim 0: R_A,lim from the priors, 9 pi sigma_rho^2 / A_R = 4.49 (sigma_rho 0.12 m, the Create's disc).
+# fusion luft's odometry (estimation/luft_replay.py): the commanded speeds are scaled by the speed-scale
+# error the advanced robot measures on its own global fixes (-4.4 % here; 0 without an advanced robot), and
+# the speed noise carries a residual scale error of 4.5 % over 22 s (a_v = 0.259 instead of 0.15).
 kind: mrclam
 title: "MRCLAM data set 6: dead reckoning, TCLA and ECLA"
 reference: TCLA

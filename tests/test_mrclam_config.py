@@ -64,7 +64,8 @@ def test_unknown_landmark_refused_and_counted_the_rest_go_on(tmp_path, capsys):
     """Synthetic data set: subject 7 has a barcode but no surveyed position; every robot sees it once.
     Those 5 observations are refused and counted (results.json ``refused``), the landmark mode goes on:
     the landmark observations halve the 10 % odometry error (dead reckoning alone: a ramp to 0.4 m,
-    RMSE 0.23 m; measured with landmarks DR 0.107 m, TCLA 0.088 m)."""
+    RMSE 0.23 m; measured with landmarks DR 0.080 m, TCLA 0.065 m; 0.107 and 0.088 with the prior speed
+    noise a_v 0.15 before luft_replay.mrclam_luft_odometry)."""
     (tmp_path / "d").mkdir()
     data = _write(tmp_path / "d", v_odo=0.11)
     f = tmp_path / "syn.yaml"
@@ -77,7 +78,7 @@ def test_unknown_landmark_refused_and_counted_the_rest_go_on(tmp_path, capsys):
     for r in rows:
         assert r["refused"]["unknown_landmark"] == 5
         assert r["evaluated"] == [1, 2, 3, 4, 5]
-    assert rows[0]["rmse"] == pytest.approx(0.107, rel=0.1) and rows[1]["rmse"] == pytest.approx(0.088, rel=0.1)
+    assert rows[0]["rmse"] == pytest.approx(0.080, rel=0.1) and rows[1]["rmse"] == pytest.approx(0.065, rel=0.1)
     assert rows[0]["messages"] == 0 and rows[1]["messages"] > 0 and rows[1]["percent_of_reference"] == 100.0
 
 
