@@ -5,7 +5,10 @@ Per grid step of ``Ts``:
 
 1. prediction of every robot with its odometry: mean by the exact arc of the commands, covariance (5.42)
    of :class:`~evloc_drake.estimation.cooperative.OdometryEKF` (its ``Q`` is ``predict`` from ``P = 0``),
-   ``F = A_p`` of :func:`~evloc_drake.models.differential.pose_jacobians`; every factor is propagated;
+   ``F = A_p`` of :func:`~evloc_drake.models.differential.pose_jacobians`; every factor is propagated.
+   The commands are what the Create is told: their speeds are scaled by ``1 + speed_scale``, the error
+   the advanced robots measure on their own noisy global fixes (:func:`speed_scale_error`), and the
+   speed noise also carries a residual scale error (:func:`speed_noise_with_scale_error`);
 2. the advanced robots' global pose (ground truth + seeded noise, ``global_rate`` Hz): private update;
 3. ``landmarks=True``: every landmark observation of the step, a private update with the range/bearing
    of :mod:`evloc_drake.models.landmark` (the own pose referred to the observation's stamp with the own
@@ -15,9 +18,11 @@ Per grid step of ``Ts``:
    - ``"tcla"`` (Alg. 13's schedule): every robot that observes a neighbour this step exchanges with it
      (REQUEST, REPLY) and its observations of this step are fused;
    - ``"ecla"`` (Alg. 14's event): a robot whose R_A (6.7) exceeds ``ra_lim`` while it observes a
-     neighbour keeps observing for ``ecla_defer`` s, then exchanges with every neighbour it observed in
-     the last ``ecla_window`` s and fuses those observations; the responder fuses its own buffered
-     observations of the requester if its own event is active (no further message).
+     neighbour keeps observing for ``ecla_defer`` s, then exchanges with the neighbour it observed in
+     the last ``ecla_window`` s with the lowest R_A last heard (``ecla_peers="best"``, Alg. 14's choice)
+     and fuses those observations; the responder fuses its own buffered observations of the requester
+     if its own event is active (no further message).  When the responder fused the observations itself
+     (it is the more uncertain one) it sends no reply: it would carry nothing (TCLA keeps the reply).
 
    Each observation is fused once, by one robot: the more uncertain robot of the pair (trace of P_xy,
    ``fuser="uncertain"``, default: the observed robot then uses the observation that travels in the
