@@ -64,7 +64,8 @@ def test_unknown_landmark_refused_and_counted_the_rest_go_on(tmp_path, capsys):
     """Synthetic data set: subject 7 has a barcode but no surveyed position; every robot sees it once.
     Those 5 observations are refused and counted (results.json ``refused``), the landmark mode goes on:
     the landmark observations halve the 10 % odometry error (dead reckoning alone: a ramp to 0.4 m,
-    RMSE 0.23 m; measured with landmarks DR 0.107 m, TCLA 0.088 m)."""
+    RMSE 0.23 m; measured with landmarks DR 0.080 m, TCLA 0.065 m; 0.107 and 0.088 with the prior speed
+    noise a_v 0.15 before luft_replay.mrclam_luft_odometry)."""
     (tmp_path / "d").mkdir()
     data = _write(tmp_path / "d", v_odo=0.11)
     f = tmp_path / "syn.yaml"
@@ -77,7 +78,7 @@ def test_unknown_landmark_refused_and_counted_the_rest_go_on(tmp_path, capsys):
     for r in rows:
         assert r["refused"]["unknown_landmark"] == 5
         assert r["evaluated"] == [1, 2, 3, 4, 5]
-    assert rows[0]["rmse"] == pytest.approx(0.107, rel=0.1) and rows[1]["rmse"] == pytest.approx(0.088, rel=0.1)
+    assert rows[0]["rmse"] == pytest.approx(0.080, rel=0.1) and rows[1]["rmse"] == pytest.approx(0.065, rel=0.1)
     assert rows[0]["messages"] == 0 and rows[1]["messages"] > 0 and rows[1]["percent_of_reference"] == 100.0
 
 
@@ -88,10 +89,11 @@ real = pytest.mark.skipif(DATA is None and not os.environ.get("CI"),
 
 @real
 def test_evloc_run_mrclam6_first_60_s(tmp_path):
-    """The shipped file on the real data, first 60 s.  Measured: DR 0.406 m, TCLA 0.122 m (NEES 2.98,
-    1284 messages), ECLA 0.222 m at 60 messages (4.7 % of TCLA's); with ``--set fusion=kf`` TCLA 0.097 m
+    """The shipped file on the real data, first 60 s.  Measured: DR 0.376 m, TCLA 0.104 m (NEES 1.81,
+    1284 messages), ECLA 0.189 m at 70 messages (5.5 % of TCLA's); with ``--set fusion=kf`` TCLA 0.097 m
     NEES 9.1 (the thesis fusion double counts).  Tolerances 5 % on RMSE, exact message counts
-    (deterministic)."""
+    (deterministic).  (Before the speed-scale correction and noise of luft_replay.mrclam_luft_odometry:
+    DR 0.406, TCLA 0.122 NEES 2.98, ECLA 0.222 at 60.)"""
     assert DATA is not None, "MRCLAM_Dataset6 not found and CI is set"
     out = tmp_path / "out"
     assert cli.main(["run", str(DIAGRAM), "--set", "duration=60", "--set", f"data={DATA}", "--out", str(out)]) == 0
@@ -99,11 +101,11 @@ def test_evloc_run_mrclam6_first_60_s(tmp_path):
     assert list(rows) == ["DR", "TCLA", "ECLA"]
     for r in rows.values():
         assert {"label", "rmse", "messages", "nees"} <= set(r) and r["span_s"] == pytest.approx(60.0, abs=0.06)
-    assert rows["DR"]["rmse"] == pytest.approx(0.406, rel=0.05) and rows["DR"]["messages"] == 0
-    assert rows["TCLA"]["rmse"] == pytest.approx(0.122, rel=0.05) and rows["TCLA"]["messages"] == 1284
-    assert rows["TCLA"]["nees"] == pytest.approx(2.98, rel=0.05)
-    assert rows["ECLA"]["rmse"] == pytest.approx(0.222, rel=0.05) and rows["ECLA"]["messages"] == 60
-    assert rows["ECLA"]["percent_of_reference"] == pytest.approx(100 * 60 / 1284)
+    assert rows["DR"]["rmse"] == pytest.approx(0.376, rel=0.05) and rows["DR"]["messages"] == 0
+    assert rows["TCLA"]["rmse"] == pytest.approx(0.104, rel=0.05) and rows["TCLA"]["messages"] == 1284
+    assert rows["TCLA"]["nees"] == pytest.approx(1.81, rel=0.05)
+    assert rows["ECLA"]["rmse"] == pytest.approx(0.189, rel=0.05) and rows["ECLA"]["messages"] == 70
+    assert rows["ECLA"]["percent_of_reference"] == pytest.approx(100 * 70 / 1284)
     assert cli.main(["run", str(DIAGRAM), "--set", "duration=60", "--set", "fusion=kf", "--out", str(out)]) == 0
     kf = {r["label"]: r for r in json.loads((out / "results.json").read_text())}
     assert kf["TCLA"]["rmse"] == pytest.approx(0.097, rel=0.05) and kf["TCLA"]["nees"] > 6
@@ -112,13 +114,13 @@ def test_evloc_run_mrclam6_first_60_s(tmp_path):
 @real
 def test_evloc_run_mrclam6_landmark_mode_no_advanced_robot(tmp_path):
     """``--set landmarks=true --set advanced=[]``: every robot evaluated, landmark observations fused.
-    First 60 s, measured: DR 0.280 m, TCLA 0.146 m, ECLA 0.184 m at 50 messages (3.9 % of TCLA's)."""
+    First 60 s, measured: DR 0.285 m, TCLA 0.151 m, ECLA 0.179 m at 50 messages (3.9 % of TCLA's)."""
     out = tmp_path / "out"
     argv = ["run", str(DIAGRAM), "--set", "duration=60", "--set", "landmarks=true", "--set", "advanced=[]"]
     assert cli.main(argv + ["--set", "fusion=kf", "--out", str(out)]) == 2      # landmarks need luft
     assert cli.main(argv + ["--out", str(out)]) == 0
     rows = {r["label"]: r for r in json.loads((out / "results.json").read_text())}
     assert all(r["evaluated"] == [1, 2, 3, 4, 5] and r["settings"]["landmarks"] for r in rows.values())
-    assert rows["DR"]["rmse"] == pytest.approx(0.280, rel=0.05)
-    assert rows["TCLA"]["rmse"] == pytest.approx(0.146, rel=0.05)
-    assert rows["ECLA"]["rmse"] == pytest.approx(0.184, rel=0.05) and rows["ECLA"]["messages"] == 50
+    assert rows["DR"]["rmse"] == pytest.approx(0.285, rel=0.05)
+    assert rows["TCLA"]["rmse"] == pytest.approx(0.151, rel=0.05)
+    assert rows["ECLA"]["rmse"] == pytest.approx(0.179, rel=0.05) and rows["ECLA"]["messages"] == 50
