@@ -184,8 +184,10 @@ class BudgetController:
 class GroupBudget:
     """A message budget shared by a group of cooperative agents (ECLA, Alg. 14): ``messages_per_min``
     cooperative messages per minute over the whole group, every kind (requests, replies, pushes), counted
-    when sent. One object is shared by every robot's :class:`~evloc_drake.estimation.coop_agent.CoopAgent`
-    (``agent.budget``), so it is mutable state of the group, used by the in-process numpy replay.
+    when sent. It is mutable state of the group: the in-process numpy replay shares one object between
+    every robot's :class:`~evloc_drake.estimation.coop_agent.CoopAgent` (``agent.budget``); the Drake group
+    diagram (``coop.message_budget_per_min``, :class:`~evloc_drake.systems.group.CooperativeEstimators`)
+    keeps one in its abstract state and copies it (:meth:`copy`) with the state each step.
 
     All robots fire on one shared limit, so the robot whose R_A is largest fires first: the budget goes
     where the covariance is largest across the group. The limit is a PI / dual-ascent update of log
@@ -194,8 +196,8 @@ class GroupBudget:
     ``log R_A,lim = mu - k_p e``, ``d mu / dt = -k_i e``; ``e`` is clipped to +-one minute's budget (the
     anti-windup). With the message rate ~ R_A,lim^(-1/a), a ~ 1.5, the loop's damping is
     ``0.5 sqrt(k_p r / (a k_i))``: k_p = 0.1 per message, k_i = k_p / 60 s give 0.6-1 for 20-60 messages
-    per minute. Hard limits: no event while ``messages_per_min`` were sent in the last 60 s, and a push only
-    from spare budget (e >= 1 and room in the window).
+    per minute. A push is sent only while the group is within budget (e >= 0). There is no hard 60-s
+    window here (one starved the robots with the largest R_A); :meth:`window_full` only reports it.
     """
 
     def __init__(self, messages_per_min: float, ra_lim0: float = 3.0, k_p: float = 0.1, k_i=None):
@@ -213,6 +215,13 @@ class GroupBudget:
         self.sent = 0
         self.stamps = []                     # send times of the last 60 s
         self.events = 0
+
+    def copy(self) -> "GroupBudget":
+        """An independent copy (a Drake diagram's abstract state is cloned each step)."""
+        c = GroupBudget.__new__(GroupBudget)
+        c.__dict__.update(self.__dict__)
+        c.stamps = list(self.stamps)
+        return c
 
     def _advance(self, t):
         if t is None:

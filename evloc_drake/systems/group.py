@@ -55,6 +55,7 @@ from pydrake.common.value import Value
 from pydrake.systems.framework import LeafSystem
 
 from evloc_drake.estimation import cooperative as co
+from evloc_drake.estimation.budget import GroupBudget
 from evloc_drake.estimation.coop_agent import CoopAgent, RetryPolicy
 from evloc_drake.estimation import messages as mg
 from evloc_drake.models import group as gm
@@ -131,6 +132,7 @@ class GroupSpec:
     covariance_model: str = "consistent"
     gate: float = math.inf
     tcla_iterations: int = 1               # iterated EKF for the TCLA stacked update (1 = thesis EKF)
+    message_budget_per_min: float = 0.0    # ECLA: > 0 = one R_A,lim shared by the group, adapted to this budget
     faults: List[tuple] = field(default_factory=list)   # (t, kind, robot, peer)
 
     @property
@@ -309,6 +311,8 @@ class _EstimatorState:
         self.agents: List[CoopAgent] = [CoopAgent(i, ids, tc, fusion=spec.fusion, detection_range=dr,
                                                   max_age=spec.max_age, retry=retry) for i in ids]
         self.outbox: list = []
+        # the group's message budget (estimation.budget.GroupBudget): E2 on its shared limit
+        self.budget = GroupBudget(spec.message_budget_per_min, spec.ra_lim) if spec.message_budget_per_min > 0 else None
 
     # Copy-on-write: Drake clones abstract state twice per step, so the clone is shallow and the
     # update makes the state it receives private (``own``) before changing anything: arrays are
@@ -325,6 +329,12 @@ class _EstimatorState:
             setattr(self, name, getattr(self, name).copy())
         self.agents = list(self.agents)
         self._owned = set()
+        if self.budget is not None:
+            self.budget = self.budget.copy()
+
+    def ra_lim(self, spec, t) -> float:
+        """E2's R_A,lim now: the group budget's shared limit, or the configured one."""
+        return spec.ra_lim if self.budget is None else self.budget.ra_lim(t)
 
     def agent(self, i) -> CoopAgent:
         """Robot i's agent, to be changed (copied first if this state shares it)."""
@@ -387,6 +397,8 @@ class CooperativeEstimators(LeafSystem):
     # helpers ----------------------------------------------------------------------------------------
     def _send(self, S: _EstimatorState, out, t, kind, snd, rcv, vglob, rho=math.nan, phi=math.nan):
         raw = S.agent(snd).message(kind, rcv, t, S.x[snd], S.P[snd], vglob[snd], rho, phi)
+        if S.budget is not None:
+            S.budget.spend(t)
         out.append((t, snd, rcv, kind, raw))
 
     def _fuse(self, S: _EstimatorState, r, infos, rho, phi, valid, t):
@@ -486,6 +498,7 @@ class CooperativeEstimators(LeafSystem):
         adv = sp.advanced
         tcla = sp.method == "tcla"
         ra = gm.area_ratios(S.P, sp.robot_area)
+        lim = S.ra_lim(sp, step.t)
         fuse_in, replies = {}, []
         for (snd, rcv, raw) in inbox:
             if not step.alive[rcv]:
@@ -495,7 +508,7 @@ class CooperativeEstimators(LeafSystem):
                 S.stats[rcv, _S["validator_refused"]] += 1
                 S.stats[rcv, _S[_REASON_COL.get(reason, "refused_other")]] += 1
                 continue
-            active = (not adv[rcv]) and (tcla or ra[rcv] > sp.ra_lim)
+            active = (not adv[rcv]) and (tcla or ra[rcv] > lim)
             if m.kind == mg.REQUEST:
                 replies.append((rcv, m.sender))
                 if active and sp.use_requests:
@@ -530,6 +543,7 @@ class CooperativeEstimators(LeafSystem):
         N, t, valid = self.N, step.t, step.valid
         tcla = sp.method == "tcla"
         ra = gm.area_ratios(S.P, sp.robot_area)
+        lim = S.ra_lim(sp, t)
         for r in range(N):
             if S.agents[r].exchange_over(t) and S.agent(r).close_exchange(t):
                 S.stats[r, _S["timeouts"]] += 1
@@ -545,13 +559,15 @@ class CooperativeEstimators(LeafSystem):
             last_request = np.array([a.last_request for a in S.agents])
             cand &= ~waiting & (t - last_request >= sp.min_request_interval - 1e-9)
             if sp.opportunistic_fraction > 0.0:
-                opp = cand & (ra > sp.opportunistic_fraction * sp.ra_lim) & (valid & ~S.met).any(axis=1)
+                opp = cand & (ra > sp.opportunistic_fraction * lim) & (valid & ~S.met).any(axis=1)
             if not (sp.new_neighbour_event or sp.nd_min > 0):
-                cand &= (ra > sp.ra_lim) | opp  # only E2 (+ opportunistic) configured
+                cand &= (ra > lim) | opp  # only E2 (+ opportunistic) configured
         for r in np.nonzero(cand)[0]:
             nb = np.nonzero(valid[r])[0]
             if not tcla:
-                if not S.agent(r).event(S.P[r], nb.tolist(), S.x[r]) and not opp[r]:
+                fired = (S.agent(r).event(S.P[r], nb.tolist(), S.x[r]) if S.budget is None else
+                         S.budget.event(S.agent(r).trigger, S.P[r], nb.tolist(), S.x[r], t))
+                if not fired and not opp[r]:
                     continue
                 S.met[r, nb] = True
             for j in nb:
@@ -566,6 +582,8 @@ class CooperativeEstimators(LeafSystem):
             if not (step.alive[r] and S.agents[r].help):
                 continue
             for j in sorted(S.agents[r].help):
+                if S.budget is not None and not S.budget.push_allowed(step.t):
+                    return
                 if step.valid[r, j] and S.agent(r).push_due(j, step.t, self.spec.altruistic_period):
                     self._request_to(S, step, mg.PUSH, r, j)
 

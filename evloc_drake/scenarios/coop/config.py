@@ -83,6 +83,8 @@ class CoopMethod:
     covariance_model: str = _SPEC.covariance_model  # consistent | thesis  (R_r of (7.7)-(7.9))
     gate: float = 0.0                   # per-row innovation gate (0 = off)
     tcla_iterations: int = _SPEC.tcla_iterations  # TCLA: iterated-EKF relinearisations (1 = thesis EKF)
+    # ECLA: a message budget shared by the group (every message, per minute); > 0 adapts one R_A,lim online
+    message_budget_per_min: float = _SPEC.message_budget_per_min
 
 
 @dataclass
@@ -144,7 +146,7 @@ _RANGES = {   # path -> (lo, hi, closed at lo)
     "coop.ra_lim": (0.0, 1e6, True), "coop.robot_area": (0.0, 1e6, False), "coop.max_score": (0.0, 1e9, True),
     "coop.altruistic_period": (0.0, 1e4, False), "coop.min_request_interval": (0.0, 1e4, True),
     "coop.nd_min": (0, 100, True), "coop.tcla_iterations": (1, 50, True), "coop.gate": (0.0, 1e9, True),
-    "coop.opportunistic_fraction": (0.0, 1.0, True),
+    "coop.opportunistic_fraction": (0.0, 1.0, True), "coop.message_budget_per_min": (0.0, 1e6, True),
 }
 _ROBOT_RANGES = {"speed": (0.0, 0.4, True), "detection_range": (0.0, 1e3, True)}
 
@@ -188,6 +190,12 @@ def validate_coop(sc: CoopScenario) -> CoopScenario:
             v = getattr(f, name)
             if not (1 <= v <= n):
                 raise ConfigError(f"faults[{i}].{name} = {v!r} is out of range; allowed [1, {n}]")
+    budget = sc.coop.message_budget_per_min
+    if budget > 0 and sc.coop.method != "ecla":
+        raise ConfigError(f"coop.message_budget_per_min = {budget!r} needs coop.method = ecla (got {sc.coop.method!r})")
+    if budget * sc.Ts / 60.0 > n:
+        raise ConfigError(f"coop.message_budget_per_min = {budget!r} is more than one message per robot per step "
+                          f"(at most {60.0 * n / sc.Ts:g} for {n} robots at Ts = {sc.Ts:g} s)")
     if sc.duration < sc.Ts:
         raise ConfigError(f"duration = {sc.duration!r} is out of range; must be >= Ts = {sc.Ts}")
     return sc
