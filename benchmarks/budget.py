@@ -5,6 +5,7 @@ queries).
     python benchmarks/budget.py [--budgets 0.5,1,2,4,8] [--limits ...] [--seeds 1-3] [--duration 600]
         [--conditions square,circle,double_square,fast,q4] [--jobs 2] [--out out/budget] [--reuse]
     python benchmarks/budget.py --group 20,40,60 [--group-limits 0.5,2,8,32] [--group-duration S]
+    python benchmarks/budget.py --coop 20,30,40 [--coop-limits 3.73,11.2,22.4] [--coop-duration 1200]
 
 For each condition it runs the base scenario of ``diagrams/differential_square_30min.yaml`` (KF EBGC,
 KF2s4m with the simplified correction) with ``trigger.kind=budget`` at each budget B, and with the fixed
@@ -19,7 +20,13 @@ shown, as "bracket"); the ratio is budget RMSE / that (issue target <= 1.1), wit
 standard error over seeds. "max 60 s" is the most queries in any closed 60 s window over all seeds
 (request times from the replies: t_reply - T_ss). The last table runs, on every other condition and the
 first seed, the fixed R_A,lim that meets 10 B queries on the square (interpolated from the square's
-sweep): one fixed limit does not meet the budget elsewhere. Results are cached in OUT/results.json
+sweep): one fixed limit does not meet the budget elsewhere.
+
+"level" is the reference a perfect level tracker would reach: the fixed R_A,lim that meets the budget's
+target count (1 - margin) 10 B on this condition, interpolated from the condition's own fixed sweep
+(log limit against log queries) and run on every seed. "level / best" is that fixed limit's RMSE over the
+interpolated best fixed: how far the fixed curve itself is from smooth between its points (the same
+R_A,lim criterion applied to a fixed limit); "budget / level" is the controller's own cost against it. Results are cached in OUT/results.json
 (``--reuse`` re-uses the runs it holds and adds the missing ones).
 
 ``--group`` replays MRCLAM 6 (batched ECLA with pushes, robot 1 advanced) with the group budget
@@ -40,6 +47,7 @@ import numpy as np
 from evloc_drake.scenarios.builder import run_scenario
 from evloc_drake.scenarios.config import apply_overrides, load_experiment
 from evloc_drake.scenarios.parallel import run_all
+from evloc_drake.estimation.budget import BudgetController
 from evloc_drake.systems.ports import REPLY
 
 DIAGRAM = Path(__file__).resolve().parents[1] / "diagrams" / "differential_square_30min.yaml"
@@ -131,6 +139,12 @@ def compare(res, c, b, limits, seeds):
     return best, ratio, se, bracket
 
 
+def compare_at(res, c, q, limits, seeds):
+    """The best fixed RMSE (the interpolated fixed curve) at ``q`` queries."""
+    curve = [pooled([res[f"{c}|fixed|{v:g}|{s}"] for s in seeds])[:2] for v in limits]
+    return interp_loglog(q, [a for a, _ in curve], [r for _, r in curve]) if math.isfinite(q) else float("nan")
+
+
 def group_run(job):
     """One MRCLAM 6 replay: ``job = (duration, budget or None, fixed R_A,lim)`` -> its summary."""
     from evloc_drake.data import mrclam as mc
@@ -174,6 +188,42 @@ def group_main(ns):
     return 0
 
 
+COOP5 = Path(__file__).resolve().parents[1] / "diagrams" / "coop5_linear.yaml"
+
+
+def coop_run(job):
+    """One coop5 Drake group diagram run (ECLA): ``job = (duration, budget or None, R_A,lim)``."""
+    from evloc_drake.scenarios.coop.config import apply_coop_overrides, load_coop_experiment
+    from evloc_drake.scenarios.coop.run import run_coop
+    duration, budget, lim = job
+    sets = [f"duration={duration:g}", "coop.method=ecla"]
+    sets += [f"coop.message_budget_per_min={budget:g}"] if budget else [f"coop.ra_lim={lim:g}"]
+    r = run_coop(apply_coop_overrides(load_coop_experiment(COOP5).scenario, sets), keep_entries=True)
+    sent = np.sort(r.entries[r.entries[:, 2] == 0, 0])
+    ends = np.arange(60.0, duration + 1e-9, 1.0)
+    in_window = np.searchsorted(sent, ends, side="right") - np.searchsorted(sent, ends - 60.0, side="right")
+    err = np.hypot(*(r.est[..., :2] - r.truth[..., :2]).transpose(2, 0, 1))[:, ~r.advanced]
+    return {"sent": int(sent.size), "per_min": 60.0 * sent.size / duration,
+            "window": f"{in_window.min()}-{in_window.max()}" if in_window.size else "-",
+            "rmse": float(np.sqrt(np.mean(err ** 2))), "wall": r.wall_time}
+
+
+def coop_main(ns):
+    """coop5 (5 robots, R1 advanced, ECLA-KF): the diagram's group budget at each B against fixed limits."""
+    budgets = [float(v) for v in ns.coop.split(",")]
+    lims = [float(v) for v in ns.coop_limits.split(",") if v]
+    jobs = [(ns.coop_duration, b, 0.0) for b in budgets] + [(ns.coop_duration, None, v) for v in lims]
+    res = run_all(coop_run, jobs, jobs=ns.jobs, label=lambda j: f"budget {j[1]:g}" if j[1] else f"R_A,lim {j[2]:g}")
+    rows = []
+    for (_, b, lim), r in zip(jobs, res):
+        rows.append([f"budget {b:g}/min" if b else f"R_A,lim {lim:g}", r["sent"], f"{r['per_min']:.1f}",
+                     f"{100 * (r['per_min'] / b - 1):+.1f}" if b else "", r["window"], f"{r['rmse']:.3f}"])
+    print(f"coop5 group diagram, ECLA-KF, {ns.coop_duration:g} s (python benchmarks/budget.py --coop {ns.coop} "
+          f"--coop-duration {ns.coop_duration:g}): messages = every message sent, once")
+    print(fmt_table(["method", "messages", "per min", "dev %", "per 60 s (min-max)", "RMSE [m] (robots 2-5)"], rows))
+    return 0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--budgets", default=",".join(f"{b:g}" for b in BUDGETS))
@@ -188,7 +238,13 @@ def main(argv=None):
                                                 "run only the group part")
     ap.add_argument("--group-limits", default="0.5,2,8,32", help="fixed R_A,lim rows beside the group budgets")
     ap.add_argument("--group-duration", type=float, default=math.inf)
+    ap.add_argument("--coop", default="", help="coop5 diagram group budgets, messages per minute (e.g. 20,30,40): "
+                                               "run only the coop part")
+    ap.add_argument("--coop-limits", default="3.73,11.2,22.4", help="fixed R_A,lim rows beside the coop budgets")
+    ap.add_argument("--coop-duration", type=float, default=1200.0)
     ns = ap.parse_args(argv)
+    if ns.coop:
+        return coop_main(ns)
     if ns.group:
         return group_main(ns)
     budgets = [float(v) for v in ns.budgets.split(",")]
@@ -216,6 +272,15 @@ def main(argv=None):
             ensure([(f"{c}|fixed|{v:g}|{s}", CONDITIONS[c] + [f"trigger.ra_lim={v:.6g}", f"seed={s}"]) for v in limits]
                    + [(f"{c}|budget|{b:g}|{s}", CONDITIONS[c] + ["trigger.kind=budget", f"trigger.budget_per_min={b:g}",
                                                                 f"seed={s}"]) for b in budgets])
+    # the level reference: the condition's fixed R_A,lim that meets the budget's target count
+    margin = BudgetController(1.0).margin
+    level = {}
+    for c in conds:
+        q = [pooled([res[f"{c}|fixed|{v:g}|{s}"] for s in seeds])[0] for v in limits]
+        for b in budgets:
+            level[(c, b)] = interp_loglog((1.0 - margin) * ns.duration / 60.0 * b, q, limits)
+    ensure([(f"{c}|level|{b:g}|{s}", CONDITIONS[c] + [f"trigger.ra_lim={level[(c, b)]:.6g}", f"seed={s}"])
+            for s in seeds for c in conds for b in budgets if math.isfinite(level[(c, b)])])
 
     seed_text = f"seeds {seeds[0]}-{seeds[-1]}" if seeds == list(range(seeds[0], seeds[-1] + 1)) else f"seeds {ns.seeds}"
     print(f"Budget trigger vs fixed R_A,lim, KF2s4m EBGC, {ns.duration:g} s, {seed_text} "
@@ -229,13 +294,19 @@ def main(argv=None):
             qs = [r["queries"] for r in runs]
             target = ns.duration / 60.0 * b
             best, ratio, se, bracket = compare(res, c, b, limits, seeds)
-            summary[(c, b)] = (q, ratio)
+            lq = lr = float("nan")
+            if math.isfinite(level[(c, b)]):
+                lq, lr, _, _ = pooled([res[f"{c}|level|{b:g}|{s}"] for s in seeds])
+            lbest = compare_at(res, c, lq, limits, seeds)
+            summary[(c, b)] = (q, ratio, lr / lbest, rmse / lr)
             rows.append([f"{b:g}", f"{target:g}", f"{q:.1f} ({min(qs)}-{max(qs)})", f"{100 * (q / target - 1):+.1f}",
                          worst, math.ceil(b - 1e-9), f"{rmse:.4f}", f"{best:.4f}", f"{ratio:.2f} +- {se:.2f}",
-                         bracket, f"{nees:.1f}"])
+                         bracket, f"{nees:.1f}", f"{level[(c, b)]:.3g}: {lq:.1f} q {lr:.4f} m",
+                         f"{lr / lbest:.2f}", f"{rmse / lr:.2f}"])
         print(f"\n{c} ({' '.join(CONDITIONS[c]) or 'navigation.path=square, speed 0.14 m/s'}):")
         print(fmt_table(["B /min", "10B", "queries (min-max)", "dev %", "max 60 s", "cap", "RMSE [m]",
-                         "best fixed", "ratio", "bracket R_A,lim: queries RMSE", "NEES xy"], rows))
+                         "best fixed", "ratio", "bracket R_A,lim: queries RMSE", "NEES xy",
+                         "level R_A,lim: queries RMSE", "level / best", "budget / level"], rows))
         rows = []
         for v in limits:
             q, rmse, nees, worst = pooled([res[f"{c}|fixed|{v:g}|{s}"] for s in seeds])
@@ -246,6 +317,16 @@ def main(argv=None):
     print("\nSummary, RMSE / best fixed at the same queries (<= 1.1 is the goal):")
     print(fmt_table(["condition"] + [f"B={b:g}" for b in budgets],
                     [[c] + [f"{summary[(c, b)][1]:.2f}" for b in budgets] for c in conds]))
+    print("\nThe level reference (the fixed R_A,lim that meets the target count), RMSE / best fixed:")
+    print(fmt_table(["condition"] + [f"B={b:g}" for b in budgets],
+                    [[c] + [f"{summary[(c, b)][2]:.2f}" for b in budgets] for c in conds]))
+    print("\nBudget RMSE / the level reference's RMSE:")
+    print(fmt_table(["condition"] + [f"B={b:g}" for b in budgets],
+                    [[c] + [f"{summary[(c, b)][3]:.2f}" for b in budgets] for c in conds]))
+    geo = lambda i: math.exp(np.mean([math.log(v[i]) for v in summary.values() if v[i] > 0 and math.isfinite(v[i])]))
+    print(f"geometric means over the cells: budget / best {geo(1):.2f}, level / best {geo(2):.2f}, "
+          f"budget / level {geo(3):.2f}; level <= 1.1 x best in "
+          f"{sum(v[2] <= 1.1 for v in summary.values())} of {len(summary)} cells")
     ok = sum(summary[k][1] <= 1.1 for k in summary)
     in_budget = sum(abs(summary[(c, b)][0] / (ns.duration / 60.0 * b) - 1) <= 0.1 for c, b in summary)
     print(f"{ok} of {len(summary)} cells <= 1.1; queries within +-10 % of 10 B in {in_budget} of {len(summary)}")
