@@ -369,6 +369,10 @@ def _plot(res, conds, budgets, limits, seeds, path):
         ax.plot(*zip(*f), "o-", color="tab:gray", label="fixed R_A,lim")
         pts = [pooled([res[f"{c}|budget|{b:g}|{s}"] for s in seeds])[:2] for b in budgets]
         ax.plot([p[0] for p in pts], [p[1] for p in pts], "s", color="tab:red", label="budget B /min")
+        lv = [pooled([res[f"{c}|level|{b:g}|{s}"] for s in seeds])[:2] for b in budgets
+              if all(f"{c}|level|{b:g}|{s}" in res for s in seeds)]
+        if lv:
+            ax.plot([p[0] for p in lv], [p[1] for p in lv], "x", color="tab:blue", label="fixed at the budget's count")
         for b, (q, r) in zip(budgets, pts):
             ax.annotate(f"{b:g}", (q, r), textcoords="offset points", xytext=(4, 4), fontsize=8, color="tab:red")
         ax.set_xscale("log")
