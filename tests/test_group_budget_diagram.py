@@ -40,11 +40,25 @@ def test_group_budget_refusals_name_the_field():
     exp = load_coop_experiment(COOP5)
     for bad, match in ((["coop.message_budget_per_min=-1"], "message_budget_per_min"),
                        (["coop.message_budget_per_min=nan"], "message_budget_per_min"),
-                       (["coop.method=tcla", "coop.message_budget_per_min=10"], "needs coop.method = ecla"),
                        (["coop.message_budget_per_min=100000"], "more than one message per robot per step")):
         with pytest.raises(ConfigError, match=match):
             apply_coop_overrides(exp.scenario, bad)
     assert apply_coop_overrides(exp.scenario, ["coop.message_budget_per_min=0"]).coop.message_budget_per_min == 0
+
+
+def test_a_budget_set_on_the_file_reaches_the_ecla_rows_and_the_tcla_row_says_it_has_none():
+    """``evloc run diagrams/coop5_linear.yaml --set coop.message_budget_per_min=30``: every ECLA variant
+    gets the budget in its GroupSpec; the TCLA rows run without one and their label says so."""
+    from evloc_drake.scenarios.coop.config import coop_variants
+    from evloc_drake.scenarios.coop.diagram import make_spec
+    runs = coop_variants(load_coop_experiment(COOP5), ["coop.message_budget_per_min=30"])
+    for label, sc in runs:
+        spec = make_spec(sc)
+        if sc.coop.method == "ecla":
+            assert spec.message_budget_per_min == 30 and "no message budget" not in label
+        else:
+            assert spec.message_budget_per_min == 0 and label.endswith("[no message budget: tcla has no event]")
+    assert {sc.coop.method for _, sc in runs} == {"ecla", "tcla"}
 
 
 def test_group_budget_copy_is_independent():

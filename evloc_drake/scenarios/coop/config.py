@@ -84,6 +84,7 @@ class CoopMethod:
     gate: float = 0.0                   # per-row innovation gate (0 = off)
     tcla_iterations: int = _SPEC.tcla_iterations  # TCLA: iterated-EKF relinearisations (1 = thesis EKF)
     # ECLA: a message budget shared by the group (every message, per minute); > 0 adapts one R_A,lim online
+    # (TCLA and none have no event: they ignore it, and coop_variants says so in the label)
     message_budget_per_min: float = _SPEC.message_budget_per_min
 
 
@@ -191,8 +192,6 @@ def validate_coop(sc: CoopScenario) -> CoopScenario:
             if not (1 <= v <= n):
                 raise ConfigError(f"faults[{i}].{name} = {v!r} is out of range; allowed [1, {n}]")
     budget = sc.coop.message_budget_per_min
-    if budget > 0 and sc.coop.method != "ecla":
-        raise ConfigError(f"coop.message_budget_per_min = {budget!r} needs coop.method = ecla (got {sc.coop.method!r})")
     if budget * sc.Ts / 60.0 > n:
         raise ConfigError(f"coop.message_budget_per_min = {budget!r} is more than one message per robot per step "
                           f"(at most {60.0 * n / sc.Ts:g} for {n} robots at Ts = {sc.Ts:g} s)")
@@ -232,5 +231,8 @@ def coop_variants(exp: CoopExperiment, extra_overrides=None):
         own = {_override_key(o) for o in v.set}
         clash = [o for o in extra if _override_key(o) in own]
         label = v.label + (f" [{', '.join(clash)}]" if clash else "")
-        out.append((label, apply_coop_overrides(exp.scenario, list(v.set) + extra)))
+        sc = apply_coop_overrides(exp.scenario, list(v.set) + extra)
+        if sc.coop.message_budget_per_min > 0 and sc.coop.method != "ecla":   # only ECLA's event has a limit
+            label += f" [no message budget: {sc.coop.method} has no event]"
+        out.append((label, sc))
     return out

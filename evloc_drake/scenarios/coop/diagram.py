@@ -32,7 +32,7 @@ def make_spec(sc: CoopScenario):
         new_neighbour_event=sc.coop.new_neighbour_event, nd_min=sc.coop.nd_min,
         opportunistic_fraction=sc.coop.opportunistic_fraction,
         covariance_model=sc.coop.covariance_model, gate=sc.coop.gate or math.inf,
-        tcla_iterations=sc.coop.tcla_iterations, message_budget_per_min=sc.coop.message_budget_per_min,
+        tcla_iterations=sc.coop.tcla_iterations, message_budget_per_min=sc.coop.message_budget_per_min if sc.coop.method == "ecla" else 0.0,
         faults=[(f.t, f.kind, f.robot - 1, f.peer - 1) for f in sc.faults])
 
 
