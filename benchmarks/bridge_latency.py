@@ -1,16 +1,28 @@
 """Bridge latency and throughput (not part of the test run).
 
 1. Frame-in -> estimate-out latency with N emulated NXT robots at 20 Hz: every 50 ms each robot
-   sends ENCODERS, GYRO, COMPASS, ACCEL_1, ACCEL_2; one diagram runs, in wall-clock mode, a CAN
-   sensor adapter, the core's estimator (KF2s4m) and an ESTIMATE_POSE publisher per robot.
-   Latency = wall time from an ENCODERS frame's send to the next ESTIMATE_POSE frame of that robot
-   on the bus. It includes the wait for the next 50 ms filter tick (uniform in [0, 50) ms), so
-   ~25 ms is the floor of the median.
+   sends ENCODERS, GYRO, COMPASS, ACCEL_1, ACCEL_2; one diagram runs a CAN sensor adapter, the
+   core's estimator (KF2s4m) and an ESTIMATE_POSE publisher per robot. Latency = wall time from an
+   ENCODERS frame's send to the first ESTIMATE_POSE frame of that robot that shows it: each robot's
+   wheels alternate between rest and 10 counts per period (0.1 m/s) every 6 periods, the publisher
+   carries the estimate's world velocity (vx_W, vy_W in X, Y), and a sample is the time from the send of
+   the first frame after a change to the first estimate whose speed moved from the last one before the
+   send by a tenth of the step, in the step's direction (so an estimate computed before the frame
+   reached the filter never counts, and the filter's own convergence does not).
+   * ``periodic``: wall-clock mode (``clock.advance_wall_clock``); the latency includes the wait for
+     the next 50 ms filter tick (uniform in [0, 50) ms), so ~25 ms is the floor of the median and
+     one period plus the step's cost the p99 (goal <= 60 ms).
+   * ``on-arrival``: message-clocked (``clock.advance_on_arrival``): the diagram is stepped when a
+     cycle's frames are in, so the latency is the step's cost (goal p99 <= 10 ms). The robots here
+     send in phase, as one diagram steps all of them; over the bridge each robot has its own station.
+   ``--load`` starts a CPU hog (``--load-procs`` busy processes, pinned to the last CPU when the
+   machine allows it) for the run, as the test suite on the other core would be.
 2. Sustained frame rate: ENCODERS frames of 10 robots are blasted at a rate R for ``--burst`` s
    into a CanInterface with one subscriber per robot (wall clock). R is sustained when every frame
    sent was accepted by its subscriber (none lost, none rejected) by 0.3 s after the burst.
 
     python benchmarks/bridge_latency.py [--robots 10] [--duration 10] [--remote]
+        [--mode periodic|on-arrival|both] [--load] [--skip-throughput]
 
 ``--remote`` runs the bus through a python-can-remote server on 127.0.0.1 (as the HIL test does)
 instead of python-can's in-process virtual bus.
@@ -19,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -37,11 +50,16 @@ from pydrake.systems.primitives import ConstantVectorSource, MatrixGain  # noqa:
 
 from evloc_drake.bridge.can import CanInterface, CanPublisher, CanSubscriber, load_dbc  # noqa: E402
 from evloc_drake.bridge.nxt import add_nxt_can_sources  # noqa: E402
-from evloc_drake.bridge.clock import TaskTimer, advance_wall_clock  # noqa: E402
+from evloc_drake.bridge.station import WRITE_OFFSET, poll_period_for  # noqa: E402
+from evloc_drake.bridge.clock import TaskTimer, advance_stations_on_arrival, advance_wall_clock  # noqa: E402
 from evloc_drake.scenarios.builder import make_estimator  # noqa: E402
 from evloc_drake.scenarios.config import Scenario  # noqa: E402
 
 DB = load_dbc()
+#: [vx_W, vy_W, theta] of pose_velocity [x, y, theta, vx_W, vy_W] -> ESTIMATE_POSE X, Y, THETA
+_VEL_SEL = np.array([[0, 0, 0, 1, 0], [0, 0, 0, 0, 1], [0, 0, 1, 0, 0]], float)
+ON_COUNTS = 10          # counts per 50 ms while moving (0.1 m/s at r = 28 mm)
+TOGGLE = 6              # periods at rest, then periods moving
 
 
 def _bus_factory(remote: bool):
@@ -69,60 +87,158 @@ def _enc(name, rid, **sig):
                        data=m.encode(sig, strict=False))
 
 
-def latency(n_robots=10, duration=10.0, remote=False, poll=0.005):
+SENSOR_FRAMES = ("ENCODERS", "GYRO", "COMPASS", "ACCEL_1", "ACCEL_2")
+
+
+def set_rt_priority(prio: int) -> bool:
+    """SCHED_FIFO at ``prio`` for this process (as a HIL station runs on a shared machine); False when
+    the system refuses it. The CPU hog of ``--load`` is reset to SCHED_OTHER."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        return True
+    except (AttributeError, PermissionError, OSError):
+        return False
+
+
+def _normal_priority():
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
+
+
+def start_load(n_procs=1):
+    """``n_procs`` busy-looping processes (pinned to the last CPU where affinity can be set), at normal
+    priority whatever this process runs at."""
+    procs = []
+    for _ in range(n_procs):
+        pr = subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=_normal_priority)
+        try:
+            os.sched_setaffinity(pr.pid, {max(os.sched_getaffinity(0))})
+        except (AttributeError, OSError):
+            pass
+        procs.append(pr)
+    return procs
+
+
+def stop_load(procs):
+    for pr in procs:
+        pr.terminate()
+    for pr in procs:
+        try:
+            pr.wait(5)
+        except subprocess.TimeoutExpired:
+            pr.kill()
+
+
+def _add_robot(b, iface, r, sc):
+    """One robot's CAN sources, KF2s4m and an ESTIMATE_POSE publisher (of [vx_W, vy_W, theta])."""
+    src = add_nxt_can_sources(b, iface, robot_id=r)
+    est, _ = make_estimator(sc)
+    est = b.AddNamedSystem(f"estimator{r}", est)
+    names = {est.get_input_port(i).get_name() for i in range(est.num_input_ports())}
+    b.Connect(src["z_v"], est.GetInputPort("z_v"))
+    if "u" in names:
+        b.Connect(src["u"], est.GetInputPort("u"))
+    b.Connect(src["global_reply"], est.GetInputPort("global_reply"))
+    zero = b.AddSystem(ConstantVectorSource([0.0]))
+    b.Connect(zero.get_output_port(), src["request"])
+    for extra in ("control_error", "n_sat"):
+        if extra in names:
+            b.Connect(zero.get_output_port(), est.GetInputPort(extra))
+    sel = b.AddSystem(MatrixGain(_VEL_SEL))
+    b.Connect(est.GetOutputPort("pose_velocity"), sel.get_input_port())
+    pub = b.AddSystem(CanPublisher(iface, "ESTIMATE_POSE", robot_id=r, signals=["X", "Y", "THETA"],
+                                   counter_signal="SEQ", offset=WRITE_OFFSET))
+    b.Connect(sel.get_output_port(), pub.GetInputPort("value"))
+
+
+class _Route(can.Listener):
+    """One reader for the per-robot stations: robot k's frames (base id + k) to station k."""
+
+    def __init__(self, ifaces):
+        self.ifaces = ifaces
+
+    def on_message_received(self, msg):
+        i = msg.arbitration_id & 0xF
+        if i < len(self.ifaces):
+            self.ifaces[i].dispatch(msg)
+
+
+def latency(n_robots=10, duration=10.0, remote=False, poll=0.005, mode="periodic", phase="spread"):
+    """Periodic: one diagram with every robot, paced. On arrival: one station (diagram, simulator) per
+    robot, as over the bridge, all on one bus and one reader, stepped by one loop when that robot's
+    frames are in. ``phase``: ``spread`` (robot r sends r Ts / N after robot 0, as independent clocks
+    would) or ``in-phase`` (all at once: on arrival the worst case, the steps queue)."""
+    if mode not in ("periodic", "on-arrival"):
+        raise ValueError(f"mode {mode!r}: use periodic or on-arrival")
     make_bus, srv = _bus_factory(remote)
+    notifier = None
     try:
         sc = Scenario(name="bench", duration=duration, global_sensor="none")
         sc.trigger.kind = "none"
-        b = DiagramBuilder()
-        iface = b.AddSystem(CanInterface(make_bus(), poll_period=poll))
-        for r in range(n_robots):
-            src = add_nxt_can_sources(b, iface, robot_id=r)
-            est, _ = make_estimator(sc)
-            est = b.AddNamedSystem(f"estimator{r}", est)
-            names = {est.get_input_port(i).get_name() for i in range(est.num_input_ports())}
-            b.Connect(src["z_v"], est.GetInputPort("z_v"))
-            if "u" in names:
-                b.Connect(src["u"], est.GetInputPort("u"))
-            b.Connect(src["global_reply"], est.GetInputPort("global_reply"))
-            zero = b.AddSystem(ConstantVectorSource([0.0]))
-            b.Connect(zero.get_output_port(), src["request"])
-            for extra in ("control_error", "n_sat"):
-                if extra in names:
-                    b.Connect(zero.get_output_port(), est.GetInputPort(extra))
-            sel = b.AddSystem(MatrixGain(np.eye(3, 5)))
-            b.Connect(est.GetOutputPort("pose_velocity"), sel.get_input_port())
-            pub = b.AddSystem(CanPublisher(iface, "ESTIMATE_POSE", robot_id=r,
-                                           signals=["X", "Y", "THETA"], counter_signal="SEQ"))
-            b.Connect(sel.get_output_port(), pub.GetInputPort("value"))
-        sim = Simulator(b.Build())
-        sim.Initialize()
-        n_systems = len(sim.get_system().GetSystems())
+        if mode == "periodic":
+            b = DiagramBuilder()
+            # half a poll off the filter's tick: a frame drained at k Ts itself would wait a period
+            iface = b.AddSystem(CanInterface(make_bus(), poll_period=poll, poll_offset=poll / 2))
+            for r in range(n_robots):
+                _add_robot(b, iface, r, sc)
+            sims = [Simulator(b.Build())]
+            ifaces = [iface]
+        else:
+            poll, offset = poll_period_for("on-arrival", 0.05)    # drained Ts/2 before the filter's step
+            bus = make_bus()
+            sims, ifaces, watches = [], [], []
+            cond = threading.Condition()
+            for r in range(n_robots):
+                b = DiagramBuilder()
+                iface = b.AddSystem(CanInterface(bus, poll_period=poll, poll_offset=offset, shared_bus=True))
+                _add_robot(b, iface, r, sc)
+                sims.append(Simulator(b.Build()))
+                ifaces.append(iface)
+                watches.append(iface.watch_arrivals([DB.get_message_by_name(m).frame_id + r
+                                                     for m in SENSOR_FRAMES], cond=cond))
+            notifier = can.Notifier(bus, [_Route(ifaces)], timeout=0.1)
+        for sim in sims:
+            sim.Initialize()
+        n_systems = sum(len(sim.get_system().GetSystems()) for sim in sims)
         listener, gen_bus = make_bus(), make_bus()
         stop = threading.Event()
-        est_rx = {r: [] for r in range(n_robots)}
-        sent = {r: [] for r in range(n_robots)}
+        est_rx = {r: [] for r in range(n_robots)}      # (time.time() sent, speed of the estimate)
+        sent = {r: [] for r in range(n_robots)}        # (time.time() sent, moving) of each cycle
+        est_msg = DB.get_message_by_name("ESTIMATE_POSE")
 
         def listen():
             while not stop.is_set():
                 m = listener.recv(0.05)
                 if m is not None and 0x180 <= m.arbitration_id < 0x180 + n_robots:
-                    est_rx[m.arbitration_id - 0x180].append(time.perf_counter())
+                    # the frame's own stamp: python-can's virtual bus sets it when the station sends
+                    # (time.time()), so the listener thread's scheduling delay does not count
+                    d = est_msg.decode(bytes(m.data), decode_choices=False)
+                    est_rx[m.arbitration_id - 0x180].append((m.timestamp, float(np.hypot(d["X"], d["Y"]))))
 
         def generate():
             k = 0
+            counts = 0
             t0 = time.perf_counter()
             while not stop.is_set():
                 ms = (50 * k) % 65536
+                moving = (k // TOGGLE) % 2 == 1
+                counts += ON_COUNTS if moving else 0
                 for r in range(n_robots):
-                    frames = [_enc("ENCODERS", r, ENC_L=3 * k, ENC_R=3 * k + r, T_MS=ms),
+                    if phase == "spread":
+                        delay = t0 + 0.05 * (k + r / n_robots) - time.perf_counter()
+                        if delay > 0:
+                            time.sleep(delay)
+                    frames = [_enc("ENCODERS", r, ENC_L=counts, ENC_R=counts, T_MS=ms),
                               _enc("GYRO", r, RATE=0.01, T_MS=ms),
                               _enc("COMPASS", r, HEADING=90.0, T_MS=ms),
                               _enc("ACCEL_1", r, AX=0.0, AY=0.0, AZ=9.8, T_MS=ms),
                               _enc("ACCEL_2", r, AX=0.0, AY=0.0, AZ=9.8, T_MS=ms)]
-                    sent[r].append(time.perf_counter())
+                    t_send = time.time()
                     for f in frames:
                         gen_bus.send(f)
+                    sent[r].append((t_send, moving))
                 k += 1
                 delay = t0 + 0.05 * k - time.perf_counter()
                 if delay > 0:
@@ -133,29 +249,58 @@ def latency(n_robots=10, duration=10.0, remote=False, poll=0.005):
         for t in th:
             t.start()
         with TaskTimer(0.05) as tm:
-            rt = advance_wall_clock(sim, duration, 0.05, 1.0)
+            if mode == "on-arrival":
+                rts = advance_stations_on_arrival(list(zip(sims, watches)), duration, 0.05,
+                                                  write_offset=WRITE_OFFSET)
+            else:
+                rts = [advance_wall_clock(sims[0], duration, 0.05, 1.0)]
         stop.set()
         for t in th:
             t.join(2.0)
-        lat = []
+        lat, unseen = [], 0
+        tenth = 0.1 * ON_COUNTS / 360.0 * 2 * np.pi * 0.028 / 0.05
         for r in range(n_robots):
-            rx = np.asarray(est_rx[r])
-            for ts in sent[r][20:-5]:
-                i = np.searchsorted(rx, ts)
-                if i < len(rx):
-                    lat.append(rx[i] - ts)
+            rx = np.asarray(est_rx[r]).reshape(-1, 2)
+            cyc = sent[r]
+            for j in range(20, len(cyc) - 5):
+                if cyc[j][1] == cyc[j - 1][1]:
+                    continue                       # not a change of speed
+                ts, moving = cyc[j]
+                i = np.searchsorted(rx[:, 0], ts)
+                if i == 0:
+                    continue
+                before = rx[i - 1, 1]
+                hit = np.nonzero((rx[i:, 1] > before + tenth) if moving else (rx[i:, 1] < before - tenth))[0]
+                if len(hit) and rx[i + hit[0], 0] < cyc[j + 1][0] + 0.2:
+                    lat.append(rx[i + hit[0], 0] - ts)
+                else:
+                    unseen += 1
         lat = np.asarray(lat) * 1e3
-        st = iface.GetOutputPort("status").Eval(iface.GetMyContextFromRoot(sim.get_context()))
-        iface.close()
+        rx_frames = sum(float(i.GetOutputPort("status").Eval(i.GetMyContextFromRoot(sim.get_context()))[0])
+                        for i, sim in zip(ifaces, sims))
+        if notifier is not None:
+            notifier.stop(1.0)
+        for i in ifaces:
+            i.close()
+        if mode == "on-arrival":
+            bus.shutdown()
         listener.shutdown()
         gen_bus.shutdown()
-        return {"robots": n_robots, "duration_s": duration, "poll_s": poll,
+        arr = [r.arrival for r in rts if r.arrival]
+        return {"mode": mode, "robots": n_robots, "stations": len(sims), "phase": phase,
+                "duration_s": duration, "poll_s": poll,
+                "load_avg_1min": os.getloadavg()[0],
+                "arrival": {"complete": sum(a["complete"] for a in arr), "partial": sum(a["partial"] for a in arr),
+                            "timeout": sum(a["timeout"] for a in arr),
+                            "station_p99_ms_max": max((a["latency_p99_ms"] for a in arr), default=None)}
+                if arr else None,
                 "bus": "remote" if remote else "virtual",
                 "frames_per_s_in": 5 * 20 * n_robots, "latency_p50_ms": float(np.percentile(lat, 50)),
                 "latency_p99_ms": float(np.percentile(lat, 99)), "latency_max_ms": float(lat.max()),
-                "samples": int(len(lat)), "missed_deadlines": len(rt.missed_deadlines),
-                "achieved_rate": rt.achieved_rate, "cycle_timing_ms": tm.report(),
-                "bridge_rx_frames": float(st[0]), "n_systems": n_systems}
+                "samples": int(len(lat)), "changes_not_seen": unseen,
+                "missed_deadlines": sum(len(r.missed_deadlines) for r in rts),
+                "achieved_rate": float(np.mean([r.achieved_rate for r in rts])), "cycle_timing_ms": tm.report(),
+                "bridge_rx_frames": rx_frames, "n_systems": n_systems}
     finally:
         if srv is not None:
             srv.terminate()
@@ -218,25 +363,51 @@ def sustained_rate(rates=(1000, 2000, 4000, 8000, 16000, 32000), burst=2.0, remo
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--robots", type=int, default=10)
-    p.add_argument("--duration", type=float, default=10.0)
-    p.add_argument("--burst", type=float, default=2.0)
-    p.add_argument("--remote", action="store_true")
-    p.add_argument("--poll", type=float, default=0.01, help="bridge poll period [s]")
+    p.add_argument("--robots", type=int, default=10, help="emulated robots")
+    p.add_argument("--duration", type=float, default=10.0, help="seconds per latency run")
+    p.add_argument("--burst", type=float, default=2.0, help="seconds per throughput step")
+    p.add_argument("--remote", action="store_true", help="through a can_remote server on 127.0.0.1")
+    p.add_argument("--poll", type=float, default=0.01, help="bridge poll period in periodic mode [s]")
+    p.add_argument("--mode", choices=("periodic", "on-arrival", "both"), default="both",
+                   help="station clock mode(s) to measure")
+    p.add_argument("--phase", choices=("spread", "in-phase"), default="spread",
+                   help="robots' send times: spread over the period (independent clocks) or all at once")
+    p.add_argument("--load", action="store_true", help="also measure with a CPU hog running")
+    p.add_argument("--load-procs", type=int, default=1, help="busy processes of --load")
+    p.add_argument("--rt-priority", type=int, default=0,
+                   help="run under SCHED_FIFO at this priority (1-99; 0: normal scheduling)")
     p.add_argument("--skip-latency", action="store_true")
+    p.add_argument("--skip-throughput", action="store_true")
     a = p.parse_args(argv)
-    out = {}
+    out = {"latency": [], "rt_priority": a.rt_priority if a.rt_priority and set_rt_priority(a.rt_priority) else 0}
+    modes = ("periodic", "on-arrival") if a.mode == "both" else (a.mode,)
     if not a.skip_latency:
-        out["latency"] = latency(a.robots, a.duration, a.remote, a.poll)
-    out["throughput"] = sustained_rate(burst=a.burst, remote=a.remote, poll=a.poll)
+        for loaded in ((False, True) if a.load else (False,)):
+            hog = start_load(a.load_procs) if loaded else []
+            try:
+                for m in modes:
+                    r = latency(a.robots, a.duration, a.remote, a.poll, m, a.phase)
+                    r["cpu_hog_procs"] = len(hog)
+                    r["rt_priority"] = out["rt_priority"]
+                    out["latency"].append(r)
+            finally:
+                stop_load(hog)
+    if not a.skip_throughput:
+        out["throughput"] = sustained_rate(burst=a.burst, remote=a.remote, poll=a.poll)
     print(json.dumps(out, indent=1))
-    lat = out.get("latency")
-    if lat:
-        print(f"\n{lat['robots']} robots x 20 Hz ({lat['frames_per_s_in']} frames/s, {lat['bus']} bus): "
-              f"frame-in -> estimate-out p50 {lat['latency_p50_ms']:.1f} ms, "
-              f"p99 {lat['latency_p99_ms']:.1f} ms; missed 50 ms deadlines {lat['missed_deadlines']}")
-    th = out["throughput"]
-    print(f"max sustained rate without loss ({th['bus']}): {th['max_sustained_frames_per_s']} frames/s")
+    print()
+    for lat in out["latency"]:
+        goal = 10.0 if lat["mode"] == "on-arrival" else 60.0
+        print(f"{lat['mode']:>10s} {'loaded' if lat['cpu_hog_procs'] else 'idle':>6s}: {lat['robots']} robots x 20 Hz "
+              f"({lat['frames_per_s_in']} frames/s, {lat['phase']}, {lat['stations']} station(s), {lat['bus']} bus, "
+              f"poll {lat['poll_s'] * 1e3:.0f} ms, "
+              f"{'SCHED_FIFO ' + str(lat['rt_priority']) if lat['rt_priority'] else 'normal priority'}, "
+              f"load avg {lat['load_avg_1min']:.1f}): p50 {lat['latency_p50_ms']:.1f} ms, "
+              f"p99 {lat['latency_p99_ms']:.1f} ms (goal {goal:.0f}), max {lat['latency_max_ms']:.1f} ms; "
+              f"missed 50 ms deadlines {lat['missed_deadlines']}")
+    th = out.get("throughput")
+    if th:
+        print(f"max sustained rate without loss ({th['bus']}): {th['max_sustained_frames_per_s']} frames/s")
 
 
 if __name__ == "__main__":

@@ -47,3 +47,25 @@ class TimedQueues:
     def keys_until(self, t):
         """The keys of the items recorded up to ``t``."""
         return self._keys[:self.count(t)]
+
+
+class FrozenDict(dict):
+    """A dict that is never changed after it is built, so Drake's copies of the abstract state share it:
+    every unrestricted update clones the whole diagram's state, and ``Value[object]`` clones by
+    ``copy.deepcopy`` (with 80 subscribers that was most of an on-arrival step's time)."""
+
+    def __copy__(self):
+        return self
+
+    def __deepcopy__(self, memo):
+        return self
+
+
+class FrozenTuple(tuple):
+    """A tuple shared by Drake's state copies (see :class:`FrozenDict`)."""
+
+    def __copy__(self):
+        return self
+
+    def __deepcopy__(self, memo):
+        return self

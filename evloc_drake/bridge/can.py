@@ -49,7 +49,7 @@ from evloc_drake.bridge._layout import namedview
 from pydrake.common.value import Value
 from pydrake.systems.framework import EventStatus, LeafSystem
 
-from evloc_drake.bridge._replay import TimedQueues, drain
+from evloc_drake.bridge._replay import FrozenDict, FrozenTuple, TimedQueues, drain
 from evloc_drake.bridge.clock import timed
 from evloc_drake.models.params import TS
 
@@ -167,13 +167,18 @@ class CanInterface(LeafSystem):
     """
 
     def __init__(self, bus: can.BusABC | str | None = None, *, dbc=None, poll_period: float = 0.005,
-                 watchdog_timeout: float = 0.3, record: str | os.PathLike | None = None,
-                 replay: str | os.PathLike | None = None, keep_errors: int = 100, **bus_kwargs):
+                 poll_offset: float = 0.0, watchdog_timeout: float = 0.3, record: str | os.PathLike | None = None,
+                 replay: str | os.PathLike | None = None, keep_errors: int = 100,
+                 shared_bus: bool = False, **bus_kwargs):
         super().__init__()
         self.dbc = load_dbc(dbc)
+        self._shared_bus = bool(shared_bus)
         self.poll_period = float(poll_period)
+        self.poll_offset = float(poll_offset)
+        """The polls are at ``poll_offset + n poll_period``; subscribers and adapters use the same."""
         self.watchdog_timeout = float(watchdog_timeout)
         self._inboxes: dict[int, list[queue.SimpleQueue]] = {}
+        self._watches: dict = {}          # (id, extended) -> [ArrivalWatch] (on-arrival mode)
         self._unclaimed: queue.SimpleQueue = queue.SimpleQueue()
         self._errors: collections.deque = collections.deque(maxlen=keep_errors)
         self._n_rx = 0
@@ -203,8 +208,8 @@ class CanInterface(LeafSystem):
         if self._replay is not None:
             self.replay_drops = self._replay.drops
         self._xi = self.DeclareDiscreteState(np.zeros(len(LinkState.get_fields())))
-        self._ai = self.DeclareAbstractState(Value[object](()))
-        self.DeclarePeriodicUnrestrictedUpdateEvent(self.poll_period, 0.0,
+        self._ai = self.DeclareAbstractState(Value[object](FrozenTuple()))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self.poll_period, self.poll_offset,
                                                     timed("read", self._poll))
         self.DeclareVectorOutputPort("status", len(LINK_STATUS), self._calc_status,
                                      prerequisites_of_calc={self.all_state_ticket(),
@@ -214,8 +219,13 @@ class CanInterface(LeafSystem):
                                                             self.time_ticket()})
         self.DeclareAbstractOutputPort("errors", lambda: Value[object](()), self._calc_errors,
                                        prerequisites_of_calc={self.all_state_ticket()})
-        if self.bus is not None:
+        if self.bus is not None and not self._shared_bus:
             self._notifier = can.Notifier(self.bus, [_Reader(self)], timeout=0.1)
+
+    def dispatch(self, msg: can.Message) -> None:
+        """Take one received frame (with ``shared_bus=True`` the caller's reader hands them over:
+        several interfaces on one bus, e.g. one station per robot; the bus is then not closed here)."""
+        self._dispatch(msg)
 
     # -- reader thread side ---------------------------------------------------------------
     def _dispatch(self, msg: can.Message) -> None:
@@ -230,6 +240,8 @@ class CanInterface(LeafSystem):
             return
         for box in boxes:
             box.put(msg)
+        for w in self._watches.get((msg.arbitration_id, bool(msg.is_extended_id)), ()):
+            w.hit((msg.arbitration_id, bool(msg.is_extended_id)))
 
     def _reader_error(self, exc: BaseException) -> None:
         self._n_reader_errors += 1
@@ -247,6 +259,17 @@ class CanInterface(LeafSystem):
         box: queue.SimpleQueue = queue.SimpleQueue()
         self._inboxes.setdefault((int(frame_id), bool(extended)), []).append(box)
         return box
+
+    def watch_arrivals(self, frame_ids, extended: bool = False, cond=None):
+        """An :class:`~evloc_drake.bridge.clock.ArrivalWatch` the reader thread signals on every frame
+        of ``frame_ids`` (the on-arrival station loop waits on it; a replay needs none). ``cond``: a
+        ``threading.Condition`` shared with other stations' watches."""
+        from evloc_drake.bridge.clock import ArrivalWatch
+        keys = [(int(i), bool(extended)) for i in frame_ids]
+        w = ArrivalWatch(keys, cond)
+        for k in keys:
+            self._watches.setdefault(k, []).append(w)
+        return w
 
     def wait_frame(self, frame_id: int, timeout: float, extended: bool = False) -> can.Message | None:
         """The first frame with ``frame_id`` the reader receives within ``timeout`` s of wall clock,
@@ -323,7 +346,7 @@ class CanInterface(LeafSystem):
         x.silent = 1.0 if silent else 0.0
         x.tx_frames, x.tx_errors, x.error_frames = self._n_tx, self._n_tx_errors, self._n_error_frames
         state.get_mutable_discrete_state(self._xi).set_value(x[:])
-        errs = tuple(self._errors)
+        errs = FrozenTuple(self._errors)
         state.get_mutable_abstract_state(int(self._ai)).set_value(errs)
         return EventStatus.Succeeded()
 
@@ -349,6 +372,8 @@ class CanInterface(LeafSystem):
         if self._notifier is not None:
             self._notifier.stop(timeout=1.0)
             self._notifier = None
+        if self.bus is not None and self._shared_bus:
+            self.bus = None
         if self.bus is not None:
             try:
                 self.bus.shutdown()
@@ -561,9 +586,10 @@ class CanSubscriber(LeafSystem):
         if initial is not None:
             x0[self._n_head:] = initial
         self._xi = self.DeclareDiscreteState(x0)
-        self._ai = self.DeclareAbstractState(Value[object]({}))
+        self._ai = self.DeclareAbstractState(Value[object](FrozenDict()))
         self._box = iface.subscribe(self.frame_id, self.extended)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(period or iface.poll_period, 0.0,
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period or iface.poll_period,
+                                                    0.0 if period else iface.poll_offset,
                                                     timed("read", self._update))
         self.DeclareVectorOutputPort("value", n, self._calc_value,
                                      prerequisites_of_calc={self.xd_ticket()})
@@ -590,7 +616,7 @@ class CanSubscriber(LeafSystem):
         xv[:self._n_head] = x[:]
         if last is not None:
             xv[self._n_head:] = [last[s] for s in self.signals]
-            state.get_mutable_abstract_state(int(self._ai)).set_value(dict(last, _t=t))
+            state.get_mutable_abstract_state(int(self._ai)).set_value(FrozenDict(last, _t=t))
         else:
             state.get_mutable_abstract_state(int(self._ai)).set_value(
                 context.get_abstract_state(int(self._ai)).get_value())

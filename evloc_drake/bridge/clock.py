@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import gc
 import math
+import threading
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -113,6 +114,8 @@ class RealtimeReport:
     max_lag: float = 0.0
     mean_lag: float = 0.0
     wall_start: float = 0.0      # time.time() at simulated t = 0 (to align external logs)
+    mode: str = "periodic"       # MODES
+    arrival: dict | None = None  # on-arrival mode: ArrivalReport.as_dict()
 
     def as_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -162,3 +165,199 @@ def _advance(simulator, duration, Ts, rate, on_cycle, t_start):
     return RealtimeReport(rate, simulator.get_actual_realtime_rate(), n * Ts, wall, missed,
                           float(max(lags, default=0.0)), float(np.mean(lags) if lags else 0.0),
                           epoch0)
+
+
+# ---------------------------------------------------------------------------------------------
+# on-arrival mode: the simulator is stepped when the robot's sensor frames arrive
+# ---------------------------------------------------------------------------------------------
+
+MODES = ("periodic", "on-arrival")
+"""Station clock modes: ``periodic`` (the filter steps on a 50 ms wall-clock tick,
+:func:`advance_wall_clock`) or ``on-arrival`` (message-clocked, :func:`advance_on_arrival`)."""
+
+
+class ArrivalWatch:
+    """Counts arrivals of a set of frame keys, set by a reader thread, waited on by the station loop.
+
+    ``hit(key)`` (reader thread) counts a frame. A cycle is *ready* once every key has a frame newer
+    than the last :meth:`consume` (``"complete"``), or ``grace`` s after the first of them came
+    (``"partial"``: a lost frame must not stall the cycle), or at its fallback deadline
+    (``"timeout"``: a silent link). Watches of several stations may share one ``cond``, so one loop
+    waits for whichever robot's frames come first (:func:`advance_stations_on_arrival`)."""
+
+    def __init__(self, keys, cond: threading.Condition | None = None):
+        self.keys = tuple(keys)
+        if not self.keys:
+            raise ValueError("an arrival watch needs at least one frame key")
+        self.cond = cond or threading.Condition()
+        self._count = dict.fromkeys(self.keys, 0)
+        self._seen = dict.fromkeys(self.keys, 0)
+        self.first = None          # perf_counter of the first new frame since the last consume
+
+    def hit(self, key) -> None:
+        with self.cond:
+            if key not in self._count:
+                return
+            self._count[key] += 1
+            if self.first is None:
+                self.first = time.perf_counter()
+            if self.complete():
+                self.cond.notify_all()
+
+    def complete(self) -> bool:
+        return all(self._count[k] > self._seen[k] for k in self.keys)
+
+    def outcome(self, now: float, deadline: float, grace: float) -> str | None:
+        """``complete`` / ``partial`` / ``timeout`` when the cycle is ready at ``now``, else None (call
+        with ``cond`` held)."""
+        if self.complete():
+            return "complete"
+        if self.first is not None and now >= self.first + grace:
+            return "partial"
+        if now >= deadline:
+            return "partial" if self.first is not None else "timeout"
+        return None
+
+    def wake_time(self, deadline: float, grace: float) -> float:
+        return deadline if self.first is None else min(deadline, self.first + grace)
+
+    def wait(self, deadline: float, grace: float) -> tuple[str, float | None]:
+        """Block until the cycle is ready; its outcome and the perf_counter of its first frame."""
+        with self.cond:
+            while True:
+                now = time.perf_counter()
+                out = self.outcome(now, deadline, grace)
+                if out is not None:
+                    return out, self.first
+                self.cond.wait(self.wake_time(deadline, grace) - now)
+
+    def consume(self) -> None:
+        """The frames counted so far belong to the step just taken."""
+        with self.cond:
+            self._seen = dict(self._count)
+            self.first = None
+
+
+@dataclass
+class ArrivalReport:
+    """What the on-arrival loop saw: cycles stepped on a complete frame set, on a partial one (after
+    the grace time), on the wall-clock fallback of a silent link; and the wall time from the cycle's
+    first frame to the end of its step (the frame-to-estimate latency inside the station) [ms]."""
+    complete: int = 0
+    partial: int = 0
+    timeout: int = 0
+    latency_p50_ms: float = float("nan")
+    latency_p99_ms: float = float("nan")
+    latency_max_ms: float = float("nan")
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+_STEP_EPS = 1e-7
+"""Margin past k Ts + write_offset of each on-arrival step, so that Drake's periodic event at
+offset + k period (rounded differently from this sum) is handled in this step, not the next."""
+
+
+def advance_on_arrival(simulator, duration: float, Ts: float, watch: ArrivalWatch, *,
+                       grace: float | None = None, on_cycle=None,
+                       write_offset: float = 0.0) -> RealtimeReport:
+    """Message-clocked mode: advance ``simulator`` one period ``Ts`` each time the robot's frames of a
+    cycle arrive (``watch``), unpaced, so the filter's step at k Ts runs right when its inputs are in,
+    not on the next wall-clock tick.
+
+    The links should poll once per period, half a period before the filter's step
+    (``station.poll_period_for``): the frames that arrived are drained at k Ts - Ts/2 and fused at
+    k Ts within the same call. While nothing arrives, the step is taken on a wall-clock schedule,
+    half a period after the expected frame (the filter predicts only, the watchdog counts the
+    silence as in periodic mode). ``grace`` (default Ts / 5) bounds the wait for the rest of a cycle
+    after its first frame. A cycle is a missed deadline when its step ends more than Ts after its first
+    frame (or its fallback time). Each step advances to k Ts + ``write_offset``, the publishers'
+    offset after the filter's step (a publish at k Ts itself sees the state before that step). The
+    report's ``arrival`` holds the counts and the latencies. ``on_cycle(k, t)`` as in
+    :func:`advance_wall_clock`."""
+    return advance_stations_on_arrival([(simulator, watch)], duration, Ts, grace=grace,
+                                       on_cycle=on_cycle, write_offset=write_offset)[0]
+
+
+def advance_stations_on_arrival(stations, duration: float, Ts: float, *, grace: float | None = None,
+                                on_cycle=None, write_offset: float = 0.0) -> list[RealtimeReport]:
+    """:func:`advance_on_arrival` for several stations ``[(simulator, watch), ...]`` in one thread (one
+    robot each, e.g. 10 robots on one bus with independent clocks): whichever robot's cycle is ready
+    first is stepped first. The watches must share one ``cond``. ``on_cycle(k, t)`` is called for the
+    first station only. One report per station."""
+    grace = Ts / 5.0 if grace is None else float(grace)
+    cond = stations[0][1].cond
+    if any(w.cond is not cond for _, w in stations):
+        raise ValueError("the stations' arrival watches must share one condition")
+    n_st = len(stations)
+    t0 = [sim.get_context().get_time() for sim, _ in stations]
+    t = list(t0)
+    n = [int(round((duration - ti) / Ts)) for ti in t0]
+    k = [0] * n_st
+    for sim, _ in stations:
+        sim.set_target_realtime_rate(0.0)
+        sim.ResetStatistics()
+    gc.collect()
+    gc.freeze()
+    w0 = time.perf_counter()
+    epoch0 = time.time()
+    w_next = [w0 + 1.5 * Ts] * n_st          # fallback time of each station's next step
+    missed = [[] for _ in stations]
+    lags = [[] for _ in stations]
+    lat = [[] for _ in stations]
+    reps = [ArrivalReport() for _ in stations]
+    stop = False
+    try:
+        while not stop and any(k[i] < n[i] for i in range(n_st)):
+            with cond:
+                while True:
+                    now = time.perf_counter()
+                    ready = [(i, o) for i in range(n_st) if k[i] < n[i]
+                             for o in [stations[i][1].outcome(now, w_next[i], grace)] if o is not None]
+                    if ready:
+                        break
+                    cond.wait(min(stations[i][1].wake_time(w_next[i], grace)
+                                  for i in range(n_st) if k[i] < n[i]) - now)
+                firsts = {i: stations[i][1].first for i, _ in ready}
+            for i, outcome in sorted(ready, key=lambda io: firsts[io[0]] or w_next[io[0]]):
+                sim, watch = stations[i]
+                first = firsts[i]
+                watch.consume()
+                k[i] += 1
+                t[i] = t0[i] + k[i] * Ts          # not a running sum: events at k Ts + offset must not be missed
+                sim.AdvanceTo(t[i] + write_offset + _STEP_EPS)
+                done = time.perf_counter()
+                ref = first if first is not None else w_next[i]
+                setattr(reps[i], outcome, getattr(reps[i], outcome) + 1)
+                lag = done - ref
+                lags[i].append(lag)
+                if first is not None:
+                    lat[i].append(lag)
+                    w_next[i] = first + 1.5 * Ts
+                else:
+                    w_next[i] = w_next[i] + Ts
+                if lag > Ts:
+                    missed[i].append((k[i], round(lag, 4)))
+                if on_cycle is not None and i == 0:
+                    try:
+                        on_cycle(k[i], t[i])
+                    except StopIteration:
+                        stop = True
+                        break
+    finally:
+        gc.unfreeze()
+    wall = time.perf_counter() - w0
+    out = []
+    for i in range(n_st):
+        if lat[i]:
+            a = np.asarray(lat[i]) * 1e3
+            reps[i].latency_p50_ms = float(np.percentile(a, 50))
+            reps[i].latency_p99_ms = float(np.percentile(a, 99))
+            reps[i].latency_max_ms = float(a.max())
+        sim_span = len(lags[i]) * Ts
+        out.append(RealtimeReport(0.0, sim_span / wall if wall > 0 else 0.0, sim_span, wall, missed[i],
+                                  float(max(lags[i], default=0.0)),
+                                  float(np.mean(lags[i]) if lags[i] else 0.0),
+                                  epoch0 - (t[i] - sim_span), mode="on-arrival", arrival=reps[i].as_dict()))
+    return out

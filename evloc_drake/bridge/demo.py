@@ -218,7 +218,7 @@ class Status:
 
 def run_bridge(sc, *, can, mavlink, duration, record_dir, status: Status, signals: _Signals,
                robot_id: int = 0, setpoints: bool = False, x0=None, boot_timeout: float = 0.0,
-               links: dict | None = None):
+               links: dict | None = None, mode: str = "periodic"):
     """``station.run_hil`` with a live status line and a clean stop on a signal (the loop ends,
     the logs are closed and the estimates and summary written as after a full run). The start pose
     (``x0``, or the brick's boot pose within ``boot_timeout`` s) and its warnings are printed first.
@@ -226,13 +226,14 @@ def run_bridge(sc, *, can, mavlink, duration, record_dir, status: Status, signal
     from pydrake.systems.analysis import Simulator
 
     from evloc_drake.bridge.can import LINK_STATUS
-    from evloc_drake.bridge.clock import TaskTimer, advance_wall_clock
+    from evloc_drake.bridge.clock import TaskTimer
     from evloc_drake.bridge.station import _collect, _save, build_hil
     from evloc_drake.systems.ports import FILTER_STATS
     i_corr = FILTER_STATS.global_corrections
     i_silent, i_silences = LINK_STATUS.index("silent"), LINK_STATUS.index("silences")
     with build_hil(sc, can=can, mavlink=mavlink, record_dir=record_dir, robot_id=robot_id,
-                   setpoints=setpoints, x0=x0, boot_timeout=boot_timeout, links=links) as station:
+                   setpoints=setpoints, x0=x0, boot_timeout=boot_timeout, links=links,
+                   mode=mode) as station:
         st0 = station.start
         print(f"start pose ({', '.join(f'{v:.3f}' for v in st0['x0'])}) from "
               f"{ {'x0': '--x0', 'device': 'the brick (NXT_BOOT_POSE)', 'diagram': 'the diagram'}[st0['source']] }",
@@ -257,7 +258,7 @@ def run_bridge(sc, *, can, mavlink, duration, record_dir, status: Status, signal
                 st = can_if.GetOutputPort("status").Eval(station.diagram.GetSubsystemContext(can_if, ctx))
                 status.show(t, int(stats[i_corr]), st[i_silent] > 0, int(st[i_silences]), missed[0])
         with TaskTimer(sc.Ts) as tm:
-            rt = advance_wall_clock(sim, duration, sc.Ts, 1.0, on_cycle)
+            rt = station.advance(sim, duration, on_cycle=on_cycle)     # periodic or on-arrival
         status.end()
         res = _collect(station, ctx, rt, tm.report())
     if record_dir:
@@ -323,12 +324,14 @@ def main(ns) -> int:
             from evloc_drake.bridge.manifest import write_manifest
             write_manifest(rec, diagram=path, overrides=getattr(ns, "set", ()), scenario=sc,
                            flags={"robot_id": robot_id, "setpoints": False, "can": can_url, "mavlink": mav_url,
-                                  "duration": duration, "demo": True, "relay": relay})
+                                  "duration": duration, "demo": True, "relay": relay,
+                                  "mode": getattr(ns, "mode", "periodic")})
             wait_ready(children, ready, float(ns.startup))   # the emulators import numpy / cantools / pymavlink
             from evloc_drake.bridge.meshcat_link import meshcat_links
             res = run_bridge(sc, can=can_url, mavlink=mav_url, duration=duration, record_dir=rec,
                              status=Status(duration), signals=signals, robot_id=robot_id,
-                             boot_timeout=BOOT_TIMEOUT, links=meshcat_links(ns))
+                             boot_timeout=BOOT_TIMEOUT, links=meshcat_links(ns),
+                             mode=getattr(ns, "mode", "periodic"))
         finally:
             children.close()
         stopped_by = signals.flag

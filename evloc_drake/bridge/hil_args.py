@@ -25,6 +25,12 @@ def _common(p: argparse.ArgumentParser, default_file=None) -> None:
     p.add_argument("--out", default="out", help="folder for the summary JSON")
 
 
+def _mode(p) -> None:
+    p.add_argument("--mode", choices=("periodic", "on-arrival"), default="periodic",
+                   help="periodic: the filter steps on a 50 ms wall-clock tick; on-arrival: it steps when the "
+                        "robot's sensor frames of a cycle arrive (frame-to-estimate in milliseconds)")
+
+
 def _meshcat(p) -> None:
     from evloc_drake.cli import add_meshcat_options
     add_meshcat_options(p)
@@ -53,6 +59,7 @@ def add_hil_parser(sub, fn) -> argparse.ArgumentParser:
     r.add_argument("--x0", type=float, nargs=3, default=None, metavar=("X", "Y", "THETA"),
                    help="start pose of the estimate [m, m, rad]; a brick's NXT_BOOT_POSE further than 3 sigma "
                         "from it warns (None: the brick's boot pose, else the diagram's start)")
+    _mode(r)
     r.add_argument("--boot-timeout", type=float, default=2.5,
                    help="seconds to wait for the brick's NXT_BOOT_POSE before starting (0: do not wait)")
     _meshcat(r)
@@ -82,6 +89,7 @@ def add_hil_parser(sub, fn) -> argparse.ArgumentParser:
     d.add_argument("--x0", type=float, nargs=3, default=None, metavar=("X", "Y", "THETA"),
                    help="where the emulated robot starts [m, m, rad]; the bridge reads it from the brick's "
                         "NXT_BOOT_POSE and warns when it is off the diagram's start (None: the diagram's start)")
+    _mode(d)
     _meshcat(d)
     d.set_defaults(fn=fn)
     return h

@@ -80,11 +80,12 @@ def main(ns) -> int:
             from evloc_drake.cli import diagram_path
             write_manifest(ns.record, diagram=diagram_path(ns.file) if ns.file else None,
                            overrides=getattr(ns, "set", ()), scenario=sc,
-                           flags=dict(flags, can=ns.can, mavlink=ns.mavlink, duration=ns.duration))
+                           flags=dict(flags, can=ns.can, mavlink=ns.mavlink, duration=ns.duration,
+                                      mode=getattr(ns, "mode", "periodic")))
         from evloc_drake.bridge.meshcat_link import meshcat_links
         res = run_checked(sc, can=ns.can, mavlink=ns.mavlink, duration=ns.duration,
                           record_dir=ns.record, x0=ns.x0, boot_timeout=ns.boot_timeout,
-                          links=meshcat_links(ns), **flags)
+                          links=meshcat_links(ns), mode=getattr(ns, "mode", "periodic"), **flags)
         summary = res.summary()
         summary["stopped_by"] = getattr(res, "stopped_by", None)
     else:

@@ -47,7 +47,7 @@ from pydrake.common.value import Value  # noqa: E402
 from pydrake.systems.framework import EventStatus, LeafSystem  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
-from evloc_drake.bridge._replay import TimedQueues, drain  # noqa: E402
+from evloc_drake.bridge._replay import FrozenTuple, TimedQueues, drain  # noqa: E402
 from evloc_drake.bridge.clock import timed  # noqa: E402
 from evloc_drake.models.params import TS  # noqa: E402
 from evloc_drake.systems.link import REPLY_FIELDS  # noqa: E402
@@ -307,11 +307,12 @@ class MavlinkInterface(LeafSystem):
 
     def __init__(self, url: str | None = None, *, source_system: int = 1,
                  source_component: int = mavlink.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY,
-                 poll_period: float = 0.005, watchdog_timeout: float = 0.3,
+                 poll_period: float = 0.005, poll_offset: float = 0.0, watchdog_timeout: float = 0.3,
                  record: str | os.PathLike | None = None, replay: str | os.PathLike | None = None,
                  keep_errors: int = 100):
         super().__init__()
         self.poll_period = float(poll_period)
+        self.poll_offset = float(poll_offset)
         self.watchdog_timeout = float(watchdog_timeout)
         self._inboxes: dict[str, list[queue.SimpleQueue]] = {}
         self._errors: collections.deque = collections.deque(maxlen=keep_errors)
@@ -340,8 +341,8 @@ class MavlinkInterface(LeafSystem):
                                             mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
             self._write_tlog(hb.pack(self._mav), 0.0)
         self._xi = self.DeclareDiscreteState(np.zeros(len(MAV_LINK_STATUS)))
-        self._ai = self.DeclareAbstractState(Value[object](()))
-        self.DeclarePeriodicUnrestrictedUpdateEvent(self.poll_period, 0.0,
+        self._ai = self.DeclareAbstractState(Value[object](FrozenTuple()))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self.poll_period, self.poll_offset,
                                                     timed("read", self._poll))
         self.DeclareVectorOutputPort("status", len(MAV_LINK_STATUS), self._calc_status,
                                      prerequisites_of_calc={self.all_state_ticket(),
@@ -462,7 +463,7 @@ class MavlinkInterface(LeafSystem):
         x.silent = 1.0 if silent else 0.0
         x.tx_msgs, x.tx_errors = c["tx"], c["tx_errors"]
         state.get_mutable_discrete_state(self._xi).set_value(x[:])
-        state.get_mutable_abstract_state(int(self._ai)).set_value(tuple(self._errors))
+        state.get_mutable_abstract_state(int(self._ai)).set_value(FrozenTuple(self._errors))
         return EventStatus.Succeeded()
 
     def _calc_status(self, context, output):
@@ -623,7 +624,7 @@ class MavlinkGpsSubscriber(LeafSystem):
         self._xi = self.DeclareDiscreteState(n_r + n_f + n_s + len(_GpsTrack.get_fields()))
         self._req = self.DeclareVectorInputPort("request", 1)
         self._pv = self.DeclareVectorInputPort("pose_velocity", 5)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(iface.poll_period, 0.0,
+        self.DeclarePeriodicUnrestrictedUpdateEvent(iface.poll_period, iface.poll_offset,
                                                     timed("read", self._update))
         self.DeclareVectorOutputPort("global_reply", n_r,
                                      lambda c, o: o.SetFromVector(self._x(c)[0:n_r]),
@@ -766,7 +767,7 @@ class MavlinkSetpointSubscriber(LeafSystem):
         self._iface, self._datum, self._target = iface, datum, target_system
         self._box = iface.subscribe("SET_POSITION_TARGET_LOCAL_NED")
         self._xi = self.DeclareDiscreteState(len(_SetpointState.get_fields()))
-        self.DeclarePeriodicUnrestrictedUpdateEvent(iface.poll_period, 0.0,
+        self.DeclarePeriodicUnrestrictedUpdateEvent(iface.poll_period, iface.poll_offset,
                                                     timed("read", self._update))
         self.DeclareVectorOutputPort("setpoint", len(SETPOINT), self._calc,
                                      prerequisites_of_calc={self.xd_ticket(), self.time_ticket()})
@@ -808,13 +809,13 @@ class MavlinkSetpointSubscriber(LeafSystem):
 # publishers
 # ------------------------------------------------------------------------------------------
 class _MavPublisher(LeafSystem):
-    def __init__(self, iface: MavlinkInterface, period: float, trigger: str):
+    def __init__(self, iface: MavlinkInterface, period: float, trigger: str, offset: float = 0.0):
         super().__init__()
         self._iface = iface
         self.counts = {"sent": 0, "invalid": 0}
         pub = timed("write", self._publish)
         if trigger == "periodic":
-            self.DeclarePeriodicPublishEvent(period, 0.0, pub)
+            self.DeclarePeriodicPublishEvent(period, offset, pub)
         elif trigger == "per_step":
             self.DeclarePerStepPublishEvent(pub)
         elif trigger == "forced":
@@ -855,8 +856,8 @@ class MavlinkOdometryPublisher(_MavPublisher):
 
     def __init__(self, iface: MavlinkInterface, datum: GeoDatum = GeoDatum(0.0, 0.0), *,
                  period: float = TS, trigger: str = "periodic",
-                 estimator_type: int = mavlink.MAV_ESTIMATOR_TYPE_GPS_INS):
-        super().__init__(iface, period, trigger)
+                 estimator_type: int = mavlink.MAV_ESTIMATOR_TYPE_GPS_INS, offset: float = 0.0):
+        super().__init__(iface, period, trigger, offset)
         self._datum, self._est = datum, estimator_type
         self._pose = self.DeclareVectorInputPort("pose", 3)
         self._cov = self.DeclareVectorInputPort("pose_covariance", 9)
@@ -882,8 +883,8 @@ class MavlinkLocalPositionPublisher(_MavPublisher):
     """LOCAL_POSITION_NED from ``pose`` [x, y, theta] and optional ``velocity_W`` [vx, vy]."""
 
     def __init__(self, iface: MavlinkInterface, datum: GeoDatum = GeoDatum(0.0, 0.0), *,
-                 period: float = TS, trigger: str = "periodic"):
-        super().__init__(iface, period, trigger)
+                 period: float = TS, trigger: str = "periodic", offset: float = 0.0):
+        super().__init__(iface, period, trigger, offset)
         self._datum = datum
         self._pose = self.DeclareVectorInputPort("pose", 3)
         self._vel = self.DeclareVectorInputPort("velocity_W", 2)

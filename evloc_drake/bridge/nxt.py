@@ -170,7 +170,8 @@ class NxtDifferentialSensors(_NxtSensorAdapter):
     def __init__(self, params: DifferentialParams | None = None, Ts: float = TS,
                  gyro_bias: float = 0.0, compass: _sensors.CompassConfig | None = None,
                  period: float | None = None, max_age: float | None = None,
-                 motor: MotorParams = NXT_MOTOR, speed_margin: float = ENCODER_SPEED_MARGIN):
+                 motor: MotorParams = NXT_MOTOR, speed_margin: float = ENCODER_SPEED_MARGIN,
+                 offset: float = 0.0):
         super().__init__()
         self._p = params or DifferentialParams()
         self._Ts = Ts
@@ -184,7 +185,7 @@ class NxtDifferentialSensors(_NxtSensorAdapter):
         x0.t_speed = x0.t_comp = -math.inf
         x0.v_enc = x0.w_enc = x0.w_comp = x0.v_L = x0.v_R = math.nan
         self._xi = self.DeclareDiscreteState(x0[:])
-        self.DeclarePeriodicDiscreteUpdateEvent(self._period, 0.0, timed("read", self._step))
+        self.DeclarePeriodicDiscreteUpdateEvent(self._period, offset, timed("read", self._step))
         f = _SensorState.get_fields()
         for name, sl in (("z_v", slice(0, 4)), ("u", slice(4, 6)), ("z_enc", slice(6, 8)),
                          ("wheel_speed", slice(8, 10))):
@@ -279,7 +280,8 @@ class CanGlobalPoseLink(LeafSystem):
         self._pv = self.DeclareVectorInputPort("pose_velocity", 5)
         self._n_r = len(GLOBAL_REPLY)
         self._xi = self.DeclareDiscreteState(self._n_r + len(_LinkState.get_fields()))
-        self.DeclarePeriodicDiscreteUpdateEvent(poll_period or iface.poll_period, 0.0,
+        self.DeclarePeriodicDiscreteUpdateEvent(poll_period or iface.poll_period,
+                                                0.0 if poll_period else iface.poll_offset,
                                                 timed("read", self._step))
         self.DeclareVectorOutputPort(
             "global_reply", self._n_r,
@@ -385,7 +387,8 @@ def add_nxt_can_sources(builder, iface: CanInterface, *, robot_id: int = 0,
                                                           signals=sigs))
     sens = builder.AddNamedSystem(pre + "can_sensors",
                                   NxtDifferentialSensors(params, Ts, gyro_bias=gyro_bias,
-                                                         period=iface.poll_period))
+                                                         period=iface.poll_period,
+                                                         offset=iface.poll_offset))
     for port, name in (("encoders", "ENCODERS"), ("gyro", "GYRO"), ("compass", "COMPASS"),
                        ("accel_1", "ACCEL_1"), ("accel_2", "ACCEL_2")):
         builder.Connect(subs[name].GetOutputPort("value"), sens.GetInputPort(port))

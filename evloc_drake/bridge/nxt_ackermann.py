@@ -60,7 +60,7 @@ class NxtAckermannSensors(_NxtSensorAdapter):
                  compass: _sensors.CompassConfig | None = None, period: float | None = None,
                  max_age: float | None = None, motor: MotorParams = NXT_MOTOR,
                  speed_margin: float = ENCODER_SPEED_MARGIN,
-                 counts_per_rev: int = _sensors.ENCODER_COUNTS_PER_REV):
+                 counts_per_rev: int = _sensors.ENCODER_COUNTS_PER_REV, offset: float = 0.0):
         super().__init__()
         self._p = params or ACKERMANN_NXT
         self._Ts = Ts
@@ -76,7 +76,7 @@ class NxtAckermannSensors(_NxtSensorAdapter):
         x0.t_speed = x0.t_comp = -math.inf
         x0.vx = x0.w_enc = x0.w_comp = x0.vy = x0.phi = x0.w_front = math.nan
         self._xi = self.DeclareDiscreteState(x0[:])
-        self.DeclarePeriodicDiscreteUpdateEvent(self._period, 0.0, timed("read", self._step))
+        self.DeclarePeriodicDiscreteUpdateEvent(self._period, offset, timed("read", self._step))
         f = _State.get_fields()
         ix = {n: f.index(n) for n in f}
         if self._slip:
@@ -158,7 +158,8 @@ def add_nxt_ackermann_sources(builder, iface: CanInterface, *, robot_id: int = 0
         subs[name] = builder.AddNamedSystem(pre + "can_" + name.lower(),
                                             CanSubscriber(iface, name, robot_id=robot_id, signals=sigs))
     sens = builder.AddNamedSystem(pre + "can_sensors", NxtAckermannSensors(
-        params, Ts, slip=slip, gyro_bias=gyro_bias, period=iface.poll_period))
+        params, Ts, slip=slip, gyro_bias=gyro_bias, period=iface.poll_period,
+        offset=iface.poll_offset))
     for port, name in (("encoders", "ENCODERS_ACK"), ("gyro", "GYRO"), ("compass", "COMPASS"),
                        ("accel_1", "ACCEL_1"), ("accel_2", "ACCEL_2")):
         builder.Connect(subs[name].GetOutputPort("value"), sens.GetInputPort(port))

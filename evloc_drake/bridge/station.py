@@ -118,6 +118,25 @@ class HilStation:
     start: dict = field(default_factory=dict)
     """The start pose: ``x0``, ``source`` (x0 / device / diagram), ``boot`` (the NXT_BOOT_POSE or None),
     ``warnings`` (:func:`choose_start_pose`)."""
+    mode: str = "periodic"
+    """Clock mode (:data:`evloc_drake.bridge.clock.MODES`)."""
+    Ts: float = 0.05
+    poll: list | None = None
+    """The links' [poll period, offset] [s] (:func:`poll_period_for`; a replay polls as recorded)."""
+    sensor_frames: tuple = ()
+    """CAN ids of the robot's sensor frames of one cycle (the on-arrival trigger)."""
+
+    def advance(self, simulator, duration: float, *, realtime_rate: float = 1.0, on_cycle=None):
+        """Run ``simulator`` (of :attr:`diagram`) to ``duration`` in the station's mode: paced on a
+        wall-clock tick (``periodic``), or stepped when the robot's sensor frames arrive
+        (``on-arrival``, :func:`evloc_drake.bridge.clock.advance_on_arrival`)."""
+        if self.mode == "on-arrival":
+            if self.can is None or self.can.replaying or not self.sensor_frames:
+                raise ValueError("on-arrival mode needs a live CAN link with the robot's sensor frames")
+            watch = self.can.watch_arrivals(self.sensor_frames)
+            return _clock.advance_on_arrival(simulator, duration, self.Ts, watch, on_cycle=on_cycle,
+                                             write_offset=WRITE_OFFSET)
+        return advance_wall_clock(simulator, duration, self.Ts, realtime_rate, on_cycle)
 
     @property
     def can(self):
@@ -143,6 +162,27 @@ class HilStation:
 # the two shipped transports
 # ---------------------------------------------------------------------------------------------
 
+WRITE_OFFSET = 0.001
+"""Publishers run this long [s] after the filter's step at k Ts: a Drake publish event at k Ts sees the
+state before that instant's discrete updates, so a publisher at offset 0 sent the estimate of step k - 1
+one period late."""
+
+SENSOR_FRAMES = ("ENCODERS", "ENCODERS_ACK", "GYRO", "COMPASS", "ACCEL_1", "ACCEL_2")
+"""The NXT's frames of one sensor cycle (``hil/nxt.dbc``; the on-arrival trigger waits for them)."""
+
+
+def poll_period_for(mode: str, Ts: float) -> tuple[float, float] | None:
+    """The links' ``(poll period, offset)`` in ``mode``: None (the interfaces' default, every 5 ms) when
+    periodic; one poll per period, half a period before the filter's step, on arrival. The sensor
+    adapter is a discrete update like the filter, and discrete updates at the same instant read the
+    same state, so the adapter must run before k Ts: the step then drains the frames at k Ts - Ts/2
+    and the filter fuses them at k Ts, in one AdvanceTo."""
+    if mode not in _clock.MODES:
+        from evloc_drake.validation import ConfigError
+        raise ConfigError(f"mode {mode!r}: use {' or '.join(_clock.MODES)}")
+    return (Ts, Ts / 2.0) if mode == "on-arrival" else None
+
+
 class CanTransport:
     """The NXT over CAN (``hil/nxt.dbc``): sensors (the differential robot's ENCODERS or the Ackermann
     robot's ENCODERS_ACK, :mod:`evloc_drake.bridge.nxt_ackermann`), the camera / IGEPv2 global link, PWM
@@ -153,11 +193,12 @@ class CanTransport:
     name = "can"
     log_name = "can.asc"
 
-    def open(self, spec, *, record, replay):
+    def open(self, spec, *, record, replay, poll: tuple | None = None):
         from evloc_drake.bridge.can import CanInterface
+        kw = {"poll_period": poll[0], "poll_offset": poll[1]} if poll else {}
         if replay is not None:
-            return CanInterface(replay=replay)
-        return CanInterface(spec, record=record)
+            return CanInterface(replay=replay, **kw)
+        return CanInterface(spec, record=record, **kw)
 
     def add(self, w: StationWiring, iface) -> None:
         from pydrake.systems.primitives import ConstantVectorSource
@@ -183,6 +224,8 @@ class CanTransport:
             period=0.5))                # a 1 Hz status frame: polled at 2 Hz, not at the bus poll rate
         src["subs"]["NXT_BOOT_POSE"] = boot
         w.systems["sources"] = src
+        w.systems["sensor_frames"] = tuple(sub.frame_id for name, sub in src["subs"].items()
+                                           if name in SENSOR_FRAMES)
         w.offer("sensors", priority=1, z_v=src["z_v"], u=src["u"], z_enc=src["z_enc"],
                 wheel_speed=src["wheel_speed"])
         # the IGEPv2 applies the N_sat gate before it replies: n_sat is "many"
@@ -203,16 +246,17 @@ class CanTransport:
                 (["PWM_L", "PWM_R"], {"PWM_AUX": 0, "MODE": 1})
             pwm = b.AddNamedSystem("can_motor_cmd", C.CanPublisher(
                 iface, "MOTOR_CMD", robot_id=rid, signals=motors[0], constants=motors[1],
-                period=Ts, offset=0.0))
+                period=Ts, offset=WRITE_OFFSET))
             b.Connect(w.ports["pwm"], pwm.GetInputPort("value"))
             ep = b.AddNamedSystem("can_estimate_pose", C.CanPublisher(
                 iface, "ESTIMATE_POSE", robot_id=rid, signals=["X", "Y", "THETA"],
-                counter_signal="SEQ", period=Ts))
+                counter_signal="SEQ", period=Ts, offset=WRITE_OFFSET))
             b.Connect(w.ports["pose"], ep.GetInputPort("value"))
             ec = b.AddNamedSystem("can_estimate_cov", C.CanPublisher(
                 iface, "ESTIMATE_COV", robot_id=rid,
                 signals=["SIGMA_X", "SIGMA_Y", "SIGMA_THETA"], constants={"STATUS": 0},
-                counter_signal="SEQ", period=Ts, transform=_sigmas_of_cov9, input_size=9))
+                counter_signal="SEQ", period=Ts, offset=WRITE_OFFSET, transform=_sigmas_of_cov9,
+                input_size=9))
             b.Connect(w.ports["pose_covariance"], ec.GetInputPort("value"))
             w.systems.update(pwm=pwm, estimate_pose=ep)
         w.on_outputs(outputs)
@@ -224,11 +268,12 @@ class MavlinkTransport:
     name = "mavlink"
     log_name = "mavlink.tlog"
 
-    def open(self, spec, *, record, replay):
+    def open(self, spec, *, record, replay, poll: tuple | None = None):
         from evloc_drake.bridge.mavlink import MavlinkInterface
+        kw = {"poll_period": poll[0], "poll_offset": poll[1]} if poll else {}
         if replay is not None:
-            return MavlinkInterface(replay=replay)
-        return MavlinkInterface(spec, record=record)
+            return MavlinkInterface(replay=replay, **kw)
+        return MavlinkInterface(spec, record=record, **kw)
 
     def add(self, w: StationWiring, iface) -> None:
         from evloc_drake.bridge import mavlink as M
@@ -254,11 +299,12 @@ class MavlinkTransport:
 
         def outputs(w: StationWiring):
             Ts = w.scenario.Ts
-            odo = b.AddNamedSystem("odometry", M.MavlinkOdometryPublisher(iface, w.datum, period=Ts))
+            odo = b.AddNamedSystem("odometry", M.MavlinkOdometryPublisher(iface, w.datum, period=Ts,
+                                                                          offset=WRITE_OFFSET))
             b.Connect(w.ports["pose"], odo.GetInputPort("pose"))
             b.Connect(w.ports["pose_covariance"], odo.GetInputPort("pose_covariance"))
             lpn = b.AddNamedSystem("local_position", M.MavlinkLocalPositionPublisher(
-                iface, w.datum, period=Ts))
+                iface, w.datum, period=Ts, offset=WRITE_OFFSET))
             b.Connect(w.ports["pose"], lpn.GetInputPort("pose"))
             b.Connect(w.ports["velocity_W"], lpn.GetInputPort("velocity_W"))
             b.AddNamedSystem("heartbeat", M.MavlinkHeartbeatPublisher(iface))
@@ -278,7 +324,8 @@ def build_hil(scenario, *, can=None, mavlink=None, links: dict | None = None, ro
               datum=None, setpoints: bool = False, record_dir=None, replay_dir=None,
               replay_logs: dict | None = None, can_log_name: str | None = None,
               log_period: float | None = None, gps_delay: float = 0.0,
-              max_speed: float | None = None, x0=None, boot_timeout: float = 0.0) -> HilStation:
+              max_speed: float | None = None, x0=None, boot_timeout: float = 0.0,
+              mode: str = "periodic", poll: tuple | None = None) -> HilStation:
     """The estimator diagram of ``scenario`` (copied, never changed) wired to the transports.
 
     ``links``: transport name -> spec (``can=`` and ``mavlink=`` are the same for the two shipped
@@ -293,6 +340,10 @@ def build_hil(scenario, *, can=None, mavlink=None, links: dict | None = None, ro
     given, else the brick's NXT_BOOT_POSE when one arrives within ``boot_timeout`` s (live CAN only;
     the brick repeats it every second while idle), else the diagram's start; a disagreement between
     them beyond 3 sigma of the initial covariance is a warning (``station.start["warnings"]``).
+
+    ``mode``: ``periodic`` or ``on-arrival`` (:meth:`HilStation.advance`); it sets the links' poll
+    period and offset (:func:`poll_period_for`) unless ``poll`` = (period, offset) is given (a replay
+    uses the recorded one).
     """
     from pydrake.systems.framework import DiagramBuilder
     from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput, MatrixGain
@@ -333,6 +384,7 @@ def build_hil(scenario, *, can=None, mavlink=None, links: dict | None = None, ro
         from evloc_drake.models.params import NXT_MOTOR
         max_speed = ENCODER_SPEED_MARGIN * NXT_MOTOR.K * 100.0 * assumed.wheel_radius
 
+    poll = tuple(poll) if poll else poll_period_for(mode, scenario.Ts)
     b = DiagramBuilder()
     w = StationWiring(b, scenario, robot_id, datum, setpoints,
                       {"gps_delay": gps_delay, "max_speed": max_speed})
@@ -343,11 +395,12 @@ def build_hil(scenario, *, can=None, mavlink=None, links: dict | None = None, ro
                 path_log = Path(logs[name]) if name in logs else (rep / t.log_name if rep else None)
                 if path_log is None or not path_log.exists():
                     continue
-                iface = t.open(None, record=None, replay=path_log)
+                iface = t.open(None, record=None, replay=path_log, **_poll_kw(t, poll))
             else:
                 if specs.get(name) is None:
                     continue
-                iface = t.open(specs[name], record=rec / t.log_name if rec else None, replay=None)
+                iface = t.open(specs[name], record=rec / t.log_name if rec else None, replay=None,
+                               **_poll_kw(t, poll))
             interfaces[name] = iface
             w._current = name
             t.add(w, iface)
@@ -363,12 +416,23 @@ def build_hil(scenario, *, can=None, mavlink=None, links: dict | None = None, ro
         st = _wire(w, b, interfaces, path, assumed, lp, make_estimator, (kernel, qr),
                    ConstantVectorSource, LogVectorOutput, MatrixGain, REPLY_SIZE)
         st.start = start
+        st.mode, st.Ts = mode, scenario.Ts
+        st.poll = list(poll) if poll else ([can_if.poll_period, can_if.poll_offset] if can_if is not None
+                                           else None)
+        st.sensor_frames = tuple(w.systems.get("sensor_frames", ()))
         return st
     except BaseException:
         for iface in interfaces.values():
             if hasattr(iface, "close"):
                 iface.close()
         raise
+
+
+def _poll_kw(transport, poll) -> dict:
+    import inspect
+    if poll and "poll" in inspect.signature(transport.open).parameters:
+        return {"poll": tuple(poll)}
+    return {}
 
 
 def _wire(w, b, interfaces, path, assumed, lp, make_estimator, kernel_qr,
@@ -560,6 +624,8 @@ class HilResult:
     timing: dict
     links: dict                   # final status vectors by name
     start: dict = field(default_factory=dict)     # HilStation.start
+    mode: str = "periodic"
+    poll: list | None = None
 
     def summary(self) -> dict:
         from evloc_drake.bridge.can import LINK_STATUS, SUB_STATUS
@@ -574,7 +640,8 @@ class HilResult:
         return {"duration": float(self.t[-1]) if len(self.t) else 0.0,
                 "final_estimate": self.estimate[-1, :3].tolist() if len(self.t) else None,
                 "realtime": self.realtime.as_dict() if self.realtime else None,
-                "timing_ms": self.timing, "links": links, "start_pose": _plain_start(self.start)}
+                "timing_ms": self.timing, "links": links, "start_pose": _plain_start(self.start),
+                "mode": self.mode, "poll": self.poll}
 
 
 def _plain_start(start: dict) -> dict:
@@ -592,14 +659,16 @@ def _collect(station: HilStation, context, realtime, timing) -> HilResult:
             t = log.sample_times().copy()
     links = {k: v[-1] for k, v in logs.items() if k.endswith("_status") and len(v)}
     return HilResult(t, logs["estimate"], logs["pose_covariance"], logs, realtime, timing, links,
-                     dict(station.start))
+                     dict(station.start), station.mode, station.poll)
 
 
 def run_hil(scenario, *, can=None, mavlink=None, links: dict | None = None,
             duration: float | None = None, robot_id: int = 0, record_dir=None,
             setpoints: bool = False, realtime_rate: float = 1.0, datum=None,
-            gps_delay: float = 0.0, on_cycle=None, x0=None, boot_timeout: float = 0.0) -> HilResult:
-    """Run the estimator diagram against the wire in wall-clock mode (``realtime_rate`` x real time).
+            gps_delay: float = 0.0, on_cycle=None, x0=None, boot_timeout: float = 0.0,
+            mode: str = "periodic") -> HilResult:
+    """Run the estimator diagram against the wire in wall-clock mode (``realtime_rate`` x real time),
+    or, with ``mode="on-arrival"``, stepped when the robot's sensor frames arrive.
 
     With ``record_dir`` every link is recorded and ``estimates.npz`` / ``summary.json`` written
     there, ready for :func:`replay_hil`. ``x0`` / ``boot_timeout``: the start pose (:func:`build_hil`)."""
@@ -607,11 +676,11 @@ def run_hil(scenario, *, can=None, mavlink=None, links: dict | None = None,
     duration = float(duration if duration is not None else scenario.duration)
     with build_hil(scenario, can=can, mavlink=mavlink, links=links, robot_id=robot_id,
                    datum=datum, setpoints=setpoints, record_dir=record_dir,
-                   gps_delay=gps_delay, x0=x0, boot_timeout=boot_timeout) as station:
+                   gps_delay=gps_delay, x0=x0, boot_timeout=boot_timeout, mode=mode) as station:
         sim = Simulator(station.diagram)
         sim.Initialize()
         with TaskTimer(scenario.Ts) as tm:
-            rt = advance_wall_clock(sim, duration, scenario.Ts, realtime_rate, on_cycle)
+            rt = station.advance(sim, duration, realtime_rate=realtime_rate, on_cycle=on_cycle)
         res = _collect(station, sim.get_context(), rt, tm.report())
     if record_dir:
         _save(Path(record_dir), res)
@@ -630,15 +699,16 @@ def replay_hil(scenario, record_dir=None, *, duration: float | None = None, robo
     rec = Path(record_dir) if record_dir else None
     if rec is None and not replay_logs:
         raise ValueError("replay needs a recording folder or the log files")
+    summ = rec / "summary.json" if rec else None
+    meta = json.loads(summ.read_text()) if summ is not None and summ.exists() else {}
     if duration is None:
-        summ = rec / "summary.json" if rec else None
-        meta = json.loads(summ.read_text()) if summ is not None and summ.exists() else {}
         duration = meta.get("duration", scenario.duration)
     x0 = None
     if rec is not None and (rec / START_POSE_FILE).exists():
         x0 = json.loads((rec / START_POSE_FILE).read_text()).get("x0")
     with build_hil(scenario, robot_id=robot_id, datum=datum, setpoints=setpoints,
-                   replay_dir=rec, replay_logs=replay_logs, gps_delay=gps_delay, x0=x0) as station:
+                   replay_dir=rec, replay_logs=replay_logs, gps_delay=gps_delay, x0=x0,
+                   poll=meta.get("poll")) as station:
         sim = Simulator(station.diagram)
         sim.Initialize()
         w0 = time.perf_counter()
