@@ -15,10 +15,11 @@ The trio mirrors Drake's LCM systems (``LcmInterfaceSystem`` / ``LcmSubscriberSy
   and keeps the last accepted signals in state. Each rejection is counted by reason.
 * :class:`CanPublisher` encodes an input vector into a frame, periodically, per step or on change.
 
-Every frame a subscriber takes is stamped with the simulation time of the poll that consumed it.
-With ``record=`` those stamps go to a python-can log (``.asc``, ``.blf``, ...); an interface
-built with ``replay=`` hands out the same frames at the same polls, so a replay reproduces the live
-estimates exactly (no thread, no wall clock involved).
+With ``record=`` every frame in and out goes to a python-can log (``.asc``, ``.blf``, ...) as it
+is received (python-can's ``Message.timestamp``) or sent, error frames and unknown ids included, and a
+replay index beside it (``can.asc.polls.npz``: the poll that counted and the poll that took each
+received frame). An interface built with ``replay=`` hands out the same frames at the same polls, so
+a replay reproduces the live estimates exactly (no thread, no wall clock involved).
 
 Frame ids: the DBC holds the base ids of robot 0; robot k uses ``base + k`` (``hil/nxt.dbc``);
 :func:`robot_id_range` derives the allowed k from the DBC. Inboxes are keyed by (id, extended):
@@ -49,7 +50,8 @@ from evloc_drake.bridge._layout import namedview
 from pydrake.common.value import Value
 from pydrake.systems.framework import EventStatus, LeafSystem
 
-from evloc_drake.bridge._replay import FrozenDict, FrozenTuple, TimedQueues, drain
+from evloc_drake.bridge._replay import (FrozenDict, FrozenTuple, RecordIndex, TimedQueues, align, drain,
+                                        index_path, load_index)
 from evloc_drake.bridge.clock import timed
 from evloc_drake.models.params import TS
 
@@ -188,6 +190,9 @@ class CanInterface(LeafSystem):
         self._n_tx = 0
         self._n_tx_errors = 0
         self._writer = None
+        self._index = None               # RecordIndex of a recording
+        self._record_path = None
+        self._t0 = 0.0
         self._replay = None
         self._notifier = None
         self.bus = None
@@ -200,9 +205,12 @@ class CanInterface(LeafSystem):
             if self.bus is None:
                 raise ValueError("CanInterface needs a bus, an INTERFACE:CHANNEL string or replay=")
         if record is not None:
+            self._record_path = Path(record)
             self._writer = can.Logger(str(record))
+            self._index = RecordIndex()
+            self._t0 = time.time()          # the marker's stamp: the log's time 0
             self._writer.on_message_received(can.Message(
-                timestamp=0.0, arbitration_id=LOG_MARKER_ID, is_extended_id=False, is_rx=False,
+                timestamp=self._t0, arbitration_id=LOG_MARKER_ID, is_extended_id=False, is_rx=False,
                 data=b"EVLOC\x00\x00\x00"))
         self.replay_drops: dict = {}
         if self._replay is not None:
@@ -229,10 +237,19 @@ class CanInterface(LeafSystem):
 
     # -- reader thread side ---------------------------------------------------------------
     def _dispatch(self, msg: can.Message) -> None:
-        if msg.is_error_frame:
+        if self._index is not None:
+            with self._index.lock:          # the record, its index entry and the count together
+                stamp = self._log(msg, True, msg.timestamp)
+                if msg.is_error_frame:
+                    self._n_error_frames += 1
+                    return
+                self._index.add(msg, _key_text(msg), round(stamp - self._t0, 6))
+                self._n_rx += 1
+        elif msg.is_error_frame:
             self._n_error_frames += 1
             return
-        self._n_rx += 1
+        else:
+            self._n_rx += 1
         boxes = self._inboxes.get((msg.arbitration_id, bool(msg.is_extended_id)))
         if boxes is None:
             self._n_unknown += 1
@@ -293,15 +310,15 @@ class CanInterface(LeafSystem):
         if self._replay is not None:
             return self._replay.take(((int(frame_id), bool(extended)),), t)
         out = drain(box)
-        if out and self._writer is not None:
-            for m in out:
-                self._record(m, t, True)
+        if out and self._index is not None:
+            self._index.take(out, t)
         return out
 
     def send(self, msg: can.Message, t: float) -> bool:
         """Send a frame (counted; a bus error is counted and kept, never raised)."""
-        if self._writer is not None:
-            self._record(msg, t, False)
+        if self._index is not None:
+            with self._index.lock:
+                self._log(msg, False, time.time())
         if self.bus is None:      # replay: outputs go nowhere
             self._n_tx += 1
             return True
@@ -314,11 +331,20 @@ class CanInterface(LeafSystem):
             self._errors.append(f"send {type(exc).__name__}: {exc}")
             return False
 
-    def _record(self, msg: can.Message, t: float, is_rx: bool) -> None:
-        self._writer.on_message_received(can.Message(
-            timestamp=float(t), arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
-            data=bytes(msg.data), dlc=msg.dlc if msg.is_remote_frame else len(msg.data),
-            is_remote_frame=msg.is_remote_frame, is_rx=is_rx))
+    def _log(self, msg: can.Message, is_rx: bool, stamp) -> float:
+        """Write one frame to the recording, stamped ``stamp`` (wall clock: the receive time python-can
+        gave it, or the send time), never before the log's start. Returns the stamp used."""
+        stamp = float(stamp) if stamp and math.isfinite(stamp) and stamp > 0 else time.time()
+        stamp = max(stamp, self._t0)
+        if msg.is_error_frame:
+            out = can.Message(timestamp=stamp, is_error_frame=True, is_rx=is_rx)
+        else:
+            out = can.Message(timestamp=stamp, arbitration_id=msg.arbitration_id,
+                              is_extended_id=msg.is_extended_id, data=bytes(msg.data),
+                              dlc=msg.dlc if msg.is_remote_frame else len(msg.data),
+                              is_remote_frame=msg.is_remote_frame, is_rx=is_rx)
+        self._writer.on_message_received(out)
+        return stamp
 
     # -- the periodic poll ----------------------------------------------------------------
     def _poll(self, context, state):
@@ -329,13 +355,10 @@ class CanInterface(LeafSystem):
             n_rx, n_unknown = len(ids), sum(1 for i in ids if i not in self._inboxes)
         else:
             n_rx, n_unknown = self._n_rx, self._n_unknown
-            while True:
-                try:
-                    m = self._unclaimed.get_nowait()
-                except queue.Empty:
-                    break
-                if self._writer is not None:
-                    self._record(m, t, True)
+            unclaimed = drain(self._unclaimed)
+            if self._index is not None:
+                self._index.forget(unclaimed)
+                self._index.count(t, upto=int(n_rx))
         if n_rx > x.rx_frames:
             x.t_last_rx = t
         x.rx_frames, x.unknown_id = n_rx, n_unknown
@@ -381,20 +404,48 @@ class CanInterface(LeafSystem):
                 _log.debug("bus shutdown: %r", exc)
             self.bus = None
         if self._writer is not None:
-            self._writer.stop()
-            self._writer = None
+            with self._index.lock:
+                self._writer.stop()
+                self._writer = None
+            self._index.save(index_path(self._record_path))
+
+
+ALIGN_TOL = 5e-5
+"""Largest difference [s] between a frame's stamp in the log and in its replay index (ASC keeps 1 us,
+BLF 10 us); frames of one id are milliseconds apart."""
+
+
+def _key_text(msg: can.Message) -> str:
+    return f"{msg.arbitration_id:X}{'x' if msg.is_extended_id else ''}"
 
 
 def _can_replay(path) -> TimedQueues:
     """Received frames of a recording, by (arbitration id, extended); markers and error frames left
-    out. ``.asc`` goes through :func:`read_asc` (bad lines dropped and counted in ``drops``)."""
+    out. ``.asc`` goes through :func:`read_asc` (bad lines dropped and counted in ``drops``).
+
+    With the recording's replay index (``can.asc.polls.npz``, :class:`~evloc_drake.bridge._replay.
+    RecordIndex`) each frame is handed out at the poll that took it live and counted at the poll that
+    counted it, so the replay is exact although the log's stamps are receive times. Without one (a log
+    from elsewhere) the log's stamps are taken as the poll times."""
     if str(path).lower().endswith(".asc"):
         msgs, drops = read_asc(path)
     else:
         msgs, drops = list(can.LogReader(str(path))), {}
-    q = TimedQueues((m.timestamp, (m.arbitration_id, bool(m.is_extended_id)), m) for m in msgs
-                    if m.is_rx and m.arbitration_id != LOG_MARKER_ID and not m.is_error_frame)
-    q.drops = dict(drops)
+    rx = [m for m in msgs if m.is_rx and m.arbitration_id != LOG_MARKER_ID and not m.is_error_frame]
+    index = load_index(path)
+    drops = dict(drops)
+    if index is None:
+        q = TimedQueues((m.timestamp, (m.arbitration_id, bool(m.is_extended_id)), m) for m in rx)
+    else:
+        # stamps relative to the marker (ASC writes them so; BLF and others read back absolute)
+        t0 = next((m.timestamp for m in msgs if m.arbitration_id == LOG_MARKER_ID and not m.is_rx), 0.0)
+        paired, missing = align([(_key_text(m), m.timestamp - t0, m) for m in rx], index, ALIGN_TOL)
+        key = lambda m: (m.arbitration_id, bool(m.is_extended_id))     # noqa: E731
+        q = TimedQueues([(taken, key(m), m) for _, taken, _, m in paired if math.isfinite(taken)],
+                        counted=[(c, key(m)) for c, _, _, m in paired if math.isfinite(c)])
+        if missing:
+            drops["not_in_log"] = missing
+    q.drops = drops
     return q
 
 

@@ -21,7 +21,8 @@ FLAGS = ("robot_id", "setpoints")
 FLAG_DEFAULTS = {"robot_id": 0, "setpoints": False}
 #: what one recording writes; a new recording into the same folder removes an earlier run's copies, so a
 #: replay never mixes two runs (an Ackermann run writes no mavlink.tlog: the old one must not stay)
-RECORDING_FILES = ("can.asc", "mavlink.tlog", "estimates.npz", "summary.json", "start_pose.json", DIAGRAM_COPY)
+RECORDING_FILES = ("can.asc", "mavlink.tlog", "can.asc.polls.npz", "mavlink.tlog.polls.npz", "estimates.npz",
+                   "summary.json", "start_pose.json", DIAGRAM_COPY)
 
 
 def _plain(sc) -> dict:

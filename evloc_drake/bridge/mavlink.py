@@ -5,7 +5,10 @@
 per-type inboxes and counts what is not a message (bad CRC, garbage bytes, unknown ids, gaps in
 the senders' sequence numbers). Subscribers drain their inbox in a periodic unrestricted update,
 exactly like the CAN bridge (:mod:`evloc_drake.bridge.can`), so the same record / exact replay
-holds: every consumed message is written to a MAVLink ``.tlog`` stamped with the poll time.
+holds: a recording is a standard ``.tlog`` (8-byte big-endian microseconds since the epoch, then the
+raw packet) of every message in and out, stamped when received or sent (so ``mavlogdump.py`` and
+``mavutil.mavlink_connection("x.tlog")`` read it), and a replay index beside it
+(``mavlink.tlog.polls.npz``: the poll that counted and the poll that took each received message).
 
 GPS fixes (GPS_RAW_INT, GPS_INPUT, HIL_GPS) become the core's global measurement in the local
 world frame W (x east, y north of a :class:`GeoDatum`, optionally rotated); the horizontal
@@ -47,7 +50,8 @@ from pydrake.common.value import Value  # noqa: E402
 from pydrake.systems.framework import EventStatus, LeafSystem  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
-from evloc_drake.bridge._replay import FrozenTuple, TimedQueues, drain  # noqa: E402
+from evloc_drake.bridge._replay import (FrozenTuple, RecordIndex, TimedQueues, align, drain,  # noqa: E402
+                                        index_path, load_index)
 from evloc_drake.bridge.clock import timed  # noqa: E402
 from evloc_drake.models.params import TS  # noqa: E402
 from evloc_drake.systems.link import REPLY_FIELDS  # noqa: E402
@@ -324,6 +328,8 @@ class MavlinkInterface(LeafSystem):
         self._replay = None
         self.conn = None
         self._log = None
+        self._index = None
+        self._record_path = None
         if replay is not None:
             self._replay = _tlog_replay(replay)
             self.replay_drops = self._replay.drops
@@ -335,11 +341,15 @@ class MavlinkInterface(LeafSystem):
             self.conn.mav.robust_parsing = True
             self._mav = self.conn.mav
         if record is not None:
+            self._record_path = Path(record)
             self._log = open(record, "wb")
+            self._index = RecordIndex()
             self._t0_us = int(time.time() * 1e6)
-            hb = self._mav.heartbeat_encode(mavlink.MAV_TYPE_GROUND_ROVER,
-                                            mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-            self._write_tlog(hb.pack(self._mav), 0.0)
+            # the marker: the log's time 0 (a HEARTBEAT of this node, written, not sent)
+            hb = mavlink.MAVLink(None, srcSystem=source_system, srcComponent=source_component).heartbeat_encode(
+                mavlink.MAV_TYPE_GROUND_ROVER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            hb.pack(mavlink.MAVLink(None, srcSystem=source_system, srcComponent=source_component))
+            self._write_record(hb.get_msgbuf(), self._t0_us)
         self._xi = self.DeclareDiscreteState(np.zeros(len(MAV_LINK_STATUS)))
         self._ai = self.DeclareAbstractState(Value[object](FrozenTuple()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(self.poll_period, self.poll_offset,
@@ -398,7 +408,15 @@ class MavlinkInterface(LeafSystem):
         if kind.startswith("UNKNOWN_"):       # an id this dialect does not know
             self._c["unknown_msg"] += 1
             return
-        self._c["rx"] += 1
+        if self._index is not None:
+            with self._index.lock:            # the record, its index entry and the count together
+                ts = getattr(m, "_timestamp", None)
+                us = max(int(ts * 1e6) if ts else int(time.time() * 1e6), self._t0_us)
+                self._write_record(m.get_msgbuf(), us)
+                self._index.add(m, _key_text(m), us - self._t0_us)
+                self._c["rx"] += 1
+        else:
+            self._c["rx"] += 1
         for box in self._inboxes.get(kind, ()):
             box.put(m)
 
@@ -417,13 +435,14 @@ class MavlinkInterface(LeafSystem):
         if self._replay is not None:
             return self._replay.take(kinds, t)
         out = drain(box)
-        if out and self._log is not None:
-            for m in out:
-                self._write_tlog(m.get_msgbuf(), t)
+        if out and self._index is not None:
+            self._index.take(out, t)
         return out
 
-    def _write_tlog(self, buf: bytes, t: float) -> None:
-        self._log.write(struct.pack(">Q", self._t0_us + int(round(t * 1e6))) + bytes(buf))
+    def _write_record(self, buf: bytes, t_us: int) -> None:
+        """One tlog record: 8-byte big-endian microseconds since the epoch, then the packet."""
+        if self._log is not None:
+            self._log.write(struct.pack(">Q", int(t_us)) + bytes(buf))
 
     def send(self, msg, t: float) -> bool:
         """Send a pymavlink message object (counted; errors are counted and kept)."""
@@ -433,6 +452,9 @@ class MavlinkInterface(LeafSystem):
         try:
             with self._lock:
                 self.conn.mav.send(msg)
+            if self._index is not None:
+                with self._index.lock:
+                    self._write_record(msg.get_msgbuf(), int(time.time() * 1e6))
             self._c["tx"] += 1
             return True
         except Exception as exc:
@@ -453,6 +475,8 @@ class MavlinkInterface(LeafSystem):
         else:
             n_rx = c["rx"]
             x.seq_lost = getattr(self.conn, "mav_loss", 0)
+            if self._index is not None:
+                self._index.count(t, upto=int(n_rx))
         if n_rx > x.rx_msgs:
             x.t_last_rx = t
         x.rx_msgs, x.bad_crc, x.garbage_bytes = n_rx, c["bad_crc"], c["garbage_bytes"]
@@ -490,8 +514,15 @@ class MavlinkInterface(LeafSystem):
                 _log.debug("close: %r", exc)
             self.conn = None
         if self._log is not None:
-            self._log.close()
-            self._log = None
+            with self._index.lock:
+                self._log.close()
+                self._log = None
+            self._index.save(index_path(self._record_path))
+
+
+def _key_text(m) -> str:
+    """A message's key in the replay index: type and sender (the bridge's own messages have its id)."""
+    return f"{m.get_type()}/{m.get_srcSystem()}/{m.get_srcComponent()}"
 
 
 def read_tlog(path) -> tuple[list, dict, int | None]:
@@ -563,14 +594,25 @@ def parse_tlog_bytes(data: bytes) -> tuple[list, dict, int | None]:
 
 def _tlog_replay(path) -> TimedQueues:
     """Messages of a tlog written by :class:`MavlinkInterface`, by type, timed from its first
-    record (the marker heartbeat at t = 0, whose stamp counts even when its packet is damaged)."""
+    record (the marker heartbeat at t = 0, whose stamp counts even when its packet is damaged).
+
+    With the recording's replay index (``mavlink.tlog.polls.npz``) each received message is handed out
+    at the poll that took it live and counted at the poll that counted it (the tlog's stamps are
+    receive and send times, and it holds the outgoing messages too); without one (a tlog from
+    elsewhere) every record counts as received at its stamp."""
     recs, drops, t0 = read_tlog(path)
-    entries = []
-    for k, (ts, m) in enumerate(recs):
-        if k == 0 and ts == t0 and m.get_type() == "HEARTBEAT":
-            continue                     # the marker
-        entries.append((round((ts - t0) * 1e-6, 6), m.get_type(), m))
-    q = TimedQueues(entries)
+    body = [(ts, m) for k, (ts, m) in enumerate(recs)
+            if not (k == 0 and ts == t0 and m.get_type() == "HEARTBEAT")]      # the marker
+    index = load_index(path)
+    drops = dict(drops)
+    if index is None:
+        q = TimedQueues([(round((ts - t0) * 1e-6, 6), m.get_type(), m) for ts, m in body])
+    else:
+        paired, missing = align([(_key_text(m), ts - t0, m) for ts, m in body], index, 0.5)
+        q = TimedQueues([(taken, m.get_type(), m) for _, taken, _, m in paired if math.isfinite(taken)],
+                        counted=[(c, m.get_type()) for c, _, _, m in paired if math.isfinite(c)])
+        if missing:
+            drops["not_in_log"] = missing
     q.drops = drops
     return q
 
