@@ -86,7 +86,8 @@ class RecordIndex:
     replay exact: the simulated instants at which the live run used each message. The reader thread
     adds records (:meth:`add`, under :attr:`lock`), the polls mark them."""
 
-    def __init__(self):
+    def __init__(self, t0: float = 0.0):
+        self.t0 = float(t0)              # wall time [s] of the log's time 0 (its marker)
         self.lock = threading.Lock()
         self.keys: list = []
         self.stamps: list = []
@@ -127,7 +128,7 @@ class RecordIndex:
 
     def save(self, path) -> None:
         with self.lock:
-            np.savez(path, key=np.asarray(self.keys, dtype=str), stamp=np.asarray(self.stamps, float),
+            np.savez(path, t0=self.t0, key=np.asarray(self.keys, dtype=str), stamp=np.asarray(self.stamps, float),
                      counted=np.asarray(self.counted, float), taken=np.asarray(self.taken, float))
 
 
@@ -144,7 +145,9 @@ def load_index(log_path) -> dict | None:
         return None
     try:
         with np.load(p) as z:
-            return {k: z[k] for k in ("key", "stamp", "counted", "taken")}
+            out = {k: z[k] for k in ("key", "stamp", "counted", "taken")}
+            out["t0"] = float(z["t0"]) if "t0" in z.files else 0.0
+            return out
     except (OSError, ValueError, KeyError):
         return None
 

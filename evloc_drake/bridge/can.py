@@ -207,8 +207,8 @@ class CanInterface(LeafSystem):
         if record is not None:
             self._record_path = Path(record)
             self._writer = can.Logger(str(record))
-            self._index = RecordIndex()
             self._t0 = time.time()          # the marker's stamp: the log's time 0
+            self._index = RecordIndex(self._t0)
             self._writer.on_message_received(can.Message(
                 timestamp=self._t0, arbitration_id=LOG_MARKER_ID, is_extended_id=False, is_rx=False,
                 data=b"EVLOC\x00\x00\x00"))

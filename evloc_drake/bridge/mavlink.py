@@ -343,8 +343,8 @@ class MavlinkInterface(LeafSystem):
         if record is not None:
             self._record_path = Path(record)
             self._log = open(record, "wb")
-            self._index = RecordIndex()
             self._t0_us = int(time.time() * 1e6)
+            self._index = RecordIndex(self._t0_us * 1e-6)
             # the marker: the log's time 0 (a HEARTBEAT of this node, written, not sent)
             hb = mavlink.MAVLink(None, srcSystem=source_system, srcComponent=source_component).heartbeat_encode(
                 mavlink.MAV_TYPE_GROUND_ROVER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
