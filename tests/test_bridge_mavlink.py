@@ -173,6 +173,32 @@ def test_request_gating_and_round_trip_time():
         r.close()
 
 
+def test_a_streamed_fix_is_aged_by_the_receiver_latency_not_by_the_wait_for_it():
+    """The request stays up for 4 s without a fix (an outage): the fix that then comes is gps_delay (0.1 s)
+    old, so T_cam = T_ss = 0.1 and (8.1)'s / the history's age is 0.1 s. With T_ss = the time since the
+    request rose (the old stamp) the age would be ~2 s: beyond the default history's horizon, every later
+    fix was refused as too old while the request stayed up (10 s without a correction in a 60-s demo)."""
+    from evloc_drake.estimation.global_fusion import GlobalReply
+    from evloc_drake.systems.ports import REPLY
+    r = Rig(request=1.0).build()
+    try:
+        r.sim.AdvanceTo(4.0)
+        send_gps(r.peer, "GPS_INPUT", 1.0, 2.0, 5_000_000)
+        time.sleep(0.05)
+        r.sim.AdvanceTo(4.05)
+        g = r.out(r.gps, "global_reply")
+        assert g[G["seq"]] == 1
+        assert g[G["T_cam"]] == pytest.approx(0.1) and g[G["T_ss"]] == pytest.approx(0.1)
+        assert g[G["t_capture"]] == pytest.approx(g[G["t_reply"]] - 0.1)
+        z = g[[REPLY.x, REPLY.y, REPLY.theta]]
+        rep = GlobalReply(z, g[[REPLY.R_xx, REPLY.R_yy, REPLY.R_tt]], (g[REPLY.vx_e], g[REPLY.vy_e]),
+                          (g[REPLY.x_ev], g[REPLY.y_ev]), g[REPLY.T_cam], g[REPLY.T_ss], g[REPLY.t_reply],
+                          g[REPLY.t_capture], g[REPLY.T_age], g[REPLY.T_hold])
+        assert rep.age_estimate() == pytest.approx(0.1)
+    finally:
+        r.close()
+
+
 def test_setpoints_position_and_body_velocity():
     r = Rig().build()
     try:

@@ -288,6 +288,15 @@ class CanInterface(LeafSystem):
             self._watches.setdefault(k, []).append(w)
         return w
 
+    def unwatch(self, watch) -> None:
+        """Stop signalling ``watch`` (:meth:`watch_arrivals`)."""
+        for k in watch.keys:
+            lst = self._watches.get(k, [])
+            if watch in lst:
+                lst.remove(watch)
+            if not lst:
+                self._watches.pop(k, None)
+
     def wait_frame(self, frame_id: int, timeout: float, extended: bool = False) -> can.Message | None:
         """The first frame with ``frame_id`` the reader receives within ``timeout`` s of wall clock,
         or None (live bus only: before the simulation starts; the subscribers see it too)."""

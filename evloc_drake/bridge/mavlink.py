@@ -628,12 +628,13 @@ class MavlinkGpsSubscriber(LeafSystem):
     never delivered (the estimator goes on with local data). A repeated or older ``time_usec`` is
     a duplicate / out-of-order fix; a jump back of more than 2 s is a receiver restart (counted,
     re-synced). R_xx = R_yy = sigma_h^2; R_tt = sigma_yaw^2 (the fix's hdg_acc, else ``sigma_yaw``)
-    when the fix carries a valid heading, else :data:`NO_HEADING_VAR`. ``T_cam`` = ``gps_delay`` (receiver latency),
+    when the fix carries a valid heading, else :data:`NO_HEADING_VAR`. ``T_cam`` = ``T_ss`` = ``gps_delay`` (receiver
+    latency: a streamed fix's age at reception, whenever the request rose),
     ``t_capture`` = receive time - ``gps_delay``.
 
     Inputs (both optional): ``request`` -- when connected, a fix is delivered only while it is 1
-    (event-based correction; ``T_ss`` is the time since the request rose), otherwise every valid fix
-    is; ``pose_velocity`` [x, y, theta, vx_W, vy_W] -- sampled when the request rises, it fills
+    (event-based correction), otherwise every valid fix
+    is; ``pose_velocity`` [x, y, theta, vx_W, vy_W] -- sampled when a fix is delivered, it fills
     ``x_ev, y_ev, vx_e, vy_e`` for the delay compensation (8.1)/(8.2).
     Outputs: ``global_reply`` (:data:`GLOBAL_REPLY`), ``fix`` (:data:`GPS_FIX`, the last fix that
     passed the gate), ``n_sat`` (1, for the estimator's N_sat gate) and ``status``
@@ -745,13 +746,22 @@ class MavlinkGpsSubscriber(LeafSystem):
             if not req:
                 st.not_requested += 1
                 continue
-            T_ss = t - tr.t_req if connected else 0.0
+            # A streamed fix is gps_delay old when it arrives, however long the request waited for it:
+            # T_cam = T_ss = that age, so (8.1)'s dT = T_cam + (T_ss - T_cam)/2 and the history's
+            # capture time are the fix's own, and the pose for (8.1)/(8.2) is the one at reception.
+            # (T_ss = time since the request rose put the capture T_ss/2 in the past: up to 125 ms at
+            # 4 Hz, and after a GPS gap beyond the history's horizon every later fix was refused as
+            # too old while the request stayed up: 10 s without a correction in a 60-s demo.)
             theta = g["theta"]
-            if not g["has_heading"] and self._pv.HasValue(context):
-                theta = self._pv.Eval(context)[2]     # (8.2) replaces theta: keep the estimate's
-            reply[:] = (reply.seq + 1, g["x"], g["y"], theta, self._delay, T_ss, t, r_xy, r_xy,
+            pv = self._pv.Eval(context) if self._pv.HasValue(context) else None
+            if pv is not None:
+                tr.x_ev, tr.y_ev, tr.theta_ev, tr.vx_e, tr.vy_e = pv
+                if not g["has_heading"]:
+                    theta = pv[2]                  # (8.2) replaces theta: keep the estimate's
+            age = self._delay
+            reply[:] = (reply.seq + 1, g["x"], g["y"], theta, age, age, t, r_xy, r_xy,
                         r_tt, g["n_sat"], tr.vx_e, tr.vy_e, tr.x_ev, tr.y_ev, 1.0, t_cap,
-                        0.0, 0.0)   # T_age, T_hold: not stamped
+                        0.0, 0.0)   # T_age, T_hold: not stamped (the age is T_cam = T_ss)
             st.delivered += 1
         xv[r0:f0], xv[f0:s0], xv[s0:e0], xv[e0:] = reply[:], fix[:], st[:], tr[:]
         state.get_mutable_discrete_state(self._xi).set_value(xv)

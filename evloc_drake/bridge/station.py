@@ -125,17 +125,26 @@ class HilStation:
     """The links' [poll period, offset] [s] (:func:`poll_period_for`; a replay polls as recorded)."""
     sensor_frames: tuple = ()
     """CAN ids of the robot's sensor frames of one cycle (the on-arrival trigger)."""
+    phase: float | None = None
+    """Periodic mode: the frames' lag behind the tick after :func:`lock_phase` (None: not locked)."""
 
     def advance(self, simulator, duration: float, *, realtime_rate: float = 1.0, on_cycle=None):
         """Run ``simulator`` (of :attr:`diagram`) to ``duration`` in the station's mode: paced on a
         wall-clock tick (``periodic``), or stepped when the robot's sensor frames arrive
         (``on-arrival``, :func:`evloc_drake.bridge.clock.advance_on_arrival`)."""
+        live = self.can is not None and not self.can.replaying and self.sensor_frames
         if self.mode == "on-arrival":
-            if self.can is None or self.can.replaying or not self.sensor_frames:
+            if not live:
                 raise ValueError("on-arrival mode needs a live CAN link with the robot's sensor frames")
             watch = self.can.watch_arrivals(self.sensor_frames)
             return _clock.advance_on_arrival(simulator, duration, self.Ts, watch, on_cycle=on_cycle,
                                              write_offset=WRITE_OFFSET)
+        if live and realtime_rate == 1.0:
+            watch = self.can.watch_arrivals(self.sensor_frames)
+            try:
+                self.phase = lock_phase(watch, self.Ts)
+            finally:
+                self.can.unwatch(watch)
         return advance_wall_clock(simulator, duration, self.Ts, realtime_rate, on_cycle)
 
     @property
@@ -169,6 +178,31 @@ one period late."""
 
 SENSOR_FRAMES = ("ENCODERS", "ENCODERS_ACK", "GYRO", "COMPASS", "ACCEL_1", "ACCEL_2")
 """The NXT's frames of one sensor cycle (``hil/nxt.dbc``; the on-arrival trigger waits for them)."""
+
+
+PHASE_WAIT = 0.5
+"""Longest wait [s] for the robot's first sensor frames before a periodic run starts unlocked."""
+
+
+def lock_phase(watch, Ts: float, wait: float = PHASE_WAIT) -> float | None:
+    """Periodic mode: return when the next wall-clock tick (``advance_wall_clock`` starts its clock
+    here, so tick k is k Ts later) falls half a period after the robot's sensor frames arrive.
+
+    Unlocked, the 50 ms tick had an arbitrary phase against the robot's 50 ms frames; when they came
+    near the tick, a few ms of jitter moved a frame before or after it, so one tick saw no new frame
+    (the missing-velocity step: the filter predicts only, its speed decays and the distance of that
+    period is lost) and the next saw two. Half a period away, jitter below Ts/2 never does. Returns the
+    measured lag [s] of the frames' arrival behind the tick (Ts/2 when locked), or None without frames."""
+    out, first = watch.wait(time.perf_counter() + wait, Ts / 5.0)
+    watch.consume()
+    if first is None:
+        return None
+    # next cycle's frames at first + Ts; its tick Ts/2 later: start the clock one Ts before that tick
+    start = first + Ts + Ts / 2.0 - Ts
+    while start < time.perf_counter():
+        start += Ts
+    time.sleep(max(0.0, start - time.perf_counter()))
+    return Ts / 2.0
 
 
 def poll_period_for(mode: str, Ts: float) -> tuple[float, float] | None:
