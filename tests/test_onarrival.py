@@ -178,7 +178,7 @@ def test_on_arrival_loop_steps_on_frames_and_predicts_through_a_silence():
     # sum of Ts rounds below Drake's k Ts + offset now and then and defers that step's publish to the next
     assert len(published) == 35 + 1
     assert rt.mode == "on-arrival"
-    assert a["complete"] + a["partial"] + a["timeout"] == 35
+    assert a["complete"] + a["partial"] + a["timeout"] + a["merged"] == 35    # every cycle stepped once
     assert a["complete"] >= 26 and 3 <= a["timeout"] <= 7      # the silence, stepped on the wall clock
     assert a["latency_p50_ms"] < TS * 1e3
 
@@ -186,9 +186,10 @@ def test_on_arrival_loop_steps_on_frames_and_predicts_through_a_silence():
 class _AlwaysReady:
     """An arrival watch whose cycle is always complete (the loop's timing alone under test)."""
 
-    def __init__(self):
+    def __init__(self, every=0):
         self.cond = threading.Condition()
         self.first = None
+        self.every, self.calls = every, 0
 
     def outcome(self, now, deadline, grace):
         self.first = now
@@ -198,7 +199,10 @@ class _AlwaysReady:
         return deadline
 
     def consume(self):
+        """Two cycles' frames at every ``every``-th call (the loop was late), else one."""
         self.first = None
+        self.calls += 1
+        return 2 if self.every and self.calls % self.every == 0 else 1
 
 
 def test_each_on_arrival_step_runs_its_own_publish():
@@ -223,3 +227,28 @@ def test_each_on_arrival_step_runs_its_own_publish():
     assert len(seen) == 60
     for k, last in seen:
         assert last == pytest.approx(k * TS + WRITE_OFFSET, abs=1e-9), k
+
+
+def test_two_cycles_that_come_together_are_two_steps():
+    """When the loop was late and two cycles' frames are in, it takes two steps: the simulated clock keeps
+    the robot's (60 cycles = 60 steps = 3 s; one step for both lost a period each time: the on-arrival demo
+    ran at 0.972x and its along-track distance fell behind) and every step still publishes."""
+    from pydrake.systems.framework import LeafSystem
+
+    class Stamps(LeafSystem):
+        def __init__(self):
+            super().__init__()
+            self.times = []
+            self.DeclarePeriodicPublishEvent(TS, WRITE_OFFSET, lambda c: self.times.append(c.get_time()))
+
+    b = DiagramBuilder()
+    st = b.AddSystem(Stamps())
+    sim = Simulator(b.Build())
+    sim.Initialize()
+    ks = []
+    rt = advance_on_arrival(sim, 60 * TS, TS, _AlwaysReady(every=5), write_offset=WRITE_OFFSET,
+                            on_cycle=lambda k, t: ks.append(k))
+    assert ks[-1] == 60 and len(ks) < 60
+    assert sim.get_context().get_time() == pytest.approx(60 * TS + WRITE_OFFSET, abs=1e-6)
+    assert len(st.times) == 60 + 1 and rt.arrival["merged"] >= 9
+    assert rt.duration == pytest.approx(60 * TS)

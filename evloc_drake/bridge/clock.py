@@ -231,11 +231,14 @@ class ArrivalWatch:
                     return out, self.first
                 self.cond.wait(self.wake_time(deadline, grace) - now)
 
-    def consume(self) -> None:
-        """The frames counted so far belong to the step just taken."""
+    def consume(self) -> int:
+        """The frames counted so far belong to the step(s) about to be taken: returns how many cycles
+        came (at least 1; more when the loop was late and several cycles' frames are in)."""
         with self.cond:
+            n = max(self._count[k] - self._seen[k] for k in self.keys)
             self._seen = dict(self._count)
             self.first = None
+            return max(1, n)
 
 
 @dataclass
@@ -246,6 +249,7 @@ class ArrivalReport:
     complete: int = 0
     partial: int = 0
     timeout: int = 0
+    merged: int = 0                 # cycles whose frames came with the next one's (stepped twice)
     latency_p50_ms: float = float("nan")
     latency_p99_ms: float = float("nan")
     latency_max_ms: float = float("nan")
@@ -323,10 +327,16 @@ def advance_stations_on_arrival(stations, duration: float, Ts: float, *, grace: 
             for i, outcome in sorted(ready, key=lambda io: firsts[io[0]] or w_next[io[0]]):
                 sim, watch = stations[i]
                 first = firsts[i]
-                watch.consume()
-                k[i] += 1
-                t[i] = t0[i] + k[i] * Ts          # not a running sum: events at k Ts + offset must not be missed
-                sim.AdvanceTo(t[i] + write_offset + _STEP_EPS)
+                # one step per cycle that came: when two cycles' frames are in (the loop was late), the
+                # first step fuses the newer frame (speed over both periods) and the second holds it, so
+                # the simulated clock keeps the robot's and no period's distance is lost
+                cycles = min(watch.consume(), n[i] - k[i])
+                for _ in range(cycles):
+                    k[i] += 1
+                    t[i] = t0[i] + k[i] * Ts      # not a running sum: events at k Ts + offset must not be missed
+                    sim.AdvanceTo(t[i] + write_offset + _STEP_EPS)
+                if cycles > 1:
+                    reps[i].merged += cycles - 1
                 done = time.perf_counter()
                 ref = first if first is not None else w_next[i]
                 setattr(reps[i], outcome, getattr(reps[i], outcome) + 1)
@@ -355,7 +365,7 @@ def advance_stations_on_arrival(stations, duration: float, Ts: float, *, grace: 
             reps[i].latency_p50_ms = float(np.percentile(a, 50))
             reps[i].latency_p99_ms = float(np.percentile(a, 99))
             reps[i].latency_max_ms = float(a.max())
-        sim_span = len(lags[i]) * Ts
+        sim_span = t[i] - t0[i]
         out.append(RealtimeReport(0.0, sim_span / wall if wall > 0 else 0.0, sim_span, wall, missed[i],
                                   float(max(lags[i], default=0.0)),
                                   float(np.mean(lags[i]) if lags[i] else 0.0),
