@@ -3,7 +3,7 @@
 The error processes are the core's ``models.sensors.GpsModel`` (seeded N_sat, outages with no fix,
 slowly varying bias, sigma growing as N_sat falls), the white noise a ``NoiseStream``. The true
 position comes from the NXT emulator's LOCAL_POSITION_NED (``--truth udpin:...``) or stays at
-``--x0``. Fixes go out as GPS_INPUT, GPS_RAW_INT or HIL_GPS (``--msg``), in WGS-84 around the datum; GPS_INPUT
+``--x0``; the true heading from its ATTITUDE (else the course over ground, held below 1 mm/s). Fixes go out as GPS_INPUT, GPS_RAW_INT or HIL_GPS (``--msg``), in WGS-84 around the datum; GPS_INPUT
 and GPS_RAW_INT carry the fix's horizontal accuracy, GPS_RAW_INT also its heading accuracy (hdg_acc).
 Fault injection: ``--garbage-every N`` / ``--bad-crc-every N`` / ``--duplicate-every N`` fixes.
 
@@ -20,7 +20,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
-from evloc_drake.bridge.mavlink import GeoDatum, local_to_geodetic, ned_to_w  # noqa: E402
+from evloc_drake.bridge.mavlink import GeoDatum, local_to_geodetic, ned_to_w, yaw_ned_to_theta  # noqa: E402
 from evloc_drake.models.noise import NoiseStream  # noqa: E402
 from evloc_drake.models.sensors import GpsConfig, GpsModel  # noqa: E402
 from ._common import Pacer, Stop, base_parser, write_summary  # noqa: E402
@@ -63,6 +63,7 @@ def main(argv=None) -> int:
     stop = Stop()
     print(f"gps: ready ({a.msg} at {a.rate:g} Hz to {a.mavlink})", file=sys.stderr, flush=True)
     pose = [a.x0[0], a.x0[1], 0.0]
+    has_attitude = False
     pace = Pacer(1.0 / a.rate)
     t = 0.0
     j = 0
@@ -70,11 +71,15 @@ def main(argv=None) -> int:
     try:
         while not stop.flag and (a.duration <= 0 or t < a.duration):
             if truth is not None:
-                while (m := truth.recv_match(type="LOCAL_POSITION_NED", blocking=False)) is not None:
+                while (m := truth.recv_match(type=["LOCAL_POSITION_NED", "ATTITUDE"], blocking=False)) is not None:
+                    if m.get_type() == "ATTITUDE":     # the true heading (the NXT emulator sends it)
+                        pose[2] = yaw_ned_to_theta(m.yaw, datum)
+                        has_attitude = True
+                        continue
                     pose[0], pose[1] = ned_to_w(m.x, m.y, datum)
                     v = math.hypot(m.vx, m.vy)
-                    if v > 1e-3:
-                        pose[2] = math.atan2(m.vx, m.vy)   # course over ground
+                    if v > 1e-3 and not has_attitude:
+                        pose[2] = math.atan2(m.vx, m.vy)   # course over ground (a truth source without ATTITUDE)
                     counts["truth"] += 1
             t_fix = j / a.rate
             f = model.fix(pose, t_fix, noise.normal(j))

@@ -15,7 +15,7 @@ MOTOR_CMD drives it, so the bridge starts its estimate there. With ``--state FIL
 pose and boot count every second and at exit, and a restart resumes from the saved pose (``--x0`` is
 then ignored) with the boot count incremented, as a real robot stays where it stopped.
 
-Optional: ``--truth URL`` sends the true pose as MAVLink LOCAL_POSITION_NED (sysid 250) to the GPS
+Optional: ``--truth URL`` sends the true pose as MAVLink LOCAL_POSITION_NED and ATTITUDE (sysid 250) to the GPS
 emulator, which needs the robot's position; ``--camera`` answers GLOBAL_POSE_REQUEST like the
 overhead camera server (true pose + noise, T_CAM = 50 ms); ``--truth-log`` writes the true pose.
 Fault injection for tests: ``--bad-every N`` sends a wrong-DLC, an unknown-id, an out-of-range,
@@ -278,6 +278,10 @@ def main(argv=None) -> int:
                 truth_conn.mav.local_position_ned_send(int(t * 1000) & 0xFFFFFFFF, pose[1], pose[0],
                                                        0.0, body.v * math.sin(pose[2]),
                                                        body.v * math.cos(pose[2]), 0.0)
+                # and the true heading (NED yaw, clockwise from north): the GPS's heading is the robot's,
+                # as the simulated GPS's is, not a course over ground that stalls while it turns in place
+                truth_conn.mav.attitude_send(int(t * 1000) & 0xFFFFFFFF, 0.0, 0.0,
+                                             math.remainder(math.pi / 2 - pose[2], 2 * math.pi), 0.0, 0.0, 0.0)
             silent = a.silence is not None and a.silence[0] <= t < a.silence[0] + a.silence[1]
             if silent:
                 continue
