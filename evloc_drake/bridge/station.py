@@ -171,6 +171,9 @@ class HilStation:
 # the two shipped transports
 # ---------------------------------------------------------------------------------------------
 
+BRIDGE_ESTIMATE_LAG = 0.5
+"""The bridge's estimate at k Ts is of k Ts - this many periods (see ``_wire``)."""
+
 WRITE_OFFSET = 0.001
 """Publishers run this long [s] after the filter's step at k Ts: a Drake publish event at k Ts sees the
 state before that instant's discrete updates, so a publisher at offset 0 sent the estimate of step k - 1
@@ -474,6 +477,11 @@ def _wire(w, b, interfaces, path, assumed, lp, make_estimator, kernel_qr,
     sc, Ts, n = w.scenario, w.scenario.Ts, w.scenario.navigation
     kernel, qr = kernel_qr
     est, filt = make_estimator(sc, _TimedKernel(kernel), qr)
+    # The instant the estimate at k Ts is of: in simulation one period back (the sensor latch); over the
+    # bridge the frames it fuses were drained half a period before the step (on arrival; periodic mode
+    # locks the frames there too). With one period, a GPS fix received in the second half of a period
+    # was "from the future" for the history and refused (47 of 210 fixes in a 60-s periodic demo).
+    filt.estimate_lag = BRIDGE_ESTIMATE_LAG * Ts
     est = b.AddNamedSystem("estimator", est)
     in_names = {est.get_input_port(i).get_name() for i in range(est.num_input_ports())}
     sensors = w.best("sensors")
