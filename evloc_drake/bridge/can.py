@@ -15,10 +15,11 @@ The trio mirrors Drake's LCM systems (``LcmInterfaceSystem`` / ``LcmSubscriberSy
   and keeps the last accepted signals in state. Each rejection is counted by reason.
 * :class:`CanPublisher` encodes an input vector into a frame, periodically, per step or on change.
 
-Every frame a subscriber takes is stamped with the simulation time of the poll that consumed it.
-With ``record=`` those stamps go to a python-can log (``.asc``, ``.blf``, ...); an interface
-built with ``replay=`` hands out the same frames at the same polls, so a replay reproduces the live
-estimates exactly (no thread, no wall clock involved).
+With ``record=`` every frame in and out goes to a python-can log (``.asc``, ``.blf``, ...) as it
+is received (python-can's ``Message.timestamp``) or sent, error frames and unknown ids included, and a
+replay index beside it (``can.asc.polls.npz``: the poll that counted and the poll that took each
+received frame). An interface built with ``replay=`` hands out the same frames at the same polls, so
+a replay reproduces the live estimates exactly (no thread, no wall clock involved).
 
 Frame ids: the DBC holds the base ids of robot 0; robot k uses ``base + k`` (``hil/nxt.dbc``);
 :func:`robot_id_range` derives the allowed k from the DBC. Inboxes are keyed by (id, extended):
@@ -49,7 +50,8 @@ from evloc_drake.bridge._layout import namedview
 from pydrake.common.value import Value
 from pydrake.systems.framework import EventStatus, LeafSystem
 
-from evloc_drake.bridge._replay import TimedQueues, drain
+from evloc_drake.bridge._replay import (FrozenDict, FrozenTuple, RecordIndex, TimedQueues, align, drain,
+                                        index_path, load_index)
 from evloc_drake.bridge.clock import timed
 from evloc_drake.models.params import TS
 
@@ -167,13 +169,18 @@ class CanInterface(LeafSystem):
     """
 
     def __init__(self, bus: can.BusABC | str | None = None, *, dbc=None, poll_period: float = 0.005,
-                 watchdog_timeout: float = 0.3, record: str | os.PathLike | None = None,
-                 replay: str | os.PathLike | None = None, keep_errors: int = 100, **bus_kwargs):
+                 poll_offset: float = 0.0, watchdog_timeout: float = 0.3, record: str | os.PathLike | None = None,
+                 replay: str | os.PathLike | None = None, keep_errors: int = 100,
+                 shared_bus: bool = False, **bus_kwargs):
         super().__init__()
         self.dbc = load_dbc(dbc)
+        self._shared_bus = bool(shared_bus)
         self.poll_period = float(poll_period)
+        self.poll_offset = float(poll_offset)
+        """The polls are at ``poll_offset + n poll_period``; subscribers and adapters use the same."""
         self.watchdog_timeout = float(watchdog_timeout)
         self._inboxes: dict[int, list[queue.SimpleQueue]] = {}
+        self._watches: dict = {}          # (id, extended) -> [ArrivalWatch] (on-arrival mode)
         self._unclaimed: queue.SimpleQueue = queue.SimpleQueue()
         self._errors: collections.deque = collections.deque(maxlen=keep_errors)
         self._n_rx = 0
@@ -183,6 +190,9 @@ class CanInterface(LeafSystem):
         self._n_tx = 0
         self._n_tx_errors = 0
         self._writer = None
+        self._index = None               # RecordIndex of a recording
+        self._record_path = None
+        self._t0 = 0.0
         self._replay = None
         self._notifier = None
         self.bus = None
@@ -195,16 +205,19 @@ class CanInterface(LeafSystem):
             if self.bus is None:
                 raise ValueError("CanInterface needs a bus, an INTERFACE:CHANNEL string or replay=")
         if record is not None:
+            self._record_path = Path(record)
             self._writer = can.Logger(str(record))
+            self._t0 = time.time()          # the marker's stamp: the log's time 0
+            self._index = RecordIndex(self._t0)
             self._writer.on_message_received(can.Message(
-                timestamp=0.0, arbitration_id=LOG_MARKER_ID, is_extended_id=False, is_rx=False,
+                timestamp=self._t0, arbitration_id=LOG_MARKER_ID, is_extended_id=False, is_rx=False,
                 data=b"EVLOC\x00\x00\x00"))
         self.replay_drops: dict = {}
         if self._replay is not None:
             self.replay_drops = self._replay.drops
         self._xi = self.DeclareDiscreteState(np.zeros(len(LinkState.get_fields())))
-        self._ai = self.DeclareAbstractState(Value[object](()))
-        self.DeclarePeriodicUnrestrictedUpdateEvent(self.poll_period, 0.0,
+        self._ai = self.DeclareAbstractState(Value[object](FrozenTuple()))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self.poll_period, self.poll_offset,
                                                     timed("read", self._poll))
         self.DeclareVectorOutputPort("status", len(LINK_STATUS), self._calc_status,
                                      prerequisites_of_calc={self.all_state_ticket(),
@@ -214,15 +227,29 @@ class CanInterface(LeafSystem):
                                                             self.time_ticket()})
         self.DeclareAbstractOutputPort("errors", lambda: Value[object](()), self._calc_errors,
                                        prerequisites_of_calc={self.all_state_ticket()})
-        if self.bus is not None:
+        if self.bus is not None and not self._shared_bus:
             self._notifier = can.Notifier(self.bus, [_Reader(self)], timeout=0.1)
+
+    def dispatch(self, msg: can.Message) -> None:
+        """Take one received frame (with ``shared_bus=True`` the caller's reader hands them over:
+        several interfaces on one bus, e.g. one station per robot; the bus is then not closed here)."""
+        self._dispatch(msg)
 
     # -- reader thread side ---------------------------------------------------------------
     def _dispatch(self, msg: can.Message) -> None:
-        if msg.is_error_frame:
+        if self._index is not None:
+            with self._index.lock:          # the record, its index entry and the count together
+                stamp = self._log(msg, True, msg.timestamp)
+                if msg.is_error_frame:
+                    self._n_error_frames += 1
+                    return
+                self._index.add(msg, _key_text(msg), round(stamp - self._t0, 6))
+                self._n_rx += 1
+        elif msg.is_error_frame:
             self._n_error_frames += 1
             return
-        self._n_rx += 1
+        else:
+            self._n_rx += 1
         boxes = self._inboxes.get((msg.arbitration_id, bool(msg.is_extended_id)))
         if boxes is None:
             self._n_unknown += 1
@@ -230,6 +257,8 @@ class CanInterface(LeafSystem):
             return
         for box in boxes:
             box.put(msg)
+        for w in self._watches.get((msg.arbitration_id, bool(msg.is_extended_id)), ()):
+            w.hit((msg.arbitration_id, bool(msg.is_extended_id)))
 
     def _reader_error(self, exc: BaseException) -> None:
         self._n_reader_errors += 1
@@ -247,6 +276,26 @@ class CanInterface(LeafSystem):
         box: queue.SimpleQueue = queue.SimpleQueue()
         self._inboxes.setdefault((int(frame_id), bool(extended)), []).append(box)
         return box
+
+    def watch_arrivals(self, frame_ids, extended: bool = False, cond=None):
+        """An :class:`~evloc_drake.bridge.clock.ArrivalWatch` the reader thread signals on every frame
+        of ``frame_ids`` (the on-arrival station loop waits on it; a replay needs none). ``cond``: a
+        ``threading.Condition`` shared with other stations' watches."""
+        from evloc_drake.bridge.clock import ArrivalWatch
+        keys = [(int(i), bool(extended)) for i in frame_ids]
+        w = ArrivalWatch(keys, cond)
+        for k in keys:
+            self._watches.setdefault(k, []).append(w)
+        return w
+
+    def unwatch(self, watch) -> None:
+        """Stop signalling ``watch`` (:meth:`watch_arrivals`)."""
+        for k in watch.keys:
+            lst = self._watches.get(k, [])
+            if watch in lst:
+                lst.remove(watch)
+            if not lst:
+                self._watches.pop(k, None)
 
     def wait_frame(self, frame_id: int, timeout: float, extended: bool = False) -> can.Message | None:
         """The first frame with ``frame_id`` the reader receives within ``timeout`` s of wall clock,
@@ -270,15 +319,15 @@ class CanInterface(LeafSystem):
         if self._replay is not None:
             return self._replay.take(((int(frame_id), bool(extended)),), t)
         out = drain(box)
-        if out and self._writer is not None:
-            for m in out:
-                self._record(m, t, True)
+        if out and self._index is not None:
+            self._index.take(out, t)
         return out
 
     def send(self, msg: can.Message, t: float) -> bool:
         """Send a frame (counted; a bus error is counted and kept, never raised)."""
-        if self._writer is not None:
-            self._record(msg, t, False)
+        if self._index is not None:
+            with self._index.lock:
+                self._log(msg, False, time.time())
         if self.bus is None:      # replay: outputs go nowhere
             self._n_tx += 1
             return True
@@ -291,11 +340,20 @@ class CanInterface(LeafSystem):
             self._errors.append(f"send {type(exc).__name__}: {exc}")
             return False
 
-    def _record(self, msg: can.Message, t: float, is_rx: bool) -> None:
-        self._writer.on_message_received(can.Message(
-            timestamp=float(t), arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
-            data=bytes(msg.data), dlc=msg.dlc if msg.is_remote_frame else len(msg.data),
-            is_remote_frame=msg.is_remote_frame, is_rx=is_rx))
+    def _log(self, msg: can.Message, is_rx: bool, stamp) -> float:
+        """Write one frame to the recording, stamped ``stamp`` (wall clock: the receive time python-can
+        gave it, or the send time), never before the log's start. Returns the stamp used."""
+        stamp = float(stamp) if stamp and math.isfinite(stamp) and stamp > 0 else time.time()
+        stamp = max(stamp, self._t0)
+        if msg.is_error_frame:
+            out = can.Message(timestamp=stamp, is_error_frame=True, is_rx=is_rx)
+        else:
+            out = can.Message(timestamp=stamp, arbitration_id=msg.arbitration_id,
+                              is_extended_id=msg.is_extended_id, data=bytes(msg.data),
+                              dlc=msg.dlc if msg.is_remote_frame else len(msg.data),
+                              is_remote_frame=msg.is_remote_frame, is_rx=is_rx)
+        self._writer.on_message_received(out)
+        return stamp
 
     # -- the periodic poll ----------------------------------------------------------------
     def _poll(self, context, state):
@@ -306,13 +364,10 @@ class CanInterface(LeafSystem):
             n_rx, n_unknown = len(ids), sum(1 for i in ids if i not in self._inboxes)
         else:
             n_rx, n_unknown = self._n_rx, self._n_unknown
-            while True:
-                try:
-                    m = self._unclaimed.get_nowait()
-                except queue.Empty:
-                    break
-                if self._writer is not None:
-                    self._record(m, t, True)
+            unclaimed = drain(self._unclaimed)
+            if self._index is not None:
+                self._index.forget(unclaimed)
+                self._index.count(t, upto=int(n_rx))
         if n_rx > x.rx_frames:
             x.t_last_rx = t
         x.rx_frames, x.unknown_id = n_rx, n_unknown
@@ -323,7 +378,7 @@ class CanInterface(LeafSystem):
         x.silent = 1.0 if silent else 0.0
         x.tx_frames, x.tx_errors, x.error_frames = self._n_tx, self._n_tx_errors, self._n_error_frames
         state.get_mutable_discrete_state(self._xi).set_value(x[:])
-        errs = tuple(self._errors)
+        errs = FrozenTuple(self._errors)
         state.get_mutable_abstract_state(int(self._ai)).set_value(errs)
         return EventStatus.Succeeded()
 
@@ -349,6 +404,8 @@ class CanInterface(LeafSystem):
         if self._notifier is not None:
             self._notifier.stop(timeout=1.0)
             self._notifier = None
+        if self.bus is not None and self._shared_bus:
+            self.bus = None
         if self.bus is not None:
             try:
                 self.bus.shutdown()
@@ -356,20 +413,48 @@ class CanInterface(LeafSystem):
                 _log.debug("bus shutdown: %r", exc)
             self.bus = None
         if self._writer is not None:
-            self._writer.stop()
-            self._writer = None
+            with self._index.lock:
+                self._writer.stop()
+                self._writer = None
+            self._index.save(index_path(self._record_path))
+
+
+ALIGN_TOL = 5e-5
+"""Largest difference [s] between a frame's stamp in the log and in its replay index (ASC keeps 1 us,
+BLF 10 us); frames of one id are milliseconds apart."""
+
+
+def _key_text(msg: can.Message) -> str:
+    return f"{msg.arbitration_id:X}{'x' if msg.is_extended_id else ''}"
 
 
 def _can_replay(path) -> TimedQueues:
     """Received frames of a recording, by (arbitration id, extended); markers and error frames left
-    out. ``.asc`` goes through :func:`read_asc` (bad lines dropped and counted in ``drops``)."""
+    out. ``.asc`` goes through :func:`read_asc` (bad lines dropped and counted in ``drops``).
+
+    With the recording's replay index (``can.asc.polls.npz``, :class:`~evloc_drake.bridge._replay.
+    RecordIndex`) each frame is handed out at the poll that took it live and counted at the poll that
+    counted it, so the replay is exact although the log's stamps are receive times. Without one (a log
+    from elsewhere) the log's stamps are taken as the poll times."""
     if str(path).lower().endswith(".asc"):
         msgs, drops = read_asc(path)
     else:
         msgs, drops = list(can.LogReader(str(path))), {}
-    q = TimedQueues((m.timestamp, (m.arbitration_id, bool(m.is_extended_id)), m) for m in msgs
-                    if m.is_rx and m.arbitration_id != LOG_MARKER_ID and not m.is_error_frame)
-    q.drops = dict(drops)
+    rx = [m for m in msgs if m.is_rx and m.arbitration_id != LOG_MARKER_ID and not m.is_error_frame]
+    index = load_index(path)
+    drops = dict(drops)
+    if index is None:
+        q = TimedQueues((m.timestamp, (m.arbitration_id, bool(m.is_extended_id)), m) for m in rx)
+    else:
+        # stamps relative to the marker (ASC writes them so; BLF and others read back absolute)
+        t0 = next((m.timestamp for m in msgs if m.arbitration_id == LOG_MARKER_ID and not m.is_rx), 0.0)
+        paired, missing = align([(_key_text(m), m.timestamp - t0, m) for m in rx], index, ALIGN_TOL)
+        key = lambda m: (m.arbitration_id, bool(m.is_extended_id))     # noqa: E731
+        q = TimedQueues([(taken, key(m), m) for _, taken, _, m in paired if math.isfinite(taken)],
+                        counted=[(c, key(m)) for c, _, _, m in paired if math.isfinite(c)])
+        if missing:
+            drops["not_in_log"] = missing
+    q.drops = drops
     return q
 
 
@@ -561,9 +646,10 @@ class CanSubscriber(LeafSystem):
         if initial is not None:
             x0[self._n_head:] = initial
         self._xi = self.DeclareDiscreteState(x0)
-        self._ai = self.DeclareAbstractState(Value[object]({}))
+        self._ai = self.DeclareAbstractState(Value[object](FrozenDict()))
         self._box = iface.subscribe(self.frame_id, self.extended)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(period or iface.poll_period, 0.0,
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period or iface.poll_period,
+                                                    0.0 if period else iface.poll_offset,
                                                     timed("read", self._update))
         self.DeclareVectorOutputPort("value", n, self._calc_value,
                                      prerequisites_of_calc={self.xd_ticket()})
@@ -590,7 +676,7 @@ class CanSubscriber(LeafSystem):
         xv[:self._n_head] = x[:]
         if last is not None:
             xv[self._n_head:] = [last[s] for s in self.signals]
-            state.get_mutable_abstract_state(int(self._ai)).set_value(dict(last, _t=t))
+            state.get_mutable_abstract_state(int(self._ai)).set_value(FrozenDict(last, _t=t))
         else:
             state.get_mutable_abstract_state(int(self._ai)).set_value(
                 context.get_abstract_state(int(self._ai)).get_value())

@@ -5,7 +5,10 @@
 per-type inboxes and counts what is not a message (bad CRC, garbage bytes, unknown ids, gaps in
 the senders' sequence numbers). Subscribers drain their inbox in a periodic unrestricted update,
 exactly like the CAN bridge (:mod:`evloc_drake.bridge.can`), so the same record / exact replay
-holds: every consumed message is written to a MAVLink ``.tlog`` stamped with the poll time.
+holds: a recording is a standard ``.tlog`` (8-byte big-endian microseconds since the epoch, then the
+raw packet) of every message in and out, stamped when received or sent (so ``mavlogdump.py`` and
+``mavutil.mavlink_connection("x.tlog")`` read it), and a replay index beside it
+(``mavlink.tlog.polls.npz``: the poll that counted and the poll that took each received message).
 
 GPS fixes (GPS_RAW_INT, GPS_INPUT, HIL_GPS) become the core's global measurement in the local
 world frame W (x east, y north of a :class:`GeoDatum`, optionally rotated); the horizontal
@@ -47,7 +50,8 @@ from pydrake.common.value import Value  # noqa: E402
 from pydrake.systems.framework import EventStatus, LeafSystem  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
-from evloc_drake.bridge._replay import TimedQueues, drain  # noqa: E402
+from evloc_drake.bridge._replay import (FrozenTuple, RecordIndex, TimedQueues, align, drain,  # noqa: E402
+                                        index_path, load_index)
 from evloc_drake.bridge.clock import timed  # noqa: E402
 from evloc_drake.models.params import TS  # noqa: E402
 from evloc_drake.systems.link import REPLY_FIELDS  # noqa: E402
@@ -307,11 +311,12 @@ class MavlinkInterface(LeafSystem):
 
     def __init__(self, url: str | None = None, *, source_system: int = 1,
                  source_component: int = mavlink.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY,
-                 poll_period: float = 0.005, watchdog_timeout: float = 0.3,
+                 poll_period: float = 0.005, poll_offset: float = 0.0, watchdog_timeout: float = 0.3,
                  record: str | os.PathLike | None = None, replay: str | os.PathLike | None = None,
                  keep_errors: int = 100):
         super().__init__()
         self.poll_period = float(poll_period)
+        self.poll_offset = float(poll_offset)
         self.watchdog_timeout = float(watchdog_timeout)
         self._inboxes: dict[str, list[queue.SimpleQueue]] = {}
         self._errors: collections.deque = collections.deque(maxlen=keep_errors)
@@ -323,6 +328,8 @@ class MavlinkInterface(LeafSystem):
         self._replay = None
         self.conn = None
         self._log = None
+        self._index = None
+        self._record_path = None
         if replay is not None:
             self._replay = _tlog_replay(replay)
             self.replay_drops = self._replay.drops
@@ -334,14 +341,18 @@ class MavlinkInterface(LeafSystem):
             self.conn.mav.robust_parsing = True
             self._mav = self.conn.mav
         if record is not None:
+            self._record_path = Path(record)
             self._log = open(record, "wb")
             self._t0_us = int(time.time() * 1e6)
-            hb = self._mav.heartbeat_encode(mavlink.MAV_TYPE_GROUND_ROVER,
-                                            mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-            self._write_tlog(hb.pack(self._mav), 0.0)
+            self._index = RecordIndex(self._t0_us * 1e-6)
+            # the marker: the log's time 0 (a HEARTBEAT of this node, written, not sent)
+            hb = mavlink.MAVLink(None, srcSystem=source_system, srcComponent=source_component).heartbeat_encode(
+                mavlink.MAV_TYPE_GROUND_ROVER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            hb.pack(mavlink.MAVLink(None, srcSystem=source_system, srcComponent=source_component))
+            self._write_record(hb.get_msgbuf(), self._t0_us)
         self._xi = self.DeclareDiscreteState(np.zeros(len(MAV_LINK_STATUS)))
-        self._ai = self.DeclareAbstractState(Value[object](()))
-        self.DeclarePeriodicUnrestrictedUpdateEvent(self.poll_period, 0.0,
+        self._ai = self.DeclareAbstractState(Value[object](FrozenTuple()))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self.poll_period, self.poll_offset,
                                                     timed("read", self._poll))
         self.DeclareVectorOutputPort("status", len(MAV_LINK_STATUS), self._calc_status,
                                      prerequisites_of_calc={self.all_state_ticket(),
@@ -397,7 +408,15 @@ class MavlinkInterface(LeafSystem):
         if kind.startswith("UNKNOWN_"):       # an id this dialect does not know
             self._c["unknown_msg"] += 1
             return
-        self._c["rx"] += 1
+        if self._index is not None:
+            with self._index.lock:            # the record, its index entry and the count together
+                ts = getattr(m, "_timestamp", None)
+                us = max(int(ts * 1e6) if ts else int(time.time() * 1e6), self._t0_us)
+                self._write_record(m.get_msgbuf(), us)
+                self._index.add(m, _key_text(m), us - self._t0_us)
+                self._c["rx"] += 1
+        else:
+            self._c["rx"] += 1
         for box in self._inboxes.get(kind, ()):
             box.put(m)
 
@@ -416,13 +435,14 @@ class MavlinkInterface(LeafSystem):
         if self._replay is not None:
             return self._replay.take(kinds, t)
         out = drain(box)
-        if out and self._log is not None:
-            for m in out:
-                self._write_tlog(m.get_msgbuf(), t)
+        if out and self._index is not None:
+            self._index.take(out, t)
         return out
 
-    def _write_tlog(self, buf: bytes, t: float) -> None:
-        self._log.write(struct.pack(">Q", self._t0_us + int(round(t * 1e6))) + bytes(buf))
+    def _write_record(self, buf: bytes, t_us: int) -> None:
+        """One tlog record: 8-byte big-endian microseconds since the epoch, then the packet."""
+        if self._log is not None:
+            self._log.write(struct.pack(">Q", int(t_us)) + bytes(buf))
 
     def send(self, msg, t: float) -> bool:
         """Send a pymavlink message object (counted; errors are counted and kept)."""
@@ -432,6 +452,9 @@ class MavlinkInterface(LeafSystem):
         try:
             with self._lock:
                 self.conn.mav.send(msg)
+            if self._index is not None:
+                with self._index.lock:
+                    self._write_record(msg.get_msgbuf(), int(time.time() * 1e6))
             self._c["tx"] += 1
             return True
         except Exception as exc:
@@ -452,6 +475,8 @@ class MavlinkInterface(LeafSystem):
         else:
             n_rx = c["rx"]
             x.seq_lost = getattr(self.conn, "mav_loss", 0)
+            if self._index is not None:
+                self._index.count(t, upto=int(n_rx))
         if n_rx > x.rx_msgs:
             x.t_last_rx = t
         x.rx_msgs, x.bad_crc, x.garbage_bytes = n_rx, c["bad_crc"], c["garbage_bytes"]
@@ -462,7 +487,7 @@ class MavlinkInterface(LeafSystem):
         x.silent = 1.0 if silent else 0.0
         x.tx_msgs, x.tx_errors = c["tx"], c["tx_errors"]
         state.get_mutable_discrete_state(self._xi).set_value(x[:])
-        state.get_mutable_abstract_state(int(self._ai)).set_value(tuple(self._errors))
+        state.get_mutable_abstract_state(int(self._ai)).set_value(FrozenTuple(self._errors))
         return EventStatus.Succeeded()
 
     def _calc_status(self, context, output):
@@ -489,8 +514,15 @@ class MavlinkInterface(LeafSystem):
                 _log.debug("close: %r", exc)
             self.conn = None
         if self._log is not None:
-            self._log.close()
-            self._log = None
+            with self._index.lock:
+                self._log.close()
+                self._log = None
+            self._index.save(index_path(self._record_path))
+
+
+def _key_text(m) -> str:
+    """A message's key in the replay index: type and sender (the bridge's own messages have its id)."""
+    return f"{m.get_type()}/{m.get_srcSystem()}/{m.get_srcComponent()}"
 
 
 def read_tlog(path) -> tuple[list, dict, int | None]:
@@ -562,14 +594,25 @@ def parse_tlog_bytes(data: bytes) -> tuple[list, dict, int | None]:
 
 def _tlog_replay(path) -> TimedQueues:
     """Messages of a tlog written by :class:`MavlinkInterface`, by type, timed from its first
-    record (the marker heartbeat at t = 0, whose stamp counts even when its packet is damaged)."""
+    record (the marker heartbeat at t = 0, whose stamp counts even when its packet is damaged).
+
+    With the recording's replay index (``mavlink.tlog.polls.npz``) each received message is handed out
+    at the poll that took it live and counted at the poll that counted it (the tlog's stamps are
+    receive and send times, and it holds the outgoing messages too); without one (a tlog from
+    elsewhere) every record counts as received at its stamp."""
     recs, drops, t0 = read_tlog(path)
-    entries = []
-    for k, (ts, m) in enumerate(recs):
-        if k == 0 and ts == t0 and m.get_type() == "HEARTBEAT":
-            continue                     # the marker
-        entries.append((round((ts - t0) * 1e-6, 6), m.get_type(), m))
-    q = TimedQueues(entries)
+    body = [(ts, m) for k, (ts, m) in enumerate(recs)
+            if not (k == 0 and ts == t0 and m.get_type() == "HEARTBEAT")]      # the marker
+    index = load_index(path)
+    drops = dict(drops)
+    if index is None:
+        q = TimedQueues([(round((ts - t0) * 1e-6, 6), m.get_type(), m) for ts, m in body])
+    else:
+        paired, missing = align([(_key_text(m), ts - t0, m) for ts, m in body], index, 0.5)
+        q = TimedQueues([(taken, m.get_type(), m) for _, taken, _, m in paired if math.isfinite(taken)],
+                        counted=[(c, m.get_type()) for c, _, _, m in paired if math.isfinite(c)])
+        if missing:
+            drops["not_in_log"] = missing
     q.drops = drops
     return q
 
@@ -585,12 +628,13 @@ class MavlinkGpsSubscriber(LeafSystem):
     never delivered (the estimator goes on with local data). A repeated or older ``time_usec`` is
     a duplicate / out-of-order fix; a jump back of more than 2 s is a receiver restart (counted,
     re-synced). R_xx = R_yy = sigma_h^2; R_tt = sigma_yaw^2 (the fix's hdg_acc, else ``sigma_yaw``)
-    when the fix carries a valid heading, else :data:`NO_HEADING_VAR`. ``T_cam`` = ``gps_delay`` (receiver latency),
+    when the fix carries a valid heading, else :data:`NO_HEADING_VAR`. ``T_cam`` = ``T_ss`` = ``gps_delay`` (receiver
+    latency: a streamed fix's age at reception, whenever the request rose),
     ``t_capture`` = receive time - ``gps_delay``.
 
     Inputs (both optional): ``request`` -- when connected, a fix is delivered only while it is 1
-    (event-based correction; ``T_ss`` is the time since the request rose), otherwise every valid fix
-    is; ``pose_velocity`` [x, y, theta, vx_W, vy_W] -- sampled when the request rises, it fills
+    (event-based correction), otherwise every valid fix
+    is; ``pose_velocity`` [x, y, theta, vx_W, vy_W] -- sampled when a fix is delivered, it fills
     ``x_ev, y_ev, vx_e, vy_e`` for the delay compensation (8.1)/(8.2).
     Outputs: ``global_reply`` (:data:`GLOBAL_REPLY`), ``fix`` (:data:`GPS_FIX`, the last fix that
     passed the gate), ``n_sat`` (1, for the estimator's N_sat gate) and ``status``
@@ -623,7 +667,7 @@ class MavlinkGpsSubscriber(LeafSystem):
         self._xi = self.DeclareDiscreteState(n_r + n_f + n_s + len(_GpsTrack.get_fields()))
         self._req = self.DeclareVectorInputPort("request", 1)
         self._pv = self.DeclareVectorInputPort("pose_velocity", 5)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(iface.poll_period, 0.0,
+        self.DeclarePeriodicUnrestrictedUpdateEvent(iface.poll_period, iface.poll_offset,
                                                     timed("read", self._update))
         self.DeclareVectorOutputPort("global_reply", n_r,
                                      lambda c, o: o.SetFromVector(self._x(c)[0:n_r]),
@@ -702,13 +746,22 @@ class MavlinkGpsSubscriber(LeafSystem):
             if not req:
                 st.not_requested += 1
                 continue
-            T_ss = t - tr.t_req if connected else 0.0
+            # A streamed fix is gps_delay old when it arrives, however long the request waited for it:
+            # T_cam = T_ss = that age, so (8.1)'s dT = T_cam + (T_ss - T_cam)/2 and the history's
+            # capture time are the fix's own, and the pose for (8.1)/(8.2) is the one at reception.
+            # (T_ss = time since the request rose put the capture T_ss/2 in the past: up to 125 ms at
+            # 4 Hz, and after a GPS gap beyond the history's horizon every later fix was refused as
+            # too old while the request stayed up: 10 s without a correction in a 60-s demo.)
             theta = g["theta"]
-            if not g["has_heading"] and self._pv.HasValue(context):
-                theta = self._pv.Eval(context)[2]     # (8.2) replaces theta: keep the estimate's
-            reply[:] = (reply.seq + 1, g["x"], g["y"], theta, self._delay, T_ss, t, r_xy, r_xy,
+            pv = self._pv.Eval(context) if self._pv.HasValue(context) else None
+            if pv is not None:
+                tr.x_ev, tr.y_ev, tr.theta_ev, tr.vx_e, tr.vy_e = pv
+                if not g["has_heading"]:
+                    theta = pv[2]                  # (8.2) replaces theta: keep the estimate's
+            age = self._delay
+            reply[:] = (reply.seq + 1, g["x"], g["y"], theta, age, age, t, r_xy, r_xy,
                         r_tt, g["n_sat"], tr.vx_e, tr.vy_e, tr.x_ev, tr.y_ev, 1.0, t_cap,
-                        0.0, 0.0)   # T_age, T_hold: not stamped
+                        0.0, 0.0)   # T_age, T_hold: not stamped (the age is T_cam = T_ss)
             st.delivered += 1
         xv[r0:f0], xv[f0:s0], xv[s0:e0], xv[e0:] = reply[:], fix[:], st[:], tr[:]
         state.get_mutable_discrete_state(self._xi).set_value(xv)
@@ -766,7 +819,7 @@ class MavlinkSetpointSubscriber(LeafSystem):
         self._iface, self._datum, self._target = iface, datum, target_system
         self._box = iface.subscribe("SET_POSITION_TARGET_LOCAL_NED")
         self._xi = self.DeclareDiscreteState(len(_SetpointState.get_fields()))
-        self.DeclarePeriodicUnrestrictedUpdateEvent(iface.poll_period, 0.0,
+        self.DeclarePeriodicUnrestrictedUpdateEvent(iface.poll_period, iface.poll_offset,
                                                     timed("read", self._update))
         self.DeclareVectorOutputPort("setpoint", len(SETPOINT), self._calc,
                                      prerequisites_of_calc={self.xd_ticket(), self.time_ticket()})
@@ -808,13 +861,13 @@ class MavlinkSetpointSubscriber(LeafSystem):
 # publishers
 # ------------------------------------------------------------------------------------------
 class _MavPublisher(LeafSystem):
-    def __init__(self, iface: MavlinkInterface, period: float, trigger: str):
+    def __init__(self, iface: MavlinkInterface, period: float, trigger: str, offset: float = 0.0):
         super().__init__()
         self._iface = iface
         self.counts = {"sent": 0, "invalid": 0}
         pub = timed("write", self._publish)
         if trigger == "periodic":
-            self.DeclarePeriodicPublishEvent(period, 0.0, pub)
+            self.DeclarePeriodicPublishEvent(period, offset, pub)
         elif trigger == "per_step":
             self.DeclarePerStepPublishEvent(pub)
         elif trigger == "forced":
@@ -855,8 +908,8 @@ class MavlinkOdometryPublisher(_MavPublisher):
 
     def __init__(self, iface: MavlinkInterface, datum: GeoDatum = GeoDatum(0.0, 0.0), *,
                  period: float = TS, trigger: str = "periodic",
-                 estimator_type: int = mavlink.MAV_ESTIMATOR_TYPE_GPS_INS):
-        super().__init__(iface, period, trigger)
+                 estimator_type: int = mavlink.MAV_ESTIMATOR_TYPE_GPS_INS, offset: float = 0.0):
+        super().__init__(iface, period, trigger, offset)
         self._datum, self._est = datum, estimator_type
         self._pose = self.DeclareVectorInputPort("pose", 3)
         self._cov = self.DeclareVectorInputPort("pose_covariance", 9)
@@ -882,8 +935,8 @@ class MavlinkLocalPositionPublisher(_MavPublisher):
     """LOCAL_POSITION_NED from ``pose`` [x, y, theta] and optional ``velocity_W`` [vx, vy]."""
 
     def __init__(self, iface: MavlinkInterface, datum: GeoDatum = GeoDatum(0.0, 0.0), *,
-                 period: float = TS, trigger: str = "periodic"):
-        super().__init__(iface, period, trigger)
+                 period: float = TS, trigger: str = "periodic", offset: float = 0.0):
+        super().__init__(iface, period, trigger, offset)
         self._datum = datum
         self._pose = self.DeclareVectorInputPort("pose", 3)
         self._vel = self.DeclareVectorInputPort("velocity_W", 2)

@@ -16,7 +16,7 @@ pose and boot count every second and at exit, and a restart resumes from the sav
 then ignored) with the boot count incremented, as a real robot stays where it stopped.
 
 Optional: ``--truth URL`` sends the true pose as MAVLink LOCAL_POSITION_NED and ATTITUDE (sysid 250)
-to the GPS emulator, which needs the robot's position, or to the arena of ``evloc hil demo`` with
+to the GPS emulator, which needs the robot's position and takes its heading from ATTITUDE, or to the arena of ``evloc hil demo`` with
 several robots (:mod:`evloc_drake.bridge.coop_world`); ``--camera`` answers GLOBAL_POSE_REQUEST like the
 overhead camera server (true pose + noise, T_CAM = 50 ms); ``--truth-log`` writes the true pose.
 Fault injection for tests: ``--bad-every N`` sends a wrong-DLC, an unknown-id, an out-of-range,
