@@ -46,10 +46,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pydrake.systems.analysis import Simulator  # noqa: E402
 from pydrake.systems.framework import DiagramBuilder  # noqa: E402
-from pydrake.systems.primitives import ConstantVectorSource, MatrixGain  # noqa: E402
 
-from evloc_drake.bridge.can import CanInterface, CanPublisher, CanSubscriber, load_dbc  # noqa: E402
-from evloc_drake.bridge.nxt import add_nxt_can_sources  # noqa: E402
+from evloc_drake.bridge.can import CanInterface, CanSubscriber, load_dbc  # noqa: E402
+from evloc_drake.bridge.nxt import add_velocity_probe  # noqa: E402
 from evloc_drake.bridge.station import WRITE_OFFSET, poll_period_for  # noqa: E402
 from evloc_drake.bridge.clock import TaskTimer, advance_stations_on_arrival, advance_wall_clock  # noqa: E402
 from evloc_drake.scenarios.builder import make_estimator  # noqa: E402
@@ -57,7 +56,6 @@ from evloc_drake.scenarios.config import Scenario  # noqa: E402
 
 DB = load_dbc()
 #: [vx_W, vy_W, theta] of pose_velocity [x, y, theta, vx_W, vy_W] -> ESTIMATE_POSE X, Y, THETA
-_VEL_SEL = np.array([[0, 0, 0, 1, 0], [0, 0, 0, 0, 1], [0, 0, 1, 0, 0]], float)
 ON_COUNTS = 10          # counts per 50 ms while moving (0.1 m/s at r = 28 mm)
 TOGGLE = 6              # periods at rest, then periods moving
 
@@ -133,24 +131,7 @@ def stop_load(procs):
 
 def _add_robot(b, iface, r, sc):
     """One robot's CAN sources, KF2s4m and an ESTIMATE_POSE publisher (of [vx_W, vy_W, theta])."""
-    src = add_nxt_can_sources(b, iface, robot_id=r)
-    est, _ = make_estimator(sc)
-    est = b.AddNamedSystem(f"estimator{r}", est)
-    names = {est.get_input_port(i).get_name() for i in range(est.num_input_ports())}
-    b.Connect(src["z_v"], est.GetInputPort("z_v"))
-    if "u" in names:
-        b.Connect(src["u"], est.GetInputPort("u"))
-    b.Connect(src["global_reply"], est.GetInputPort("global_reply"))
-    zero = b.AddSystem(ConstantVectorSource([0.0]))
-    b.Connect(zero.get_output_port(), src["request"])
-    for extra in ("control_error", "n_sat"):
-        if extra in names:
-            b.Connect(zero.get_output_port(), est.GetInputPort(extra))
-    sel = b.AddSystem(MatrixGain(_VEL_SEL))
-    b.Connect(est.GetOutputPort("pose_velocity"), sel.get_input_port())
-    pub = b.AddSystem(CanPublisher(iface, "ESTIMATE_POSE", robot_id=r, signals=["X", "Y", "THETA"],
-                                   counter_signal="SEQ", offset=WRITE_OFFSET))
-    b.Connect(sel.get_output_port(), pub.GetInputPort("value"))
+    add_velocity_probe(b, iface, make_estimator(sc)[0], robot_id=r, publish_offset=WRITE_OFFSET)
 
 
 class _Route(can.Listener):

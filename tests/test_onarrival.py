@@ -10,11 +10,10 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.primitives import ConstantVectorSource, MatrixGain
 
-from evloc_drake.bridge.can import CanInterface, CanPublisher, load_dbc
+from evloc_drake.bridge.can import CanInterface, load_dbc
 from evloc_drake.bridge.clock import ArrivalWatch, advance_on_arrival
-from evloc_drake.bridge.nxt import add_nxt_can_sources
+from evloc_drake.bridge.nxt import add_velocity_probe
 from evloc_drake.bridge.station import WRITE_OFFSET, poll_period_for
 from evloc_drake.scenarios.builder import make_estimator
 from evloc_drake.scenarios.config import Scenario
@@ -43,24 +42,7 @@ def robot_diagram(ch, poll):
     b = DiagramBuilder()
     iface = b.AddSystem(CanInterface(can.Bus(interface="virtual", channel=ch), poll_period=poll[0],
                                      poll_offset=poll[1]))
-    src = add_nxt_can_sources(b, iface, robot_id=0)
-    est, _ = make_estimator(sc)
-    est = b.AddNamedSystem("estimator", est)
-    names = {est.get_input_port(i).get_name() for i in range(est.num_input_ports())}
-    b.Connect(src["z_v"], est.GetInputPort("z_v"))
-    if "u" in names:
-        b.Connect(src["u"], est.GetInputPort("u"))
-    b.Connect(src["global_reply"], est.GetInputPort("global_reply"))
-    zero = b.AddSystem(ConstantVectorSource([0.0]))
-    b.Connect(zero.get_output_port(), src["request"])
-    for extra in ("control_error", "n_sat"):
-        if extra in names:
-            b.Connect(zero.get_output_port(), est.GetInputPort(extra))
-    sel = b.AddSystem(MatrixGain(np.array([[0, 0, 0, 1, 0], [0, 0, 0, 0, 1], [0, 0, 1, 0, 0]], float)))
-    b.Connect(est.GetOutputPort("pose_velocity"), sel.get_input_port())
-    pub = b.AddSystem(CanPublisher(iface, "ESTIMATE_POSE", signals=["X", "Y", "THETA"], counter_signal="SEQ",
-                                   offset=WRITE_OFFSET))
-    b.Connect(sel.get_output_port(), pub.GetInputPort("value"))
+    add_velocity_probe(b, iface, make_estimator(sc)[0], robot_id=0, publish_offset=WRITE_OFFSET)
     sim = Simulator(b.Build())
     sim.Initialize()
     return sim, iface

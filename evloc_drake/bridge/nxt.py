@@ -407,3 +407,33 @@ def add_nxt_can_sources(builder, iface: CanInterface, *, robot_id: int = 0,
             "request": link.GetInputPort("request"),
             "pose_velocity": link.GetInputPort("pose_velocity"), "sensors": sens, "link": link,
             "subs": subs}
+
+
+_VELOCITY_AND_HEADING = np.array([[0, 0, 0, 1, 0], [0, 0, 0, 0, 1], [0, 0, 1, 0, 0]], float)
+
+
+def add_velocity_probe(builder, iface: CanInterface, estimator, *, robot_id: int = 0,
+                       publish_offset: float = 0.001):
+    """One NXT's CAN sources into ``estimator`` (no global requests), and an ESTIMATE_POSE publisher of
+    [vx_W, vy_W, θ]: the smallest station whose output shows the step a sensor frame entered (the
+    latency benchmark and the on-arrival tests time it). Returns the added estimator system."""
+    from pydrake.systems.primitives import ConstantVectorSource, MatrixGain
+    from evloc_drake.bridge.can import CanPublisher
+    src = add_nxt_can_sources(builder, iface, robot_id=robot_id)
+    est = builder.AddNamedSystem(f"estimator{robot_id}", estimator)
+    names = {est.get_input_port(i).get_name() for i in range(est.num_input_ports())}
+    builder.Connect(src["z_v"], est.GetInputPort("z_v"))
+    if "u" in names:
+        builder.Connect(src["u"], est.GetInputPort("u"))
+    builder.Connect(src["global_reply"], est.GetInputPort("global_reply"))
+    zero = builder.AddSystem(ConstantVectorSource([0.0]))
+    builder.Connect(zero.get_output_port(), src["request"])
+    for extra in ("control_error", "n_sat"):
+        if extra in names:
+            builder.Connect(zero.get_output_port(), est.GetInputPort(extra))
+    sel = builder.AddSystem(MatrixGain(_VELOCITY_AND_HEADING))
+    builder.Connect(est.GetOutputPort("pose_velocity"), sel.get_input_port())
+    pub = builder.AddSystem(CanPublisher(iface, "ESTIMATE_POSE", robot_id=robot_id, signals=["X", "Y", "THETA"],
+                                         counter_signal="SEQ", offset=publish_offset))
+    builder.Connect(sel.get_output_port(), pub.GetInputPort("value"))
+    return est
