@@ -197,31 +197,15 @@ def test_coop_demo_refuses_single_robot_flags(coop3):
         main(argparse.Namespace(set=[], duration=1.0, out="x", x0=[0, 0, 0], setpoints=False), coop3)
 
 
-def test_sigint_stops_every_process_and_writes_the_summary(coop3, tmp_path):
+def test_sigint_stops_every_process_and_writes_the_summary(coop3, tmp_path, interrupt_demo):
     """Ctrl-C on ``evloc hil demo COOP``: the bridges write their results, every child process is gone, the
     table and hil_summary.json are made from what ran."""
     import json
     import os
-    import signal
-    import subprocess
-    import sys
-    import time
     out = tmp_path / "demo"
-    p = subprocess.Popen([sys.executable, "-m", "evloc_drake.cli", "hil", "demo", str(coop3), "--duration", "120",
-                          "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         start_new_session=True)
-    try:
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and not (out / "robot_2" / "status.json").exists():
-            time.sleep(0.2)
-        time.sleep(3.0)
-        p.send_signal(signal.SIGINT)
-        so, se = p.communicate(timeout=120)
-    finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(10)
-    assert p.returncode == 0, se[-3000:]
+    rc, so, se = interrupt_demo([coop3, "--duration", "120", "--out", out], out / "robot_2" / "status.json",
+                                settle=3.0, stop_timeout=120)
+    assert rc == 0, se[-3000:]
     s = json.loads((out / "hil_summary.json").read_text())
     assert s["stopped_by"] == "SIGINT"
     assert 2.0 < s["duration_s"] < 60.0

@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,23 +48,11 @@ def test_demo_20s_corrects_and_tracks_the_simulation(tmp_path):
     assert "HIL bridge" in r.stdout and "simulation" in r.stdout and str(out / "rec") in r.stdout
 
 
-def test_demo_sigterm_stops_everything_and_still_writes_the_summary(tmp_path):
+def test_demo_sigterm_stops_everything_and_still_writes_the_summary(tmp_path, interrupt_demo):
     out = tmp_path / "demo"
-    p = subprocess.Popen([PY, "-m", "evloc_drake.cli", "hil", "demo", "--duration", "120", "--out", str(out)],
-                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         start_new_session=True)
-    try:
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and not (out / "rec" / "can.asc").exists():
-            time.sleep(0.2)
-        time.sleep(6.0)
-        p.send_signal(signal.SIGTERM)
-        so, se = p.communicate(timeout=180)
-    finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(10)
-    assert p.returncode == 0, se[-3000:]
+    rc, so, se = interrupt_demo(["--duration", "120", "--out", out], out / "rec" / "can.asc", settle=6.0,
+                                sig=signal.SIGTERM)
+    assert rc == 0, se[-3000:]
     s = json.loads((out / "hil_summary.json").read_text())
     assert s["stopped_by"] == "SIGTERM"
     assert 3.0 < s["duration_s"] < 60.0
