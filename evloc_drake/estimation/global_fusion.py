@@ -242,6 +242,8 @@ class MotionNoiseKernel:
         from .kernels import CascadeModelsKF
         #: the pose block is propagated here (A_p P_p A_p^T + Q_p + Q_k), not by the kernel's (5.42)
         self.owns_pose_covariance = isinstance(kernel, CascadeModelsKF)
+        # its local KF and pose step without the (5.42) pose covariance this wrapper replaces
+        self._propagate = kernel.propagate_floats if type(kernel).local_step is CascadeModelsKF.local_step else None
         self._zv_dim = int(getattr(kernel, "zv_dim", -1))
         mv = getattr(kernel, "missing_velocity", None)
         self._white_gain = float(mv.white_gain) if mv is not None else 1.0
@@ -269,6 +271,17 @@ class MotionNoiseKernel:
     @S.setter
     def S(self, value):
         self._S = np.asarray(value, dtype=float).tolist()       # rows of floats (the hot path's form)
+
+    def load_S(self, flat) -> None:
+        """Take ``S`` from a flat row-major vector (the filter's state group; hot path)."""
+        f = flat.tolist()
+        k = self.consider.n_c
+        self._S = [f[0:k], f[k:2 * k], f[2 * k:3 * k]]
+
+    def store_S(self, flat) -> None:
+        """Write ``S`` into a flat row-major vector (in place)."""
+        r0, r1, r2 = self._S
+        flat[:] = r0 + r1 + r2
 
     def motion(self, v: float, w: float):
         Ts = self._Ts
@@ -298,15 +311,22 @@ class MotionNoiseKernel:
         L = P.tolist() if isinstance(P, np.ndarray) else P
         p00, p01, p02 = L[0][0], 0.5 * (L[0][1] + L[1][0]), 0.5 * (L[0][2] + L[2][0])
         p11, p12, p22 = L[1][1], 0.5 * (L[1][2] + L[2][1]), L[2][2]
-        x, P = self._k.local_step(x, P, u, z_v)
-        v, w = float(x[3]), float(x[4])
-        q, self._S = self.consider.process_noise_floats(self._S, theta0, self.motion(v, w))
-        Pv = P[3:5, 3:5].tolist()
-        a, b, d = Pv[0][0], 0.5 * (Pv[0][1] + Pv[1][0]), Pv[1][1]
-        # A_p P_p A_p^T + Q_p + Q_k, A_p = [[1, 0, ea], [0, 1, eb], [0, 0, 1]] at the kernel's midpoint heading
         Ts = self._Ts
-        tv, mid = Ts * v, theta0 + 0.5 * Ts * w
-        c, sn = math.cos(mid), math.sin(mid)
+        if self._propagate is not None:            # the kernel's step without its pose covariance
+            X = x.tolist() if isinstance(x, np.ndarray) else list(x)
+            px, py, pth, v, w, a, b, d, _, _, _, c, sn, measured = self._propagate(X, L, u, z_v)
+            x = np.array((px, py, pth, v, w))
+        else:
+            x, P = self._k.local_step(x, P, u, z_v)
+            v, w = float(x[3]), float(x[4])
+            Pv = P[3:5, 3:5].tolist()
+            a, b, d = Pv[0][0], 0.5 * (Pv[0][1] + Pv[1][0]), Pv[1][1]
+            mid = theta0 + 0.5 * Ts * w              # the kernel's midpoint heading
+            c, sn = math.cos(mid), math.sin(mid)
+            measured = self._measured(z_v)
+        q, self._S = self.consider.process_noise_floats(self._S, theta0, self.motion(v, w))
+        # A_p P_p A_p^T + Q_p + Q_k, A_p = [[1, 0, ea], [0, 1, eb], [0, 0, 1]] at the kernel's midpoint heading
+        tv = Ts * v
         ea, eb = -tv * sn, tv * c
         Qp = self._Qp
         n00 = p00 + 2.0 * ea * p02 + ea * ea * p22 + Qp[0][0] + q[0]
@@ -315,7 +335,7 @@ class MotionNoiseKernel:
         n11 = p11 + 2.0 * eb * p12 + eb * eb * p22 + Qp[1][1] + q[3]
         n12 = p12 + eb * p22 + Qp[1][2] + q[4]
         n22 = p22 + Qp[2][2] + q[5]
-        if not self._measured(z_v):
+        if not measured:
             # predict only: the velocity's uncertainty drives the pose, (5.42) A_pv P_v A_pv^T, with
             # the Gauss-Markov velocity's white-equivalent P_v (missing_velocity.white_gain)
             g = self._white_gain

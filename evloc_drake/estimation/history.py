@@ -130,18 +130,27 @@ class DelayedFusionHistory:
         LeafSystem's mutable discrete state): no copy in or out. The previous buffer is left as is.
         The history then refers to that memory until the next attach: a LeafSystem attaches at the
         start of every update and reads the history only within it."""
-        # the same memory as the views already use? (compared by address: a Drake vector freed and
-        # re-allocated, e.g. by a new Simulator, may come back with the same Python wrapper)
-        if state.__array_interface__["data"][0] == self._address and state.shape == self.buf.shape:
-            return
         if state.shape != (self.state_size,) or state.dtype != np.float64 or not state.flags.writeable:
             raise ValueError(f"history state must be a writable float64 vector of {self.state_size}")
         self._attach(state)
 
     def _attach(self, buf) -> None:
+        # the step's hot path (push) indexes the flat buffer; the shaped views are made when first read
         self.buf = buf
-        self._address = buf.__array_interface__["data"][0]
-        self._t, self._x, self._P, self._u, self._z = (buf[a:b].reshape(shape) for a, b, shape in self._layout)
+        self._views = None
+
+    def _view(self, k):
+        if self._views is None:
+            b = self.buf
+            self._views = tuple(b[a:e].reshape(shape) for a, e, shape in self._layout)
+        return self._views[k]
+
+    # shaped views of the buffer: times, x, P, u, z_v (entry i at ring index i)
+    _t = property(lambda self: self._view(0))
+    _x = property(lambda self: self._view(1))
+    _P = property(lambda self: self._view(2))
+    _u = property(lambda self: self._view(3))
+    _z = property(lambda self: self._view(4))
 
     def clear(self):
         self._count = 0
@@ -166,21 +175,30 @@ class DelayedFusionHistory:
         if not math.isfinite(t):
             self.rejected["nan"] += 1
             return False
-        buf = self.buf                               # [head, count, ...]: plain reads (hot path)
+        buf = self.buf                               # [head, count, t, x, P, u, z_v] (hot path: flat slices)
         head, count = int(buf[0]), int(buf[1])
+        (t0, _, _), (x0, _, _), (p0, _, _), (u0, _, _), (z0, _, _) = self._layout
         ok = True
-        if count and t <= self._t[head] + 1e-12:
+        if count and t <= buf[t0 + head] + 1e-12:
             self.rejected["push_out_of_order"] += 1
             head, count = -1, 0                      # clear()
             ok = False
         head = (head + 1) % self.capacity
         buf[0] = head
-        self._t[head] = t
-        self._x[head] = x
-        self._P[head] = P
-        if self.u_dim:
-            self._u[head] = np.nan if u is None else u
-        self._z[head] = np.nan if z_v is None else z_v
+        buf[t0 + head] = t
+        n = self.n
+        o = x0 + head * n
+        buf[o:o + n] = x
+        nn = n * n
+        o = p0 + head * nn
+        buf[o:o + nn] = P.reshape(nn) if isinstance(P, np.ndarray) else np.ravel(P)
+        m = self.u_dim
+        if m:
+            o = u0 + head * m
+            buf[o:o + m] = np.nan if u is None else u
+        m = self.zv_dim
+        o = z0 + head * m
+        buf[o:o + m] = np.nan if z_v is None else z_v
         buf[1] = min(count + 1, self.capacity)
         return ok
 

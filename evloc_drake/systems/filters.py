@@ -124,23 +124,27 @@ class LocalizationFilter(LeafSystem):
         self._zero_u = np.zeros(self.u_dim)
 
     def _pose_velocity(self, x):
+        return np.array(self._pose_velocity_tuple(x))
+
+    def _pose_velocity_tuple(self, x):
         i0, i1, i2 = self._pose_index
         vx, vy = self.kernel.velocity_global(x)
         xs = x.tolist() if isinstance(x, np.ndarray) else x
-        return np.array((xs[i0], xs[i1], xs[i2], vx, vy))   # POSE_VELOCITY order
+        return (xs[i0], xs[i1], xs[i2], vx, vy)            # POSE_VELOCITY order
 
     def _update(self, context, xd):
         n = self.n
         # xd starts as a copy of the context's discrete state: the update reads it and writes into it in
         # place (each group through one numpy view; the kernels return new arrays)
-        x_out = xd.get_mutable_vector(self._i_x).get_mutable_value()
-        P_out = xd.get_mutable_vector(self._i_P).get_mutable_value()
+        group = xd.get_mutable_value                 # one call per group (cheaper than vector then value)
+        x_out = group(self._i_x)
+        P_out = group(self._i_P)
         x, P = x_out.copy(), P_out.reshape(n, n).copy()
-        st = xd.get_mutable_vector(self._i_stats).get_mutable_value()
+        st = group(self._i_stats)
         st[_STATS.local_steps] += 1.0
         if self._i_S is not None:
-            S_out = xd.get_mutable_vector(self._i_S).get_mutable_value()
-            self._motion.S = S_out.reshape(3, -1)
+            S_out = group(self._i_S)
+            self._motion.load_S(S_out)
         if self._i_ad is not None:
             self._adaptive.adapter.set_state(context.get_discrete_state(self._i_ad).get_value())
 
@@ -158,7 +162,7 @@ class LocalizationFilter(LeafSystem):
         x, P = self.kernel.local_step(x, P, u, z_v)
         tau = context.get_time() - self.estimate_lag   # the instant this estimate is of
         if self.history is not None:
-            self.history.attach(xd.get_mutable_vector(self._i_hist).get_mutable_value())
+            self.history.attach(group(self._i_hist))
             self.history.push(tau, x, P, u, z_v)
 
         reply = self._reply.Eval(context)
@@ -173,10 +177,10 @@ class LocalizationFilter(LeafSystem):
 
         x_out[:] = x
         P_out[:] = P.reshape(-1)
-        xd.get_mutable_vector(self._i_pose_cov).SetFromVector(np.asarray(self.kernel.pose_covariance(P)).reshape(-1))
-        xd.get_mutable_vector(self._i_pose_vel).SetFromVector(self._pose_velocity(x))
+        group(self._i_pose_cov)[:] = np.asarray(self.kernel.pose_covariance(P)).reshape(-1)
+        group(self._i_pose_vel)[:] = self._pose_velocity_tuple(x)
         if self._i_S is not None:
-            S_out[:] = self._motion.S.reshape(-1)
+            self._motion.store_S(S_out)
         if self._i_ad is not None:
             xd.get_mutable_vector(self._i_ad).SetFromVector(self._adaptive.adapter.get_state())
 

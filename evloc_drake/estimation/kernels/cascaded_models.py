@@ -103,9 +103,55 @@ class CascadeModelsKF(PoseOnlyGlobal):
         self._Hrows = H_v.tolist()
 
     def local_step(self, x, P, u, z_v):
-        Ts = self.Ts
         X = x.tolist() if isinstance(x, np.ndarray) else list(x)
         PL = P.tolist() if isinstance(P, np.ndarray) else P
+        px, py, pth, v, w, a, b, d, pa, pb, pd, c, s, _ = self.propagate_floats(X, PL, u, z_v)
+        Ts = self.Ts
+        tv = Ts * v
+        # (5.42): A_pv P_v A_pv^T, rows r0 = (Ts c, -h s), r1 = (Ts s, h c), r2 = (0, Ts)
+        h = 0.5 * Ts * tv
+        r00, r01 = Ts * c, -h * s
+        r10, r11 = Ts * s, h * c
+        t00 = pa * r00 + pb * r01; t01 = pb * r00 + pd * r01      # P_v r0
+        t10 = pa * r10 + pb * r11; t11 = pb * r10 + pd * r11      # P_v r1
+        t20 = pb * Ts; t21 = pd * Ts                              # P_v r2
+        m00 = r00 * t00 + r01 * t01
+        m01 = r00 * t10 + r01 * t11
+        m02 = r00 * t20 + r01 * t21
+        m11 = r10 * t10 + r11 * t11
+        m12 = r10 * t20 + r11 * t21
+        m22 = Ts * t21
+        p00 = PL[0][0]; p01 = 0.5 * (PL[0][1] + PL[1][0]); p02 = 0.5 * (PL[0][2] + PL[2][0])
+        p11 = PL[1][1]; p12 = 0.5 * (PL[1][2] + PL[2][1]); p22 = PL[2][2]
+        if not self.approx_pose_cov:
+            # A_p P_p A_p^T with A_p = [[1,0,ea],[0,1,eb],[0,0,1]]
+            ea, eb = -tv * s, tv * c
+            n00 = p00 + 2.0 * ea * p02 + ea * ea * p22
+            n01 = p01 + ea * p12 + eb * p02 + ea * eb * p22
+            n02 = p02 + ea * p22
+            n11 = p11 + 2.0 * eb * p12 + eb * eb * p22
+            n12 = p12 + eb * p22
+            p00, p01, p02, p11, p12 = n00, n01, n02, n11, n12
+        Qp = self._Qp
+        q00 = p00 + m00 + Qp[0][0]; q01 = p01 + m01 + Qp[0][1]; q02 = p02 + m02 + Qp[0][2]
+        q11 = p11 + m11 + Qp[1][1]; q12 = p12 + m12 + Qp[1][2]; q22 = p22 + m22 + Qp[2][2]
+        xn = np.array((px, py, pth, v, w))
+        Pn = np.fromiter((q00, q01, q02, 0.0, 0.0,          # flat then reshaped: cheaper than nested
+                          q01, q11, q12, 0.0, 0.0,
+                          q02, q12, q22, 0.0, 0.0,
+                          0.0, 0.0, 0.0, a, b,
+                          0.0, 0.0, 0.0, b, d), float, 25).reshape(5, 5)
+        return xn, Pn
+
+    def propagate_floats(self, X, PL, u, z_v):
+        """The local KF and the pose step (3.11)/(5.39) of :meth:`local_step` in plain floats, without
+        the pose covariance: ``(px, py, pth, v, w, a, b, d, pa, pb, pd, c, s, measured)`` with ``(a, b,
+        d)`` the posterior P_v, ``(pa, pb, pd)`` the P_v that (5.42) propagates into the pose (P_v, or
+        the missing velocity's white-equivalent), ``c, s`` the cosine and sine of the midpoint heading,
+        ``measured`` whether ``z_v`` corrected the velocity. ``X``, ``PL``: x and P as lists.
+        (A wrapper that propagates the pose covariance itself,
+        :class:`~evloc_drake.estimation.global_fusion.MotionNoiseKernel`, calls this.)"""
+        Ts = self.Ts
         # input (3.23)/(3.52)
         if isinstance(u, np.ndarray):
             u = u.tolist()
@@ -161,37 +207,4 @@ class CascadeModelsKF(PoseOnlyGlobal):
         px = X[0] + tv * c
         py = X[1] + tv * s
         pth = th + Ts * w
-        # (5.42): A_pv P_v A_pv^T, rows r0 = (Ts c, -h s), r1 = (Ts s, h c), r2 = (0, Ts)
-        h = 0.5 * Ts * tv
-        r00, r01 = Ts * c, -h * s
-        r10, r11 = Ts * s, h * c
-        t00 = pa * r00 + pb * r01; t01 = pb * r00 + pd * r01      # P_v r0
-        t10 = pa * r10 + pb * r11; t11 = pb * r10 + pd * r11      # P_v r1
-        t20 = pb * Ts; t21 = pd * Ts                              # P_v r2
-        m00 = r00 * t00 + r01 * t01
-        m01 = r00 * t10 + r01 * t11
-        m02 = r00 * t20 + r01 * t21
-        m11 = r10 * t10 + r11 * t11
-        m12 = r10 * t20 + r11 * t21
-        m22 = Ts * t21
-        p00 = PL[0][0]; p01 = 0.5 * (PL[0][1] + PL[1][0]); p02 = 0.5 * (PL[0][2] + PL[2][0])
-        p11 = PL[1][1]; p12 = 0.5 * (PL[1][2] + PL[2][1]); p22 = PL[2][2]
-        if not self.approx_pose_cov:
-            # A_p P_p A_p^T with A_p = [[1,0,ea],[0,1,eb],[0,0,1]]
-            ea, eb = -tv * s, tv * c
-            n00 = p00 + 2.0 * ea * p02 + ea * ea * p22
-            n01 = p01 + ea * p12 + eb * p02 + ea * eb * p22
-            n02 = p02 + ea * p22
-            n11 = p11 + 2.0 * eb * p12 + eb * eb * p22
-            n12 = p12 + eb * p22
-            p00, p01, p02, p11, p12 = n00, n01, n02, n11, n12
-        Qp = self._Qp
-        q00 = p00 + m00 + Qp[0][0]; q01 = p01 + m01 + Qp[0][1]; q02 = p02 + m02 + Qp[0][2]
-        q11 = p11 + m11 + Qp[1][1]; q12 = p12 + m12 + Qp[1][2]; q22 = p22 + m22 + Qp[2][2]
-        xn = np.array((px, py, pth, v, w))
-        Pn = np.fromiter((q00, q01, q02, 0.0, 0.0,          # flat then reshaped: cheaper than nested
-                          q01, q11, q12, 0.0, 0.0,
-                          q02, q12, q22, 0.0, 0.0,
-                          0.0, 0.0, 0.0, a, b,
-                          0.0, 0.0, 0.0, b, d), float, 25).reshape(5, 5)
-        return xn, Pn
+        return px, py, pth, v, w, a, b, d, pa, pb, pd, c, s, ok
