@@ -204,7 +204,7 @@ def fused_yaw_weights(R_v, yaw_rows=(1, 2, 3), encoder_row=1, gyro_row=2):
     r = np.diag(r) if r.ndim == 2 else r
     inv = {i: 1.0 / r[i] for i in yaw_rows}
     tot = sum(inv.values())
-    return inv[encoder_row] / tot, inv[gyro_row] / tot
+    return float(inv[encoder_row] / tot), float(inv[gyro_row] / tot)     # floats: the hot path's arithmetic
 
 
 def step_noise(model, theta: float, motion):
