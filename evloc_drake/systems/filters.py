@@ -124,13 +124,10 @@ class LocalizationFilter(LeafSystem):
         self._zero_u = np.zeros(self.u_dim)
 
     def _pose_velocity(self, x):
-        return np.array(self._pose_velocity_tuple(x))
-
-    def _pose_velocity_tuple(self, x):
         i0, i1, i2 = self._pose_index
         vx, vy = self.kernel.velocity_global(x)
         xs = x.tolist() if isinstance(x, np.ndarray) else x
-        return (xs[i0], xs[i1], xs[i2], vx, vy)            # POSE_VELOCITY order
+        return np.array((xs[i0], xs[i1], xs[i2], vx, vy))   # POSE_VELOCITY order
 
     def _update(self, context, xd):
         n = self.n
@@ -177,8 +174,8 @@ class LocalizationFilter(LeafSystem):
 
         x_out[:] = x
         P_out[:] = P.reshape(-1)
-        group(self._i_pose_cov)[:] = np.asarray(self.kernel.pose_covariance(P)).reshape(-1)
-        group(self._i_pose_vel)[:] = self._pose_velocity_tuple(x)
+        xd.set_value(self._i_pose_cov, np.asarray(self.kernel.pose_covariance(P)).reshape(-1))
+        xd.set_value(self._i_pose_vel, self._pose_velocity(x))
         if self._i_S is not None:
             self._motion.store_S(S_out)
         if self._i_ad is not None:
