@@ -350,11 +350,11 @@ class MotionNoiseKernel:
             n11 += r10 * t10 + r11 * t11
             n12 += Ts * (r10 * gb + r11 * gd)
             n22 += Ts * Ts * gd
-        P = np.array(((n00, n01, n02, 0.0, 0.0),
-                      (n01, n11, n12, 0.0, 0.0),
-                      (n02, n12, n22, 0.0, 0.0),
-                      (0.0, 0.0, 0.0, a, b),
-                      (0.0, 0.0, 0.0, b, d)))
+        P = np.fromiter((n00, n01, n02, 0.0, 0.0,       # flat then reshaped: cheaper than nested
+                         n01, n11, n12, 0.0, 0.0,
+                         n02, n12, n22, 0.0, 0.0,
+                         0.0, 0.0, 0.0, a, b,
+                         0.0, 0.0, 0.0, b, d), float, 25).reshape(5, 5)
         return x, P
 
     def _measured(self, z_v) -> bool:
