@@ -18,10 +18,16 @@ replies are real: a valid pose near the estimate (the local-only trajectory at t
   compensation) advanced by Drake's Simulator, inputs from C++ sources (the replies from a
   zero-order-hold ``TrajectorySource``);
 * ``d+hist``: the same filter with ``delay_compensation="history"``, replies ``--age`` s old;
+* ``dh/loc``: ``(d+hist - diagram) / local``, the history's cost in the diagram in local steps (push,
+  the ring in the filter's state, replay);
 * ``ratio``: diagram / kernel (the LeafSystem overhead).
 
-The last row, ``KF2s4m default``, is the filter the default profile builds (motion process noise, history,
-chi-square gate) in the ``d+hist`` column. Times are microseconds per step. Every loop is timed in chunks
+The goal (issue 9) is a history costing at most 2 local steps. A time-based variant fuses a fix ``--age``
+old at every step, so an exact replay re-runs ``age / Ts`` local steps per step (2 at 0.1 s): its
+``hist/loc`` and ``dh/loc`` cannot fall below that; an event-based one replays them once per fix.
+
+The last row, ``KF2s4m default``, is the filter the default profile builds (motion process noise,
+chi-square gate) in the ``diagram`` and, with its history, the ``d+hist`` column. Times are microseconds per step. Every loop is timed in chunks
 that do the same work in every repeat (``--every`` steps, one fix; 4 steps for a time-based variant, whose
 diagram column then includes a Simulator.AdvanceTo call per 4 steps); each chunk counts at its fastest of
 ``--repeats`` (a loaded machine preempts some chunks of some repeats). Compare ratios within one run.
@@ -275,26 +281,37 @@ def main(argv=None):
             problems.append(f"{name}: {ap_} / {aph} replies applied in {st} diagram steps, {fused} fused by "
                             f"the history, {len(c.fix_steps)} expected (rejected {rej} / {rejh})")
         rows.append((name, VARIANTS[name].algorithm, "step" if c.spec.time_based_global else f"{ns.every}",
-                     loc, kc, jc, hc, (hc - kc) / loc, dc, dh, dc / kc))
+                     loc, kc, jc, hc, (hc - kc) / loc, dc, dh, (dh - dc) / loc, dc / kc))
     rows.sort(key=lambda r: r[4])
     if not ns.only:
         c, gate = default_profile_case(ns.steps, ns.every, age_steps)
         loc = _local(c, R)
         kc = _kernel(c, R)
         hc, _ = _kernel_history(c, R)
+        dc, (ap_, _, rej) = _diagram(c, False, R, gate=gate)
         dh, (aph, _, rejh) = _diagram(c, True, R, gate=gate)
         # the gate may refuse a fix (the fixes follow the local-only trajectory): counted, not an error
-        notes.append(f"{c.name}: {aph} of {len(c.fix_steps)} replies applied, {rejh} gated or rejected")
-        rows.append((c.name, 12, f"{ns.every}", loc, kc, math.nan, hc, (hc - kc) / loc, math.nan, dh, math.nan))
+        notes.append(f"{c.name}: {ap_} / {aph} of {len(c.fix_steps)} replies applied (diagram / d+hist), "
+                     f"{rej} / {rejh} gated or rejected")
+        rows.append((c.name, 12, f"{ns.every}", loc, kc, math.nan, hc, (hc - kc) / loc, dc, dh, (dh - dc) / loc,
+                     dc / kc))
     print(f"us per step, {ns.steps} steps (each chunk at its fastest of {R} repeats); z_p every step "
           f"(time-based) or every {ns.every}th, {ns.age:.2f} s old in the history columns")
     print(f"{'filter':<15} {'alg':>3} {'fix':>4} {'local':>7} {'kernel':>7} {'joint':>7} {'k+hist':>7} "
-          f"{'hist/loc':>8} {'diagram':>8} {'d+hist':>7} {'ratio':>6}")
+          f"{'hist/loc':>8} {'diagram':>8} {'d+hist':>7} {'dh/loc':>6} {'ratio':>6}")
     for r in rows:
         cells = " ".join("      -" if math.isnan(v) else f"{v:7.1f}" for v in r[3:6])
-        print(f"{r[0]:<15} {r[1]:>3} {r[2]:>4} {cells} {r[6]:7.1f} {r[7]:8.2f} "
-              + ("       -" if math.isnan(r[8]) else f"{r[8]:8.1f}")
-              + f" {r[9]:7.1f} " + ("     -" if math.isnan(r[10]) else f"{r[10]:6.2f}"))
+        print(f"{r[0]:<15} {r[1]:>3} {r[2]:>4} {cells} {r[6]:7.1f} {r[7]:8.2f} {r[8]:8.1f} {r[9]:7.1f} "
+              f"{r[10]:6.2f} {r[11]:6.2f}")
+    ev = [r for r in rows if r[2] != "step"]
+    tb = [r for r in rows if r[2] == "step"]
+    if ev:
+        print(f"history cost, event-based rows: hist/loc <= {max(r[7] for r in ev):.2f}, dh/loc <= "
+              f"{max(r[10] for r in ev):.2f} local steps (goal <= 2)")
+    if tb:
+        print(f"history cost, time-based rows (a fix every step, {age_steps} steps replayed per fix): hist/loc "
+              f"{min(r[7] for r in tb):.2f}-{max(r[7] for r in tb):.2f}, dh/loc "
+              f"{min(r[10] for r in tb):.2f}-{max(r[10] for r in tb):.2f}")
     for line in notes + problems:
         print(line)
     return 1 if problems else 0

@@ -32,6 +32,11 @@ REASONS = ("nan", "future", "negative_delay", "too_old", "overflow", "empty", "p
            "correction_failed", "declined")
 
 
+def _all_finite(a: np.ndarray) -> bool:
+    """No NaN or inf in ``a`` (a finite sum settles it; an overflowing sum falls back to the elementwise test)."""
+    return math.isfinite(float(a.sum())) or bool(np.isfinite(a).all())
+
+
 def robot_bytes(n: int, u_dim: int, zv_dim: int, capacity: int, float_bytes: int = 4,
                 cascade_blocks: Optional[tuple] = (3, 2)) -> int:
     """Bytes one robot needs for the history: ``capacity`` entries of t, x, P, u, z_v.
@@ -237,23 +242,27 @@ class DelayedFusionHistory:
         if (z is None or z.shape[0] != 3 or not math.isfinite(float(z.sum())) or not math.isfinite(t_cap)
                 or not math.isfinite(t_now)):
             return self._reject("nan")
-        if R_p is not None and not np.all(np.isfinite(R_p)):
+        if R_p is not None and not _all_finite(np.asarray(R_p, dtype=float)):
             return self._reject("nan")
-        if not self._count:
+        buf, cap = self.buf, self.capacity
+        head, count = int(buf[0]), int(buf[1])
+        if not count:
             return self._reject("empty")
+        ts = self._t
         half = 0.5 * self.Ts + 1e-9
-        if t_cap > max(t_now, self.newest_time()) + half:
+        if t_cap > max(t_now, float(ts[head])) + half:
             return self._reject("future")
-        t_old = self.oldest_time()
+        t_old = float(ts[(head - count + 1) % cap])
         if t_cap < t_old - half:
             return self._reject("overflow" if t_now - t_cap <= self.max_age + 1e-9 else "too_old")
-        # entry nearest to t_cap (times are increasing, spacing ~Ts)
-        rank = 0
-        while rank + 1 < self._count and self._t[self._index(rank)] - t_cap > half:
+        # entry nearest to t_cap (times are increasing, spacing ~Ts); i is the ring index of rank
+        rank, i = 0, head
+        while rank + 1 < count and ts[i] - t_cap > half:
             rank += 1
-        i = self._index(rank)
-        x, P = self._x[i].copy(), self._P[i].copy()
-        dt = float(self._t[i]) - t_cap            # |dt| <= Ts/2: move z to the entry's time
+            i = (head - rank) % cap
+        xs, Ps = self._x, self._P
+        x, P = xs[i].copy(), Ps[i].copy()
+        dt = float(ts[i]) - t_cap                 # |dt| <= Ts/2: move z to the entry's time
         if self._velocity is not None and dt != 0.0:
             vx, vy = self._velocity(x)
             z = z.copy()
@@ -264,14 +273,14 @@ class DelayedFusionHistory:
         if out is None:
             return self._reject("declined")
         x, P = np.asarray(out[0], dtype=float), np.asarray(out[1], dtype=float)
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):
+        if not (_all_finite(x) and _all_finite(P)):
             return self._reject("correction_failed")
-        self._x[i], self._P[i] = x, P
+        xs[i], Ps[i] = x, P
+        us, zs, local_step = (self._u if self.u_dim else None), self._z, self.kernel.local_step
         for r in range(rank - 1, -1, -1):          # re-predict to now with the stored inputs
-            j = self._index(r)
-            u = self._u[j] if self.u_dim else None
-            x, P = self.kernel.local_step(x, P, u, self._z[j])
-            self._x[j], self._P[j] = x, P
+            j = (head - r) % cap
+            x, P = local_step(x, P, None if us is None else us[j], zs[j])
+            xs[j], Ps[j] = x, P
         self.replayed_steps += rank
         self.fused += 1
-        return (self._x[self._head].copy(), self._P[self._head].copy()), "ok"
+        return (xs[head].copy(), Ps[head].copy()), "ok"
