@@ -184,3 +184,55 @@ def test_adaptive_noise_in_a_diagram():
     m = r.metrics
     assert m.global_queries > 0 and math.isfinite(m.mean_nees) and 0.05 < m.mean_nees < 10.0
     assert np.all(np.linalg.eigvalsh(r.pose_cov[:, :2, :2]) > 0)
+
+
+def test_innovation_scale_waits_for_min_fixes_and_the_prior_splits_a_ridge():
+    # 2 fixes far outside the model: the scales stay at 1 until the 3rd (min_fixes)
+    sc = InnovationScale(window=15, min_fixes=3)
+    for _ in range(2):
+        sc.observe([3.0, 3.0], np.eye(2) * 0.1, 0.1, np.eye(2) * 0.1)
+        assert (sc.alpha, sc.beta) == (1.0, 1.0)
+    sc.observe([3.0, 3.0], np.eye(2) * 0.1, 0.1, np.eye(2) * 0.1)
+    assert sc.alpha > 3.0 or sc.beta > 3.0
+    # P0 = 0, g = 1, R = I: S = (alpha - 1 + beta) I, and NIS 2 at S = 4 I. The likelihood is flat along
+    # alpha + beta = 5; the log-normal prior picks its symmetric point alpha = beta = 2.5 (grid 10^0.4;
+    # the likelihood alone picks the grid pair nearest the ridge, (1, 10^0.6))
+    sc = InnovationScale(window=15, min_fixes=3)
+    for _ in range(15):
+        sc.observe([2.0, 2.0], np.zeros((2, 2)), 1.0, np.eye(2))
+    assert sc.alpha == pytest.approx(10 ** 0.4, rel=1e-9) and sc.beta == pytest.approx(10 ** 0.4, rel=1e-9)
+
+
+def test_innovation_scale_caps_an_outlier():
+    # 14 fixes at their expected NIS (2) and one kidnapping-sized outlier: the cap (50) keeps the scales at 1
+    sc = InnovationScale(window=15, min_fixes=3)
+    for i in range(15):
+        sc.observe([100.0, 100.0] if i == 7 else [1.0, 1.0], 0.5 * np.eye(2), 0.1, 0.5 * np.eye(2))
+    assert (sc.alpha, sc.beta) == (1.0, 1.0)
+    assert sc.mean_nis() == pytest.approx((14 * 2.0 + 50.0) / 15, rel=1e-12)
+
+
+def test_adaptive_kernel_reports_the_model_prior_and_growth_to_the_scale():
+    # the fix enters InnovationScale with the prior *without* the adaptive growth (the plain kernel's
+    # P) and the model's growth g since the last fix (sum over the steps)
+    base, ref = make_filter("KF2s4m"), make_filter("KF2s4m")
+    k = AdaptiveNoiseKernel(base)
+    k.adapter.scale.alpha = 4.0
+    x, P = k.initial_state(np.zeros(5))
+    xr, Pr = ref.initial_state(np.zeros(5))
+    z = np.array([0.14, 0.1, 0.1, 0.1])
+    g_sum = 0.0
+    for _ in range(3):
+        Pr0 = Pr
+        x, P = k.local_step(x, P, np.zeros(2), z)
+        xr, Pr = ref.local_step(xr, Pr, np.zeros(2), z)
+        D = psd_part(Pr[:3, :3] - Pr0[:3, :3])
+        g_sum += 0.5 * (D[0, 0] + D[1, 1])
+    sc = k.adapter.scale
+    assert sc.g_acc == pytest.approx(g_sum, rel=1e-9) and g_sum > 0
+    assert sc.infl_acc == pytest.approx(3.0 * g_sum, rel=1e-9)
+    k.note_global_innovation(np.array([0.01, 0.0, 0.0]), x[:3], P[:3, :3], np.diag([1e-4, 1e-4, 1e-5]))
+    row = sc._buf[0]                                   # nu0, nu1, P0 (xx, xy, yy), g, R (xx, xy, yy)
+    np.testing.assert_allclose(row[2:5], [Pr[0, 0], Pr[0, 1], Pr[1, 1]], rtol=1e-9, atol=1e-15)
+    assert row[5] == pytest.approx(g_sum, rel=1e-9)
+    np.testing.assert_allclose(row[:2], [0.01 - x[0], -x[1]], rtol=1e-12)
