@@ -4,6 +4,7 @@ true sensor noise, robots and global sensors.
     python benchmarks/consistency.py                  # the quick subset (38 rows, 3 seeds each)
     python benchmarks/consistency.py --full           # every cell (4 paths x 3 speeds x 3 noises x 2 robots x 2 sensors)
     python benchmarks/consistency.py --full --noise 1     # every cell at the assumed noise
+    python benchmarks/consistency.py --full --noise 1 --speed 0.28 --sensor gps   # one slice of it
     python benchmarks/consistency.py --duration 600 --seeds 5 --jobs 2
 
 Each cell runs the default profile's local filter and its EBGC (KF2s4m on the differential robot,
@@ -38,6 +39,10 @@ NOISE = (0.5, 1.0, 3.0)
 ROBOTS = ("differential", "ackermann")
 SENSORS = ("camera", "gps")
 NOISE_FIELDS = ("gyro_noise", "accel_noise", "compass_noise", "camera_noise_xy", "camera_noise_theta", "gps_noise")
+#: R_A,lim of the GPS cells: the shipped GPS diagram's value (diagrams/ackermann_gps_outdoor.yaml), about
+#: twice the ellipse one fix leaves (white sigma 0.5 m 8/N_sat at N_sat = 9 plus the 0.21 m bias, R_A 210-270);
+#: below the bias's own R_A (37-47) an honest covariance can never fall, and the trigger would ask every step
+GPS_RA_LIM = 400.0
 NEES_GOAL = (0.5, 4.0)
 RMSE_GOAL = 0.06
 
@@ -51,7 +56,7 @@ def cell_overrides(path, speed, noise, robot, sensor, duration, seed):
     size = 2.0 if sensor == "camera" else 20.0           # GPS: an outdoor track (0.5 m fixes)
     sets.append(f"navigation.size={size}")
     if sensor == "gps":
-        sets += ["link.kind=usb", "trigger.ra_lim=20.0"]
+        sets += ["link.kind=usb", f"trigger.ra_lim={GPS_RA_LIM}"]
     for f in NOISE_FIELDS:
         sets.append(f"sensors.{f}={getattr(base.sensors, f) * noise}")
     return sets
@@ -118,6 +123,9 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, default=3, help="Monte Carlo runs per row (seed, seed+1, ...)")
     ap.add_argument("--noise", type=float, nargs="+", default=None,
                     help="only these noise factors (e.g. --full --noise 1: the x1 matrix)")
+    ap.add_argument("--speed", type=float, nargs="+", default=None, help="only these speeds [m/s]")
+    ap.add_argument("--sensor", choices=SENSORS, nargs="+", default=None, help="only these global sensors")
+    ap.add_argument("--robot", choices=ROBOTS, nargs="+", default=None, help="only these robots")
     ap.add_argument("--jobs", type=int, default=0)
     ap.add_argument("--adaptive", action="store_true", help="adaptive filters in every cell (default: at x3)")
     ns = ap.parse_args(argv)
@@ -128,6 +136,16 @@ def main(argv=None):
         cells = [c for c in cells if c[2] in ns.noise]
         if not cells:
             ap.error(f"--noise {ns.noise}: no cell has that noise factor; the matrix has {', '.join(map(str, NOISE))}")
+    if ns.speed:
+        cells = [c for c in cells if c[1] in ns.speed]
+        if not cells:
+            ap.error(f"--speed {ns.speed}: no cell has that speed; the matrix has {', '.join(map(str, SPEEDS))}")
+    if ns.sensor:
+        cells = [c for c in cells if c[4] in ns.sensor]
+    if ns.robot:
+        cells = [c for c in cells if c[3] in ns.robot]
+    if not cells:
+        ap.error("no cell is left after the filters")
     rows = rows_of(cells, ns.adaptive)
     items = []
     for c, label, extra in rows:

@@ -20,6 +20,11 @@ The filter LeafSystem calls :meth:`GlobalFusion.apply` with the reply's fields
   ~1e-10, and theta still moves through the pose cross-covariance), and (8.2) keeps theta; a kidnap
   recovery from it sets the heading variance to pi^2/3 (uniform).
 
+:class:`CorrelatedFixError`: a fix whose position error has a slowly varying part (the GPS bias) is fused
+with a Schmidt-Kalman update that carries the pose-bias cross-covariance C as a consider state, so
+repeated fixes do not average the bias away (Schmidt 1966; Bar-Shalom et al. 2001, §8.3 on coloured
+measurement noise). With it the innovation covariance is ``P_p + C H_b^T + H_b C^T + H_b S_b H_b^T + R``.
+
 :class:`MotionNoiseKernel` wraps a cascade kernel so its pose covariance grows with the odometry
 error model of :mod:`evloc_drake.models.odometry_error` (distance and turning), not with time.
 """
@@ -39,7 +44,7 @@ from .gating import ACCEPT, REINIT, InnovationGate
 from .history import DelayedFusionHistory
 from .adaptive import AdaptiveNoiseKernel  # noqa: F401  (filter.adaptive_noise; re-exported)
 
-__all__ = ["GlobalReply", "GlobalFusion", "MotionNoiseKernel", "OUTCOMES", "DELAY_MODES", "CORRECTIONS",
+__all__ = ["GlobalReply", "GlobalFusion", "CorrelatedFixError", "MotionNoiseKernel", "OUTCOMES", "DELAY_MODES", "CORRECTIONS",
            "NO_HEADING_VAR"]
 
 DELAY_MODES = ("thesis", "timestamped", "none", "history")
@@ -84,17 +89,81 @@ class GlobalReply:
         return delay.delay_interval(self.T_cam, self.T_ss)
 
 
+@dataclass(frozen=True)
+class CorrelatedFixError:
+    """A first-order Gauss-Markov error b on the fix's (x, y), common to successive fixes: variance
+    ``variance`` [m^2] per axis, correlation time ``tau`` [s] (``b_k = exp(-dt/tau) b_{k-1} + w``). For the
+    GPS both come from the sensor model's own bias process (:func:`~evloc_drake.models.sensors.gps_bias_statistics`).
+
+    The filter does not estimate b (it is not observable from the fixes alone); it carries
+    ``C = cov(pose error, b)`` (3x2) as a consider state. Between fixes C moves with the pose Jacobian and
+    decays: the product of the steps' A_p = [[1, 0, -v Ts sin], [0, 1, v Ts cos], [0, 0, 1]] is
+    [[1, 0, -dy], [0, 1, dx], [0, 0, 1]] for the estimate's displacement (dx, dy) since the last fix, so
+    ``C <- exp(-dt/tau) A C``. At a fix (Kalman, pose error x~ = x - x^, z = x + H_b b + v):
+    ``S = P_p + C H_b^T + H_b C^T + variance H_b H_b^T + R``, ``K = (P_p + C H_b^T) S^-1``,
+    ``P_p <- P_p - K S K^T``, ``C <- C - K (C + variance H_b)``; a reset of the pose to the fix
+    (re-initialisation, (8.2)) leaves ``C = -variance H_b``."""
+    variance: float
+    tau: float
+
+    def __post_init__(self):
+        if not (self.variance >= 0.0 and math.isfinite(self.variance)):
+            raise ValueError(f"CorrelatedFixError.variance = {self.variance!r} must be finite and >= 0")
+        if not (self.tau > 0.0):
+            raise ValueError(f"CorrelatedFixError.tau = {self.tau!r} must be > 0")
+
+    #: the consider state as a flat vector: C (3x2, row-major), t of the last fix, its (x, y)
+    STATE_SIZE = 9
+
+    @staticmethod
+    def initial_state() -> np.ndarray:
+        s = np.zeros(CorrelatedFixError.STATE_SIZE)
+        s[6] = math.nan                      # no fix yet: C = 0
+        return s
+
+    def propagate(self, state, t: float, pose) -> np.ndarray:
+        """C at instant ``t`` for the estimate ``pose`` (x, y, theta) then (3x2)."""
+        C = np.array(state[:6], dtype=float).reshape(3, 2)
+        t_ref = float(state[6])
+        if not math.isfinite(t_ref):
+            return np.zeros((3, 2))
+        dx, dy = float(pose[0]) - float(state[7]), float(pose[1]) - float(state[8])
+        C[0] -= dy * C[2]
+        C[1] += dx * C[2]
+        return C * math.exp(-max(t - t_ref, 0.0) / self.tau)
+
+    def innovation_extra(self, C) -> np.ndarray:
+        """``C H_b^T + H_b C^T + variance H_b H_b^T`` (3x3): what the fix adds to ``P_p + R``."""
+        E = np.zeros((3, 3))
+        E[:, :2] += C
+        E[:2, :] += C.T
+        E[0, 0] += self.variance
+        E[1, 1] += self.variance
+        return E
+
+    def after_reset(self) -> np.ndarray:
+        """C after the pose is set to the fix: ``-variance H_b``."""
+        return np.array(((-self.variance, 0.0), (0.0, -self.variance), (0.0, 0.0)))
+
+    @staticmethod
+    def pack(C, t: float, pose) -> np.ndarray:
+        return np.concatenate([np.asarray(C, dtype=float).reshape(-1), [float(t), float(pose[0]), float(pose[1])]])
+
+
 class GlobalFusion:
     """Applies global replies to ``(x, P)`` of ``kernel``; see the module docstring.
 
     ``history``: a :class:`DelayedFusionHistory` (required for ``delay_compensation="history"``;
     the caller pushes every local step into it). ``gate``: an :class:`InnovationGate` or None.
+    ``fix_error``: a :class:`CorrelatedFixError` (the GPS bias) or None; its consider state is
+    ``fix_error_state`` (a flat vector the caller saves and restores, :meth:`CorrelatedFixError.initial_state`).
     Counters: ``outcomes`` (by :data:`OUTCOMES` and ``history_<reason>``).
     """
 
     def __init__(self, kernel, correction: str = "kalman", delay_compensation: str = "thesis",
                  P0_p=None, R_p_default=None, gate: Optional[InnovationGate] = None,
-                 history: Optional[DelayedFusionHistory] = None):
+                 history: Optional[DelayedFusionHistory] = None,
+                 fix_error: Optional[CorrelatedFixError] = None):
         if correction not in CORRECTIONS:
             raise ValueError(f"correction = {correction!r} is not allowed; allowed: {', '.join(CORRECTIONS)}")
         if delay_compensation not in DELAY_MODES:
@@ -111,6 +180,15 @@ class GlobalFusion:
         self.history = history
         self.outcomes = {}
         self.last_gain = None          # pose gain K_p of the last Kalman correction (for consider states)
+        self.fix_error = fix_error
+        self.fix_error_state = CorrelatedFixError.initial_state()
+        self._fix_error_next = None    # the consider state after the fix being fused (kept if it is applied)
+        k = kernel
+        while getattr(k, "__dict__", {}).get("_k") is not None:     # the innermost kernel of the wrappers
+            k = k.__dict__["_k"]
+        from .kernels.base import PoseOnlyGlobal
+        #: the kernel's global correction touches the pose only (its velocities are not corrected)
+        self._pose_only = isinstance(k, PoseOnlyGlobal)
 
     def _count(self, what):
         self.outcomes[what] = self.outcomes.get(what, 0) + 1
@@ -122,9 +200,10 @@ class GlobalFusion:
         return self.R_p_default if self.R_p_default is not None else self.kernel.R_p
 
     # the correction at the fix's instant: gate, then Kalman / (8.2) / re-initialisation
-    def _correct_at(self, x, P, z, R, z_simplified=None, t=None):
+    def _correct_at(self, x, P, z, R, z_simplified=None, t=None, t_fix=None):
         i = list(self.kernel.pose_index)
         self.last_gain = None
+        self._fix_error_next = None
         no_heading = R[2, 2] >= NO_HEADING_VAR
         if no_heading:                                   # fuse the position only
             z = np.array(z, dtype=float)
@@ -132,6 +211,13 @@ class GlobalFusion:
             if z_simplified is not None:
                 z_simplified = np.array(z_simplified, dtype=float)
                 z_simplified[2] = x[i[2]]
+        fe = self.fix_error
+        C = None
+        R_white = R
+        if fe is not None:                         # the bias: R_eff = R + C H_b^T + H_b C^T + var H_b H_b^T
+            t_at = t if t_fix is None else t_fix
+            C = fe.propagate(self.fix_error_state, t_at, x[i])
+            R = np.asarray(R, dtype=float) + fe.innovation_extra(C)
         note = getattr(self.kernel, "note_global_innovation", None)
         if note is not None:                       # adaptive noise: every innovation, gated ones too
             R = note(z, x[i], np.asarray(P)[np.ix_(i, i)], R)
@@ -139,20 +225,57 @@ class GlobalFusion:
             verdict = self.gate.check(z, x[i], np.asarray(P)[np.ix_(i, i)], R, t)
             if verdict == REINIT:
                 self._verdict = "reinit"
+                R0 = np.array(R if fe is None else R_white, dtype=float)
+                if fe is not None:                       # the pose is the fix: its error is b + v
+                    R0[0, 0] += fe.variance
+                    R0[1, 1] += fe.variance
+                    self._fix_error_next = fe.pack(fe.after_reset(), t_at, z)
                 if no_heading:                           # heading unknown: uniform, pi^2 / 3
-                    R = np.array(R, dtype=float)
-                    R[2, 2] = UNKNOWN_HEADING_VAR
-                return InnovationGate.reinitialise(x, P, z, R, self.kernel.pose_index)
+                    R0[2, 2] = UNKNOWN_HEADING_VAR
+                return InnovationGate.reinitialise(x, P, z, R0, self.kernel.pose_index)
             if verdict != ACCEPT:
                 self._verdict = "gated"
                 return None
         self._verdict = "applied"
         if self.correction == "simplified":
-            return self.kernel.global_correct_simplified(x, P, z if z_simplified is None else z_simplified,
-                                                         self.P0_p)
+            out = self.kernel.global_correct_simplified(x, P, z if z_simplified is None else z_simplified,
+                                                        self.P0_p)
+            if fe is not None:
+                self._fix_error_next = fe.pack(fe.after_reset(), t_at, out[0][i])
+            return out
+        if fe is not None:
+            return self._schmidt_correct(x, P, z, R, C, t_at)
         Pp = np.asarray(P)[np.ix_(i, i)]
         self.last_gain = np.linalg.solve((Pp + R).T, Pp.T).T      # P_p (P_p + R)^-1
         return self.kernel.global_correct(x, P, z, R)
+
+    def _schmidt_correct(self, x, P, z, R_eff, C, t_fix):
+        """Kalman correction with the bias as a consider state (:class:`CorrelatedFixError`); ``R_eff``
+        already holds the bias terms of S. A pose-only kernel keeps its velocities and cross blocks."""
+        i = list(self.kernel.pose_index)
+        x = np.array(x, dtype=float)
+        P = np.array(P, dtype=float)
+        Pp = P[np.ix_(i, i)]
+        S = Pp + R_eff
+        S = 0.5 * (S + S.T)
+        G = P[:, i].copy()                        # cov(x~, innovation) = P H^T + C_full H_b^T
+        G[i, :2] += C
+        if self._pose_only:
+            mask = np.zeros(len(x), dtype=bool)
+            mask[i] = True
+            G[~mask, :] = 0.0
+        K = np.linalg.solve(S, G.T).T
+        nu = np.asarray(z, dtype=float) - x[i]
+        nu[2] = (nu[2] + math.pi) % (2.0 * math.pi) - math.pi
+        x = x + K @ nu
+        Pn = P - K @ S @ K.T
+        Pn = 0.5 * (Pn + Pn.T)
+        Kp = K[i, :]
+        self.last_gain = Kp
+        Hb_var = np.zeros((3, 2))
+        Hb_var[0, 0] = Hb_var[1, 1] = self.fix_error.variance
+        self._fix_error_next = self.fix_error.pack(C - Kp @ (C + Hb_var), t_fix, x[i])
+        return x, Pn
 
     def apply(self, x, P, reply: GlobalReply, t: float):
         """``(x, P, outcome)``: the filter state after the reply, and what happened."""
@@ -180,9 +303,11 @@ class GlobalFusion:
         if self.delay_compensation == "history":
             t_cap = reply.t_rx - reply.age_estimate()
             res, why = self.history.fuse(z, t_now=t, t_cap=t_cap, R_p=R,
-                                         correct=lambda xx, PP, zz, RR: self._correct_at(xx, PP, zz, RR, t=t))
+                                         correct=lambda xx, PP, zz, RR: self._correct_at(xx, PP, zz, RR, t=t,
+                                                                                         t_fix=t_cap))
             if res is None:
                 return x, P, self._count("gated" if why == "declined" else "history_" + why)
+            self._commit_fix_error()
             return res[0], res[1], self._count(self._verdict)
         v_e = reply.v_e
         z_s = None
@@ -205,7 +330,13 @@ class GlobalFusion:
         x2, P2 = out
         if not (np.all(np.isfinite(x2)) and np.all(np.isfinite(P2))):
             return x, P, self._count("invalid")
+        self._commit_fix_error()
         return x2, P2, self._count(self._verdict)
+
+    def _commit_fix_error(self):
+        if self._fix_error_next is not None:
+            self.fix_error_state = self._fix_error_next
+            self._fix_error_next = None
 
 
 class MotionNoiseKernel:

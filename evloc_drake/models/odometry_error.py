@@ -123,14 +123,22 @@ class AckermannOdometryError:
 
     ``k_wheel`` [m]: rear-wheel distance variance per metre; ``sigma_steer`` [rad]: white steering
     noise per step; ``sigma_radius``, ``sigma_wheelbase``: relative calibration errors;
-    ``sigma_steer_offset`` [rad]: constant steering offset. ``c = (eps_r, eps_l, phi_0, b_g)``;
-    ``heading_weight``, ``gyro_weight``, ``gyro_bias_sigma`` as for the differential robot.
+    ``sigma_steer_offset`` [rad]: constant steering offset. ``c = (eps_r, eps_l, phi_0, b_g, c_lat, k_slip,
+    k_us)``; ``heading_weight``, ``gyro_weight``, ``gyro_bias_sigma`` as for the differential robot.
 
     ``lateral_offset_sigma`` [m]: the no-slip model (3.52) moves the tracked point along the heading,
     but the body centre of a car-like robot also moves sideways by ``l_r dth`` in a turn (l_r: rear
     axle to the tracked point; kinematic bicycle) plus the tyres' side slip. That lateral offset is a
     further consider parameter with this 1-sigma (the rear-axle distance is a natural prior).
 
+    The tyres (linear bicycle model, :class:`~evloc_drake.systems.plants.AckermannSlip`): the rear tyre's side
+    slip moves the tracked point sideways by ``-k_slip v^2 w`` (its slip angle grows with the lateral
+    acceleration v w), and understeer turns the robot slower than the steering says,
+    ``w = w_kin / (1 + k_us v^2)``. Both grow with speed and steering; their coefficients are constant
+    for a robot and unknown to the filter, so they are consider parameters too: ``sigma_side_slip``
+    [s^2/m] (pose sensitivity ``-v^2 dth`` along the body y axis) and ``sigma_understeer`` [s^2/m^2]
+    (heading sensitivity ``-heading_weight v^2 dth``: only the encoder's share of the fused yaw rate
+    comes from the steering angle), with ``v = ds / Ts``.
     The white heading increment is weighted as for the differential robot: the encoder/steering part
     by ``heading_weight^2``, plus ``(gyro_weight gyro_noise_sigma Ts)^2``."""
     wheelbase: float = 0.167
@@ -144,20 +152,28 @@ class AckermannOdometryError:
     gyro_bias_sigma: float = 0.0
     gyro_noise_sigma: float = 0.0
     lateral_offset_sigma: float = 0.0
+    sigma_side_slip: float = 0.0
+    sigma_understeer: float = 0.0
     Ts: float = 0.05
 
     @property
     def sigma_c(self) -> np.ndarray:
         return np.array((self.sigma_radius, self.sigma_wheelbase, self.sigma_steer_offset, self.gyro_bias_sigma,
-                         self.lateral_offset_sigma))
+                         self.lateral_offset_sigma, self.sigma_side_slip, self.sigma_understeer))
+
+    def speed_squared(self, ds: float) -> float:
+        v = ds / self.Ts
+        return v * v
 
     def pose_sensitivity(self, theta: float, motion) -> np.ndarray:
-        """3 x n_c direct pose-increment sensitivities (the lateral offset: ``dth`` along the body y axis
-        at the midpoint heading); zero for the other parameters."""
+        """3 x n_c direct pose-increment sensitivities along the body y axis at the midpoint heading: the
+        lateral offset ``dth``, the side slip ``-v^2 dth``; zero for the other parameters."""
         ds, dth = self.arc(motion)
         m = theta + 0.5 * dth
-        J = np.zeros((3, 5))
+        J = np.zeros((3, 7))
         J[0, 4], J[1, 4] = -math.sin(m) * dth, math.cos(m) * dth
+        k = -self.speed_squared(ds) * dth
+        J[0, 5], J[1, 5] = -math.sin(m) * k, math.cos(m) * k
         return J
 
     def arc(self, motion):
@@ -178,8 +194,9 @@ class AckermannOdometryError:
 
     def calibration_floats(self, ds, dth, phi):
         w = self.heading_weight
-        return ((-ds, 0.0, 0.0, 0.0, 0.0),
-                (-w * dth, w * dth, w * self._dth_dphi(ds, phi), self.gyro_weight * self.Ts, 0.0))
+        return ((-ds, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+                (-w * dth, w * dth, w * self._dth_dphi(ds, phi), self.gyro_weight * self.Ts, 0.0, 0.0,
+                 -w * self.speed_squared(ds) * dth))
 
     def white(self, motion) -> np.ndarray:
         """2x2 covariance of the fused ``(ds, dth)``'s independent errors."""
@@ -188,12 +205,14 @@ class AckermannOdometryError:
 
     def calibration(self, motion) -> np.ndarray:
         """``d (ds, dth)_true / d c``: ds_true = ds/(1+eps_r), l_true = l/(1+eps_l) ... linearised:
-        d ds = -ds eps_r; d dth = dth (eps_l - eps_r) + (d dth / d phi) phi_0."""
+        d ds = -ds eps_r; d dth = dth (eps_l - eps_r) + (d dth / d phi) phi_0 - v^2 dth k_us (the
+        encoder-share weights as in :meth:`calibration_floats`)."""
         ds, phi = float(motion[0]), float(motion[1])
         dth = ds * math.tan(phi) / self.wheelbase
         w = self.heading_weight
-        return np.array(((-ds, 0.0, 0.0, 0.0, 0.0),
-                         (-w * dth, w * dth, w * self._dth_dphi(ds, phi), self.gyro_weight * self.Ts, 0.0)))
+        return np.array(((-ds, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+                         (-w * dth, w * dth, w * self._dth_dphi(ds, phi), self.gyro_weight * self.Ts, 0.0, 0.0,
+                          -w * self.speed_squared(ds) * dth)))
 
 
 def fused_yaw_weights(R_v, yaw_rows=(1, 2, 3), encoder_row=1, gyro_row=2):
@@ -264,9 +283,10 @@ class ConsiderOdometry:
         if self._differential:
             C0, C1 = mdl.calibration_floats(ds, dth)
             lats = self._no_lateral
-        else:                                     # the lateral offset's direct sensitivity, column 4
+        else:                     # direct sensitivities along body y: lateral offset (4), side slip (5)
             C0, C1 = mdl.calibration_floats(ds, dth, b)
-            lats = (None, None, None, None, (-s * dth, c * dth))
+            k = -mdl.speed_squared(ds) * dth
+            lats = (None, None, None, None, (-s * dth, c * dth), (-s * k, c * k), None)
         a02, a12 = -2.0 * hs, 2.0 * hc            # A = [[1, 0, -ds s], [0, 1, ds c], [0, 0, 1]]
         S0, S1, S2 = S
         n0, n1, n2 = [], [], []

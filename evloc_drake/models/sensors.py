@@ -262,6 +262,37 @@ class GpsConfig:
     horizon: float = 4 * 3600.0
 
 
+def gps_bias_statistics(cfg: GpsConfig = GpsConfig(), n_quad: int = 24) -> Tuple[float, float]:
+    """``(variance, correlation_time)`` of one axis of :class:`GpsModel`'s bias process, as a prior: the
+    expectation over the model's own seeded draws, not one realisation.
+
+    Each axis is ``bias_amp * sum_k a_k sin(w_k t + p_k)`` with ``a = u / sum(u)``, ``u_k ~ U(0.5, 1)``,
+    ``w_k = 2 pi / (bias_period s_k)``, ``s_k ~ U(0.5, 1.5)``, ``p_k ~ U(0, 2 pi)``. With random phases
+    the variance is ``bias_amp^2 E[sum a_k^2] / 2`` and the normalised autocorrelation
+    ``rho(tau) = E_s[cos(2 pi tau / (bias_period s))]`` (a and s are drawn independently). The correlation
+    time is the lag where ``rho`` falls to 1/e: a first-order Gauss-Markov process with it and the same
+    variance is what a filter carries (:class:`~evloc_drake.estimation.global_fusion.CorrelatedFixError`).
+    Both come from midpoint quadrature (``n_quad`` nodes per draw): deterministic."""
+    if cfg.bias_amp <= 0.0:
+        return 0.0, 0.0
+    k = GpsModel._K
+    nodes = (np.arange(n_quad) + 0.5) / n_quad
+    u = 0.5 + 0.5 * nodes                                    # U(0.5, 1) nodes
+    grid = np.stack(np.meshgrid(*([u] * k), indexing="ij"), axis=-1).reshape(-1, k)
+    a = grid / grid.sum(axis=1, keepdims=True)
+    variance = cfg.bias_amp ** 2 * float(np.mean(np.sum(a * a, axis=1))) / 2.0
+    periods = cfg.bias_period * (0.5 + nodes)                # U(0.5, 1.5) nodes
+
+    def rho(tau):
+        return float(np.mean(np.cos(_TWO_PI * tau / periods)))
+
+    lo, hi = 0.0, 0.25 * cfg.bias_period                    # rho(0) = 1 > 1/e > rho(T/4) (about -0.1)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if rho(mid) > math.exp(-1.0) else (lo, mid)
+    return variance, 0.5 * (lo + hi)
+
+
 GPS_FIX_SIZE = 9
 """GPS fix vector: [x, y, theta, n_sat, valid, R_xx, R_yy, R_tt, t_fix]."""
 

@@ -107,8 +107,12 @@ def odometry_error_model(scenario: Scenario, kernel, assumed):
                   gyro_noise_sigma=GYRO_NOISE_PRIOR if w_gyr > 0 else 0.0, Ts=scenario.Ts)
     if scenario.robot.kind == "differential":
         return odo.DifferentialOdometryError(track=assumed.wheel_track, sigma_track=TRACK_PRIOR, **common)
+    # the tyre coefficients' priors: 1 sigma = the magnitudes of the plant's bicycle/tyre model (AckermannSlip)
+    from evloc_drake.systems.plants import AckermannSlip
+    tyres = AckermannSlip()
     return odo.AckermannOdometryError(wheelbase=assumed.wheelbase, sigma_wheelbase=TRACK_PRIOR,
-                                      lateral_offset_sigma=0.5 * assumed.wheelbase, **common)
+                                      lateral_offset_sigma=0.5 * assumed.wheelbase,
+                                      sigma_side_slip=tyres.lateral, sigma_understeer=tyres.understeer, **common)
 
 
 def make_estimator(scenario: Scenario, kernel=None, qr=None):
@@ -128,7 +132,8 @@ def make_estimator(scenario: Scenario, kernel=None, qr=None):
         innovation_gate = InnovationGate(prob=f.gate_prob, recover_after=f.gate_recover_after)
     filt = b.AddNamedSystem("filter", LocalizationFilter(
         kernel, scenario.Ts, x0, P0, correction=correction, delay_compensation=f.delay_compensation,
-        R_p=qr.get("R_p") if qr else None, gate=innovation_gate, history_horizon=f.history_horizon))
+        R_p=qr.get("R_p") if qr else None, gate=innovation_gate, history_horizon=f.history_horizon,
+        fix_error=fix_error_model(scenario) if correction == "kalman" else None))
     area = robot_params(scenario, assumed=False).area
     ev = b.AddNamedSystem(f"{trig.kind}_event", make_trigger(trig, robot_area=area, Ts=scenario.Ts))
     _connect_from_filter(b, filt, ev)
@@ -161,6 +166,18 @@ def make_estimator(scenario: Scenario, kernel=None, qr=None):
     d = b.Build()
     d.set_name("estimator")
     return d, filt
+
+
+def fix_error_model(scenario: Scenario):
+    """The GPS bias as a :class:`~evloc_drake.estimation.global_fusion.CorrelatedFixError`, from the GPS
+    sensor model's own bias process (``filter.fix_bias: consider`` with ``global_sensor: gps``), or None."""
+    if scenario.filter.fix_bias != "consider" or scenario.global_sensor != "gps":
+        return None
+    from evloc_drake.estimation.global_fusion import CorrelatedFixError
+    from evloc_drake.models.sensors import gps_bias_statistics
+    from evloc_drake.scenarios.world import sensor_configs
+    var, tau = gps_bias_statistics(sensor_configs(scenario)[5])
+    return CorrelatedFixError(var, tau) if var > 0.0 else None
 
 
 def _gates_on_n_sat(global_sensor):

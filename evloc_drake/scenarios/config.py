@@ -68,6 +68,7 @@ class FilterConfig:
     delay_compensation: str = "auto"    # auto | thesis (eq. 8.1) | timestamped | none | history
     process_noise: str = "auto"         # auto | time (Tables 8.1/8.2) | motion (odometry error model)
     gate: str = "auto"                  # auto | chi2 (innovation gate + kidnap recovery) | none
+    fix_bias: str = "auto"              # auto | consider (the GPS bias as a Schmidt consider state) | none
     gate_prob: float = 0.997            # chi-square gate probability on the (x, y) innovation
     gate_recover_after: int = 3         # gated fixes in a row that agree -> re-initialise (0: never)
     adaptive_noise: bool = False        # Sage-Husa adaptation of the local R_v
@@ -156,6 +157,7 @@ _CHOICES = {
     "filter.delay_compensation": ("auto",) + DELAY_COMPENSATIONS,
     "filter.process_noise": ("auto", "time", "motion"),
     "filter.gate": ("auto", "chi2", "none"),
+    "filter.fix_bias": ("auto", "consider", "none"),
     "profile": PROFILES,
     "link.kind": ("bluetooth", "usb"),
     "navigation.path": ("square", "double_square", "rectangle", "circle", "lemniscate", "polar_rose",

@@ -8,7 +8,8 @@ fixed``).
 
 ``default`` is this library's honest filter (issue #9): process noise from the odometry error model
 (it grows with distance and turning), the out-of-sequence Kalman update at the capture instant
-(``history``), a Kalman correction, the chi-square innovation gate with kidnap recovery, and no
+(``history``), a Kalman correction, the chi-square innovation gate with kidnap recovery, the GPS bias
+as a consider state of the fix (``filter.fix_bias: consider``), and no
 abrupt-motion guard (the guard protected (8.1)'s straight-line assumption during the delay, which the
 history replay does not make).
 
@@ -54,13 +55,14 @@ def adaptive_noise_supported(name: str) -> bool:
 def _thesis(scenario):
     diff = scenario.robot.kind == "differential"
     return {"correction": "simplified" if diff else "kalman", "delay_compensation": "thesis",
-            "process_noise": "time", "gate": "none", "abrupt_motion": True, "calibration": "fixed"}
+            "process_noise": "time", "gate": "none", "abrupt_motion": True, "calibration": "fixed",
+            "fix_bias": "none"}
 
 
 def _default(scenario):
     motion = motion_noise_supported(scenario.filter.name)
     return {"correction": "kalman", "delay_compensation": "history", "process_noise": "motion" if motion else "time",
-            "gate": "chi2", "abrupt_motion": False, "calibration": "fixed"}
+            "gate": "chi2", "abrupt_motion": False, "calibration": "fixed", "fix_bias": "consider"}
 
 
 #: stream tag of the calibration draw (independent of every sensor's noise stream of the same seed)
@@ -89,7 +91,7 @@ def resolve_profile(scenario):
     s = copy.deepcopy(scenario)
     vals = profile_values(s)
     f = s.filter
-    for name in ("correction", "delay_compensation", "process_noise", "gate"):
+    for name in ("correction", "delay_compensation", "process_noise", "gate", "fix_bias"):
         if getattr(f, name) == AUTO:
             setattr(f, name, vals[name])
     if s.trigger.abrupt_motion is None:

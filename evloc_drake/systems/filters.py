@@ -74,7 +74,7 @@ class LocalizationFilter(LeafSystem):
     """
 
     def __init__(self, kernel, Ts, x0, P0, correction="kalman", delay_compensation="thesis",
-                 R_p=None, name=None, gate=None, history_horizon=2.0, estimate_lag=None):
+                 R_p=None, name=None, gate=None, history_horizon=2.0, estimate_lag=None, fix_error=None):
         super().__init__()
         if correction not in CORRECTIONS:
             raise ValueError(f"correction = {correction!r} is not allowed; allowed: {', '.join(CORRECTIONS)}")
@@ -98,7 +98,8 @@ class LocalizationFilter(LeafSystem):
             self.history = DelayedFusionHistory(kernel, int(math.ceil(history_horizon / self.Ts)) + 1, self.Ts)
         self.gate = gate
         self.fusion = GlobalFusion(kernel, correction, delay_compensation, P0_p=self.P0_p,
-                                   R_p_default=self.R_p_default, gate=gate, history=self.history)
+                                   R_p_default=self.R_p_default, gate=gate, history=self.history,
+                                   fix_error=fix_error)
         self.u_dim = int(kernel.u_dim)
         self.zv_dim = int(kernel.zv_dim)
         self._u = self.DeclareVectorInputPort("u", self.u_dim) if self.u_dim > 0 else None
@@ -111,7 +112,7 @@ class LocalizationFilter(LeafSystem):
         # what else the filter remembers is discrete state too (a fresh context is a fresh run)
         self._motion = _find(kernel, "_S")
         self._adaptive = _find(kernel, "adapter")
-        self._i_hist = self._i_S = self._i_ad = self._i_gate = None
+        self._i_hist = self._i_S = self._i_ad = self._i_gate = self._i_fe = None
         if self.history is not None:
             self._i_hist = self.DeclareDiscreteState(self.history.buf.copy())
         if self._motion is not None:
@@ -120,6 +121,8 @@ class LocalizationFilter(LeafSystem):
             self._i_ad = self.DeclareDiscreteState(self._adaptive.adapter.get_state())
         if gate is not None:
             self._i_gate = self.DeclareDiscreteState(gate.get_state())
+        if fix_error is not None:            # the GPS bias's consider state (GlobalFusion.fix_error_state)
+            self._i_fe = self.DeclareDiscreteState(self.fusion.fix_error_state.copy())
         self.DeclarePeriodicDiscreteUpdateEvent(self.Ts, 0.0, self._update)
         self._zero_u = np.zeros(self.u_dim)
 
@@ -167,7 +170,11 @@ class LocalizationFilter(LeafSystem):
             st[_STATS.last_seq] = seq
             if self.gate is not None:
                 self.gate.set_state(context.get_discrete_state(self._i_gate).get_value())
+            if self._i_fe is not None:
+                self.fusion.fix_error_state = context.get_discrete_state(self._i_fe).get_value().copy()
             x, P = self._global(x, P, reply, tau, st)
+            if self._i_fe is not None:
+                xd.get_mutable_vector(self._i_fe).SetFromVector(self.fusion.fix_error_state)
             if self.gate is not None:
                 xd.get_mutable_vector(self._i_gate).SetFromVector(self.gate.get_state())
 
