@@ -60,3 +60,34 @@ def test_goal_check_and_monte_carlo_summary():
     assert len(bench.goal_failures(dict(row, nees=float("nan")))) == 1
     assert len(bench.rows_of(bench.quick_cells())) == 40
     assert len(bench.rows_of(bench.quick_cells(), adaptive_everywhere=True)) == 18 * 4
+
+
+def _gps_periodic_nees(robot, seeds, extra=()):
+    """Mean NEES over seeds of a 0.28 m/s run on the 20 m GPS square with a fix every second (many fixes,
+    all sharing the GPS model's slowly varying bias)."""
+    nees = []
+    for seed in seeds:
+        sets = [s for s in bench.cell_overrides("square", 0.28, 1.0, robot, "gps", 200.0, seed)
+                if not s.startswith("trigger.ra_lim")]
+        r = run_scenario(apply_overrides(Scenario(), sets + ["trigger.kind=periodic", "trigger.period=1.0"]
+                                         + list(extra)))
+        assert r.metrics.global_queries > 150
+        nees.append(r.metrics.mean_nees)
+    return float(np.mean(nees))
+
+
+def test_gps_bias_in_the_fix_covariance_keeps_nees_at_0p28_mps():
+    """The bias is common to successive fixes; fused as white noise they average it away and the filter
+    becomes overconfident (NEES 13 over these seeds). As a consider state of the fix (the default) the
+    covariance keeps it (NEES 1.7)."""
+    seeds = (1, 2, 3)
+    assert 0.5 <= _gps_periodic_nees("differential", seeds) <= 4.0
+    assert _gps_periodic_nees("differential", seeds, ["filter.fix_bias=none"]) > 8.0
+
+
+def test_ackermann_local_at_0p28_mps_covers_the_tyre_slip():
+    """At 0.28 m/s the Ackermann robot weaves (|w| up to 1 rad/s) and its rear tyre's side slip (-k v^2 w)
+    moves it sideways; without the tyre terms in the odometry error model the local NEES was 5.2 here."""
+    nees = [_cell("square", 0.28, "ackermann", "gps", 200.0, seed, ["trigger.kind=none"]).metrics.mean_nees
+            for seed in (1, 2, 3)]
+    assert 0.5 <= np.mean(nees) <= 4.0, nees

@@ -139,6 +139,37 @@ def test_ackermann_covariance_matches_monte_carlo():
     np.testing.assert_allclose(np.diag(P), np.diag(C), rtol=0.08)
 
 
+def test_ackermann_tyre_side_slip_and_understeer_match_monte_carlo():
+    """The tyre terms of the bicycle model (systems/plants.py AckermannSlip): the tracked point moves
+    sideways by -k_slip v^2 dth and the robot turns by dth_kin / (1 + k_us v^2); both coefficients drawn
+    from the model's priors. Weaving at 0.4 m/s (v^2 = 0.16), as the robot does at speed."""
+    model = AckermannOdometryError(sigma_radius=0.0, sigma_wheelbase=0.0, sigma_steer_offset=0.0, sigma_steer=0.0,
+                                   k_wheel=0.0, sigma_side_slip=0.3, sigma_understeer=0.5)
+    ds = 0.02                                     # v = ds / Ts = 0.4 m/s
+    steps = ([(ds, 0.35)] * 30 + [(ds, -0.35)] * 30) * 3 + [(ds, 0.3)] * 60
+    P, _, _ = _propagate(model, steps)
+    rng = np.random.default_rng(4)
+    k_slip = rng.normal(0, model.sigma_side_slip, N_RUNS)
+    k_us = rng.normal(0, model.sigma_understeer, N_RUNS)
+    l, v2 = model.wheelbase, (ds / model.Ts) ** 2
+    est, tru = np.zeros((N_RUNS, 3)), np.zeros((N_RUNS, 3))
+    for d, phi in steps:
+        dth = d * math.tan(phi) / l
+        m = est[:, 2] + 0.5 * dth
+        est = est + np.column_stack([d * np.cos(m), d * np.sin(m), np.full(N_RUNS, dth)])
+        tdth = dth / (1.0 + k_us * v2)
+        lat = -k_slip * v2 * tdth                 # sideways displacement of the tracked point this step
+        m = tru[:, 2] + 0.5 * tdth
+        tru = tru + np.column_stack([d * np.cos(m) - lat * np.sin(m), d * np.sin(m) + lat * np.cos(m), tdth])
+    C = np.cov((tru - est).T)
+    assert C[2, 2] > 1e-3 and C[0, 0] + C[1, 1] > 1e-4        # both terms are visible at this speed
+    assert _rel(P, C) < 0.06
+    np.testing.assert_allclose(np.diag(P), np.diag(C), rtol=0.08)
+    # neither term at standstill or on a straight line: they grow with speed and steering
+    P_straight, _, _ = _propagate(model, [(ds, 0.0)] * 200)
+    assert np.abs(P_straight).max() == 0.0
+
+
 def test_noise_grows_with_distance_and_turning_not_time():
     model = DifferentialOdometryError()
     co = ConsiderOdometry(model)
@@ -191,7 +222,8 @@ def test_fused_yaw_weights_and_gyro_bias_column():
 @pytest.mark.parametrize("model, motions", [
     (DifferentialOdometryError(heading_weight=0.55, gyro_weight=0.36, gyro_bias_sigma=0.001),
      [(0.007, 0.007), (0.0, 0.01), (-0.003, 0.008), (0.01, 0.004)] * 5),
-    (AckermannOdometryError(heading_weight=0.25, gyro_weight=0.7, gyro_bias_sigma=0.001, lateral_offset_sigma=0.08),
+    (AckermannOdometryError(heading_weight=0.25, gyro_weight=0.7, gyro_bias_sigma=0.001, lateral_offset_sigma=0.08,
+                            sigma_side_slip=0.3, sigma_understeer=0.5),
      [(0.007, 0.0), (0.007, 0.3), (0.005, -0.2), (-0.004, 0.1)] * 5),
 ])
 def test_float_hot_path_equals_matrix_form(model, motions):

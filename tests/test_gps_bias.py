@@ -1,0 +1,111 @@
+"""The GPS bias in the fix's R: its statistics from the sensor model (models/sensors.py) and the
+Schmidt-Kalman consider update (estimation/global_fusion.py CorrelatedFixError)."""
+import math
+
+import numpy as np
+import pytest
+
+from evloc_drake.estimation.global_fusion import CorrelatedFixError, GlobalFusion, GlobalReply
+from evloc_drake.estimation.variants import make_filter
+from evloc_drake.models.sensors import GpsConfig, GpsModel, gps_bias_statistics
+
+
+def test_bias_statistics_match_the_gps_models_draws():
+    var, tau = gps_bias_statistics(GpsConfig())
+    # sum of three random-phase sinusoids of amplitude 0.5 m a_k, sum a_k = 1: 0.25 E[sum a^2] / 2
+    assert 0.25 / 3 / 2 < var < 0.25 * 0.5 / 2
+    t = np.arange(0.0, 2000.0, 5.0)
+    lag = int(round(tau / 5.0))
+    v, rho = [], []
+    for seed in range(300):
+        m = GpsModel(GpsConfig(outage_every=0.0), seed)
+        b = np.array([m.bias(tt)[0] for tt in t])
+        v.append(np.mean(b * b))
+        rho.append(np.mean(b[:-lag] * b[lag:]))
+    assert np.mean(v) == pytest.approx(var, rel=0.05)
+    # the correlation at the returned time is 1/e of the variance
+    assert np.mean(rho) / np.mean(v) == pytest.approx(math.exp(-1.0), abs=0.05)
+    # it scales with the configured amplitude and period
+    var2, tau2 = gps_bias_statistics(GpsConfig(bias_amp=1.0, bias_period=300.0))
+    assert var2 == pytest.approx(4 * var, rel=1e-9) and tau2 == pytest.approx(tau / 2, rel=1e-6)
+    assert gps_bias_statistics(GpsConfig(bias_amp=0.0)) == (0.0, 0.0)
+
+
+def test_bad_bias_parameters_are_refused():
+    with pytest.raises(ValueError, match="variance"):
+        CorrelatedFixError(-1.0, 100.0)
+    with pytest.raises(ValueError, match="variance"):
+        CorrelatedFixError(float("nan"), 100.0)
+    with pytest.raises(ValueError, match="tau"):
+        CorrelatedFixError(0.04, 0.0)
+
+
+def _fusion(fix_error, p=0.09):
+    k = make_filter("KF2s4m")
+    x, P = k.initial_state(np.array([1.0, 2.0, 0.0, 0.0, 0.0]))
+    P[:3, :3] = np.diag([p, p, 1e-4])
+    return k, x, P, GlobalFusion(k, "kalman", "none", fix_error=fix_error)
+
+
+def _fix(z, r):
+    return GlobalReply(np.asarray(z, float), np.array([r, r, 1e-4]), (0.0, 0.0), (0.0, 0.0), 0.05, 0.1, 0.0)
+
+
+def test_schmidt_update_hand_computed():
+    """Two fixes at the same place and instant, p = 0.09, bias variance 0.04, white r = 0.16 (per axis).
+    First: S = p + var + r = 0.29, K = p / S, P+ = p - K^2 S, C+ = -K var. Second: S = P+ + 2 C+ + var + r,
+    K = (P+ + C+) / S, P++ = P+ - K^2 S."""
+    p, var, r = 0.09, 0.04, 0.16
+    k, x, P, fus = _fusion(CorrelatedFixError(var, 100.0))
+    x1, P1, out = fus.apply(x, P, _fix([1.29, 2.0, 0.0], r), 5.0)
+    assert out == "applied"
+    S1 = p + var + r
+    K1 = p / S1
+    assert x1[0] == pytest.approx(1.0 + K1 * 0.29, rel=1e-12)
+    assert P1[0, 0] == pytest.approx(p - K1 * K1 * S1, rel=1e-12)
+    C1 = -K1 * var
+    np.testing.assert_allclose(fus.fix_error_state[:2], [C1, 0.0], atol=1e-15)
+    assert fus.fix_error_state[6:] == pytest.approx([5.0, x1[0], x1[1]])
+    x2, P2, _ = fus.apply(x1, P1, _fix([1.29, 2.0, 0.0], r), 5.0)
+    S2 = P1[0, 0] + 2 * C1 + var + r
+    K2 = (P1[0, 0] + C1) / S2
+    assert P2[0, 0] == pytest.approx(P1[0, 0] - K2 * K2 * S2, rel=1e-12)
+    assert x2[0] == pytest.approx(x1[0] + K2 * (1.29 - x1[0]), rel=1e-12)
+    # without the bias model the second fix counts as independent: P falls further
+    _, xb, Pb, plain = _fusion(None)
+    xb1, Pb1, _ = plain.apply(xb, Pb, _fix([1.29, 2.0, 0.0], r), 5.0)
+    _, Pb2, _ = plain.apply(xb1, Pb1, _fix([1.29, 2.0, 0.0], r), 5.0)
+    assert Pb2[0, 0] < P2[0, 0] - 0.005
+
+
+def test_many_fixes_cannot_average_the_bias_away():
+    """n fixes of one place with a constant bias: the best any estimator can do is the prior combined with
+    the fixes' mean, whose error is b + mean(v): P_n = 1 / (1/p0 + 1/(var + r/n)). From an uninformative
+    prior the Schmidt update reaches it; from an informative one it stays above it (conservative)."""
+    var, r = 0.04, 0.16
+    for p0, rel_max in ((100.0, 0.002), (0.09, None)):
+        k, x, P, fus = _fusion(CorrelatedFixError(var, 1e9), p=p0)
+        for n in range(1, 201):
+            x, P, _ = fus.apply(x, P, _fix([1.0, 2.0, 0.0], r), 5.0)
+            best = 1.0 / (1.0 / p0 + 1.0 / (var + r / n))
+            if rel_max is not None:
+                assert P[0, 0] == pytest.approx(best, rel=rel_max) and P[1, 1] == pytest.approx(best, rel=rel_max)
+            else:
+                assert P[0, 0] >= best * (1 - 1e-12)
+    _, xb, Pb, plain = _fusion(None, p=100.0)
+    for i in range(200):
+        xb, Pb, _ = plain.apply(xb, Pb, _fix([1.0, 2.0, 0.0], r), 5.0)
+    assert Pb[0, 0] < r / 150                      # fixes taken as independent: the bias is averaged "away"
+
+
+def test_cross_covariance_moves_with_the_pose_and_decays():
+    fe = CorrelatedFixError(0.04, 100.0)
+    C = np.array(((-0.01, 0.002), (0.003, -0.02), (0.001, -0.004)))
+    state = fe.pack(C, 10.0, (1.0, 2.0))
+    # the robot moved (dx, dy) = (3, -1) in 50 s: A = [[1, 0, -dy], [0, 1, dx], [0, 0, 1]], then exp(-50/100)
+    Cn = fe.propagate(state, 60.0, (4.0, 1.0, 0.3))
+    A = np.array(((1.0, 0.0, 1.0), (0.0, 1.0, 3.0), (0.0, 0.0, 1.0)))
+    np.testing.assert_allclose(Cn, math.exp(-0.5) * A @ C, rtol=1e-12)
+    assert np.all(fe.propagate(fe.initial_state(), 60.0, (4.0, 1.0, 0.3)) == 0.0)
+    # a reset of the pose to the fix: the pose error is -(b + v), so cov(error, b) = -var H_b
+    np.testing.assert_allclose(fe.after_reset(), [[-0.04, 0.0], [0.0, -0.04], [0.0, 0.0]])
