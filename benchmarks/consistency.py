@@ -21,6 +21,10 @@ time average cannot be the test: the calibration errors are constant over a run,
 NEES is one draw of them and spreads over a factor of ten between seeds. The "min/max" columns show
 the spread over the seeds.
 
+GPS cells run on a 20 m track with R_A,lim = ``GPS_RA_LIM`` (the shipped GPS diagram's 400): the default
+profile carries the GPS bias as a consider state of the fix (``filter.fix_bias: consider``), so its
+covariance cannot fall below the bias's, and a lower limit would ask at every step.
+
 Prints one line per row and the goals of the issue: mean NEES in [0.5, 4] at x1, EBGC RMSE <= 0.06 m in
 camera cells (the seeds' mean), adaptive NEES <= 4 at x3.
 """
