@@ -1,5 +1,6 @@
 """`evloc hil` as a user meets it: help with defaults, --set, and one-line errors (exit code 2, no
 traceback) for bad endpoints, a refused connection and a port in use. Subprocesses, bounded time."""
+import shutil
 import socket
 import subprocess
 import sys
@@ -93,6 +94,19 @@ def test_recording_manifest_replays_itself_and_refuses_a_mismatch(tmp_path):
     ok = evloc("hil", "replay", "--record", rec, "--out", tmp_path)
     assert ok.returncode == 0, ok.stderr[-2000:]
     assert json.loads((tmp_path / "hil_replay_summary.json").read_text())["max_abs_diff_vs_recorded"] == 0.0
+    assert ok.stdout.startswith("replay reproduces the recorded estimates exactly") and "warning" not in ok.stdout
+    # a damaged recording replays, and says so: the difference and the dropped lines
+    bad = tmp_path / "bad"
+    shutil.copytree(rec, bad)
+    asc = (bad / "can.asc").read_bytes()
+    (bad / "can.asc").write_bytes(asc[:len(asc) // 3])
+    hurt = evloc("hil", "replay", "--record", bad, "--out", tmp_path)
+    assert hurt.returncode == 0, hurt.stderr[-2000:]
+    assert "warning: lines dropped" in hurt.stdout, hurt.stdout
+    # a missing or empty folder is one line
+    one_line_error(evloc("hil", "replay", "--record", tmp_path / "nothing"), "no such folder")
+    (tmp_path / "empty").mkdir()
+    one_line_error(evloc("hil", "replay", "--record", tmp_path / "empty"), "holds no recording")
     # the same diagram and overrides given explicitly are accepted
     same = evloc("hil", "replay", "diagrams/differential_gps_hil.yaml", "--set", "trigger.ra_lim=0.3",
                  "--record", rec, "--out", tmp_path)

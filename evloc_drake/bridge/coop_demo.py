@@ -143,7 +143,7 @@ def run_coop_demo(path, overrides=(), *, duration: float, out, startup: float = 
     out = Path(out).resolve()
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
-    go = out / "go"
+    go = logs / "start_time"   # the shared start instant the processes wait for
     go.unlink(missing_ok=True)
     for i in range(N):
         (out / f"robot_{i}").mkdir(exist_ok=True)

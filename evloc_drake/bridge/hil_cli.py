@@ -100,6 +100,10 @@ def main(ns) -> int:
         rec = ns.record or (str(Path(ns.can_log).parent) if getattr(ns, "can_log", None) else None)
         if rec is None:
             raise ConfigError("evloc hil replay needs --record DIR (or --can-log FILE)")
+        if not Path(rec).is_dir():
+            raise ConfigError(f"--record {rec}: no such folder (give the folder a run recorded into, e.g. hil_demo/rec)")
+        if not any((Path(rec) / f).is_file() for f in ("can.asc", "mavlink.tlog")):
+            raise ConfigError(f"--record {rec}: holds no recording (no can.asc or mavlink.tlog)")
         from evloc_drake.bridge.manifest import load_manifest, replay_scenario
         manifest = load_manifest(rec)
         if manifest is not None:
@@ -119,6 +123,28 @@ def main(ns) -> int:
         except FileNotFoundError:
             summary["max_abs_diff_vs_recorded"] = None
     text = json.dumps(summary, indent=1)
-    (out / f"hil_{ns.action}_summary.json").write_text(text)
-    print(text)
+    path = out / f"hil_{ns.action}_summary.json"
+    path.write_text(text)
+    if ns.action == "replay":
+        print(_replay_verdict(summary, path))
+    else:
+        print(text)
     return 0
+
+
+def _replay_verdict(summary: dict, path) -> str:
+    """One line on whether the replay reproduced the recording, and a warning for what it dropped."""
+    diff = summary.get("max_abs_diff_vs_recorded")
+    drops = {f"{log} {k}": v for log, d in (summary.get("replay_drops") or {}).items()
+             for k, v in (d.items() if isinstance(d, dict) else [("", d)]) if v}
+    if diff is None:
+        head = "replayed (the recording has no estimates.npz to compare with)"
+    elif diff <= 1e-9:
+        head = "replay reproduces the recorded estimates exactly (max |difference| 0)"
+    else:
+        head = f"warning: the replay differs from the recorded estimates (max |difference| {diff:.3g})"
+    lines = [head + f" over {summary.get('duration', 0):.1f} s; summary {path}"]
+    if drops:
+        lines.append("warning: lines dropped from the recording (damaged or not in its poll index): "
+                     + ", ".join(f"{k} {v}" for k, v in sorted(drops.items())))
+    return "\n".join(lines)
