@@ -122,6 +122,22 @@ def test_arrival_watch_outcomes():
     assert out == "complete" and first is not None and time.perf_counter() - t0 < 1.0
 
 
+def test_a_late_frame_with_the_next_cycle_is_one_cycle_and_a_late_loop_is_two():
+    """Cycle k stepped on a partial set (b late); b of k then arrives with cycle k+1's a and b: one
+    cycle to step, not two. Two complete cycles in before the loop looks: two."""
+    w = ArrivalWatch(["a", "b"])
+    w.hit("a")
+    assert w.consume() == 1                     # cycle k, partial
+    w.hit("b")                                  # k's late b
+    w.hit("a")
+    w.hit("b")                                  # cycle k+1
+    assert w.consume() == 1
+    for _ in range(2):
+        w.hit("a")
+        w.hit("b")
+    assert w.consume() == 2
+
+
 def test_on_arrival_loop_steps_on_frames_and_predicts_through_a_silence():
     """advance_on_arrival against a sender thread: 20 cycles of frames, a 0.3 s silence, 10 more. Every cycle
     with frames is stepped as complete, the silence by the wall-clock fallback (timeout steps, so the

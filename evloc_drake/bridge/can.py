@@ -284,17 +284,17 @@ class CanInterface(LeafSystem):
         from evloc_drake.bridge.clock import ArrivalWatch
         keys = [(int(i), bool(extended)) for i in frame_ids]
         w = ArrivalWatch(keys, cond)
-        for k in keys:
-            self._watches.setdefault(k, []).append(w)
+        for k in keys:      # copy on write: the reader thread iterates these lists without a lock
+            self._watches[k] = [*self._watches.get(k, ()), w]
         return w
 
     def unwatch(self, watch) -> None:
         """Stop signalling ``watch`` (:meth:`watch_arrivals`)."""
         for k in watch.keys:
-            lst = self._watches.get(k, [])
-            if watch in lst:
-                lst.remove(watch)
-            if not lst:
+            rest = [w for w in self._watches.get(k, ()) if w is not watch]
+            if rest:
+                self._watches[k] = rest
+            else:
                 self._watches.pop(k, None)
 
     def wait_frame(self, frame_id: int, timeout: float, extended: bool = False) -> can.Message | None:
@@ -345,6 +345,9 @@ class CanInterface(LeafSystem):
         gave it, or the send time), never before the log's start. Returns the stamp used."""
         stamp = float(stamp) if stamp and math.isfinite(stamp) and stamp > 0 else time.time()
         stamp = max(stamp, self._t0)
+        writer = self._writer
+        if writer is None:          # closed: a reader outliving the interface logs nothing
+            return stamp
         if msg.is_error_frame:
             out = can.Message(timestamp=stamp, is_error_frame=True, is_rx=is_rx)
         else:
@@ -352,7 +355,7 @@ class CanInterface(LeafSystem):
                               is_extended_id=msg.is_extended_id, data=bytes(msg.data),
                               dlc=msg.dlc if msg.is_remote_frame else len(msg.data),
                               is_remote_frame=msg.is_remote_frame, is_rx=is_rx)
-        self._writer.on_message_received(out)
+        writer.on_message_received(out)
         return stamp
 
     # -- the periodic poll ----------------------------------------------------------------

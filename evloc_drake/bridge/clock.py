@@ -235,7 +235,9 @@ class ArrivalWatch:
         """The frames counted so far belong to the step(s) about to be taken: returns how many cycles
         came (at least 1; more when the loop was late and several cycles' frames are in)."""
         with self.cond:
-            n = max(self._count[k] - self._seen[k] for k in self.keys)
+            # min: a late frame of cycle k arriving with cycle k+1 is one cycle, not two; a loop that
+            # really fell behind has every key at >= 2
+            n = min(self._count[k] - self._seen[k] for k in self.keys)
             self._seen = dict(self._count)
             self.first = None
             return max(1, n)

@@ -24,6 +24,7 @@ is a context manager (``with build_hil(...) as station:`` closes every link).
 from __future__ import annotations
 
 import copy
+import gc
 import json
 import math
 import time
@@ -137,9 +138,16 @@ class HilStation:
             if not live:
                 raise ValueError("on-arrival mode needs a live CAN link with the robot's sensor frames")
             watch = self.can.watch_arrivals(self.sensor_frames)
-            return _clock.advance_on_arrival(simulator, duration, self.Ts, watch, on_cycle=on_cycle,
-                                             write_offset=WRITE_OFFSET)
+            try:
+                return _clock.advance_on_arrival(simulator, duration, self.Ts, watch, on_cycle=on_cycle,
+                                                 write_offset=WRITE_OFFSET)
+            finally:
+                self.can.unwatch(watch)
         if live and realtime_rate == 1.0:
+            # collect and freeze the heap first: advance_wall_clock's own collection (~90 ms when not
+            # frozen) would otherwise shift the tick off the phase locked here
+            gc.collect()
+            gc.freeze()
             watch = self.can.watch_arrivals(self.sensor_frames)
             try:
                 self.phase = lock_phase(watch, self.Ts)
