@@ -39,6 +39,7 @@ import time
 import numpy as np
 
 from evloc_drake.bridge import coop_link as cl
+from evloc_drake.validation import ConfigError  # noqa: E402
 
 
 class RobotAgent:
@@ -125,7 +126,6 @@ def main(argv=None) -> int:
     from evloc_drake.bridge.coop_world import load_spec, wait_go
     from evloc_drake.hil.devices._common import Stop, open_can
     from evloc_drake.models import group as gm
-    from evloc_drake.models.noise import NoiseStream
     from evloc_drake.models.params import DIFFERENTIAL_NXT
     from evloc_drake.systems.group import STAT_FIELDS
 
@@ -155,6 +155,8 @@ def main(argv=None) -> int:
     os.makedirs(a.out, exist_ok=True)
     agent = RobotAgent(spec, r)
     peers = cl.PeerTable.parse(a.peers)
+    if set(peers.ports) != set(range(N)):
+        raise ConfigError(f"--peers {a.peers!r}: needs a port for each robot 0..{N - 1}")
     link = cl.CoopUdpLink(r, a.port, peers, loss=a.udp_loss, seed=int(spec.seed) * 101 + r,
                           latency=spec.latency)
     arena_sock = cl.bind_udp(a.arena_port, f"robot {r}'s arena")
@@ -164,7 +166,7 @@ def main(argv=None) -> int:
     enc_msg, cmd_msg = db.get_message_by_name("ENCODERS"), db.get_message_by_name("MOTOR_CMD")
     enc_id = enc_msg.frame_id + r
     odo = EncoderOdometry(DIFFERENTIAL_NXT, Ts)
-    noise = NoiseStream(spec.seed * 1000 + 17, 2 * N + 2 * N * N + N) if a.odometry_noise == "diagram" else None
+    noise = gm.group_noise_stream(spec.seed, N) if a.odometry_noise == "diagram" else None
     state, rho, phi = np.r_[spec.x0[r], 0.0, 0.0], np.full(N, np.nan), np.full(N, np.nan)
     pwm = np.zeros(2)
     arena = None
@@ -248,5 +250,14 @@ def _write_json(path, d) -> None:
     os.replace(tmp, path)
 
 
+def _cli(argv=None) -> int:
+    """``main`` with a bad setting as one line and exit code 2."""
+    try:
+        return main(argv)
+    except ConfigError as e:
+        print(f"coop_bridge: {e}", file=sys.stderr)
+        return 2
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(_cli())

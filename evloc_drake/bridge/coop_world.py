@@ -30,7 +30,8 @@ os.environ.setdefault("MAVLINK20", "1")
 
 import numpy as np  # noqa: E402
 
-from evloc_drake.bridge import coop_link as cl  # noqa: E402
+from evloc_drake.bridge import coop_link as cl
+from evloc_drake.validation import ConfigError  # noqa: E402  # noqa: E402
 
 #: the arena's tick k runs this many periods before the bridges' cycle k, so that its frame is there when
 #: they read (at the same instant, a bridge missed about a quarter of the frames by a few ms and used the
@@ -81,7 +82,6 @@ def main(argv=None) -> int:
 
     from evloc_drake.hil.devices._common import Stop
     from evloc_drake.models import group as gm
-    from evloc_drake.models.noise import NoiseStream
     from evloc_drake.models.params import DIFFERENTIAL_NXT, NXT_MOTOR
 
     p = argparse.ArgumentParser(prog="python -m evloc_drake.bridge.coop_world", description=__doc__,
@@ -108,7 +108,7 @@ def main(argv=None) -> int:
     st = cl.arena_struct(N)
     X = np.zeros((N, 5))
     X[:, :3] = spec.x0
-    noise = NoiseStream(spec.seed * 1000 + 17, 2 * N + 2 * N * N + N)      # GroupPlant's stream
+    noise = gm.group_noise_stream(spec.seed, N)      # GroupPlant's stream
     if spec.behaviour == "linear":
         beh = gm.LinearBehaviour(spec.x0[:, :2].copy(), np.asarray(spec.goals, float).reshape(N, 2), spec.speed)
     else:
@@ -168,5 +168,14 @@ def main(argv=None) -> int:
     return 0
 
 
+def _cli(argv=None) -> int:
+    """``main`` with a bad setting as one line and exit code 2."""
+    try:
+        return main(argv)
+    except (ConfigError, ValueError) as e:
+        print(f"coop_world: {e}", file=sys.stderr)
+        return 2
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(_cli())

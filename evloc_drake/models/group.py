@@ -47,6 +47,14 @@ BRAITENBERG_ANGLES = np.radians([60.0, 25.0, 0.0, -25.0, -60.0])
 _SIDE_W = np.array([-0.6, -1.0, 0.0, 1.0, 0.6])
 
 
+def group_noise_stream(seed: int, n_robots: int):
+    """GroupPlant's noise stream: per step [v, w] per robot, (rho, phi) per pair, wander per robot. The
+    HIL arena and bridges draw the same stream so a run over the bridge is paired with the simulation."""
+    from evloc_drake.models.noise import NoiseStream
+    N = int(n_robots)
+    return NoiseStream(int(seed) * 1000 + 17, 2 * N + 2 * N * N + N)
+
+
 def wrap(a):
     """Angles to (-pi, pi] (vectorised; pi - ((pi - a) mod 2 pi))."""
     return math.pi - np.mod(math.pi - a, TWO_PI)

@@ -172,7 +172,7 @@ class GroupPlant(LeafSystem):
             raise ValueError(f"unknown behaviour {spec.behaviour!r}")
         self.body_radius = float(spec.braitenberg.get("body_radius", 0.15))
         # noise: [v, w] per robot, rho and phi per pair, wander per robot
-        self._noise = NoiseStream(spec.seed * 1000 + 17, 2 * N + 2 * N * N + N)
+        self._noise = gm.group_noise_stream(spec.seed, N)
         self._sensor_faults = [(float(t), int(r), int(p)) for (t, kind, r, p) in spec.faults
                                if kind == "sensor_beyond_dr"]
         # state layout: X (5N) | A_w (2N) | V_prev (2N) | to_goal (N) | wander (N) | contacts (N) | turn (N)
