@@ -59,7 +59,7 @@ from evloc_drake.estimation import events
 from evloc_drake.estimation import fusion_luft as fl
 from evloc_drake.estimation import messages as mg
 from evloc_drake.estimation.batch_correction import back_propagate
-from evloc_drake.estimation.mrclam_replay import due_global_fixes
+from evloc_drake.estimation.mrclam_replay import MRCLAM_ODOMETRY_PRIOR, due_global_fixes
 from evloc_drake.models import differential
 from evloc_drake.models import landmark as lmm
 from evloc_drake.models import relative as rel
@@ -70,7 +70,7 @@ LUFT_WIRE_SIZE = mg.WIRE_SIZE + fl.EXTRA_BYTES
 CREATE_AREA = math.pi * 0.17**2
 
 #: the odometry-noise prior of the thesis-form replay (estimation.mrclam_replay): a_v = 0.15 per unit speed
-PRIOR_A_V = 0.15
+PRIOR_A_V = MRCLAM_ODOMETRY_PRIOR.a_v
 #: sd of a Create's systematic speed-scale error (commanded speed against the speed it drives): the advanced
 #: robot's own value, sum of its along-track displacement / commanded distance - 1 = -0.045 on dataset 6
 #: (:func:`speed_scale_error`), within the few-% wheel/floor calibration errors of differential robots
@@ -115,7 +115,8 @@ def mrclam_luft_odometry() -> co.OdometryEKF:
     """The Luft replay's odometry noise: the prior with the speed-scale error (see
     :func:`speed_noise_with_scale_error`); turn-rate terms are the prior's (the advanced robot's heading
     errors stay inside them: segment NEES of the heading 0.4-0.7 over 1-40 s)."""
-    return co.OdometryEKF(a_v=speed_noise_with_scale_error(), b_v=0.01, a_w=0.15, b_w=0.03, q_p=(1e-5, 1e-5, 1e-5))
+    from dataclasses import replace
+    return replace(MRCLAM_ODOMETRY_PRIOR, a_v=speed_noise_with_scale_error())
 
 
 _CHOICES = dict(method=("dr", "tcla", "ecla"), fuser=("observer", "uncertain", "joint"),

@@ -81,6 +81,11 @@ _REPLAY_CHOICES = dict(method=("dr", "tcla", "ecla"), fusion=("kf", "ci", "luft"
                        case2_model=("thesis", "theta_var", "coupled"))
 
 
+#: the odometry-noise prior of the MRCLAM replays (the thesis-form rows use it as is; the Luft rows add the
+#: speed-scale error to a_v, :func:`evloc_drake.estimation.luft_replay.mrclam_luft_odometry`)
+MRCLAM_ODOMETRY_PRIOR = co.OdometryEKF(a_v=0.15, b_v=0.01, a_w=0.15, b_w=0.03, q_p=(1e-5, 1e-5, 1e-5))
+
+
 @dataclass
 class ReplayConfig:
     method: str = "ecla"             # "dr" | "tcla" | "ecla"
@@ -117,8 +122,7 @@ class ReplayConfig:
     advanced_fuse_relative: bool = False
     sigma_rho: float = 0.12
     sigma_phi: float = 0.02          # camera residuals against Vicon here: robust sd 0.005-0.012 rad (see module doc)
-    odometry: co.OdometryEKF = field(default_factory=lambda: co.OdometryEKF(
-        a_v=0.15, b_v=0.01, a_w=0.15, b_w=0.03, q_p=(1e-5, 1e-5, 1e-5)))
+    odometry: co.OdometryEKF = field(default_factory=lambda: replace(MRCLAM_ODOMETRY_PRIOR))
     #: fusion="luft": its odometry noise; None: luft_replay.mrclam_luft_odometry() (the prior with the
     #: speed-scale error); the kf/ci forms keep ``odometry``
     luft_odometry: Optional[co.OdometryEKF] = None
