@@ -205,10 +205,8 @@ class _AlwaysReady:
         return 2 if self.every and self.calls % self.every == 0 else 1
 
 
-def test_each_on_arrival_step_runs_its_own_publish():
-    """After step k the publisher at k Ts + WRITE_OFFSET has run (on_cycle sees it), for 60 steps: with the
-    step times as a running sum of Ts (0.05 * 6 summed is below Drake's 6 * 0.05) steps 6-12 and 46-
-    would leave their publish to the next step, one period late."""
+def _publish_stamps():
+    """A simulator of one system that records the times of its publish at k Ts + WRITE_OFFSET."""
     from pydrake.systems.framework import LeafSystem
 
     class Stamps(LeafSystem):
@@ -221,6 +219,14 @@ def test_each_on_arrival_step_runs_its_own_publish():
     st = b.AddSystem(Stamps())
     sim = Simulator(b.Build())
     sim.Initialize()
+    return sim, st
+
+
+def test_each_on_arrival_step_runs_its_own_publish():
+    """After step k the publisher at k Ts + WRITE_OFFSET has run (on_cycle sees it), for 60 steps: with the
+    step times as a running sum of Ts (0.05 * 6 summed is below Drake's 6 * 0.05) steps 6-12 and 46-
+    would leave their publish to the next step, one period late."""
+    sim, st = _publish_stamps()
     seen = []
     advance_on_arrival(sim, 60 * TS, TS, _AlwaysReady(), write_offset=WRITE_OFFSET,
                        on_cycle=lambda k, t: seen.append((k, st.times[-1] if st.times else None)))
@@ -233,18 +239,7 @@ def test_two_cycles_that_come_together_are_two_steps():
     """When the loop was late and two cycles' frames are in, it takes two steps: the simulated clock keeps
     the robot's (60 cycles = 60 steps = 3 s; one step for both lost a period each time: the on-arrival demo
     ran at 0.972x and its along-track distance fell behind) and every step still publishes."""
-    from pydrake.systems.framework import LeafSystem
-
-    class Stamps(LeafSystem):
-        def __init__(self):
-            super().__init__()
-            self.times = []
-            self.DeclarePeriodicPublishEvent(TS, WRITE_OFFSET, lambda c: self.times.append(c.get_time()))
-
-    b = DiagramBuilder()
-    st = b.AddSystem(Stamps())
-    sim = Simulator(b.Build())
-    sim.Initialize()
+    sim, st = _publish_stamps()
     ks = []
     rt = advance_on_arrival(sim, 60 * TS, TS, _AlwaysReady(every=5), write_offset=WRITE_OFFSET,
                             on_cycle=lambda k, t: ks.append(k))
