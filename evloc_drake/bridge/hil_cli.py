@@ -102,7 +102,7 @@ def main(ns) -> int:
             raise ConfigError("evloc hil replay needs --record DIR (or --can-log FILE)")
         if not Path(rec).is_dir():
             raise ConfigError(f"--record {rec}: no such folder (give the folder a run recorded into, e.g. hil_demo/rec)")
-        if not any((Path(rec) / f).is_file() for f in ("can.asc", "mavlink.tlog")):
+        if not logs and not any((Path(rec) / f).is_file() for f in ("can.asc", "mavlink.tlog")):
             raise ConfigError(f"--record {rec}: holds no recording (no can.asc or mavlink.tlog)")
         from evloc_drake.bridge.manifest import load_manifest, replay_scenario
         manifest = load_manifest(rec)
