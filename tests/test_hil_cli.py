@@ -116,5 +116,7 @@ def test_recording_manifest_replays_itself_and_refuses_a_mismatch(tmp_path):
                          "--out", tmp_path), "global_sensor", "recorded 'gps'", "without FILE")
     one_line_error(evloc("hil", "replay", "diagrams/differential_gps_hil.yaml", "--record", rec,
                          "--out", tmp_path), "trigger.ra_lim", "recorded 0.3")
+    one_line_error(evloc("hil", "replay", "--record", rec, "--set", "trigger.ra_lim=3", "--out", tmp_path),
+                   "the scenario differs from the recording's: trigger.ra_lim (recorded 0.3, given 3")
     one_line_error(evloc("hil", "replay", "--record", rec, "--robot-id", 3, "--out", tmp_path),
                    "--robot-id 3 (recorded 0)")

@@ -76,9 +76,10 @@ def replay_scenario(rec, manifest: dict, given_scenario, given_file, overrides, 
         if given != FLAG_DEFAULTS[k] and given != rec_v:
             bad.append(f"--{k.replace('_', '-')} {given} (recorded {rec_v})")
         out_flags[k] = rec_v
-    if given_file is None and not overrides:
+    if given_file is None:          # the recorded diagram; a --set given is compared on top of its overrides
         copy = Path(rec) / (manifest.get("diagram_copy") or DIAGRAM_COPY)
-        sc = _scenario(str(copy) if copy.is_file() else None, manifest.get("overrides", ()))
+        sc = _scenario(str(copy) if copy.is_file() else None,
+                       [*manifest.get("overrides", ()), *(overrides or ())])
     else:
         sc = given_scenario
     diffs = _diff(manifest.get("scenario", {}), _plain(sc))
