@@ -93,7 +93,10 @@ def cmd_run(ns):
     rows = [r.metrics for r in results]
     if exp.reference:
         metrics.add_improvement(rows, exp.reference)
-    print(exp.title)
+    profiles = sorted({sc.profile for _, sc in runs})
+    durations = sorted({sc.duration for _, sc in runs})
+    print(f"{exp.title or exp.scenario.name}  [profile {', '.join(profiles)}; "
+          f"{', '.join(f'{d:g}' for d in durations)} s simulated]")
     print(metrics.format_table(rows))
     print()
     for r in results:
