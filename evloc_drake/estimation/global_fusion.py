@@ -36,6 +36,7 @@ from typing import Optional
 
 import numpy as np
 
+from evloc_drake.estimation.kernels.cascaded_models import pose_step_cov, pose_velocity_cov, velocity_pose_cov
 from evloc_drake.models import odometry_error as odo
 from evloc_drake.models.request_timing import age_at_reception
 
@@ -456,37 +457,28 @@ class MotionNoiseKernel:
             c, sn = math.cos(mid), math.sin(mid)
             measured = self._measured(z_v)
         q, self._S = self.consider.process_noise_floats(self._S, theta0, self.motion(v, w))
-        # A_p P_p A_p^T + Q_p + Q_k, A_p = [[1, 0, ea], [0, 1, eb], [0, 0, 1]] at the kernel's midpoint heading
+        # A_p P_p A_p^T + Q_p + Q_k at the kernel's midpoint heading
         tv = Ts * v
-        ea, eb = -tv * sn, tv * c
+        a00, a01, a02, a11, a12 = pose_step_cov(p00, p01, p02, p11, p12, p22, -tv * sn, tv * c)
         Qp = self._Qp
-        n00 = p00 + 2.0 * ea * p02 + ea * ea * p22 + Qp[0][0] + q[0]
-        n01 = p01 + ea * p12 + eb * p02 + ea * eb * p22 + Qp[0][1] + q[1]
-        n02 = p02 + ea * p22 + Qp[0][2] + q[2]
-        n11 = p11 + 2.0 * eb * p12 + eb * eb * p22 + Qp[1][1] + q[3]
-        n12 = p12 + eb * p22 + Qp[1][2] + q[4]
+        n00 = a00 + Qp[0][0] + q[0]
+        n01 = a01 + Qp[0][1] + q[1]
+        n02 = a02 + Qp[0][2] + q[2]
+        n11 = a11 + Qp[1][1] + q[3]
+        n12 = a12 + Qp[1][2] + q[4]
         n22 = p22 + Qp[2][2] + q[5]
         if not measured:
-            # predict only: the velocity's uncertainty drives the pose, (5.42) A_pv P_v A_pv^T, with
-            # the Gauss-Markov velocity's white-equivalent P_v (missing_velocity.white_gain)
+            # predict only: the velocity's uncertainty drives the pose, (5.42), with the Gauss-Markov
+            # velocity's white-equivalent P_v (missing_velocity.white_gain)
             g = self._white_gain
-            ga, gb, gd = g * a, g * b, g * d
-            h = 0.5 * Ts * tv
-            r00, r01, r10, r11 = Ts * c, -h * sn, Ts * sn, h * c
-            t00, t01 = ga * r00 + gb * r01, gb * r00 + gd * r01
-            t10, t11 = ga * r10 + gb * r11, gb * r10 + gd * r11
-            n00 += r00 * t00 + r01 * t01
-            n01 += r00 * t10 + r01 * t11
-            n02 += Ts * (r00 * gb + r01 * gd)
-            n11 += r10 * t10 + r11 * t11
-            n12 += Ts * (r10 * gb + r11 * gd)
-            n22 += Ts * Ts * gd
-        P = np.fromiter((n00, n01, n02, 0.0, 0.0,       # flat then reshaped: cheaper than nested
-                         n01, n11, n12, 0.0, 0.0,
-                         n02, n12, n22, 0.0, 0.0,
-                         0.0, 0.0, 0.0, a, b,
-                         0.0, 0.0, 0.0, b, d), float, 25).reshape(5, 5)
-        return x, P
+            m00, m01, m02, m11, m12, m22 = velocity_pose_cov(g * a, g * b, g * d, Ts, tv, c, sn)
+            n00 += m00
+            n01 += m01
+            n02 += m02
+            n11 += m11
+            n12 += m12
+            n22 += m22
+        return x, pose_velocity_cov(n00, n01, n02, n11, n12, n22, a, b, d)
 
     def _measured(self, z_v) -> bool:
         """The kernel corrects its velocity with ``z_v`` this step (the same test as its local step)."""

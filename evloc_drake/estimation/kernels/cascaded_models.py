@@ -14,6 +14,35 @@ from .model import make_model
 __all__ = ["CascadeModelsEKF", "CascadeModelsKF"]
 
 
+def pose_step_cov(p00, p01, p02, p11, p12, p22, ea, eb):
+    """A_p P_p A_p^T of the pose step (3.11) in floats, A_p = [[1, 0, ea], [0, 1, eb], [0, 0, 1]]:
+    the entries (00, 01, 02, 11, 12); 22 is unchanged."""
+    return (p00 + 2.0 * ea * p02 + ea * ea * p22, p01 + ea * p12 + eb * p02 + ea * eb * p22, p02 + ea * p22,
+            p11 + 2.0 * eb * p12 + eb * eb * p22, p12 + eb * p22)
+
+
+def velocity_pose_cov(pa, pb, pd, Ts, tv, c, s):
+    """(5.42): A_pv P_v A_pv^T in floats, P_v = [[pa, pb], [pb, pd]], rows of A_pv r0 = (Ts c, -h s),
+    r1 = (Ts s, h c), r2 = (0, Ts) with h = Ts tv / 2: the entries (00, 01, 02, 11, 12, 22)."""
+    h = 0.5 * Ts * tv
+    r00, r01 = Ts * c, -h * s
+    r10, r11 = Ts * s, h * c
+    t00 = pa * r00 + pb * r01; t01 = pb * r00 + pd * r01      # P_v r0
+    t10 = pa * r10 + pb * r11; t11 = pb * r10 + pd * r11      # P_v r1
+    t20 = pb * Ts; t21 = pd * Ts                              # P_v r2
+    return (r00 * t00 + r01 * t01, r00 * t10 + r01 * t11, r00 * t20 + r01 * t21,
+            r10 * t10 + r11 * t11, r10 * t20 + r11 * t21, Ts * t21)
+
+
+def pose_velocity_cov(q00, q01, q02, q11, q12, q22, a, b, d) -> np.ndarray:
+    """The 5x5 covariance of [pose, velocity] with no pose-velocity cross terms (the cascades' form)."""
+    return np.fromiter((q00, q01, q02, 0.0, 0.0,          # flat then reshaped: cheaper than nested
+                        q01, q11, q12, 0.0, 0.0,
+                        q02, q12, q22, 0.0, 0.0,
+                        0.0, 0.0, 0.0, a, b,
+                        0.0, 0.0, 0.0, b, d), float, 25).reshape(5, 5)
+
+
 class CascadeModelsEKF(PoseOnlyGlobal):
     """Algorithm 7 (cascade filter with cascaded models, (5.38)-(5.44), L10147-10290);
     event-based: Algorithm 11.
@@ -108,40 +137,15 @@ class CascadeModelsKF(PoseOnlyGlobal):
         px, py, pth, v, w, a, b, d, pa, pb, pd, c, s, _ = self.propagate_floats(X, PL, u, z_v)
         Ts = self.Ts
         tv = Ts * v
-        # (5.42): A_pv P_v A_pv^T, rows r0 = (Ts c, -h s), r1 = (Ts s, h c), r2 = (0, Ts)
-        h = 0.5 * Ts * tv
-        r00, r01 = Ts * c, -h * s
-        r10, r11 = Ts * s, h * c
-        t00 = pa * r00 + pb * r01; t01 = pb * r00 + pd * r01      # P_v r0
-        t10 = pa * r10 + pb * r11; t11 = pb * r10 + pd * r11      # P_v r1
-        t20 = pb * Ts; t21 = pd * Ts                              # P_v r2
-        m00 = r00 * t00 + r01 * t01
-        m01 = r00 * t10 + r01 * t11
-        m02 = r00 * t20 + r01 * t21
-        m11 = r10 * t10 + r11 * t11
-        m12 = r10 * t20 + r11 * t21
-        m22 = Ts * t21
+        m00, m01, m02, m11, m12, m22 = velocity_pose_cov(pa, pb, pd, Ts, tv, c, s)
         p00 = PL[0][0]; p01 = 0.5 * (PL[0][1] + PL[1][0]); p02 = 0.5 * (PL[0][2] + PL[2][0])
         p11 = PL[1][1]; p12 = 0.5 * (PL[1][2] + PL[2][1]); p22 = PL[2][2]
         if not self.approx_pose_cov:
-            # A_p P_p A_p^T with A_p = [[1,0,ea],[0,1,eb],[0,0,1]]
-            ea, eb = -tv * s, tv * c
-            n00 = p00 + 2.0 * ea * p02 + ea * ea * p22
-            n01 = p01 + ea * p12 + eb * p02 + ea * eb * p22
-            n02 = p02 + ea * p22
-            n11 = p11 + 2.0 * eb * p12 + eb * eb * p22
-            n12 = p12 + eb * p22
-            p00, p01, p02, p11, p12 = n00, n01, n02, n11, n12
+            p00, p01, p02, p11, p12 = pose_step_cov(p00, p01, p02, p11, p12, p22, -tv * s, tv * c)
         Qp = self._Qp
         q00 = p00 + m00 + Qp[0][0]; q01 = p01 + m01 + Qp[0][1]; q02 = p02 + m02 + Qp[0][2]
         q11 = p11 + m11 + Qp[1][1]; q12 = p12 + m12 + Qp[1][2]; q22 = p22 + m22 + Qp[2][2]
-        xn = np.array((px, py, pth, v, w))
-        Pn = np.fromiter((q00, q01, q02, 0.0, 0.0,          # flat then reshaped: cheaper than nested
-                          q01, q11, q12, 0.0, 0.0,
-                          q02, q12, q22, 0.0, 0.0,
-                          0.0, 0.0, 0.0, a, b,
-                          0.0, 0.0, 0.0, b, d), float, 25).reshape(5, 5)
-        return xn, Pn
+        return np.array((px, py, pth, v, w)), pose_velocity_cov(q00, q01, q02, q11, q12, q22, a, b, d)
 
     def propagate_floats(self, X, PL, u, z_v):
         """The local KF and the pose step (3.11)/(5.39) of :meth:`local_step` in plain floats, without
