@@ -74,6 +74,13 @@ def request_times(r):
     return r.replies[first, REPLY.t_reply] - r.replies[first, REPLY.T_ss]
 
 
+def counts_in_windows(sent, t_start, t_end, window=60.0, step=1.0):
+    """Messages in every ``window``-s window of [t_start, t_end], slid over a ``step``-s grid (from
+    t_start + window); ``sent`` sorted."""
+    ends = np.arange(t_start + window, t_end + 1e-9, step)
+    return np.searchsorted(sent, ends, side="right") - np.searchsorted(sent, ends - window, side="right")
+
+
 def max_in_window(times, window=60.0):
     times = np.sort(np.asarray(times))
     return int(max((np.count_nonzero((times >= t) & (times <= t + window + 1e-9)) for t in times), default=0))
@@ -156,9 +163,7 @@ def group_run(job):
     r = rp.replay(data, cfg)
     span = float(r.t[-1] - r.t[0])
     sent = np.array(sorted(e.t for e in r.log.entries if e.direction == "tx"))
-    # every 60 s window of the run, slid over a 1 s grid (from t0 + 60 s)
-    ends = np.arange(r.t[0] + 60.0, r.t[-1] + 1e-9, 1.0)
-    in_window = np.searchsorted(sent, ends, side="right") - np.searchsorted(sent, ends - 60.0, side="right")
+    in_window = counts_in_windows(sent, r.t[0], r.t[-1])
     return {"label": cfg.label(), "span": span, "sent": int(sent.size), "per_min": 60.0 * sent.size / span,
             "window_min": int(in_window.min()) if in_window.size else 0,
             "window_max": int(in_window.max()) if in_window.size else 0,
@@ -200,8 +205,7 @@ def coop_run(job):
     sets += [f"coop.message_budget_per_min={budget:g}"] if budget else [f"coop.ra_lim={lim:g}"]
     r = run_coop(apply_coop_overrides(load_coop_experiment(COOP5).scenario, sets), keep_entries=True)
     sent = np.sort(r.entries[r.entries[:, 2] == 0, 0])
-    ends = np.arange(60.0, duration + 1e-9, 1.0)
-    in_window = np.searchsorted(sent, ends, side="right") - np.searchsorted(sent, ends - 60.0, side="right")
+    in_window = counts_in_windows(sent, 0.0, duration)
     err = np.hypot(*(r.est[..., :2] - r.truth[..., :2]).transpose(2, 0, 1))[:, ~r.advanced]
     return {"sent": int(sent.size), "per_min": 60.0 * sent.size / duration,
             "window": f"{in_window.min()}-{in_window.max()}" if in_window.size else "-",
