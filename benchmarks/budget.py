@@ -152,6 +152,13 @@ def compare_at(res, c, q, limits, seeds):
     return interp_loglog(q, [a for a, _ in curve], [r for _, r in curve]) if math.isfinite(q) else float("nan")
 
 
+def budget_and_fixed_jobs(duration, budgets: str, limits: str, start_limit: float):
+    """``(duration, budget or None, R_A,lim)`` jobs: each budget of the comma list ``budgets`` (from
+    ``start_limit``), then each fixed limit of ``limits``."""
+    return ([(duration, float(b), start_limit) for b in budgets.split(",")]
+            + [(duration, None, float(v)) for v in limits.split(",") if v])
+
+
 def group_run(job):
     """One MRCLAM 6 replay: ``job = (duration, budget or None, fixed R_A,lim)`` -> its summary."""
     from evloc_drake.data import mrclam as mc
@@ -177,9 +184,7 @@ def group_main(ns):
         print("budget.py: MRCLAM_Dataset6 not found (set EVLOC_DATA or place shared/data beside the repo)",
               file=sys.stderr)
         return 2
-    budgets = [float(v) for v in ns.group.split(",")]
-    lims = [float(v) for v in ns.group_limits.split(",") if v]
-    jobs = [(ns.group_duration, b, 3.0) for b in budgets] + [(ns.group_duration, None, v) for v in lims]
+    jobs = budget_and_fixed_jobs(ns.group_duration, ns.group, ns.group_limits, 3.0)
     res = run_all(group_run, jobs, jobs=ns.jobs, label=lambda j: f"budget {j[1]}" if j[1] else f"R_A,lim {j[2]}")
     rows = []
     for (_, b, _), r in zip(jobs, res):
@@ -214,9 +219,7 @@ def coop_run(job):
 
 def coop_main(ns):
     """coop5 (5 robots, R1 advanced, ECLA-KF): the diagram's group budget at each B against fixed limits."""
-    budgets = [float(v) for v in ns.coop.split(",")]
-    lims = [float(v) for v in ns.coop_limits.split(",") if v]
-    jobs = [(ns.coop_duration, b, 0.0) for b in budgets] + [(ns.coop_duration, None, v) for v in lims]
+    jobs = budget_and_fixed_jobs(ns.coop_duration, ns.coop, ns.coop_limits, 0.0)
     res = run_all(coop_run, jobs, jobs=ns.jobs, label=lambda j: f"budget {j[1]:g}" if j[1] else f"R_A,lim {j[2]:g}")
     rows = []
     for (_, b, lim), r in zip(jobs, res):
