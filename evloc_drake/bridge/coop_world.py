@@ -31,7 +31,7 @@ os.environ.setdefault("MAVLINK20", "1")
 import numpy as np  # noqa: E402
 
 from evloc_drake.bridge import coop_link as cl
-from evloc_drake.validation import ConfigError  # noqa: E402  # noqa: E402
+from evloc_drake.validation import ConfigError  # noqa: E402
 
 #: the arena's tick k runs this many periods before the bridges' cycle k, so that its frame is there when
 #: they read (at the same instant, a bridge missed about a quarter of the frames by a few ms and used the
