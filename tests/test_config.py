@@ -239,3 +239,19 @@ def test_user_overrides_keep_each_variants_own_fields():
     assert runs["KF (local)"].trigger.kind == "none" and runs["KF (local)"].filter.name == "EKF5s4m"
     assert runs["KF EBGC"].trigger.kind == "budget" and runs["KF EBGC"].trigger.budget_per_min == 2
     assert all(sc.duration == 60 for sc in runs.values())
+
+
+def test_an_override_error_lists_the_files_own_fields_or_names_the_variant():
+    """A key wrong for the file's scenario gets that scenario's fields (not the first variant's); a key
+    fine there but wrong for one variant names the variant and its own settings."""
+    from evloc_drake.scenarios.config import load_experiment, variant_scenarios
+    from pathlib import Path
+    exp = load_experiment(Path(__file__).resolve().parent.parent / "diagrams" / "differential_square_30min.yaml")
+    with pytest.raises(ConfigError) as e:
+        variant_scenarios(exp, ["trigger.foo=1"])
+    assert str(e.value).startswith("trigger.foo is not a known field") and "ra_lim" in str(e.value)
+    from evloc_drake.scenarios.config import Variant
+    exp.variants.append(Variant(label="periodic", set=["trigger.kind=periodic"]))
+    with pytest.raises(ConfigError, match=r"^variant 'periodic' \(trigger.kind=periodic\): trigger.ra_lim is "
+                                          r"not a field of trigger.kind=periodic"):
+        variant_scenarios(exp, ["trigger.ra_lim=1"])

@@ -592,7 +592,7 @@ def _unknown_field(key, name, target):
     near = difflib.get_close_matches(name, names, n=1)
     hint = f" (did you mean {near[0]!r}?)" if near else ""
     return ConfigError(f"{key} is not a known field{hint}; allowed here: {', '.join(names)} "
-                       f"(keys are relative to the file's scenario:, e.g. duration=120)")
+                       f"(keys are relative to the file's scenario, e.g. duration=120)")
 
 
 def assign_overrides(root, assignments, example="trigger.ra_lim=1.0"):
@@ -751,9 +751,27 @@ def variant_scenarios(exp: Experiment, extra_overrides=None):
     ``extra_overrides`` apply to every variant except where the variant sets the same key itself: the
     odometry row of Table 9.3 stays odometry under ``--set filter.name=EKF5s4m``, and the local-only rows
     stay local under ``--set trigger.kind=budget``."""
-    variants = exp.variants or [Variant(label=exp.scenario.filter.name, set=[])]
-    return [(v.label, apply_overrides(exp.scenario, variant_overrides(v.set, extra_overrides)))
-            for v in variants]
+    if not exp.variants:
+        return [(exp.scenario.filter.name, apply_overrides(exp.scenario, list(extra_overrides or [])))]
+    out = []
+    for v in exp.variants:
+        try:
+            out.append((v.label, apply_overrides(exp.scenario, variant_overrides(v.set, extra_overrides))))
+        except ConfigError as e:
+            base_error = _override_error(exp.scenario, extra_overrides)
+            if base_error is not None:
+                raise base_error from None     # wrong for the file's own scenario: its fields are listed
+            raise ConfigError(f"variant {v.label!r} ({', '.join(v.set) or 'no own settings'}): {e}") from None
+    return out
+
+
+def _override_error(scenario, overrides):
+    """The ConfigError ``overrides`` raise on the file's own scenario, or None."""
+    try:
+        apply_overrides(scenario, list(overrides or []))
+    except ConfigError as e:
+        return e
+    return None
 
 
 def variant_overrides(own, extra):
