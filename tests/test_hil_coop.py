@@ -131,6 +131,95 @@ def test_encoder_odometry_hand_computed():
     assert o.refused == 1 and o.vw[0] == pytest.approx(1.5 * vl)
 
 
+def test_pwm_quantiser_keeps_the_mean_hand_computed():
+    """33.3 % asked three times: 33, 34, 33 sent (carried error 0.3, -0.4, -0.1), sum 100 = 99.9 + 0.1;
+    over 1000 steps the sums differ by the carried error only (at most half a percent)."""
+    from evloc_drake.bridge.nxt import PwmQuantiser
+    q = PwmQuantiser(2)
+    sent = [q([33.3, -33.3]) for _ in range(3)]
+    np.testing.assert_array_equal(np.array(sent)[:, 0], [33, 34, 33])
+    np.testing.assert_array_equal(np.array(sent)[:, 1], [-33, -34, -33])
+    assert q.error == pytest.approx([-0.1, 0.1])
+    asked = 20.0 + 60.0 * np.random.default_rng(3).random((1000, 2))
+    q = PwmQuantiser(2)
+    total = np.sum([q(v) for v in asked], axis=0)
+    np.testing.assert_allclose(total, asked.sum(axis=0) - q.error, atol=1e-9)    # sent = asked - carried
+    assert np.all(np.abs(q.error) <= 0.5)
+    assert np.abs(np.round(asked).sum(axis=0) - asked.sum(axis=0)).max() > 5.0   # what rounding loses
+    assert np.all(q([150.0, -150.0]) == [100, -100])               # saturated, as the DBC's range
+
+
+def _group_plant_states(spec, K):
+    """The simulation's ``GroupPlant`` alone: true states (K, N, 5) at t_k = k Ts."""
+    from pydrake.systems.analysis import Simulator
+
+    from evloc_drake.systems.group import GroupPlant
+    plant = GroupPlant(spec)
+    sim = Simulator(plant)
+    port, ctx = plant.GetOutputPort("state"), sim.get_context()
+    out = []
+    for k in range(K):
+        sim.AdvanceTo(k * spec.Ts)
+        out.append(port.Eval(ctx).reshape(spec.N, 5).copy())
+    return np.array(out)
+
+
+def _lockstep_chain(spec, K, *, brick="group", rounding="feedback", late=0):
+    """The coop demo's chain in one process, in its lock-step order: the arena's law (coop_world.ArenaLaw)
+    on the bricks' states of sample k, the bridge's whole-percent MOTOR_CMD, the bricks' step to k + 1.
+    The injected bugs: ``brick="zoh"`` the free-running emulator's motor ((3.54) ZOH, 5 sub-steps, its gain
+    scaled to GroupPlant's as the arena used to), ``rounding="round"`` plain rounding, ``late=1`` the
+    command of cycle k - 1 applied on the step from k."""
+    from evloc_drake.bridge.coop_world import ArenaLaw
+    from evloc_drake.bridge.nxt import PwmQuantiser
+    from evloc_drake.hil.devices.nxt import Differential, GroupRobot
+    from evloc_drake.models import group as gm
+    from evloc_drake.models.params import NXT_MOTOR
+    N, Ts = spec.N, float(spec.Ts)
+    walls = (spec.arena, spec.braitenberg.get("body_radius", 0.15))
+    bricks = [GroupRobot(spec.x0[i], walls) if brick == "group" else Differential(spec.x0[i]) for i in range(N)]
+    law = ArenaLaw(spec)
+    q = [PwmQuantiser(2) for _ in range(N)]
+    gain = 1.0 if brick == "group" else gm.wheel_speed_gain(Ts, NXT_MOTOR) / NXT_MOTOR.K
+    held = [np.zeros((N, 2))] * late
+    out = []
+    for k in range(K):
+        X = np.array([np.r_[b.pose, b.v, b.w] for b in bricks])
+        out.append(X)
+        _, _, V = law.tick(k, X)
+        V = np.clip(V * gain, -100.0, 100.0)
+        sent = np.array([q[i](V[i]) if rounding == "feedback" else np.round(V[i]) for i in range(N)], float)
+        held.append(sent)
+        cmd = held.pop(0)
+        for i, b in enumerate(bricks):
+            if brick == "group":
+                b.step(cmd[i, 0], cmd[i, 1], 0.0, Ts)
+            else:
+                for _ in range(5):
+                    b.step(cmd[i, 0], cmd[i, 1], 0.0, Ts / 5)
+    return np.array(out)
+
+
+def test_lockstep_bricks_follow_the_group_plant(coop5_spec):
+    """The cause of the coop demo's paths being 1-10 cm off the simulation's (and its messages 109-119 % of
+    the pure simulation's): the emulated motor was the (3.54) ZOH where GroupPlant steps (3.57) / (3.24),
+    a command acted 1-3 periods after the state it came from, and MOTOR_CMD's whole percent was rounded (a
+    bias of up to 1 % of the wheel speed). The chain as the demo now runs it (GroupRobot bricks, the
+    command of sample k on the step from k, whole percent by error feedback) stays within 0.5 mm of
+    GroupPlant over 30 s of coop5_linear; each old behaviour, injected alone, is 4 mm or more off (and grows
+    with time: 2-10 cm in 120 s)."""
+    K = 600
+    ref = _group_plant_states(coop5_spec, K)
+
+    def dev(**kw):
+        X = _lockstep_chain(coop5_spec, K, **kw)
+        return np.hypot(*(X[:, :, :2] - ref[:, :, :2]).transpose(2, 0, 1))
+    d = dev()
+    assert d.max() < 5e-4, d.max()
+    for bug in (dict(rounding="round"), dict(late=1), dict(brick="zoh")):
+        assert dev(**bug).max() > 3e-3, bug
+
+
 COOP3 = textwrap.dedent("""\
     kind: coop
     title: "3 robots crossing within D_r (test)"
@@ -161,6 +250,13 @@ def coop3(tmp_path_factory):
     return path
 
 
+@pytest.fixture(scope="module")
+def coop5_spec():
+    from evloc_drake.bridge.coop_world import load_spec
+    from evloc_drake.cli import diagram_path
+    return load_spec(diagram_path("coop5_linear.yaml"), [])[1]
+
+
 def _demo(path, out, **kw):
     from evloc_drake.bridge.coop_demo import run_coop_demo
     return run_coop_demo(path, duration=12.0, out=out, startup=90.0, **kw)
@@ -181,6 +277,12 @@ def test_three_robots_over_udp_match_the_simulation(coop3, tmp_path, capsys):
     assert s["mean_error_m"] <= 3 * s["sim_mean_error_m"] + 0.02
     assert s["mean_error_m"] <= 3 * s["pure_sim_mean_error_m"] + 0.02
     assert s["global_corrections"] > 0
+    # the bricks run GroupPlant's robot in lock-step with the bridges: the paths are the simulation's (before:
+    # a command acted 1-3 periods late on the ZOH motor, rounded to whole percent, and every robot was
+    # 1.5-2.5 cm behind its simulated self from 0.5 s on)
+    assert s["late_commands"] is not None and s["late_commands"] <= 0.02 * s["cycles"]
+    assert s["stale_truth"] is not None and s["stale_truth"] <= 0.02 * s["cycles"]
+    assert s["path_vs_pure_sim"]["p95_m"] < 3e-3, s["path_vs_pure_sim"]
     assert (tmp_path / "ok" / "hil_summary.json").exists()
     _replays_exactly(tmp_path / "ok", coop3, tmp_path, capsys)
 

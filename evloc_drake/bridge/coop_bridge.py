@@ -15,7 +15,8 @@ a missed deadline, so the filter never skips a step):
    the bridge's filter then sees the errors of the paired simulation (``none``: the encoders alone);
 2. the arena frame (:mod:`evloc_drake.bridge.coop_world`) gives this robot's detections of the others
    (7.1), its true state (the advanced robot's global pose; the error) and the behaviour's PWM, which
-   goes to the brick as MOTOR_CMD;
+   goes to the brick as MOTOR_CMD, in whole percent by error feedback
+   (:class:`~evloc_drake.bridge.nxt.PwmQuantiser`: the PWM applied averages to the asked one);
 3. the messages that came over UDP (:class:`~evloc_drake.bridge.coop_link.CoopUdpLink`) and the inputs
    above step the simulation's own ``CooperativeEstimators`` (:mod:`evloc_drake.systems.group`) with this
    robot's rows only: the other robots' rows see no detections and no messages, so they never act;
@@ -125,6 +126,7 @@ def main(argv=None) -> int:
     import can
 
     from evloc_drake.bridge.can import load_dbc
+    from evloc_drake.bridge.nxt import PwmQuantiser
     from evloc_drake.bridge.coop_world import load_spec, wait_go
     from evloc_drake.hil.devices._common import Stop, open_can
     from evloc_drake.models import group as gm
@@ -169,8 +171,11 @@ def main(argv=None) -> int:
     enc_id = enc_msg.frame_id + r
     odo = EncoderOdometry(DIFFERENTIAL_NXT, Ts)
     noise = gm.group_noise_stream(spec.seed, N) if a.odometry_noise == "diagram" else None
+    if noise is not None:
+        noise.normal(0)            # builds the stream's first block (tens of ms) before the start
     state, rho, phi = np.r_[spec.x0[r], 0.0, 0.0], np.full(N, np.nan), np.full(N, np.nan)
     pwm = np.zeros(2)
+    to_brick = PwmQuantiser(2)
     arena = None
     print(f"coop_bridge: ready (robot {r} of {N}, CAN {a.can}, udp {cl.HOST}:{a.port}, peers {peers.text()})",
           file=sys.stderr, flush=True)
@@ -206,8 +211,9 @@ def main(argv=None) -> int:
                 state, rho, phi, pwm = arena.state, arena.rho, arena.phi, arena.pwm
             t = k * Ts
             mode = 1 if arena is not None else 0
+            pwm_sent = to_brick(pwm)
             bus.send(can.Message(arbitration_id=cmd_msg.frame_id + r, is_extended_id=False, data=cmd_msg.encode(
-                {"PWM_L": int(round(pwm[0])), "PWM_R": int(round(pwm[1])), "PWM_AUX": 0, "MODE": mode,
+                {"PWM_L": int(pwm_sent[0]), "PWM_R": int(pwm_sent[1]), "PWM_AUX": 0, "MODE": mode,
                  "T_MS": int(round(t * 1000)) % 65536})))
             vw = odo.vw.copy()
             if noise is not None:          # GroupPlant._calc_odometry's noise for robot r at step k

@@ -3,8 +3,9 @@
 For a ``kind: coop`` diagram with N robots it starts, all on 127.0.0.1 with free ports:
 
 * N ``python -m can_remote`` servers, one CAN bus per robot (robot i uses the DBC's ids base + i);
-* N NXT emulators (``evloc_drake.hil.devices.nxt --robot-id i --x0`` the robot's start), each sending
-  its true pose (``--truth``) to
+* N NXT emulators (``evloc_drake.hil.devices.nxt --kind group --robot-id i --x0`` the robot's start: the
+  simulation's ``GroupPlant`` robot model, in lock-step with the bridges' cycles, see
+  :data:`~evloc_drake.bridge.coop_world.BRICK_LEAD`), each sending its true pose (``--truth``) to
 * the arena (:mod:`evloc_drake.bridge.coop_world`): detections (7.1) and the behaviour's PWM per robot;
 * N bridge processes (:mod:`evloc_drake.bridge.coop_bridge`), one per robot, each with the robot's
   ECLA/TCLA agent, exchanging the 79-byte messages with the others over UDP through a peer table
@@ -39,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from evloc_drake.analysis.metrics import json_text
+from evloc_drake.bridge.coop_world import BRICK_LEAD
 from evloc_drake.bridge.demo import Children, Status, _Signals, free_port, wait_for_port, wait_ready
 from evloc_drake.validation import ConfigError
 
@@ -116,6 +118,35 @@ def totals(rows, advanced) -> dict:
                 nees=float(np.nanmean([r["nees"] for r in lim])))
 
 
+def path_deviation(state, Ts: float, res) -> dict:
+    """How far the emulated robots went from the pure simulation's: the distance between each robot's true
+    position over the bridge (the arena frame of cycle k, at k Ts; ``state`` (K, N, 5)) and ``GroupPlant``'s
+    at the simulation's logged instants, over every robot: mean, 95th percentile and max [m]."""
+    k = np.rint(np.asarray(res.t) / Ts).astype(int)
+    ok = k < len(state)
+    d = np.hypot(*(state[k[ok], :, :2] - res.truth[ok, :, :2]).transpose(2, 0, 1))
+    if not d.size:
+        return dict(mean_m=float("nan"), p95_m=float("nan"), max_m=float("nan"))
+    return dict(mean_m=float(d.mean()), p95_m=float(np.percentile(d, 95)), max_m=float(d.max()))
+
+
+def _lockstep_counts(logs: Path, N: int) -> dict:
+    """The lock-step's misses from the emulators' and the arena's summaries (None where one is missing):
+    steps a brick made without its cycle's command, arena ticks without the brick's sample."""
+    late = []
+    for i in range(N):
+        try:
+            late.append(int(json.loads((logs / f"nxt_{i}.json").read_text())["late_commands"]))
+        except (OSError, ValueError, KeyError):
+            late.append(None)
+    try:
+        stale = int(json.loads((logs / "arena.json").read_text())["stale_truth"])
+    except (OSError, ValueError, KeyError):
+        stale = None
+    known = [v for v in late if v is not None]
+    return dict(late_commands=sum(known) if known else None, late_commands_per_robot=late, stale_truth=stale)
+
+
 def _status(out: Path, N: int):
     """(t, messages, mean error, corrections, missed) from the bridges' status files (None if none yet)."""
     sts = []
@@ -183,6 +214,8 @@ def run_coop_demo(path, overrides=(), *, duration: float, out, startup: float = 
             urls = [f"remote:ws://127.0.0.1:{p}/" for p in p_can]
             for i in range(N):
                 children.start(f"nxt_{i}", "-m", f"{DEVICES}.nxt", "--can", urls[i], "--robot-id", i,
+                               "--kind", "group", "--walls", spec.arena, spec.braitenberg.get("body_radius", 0.15),
+                               "--go", go, "--go-lead", BRICK_LEAD,
                                "--x0", *spec.x0[i], "--seed", int(sc.seed) * 100 + i + 1, "--rate", 1.0 / Ts,
                                "--truth", f"udpout:127.0.0.1:{p_truth[i]}", "--summary", logs / f"nxt_{i}.json")
             children.start("arena", "-m", "evloc_drake.bridge.coop_world", path.resolve(), *sets,
@@ -232,8 +265,11 @@ def run_coop_demo(path, overrides=(), *, duration: float, out, startup: float = 
     sim_sc = copy.deepcopy(sc)
     sim_sc.duration = ran
     from evloc_drake.bridge.coop_paired import bridge_inputs, paired_simulation
-    paired = paired_simulation(sim_sc, *bridge_inputs(out, N))
+    inputs = bridge_inputs(out, N)
+    paired = paired_simulation(sim_sc, *inputs)
     pure = run_coop(sim_sc, label="simulation")
+    paths = path_deviation(inputs[0], Ts, pure)
+    lock = _lockstep_counts(logs, N)
     srows, prows = sim_rows(paired), sim_rows(pure)
     adv = list(spec.advanced)
     tot, stot, ptot = totals(rows, adv), totals(srows, adv), totals(prows, adv)
@@ -258,6 +294,7 @@ def run_coop_demo(path, overrides=(), *, duration: float, out, startup: float = 
                    nees=tot["nees"], sim_nees=stot["nees"],
                    global_corrections=tot["corrections"], sim_corrections=stot["corrections"],
                    missed_deadlines=missed, cycles=cycles * N, udp_loss_injected=udp_loss,
+                   path_vs_pure_sim=paths, **lock,
                    odometry_noise=odometry_noise,
                    total=tot, sim_total=stot, per_robot=rows, sim_per_robot=srows, bridges=raw,
                    logs_dir=str(logs), results_dir=str(out), pids=pids)
@@ -304,6 +341,12 @@ def _print_table(s, sc, adv) -> None:
           f"group P_x x{s['Px_ratio']:.2f} of the simulation's; "
           f"{s['udp_messages_received']} crossed UDP; missed deadlines {s['missed_deadlines']} of {s['cycles']} "
           f"robot-cycles")
+    pv = s["path_vs_pure_sim"]
+    late = s["late_commands"]
+    print(f"paths: the emulated robots {1e3 * pv['mean_m']:.2f} mm from the pure simulation's on average "
+          f"(95 % within {1e3 * pv['p95_m']:.2f} mm, max {1e3 * pv['max_m']:.2f} mm); lock-step misses: "
+          f"{'?' if late is None else late} brick steps without their cycle's command, "
+          f"{'?' if s['stale_truth'] is None else s['stale_truth']} arena ticks without the brick's sample")
 
 
 def main(ns, path) -> int:

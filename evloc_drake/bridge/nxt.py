@@ -83,6 +83,23 @@ def encoder_wheel_speeds(d_left: float, d_right: float, dt: float, radius: float
     return (_sensors.encoder_speed(d_left, radius, dt), _sensors.encoder_speed(d_right, radius, dt))
 
 
+class PwmQuantiser:
+    """Whole-percent PWM for MOTOR_CMD (the brick's motor power is an integer %, ``hil/nxt.dbc``) by
+    error feedback (first-order sigma-delta): it sends ``round(V + e)`` and carries ``e`` = what was
+    asked minus what was sent, ``|e| <= 0.5``. The sum of the PWM sent then stays within half a percent
+    of the sum asked over any run of steps, where plain rounding leaves a bias of up to 0.5 % every step:
+    1 % of the wheel speed at 0.15 m/s (33 %), 17 cm along the path in 120 s. ``n`` channels."""
+
+    def __init__(self, n: int = 2):
+        self.error = np.zeros(n)
+
+    def __call__(self, pwm) -> np.ndarray:
+        want = np.clip(np.asarray(pwm, dtype=float), -100.0, 100.0) + self.error
+        sent = np.clip(np.round(want), -100.0, 100.0)
+        self.error = want - sent
+        return sent.astype(int)
+
+
 _AGE = SUB_STATUS.index("age")
 
 

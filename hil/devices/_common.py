@@ -37,14 +37,17 @@ def frame(db, name: str, robot_id: int, values: dict) -> can.Message:
 class Pacer:
     """Wall-clock ticks at ``period``; never drifts, skips ticks it missed (and counts them)."""
 
-    def __init__(self, period: float):
+    def __init__(self, period: float, start: float | None = None):
+        """``start``: the ``time.monotonic()`` of tick 0 (None: now)."""
         self.period = period
-        self.t0 = time.monotonic()
+        self.t0 = time.monotonic() if start is None else float(start)
         self.k = 0
         self.missed = 0
 
-    def wait(self) -> float:
-        self.k += 1
+    def wait(self, first: bool = False) -> float:
+        """Sleep to the next tick (``first``: to tick 0 itself); a tick already more than a period
+        past is skipped and counted."""
+        self.k += 0 if first else 1
         target = self.t0 + self.k * self.period
         now = time.monotonic()
         if now < target:

@@ -43,6 +43,7 @@ import numpy as np  # noqa: E402
 
 from evloc_drake.bridge.can import load_dbc  # noqa: E402
 from evloc_drake.models import differential as D  # noqa: E402
+from evloc_drake.models import group as gm  # noqa: E402
 from evloc_drake.models import motor as M  # noqa: E402
 from evloc_drake.models import sensors as S  # noqa: E402
 from evloc_drake.models.noise import NoiseStream  # noqa: E402
@@ -88,6 +89,38 @@ class Differential:
             frame(db, "ACCEL_2", rid, {"AX": S.accel_measure(self.acc[1], S.accel_bias(acc_cfg, 1), n[3], acc_cfg),
                                        "AY": 0.0, "AZ": G, "T_MS": ms}),
         ]
+
+
+class GroupRobot(Differential):
+    """A robot of the simulation's group, as ``GroupPlant`` (:mod:`evloc_drake.systems.group`) moves it:
+    the motor's acceleration form (3.57) and the five-state step (3.24) of
+    :func:`evloc_drake.models.group.group_step`, one step per sensor period, and the walls of
+    ``clamp_to_arena`` (``walls`` = (arena side, body radius), or None). Over a step the wheels turn by
+    the period times the wheel speeds (3.13) the step held, so the encoders move as the pose does."""
+
+    kind = "group"
+
+    def __init__(self, pose, walls=None):
+        super().__init__(pose)
+        self.X = np.zeros((1, 5))
+        self.X[0, :3] = pose
+        self.A_w = np.zeros((1, 2))           # wheel angular accelerations at k-1 (3.57)
+        self.V_prev = np.zeros((1, 2))        # PWM of k-1
+        self.walls = walls
+        self.contacts = 0
+
+    def step(self, pwm_l, pwm_r, _aux, h):
+        V = np.array([[pwm_l, pwm_r]], float)
+        held = gm.wheel_speeds(self.X, self.par)[0]
+        X, self.A_w, _ = gm.group_step(self.X, self.A_w, V, self.V_prev, h, self.par, self.mot)
+        if self.walls is not None:
+            X, hit = gm.clamp_to_arena(X, *self.walls)
+            self.contacts += int(hit[0])
+        self.X, self.V_prev = X, V
+        self.angles = self.angles + h * held
+        self.acc = self.A_w[0] * self.par.wheel_radius
+        self.pose = self.X[0, :3].copy()
+        self.v, self.w = float(self.X[0, 3]), float(self.X[0, 4])
 
 
 class Ackermann:
@@ -175,8 +208,20 @@ def wrap(th):
 def main(argv=None) -> int:
     p = base_parser(__doc__, prog="python -m evloc_drake.hil.devices.nxt")
     p.add_argument("--can", required=True, help="INTERFACE:CHANNEL, e.g. remote:ws://127.0.0.1:54701/")
-    p.add_argument("--kind", choices=("differential", "ackermann"), default="differential",
-                   help="the robot: differential drive, or Ackermann (rear drive + steering motor)")
+    p.add_argument("--kind", choices=("differential", "ackermann", "group"), default="differential",
+                   help="the robot: differential drive, Ackermann (rear drive + steering motor), or group: "
+                        "the differential robot as the simulation's GroupPlant steps it ((3.57), (3.24), one "
+                        "step per period; the robots of evloc hil demo with a coop diagram)")
+    p.add_argument("--walls", type=float, nargs=2, default=None, metavar=("ARENA", "RADIUS"),
+                   help="--kind group: keep the centre in [RADIUS, ARENA - RADIUS]^2, as GroupPlant's walls "
+                        "[m] (None: no walls)")
+    p.add_argument("--go", default=None,
+                   help="lock-step with the bridges of evloc hil demo (several robots): wait for the shared "
+                        "start time (wall clock) written to this file, then at t_go + (k - GO_LEAD) / rate "
+                        "take the command of the bridges' cycle k-1, step to sample k and send it; a command "
+                        "not yet there is counted as late (None: free-running from the start)")
+    p.add_argument("--go-lead", type=float, default=2.0 / 3.0,
+                   help="with --go: how many periods before the bridges' cycle k the brick sends sample k")
     p.add_argument("--robot-id", type=int, default=0, help="CAN id offset of this brick (base id + k)")
     p.add_argument("--rate", type=float, default=20.0, help="sensor rate [Hz]")
     p.add_argument("--substeps", type=int, default=5,
@@ -210,15 +255,22 @@ def main(argv=None) -> int:
     rid = a.robot_id
     Ts = 1.0 / a.rate
     substeps = a.substeps if a.kind == "differential" else 1
+    if a.walls is not None and a.kind != "group":
+        print("nxt: --walls is for --kind group", file=sys.stderr)
+        return 2
     h = Ts / substeps
     boot_count = a.boot_count
     x0 = list(a.x0)
     saved = load_state(a.state)
     if saved is not None:
         x0, boot_count = saved[0], max(a.boot_count, saved[1] + 1)
-    body = Differential(x0) if a.kind == "differential" else Ackermann(x0, h)
+    if a.kind == "group":
+        body = GroupRobot(x0, tuple(a.walls) if a.walls is not None else None)
+    else:
+        body = Differential(x0) if a.kind == "differential" else Ackermann(x0, h)
     cfg = sensor_configs(a)
-    noise = NoiseStream(a.seed, 6 if a.kind == "differential" else 8)
+    noise = NoiseStream(a.seed, 8 if a.kind == "ackermann" else 6)
+    noise.normal(0)                  # builds the stream's first block before the first sample
     truth_conn = None
     if a.truth:
         from pymavlink import mavutil
@@ -230,6 +282,7 @@ def main(argv=None) -> int:
     pending = []                    # camera replies: (t_due, frames)
     log = []
     t_wall0 = time.time()
+    lockstep = a.go is not None
     pace = Pacer(h)
 
     def in_silence(t_now: float) -> bool:
@@ -240,10 +293,22 @@ def main(argv=None) -> int:
     hb_seq = 0
     sent = 0
     boot_frames = 0
+    cmd_ms = None                    # T_MS of the command held (lock-step: the bridges' cycle it is of)
+    late_steps = []                  # lock-step: steps that did not have their cycle's command
+    first_cmd_step = last_cmd_step = None
     print(f"nxt: ready ({a.kind}, robot {rid}, pose {x0[0]:.3f} {x0[1]:.3f} {x0[2]:.3f}, boot {boot_count}"
           f"{', resumed from ' + a.state if saved is not None else ''})", file=sys.stderr, flush=True)
+    if lockstep:
+        from evloc_drake.bridge.coop_world import wait_go
+        t_go = wait_go(a.go, stop) - a.go_lead * Ts           # the wall time of sample 0
+        t_wall0 = t_go
+        pace = Pacer(h, start=time.monotonic() + (t_go - time.time()))
+        k = -1                                                # sample 0 is sent before the first step
+    first = lockstep
     try:
         while not stop.flag and (a.duration <= 0 or t < a.duration):
+            if lockstep:
+                pace.wait(first)
             # commands and requests addressed to this brick
             cut = in_silence(t)
             while (m := bus.recv(0.0)) is not None:
@@ -254,7 +319,10 @@ def main(argv=None) -> int:
                     on = d["MODE"] == 1
                     pwm[:] = (d["PWM_L"], d["PWM_R"], d["PWM_AUX"]) if on else (0.0, 0.0, 0.0)
                     t_cmd = t
+                    cmd_ms = d["T_MS"]
                     n_cmd += 1
+                    last_cmd_step = sub
+                    first_cmd_step = sub if first_cmd_step is None else first_cmd_step
                 elif a.camera and m.arbitration_id == 0xC0 + rid and len(m.data) == 4:
                     seq = db.get_message_by_name("GLOBAL_POSE_REQUEST").decode(m.data)["REQ_SEQ"]
                     n = noise.normal(10_000_000 + n_req)
@@ -271,12 +339,17 @@ def main(argv=None) -> int:
             idle = t - t_cmd > a.cmd_timeout
             if idle:
                 pwm[:] = 0.0
-            body.step(pwm[0], pwm[1], pwm[2], h)
-            sub += 1
-            pace.wait()
-            while sub < pace.k:          # ticks the pacer skipped (a loaded machine): the robot moved on
+            if lockstep and not first and cmd_ms != int(round(sub * h * 1000)) % 65536:
+                late_steps.append(sub)   # the step from sample sub to sub + 1 should apply cycle sub's
+            if not first:
                 body.step(pwm[0], pwm[1], pwm[2], h)
                 sub += 1
+                if not lockstep:
+                    pace.wait()
+                while sub < pace.k:      # ticks the pacer skipped (a loaded machine): the robot moved on
+                    body.step(pwm[0], pwm[1], pwm[2], h)
+                    sub += 1
+            first = False
             # the physics clock: the frames' T_MS and the truth log are the instant a sample is of, so the
             # bridge's speeds (count difference over stamp difference) do not see the pacing jitter
             t = sub * h
@@ -338,7 +411,13 @@ def main(argv=None) -> int:
                                   "frames_sent": sent, "commands": n_cmd, "requests": n_req,
                                   "missed_ticks": pace.missed, "t_wall0": t_wall0, "boot_count": boot_count,
                                   "boot_frames": boot_frames, "start_pose": [float(v) for v in x0],
-                                  "resumed": saved is not None, "final_pose": body.pose.tolist()})
+                                  "resumed": saved is not None, "final_pose": body.pose.tolist(),
+                                  # lock-step: the steps from the first command held to the last one
+                                  # that had an older command (the bridges' cycles, not the tail after)
+                                  **({"first_command_step": first_cmd_step,
+                                      "late_commands": sum(1 for j in late_steps if first_cmd_step is not None
+                                                           and j <= last_cmd_step)} if lockstep else {}),
+                                  **({"wall_contacts": body.contacts} if a.kind == "group" else {})})
     return 0
 
 
