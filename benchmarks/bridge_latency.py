@@ -9,12 +9,18 @@
    the first frame after a change to the first estimate whose speed moved from the last one before the
    send by a tenth of the step, in the step's direction (so an estimate computed before the frame
    reached the filter never counts, and the filter's own convergence does not).
-   * ``periodic``: wall-clock mode (``clock.advance_wall_clock``); the latency includes the wait for
-     the next 50 ms filter tick (uniform in [0, 50) ms), so ~25 ms is the floor of the median and
-     one period plus the step's cost the p99 (goal <= 60 ms).
-   * ``on-arrival``: message-clocked (``clock.advance_on_arrival``): the diagram is stepped when a
-     cycle's frames are in, so the latency is the step's cost (goal p99 <= 10 ms). The robots here
-     send in phase, as one diagram steps all of them; over the bridge each robot has its own station.
+   As over the bridge, every robot has its own station (diagram, simulator, ``CanInterface`` with the
+   bridge's poll, ``station.poll_period_for``), all on one bus with one reader that routes robot k's
+   frames to station k.
+   * ``periodic``: each station runs the bridge's own periodic clock, ``HilStation.advance``, in a
+     thread of its own (each robot's bridge is its own process): ``station.lock_phase`` starts its
+     50 ms tick half a period after its robot's frames, then ``clock.advance_wall_clock`` paces it. So
+     the latency is that half period plus the publisher's 1 ms (``station.WRITE_OFFSET``), ~26 ms,
+     whatever the robot's send phase; the goal is p99 <= 60 ms. (One tick for all robots, as this
+     benchmark ran before, waits uniformly in [0, 50) ms for the tick: p99 ~ 50 ms + the step's cost.)
+   * ``on-arrival``: message-clocked (``clock.advance_stations_on_arrival``, one loop for the
+     stations): a station is stepped when its robot's cycle's frames are in, so the latency is the
+     step's cost (goal p99 <= 10 ms).
    ``--load`` starts a CPU hog (``--load-procs`` busy processes, pinned to the last CPU when the
    machine allows it) for the run, as the test suite on the other core would be.
 2. Sustained frame rate: ENCODERS frames of 10 robots are blasted at a rate R for ``--burst`` s
@@ -49,7 +55,7 @@ from pydrake.systems.framework import DiagramBuilder  # noqa: E402
 
 from evloc_drake.bridge.can import CanInterface, CanSubscriber, load_dbc  # noqa: E402
 from evloc_drake.bridge.nxt import add_velocity_probe  # noqa: E402
-from evloc_drake.bridge.station import WRITE_OFFSET, poll_period_for  # noqa: E402
+from evloc_drake.bridge.station import WRITE_OFFSET, HilStation, poll_period_for  # noqa: E402
 from evloc_drake.bridge.clock import TaskTimer, advance_stations_on_arrival, advance_wall_clock  # noqa: E402
 from evloc_drake.scenarios.builder import make_estimator  # noqa: E402
 from evloc_drake.scenarios.config import Scenario  # noqa: E402
@@ -146,11 +152,33 @@ class _Route(can.Listener):
             self.ifaces[i].dispatch(msg)
 
 
-def latency(n_robots=10, duration=10.0, remote=False, poll=0.005, mode="periodic", phase="spread"):
-    """Periodic: one diagram with every robot, paced. On arrival: one station (diagram, simulator) per
-    robot, as over the bridge, all on one bus and one reader, stepped by one loop when that robot's
-    frames are in. ``phase``: ``spread`` (robot r sends r Ts / N after robot 0, as independent clocks
-    would) or ``in-phase`` (all at once: on arrival the worst case, the steps queue)."""
+def advance_stations_periodic(stations, sims, duration: float):
+    """Each station's ``HilStation.advance`` (phase lock, then the paced wall clock) in a thread of its
+    own, as each robot's bridge process runs it; the reports in station order."""
+    reports = [None] * len(stations)
+    errors = []
+
+    def run(i):
+        try:
+            reports[i] = stations[i].advance(sims[i], duration)
+        except BaseException as e:          # noqa: BLE001 -- re-raised in the caller's thread
+            errors.append(e)
+    threads = [threading.Thread(target=run, args=(i,), daemon=True) for i in range(len(stations))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        raise errors[0]
+    return reports
+
+
+def latency(n_robots=10, duration=10.0, remote=False, mode="periodic", phase="spread"):
+    """One station (diagram, simulator) per robot, as over the bridge, all on one bus and one reader.
+    Periodic: each station phase-locked and paced in its own thread (``HilStation.advance``). On
+    arrival: stepped by one loop when that robot's frames are in. ``phase``: ``spread`` (robot r sends
+    r Ts / N after robot 0, as independent clocks would) or ``in-phase`` (all at once: on arrival the
+    worst case, the steps queue)."""
     if mode not in ("periodic", "on-arrival"):
         raise ValueError(f"mode {mode!r}: use periodic or on-arrival")
     make_bus, srv = _bus_factory(remote)
@@ -158,28 +186,24 @@ def latency(n_robots=10, duration=10.0, remote=False, poll=0.005, mode="periodic
     try:
         sc = Scenario(name="bench", duration=duration, global_sensor="none")
         sc.trigger.kind = "none"
-        if mode == "periodic":
+        poll = poll_period_for(mode, 0.05)        # the bridge's: every 5 ms periodic; Ts/2 before the step on arrival
+        kw = {"poll_period": poll[0], "poll_offset": poll[1]} if poll else {}
+        bus = make_bus()
+        sims, ifaces, watches, stations = [], [], [], []
+        cond = threading.Condition()
+        for r in range(n_robots):
             b = DiagramBuilder()
-            # half a poll off the filter's tick: a frame drained at k Ts itself would wait a period
-            iface = b.AddSystem(CanInterface(make_bus(), poll_period=poll, poll_offset=poll / 2))
-            for r in range(n_robots):
-                _add_robot(b, iface, r, sc)
-            sims = [Simulator(b.Build())]
-            ifaces = [iface]
-        else:
-            poll, offset = poll_period_for("on-arrival", 0.05)    # drained Ts/2 before the filter's step
-            bus = make_bus()
-            sims, ifaces, watches = [], [], []
-            cond = threading.Condition()
-            for r in range(n_robots):
-                b = DiagramBuilder()
-                iface = b.AddSystem(CanInterface(bus, poll_period=poll, poll_offset=offset, shared_bus=True))
-                _add_robot(b, iface, r, sc)
-                sims.append(Simulator(b.Build()))
-                ifaces.append(iface)
-                watches.append(iface.watch_arrivals([DB.get_message_by_name(m).frame_id + r
-                                                     for m in SENSOR_FRAMES], cond=cond))
-            notifier = can.Notifier(bus, [_Route(ifaces)], timeout=0.1)
+            iface = b.AddSystem(CanInterface(bus, shared_bus=True, **kw))
+            _add_robot(b, iface, r, sc)
+            sims.append(Simulator(b.Build()))
+            ifaces.append(iface)
+            ids = [DB.get_message_by_name(m).frame_id + r for m in SENSOR_FRAMES]
+            if mode == "on-arrival":
+                watches.append(iface.watch_arrivals(ids, cond=cond))
+            stations.append(HilStation(diagram=sims[-1].get_system(), estimator=None, interfaces={"can": iface},
+                                       mode=mode, Ts=0.05, sensor_frames=tuple(ids)))
+        poll = ifaces[0].poll_period
+        notifier = can.Notifier(bus, [_Route(ifaces)], timeout=0.1)
         for sim in sims:
             sim.Initialize()
         n_systems = sum(len(sim.get_system().GetSystems()) for sim in sims)
@@ -234,13 +258,14 @@ def latency(n_robots=10, duration=10.0, remote=False, poll=0.005, mode="periodic
                 rts = advance_stations_on_arrival(list(zip(sims, watches)), duration, 0.05,
                                                   write_offset=WRITE_OFFSET)
             else:
-                rts = [advance_wall_clock(sims[0], duration, 0.05, 1.0)]
+                rts = advance_stations_periodic(stations, sims, duration)
         stop.set()
         for t in th:
             t.join(2.0)
-        lat, unseen = [], 0
+        lat, unseen, per_robot = [], 0, []
         tenth = 0.1 * ON_COUNTS / 360.0 * 2 * np.pi * 0.028 / 0.05
         for r in range(n_robots):
+            n_before = len(lat)
             rx = np.asarray(est_rx[r]).reshape(-1, 2)
             cyc = sent[r]
             for j in range(20, len(cyc) - 5):
@@ -256,6 +281,7 @@ def latency(n_robots=10, duration=10.0, remote=False, poll=0.005, mode="periodic
                     lat.append(rx[i + hit[0], 0] - ts)
                 else:
                     unseen += 1
+            per_robot.append(float(np.median(lat[n_before:]) * 1e3) if len(lat) > n_before else float("nan"))
         lat = np.asarray(lat) * 1e3
         rx_frames = sum(float(i.GetOutputPort("status").Eval(i.GetMyContextFromRoot(sim.get_context()))[0])
                         for i, sim in zip(ifaces, sims))
@@ -263,8 +289,7 @@ def latency(n_robots=10, duration=10.0, remote=False, poll=0.005, mode="periodic
             notifier.stop(1.0)
         for i in ifaces:
             i.close()
-        if mode == "on-arrival":
-            bus.shutdown()
+        bus.shutdown()
         listener.shutdown()
         gen_bus.shutdown()
         arr = [r.arrival for r in rts if r.arrival]
@@ -275,9 +300,11 @@ def latency(n_robots=10, duration=10.0, remote=False, poll=0.005, mode="periodic
                             "timeout": sum(a["timeout"] for a in arr),
                             "station_p99_ms_max": max((a["latency_p99_ms"] for a in arr), default=None)}
                 if arr else None,
+                "phase_locked": sum(st.phase is not None for st in stations) if mode == "periodic" else None,
                 "bus": "remote" if remote else "virtual",
                 "frames_per_s_in": 5 * 20 * n_robots, "latency_p50_ms": float(np.percentile(lat, 50)),
                 "latency_p99_ms": float(np.percentile(lat, 99)), "latency_max_ms": float(lat.max()),
+                "latency_p50_ms_per_robot": per_robot,
                 "samples": int(len(lat)), "changes_not_seen": unseen,
                 "missed_deadlines": sum(len(r.missed_deadlines) for r in rts),
                 "achieved_rate": float(np.mean([r.achieved_rate for r in rts])), "cycle_timing_ms": tm.report(),
@@ -348,7 +375,8 @@ def main(argv=None):
     p.add_argument("--duration", type=float, default=10.0, help="seconds per latency run")
     p.add_argument("--burst", type=float, default=2.0, help="seconds per throughput step")
     p.add_argument("--remote", action="store_true", help="through a can_remote server on 127.0.0.1")
-    p.add_argument("--poll", type=float, default=0.01, help="bridge poll period in periodic mode [s]")
+    p.add_argument("--poll", type=float, default=0.01,
+                   help="poll period of the throughput measurement [s] (the latency uses the bridge's)")
     p.add_argument("--mode", choices=("periodic", "on-arrival", "both"), default="both",
                    help="station clock mode(s) to measure")
     p.add_argument("--phase", choices=("spread", "in-phase"), default="spread",
@@ -367,7 +395,7 @@ def main(argv=None):
             hog = start_load(a.load_procs) if loaded else []
             try:
                 for m in modes:
-                    r = latency(a.robots, a.duration, a.remote, a.poll, m, a.phase)
+                    r = latency(a.robots, a.duration, a.remote, m, a.phase)
                     r["cpu_hog_procs"] = len(hog)
                     r["rt_priority"] = out["rt_priority"]
                     out["latency"].append(r)
@@ -383,6 +411,7 @@ def main(argv=None):
               f"({lat['frames_per_s_in']} frames/s, {lat['phase']}, {lat['stations']} station(s), {lat['bus']} bus, "
               f"poll {lat['poll_s'] * 1e3:.0f} ms, "
               f"{'SCHED_FIFO ' + str(lat['rt_priority']) if lat['rt_priority'] else 'normal priority'}, "
+              f"{'' if lat['phase_locked'] is None else str(lat['phase_locked']) + ' phase-locked, '}"
               f"load avg {lat['load_avg_1min']:.1f}): p50 {lat['latency_p50_ms']:.1f} ms, "
               f"p99 {lat['latency_p99_ms']:.1f} ms (goal {goal:.0f}), max {lat['latency_max_ms']:.1f} ms; "
               f"missed 50 ms deadlines {lat['missed_deadlines']}")

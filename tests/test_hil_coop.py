@@ -117,6 +117,25 @@ def test_arena_frame_round_trip():
     assert cl.unpack_arena(st, 3, 2, raw[:-1]) is None
 
 
+def test_truth_datagram_is_exact():
+    """The bricks' truth reaches the arena bit for bit: a heading of exactly 0 stays 0 (MAVLink's float32
+    ATTITUDE gave -4.4e-8 rad, and LinearBehaviour turned such a robot the other way at a goal straight
+    behind it: e = pi wraps to -pi)."""
+    from evloc_drake.models import group as gm
+    state = [10.365, 6.0, 0.0, 0.15000000000000002, 0.0]
+    r, k, t, x = cl.unpack_truth(cl.pack_truth(3, 1184, 59.2, state))
+    assert (r, k, t) == (3, 1184, 59.2) and x.tolist() == state
+    assert cl.unpack_truth(cl.pack_truth(3, 1, 0.0, state)[:-1]) is None
+    assert cl.unpack_truth(b"\0" * cl.TRUTH.size) is None                   # wrong magic
+    beh = gm.LinearBehaviour(np.array([[1.5, 6.0]]), np.array([[10.5, 6.0]]), np.array([0.15]))
+    X = np.array([[10.40, 6.0, 0.0, 0.15, 0.0]])                            # at the goal: turn round
+    w_exact = beh.command(X, np.array([True]))[1][0]
+    X32 = X.copy()
+    X32[0, 2] = math.atan2(math.cos(np.float32(math.pi / 2)), math.sin(np.float32(math.pi / 2)))
+    assert X32[0, 2] == pytest.approx(-4.37e-8, rel=1e-2)
+    assert w_exact == pytest.approx(1.2) and beh.command(X32, np.array([True]))[1][0] == pytest.approx(-1.2)
+
+
 def test_encoder_odometry_hand_computed():
     """10 counts left, 20 right over 50 ms: v_L = 10 * 2pi/360 * 0.028 / 0.05 = 0.09774 m/s,
     v_R = 0.19548, v = 0.14661, w = 0.09774 / 0.148 = 0.66041 rad/s."""

@@ -21,9 +21,11 @@ beside two simulations of the same diagram, overrides, seed and duration:
   network on the inputs the bridges really had (true states, odometry, detections per cycle). The message
   count is compared with it: :data:`MESSAGE_TOLERANCE` (10 %) is the goal (``messages_within_10pct``);
 * the pure simulation (``scenarios.coop.run_coop``, ``GroupPlant``'s trajectories), reported beside it
-  (``pure_sim_messages``, ``messages_within_10pct_of_pure_sim``). An event-based exchange count is as
-  sensitive to the trajectories as to the bridge: the pure simulation's own count moves by +-15 % when the
-  start poses move by 1 cm, so one run can miss the pure count by more than 10 % with a faithful bridge.
+  (``pure_sim_messages``, ``messages_within_10pct_of_pure_sim``), with the distance of the emulated paths
+  from its paths (``path_vs_pure_sim``) and the lock-step's misses (``late_commands``: brick steps without
+  their cycle's command; ``stale_truth``: arena ticks without the brick's sample). An event-based exchange
+  count is as sensitive to the trajectories as to the bridge (the pure simulation's own count moves by
+  +-6.5 % when the start poses move by 1 cm), so the paths are what makes the pure comparison fair.
 
 ``DIR/hil_summary.json`` holds it all. Ctrl-C or SIGTERM stops every process (the bridges first, which
 write their results); the table is then made from what ran.
@@ -40,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from evloc_drake.analysis.metrics import json_text
-from evloc_drake.bridge.coop_world import BRICK_LEAD
+from evloc_drake.bridge.coop_world import BRICK_LEAD, LOCKSTEP_WAIT
 from evloc_drake.bridge.demo import Children, Status, _Signals, free_port, wait_for_port, wait_ready
 from evloc_drake.validation import ConfigError
 
@@ -215,9 +217,9 @@ def run_coop_demo(path, overrides=(), *, duration: float, out, startup: float = 
             for i in range(N):
                 children.start(f"nxt_{i}", "-m", f"{DEVICES}.nxt", "--can", urls[i], "--robot-id", i,
                                "--kind", "group", "--walls", spec.arena, spec.braitenberg.get("body_radius", 0.15),
-                               "--go", go, "--go-lead", BRICK_LEAD,
+                               "--go", go, "--go-lead", BRICK_LEAD, "--go-wait", LOCKSTEP_WAIT,
                                "--x0", *spec.x0[i], "--seed", int(sc.seed) * 100 + i + 1, "--rate", 1.0 / Ts,
-                               "--truth", f"udpout:127.0.0.1:{p_truth[i]}", "--summary", logs / f"nxt_{i}.json")
+                               "--truth-udp", p_truth[i], "--summary", logs / f"nxt_{i}.json")
             children.start("arena", "-m", "evloc_drake.bridge.coop_world", path.resolve(), *sets,
                            "--truth-ports", ",".join(map(str, p_truth)),
                            "--arena-ports", ",".join(map(str, p_arena)), "--go", go,

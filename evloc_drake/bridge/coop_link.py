@@ -9,7 +9,11 @@ Two kinds of datagrams, both on 127.0.0.1 only, one port per receiver (no multic
   refused and counted by reason, never given to the agent).
 * **arena frames** from the arena process (:mod:`evloc_drake.bridge.coop_world`) to each bridge: the
   robot's true state (for the advanced robot's global pose and for the error), its range/bearing
-  detections of the others (7.1) and the PWM of the diagram's behaviour (:data:`ARENA`).
+  detections of the others (7.1) and the PWM of the diagram's behaviour (:func:`arena_struct`);
+* **truth datagrams** from each emulated brick to the arena: its sample k's exact true state in float64
+  (:data:`TRUTH`). MAVLink's float32 LOCAL_POSITION_NED / ATTITUDE rounded a heading of 0 to -4.4e-8 rad,
+  and a robot whose goal lies straight behind it (e = +-pi) then turned the other way from the
+  simulation's robot (7-8 cm off until its next goal).
 
 The diagram's ``network.latency`` is kept as in the simulation's Network: a message stamped t_s is given
 to the agent at its first cycle with t >= t_s + latency (UDP on 127.0.0.1 is faster than a step; a
@@ -30,6 +34,23 @@ from evloc_drake.validation import ConfigError
 
 HOST = "127.0.0.1"
 ARENA_MAGIC = 0xA7E4
+TRUTH_MAGIC = 0x7E57
+TRUTH = struct.Struct("<HHId5d")
+"""Truth datagram: magic, robot, sample k, t, x, y, theta, v, w (float64)."""
+
+
+def pack_truth(robot: int, k: int, t: float, state) -> bytes:
+    return TRUTH.pack(TRUTH_MAGIC, robot, k & 0xFFFFFFFF, t, *state)
+
+
+def unpack_truth(raw: bytes):
+    """(robot, k, t, state (5,)) of a truth datagram, or None if it is not one."""
+    if len(raw) != TRUTH.size:
+        return None
+    v = TRUTH.unpack(raw)
+    if v[0] != TRUTH_MAGIC:
+        return None
+    return int(v[1]), int(v[2]), float(v[3]), np.asarray(v[4:], dtype=float)
 
 
 def arena_struct(n_robots: int) -> struct.Struct:

@@ -2,11 +2,12 @@
 on the inputs the bridges really had.
 
 The pure simulation of the same diagram and seed (``scenarios.coop.run_coop``) drives the robots with
-``GroupPlant``. Over the bridge the trajectories are the NXT emulators', a few millimetres to centimetres
-off the plant's (the motor's ZOH, the pacing), and an event-based exchange is sensitive to them: the pure
-simulation's own 120-s message count moves between 116 and 148 (coop5_linear, ECLA) when the start poses
-move by 1 cm, because an encounter that starts one step earlier or later changes which event fires and when.
-So a bridge run is also compared with this *paired* simulation: the simulation's own
+``GroupPlant``. Over the bridge the trajectories are the NXT emulators' (``--kind group``: GroupPlant's
+robot model in lock-step with the bridges, within a fraction of a millimetre of the plant's while no command
+is late), and an event-based exchange is sensitive to them: the pure simulation's own 120-s message count
+moves between 116 and 148 (coop5_linear, ECLA) when the start poses move by 1 cm, because an encounter that
+starts one step earlier or later changes which event fires and when. So a bridge run is also compared with
+this *paired* simulation: the simulation's own
 ``CooperativeEstimators`` and ``Network`` (:mod:`evloc_drake.systems.group`), fed for every cycle k what
 the bridges fed their agents at k: each robot's true state (from the arena frame), its odometry (encoders
 plus the diagram's noise) and its detections of the others (7.1). What differs from the bridge run is then

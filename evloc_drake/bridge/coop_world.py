@@ -5,8 +5,9 @@
 It stands for what the simulation's ``GroupPlant`` (:mod:`evloc_drake.systems.group`) computes besides
 the robots' physics, which the NXT emulators do:
 
-* it reads each emulated brick's true pose (``--truth`` of ``evloc_drake.hil.devices.nxt --kind group``,
-  which steps ``GroupPlant``'s robot model: LOCAL_POSITION_NED and ATTITUDE over MAVLink on 127.0.0.1:P_i);
+* it reads each emulated brick's true state (``--truth-udp`` of ``evloc_drake.hil.devices.nxt --kind
+  group``, which steps ``GroupPlant``'s robot model: the exact float64 state of each sample,
+  :data:`~evloc_drake.bridge.coop_link.TRUTH`, on 127.0.0.1:P_i);
   a tick whose sample has not come is counted (``stale_truth``) and uses the last one;
 * every Ts it computes each robot's omnidirectional range/bearing detections of the others within its
   D_r (7.1) with the simulation's noise stream (``GroupPlant``'s seed and indices, so the pairing with
@@ -45,6 +46,9 @@ from evloc_drake.validation import ConfigError  # noqa: E402
 #: command acted 1-3 periods after the state it came from and the paths were 2-10 cm off the simulation's.)
 BRICK_LEAD = 2.0 / 3.0
 ARENA_LEAD = 1.0 / 3.0
+#: The bricks wait up to this many periods for a command not in at their tick, and the arena for a sample
+#: (so each stage still ends a sixth of a period before the next one reads it).
+LOCKSTEP_WAIT = 1.0 / 6.0
 
 
 def wait_go(path: str, stop) -> float:
@@ -68,23 +72,20 @@ def load_spec(diagram: str, overrides):
     return sc, make_spec(sc)
 
 
-def true_states(conns, X, stamp_ms=None):
-    """Update X (N, 5) in place from the latest LOCAL_POSITION_NED / ATTITUDE of each brick (and
-    ``stamp_ms`` (N,) from their time_boot_ms: the brick's sample instant)."""
+def true_states(socks, X, sample):
+    """Update X (N, 5) and ``sample`` (N,) in place from the newest truth datagram of each brick
+    (:data:`~evloc_drake.bridge.coop_link.TRUTH` on its socket; another robot's or a foreign datagram is
+    ignored); the number of datagrams taken."""
     n = 0
-    for i, c in enumerate(conns):
-        while (m := c.recv_match(blocking=False)) is not None:
-            t = m.get_type()
-            if t == "LOCAL_POSITION_NED":
-                X[i, 0], X[i, 1] = m.y, m.x                    # NED north = world y
-                if stamp_ms is not None:
-                    stamp_ms[i] = m.time_boot_ms
-                vx_w, vy_w = m.vy, m.vx
-                X[i, 3] = vx_w * math.cos(X[i, 2]) + vy_w * math.sin(X[i, 2])
-                n += 1
-            elif t == "ATTITUDE":
-                X[i, 2] = math.atan2(math.cos(m.yaw), math.sin(m.yaw))     # theta = pi/2 - yaw
-                X[i, 4] = -m.yawspeed
+    for i, s in enumerate(socks):
+        for raw, _ in cl.drain(s):
+            d = cl.unpack_truth(raw)
+            if d is None or d[0] != i:
+                continue
+            n += 1
+            if d[1] >= sample[i]:
+                sample[i] = d[1]
+                X[i] = d[3]
     return n
 
 
@@ -126,15 +127,13 @@ class ArenaLaw:
 
 
 def main(argv=None) -> int:
-    from pymavlink import mavutil
-
     from evloc_drake.hil.devices._common import Stop
 
     p = argparse.ArgumentParser(prog="python -m evloc_drake.bridge.coop_world", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("diagram", help="the coop diagram file")
     p.add_argument("--set", action="append", default=[], help="override, as evloc run --set (repeatable)")
-    p.add_argument("--truth-ports", required=True, help="UDP ports where each brick's true pose arrives")
+    p.add_argument("--truth-ports", required=True, help="UDP ports where each brick's true state arrives")
     p.add_argument("--arena-ports", required=True, help="UDP ports of each robot's bridge for arena frames")
     p.add_argument("--go", required=True, help="file where the demo writes the shared start time")
     p.add_argument("--duration", type=float, default=60.0, help="seconds to run after the start")
@@ -149,13 +148,13 @@ def main(argv=None) -> int:
         print(f"coop_world: {N} robots but {len(truth_ports)} truth and {len(arena_ports)} arena ports",
               file=sys.stderr)
         return 2
-    conns = [mavutil.mavlink_connection(f"udpin:{cl.HOST}:{q}", source_system=251) for q in truth_ports]
+    socks = [cl.bind_udp(q, f"robot {i}'s truth") for i, q in enumerate(truth_ports)]
     out_sock = cl.bind_udp(0, "the arena's")
     st = cl.arena_struct(N)
     X = np.zeros((N, 5))
     X[:, :3] = spec.x0
     law = ArenaLaw(spec)
-    stamp_ms = np.full(N, -1, dtype=np.int64)
+    sample = np.full(N, -1, dtype=np.int64)       # the brick's sample in X
     # the first draw builds the stream's block (tens of ms) and the first calls are slow: done on a copy
     # before the start, so that tick 0's frame is not late
     copy.deepcopy(law).tick(0, X)
@@ -173,8 +172,11 @@ def main(argv=None) -> int:
                 time.sleep(target - now)
             elif now - target > Ts:
                 missed += 1
-            truth_msgs += true_states(conns, X, stamp_ms)
-            stale_truth += int(np.sum(stamp_ms < (k - 0.5) * Ts * 1000))   # sample k not in: the last one used
+            truth_msgs += true_states(socks, X, sample)
+            while np.any(sample < k) and time.time() < target + LOCKSTEP_WAIT * Ts:
+                time.sleep(0.001)
+                truth_msgs += true_states(socks, X, sample)
+            stale_truth += int(np.sum(sample < k))        # sample k not in: the last one is used
             rho, phi, V = law.tick(k, X)
             t = k * Ts
             for i in range(N):
@@ -187,8 +189,8 @@ def main(argv=None) -> int:
             log_x.append(X.copy())
             k += 1
     finally:
-        for c in conns:
-            c.close()
+        for s in socks:
+            s.close()
         out_sock.close()
         os.makedirs(a.out, exist_ok=True)
         np.savez(os.path.join(a.out, "arena.npz"), t=np.asarray(log_t), state=np.asarray(log_x).reshape(-1, N, 5))

@@ -3,8 +3,9 @@
 Physics and sensor errors come from ``evloc_drake`` (the same code the simulation uses): for the
 differential robot the motor (3.54), wheel kinematics (3.13) and the arc step (3.10) of
 ``evloc_drake.models``; for the Ackermann robot (``--kind ackermann``) the simulation's own
-``AckermannPlant`` stepped once per period; encoders, gyro, compass and accelerometers from
-``models.sensors``. Frames follow ``hil/nxt.dbc`` with ids base + robot id: ENCODERS (differential) or
+``AckermannPlant`` stepped once per period; for a robot of a group (``--kind group``) the model
+``GroupPlant`` steps ((3.57) and (3.24) of ``models.group.group_step``, once per period, with its walls
+``--walls``); encoders, gyro, compass and accelerometers from ``models.sensors``. Frames follow ``hil/nxt.dbc`` with ids base + robot id: ENCODERS (differential) or
 ENCODERS_ACK (Ackermann: rear count, steering-motor count, 0 = straight), GYRO, COMPASS, ACCEL_1 /
 ACCEL_2 (left / right wheel, or front / rear axle with AY), NXT_HEARTBEAT. MOTOR_CMD drives the motors
 (Ackermann: PWM_L the rear motor, PWM_AUX the steering); one older than ``--cmd-timeout`` stops them,
@@ -24,7 +25,12 @@ a duplicated and an out-of-order (late) frame every N cycles; ``--silence START 
 ways for DUR s from START: no frame goes out, every frame coming in (MOTOR_CMD, camera requests) is lost, so
 the firmware's ``--cmd-timeout`` stops the motors, as with an unplugged cable (a camera reply falling due in
 the cut is lost too).
-"ready" on stderr means the bus is open and the first frames go out.
+Lock-step (``--go FILE``, used by ``evloc hil demo`` with several robots): the brick waits for the shared
+start time t_go written to FILE, then at t_go + (k - GO_LEAD) Ts takes the MOTOR_CMD it holds, steps to
+sample k and sends it, so the bridges' command of cycle k - 1 (sent at t_go + (k - 1) Ts, computed from
+sample k - 1) drives the step from k - 1 to k, as ``GroupPlant`` applies the behaviour's PWM of step k - 1;
+a step whose command is not of its cycle (T_MS) is counted in the summary (``late_commands``).
+"ready" on stderr means the bus is open and the first frames go out (with ``--go``: at the start).
 
     python -m evloc_drake.hil.devices.nxt --can remote:ws://127.0.0.1:54701/ --duration 60
 """
@@ -222,6 +228,8 @@ def main(argv=None) -> int:
                         "not yet there is counted as late (None: free-running from the start)")
     p.add_argument("--go-lead", type=float, default=2.0 / 3.0,
                    help="with --go: how many periods before the bridges' cycle k the brick sends sample k")
+    p.add_argument("--go-wait", type=float, default=1.0 / 6.0,
+                   help="with --go: the longest wait [periods] for a command not in at the step's tick")
     p.add_argument("--robot-id", type=int, default=0, help="CAN id offset of this brick (base id + k)")
     p.add_argument("--rate", type=float, default=20.0, help="sensor rate [Hz]")
     p.add_argument("--substeps", type=int, default=5,
@@ -243,6 +251,9 @@ def main(argv=None) -> int:
     p.add_argument("--cmd-timeout", type=float, default=0.5, help="stop the motors when MOTOR_CMD is older than this [s]")
     p.add_argument("--truth", default=None, help="MAVLink URL for the true pose (GPS emulator)")
     p.add_argument("--truth-log", default=None, help="write t_wall, x, y, theta here (.npy)")
+    p.add_argument("--truth-udp", type=int, default=None, metavar="PORT",
+                   help="send each sample's exact true state (float64, evloc_drake.bridge.coop_link.TRUTH) "
+                        "to 127.0.0.1:PORT: the arena of several robots (None: not sent)")
     p.add_argument("--camera", action="store_true", help="answer GLOBAL_POSE_REQUEST")
     p.add_argument("--bad-every", type=int, default=0, help="inject bad frames every N sensor cycles (0: never)")
     p.add_argument("--silence", type=float, nargs=2, default=None, metavar=("START", "DUR"), help="cut the link both ways for DUR s from START s: nothing sent, "
@@ -271,6 +282,10 @@ def main(argv=None) -> int:
     cfg = sensor_configs(a)
     noise = NoiseStream(a.seed, 8 if a.kind == "ackermann" else 6)
     noise.normal(0)                  # builds the stream's first block before the first sample
+    truth_sock = None
+    if a.truth_udp is not None:
+        import socket
+        truth_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     truth_conn = None
     if a.truth:
         from pymavlink import mavutil
@@ -309,9 +324,20 @@ def main(argv=None) -> int:
         while not stop.flag and (a.duration <= 0 or t < a.duration):
             if lockstep:
                 pace.wait(first)
-            # commands and requests addressed to this brick
+            # commands and requests addressed to this brick; lock-step: the step from sample sub waits up to
+            # GO_WAIT periods for the command of cycle sub, if it is not in yet
             cut = in_silence(t)
-            while (m := bus.recv(0.0)) is not None:
+            expected_ms = int(round(sub * h * 1000)) % 65536
+            wait_until = time.monotonic() + a.go_wait * h if lockstep and not first else 0.0
+            while True:
+                m = bus.recv(0.0)
+                if m is None:
+                    left = wait_until - time.monotonic()
+                    if left <= 0 or cmd_ms == expected_ms or cut:
+                        break
+                    m = bus.recv(left)
+                    if m is None:
+                        break
                 if cut:
                     continue                  # the link is cut: the brick hears nothing
                 if m.arbitration_id == 0x80 + rid and len(m.data) == 6:
@@ -339,7 +365,7 @@ def main(argv=None) -> int:
             idle = t - t_cmd > a.cmd_timeout
             if idle:
                 pwm[:] = 0.0
-            if lockstep and not first and cmd_ms != int(round(sub * h * 1000)) % 65536:
+            if lockstep and not first and cmd_ms != expected_ms:
                 late_steps.append(sub)   # the step from sample sub to sub + 1 should apply cycle sub's
             if not first:
                 body.step(pwm[0], pwm[1], pwm[2], h)
@@ -358,6 +384,12 @@ def main(argv=None) -> int:
             if sub // substeps == k:
                 continue
             k = sub // substeps
+            if truth_sock is not None:
+                from evloc_drake.bridge.coop_link import HOST, pack_truth
+                try:
+                    truth_sock.sendto(pack_truth(rid, k, t, (*pose, body.v, body.w)), (HOST, a.truth_udp))
+                except OSError:
+                    pass                      # the arena is not there (yet, or any more)
             if truth_conn is not None:
                 truth_conn.mav.local_position_ned_send(int(t * 1000) & 0xFFFFFFFF, pose[1], pose[0],
                                                        0.0, body.v * math.sin(pose[2]),
@@ -404,6 +436,8 @@ def main(argv=None) -> int:
         bus.shutdown()
         if truth_conn is not None:
             truth_conn.close()
+        if truth_sock is not None:
+            truth_sock.close()
         save_state(a.state, body.pose, boot_count)
         if a.truth_log:
             np.save(a.truth_log, np.asarray(log))
