@@ -136,6 +136,37 @@ def test_truth_datagram_is_exact():
     assert w_exact == pytest.approx(1.2) and beh.command(X32, np.array([True]))[1][0] == pytest.approx(-1.2)
 
 
+def test_link_silence_hand_computed():
+    """Silent 0.3 s after the last ENCODERS frame (the start counts as one), once per silence."""
+    from evloc_drake.bridge.coop_bridge import LinkSilence
+    w = LinkSilence(0.3)
+    assert [w.update(t, got) for t, got in [(10.0, False), (10.25, False), (10.35, False), (10.4, False),
+                                             (10.45, True), (10.7, False), (10.8, False), (10.9, True)]] == \
+        [False, False, True, True, False, False, True, False]
+    assert w.silences == 2 and not w.silent
+
+
+def test_coop_status_line_names_the_silent_robots(tmp_path):
+    """The live line of the group from the bridges' status files: the slowest robot's time, sums, the
+    mean error, and the robots whose brick is silent by name."""
+    import json
+    from evloc_drake.bridge.coop_demo import _status, status_line
+    files = [dict(t=12.0, messages=10, error=0.1, updates=2, missed=0, silent=False, silences=0),
+             dict(t=11.9, messages=4, error=0.3, updates=1, missed=1, silent=True, silences=1),
+             dict(t=12.0, messages=6, error=0.2, updates=0, missed=0, silent=True, silences=2)]
+    for i, d in enumerate(files):
+        (tmp_path / f"robot_{i}").mkdir()
+        (tmp_path / f"robot_{i}" / "status.json").write_text(json.dumps(d))
+    st = _status(tmp_path, 3)
+    assert st == dict(t=11.9, messages=20, error=pytest.approx(0.2), updates=3, missed=1, silences=3,
+                      silent=[1, 2])
+    line = status_line(st, 120.0, 0.99)
+    assert line.startswith("t   11.9/120 s  rate 0.99x  messages    20  mean error 0.200 m  corrections    3")
+    assert "CAN SILENT R2,R3  silences 3  missed deadlines 1" in line
+    st["silent"] = []
+    assert "CAN ok" in status_line(st, 120.0, 1.0)
+
+
 def test_encoder_odometry_hand_computed():
     """10 counts left, 20 right over 50 ms: v_L = 10 * 2pi/360 * 0.028 / 0.05 = 0.09774 m/s,
     v_R = 0.19548, v = 0.14661, w = 0.09774 / 0.148 = 0.66041 rad/s."""
@@ -288,6 +319,9 @@ def test_three_robots_over_udp_match_the_simulation(coop3, tmp_path, capsys):
     length); the limited robots' mean error stays within 3x the simulation's + 2 cm."""
     s = _demo(coop3, tmp_path / "ok")
     assert s["robots"] == 3 and s["duration_s"] == pytest.approx(12.0)
+    err = capsys.readouterr().err
+    assert "rate" not in err and "CAN ok" not in err        # no live line: stdout is not a terminal
+    assert all(b["can_silences"] == 0 for b in s["bridges"])
     assert s["sim_messages"] > 500
     assert all(r["received"] > 0 and r["sent"] > 0 for r in s["per_robot"])
     assert s["udp_messages_received"] == sum(r["received"] for r in s["per_robot"])

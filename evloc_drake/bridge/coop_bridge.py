@@ -27,7 +27,9 @@ a missed deadline, so the filter never skips a step):
 ``DIR`` gets ``coop_bridge.npz`` (t, estimate, covariance, and the agent's inputs: true state, odometry,
 detections per cycle, for the paired simulation of :mod:`evloc_drake.bridge.coop_paired`, and every message
 given to the agent and sent by it with its cycle, for ``evloc hil replay``: :mod:`evloc_drake.bridge.coop_replay`) and
-``coop_bridge.json`` (messages, stats, deadlines), and ``status.json`` every second while running.
+``coop_bridge.json`` (messages, stats, deadlines, CAN silences), and ``status.json`` every second while
+running (time, error, corrections, messages, deadlines, whether the brick's link is silent: no ENCODERS
+frame for :data:`SILENT_AFTER` s).
 SIGTERM / SIGINT end the loop and write them. "ready" on stderr once the links are open.
 """
 from __future__ import annotations
@@ -36,6 +38,7 @@ import argparse
 import json
 import math
 import os
+import select
 import sys
 import time
 
@@ -93,6 +96,30 @@ class RobotAgent:
         return [(rcv, kind, raw) for (_, snd, rcv, kind, raw) in self._out["outbox"].Eval(self.ctx) if snd == r]
 
 
+SILENT_AFTER = 0.3
+"""The brick's link is silent when no ENCODERS frame came for this long [s] (CanInterface's watchdog)."""
+
+
+class LinkSilence:
+    """The brick's link watchdog: :meth:`update` with the wall time and whether a sensor frame came; it
+    is silent after :data:`SILENT_AFTER` s without one (the start counts as a frame), and ``silences``
+    counts the times it went silent."""
+
+    def __init__(self, after: float = SILENT_AFTER):
+        self.after = float(after)
+        self.last = None
+        self.silent = False
+        self.silences = 0
+
+    def update(self, now: float, got_frame: bool) -> bool:
+        if got_frame or self.last is None:
+            self.last = now
+        silent = now - self.last > self.after
+        self.silences += int(silent and not self.silent)
+        self.silent = silent
+        return silent
+
+
 class EncoderOdometry:
     """Body velocities [v, w] from the brick's cumulative encoder counts (§8.1.3, (3.13))."""
 
@@ -127,7 +154,7 @@ def main(argv=None) -> int:
 
     from evloc_drake.bridge.can import load_dbc
     from evloc_drake.bridge.nxt import PwmQuantiser
-    from evloc_drake.bridge.coop_world import load_spec, wait_go
+    from evloc_drake.bridge.coop_world import LOCKSTEP_WAIT, load_spec, wait_go
     from evloc_drake.hil.devices._common import Stop, open_can
     from evloc_drake.models import group as gm
     from evloc_drake.models.params import DIFFERENTIAL_NXT
@@ -184,6 +211,7 @@ def main(argv=None) -> int:
     log_vw, log_rho, log_phi = [], [], []          # the agent's other inputs (the paired simulation's)
     log_in, log_out = [], []                       # (cycle, peer, raw 79 bytes): messages given / sent
     k = missed = stale = no_arena = arena_frames = 0
+    link_watch = LinkSilence()
     last_status = -math.inf
     K = int(round(a.duration / Ts))
     try:
@@ -194,17 +222,26 @@ def main(argv=None) -> int:
                 time.sleep(target - now)
             elif now - target > Ts:
                 missed += 1
+            # the arena frame of this cycle (lock-step: waited for up to LOCKSTEP_WAIT periods), then the
+            # brick's frames of the sample it was made from
+            got = False
+            wait_until = max(target, now) + LOCKSTEP_WAIT * Ts
+            while True:
+                for raw, _ in cl.drain(arena_sock):
+                    f = cl.unpack_arena(ast, N, r, raw)
+                    if f is not None and (arena is None or f.k >= arena.k):
+                        arena, got = f, True
+                left = wait_until - time.time()
+                if (arena is not None and arena.k >= k) or left <= 0 or stop.flag:
+                    break
+                select.select([arena_sock], [], [], min(left, 0.01))
             n_frames = odo.frames
             while (m := bus.recv(0.0)) is not None:
                 if m.arbitration_id == enc_id and len(m.data) == enc_msg.length:
                     d = enc_msg.decode(m.data, decode_choices=False)
                     odo.frame(int(d["ENC_L"]), int(d["ENC_R"]), int(d["T_MS"]))
             stale += int(odo.frames == n_frames)
-            got = False
-            for raw, _ in cl.drain(arena_sock):
-                f = cl.unpack_arena(ast, N, r, raw)
-                if f is not None and (arena is None or f.k >= arena.k):
-                    arena, got = f, True
+            link_watch.update(time.time(), odo.frames != n_frames)
             arena_frames += int(got)
             no_arena += int(not got)
             if arena is not None:
@@ -240,7 +277,8 @@ def main(argv=None) -> int:
                 stats = agent.stats()
                 _write_json(os.path.join(a.out, "status.json"),
                             dict(t=t, error=float(e), updates=int(stats[STAT_FIELDS.index("updates")]),
-                                 missed=missed, **link.counts.as_dict()))
+                                 missed=missed, silent=bool(link_watch.silent), silences=link_watch.silences,
+                                 **link.counts.as_dict()))
     finally:
         stats = agent.stats()
         bus.shutdown()
@@ -255,6 +293,7 @@ def main(argv=None) -> int:
         _write_json(os.path.join(a.out, "coop_bridge.json"), dict(
             robot=r, cycles=k, missed_deadlines=missed, stale_odometry_cycles=stale, refused_encoder=odo.refused,
             encoder_frames=odo.frames, arena_frames=arena_frames, cycles_without_arena_frame=no_arena,
+            can_silences=link_watch.silences,
             link=link.counts.as_dict(), odometry_noise=a.odometry_noise, stats={n: int(v) for n, v in zip(STAT_FIELDS, stats)},
             stopped_by_signal=bool(stop.flag)))
         print(f"coop_bridge {r}: {k} cycles, {link.counts.sent} sent, {link.counts.received} received",

@@ -13,7 +13,9 @@ For a ``kind: coop`` diagram with N robots it starts, all on 127.0.0.1 with free
   odometry noise from the simulation's stream (``odometry_noise="diagram"``), so the comparison is paired.
 
 Every process says "ready"; the demo then writes the shared start time, and all clocks run from it.
-A status line shows time, real-time rate, messages, mean error and corrections; at the end a table gives
+On a terminal a live line shows the group's time, real-time rate, messages, mean error, corrections, CAN
+link (the silent robots by name), silences and missed deadlines (nothing when stdout is not a terminal);
+at the end a table gives
 each robot's messages (sent + received, the thesis's count), time-averaged P_x, mean error and NEES
 beside two simulations of the same diagram, overrides, seed and duration:
 
@@ -150,17 +152,31 @@ def _lockstep_counts(logs: Path, N: int) -> dict:
 
 
 def _status(out: Path, N: int):
-    """(t, messages, mean error, corrections, missed) from the bridges' status files (None if none yet)."""
-    sts = []
+    """The group's status from the bridges' status files (None if none yet): the slowest robot's time,
+    messages, mean error, corrections, missed deadlines and CAN silences summed, the robots (0-based)
+    whose brick is silent now."""
+    sts = {}
     for i in range(N):
         try:
-            sts.append(json.loads((out / f"robot_{i}" / "status.json").read_text()))
+            sts[i] = json.loads((out / f"robot_{i}" / "status.json").read_text())
         except (OSError, ValueError):
             pass
     if not sts:
         return None
-    return (min(s["t"] for s in sts), sum(s["messages"] for s in sts), float(np.mean([s["error"] for s in sts])),
-            sum(s["updates"] for s in sts), sum(s["missed"] for s in sts))
+    v = list(sts.values())
+    return dict(t=min(s["t"] for s in v), messages=sum(s["messages"] for s in v),
+                error=float(np.mean([s["error"] for s in v])), updates=sum(s["updates"] for s in v),
+                missed=sum(s["missed"] for s in v), silences=sum(s.get("silences", 0) for s in v),
+                silent=[i for i, s in sts.items() if s.get("silent")])
+
+
+def status_line(st: dict, duration: float, rate: float) -> str:
+    """The coop demo's live line (as the single-robot demo's): time, real-time rate, messages, mean error,
+    corrections, CAN link (the silent robots by name), silences and missed deadlines of the group."""
+    can = "CAN SILENT " + ",".join(f"R{i + 1}" for i in st["silent"]) if st["silent"] else "CAN ok"
+    return (f"t {st['t']:6.1f}/{duration:g} s  rate {rate:4.2f}x  messages {st['messages']:5d}  "
+            f"mean error {st['error']:.3f} m  corrections {st['updates']:4d}  {can}  silences {st['silences']}  "
+            f"missed deadlines {st['missed']}")
 
 
 def run_coop_demo(path, overrides=(), *, duration: float, out, startup: float = 60.0, udp_loss: float = 0.0,
@@ -234,21 +250,21 @@ def run_coop_demo(path, overrides=(), *, duration: float, out, startup: float = 
             t_go = time.time() + GO_DELAY
             go.write_text(repr(t_go))
             status = Status(duration, stream)
+            live = sys.stdout.isatty()       # the live line only on a terminal (a log gets the table)
             bridges = [f"bridge_{i}" for i in range(N)]
             deadline = t_go + duration + 30.0 + 2.0 * N
             while time.time() < deadline and signals.flag is None:
                 if all(children.procs[b].poll() is not None for b in bridges):
                     break
-                st = _status(out, N)
-                if st is not None and status.due(st[0]):
+                st = _status(out, N) if live else None
+                if st is not None and status.due(st["t"]):
                     status.next += status.every
-                    rate = st[0] / max(time.time() - t_go, 1e-9)
-                    line = (f"t {st[0]:6.1f}/{duration:g} s  rate {rate:4.2f}x  messages {st[1]:5d}  "
-                            f"mean error {st[2]:.3f} m  corrections {st[3]:5d}  missed deadlines {st[4]}")
+                    line = status_line(st, duration, st["t"] / max(time.time() - t_go, 1e-9))
                     stream.write(("\r" + line + "  ") if status.tty else line + "\n")
                     stream.flush()
                 time.sleep(0.1)
-            status.end()
+            if live:
+                status.end()
             stopped_by = signals.flag
         finally:
             pids = {name: q.pid for name, q in children.procs.items()}

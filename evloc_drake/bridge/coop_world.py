@@ -46,9 +46,10 @@ from evloc_drake.validation import ConfigError  # noqa: E402
 #: command acted 1-3 periods after the state it came from and the paths were 2-10 cm off the simulation's.)
 BRICK_LEAD = 2.0 / 3.0
 ARENA_LEAD = 1.0 / 3.0
-#: The bricks wait up to this many periods for a command not in at their tick, and the arena for a sample
-#: (so each stage still ends a sixth of a period before the next one reads it).
-LOCKSTEP_WAIT = 1.0 / 6.0
+#: The bricks wait up to this many periods for a command not in at their tick, the arena for a sample and
+#: the bridges for the arena frame of their cycle: a stall of the machine shorter than this delays the
+#: chain (each stage catches up on its wall-clock ticks after it) instead of breaking the pairing.
+LOCKSTEP_WAIT = 2.0
 
 
 def wait_go(path: str, stop) -> float:
@@ -173,7 +174,8 @@ def main(argv=None) -> int:
             elif now - target > Ts:
                 missed += 1
             truth_msgs += true_states(socks, X, sample)
-            while np.any(sample < k) and time.time() < target + LOCKSTEP_WAIT * Ts:
+            wait_until = max(target, time.time()) + LOCKSTEP_WAIT * Ts
+            while np.any(sample < k) and time.time() < wait_until and not stop.flag:
                 time.sleep(0.001)
                 truth_msgs += true_states(socks, X, sample)
             stale_truth += int(np.sum(sample < k))        # sample k not in: the last one is used

@@ -37,9 +37,11 @@ def frame(db, name: str, robot_id: int, values: dict) -> can.Message:
 class Pacer:
     """Wall-clock ticks at ``period``; never drifts, skips ticks it missed (and counts them)."""
 
-    def __init__(self, period: float, start: float | None = None):
-        """``start``: the ``time.monotonic()`` of tick 0 (None: now)."""
+    def __init__(self, period: float, start: float | None = None, skip: bool = True):
+        """``start``: the ``time.monotonic()`` of tick 0 (None: now); ``skip=False``: a late tick is
+        run at once, never skipped (a lock-step catches up instead)."""
         self.period = period
+        self.skip = skip
         self.t0 = time.monotonic() if start is None else float(start)
         self.k = 0
         self.missed = 0
@@ -52,7 +54,7 @@ class Pacer:
         now = time.monotonic()
         if now < target:
             time.sleep(target - now)
-        elif now - target > self.period:
+        elif self.skip and now - target > self.period:
             skip = int((now - target) / self.period)
             self.missed += skip
             self.k += skip

@@ -228,8 +228,9 @@ def main(argv=None) -> int:
                         "not yet there is counted as late (None: free-running from the start)")
     p.add_argument("--go-lead", type=float, default=2.0 / 3.0,
                    help="with --go: how many periods before the bridges' cycle k the brick sends sample k")
-    p.add_argument("--go-wait", type=float, default=1.0 / 6.0,
-                   help="with --go: the longest wait [periods] for a command not in at the step's tick")
+    p.add_argument("--go-wait", type=float, default=2.0,
+                   help="with --go: the longest wait [periods] for a command not in at the step's tick "
+                        "(a late tick is run at once, never skipped)")
     p.add_argument("--robot-id", type=int, default=0, help="CAN id offset of this brick (base id + k)")
     p.add_argument("--rate", type=float, default=20.0, help="sensor rate [Hz]")
     p.add_argument("--substeps", type=int, default=5,
@@ -317,7 +318,7 @@ def main(argv=None) -> int:
         from evloc_drake.bridge.coop_world import wait_go
         t_go = wait_go(a.go, stop) - a.go_lead * Ts           # the wall time of sample 0
         t_wall0 = t_go
-        pace = Pacer(h, start=time.monotonic() + (t_go - time.time()))
+        pace = Pacer(h, start=time.monotonic() + (t_go - time.time()), skip=False)
         k = -1                                                # sample 0 is sent before the first step
     first = lockstep
     try:
