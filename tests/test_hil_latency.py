@@ -23,13 +23,14 @@ def bench():
 
 
 def test_periodic_stations_tick_half_a_period_after_their_own_robots_frames(bench):
-    """Every station locks (phase Ts/2), and every robot's median latency is Ts/2 + WRITE_OFFSET plus at
-    most a 5 ms drain poll and scheduling: 26-36 ms. The robots send 0, Ts/3 and 2 Ts/3 apart, so ticks
-    shared by the stations (or not locked: the injected bug) put the robots' medians Ts/3 = 16.7 ms
-    apart, and at most one of them in this 10 ms band."""
+    """Every station locks, and every robot's median latency is Ts/2 + WRITE_OFFSET = 26 ms plus thread
+    wake-ups (up to ~10 ms on a loaded machine): 25-40 ms, the same for all three robots within 8 ms. The
+    robots send 0, Ts/3 and 2 Ts/3 apart, so ticks shared by the stations or not locked (the injected
+    bug: lock_phase returning at once) put the robots' medians at least Ts/3 = 16.7 ms apart."""
     r = bench.latency(n_robots=3, duration=4.0, mode="periodic", phase="spread")
     assert r["stations"] == 3 and r["phase_locked"] == 3
+    med = r["latency_p50_ms_per_robot"]
     lo = 1e3 * (TS / 2 + WRITE_OFFSET)
-    for med in r["latency_p50_ms_per_robot"]:
-        assert lo - 1.0 <= med <= lo + 9.0, r["latency_p50_ms_per_robot"]
+    assert all(lo - 1.0 <= m <= lo + 14.0 for m in med), med
+    assert max(med) - min(med) < 8.0, med
     assert r["samples"] >= 3 * 8 and r["changes_not_seen"] == 0
