@@ -173,12 +173,13 @@ def advance_stations_periodic(stations, sims, duration: float):
     return reports
 
 
-def latency(n_robots=10, duration=10.0, remote=False, mode="periodic", phase="spread"):
+def latency(n_robots=10, duration=10.0, remote=False, mode="periodic", phase="spread", periodic_poll=None):
     """One station (diagram, simulator) per robot, as over the bridge, all on one bus and one reader.
     Periodic: each station phase-locked and paced in its own thread (``HilStation.advance``). On
     arrival: stepped by one loop when that robot's frames are in. ``phase``: ``spread`` (robot r sends
     r Ts / N after robot 0, as independent clocks would) or ``in-phase`` (all at once: on arrival the
-    worst case, the steps queue)."""
+    worst case, the steps queue). ``periodic_poll`` = (period, offset) [s]: an experiment, another poll
+    than the bridge's in periodic mode."""
     if mode not in ("periodic", "on-arrival"):
         raise ValueError(f"mode {mode!r}: use periodic or on-arrival")
     make_bus, srv = _bus_factory(remote)
@@ -187,6 +188,8 @@ def latency(n_robots=10, duration=10.0, remote=False, mode="periodic", phase="sp
         sc = Scenario(name="bench", duration=duration, global_sensor="none")
         sc.trigger.kind = "none"
         poll = poll_period_for(mode, 0.05)        # the bridge's: every 5 ms periodic; Ts/2 before the step on arrival
+        if mode == "periodic" and periodic_poll is not None:
+            poll = tuple(periodic_poll)
         kw = {"poll_period": poll[0], "poll_offset": poll[1]} if poll else {}
         bus = make_bus()
         sims, ifaces, watches, stations = [], [], [], []
@@ -381,6 +384,9 @@ def main(argv=None):
                    help="station clock mode(s) to measure")
     p.add_argument("--phase", choices=("spread", "in-phase"), default="spread",
                    help="robots' send times: spread over the period (independent clocks) or all at once")
+    p.add_argument("--periodic-poll", type=float, nargs=2, default=None, metavar=("PERIOD", "OFFSET"),
+                   help="experiment: poll the CAN link at this period and offset [s] in periodic mode instead "
+                        "of the bridge's every 5 ms (None: the bridge's)")
     p.add_argument("--load", action="store_true", help="also measure with a CPU hog running")
     p.add_argument("--load-procs", type=int, default=1, help="busy processes of --load")
     p.add_argument("--rt-priority", type=int, default=0,
@@ -395,7 +401,7 @@ def main(argv=None):
             hog = start_load(a.load_procs) if loaded else []
             try:
                 for m in modes:
-                    r = latency(a.robots, a.duration, a.remote, m, a.phase)
+                    r = latency(a.robots, a.duration, a.remote, m, a.phase, a.periodic_poll)
                     r["cpu_hog_procs"] = len(hog)
                     r["rt_priority"] = out["rt_priority"]
                     out["latency"].append(r)
