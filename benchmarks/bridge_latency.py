@@ -64,6 +64,7 @@ DB = load_dbc()
 #: [vx_W, vy_W, theta] of pose_velocity [x, y, theta, vx_W, vy_W] -> ESTIMATE_POSE X, Y, THETA
 ON_COUNTS = 10          # counts per 50 ms while moving (0.1 m/s at r = 28 mm)
 TOGGLE = 6              # periods at rest, then periods moving
+SWITCH_INTERVAL = 0.0005  # s: the GIL's switch interval while measuring (see latency())
 
 
 def _bus_factory(remote: bool):
@@ -213,6 +214,7 @@ def latency(n_robots=10, duration=10.0, remote=False, mode="periodic", phase="sp
         listener, gen_bus = make_bus(), make_bus()
         stop = threading.Event()
         est_rx = {r: [] for r in range(n_robots)}      # (time.time() sent, speed of the estimate)
+        gen_epoch = []                                 # time.time() of the robots' schedule's t = 0
         sent = {r: [] for r in range(n_robots)}        # (time.time() sent, moving) of each cycle
         est_msg = DB.get_message_by_name("ESTIMATE_POSE")
 
@@ -229,6 +231,7 @@ def latency(n_robots=10, duration=10.0, remote=False, mode="periodic", phase="sp
             k = 0
             counts = 0
             t0 = time.perf_counter()
+            gen_epoch.append(time.time() - (time.perf_counter() - t0))
             while not stop.is_set():
                 ms = (50 * k) % 65536
                 moving = (k // TOGGLE) % 2 == 1
@@ -252,6 +255,12 @@ def latency(n_robots=10, duration=10.0, remote=False, mode="periodic", phase="sp
                 if delay > 0:
                     time.sleep(delay)
 
+        # the emulated robots, the listener and the stations share this process's GIL; over the bridge each
+        # is a process of its own. At the default 5 ms switch interval a station's step delayed the next
+        # robot's frames by up to 5-15 ms (a robot is not slowed by another robot's bridge): hand the GIL
+        # over every 0.5 ms instead
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(SWITCH_INTERVAL)
         th = [threading.Thread(target=listen, daemon=True),
               threading.Thread(target=generate, daemon=True)]
         for t in th:
@@ -265,6 +274,7 @@ def latency(n_robots=10, duration=10.0, remote=False, mode="periodic", phase="sp
         stop.set()
         for t in th:
             t.join(2.0)
+        sys.setswitchinterval(switch)
         lat, unseen, per_robot = [], 0, []
         tenth = 0.1 * ON_COUNTS / 360.0 * 2 * np.pi * 0.028 / 0.05
         for r in range(n_robots):
@@ -286,6 +296,11 @@ def latency(n_robots=10, duration=10.0, remote=False, mode="periodic", phase="sp
                     unseen += 1
             per_robot.append(float(np.median(lat[n_before:]) * 1e3) if len(lat) > n_before else float("nan"))
         lat = np.asarray(lat) * 1e3
+        # periodic: each station's tick phase after its robot's scheduled sends (from the clocks' own
+        # references, so without the wake-up jitter of single samples): Ts/2 when locked
+        tick_phase = ([float(1e3 * ((rt.wall_start - gen_epoch[0] - 0.05 * r / n_robots) % 0.05))
+                       for r, rt in enumerate(rts)] if mode == "periodic" and phase == "spread" and gen_epoch
+                      else None)
         rx_frames = sum(float(i.GetOutputPort("status").Eval(i.GetMyContextFromRoot(sim.get_context()))[0])
                         for i, sim in zip(ifaces, sims))
         if notifier is not None:
@@ -307,7 +322,7 @@ def latency(n_robots=10, duration=10.0, remote=False, mode="periodic", phase="sp
                 "bus": "remote" if remote else "virtual",
                 "frames_per_s_in": 5 * 20 * n_robots, "latency_p50_ms": float(np.percentile(lat, 50)),
                 "latency_p99_ms": float(np.percentile(lat, 99)), "latency_max_ms": float(lat.max()),
-                "latency_p50_ms_per_robot": per_robot,
+                "latency_p50_ms_per_robot": per_robot, "tick_phase_ms_per_robot": tick_phase,
                 "samples": int(len(lat)), "changes_not_seen": unseen,
                 "missed_deadlines": sum(len(r.missed_deadlines) for r in rts),
                 "achieved_rate": float(np.mean([r.achieved_rate for r in rts])), "cycle_timing_ms": tm.report(),

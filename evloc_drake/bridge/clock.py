@@ -125,16 +125,22 @@ class RealtimeReport:
 
 
 def advance_wall_clock(simulator, duration: float, Ts: float = 0.05, rate: float = 1.0,
-                       on_cycle=None) -> RealtimeReport:
+                       on_cycle=None, start_at: float | None = None) -> RealtimeReport:
     """Advance ``simulator`` to ``duration`` one period at a time, paced at ``rate`` x real time.
 
     A cycle k is late when it completes more than Ts after its wall-clock deadline
     t0 + k Ts / rate. ``on_cycle(k, t)`` is called after each period (e.g. to stop early by
-    raising StopIteration)."""
+    raising StopIteration). ``start_at``: the ``time.perf_counter()`` instant of t0 (a phase lock's,
+    ``station.phase_lock_start``; a past one is moved on by whole periods), reached after the
+    collection below; None: now."""
     simulator.set_target_realtime_rate(rate)
     t_start = simulator.get_context().get_time()
     gc.collect()
     gc.freeze()       # full collections of the (large, long-lived) pydrake heap cost ~90 ms
+    if start_at is not None:
+        while start_at < time.perf_counter():
+            start_at += Ts / rate
+        time.sleep(max(0.0, start_at - time.perf_counter()))
     try:
         return _advance(simulator, duration, Ts, rate, on_cycle, t_start)
     finally:

@@ -150,9 +150,13 @@ class HilStation:
             gc.freeze()
             watch = self.can.watch_arrivals(self.sensor_frames)
             try:
-                self.phase = lock_phase(watch, self.Ts)
+                start = phase_lock_start(watch, self.Ts)
             finally:
                 self.can.unwatch(watch)
+            self.phase = None if start is None else self.Ts / 2.0
+            # the clock starts at the locked instant itself, after advance_wall_clock's own collection
+            # (a collection between the lock and the clock's start moved the ticks off the phase)
+            return advance_wall_clock(simulator, duration, self.Ts, realtime_rate, on_cycle, start_at=start)
         return advance_wall_clock(simulator, duration, self.Ts, realtime_rate, on_cycle)
 
     @property
@@ -195,25 +199,47 @@ PHASE_WAIT = 0.5
 """Longest wait [s] for the robot's first sensor frames before a periodic run starts unlocked."""
 
 
-def lock_phase(watch, Ts: float, wait: float = PHASE_WAIT) -> float | None:
-    """Periodic mode: return when the next wall-clock tick (``advance_wall_clock`` starts its clock
+LOCK_CYCLES = 4
+"""Cycles of the robot's frames :func:`lock_phase` observes (their earliest arrival phase is the lock)."""
+
+
+def lock_phase(watch, Ts: float, wait: float = PHASE_WAIT, cycles: int = LOCK_CYCLES) -> float | None:
+    """:func:`phase_lock_start`, then sleep to its instant; Ts/2 when locked, None without frames."""
+    start = phase_lock_start(watch, Ts, wait, cycles)
+    if start is None:
+        return None
+    time.sleep(max(0.0, start - time.perf_counter()))
+    return Ts / 2.0
+
+
+def phase_lock_start(watch, Ts: float, wait: float = PHASE_WAIT, cycles: int = LOCK_CYCLES) -> float | None:
+    """Periodic mode: the ``time.perf_counter()`` instant at which to start the paced clock
+    (``advance_wall_clock(start_at=...)``; tick k is k Ts later) so that its ticks fall (``advance_wall_clock`` starts its clock
     here, so tick k is k Ts later) falls half a period after the robot's sensor frames arrive.
 
     Unlocked, the 50 ms tick had an arbitrary phase against the robot's 50 ms frames; when they came
     near the tick, a few ms of jitter moved a frame before or after it, so one tick saw no new frame
     (the missing-velocity step: the filter predicts only, its speed decays and the distance of that
-    period is lost) and the next saw two. Half a period away, jitter below Ts/2 never does. Returns the
-    measured lag [s] of the frames' arrival behind the tick (Ts/2 when locked), or None without frames."""
-    out, first = watch.wait(time.perf_counter() + wait, Ts / 5.0)
-    watch.consume()
-    if first is None:
+    period is lost) and the next saw two. Half a period away, jitter below Ts/2 never does. The phase is
+    the earliest of ``cycles`` cycles' first arrivals (a loaded machine only delays an arrival: one
+    cycle's could put the lock 15 ms off). None without frames."""
+    deadline = time.perf_counter() + wait
+    firsts = []
+    for _ in range(max(1, int(cycles))):
+        out, first = watch.wait(deadline, Ts / 5.0)
+        watch.consume()
+        if first is None:
+            break
+        firsts.append(first)
+    if not firsts:
         return None
-    # next cycle's frames at first + Ts; its tick Ts/2 later: start the clock one Ts before that tick
-    start = first + Ts + Ts / 2.0 - Ts
+    ref = firsts[-1]
+    arrival = ref + min(((f - ref + Ts / 2.0) % Ts) - Ts / 2.0 for f in firsts)
+    # next cycle's frames at arrival + Ts; its tick Ts/2 later: start the clock one Ts before that tick
+    start = arrival + Ts + Ts / 2.0 - Ts
     while start < time.perf_counter():
         start += Ts
-    time.sleep(max(0.0, start - time.perf_counter()))
-    return Ts / 2.0
+    return start
 
 
 def poll_period_for(mode: str, Ts: float) -> tuple[float, float] | None:
