@@ -255,12 +255,13 @@ def latency(n_robots=10, duration=10.0, remote=False, mode="periodic", phase="sp
                 if delay > 0:
                     time.sleep(delay)
 
-        # the emulated robots, the listener and the stations share this process's GIL; over the bridge each
-        # is a process of its own. At the default 5 ms switch interval a station's step delayed the next
-        # robot's frames by up to 5-15 ms (a robot is not slowed by another robot's bridge): hand the GIL
-        # over every 0.5 ms instead
+        # periodic: the emulated robots, the listener and the stations' threads share this process's GIL;
+        # over the bridge each is a process of its own. At the default 5 ms switch interval a station's
+        # step delayed the next robot's frames by 5-15 ms (a robot is not slowed by another robot's
+        # bridge): hand the GIL over every 0.5 ms instead (on arrival one loop steps the stations)
         switch = sys.getswitchinterval()
-        sys.setswitchinterval(SWITCH_INTERVAL)
+        if mode == "periodic":
+            sys.setswitchinterval(SWITCH_INTERVAL)
         th = [threading.Thread(target=listen, daemon=True),
               threading.Thread(target=generate, daemon=True)]
         for t in th:
