@@ -15,7 +15,8 @@ a missed deadline, so the filter never skips a step):
    the bridge's filter then sees the errors of the paired simulation (``none``: the encoders alone);
 2. the arena frame (:mod:`evloc_drake.bridge.coop_world`) gives this robot's detections of the others
    (7.1), its true state (the advanced robot's global pose; the error) and the behaviour's PWM, which
-   goes to the brick as MOTOR_CMD;
+   goes to the brick as MOTOR_CMD, in whole percent by error feedback
+   (:class:`~evloc_drake.bridge.nxt.PwmQuantiser`: the PWM applied averages to the asked one);
 3. the messages that came over UDP (:class:`~evloc_drake.bridge.coop_link.CoopUdpLink`) and the inputs
    above step the simulation's own ``CooperativeEstimators`` (:mod:`evloc_drake.systems.group`) with this
    robot's rows only: the other robots' rows see no detections and no messages, so they never act;
@@ -26,7 +27,9 @@ a missed deadline, so the filter never skips a step):
 ``DIR`` gets ``coop_bridge.npz`` (t, estimate, covariance, and the agent's inputs: true state, odometry,
 detections per cycle, for the paired simulation of :mod:`evloc_drake.bridge.coop_paired`, and every message
 given to the agent and sent by it with its cycle, for ``evloc hil replay``: :mod:`evloc_drake.bridge.coop_replay`) and
-``coop_bridge.json`` (messages, stats, deadlines), and ``status.json`` every second while running.
+``coop_bridge.json`` (messages, stats, deadlines, CAN silences), and ``status.json`` every second while
+running (time, error, corrections, messages, deadlines, whether the brick's link is silent: no ENCODERS
+frame for :data:`SILENT_AFTER` s).
 SIGTERM / SIGINT end the loop and write them. "ready" on stderr once the links are open.
 """
 from __future__ import annotations
@@ -35,6 +38,7 @@ import argparse
 import json
 import math
 import os
+import select
 import sys
 import time
 
@@ -92,6 +96,30 @@ class RobotAgent:
         return [(rcv, kind, raw) for (_, snd, rcv, kind, raw) in self._out["outbox"].Eval(self.ctx) if snd == r]
 
 
+SILENT_AFTER = 0.3
+"""The brick's link is silent when no ENCODERS frame came for this long [s] (CanInterface's watchdog)."""
+
+
+class LinkSilence:
+    """The brick's link watchdog: :meth:`update` with the wall time and whether a sensor frame came; it
+    is silent after :data:`SILENT_AFTER` s without one (the start counts as a frame), and ``silences``
+    counts the times it went silent."""
+
+    def __init__(self, after: float = SILENT_AFTER):
+        self.after = float(after)
+        self.last = None
+        self.silent = False
+        self.silences = 0
+
+    def update(self, now: float, got_frame: bool) -> bool:
+        if got_frame or self.last is None:
+            self.last = now
+        silent = now - self.last > self.after
+        self.silences += int(silent and not self.silent)
+        self.silent = silent
+        return silent
+
+
 class EncoderOdometry:
     """Body velocities [v, w] from the brick's cumulative encoder counts (§8.1.3, (3.13))."""
 
@@ -125,7 +153,8 @@ def main(argv=None) -> int:
     import can
 
     from evloc_drake.bridge.can import load_dbc
-    from evloc_drake.bridge.coop_world import load_spec, wait_go
+    from evloc_drake.bridge.nxt import PwmQuantiser
+    from evloc_drake.bridge.coop_world import LOCKSTEP_WAIT, load_spec, wait_go
     from evloc_drake.hil.devices._common import Stop, open_can
     from evloc_drake.models import group as gm
     from evloc_drake.models.params import DIFFERENTIAL_NXT
@@ -169,8 +198,11 @@ def main(argv=None) -> int:
     enc_id = enc_msg.frame_id + r
     odo = EncoderOdometry(DIFFERENTIAL_NXT, Ts)
     noise = gm.group_noise_stream(spec.seed, N) if a.odometry_noise == "diagram" else None
+    if noise is not None:
+        noise.normal(0)            # builds the stream's first block (tens of ms) before the start
     state, rho, phi = np.r_[spec.x0[r], 0.0, 0.0], np.full(N, np.nan), np.full(N, np.nan)
     pwm = np.zeros(2)
+    to_brick = PwmQuantiser(2)
     arena = None
     print(f"coop_bridge: ready (robot {r} of {N}, CAN {a.can}, udp {cl.HOST}:{a.port}, peers {peers.text()})",
           file=sys.stderr, flush=True)
@@ -179,6 +211,7 @@ def main(argv=None) -> int:
     log_vw, log_rho, log_phi = [], [], []          # the agent's other inputs (the paired simulation's)
     log_in, log_out = [], []                       # (cycle, peer, raw 79 bytes): messages given / sent
     k = missed = stale = no_arena = arena_frames = 0
+    link_watch = LinkSilence()
     last_status = -math.inf
     K = int(round(a.duration / Ts))
     try:
@@ -189,25 +222,35 @@ def main(argv=None) -> int:
                 time.sleep(target - now)
             elif now - target > Ts:
                 missed += 1
+            # the arena frame of this cycle (lock-step: waited for up to LOCKSTEP_WAIT periods), then the
+            # brick's frames of the sample it was made from
+            got = False
+            wait_until = max(target, now) + LOCKSTEP_WAIT * Ts
+            while True:
+                for raw, _ in cl.drain(arena_sock):
+                    f = cl.unpack_arena(ast, N, r, raw)
+                    if f is not None and (arena is None or f.k >= arena.k):
+                        arena, got = f, True
+                left = wait_until - time.time()
+                if (arena is not None and arena.k >= k) or left <= 0 or stop.flag:
+                    break
+                select.select([arena_sock], [], [], min(left, 0.01))
             n_frames = odo.frames
             while (m := bus.recv(0.0)) is not None:
                 if m.arbitration_id == enc_id and len(m.data) == enc_msg.length:
                     d = enc_msg.decode(m.data, decode_choices=False)
                     odo.frame(int(d["ENC_L"]), int(d["ENC_R"]), int(d["T_MS"]))
             stale += int(odo.frames == n_frames)
-            got = False
-            for raw, _ in cl.drain(arena_sock):
-                f = cl.unpack_arena(ast, N, r, raw)
-                if f is not None and (arena is None or f.k >= arena.k):
-                    arena, got = f, True
+            link_watch.update(time.time(), odo.frames != n_frames)
             arena_frames += int(got)
             no_arena += int(not got)
             if arena is not None:
                 state, rho, phi, pwm = arena.state, arena.rho, arena.phi, arena.pwm
             t = k * Ts
             mode = 1 if arena is not None else 0
+            pwm_sent = to_brick(pwm)
             bus.send(can.Message(arbitration_id=cmd_msg.frame_id + r, is_extended_id=False, data=cmd_msg.encode(
-                {"PWM_L": int(round(pwm[0])), "PWM_R": int(round(pwm[1])), "PWM_AUX": 0, "MODE": mode,
+                {"PWM_L": int(pwm_sent[0]), "PWM_R": int(pwm_sent[1]), "PWM_AUX": 0, "MODE": mode,
                  "T_MS": int(round(t * 1000)) % 65536})))
             vw = odo.vw.copy()
             if noise is not None:          # GroupPlant._calc_odometry's noise for robot r at step k
@@ -234,7 +277,8 @@ def main(argv=None) -> int:
                 stats = agent.stats()
                 _write_json(os.path.join(a.out, "status.json"),
                             dict(t=t, error=float(e), updates=int(stats[STAT_FIELDS.index("updates")]),
-                                 missed=missed, **link.counts.as_dict()))
+                                 missed=missed, silent=bool(link_watch.silent), silences=link_watch.silences,
+                                 **link.counts.as_dict()))
     finally:
         stats = agent.stats()
         bus.shutdown()
@@ -249,6 +293,7 @@ def main(argv=None) -> int:
         _write_json(os.path.join(a.out, "coop_bridge.json"), dict(
             robot=r, cycles=k, missed_deadlines=missed, stale_odometry_cycles=stale, refused_encoder=odo.refused,
             encoder_frames=odo.frames, arena_frames=arena_frames, cycles_without_arena_frame=no_arena,
+            can_silences=link_watch.silences,
             link=link.counts.as_dict(), odometry_noise=a.odometry_noise, stats={n: int(v) for n, v in zip(STAT_FIELDS, stats)},
             stopped_by_signal=bool(stop.flag)))
         print(f"coop_bridge {r}: {k} cycles, {link.counts.sent} sent, {link.counts.received} received",

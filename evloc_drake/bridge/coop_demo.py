@@ -3,8 +3,9 @@
 For a ``kind: coop`` diagram with N robots it starts, all on 127.0.0.1 with free ports:
 
 * N ``python -m can_remote`` servers, one CAN bus per robot (robot i uses the DBC's ids base + i);
-* N NXT emulators (``evloc_drake.hil.devices.nxt --robot-id i --x0`` the robot's start), each sending
-  its true pose (``--truth``) to
+* N NXT emulators (``evloc_drake.hil.devices.nxt --kind group --robot-id i --x0`` the robot's start: the
+  simulation's ``GroupPlant`` robot model, in lock-step with the bridges' cycles, see
+  :data:`~evloc_drake.bridge.coop_world.BRICK_LEAD`), each sending its true pose (``--truth``) to
 * the arena (:mod:`evloc_drake.bridge.coop_world`): detections (7.1) and the behaviour's PWM per robot;
 * N bridge processes (:mod:`evloc_drake.bridge.coop_bridge`), one per robot, each with the robot's
   ECLA/TCLA agent, exchanging the 79-byte messages with the others over UDP through a peer table
@@ -12,7 +13,9 @@ For a ``kind: coop`` diagram with N robots it starts, all on 127.0.0.1 with free
   odometry noise from the simulation's stream (``odometry_noise="diagram"``), so the comparison is paired.
 
 Every process says "ready"; the demo then writes the shared start time, and all clocks run from it.
-A status line shows time, real-time rate, messages, mean error and corrections; at the end a table gives
+On a terminal a live line shows the group's time, real-time rate, messages, mean error, corrections, CAN
+link (the silent robots by name), silences and missed deadlines (nothing when stdout is not a terminal);
+at the end a table gives
 each robot's messages (sent + received, the thesis's count), time-averaged P_x, mean error and NEES
 beside two simulations of the same diagram, overrides, seed and duration:
 
@@ -20,9 +23,11 @@ beside two simulations of the same diagram, overrides, seed and duration:
   network on the inputs the bridges really had (true states, odometry, detections per cycle). The message
   count is compared with it: :data:`MESSAGE_TOLERANCE` (10 %) is the goal (``messages_within_10pct``);
 * the pure simulation (``scenarios.coop.run_coop``, ``GroupPlant``'s trajectories), reported beside it
-  (``pure_sim_messages``, ``messages_within_10pct_of_pure_sim``). An event-based exchange count is as
-  sensitive to the trajectories as to the bridge: the pure simulation's own count moves by +-15 % when the
-  start poses move by 1 cm, so one run can miss the pure count by more than 10 % with a faithful bridge.
+  (``pure_sim_messages``, ``messages_within_10pct_of_pure_sim``), with the distance of the emulated paths
+  from its paths (``path_vs_pure_sim``) and the lock-step's misses (``late_commands``: brick steps without
+  their cycle's command; ``stale_truth``: arena ticks without the brick's sample). An event-based exchange
+  count is as sensitive to the trajectories as to the bridge (the pure simulation's own count moves by
+  +-6.5 % when the start poses move by 1 cm), so the paths are what makes the pure comparison fair.
 
 ``DIR/hil_summary.json`` holds it all. Ctrl-C or SIGTERM stops every process (the bridges first, which
 write their results); the table is then made from what ran.
@@ -39,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from evloc_drake.analysis.metrics import json_text
+from evloc_drake.bridge.coop_world import BRICK_LEAD, LOCKSTEP_WAIT
 from evloc_drake.bridge.demo import Children, Status, _Signals, free_port, wait_for_port, wait_ready
 from evloc_drake.validation import ConfigError
 
@@ -116,18 +122,61 @@ def totals(rows, advanced) -> dict:
                 nees=float(np.nanmean([r["nees"] for r in lim])))
 
 
-def _status(out: Path, N: int):
-    """(t, messages, mean error, corrections, missed) from the bridges' status files (None if none yet)."""
-    sts = []
+def path_deviation(state, Ts: float, res) -> dict:
+    """How far the emulated robots went from the pure simulation's: the distance between each robot's true
+    position over the bridge (the arena frame of cycle k, at k Ts; ``state`` (K, N, 5)) and ``GroupPlant``'s
+    at the simulation's logged instants, over every robot: mean, 95th percentile and max [m]."""
+    k = np.rint(np.asarray(res.t) / Ts).astype(int)
+    ok = k < len(state)
+    d = np.hypot(*(state[k[ok], :, :2] - res.truth[ok, :, :2]).transpose(2, 0, 1))
+    if not d.size:
+        return dict(mean_m=float("nan"), p95_m=float("nan"), max_m=float("nan"))
+    return dict(mean_m=float(d.mean()), p95_m=float(np.percentile(d, 95)), max_m=float(d.max()))
+
+
+def _lockstep_counts(logs: Path, N: int) -> dict:
+    """The lock-step's misses from the emulators' and the arena's summaries (None where one is missing):
+    steps a brick made without its cycle's command, arena ticks without the brick's sample."""
+    late = []
     for i in range(N):
         try:
-            sts.append(json.loads((out / f"robot_{i}" / "status.json").read_text()))
+            late.append(int(json.loads((logs / f"nxt_{i}.json").read_text())["late_commands"]))
+        except (OSError, ValueError, KeyError):
+            late.append(None)
+    try:
+        stale = int(json.loads((logs / "arena.json").read_text())["stale_truth"])
+    except (OSError, ValueError, KeyError):
+        stale = None
+    known = [v for v in late if v is not None]
+    return dict(late_commands=sum(known) if known else None, late_commands_per_robot=late, stale_truth=stale)
+
+
+def _status(out: Path, N: int):
+    """The group's status from the bridges' status files (None if none yet): the slowest robot's time,
+    messages, mean error, corrections, missed deadlines and CAN silences summed, the robots (0-based)
+    whose brick is silent now."""
+    sts = {}
+    for i in range(N):
+        try:
+            sts[i] = json.loads((out / f"robot_{i}" / "status.json").read_text())
         except (OSError, ValueError):
             pass
     if not sts:
         return None
-    return (min(s["t"] for s in sts), sum(s["messages"] for s in sts), float(np.mean([s["error"] for s in sts])),
-            sum(s["updates"] for s in sts), sum(s["missed"] for s in sts))
+    v = list(sts.values())
+    return dict(t=min(s["t"] for s in v), messages=sum(s["messages"] for s in v),
+                error=float(np.mean([s["error"] for s in v])), updates=sum(s["updates"] for s in v),
+                missed=sum(s["missed"] for s in v), silences=sum(s.get("silences", 0) for s in v),
+                silent=[i for i, s in sts.items() if s.get("silent")])
+
+
+def status_line(st: dict, duration: float, rate: float) -> str:
+    """The coop demo's live line (as the single-robot demo's): time, real-time rate, messages, mean error,
+    corrections, CAN link (the silent robots by name), silences and missed deadlines of the group."""
+    can = "CAN SILENT " + ",".join(f"R{i + 1}" for i in st["silent"]) if st["silent"] else "CAN ok"
+    return (f"t {st['t']:6.1f}/{duration:g} s  rate {rate:4.2f}x  messages {st['messages']:5d}  "
+            f"mean error {st['error']:.3f} m  corrections {st['updates']:4d}  {can}  silences {st['silences']}  "
+            f"missed deadlines {st['missed']}")
 
 
 def run_coop_demo(path, overrides=(), *, duration: float, out, startup: float = 60.0, udp_loss: float = 0.0,
@@ -183,8 +232,10 @@ def run_coop_demo(path, overrides=(), *, duration: float, out, startup: float = 
             urls = [f"remote:ws://127.0.0.1:{p}/" for p in p_can]
             for i in range(N):
                 children.start(f"nxt_{i}", "-m", f"{DEVICES}.nxt", "--can", urls[i], "--robot-id", i,
+                               "--kind", "group", "--walls", spec.arena, spec.braitenberg.get("body_radius", 0.15),
+                               "--go", go, "--go-lead", BRICK_LEAD, "--go-wait", LOCKSTEP_WAIT,
                                "--x0", *spec.x0[i], "--seed", int(sc.seed) * 100 + i + 1, "--rate", 1.0 / Ts,
-                               "--truth", f"udpout:127.0.0.1:{p_truth[i]}", "--summary", logs / f"nxt_{i}.json")
+                               "--truth-udp", p_truth[i], "--summary", logs / f"nxt_{i}.json")
             children.start("arena", "-m", "evloc_drake.bridge.coop_world", path.resolve(), *sets,
                            "--truth-ports", ",".join(map(str, p_truth)),
                            "--arena-ports", ",".join(map(str, p_arena)), "--go", go,
@@ -199,21 +250,21 @@ def run_coop_demo(path, overrides=(), *, duration: float, out, startup: float = 
             t_go = time.time() + GO_DELAY
             go.write_text(repr(t_go))
             status = Status(duration, stream)
+            live = sys.stdout.isatty()       # the live line only on a terminal (a log gets the table)
             bridges = [f"bridge_{i}" for i in range(N)]
             deadline = t_go + duration + 30.0 + 2.0 * N
             while time.time() < deadline and signals.flag is None:
                 if all(children.procs[b].poll() is not None for b in bridges):
                     break
-                st = _status(out, N)
-                if st is not None and status.due(st[0]):
+                st = _status(out, N) if live else None
+                if st is not None and status.due(st["t"]):
                     status.next += status.every
-                    rate = st[0] / max(time.time() - t_go, 1e-9)
-                    line = (f"t {st[0]:6.1f}/{duration:g} s  rate {rate:4.2f}x  messages {st[1]:5d}  "
-                            f"mean error {st[2]:.3f} m  corrections {st[3]:5d}  missed deadlines {st[4]}")
+                    line = status_line(st, duration, st["t"] / max(time.time() - t_go, 1e-9))
                     stream.write(("\r" + line + "  ") if status.tty else line + "\n")
                     stream.flush()
                 time.sleep(0.1)
-            status.end()
+            if live:
+                status.end()
             stopped_by = signals.flag
         finally:
             pids = {name: q.pid for name, q in children.procs.items()}
@@ -232,8 +283,11 @@ def run_coop_demo(path, overrides=(), *, duration: float, out, startup: float = 
     sim_sc = copy.deepcopy(sc)
     sim_sc.duration = ran
     from evloc_drake.bridge.coop_paired import bridge_inputs, paired_simulation
-    paired = paired_simulation(sim_sc, *bridge_inputs(out, N))
+    inputs = bridge_inputs(out, N)
+    paired = paired_simulation(sim_sc, *inputs)
     pure = run_coop(sim_sc, label="simulation")
+    paths = path_deviation(inputs[0], Ts, pure)
+    lock = _lockstep_counts(logs, N)
     srows, prows = sim_rows(paired), sim_rows(pure)
     adv = list(spec.advanced)
     tot, stot, ptot = totals(rows, adv), totals(srows, adv), totals(prows, adv)
@@ -258,6 +312,7 @@ def run_coop_demo(path, overrides=(), *, duration: float, out, startup: float = 
                    nees=tot["nees"], sim_nees=stot["nees"],
                    global_corrections=tot["corrections"], sim_corrections=stot["corrections"],
                    missed_deadlines=missed, cycles=cycles * N, udp_loss_injected=udp_loss,
+                   path_vs_pure_sim=paths, **lock,
                    odometry_noise=odometry_noise,
                    total=tot, sim_total=stot, per_robot=rows, sim_per_robot=srows, bridges=raw,
                    logs_dir=str(logs), results_dir=str(out), pids=pids)
@@ -304,6 +359,12 @@ def _print_table(s, sc, adv) -> None:
           f"group P_x x{s['Px_ratio']:.2f} of the simulation's; "
           f"{s['udp_messages_received']} crossed UDP; missed deadlines {s['missed_deadlines']} of {s['cycles']} "
           f"robot-cycles")
+    pv = s["path_vs_pure_sim"]
+    late = s["late_commands"]
+    print(f"paths: the emulated robots {1e3 * pv['mean_m']:.2f} mm from the pure simulation's on average "
+          f"(95 % within {1e3 * pv['p95_m']:.2f} mm, max {1e3 * pv['max_m']:.2f} mm); lock-step misses: "
+          f"{'?' if late is None else late} brick steps without their cycle's command, "
+          f"{'?' if s['stale_truth'] is None else s['stale_truth']} arena ticks without the brick's sample")
 
 
 def main(ns, path) -> int:

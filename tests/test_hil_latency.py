@@ -1,0 +1,38 @@
+"""The periodic station's clock over the bridge (issue 12 item 10). Each robot's bridge runs its own
+station; ``HilStation.advance`` starts its 50 ms tick half a period after its robot's sensor frames
+(``station.lock_phase``), so the frame-to-estimate latency is Ts/2 plus the publisher's 1 ms and a drain
+poll (<= 5 ms), whatever the robot's send phase. ``benchmarks/bridge_latency.py`` measures it for 10
+robots at 20 Hz; here 4 robots whose frames are a quarter period apart, for a few seconds."""
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+from evloc_drake.bridge.station import WRITE_OFFSET
+
+TS = 0.05
+
+
+@pytest.fixture(scope="module")
+def bench():
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bridge_latency.py"
+    spec = importlib.util.spec_from_file_location("bridge_latency", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_periodic_stations_tick_half_a_period_after_their_own_robots_frames(bench):
+    """Every station locks, and its tick (its paced clock's reference) falls Ts/2 = 25 ms after its robot's
+    scheduled sends, within 12 ms, for at least 3 of the 4 robots (a thread that wakes late from the
+    lock's sleep on this loaded 2-core machine starts its clock late: one outlier is allowed); the
+    robots' median latencies are below Ts/2 + WRITE_OFFSET + a period. The robots send Ts/4 apart, so
+    ticks shared by the stations or not locked (the injected bug: the lock returning at once) put at most
+    2 of them within 12 ms of Ts/2."""
+    r = bench.latency(n_robots=4, duration=5.0, mode="periodic", phase="spread")
+    assert r["stations"] == 4 and r["phase_locked"] == 4
+    phases = r["tick_phase_ms_per_robot"]
+    assert sum(abs(p - 1e3 * TS / 2) < 12.0 for p in phases) >= 3, phases
+    lo = 1e3 * (TS / 2 + WRITE_OFFSET)
+    assert all(0.0 < m < lo + 50.0 for m in r["latency_p50_ms_per_robot"]), r["latency_p50_ms_per_robot"]
+    assert r["samples"] >= 4 * 10 and r["changes_not_seen"] <= 0.1 * r["samples"]
