@@ -167,11 +167,11 @@ def mean_ra_run(trigger, a, duration=600.0, delay_ticks=2):
     return n, total / steps
 
 
-def budget_over_best_fixed(budget, a, **kw):
+def budget_over_best_fixed(budget, a, controller=None, **kw):
     """sqrt(mean R_A of the budget trigger / that of the best fixed limit at the same count): the fixed
     limits' (queries, mean R_A), 64 limits a factor 1.26 apart, interpolated log-log at the budget's
     count (an RMSE ratio, as the benchmark's)."""
-    ctl = BudgetController(budget, **kw)
+    ctl = BudgetController(budget, **kw) if controller is None else controller
     box = [ctl.initial_state()]
 
     def step(t, ra, seen):
@@ -185,17 +185,95 @@ def budget_over_best_fixed(budget, a, **kw):
     return n, math.sqrt(cost / math.exp(np.interp(math.log(n), np.log(uq), np.log(uc))))
 
 
+class _OldStart(BudgetController):
+    """The controller before the start rule: the bucket starts with a query due (half a token) and the
+    configured R_A,lim is the first limit (an injected defect for the tests below)."""
+    def initial_state(self, t0=0.0):
+        s = super().initial_state(t0)
+        s[BUDGET_STATE.tokens] = 0.5
+        return s
+
+    def start_log_limit(self, ra, tau, tokens, mu):
+        return self.log_limit(mu, tokens)
+
+
+class _ConstantStep(BudgetController):
+    """The dual step 1/(r H) from the second query on, without the decreasing (Robbins-Monro) start."""
+    def dual_step(self, k):
+        return self.step_size
+
+
+class _OldController(_OldStart, _ConstantStep):
+    pass
+
+
+def budget_ratio(budget, a, cls=BudgetController, **kw):
+    return budget_over_best_fixed(budget, a, controller=cls(budget, **kw))
+
+
+def test_a_cubic_ramp_gets_the_best_fixed_limit_from_the_start_rule_and_the_decreasing_step():
+    """Noise-free R_A ramps (:func:`mean_ra_run`), the prior growth exponent 1.5 right (a = 1.5), or
+    wrong (a = 1, 3): the best fixed limit at the same count is known (the sweep of 64 limits), and the
+    budget trigger's RMSE ratio to it is within 3 % at B = 4 and 8 for every a (a = 3: 1.014 at both),
+    counts 39 and 78. Either defect alone breaks the cubic case at B = 4: the first query due at the start
+    with the configured limit (1.077), the constant step from the first queries on (1.12; 1.29 at B = 8);
+    the controller before both, without the overdue band: 1.46 and 1.37."""
+    for budget, n_target in ((4.0, 39), (8.0, 78)):
+        for a in (1.0, 1.5, 3.0):
+            n, ratio = budget_ratio(budget, a)
+            assert n == n_target and ratio <= 1.03, (budget, a, n, ratio)
+    assert budget_ratio(4.0, 3.0, _OldStart)[1] > 1.05
+    assert budget_ratio(4.0, 3.0, _ConstantStep)[1] > 1.08
+    assert budget_ratio(8.0, 3.0, _ConstantStep)[1] > 1.2
+    assert budget_ratio(4.0, 3.0, _OldController, late_band=0.0)[1] > 1.4
+    assert budget_ratio(8.0, 3.0, _OldController, late_band=0.0)[1] > 1.3
+
+
+def test_the_limit_falls_only_past_the_overdue_band_where_the_window_can_catch_up():
+    """log R_A,lim = mu - k_p max(b - 1/2 - band, 0), k_p = 2: at B = 4 (N_w = 4) the band is half a token,
+    so at b = 0.9 the limit is still mu and at b = 1.25 it is mu - 0.5; at B = 1 (N_w = 1: queries at
+    least 60 s apart, a late query cannot be caught up) there is no band, so b = 0.9 gives mu - 0.8."""
+    mu = math.log(0.3)
+    four, one = BudgetController(4.0), BudgetController(1.0)
+    assert four.overdue_band == 0.5 and one.overdue_band == 0.0
+    assert four.log_limit(mu, 0.9) == pytest.approx(mu)
+    assert four.log_limit(mu, 1.25) == pytest.approx(mu - 0.5)
+    assert one.log_limit(mu, 0.9) == pytest.approx(mu - 0.8)
+    assert one.log_limit(mu, 0.4) == pytest.approx(mu)
+
+
 def test_measured_growth_spends_the_budget_as_well_as_the_best_fixed_limit():
-    """Noise-free R_A ramps: at B = 4 the budget trigger (``measure_growth=True``) has the mean R_A of the
-    best fixed limit with the same queries to 10 % in RMSE (linear growth 1.005, cubic 1.003). The
-    look-ahead's growth exponent matters on the cubic ramp: with the prior 1.5 (the default) its ratio is
-    1.46, on the linear one 1.005. The counts stay 10 B to 10 % (39)."""
+    """With ``measure_growth`` (each cycle's own exponent in the look-ahead) the noise-free ramps at B = 4
+    stay within 10 % of the best fixed limit, linear and cubic, the counts 10 B to 10 %."""
     for a in (1.0, 3.0):
         n, ratio = budget_over_best_fixed(4.0, a, measure_growth=True)
         assert abs(n - 40) <= 4 and ratio <= 1.1, (a, n, ratio)
-    assert budget_over_best_fixed(4.0, 1.0)[1] <= 1.1
-    n, ratio = budget_over_best_fixed(4.0, 3.0)
-    assert ratio > 1.3, ratio
+
+
+def test_the_first_query_is_due_half_an_interval_after_the_start():
+    """The bucket starts empty, so the first query is due at half a token, 0.5 / r = 30.6 s at B = 1
+    (r = 0.98 / 60 per s), whatever the configured first limit (0.025 or 10, a factor 400 apart) and the
+    R_A growth (linear or cubic); before it, the limit reported is the prior growth law's prediction of
+    R_A at the due time, above R_A. The count then is n(t) = 1/2 + r (t - t1)."""
+    due = 0.5 * 60.0 / 0.98
+    for ra_lim0 in (0.025, 10.0):
+        for a in (1.0, 3.0):
+            sent, limits, _ = simulate(1.0, duration=200.0, a=a, ra_lim0=ra_lim0)
+            assert abs(sent[0] - due) <= 2 * TS, (ra_lim0, a, sent[0])
+    ctl = BudgetController(1.0)
+    _, lim, _ = ctl.step(ctl.initial_state(), 10.0, 0.2, 0)
+    assert lim == pytest.approx(0.2 * (due / 10.0) ** 1.5, rel=1e-6)
+
+
+def test_the_dual_step_decreases_as_one_over_the_queries_to_the_horizon_step():
+    """``dual_step(k) = min(1, max(1 / (g (k - 1)), 1 / (r H)))``, g = 0.5: 1 at the second query (mu
+    becomes the mean of the first two look-aheads), 0.4 at the sixth, then 1/(r H) = 0.128 at B = 4 from
+    the 17th query on; at B = 0.5 the horizon step is 1 throughout."""
+    ctl = BudgetController(4.0)
+    assert [ctl.dual_step(k) for k in (2, 3, 6)] == pytest.approx([1.0, 1.0, 0.4])
+    assert ctl.dual_step(17) == pytest.approx(ctl.step_size) == pytest.approx(60.0 / (0.98 * 4.0 * 120.0))
+    assert ctl.dual_step(100) == ctl.step_size
+    assert all(BudgetController(0.5).dual_step(k) == 1.0 for k in (2, 5, 50))
 
 
 def test_controller_is_a_pure_function_of_its_state():

@@ -18,7 +18,8 @@ with variance-based triggering", IEEE TAC 59(12)):
   between communication rate and estimation quality", IEEE TAC 58(4)). So the limit ``mu`` (log R_A,lim)
   is held constant between queries, as a fixed limit would be, and the queries fall where R_A crosses
   it; only at each query is ``mu`` moved, by stochastic dual ascent on the rate with the step
-  ``eta = 1 / (r H)`` (one over the queries in the horizon H = 120 s, at most 1):
+  ``eta = 1 / (r H)`` (one over the queries in the horizon H = 120 s, at most 1; larger at the first
+  queries, see **Step**):
   ``mu <- mu + eta (g (m - mu) - k_i (b - 1/2))``. ``m`` is the look-ahead: the log of the fixed limit
   that would have fired this cycle after the target growth time ``1/r`` less the request-to-reply time,
   from the R_A seen when the request went out, grown like tau^a (the position variance of a random walk
@@ -31,9 +32,24 @@ with variance-based triggering", IEEE TAC 59(12)):
   integration, the anti-windup). The margin (2 %) leaves the window room: at the full rate B the window
   would fix every query time and the event would choose nothing. The small step is what lets the
   covariance choose: a step of one per query would make every interval 1/r, i.e. a periodic trigger.
-- **Overdue.** While a query is overdue (b > 1/2) the limit falls by k_p per token of lateness, and a
-  full bucket lowers ``mu`` at that rate, so a first limit far too high cannot stall the trigger. The
-  first query (from ``ra_lim0``) sets the phase (the bucket restarts at half a token) and ``mu = m``.
+- **Overdue.** A query more than ``late_band`` (half a token) past due lowers the limit by k_p per
+  token of further lateness, and a full bucket lowers ``mu`` at that rate, so a limit far too high cannot
+  stall the trigger. The band keeps the queries on R_A crossings, as a fixed limit's are: without it the
+  limit falls with time while R_A is flat, which is during the square's in-place turns, and a query
+  fired mid-turn sets a heading far off (the simplified correction (8.2) takes the camera's heading,
+  stale by the link's delay). Where the window cannot catch a late query up (N_w = 1: queries at least W = 1.02 / r
+  apart) the band is 0.
+- **Start.** The bucket starts empty, so the first query is due at half a token, half an interval after
+  the start (the count is then n(t) = 1/2 + r (t - t1), which rounds to r t over any run longer than an
+  interval). Before it the limit is the prior growth law's prediction of R_A at that due time from the R_A
+  seen now, i.e. the first query is sent when due; the configured ``ra_lim0`` is the limit only while no
+  R_A has been seen. The first query sets the phase (the bucket restarts at half a token) and ``mu = m``.
+- **Step.** The dual step at the k-th query is ``max(1 / (g (k - 1)), 1 / (r H))``, at most 1: the first
+  look-aheads are averaged (Robbins & Monro 1951, "A stochastic approximation method", Ann. Math. Stat.
+  22: the step 1/k), then the constant step tracks a limit that moves with the path (constant-step
+  stochastic approximation, Kushner & Yin 2003, "Stochastic approximation and recursive algorithms",
+  ch. 8). On a noise-free cubic R_A ramp (the prior exponent 1.5 wrong) the start rule and this step
+  bring the RMSE ratio to the best fixed limit from 1.46 to 1.02 at B = 4 (tests/test_budget.py).
 - **Gains.** With R_A ~ tau^a' a query corrects the fraction eta (g a + k_i) / a' of the log error in
   the limit; g = 0.5, k_i = 0.5, a = 1.5 keep it below 1 (no overshoot) for a' >= 1.25 eta and below 2
   (stable) for a' >= 0.63 eta. The window still caps the freedom: at 98 % of ceil(B) per 60 s the count
@@ -81,6 +97,7 @@ class BudgetController:
     gain: float = 0.5
     horizon: float = 120.0
     margin: float = 0.02
+    late_band: float = 0.5
     growth_exponent: float = 1.5
     exponent_range: tuple = (0.5, 3.0)
     measure_growth: bool = False
@@ -103,6 +120,27 @@ class BudgetController:
         on the time scale of the horizon, not of one query interval."""
         return min(1.0, 1.0 / (self.rate * self.horizon))
 
+    def dual_step(self, k: int) -> float:
+        """The step at the k-th query (k >= 2): ``max(1 / (g (k - 1)), 1 / (r H))``, at most 1. While the
+        first term is the larger, ``mu`` is the running mean of the k - 1 look-aheads seen so far (the
+        Robbins-Monro step 1/k, the least-variance estimate of a fixed limit); then the constant step,
+        which tracks a limit that moves with the path (constant-step stochastic approximation, Kushner &
+        Yin 2003, ch. 8)."""
+        return min(1.0, max(1.0 / (self.gain * max(k - 1, 1)), self.step_size))
+
+    def start_log_limit(self, ra: float, tau: float, tokens: float, mu: float) -> float:
+        """log R_A,lim before the first query: the fixed limit that the prior growth law R_A ~ tau^a
+        predicts R_A to reach when the first query is due (half a token, half an interval after the
+        start), from the R_A seen now, ``tau`` s after the start. With the law exact it fires at the due
+        time, and a faster R_A growth fires it no later (the overdue term); ``mu`` (the configured
+        ``ra_lim0``) while no R_A has been seen."""
+        lo, hi = self.log_lim_range
+        if not (ra > 0 and tau > 0):
+            return self.log_limit(mu, tokens)
+        due = tau + max(B_REF - tokens, 0.0) / self.rate
+        lim = math.log(ra) + self.growth_exponent * math.log(due / tau) - self.k_p * max(tokens - B_REF, 0.0)
+        return min(max(lim, lo), hi)
+
     @property
     def window(self):
         return window_size(self.budget_per_min)
@@ -113,14 +151,22 @@ class BudgetController:
 
     def initial_state(self, t0: float = 0.0) -> np.ndarray:
         s = np.full(self.state_size, -np.inf)
-        s[:BUDGET_STATE.size] = [t0, B_REF, math.log(self.ra_lim0), 0.0, 0.0, 0.0, 0.0, t0, 0.0, t0,
+        s[:BUDGET_STATE.size] = [t0, B_REF - 0.5, math.log(self.ra_lim0), 0.0, 0.0, 0.0, 0.0, t0, 0.0, t0,
                                  0.0, 0.0, 0.0, 0.0, self.growth_exponent]
         return s
 
     def log_limit(self, mu: float, tokens: float) -> float:
-        """log R_A,lim now: ``mu``, lowered by k_p per token the query is overdue (none while on time)."""
+        """log R_A,lim now: ``mu``, lowered by k_p per token the query is overdue beyond ``late_band``
+        (none while on time or less late)."""
         lo, hi = self.log_lim_range
-        return min(max(mu - self.k_p * max(tokens - B_REF, 0.0), lo), hi)
+        return min(max(mu - self.k_p * max(tokens - B_REF - self.overdue_band, 0.0), lo), hi)
+
+    @property
+    def overdue_band(self) -> float:
+        """Tokens a query may be late before the limit falls: ``late_band`` where the window lets a late
+        query be caught up (N_w >= 2 queries in a window), 0 where it does not (N_w = 1: the queries are at
+        least W apart, W = 1.02 / r, so a late query stays late)."""
+        return self.late_band if self.window[0] >= 2 else 0.0
 
     def target_growth_time(self, delay: float) -> float:
         """The R_A growth time (last reply to the next request) that puts the queries on the target rate:
@@ -175,7 +221,7 @@ class BudgetController:
                 mu, tokens = seen_lim, B_REF
             else:                               # dual ascent: towards this cycle's limit, minus the debt
                 skip = s[S.blocked] > 0.5 and late > 0                  # the window made it late
-                step = self.step_size
+                step = self.dual_step(int(s[S.queries]) + 1)
                 mu = mu + step * (self.gain * (seen_lim - mu) - (0.0 if skip else self.k_i * late))
                 mu = min(max(mu, lo), hi)
             s[S.blocked] = 0.0
@@ -190,7 +236,10 @@ class BudgetController:
         if s[S.outstanding] < 0.5 and tau >= max(2.0 * s[S.tau_ck], 1.0) and ra > 0:   # an R_A checkpoint
             s[S.tau_ck0], s[S.ra_ck0] = s[S.tau_ck], s[S.ra_ck]
             s[S.tau_ck], s[S.ra_ck] = tau, ra
-        log_lim = self.log_limit(mu, tokens)
+        if s[S.queries] == 0:                   # before the first query: the prior growth law's limit
+            log_lim = self.start_log_limit(ra, tau, tokens, mu)
+        else:
+            log_lim = self.log_limit(mu, tokens)
         ra_lim = math.exp(log_lim)
         request = s[S.outstanding] > 0.5
         if not request and ra > ra_lim:

@@ -26,9 +26,10 @@ QUERY_BYTES = float(REQUEST_BYTES + REPLY_BYTES)
 class BudgetEvent(RequestGates):
     """R_A > R_A,lim with R_A,lim adapted to a budget: ``budget_per_min`` queries per minute, or
     ``budget_bytes_per_s`` bytes per second of link traffic at ``query_bytes`` per query (request + reply;
-    0 = the link's format, :data:`QUERY_BYTES`). Set exactly one budget. ``ra_lim`` is the first R_A,lim;
-    ``measure_growth`` makes the look-ahead use each cycle's measured R_A growth exponent instead of the
-    prior 1.5 (:class:`~evloc_drake.estimation.budget.BudgetController`)."""
+    0 = the link's format, :data:`QUERY_BYTES`). Set exactly one budget. ``ra_lim`` is the limit only
+    until an R_A is seen (the first query is sent when due, half an interval in); ``measure_growth`` makes
+    the look-ahead use each cycle's measured R_A growth exponent instead of the prior 1.5
+    (:class:`~evloc_drake.estimation.budget.BudgetController`)."""
     kind: str = "budget"
     budget_per_min: float = 0.0
     budget_bytes_per_s: float = 0.0
