@@ -7,6 +7,7 @@ queries).
         [--parts fixed,budget,report] [--also CACHE,...] [--baseline CACHE]
     python benchmarks/budget.py --group 20,40,60 [--group-limits 0.5,2,8,32] [--group-duration S]
     python benchmarks/budget.py --coop 20,30,40 [--coop-limits 3.73,11.2,22.4] [--coop-duration 1200]
+    python benchmarks/budget.py --diagnose circle:1,double_square:4,fast:4 [--seeds 1-8] [--limits ...]
 
 For each condition it runs the base scenario of ``diagrams/differential_square_30min.yaml`` (KF EBGC,
 KF2s4m with the simplified correction) with ``trigger.kind=budget`` at each budget B, and with the fixed
@@ -29,6 +30,14 @@ Runs are cached in OUT/results.json (``--reuse`` re-uses the runs it holds and a
 ``--parts fixed`` / ``--parts budget`` run one half (e.g. in two processes with two ``--out``), ``--also``
 reads more caches, and ``--baseline CACHE`` compares these budget runs with another controller's, paired by
 seed. The Pareto plot is OUT/budget_pareto.png.
+
+``--diagnose COND:B,...`` compares, per cell and seed, the budget run with the two fixed limits whose
+query counts bracket it (from the cache of ``--reuse`` / ``--also`` if there, else the sweep is run):
+where the budget loses (the squared error of the first 120 s against the rest: a start transient), how
+its limit moves (the first query's time and limit, the spread of log R_A,lim at the queries after the
+first three: an oscillation, the share of queries fired overdue), and where the fixes land (the
+interval's coefficient of variation; fixes setting the heading more than 5 deg off, i.e. captured in a
+turn, since the simplified correction takes the camera's heading).
 
 ``--group`` replays MRCLAM 6 (batched ECLA with pushes, robot 1 advanced) with the group budget
 ``ReplayConfig.message_budget_per_min`` at each budget and with fixed R_A,lim beside it: messages per
@@ -225,6 +234,91 @@ def budget_and_fixed_jobs(duration, budgets: str, limits: str, start_limit: floa
             + [(duration, None, float(v)) for v in limits.split(",") if v])
 
 
+def traced_run(duration, overrides):
+    """One run with the trajectories the diagnosis needs: error and heading error over time, request and
+    correction times, and, for a budget run, the trigger's (t, R_A, R_A,lim, mu, tokens) at each update
+    (recorded by wrapping the budget trigger's update; the benchmark's own process only)."""
+    from evloc_drake.analysis.metrics import position_errors
+    from evloc_drake.estimation.budget import BUDGET_STATE
+    from evloc_drake.systems import budget_trigger as bt
+    trace = []
+    update = bt.BudgetTrigger._update
+
+    def recording(self, context, discrete_state):
+        _, lim, s = self._step(context)
+        trace.append((context.get_time(), self._ra(context), lim, s[BUDGET_STATE.mu], s[BUDGET_STATE.tokens]))
+        update(self, context, discrete_state)
+    bt.BudgetTrigger._update = recording
+    try:
+        base = apply_overrides(load_experiment(DIAGRAM).scenario, [f"duration={duration:g}"])
+        r = run_scenario(apply_overrides(base, overrides))
+    finally:
+        bt.BudgetTrigger._update = update
+    heading = np.angle(np.exp(1j * (r.estimate[:, 2] - r.truth[:, 2])))
+    return {"t": r.t, "e": position_errors(r.truth[:, :3], r.estimate[:, :3]), "heading": heading,
+            "fixes": r.event_times(), "queries": r.metrics.global_queries, "rmse": r.metrics.rmse,
+            "trace": np.array(trace) if trace else None}
+
+
+def diagnosis_row(name, d, early=120.0):
+    """One line of the diagnosis: queries, RMSE, the first 120 s's share of the squared error, the first
+    fix, the intervals' CV, the fixes that set the heading > 5 deg off; for a budget run, its limit."""
+    t, e, fixes = d["t"], d["e"], d["fixes"]
+    share = float(np.sum(e[t <= early] ** 2) / np.sum(e ** 2))
+    gaps = np.diff(fixes)
+    after = np.degrees(np.interp(fixes + 0.3, t, d["heading"]))
+    row = [name, d["queries"], f"{d['rmse']:.4f}", f"{share:.2f}", f"{fixes[0]:.1f}" if fixes.size else "-",
+           f"{gaps.std() / gaps.mean():.2f}" if gaps.size > 1 else "-", int(np.sum(np.abs(after) > 5.0))]
+    tr = d["trace"]
+    if tr is None:
+        return row + ["", "", ""]
+    lim_at = np.interp(fixes - 0.25, tr[:, 0], tr[:, 2])
+    tok_at = np.interp(fixes - 0.25, tr[:, 0], tr[:, 4])
+    steady = np.log(lim_at[3:])
+    return row + [f"{lim_at[0]:.3f} / {np.median(lim_at):.3f}", f"{steady.std():.2f}" if steady.size > 1 else "-",
+                  f"{np.mean(tok_at > B_DUE + 1e-6):.2f}"]
+
+
+B_DUE = 0.5          # tokens at which a budget query is due (estimation.budget.B_REF)
+
+
+def diagnose_main(ns, res):
+    """``--diagnose``: per cell and seed, the budget run against the two fixed limits that bracket its
+    count: the limits from the highest down (counts rising) until one sends at least as many queries,
+    each count from the cache ``res`` where it holds the run."""
+    header = ["run", "queries", "RMSE", "share <120 s", "first fix", "CV gaps", "fixes > 5 deg",
+              "lim first / median", "sd log lim", "overdue"]
+    limits = sorted((float(v) for v in ns.limits.split(",")), reverse=True)
+    for cell in ns.diagnose.split(","):
+        c, b = cell.split(":")
+        b = float(b)
+        if c not in CONDITIONS:
+            print(f"budget.py: unknown condition {c!r}; known: {', '.join(CONDITIONS)}", file=sys.stderr)
+            return 2
+        for s in parse_seeds(ns.seeds):
+            budget = traced_run(ns.duration, CONDITIONS[c] + ["trigger.kind=budget", f"trigger.budget_per_min={b:g}",
+                                                              f"seed={s}"])
+            below = above = None
+            for v in limits:
+                key = f"{c}|fixed|{v:g}|{s}"
+                q = res[key]["queries"] if key in res else None
+                if q is None:
+                    d = traced_run(ns.duration, CONDITIONS[c] + [f"trigger.ra_lim={v:.6g}", f"seed={s}"])
+                    q = d["queries"]
+                if q <= budget["queries"]:
+                    below = v
+                if q >= budget["queries"]:
+                    above = v
+                    break
+            rows = [diagnosis_row(f"budget {b:g}", budget)]
+            for v in sorted({x for x in (below, above) if x is not None}):
+                d = traced_run(ns.duration, CONDITIONS[c] + [f"trigger.ra_lim={v:.6g}", f"seed={s}"])
+                rows.append(diagnosis_row(f"fixed {v:.3g}", d))
+            print(f"\n{c} B = {b:g}, seed {s} (python benchmarks/budget.py --diagnose {c}:{b:g} --seeds {s}):")
+            print(fmt_table(header, rows), flush=True)
+    return 0
+
+
 def group_run(job):
     """One MRCLAM 6 replay: ``job = (duration, budget or None, fixed R_A,lim)`` -> its summary."""
     from evloc_drake.data import mrclam as mc
@@ -321,9 +415,17 @@ def main(argv=None):
                                                "run only the coop part")
     ap.add_argument("--coop-limits", default="3.73,11.2,22.4", help="fixed R_A,lim rows beside the coop budgets")
     ap.add_argument("--coop-duration", type=float, default=1200.0)
+    ap.add_argument("--diagnose", default="", help="cells COND:B,... : the budget run against the fixed limits "
+                                                  "bracketing its queries, per seed (see the module docstring)")
     ns = ap.parse_args(argv)
     if ns.coop:
         return coop_main(ns)
+    if ns.diagnose:
+        cached = {}
+        for path in [str(Path(ns.out) / "results.json")] + [v for v in ns.also.split(",") if v]:
+            if Path(path).exists():
+                cached.update(json.loads(Path(path).read_text()))
+        return diagnose_main(ns, cached)
     if ns.group:
         return group_main(ns)
     budgets = [float(v) for v in ns.budgets.split(",")]
