@@ -26,6 +26,12 @@ queries in any closed 60 s window over all seeds (request times from the replies
 last table runs, on every other condition and the first seed, the fixed R_A,lim that meets 10 B queries
 on the square (interpolated from the square's sweep): one fixed limit does not meet the budget elsewhere.
 
+``--parts ...,direct`` runs, per cell (``--direct-cells COND:B,...``, default all), the fixed limit
+interpolated (log-log, over the sweep's mean counts) to the budget's query count on the same seeds, and
+prints the budget's RMSE over it: the fit is monotone by construction, and where the curve is rough (on
+the circle the 12-query limit is 1.05 laps apart, a lucky phase) it promises an RMSE that no fixed limit
+with the budget's count reaches.
+
 Runs are cached in OUT/results.json (``--reuse`` re-uses the runs it holds and adds the missing ones);
 ``--parts fixed`` / ``--parts budget`` run one half (e.g. in two processes with two ``--out``), ``--also``
 reads more caches, and ``--baseline CACHE`` compares these budget runs with another controller's, paired by
@@ -406,7 +412,9 @@ def main(argv=None):
                                                    "compared with these, paired by seed")
     ap.add_argument("--parts", default="fixed,budget,report,transfer",
                     help="what to run: fixed (the fixed-limit sweep), budget (the budget runs), report, transfer "
-                         "(the square's fixed limit on the other conditions)")
+                         "(the square's fixed limit on the other conditions), direct (per cell, the fixed limit "
+                         "interpolated to the budget's query count, run on the same seeds)")
+    ap.add_argument("--direct-cells", default="", help="COND:B,... : the cells the direct part runs (default all)")
     ap.add_argument("--group", default="", help="MRCLAM 6 group budgets, messages per minute (e.g. 20,40,60): "
                                                 "run only the group part")
     ap.add_argument("--group-limits", default="0.5,2,8,32", help="fixed R_A,lim rows beside the group budgets")
@@ -529,6 +537,30 @@ def main(argv=None):
     over = [k for k, v in summary.items() if v["worst"] > math.ceil(k[1] - 1e-9)]
     print(f"queries within +-10 % of 10 B: mean in {in_budget} of {len(summary)} cells, every seed in "
           f"{every_seed}; cells with more than ceil(B) in a 60-s window: {len(over)}")
+
+    # the fixed limit that sends the budget's count, run: the monotone fit smooths a rough curve
+    if "direct" in parts:
+        wanted = {tuple(x.split(":")) for x in ns.direct_cells.split(",") if x}
+        cells = [(c, b) for c in conds for b in budgets if not wanted or (c, f"{b:g}") in wanted]
+        rows, plan = [], []
+        for c, b in cells:
+            fixed = {v: [res[f"{c}|fixed|{v:g}|{s}"] for s in seeds] for v in limits}
+            runs = [res[f"{c}|budget|{b:g}|{s}"] for s in seeds]
+            lim = interp_loglog(pooled(runs)[0], [pooled(fixed[v])[0] for v in limits], limits)
+            if math.isfinite(lim):
+                plan.append((c, b, lim, runs))
+        ensure([(f"{c}|direct|{b:g}|{lim:.6g}|{s}", CONDITIONS[c] + [f"trigger.ra_lim={lim:.6g}", f"seed={s}"])
+                for c, b, lim, _ in plan for s in seeds])
+        for c, b, lim, runs in plan:
+            direct = [res[f"{c}|direct|{b:g}|{lim:.6g}|{s}"] for s in seeds]
+            q, rmse, _, worst = pooled(direct)
+            ratio, se = paired_change(runs, direct)
+            rows.append([c, f"{b:g}", f"{lim:.3g}", f"{q:.1f}", worst, f"{rmse:.4f}", f"{pooled(runs)[1]:.4f}",
+                         f"{ratio:.2f} +- {se:.2f}", f"{summary[(c, b)]['ratio']:.2f}"])
+        print(f"\nThe fixed R_A,lim interpolated to the budget's queries, run on {seed_text}: budget RMSE / its RMSE "
+              "(+- paired bootstrap SE) beside the ratio to the monotone fit")
+        print(fmt_table(["condition", "B /min", "R_A,lim", "queries", "max 60 s", "fixed RMSE", "budget RMSE",
+                         "budget / fixed", "budget / fit"], rows))
 
     # one fixed limit, tuned on the square, elsewhere (first seed: the query count barely moves with it)
     if "square" in conds and len(conds) > 1 and "transfer" in parts:
