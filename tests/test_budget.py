@@ -17,13 +17,13 @@ TS = 0.05
 DIAGRAM = "diagrams/differential_square_30min.yaml"
 
 
-def simulate(budget, duration=600.0, a=1.5, c=None, ra_lim0=0.5, delay_ticks=2, gate=None):
+def simulate(budget, duration=600.0, a=1.5, c=None, ra_lim0=0.5, delay_ticks=2, gate=None, **options):
     """The controller in a loop with a synthetic R_A and the link's rules: R_A = 0.01 + c tau^a after the
     last correction (c: R_A = 0.5 at 24 s, the 10-min square at 0.14 m/s); a request is sent when the
     trigger asks, no request is outstanding, no reply arrives in the tick, and ``gate(t)`` is open; its
     reply is seen ``delay_ticks`` later. Returns (request times, limits over time, final state)."""
     c = 0.5 / 24.0 ** a if c is None else c
-    ctl = BudgetController(budget, ra_lim0=ra_lim0)
+    ctl = BudgetController(budget, ra_lim0=ra_lim0, **options)
     s = ctl.initial_state()
     seen, t_reset, arrival, sent, limits = 0, 0.0, None, [], []
     for k in range(int(round(duration / TS)) + 1):
@@ -185,56 +185,42 @@ def budget_over_best_fixed(budget, a, controller=None, **kw):
     return n, math.sqrt(cost / math.exp(np.interp(math.log(n), np.log(uq), np.log(uc))))
 
 
-class _OldStart(BudgetController):
-    """The controller before the start rule: the bucket starts with a query due (half a token) and the
-    configured R_A,lim is the first limit (an injected defect for the tests below)."""
-    def initial_state(self, t0=0.0):
-        s = super().initial_state(t0)
-        s[BUDGET_STATE.tokens] = 0.5
-        return s
-
-    def start_log_limit(self, ra, tau, tokens, mu):
-        return self.log_limit(mu, tokens)
+#: the controller's options that start at the due time, average the first look-aheads, and hold the
+#: limit for half a token of lateness (off by default)
+OPTIONS = dict(start_due=True, decreasing_step=True, late_band=0.5)
 
 
-class _ConstantStep(BudgetController):
-    """The dual step 1/(r H) from the second query on, without the decreasing (Robbins-Monro) start."""
-    def dual_step(self, k):
-        return self.step_size
+def budget_ratio(budget, a, **kw):
+    return budget_over_best_fixed(budget, a, controller=BudgetController(budget, **kw))
 
 
-class _OldController(_OldStart, _ConstantStep):
-    pass
-
-
-def budget_ratio(budget, a, cls=BudgetController, **kw):
-    return budget_over_best_fixed(budget, a, controller=cls(budget, **kw))
-
-
-def test_a_cubic_ramp_gets_the_best_fixed_limit_from_the_start_rule_and_the_decreasing_step():
+def test_a_cubic_ramp_gets_the_best_fixed_limit_with_the_start_and_step_options():
     """Noise-free R_A ramps (:func:`mean_ra_run`), the prior growth exponent 1.5 right (a = 1.5), or
     wrong (a = 1, 3): the best fixed limit at the same count is known (the sweep of 64 limits), and the
     budget trigger's RMSE ratio to it is within 3 % at B = 4 and 8 for every a (a = 3: 1.014 at both),
-    counts 39 and 78. Either defect alone breaks the cubic case at B = 4: the first query due at the start
-    with the configured limit (1.077), the constant step from the first queries on (1.12; 1.29 at B = 8);
-    the controller before both, without the overdue band: 1.46 and 1.37."""
+    counts 39 and 78, with the options ``start_due``, ``decreasing_step`` and ``late_band`` (:data:`OPTIONS`).
+    Without one of the first two the cubic case breaks at B = 4: the first query due at the start with the
+    configured limit (1.077), the constant step from the first queries on (1.12; 1.29 at B = 8); the
+    default, none of the three: 1.46 and 1.37."""
     for budget, n_target in ((4.0, 39), (8.0, 78)):
         for a in (1.0, 1.5, 3.0):
-            n, ratio = budget_ratio(budget, a)
+            n, ratio = budget_ratio(budget, a, **OPTIONS)
             assert n == n_target and ratio <= 1.03, (budget, a, n, ratio)
-    assert budget_ratio(4.0, 3.0, _OldStart)[1] > 1.05
-    assert budget_ratio(4.0, 3.0, _ConstantStep)[1] > 1.08
-    assert budget_ratio(8.0, 3.0, _ConstantStep)[1] > 1.2
-    assert budget_ratio(4.0, 3.0, _OldController, late_band=0.0)[1] > 1.4
-    assert budget_ratio(8.0, 3.0, _OldController, late_band=0.0)[1] > 1.3
+    assert budget_ratio(4.0, 3.0, **dict(OPTIONS, start_due=False))[1] > 1.05
+    assert budget_ratio(4.0, 3.0, **dict(OPTIONS, decreasing_step=False))[1] > 1.08
+    assert budget_ratio(8.0, 3.0, **dict(OPTIONS, decreasing_step=False))[1] > 1.2
+    assert budget_ratio(4.0, 3.0)[1] > 1.4                      # the default, none of the options
+    assert budget_ratio(8.0, 3.0)[1] > 1.3
 
 
 def test_the_limit_falls_only_past_the_overdue_band_where_the_window_can_catch_up():
-    """log R_A,lim = mu - k_p max(b - 1/2 - band, 0), k_p = 2: at B = 4 (N_w = 4) the band is half a token,
+    """log R_A,lim = mu - k_p max(b - 1/2 - band, 0), k_p = 2: with ``late_band = 0.5`` at B = 4 (N_w = 4)
+    the band is half a token,
     so at b = 0.9 the limit is still mu and at b = 1.25 it is mu - 0.5; at B = 1 (N_w = 1: queries at
     least 60 s apart, a late query cannot be caught up) there is no band, so b = 0.9 gives mu - 0.8."""
     mu = math.log(0.3)
-    four, one = BudgetController(4.0), BudgetController(1.0)
+    four, one = BudgetController(4.0, late_band=0.5), BudgetController(1.0, late_band=0.5)
+    assert BudgetController(4.0).overdue_band == 0.0                       # the default: no band
     assert four.overdue_band == 0.5 and one.overdue_band == 0.0
     assert four.log_limit(mu, 0.9) == pytest.approx(mu)
     assert four.log_limit(mu, 1.25) == pytest.approx(mu - 0.5)
@@ -251,29 +237,32 @@ def test_measured_growth_spends_the_budget_as_well_as_the_best_fixed_limit():
 
 
 def test_the_first_query_is_due_half_an_interval_after_the_start():
-    """The bucket starts empty, so the first query is due at half a token, 0.5 / r = 30.6 s at B = 1
+    """``start_due``: the bucket starts empty, so the first query is due at half a token, 0.5 / r = 30.6 s at B = 1
     (r = 0.98 / 60 per s), whatever the configured first limit (0.025 or 10, a factor 400 apart) and the
     R_A growth (linear or cubic); before it, the limit reported is the prior growth law's prediction of
     R_A at the due time, above R_A. The count then is n(t) = 1/2 + r (t - t1)."""
     due = 0.5 * 60.0 / 0.98
     for ra_lim0 in (0.025, 10.0):
         for a in (1.0, 3.0):
-            sent, limits, _ = simulate(1.0, duration=200.0, a=a, ra_lim0=ra_lim0)
+            sent, limits, _ = simulate(1.0, duration=200.0, a=a, ra_lim0=ra_lim0, start_due=True)
+            assert abs(simulate(1.0, duration=200.0, a=a, ra_lim0=ra_lim0)[0][0] - due) > 10.0   # the default
             assert abs(sent[0] - due) <= 2 * TS, (ra_lim0, a, sent[0])
-    ctl = BudgetController(1.0)
+    ctl = BudgetController(1.0, start_due=True)
     _, lim, _ = ctl.step(ctl.initial_state(), 10.0, 0.2, 0)
     assert lim == pytest.approx(0.2 * (due / 10.0) ** 1.5, rel=1e-6)
 
 
 def test_the_dual_step_decreases_as_one_over_the_queries_to_the_horizon_step():
-    """``dual_step(k) = min(1, max(1 / (g (k - 1)), 1 / (r H)))``, g = 0.5: 1 at the second query (mu
+    """``decreasing_step``: ``dual_step(k) = min(1, max(1 / (g (k - 1)), 1 / (r H)))``, g = 0.5: 1 at the
+    second query (mu
     becomes the mean of the first two look-aheads), 0.4 at the sixth, then 1/(r H) = 0.128 at B = 4 from
     the 17th query on; at B = 0.5 the horizon step is 1 throughout."""
-    ctl = BudgetController(4.0)
+    ctl = BudgetController(4.0, decreasing_step=True)
+    assert BudgetController(4.0).dual_step(2) == ctl.step_size             # the default: constant
     assert [ctl.dual_step(k) for k in (2, 3, 6)] == pytest.approx([1.0, 1.0, 0.4])
     assert ctl.dual_step(17) == pytest.approx(ctl.step_size) == pytest.approx(60.0 / (0.98 * 4.0 * 120.0))
     assert ctl.dual_step(100) == ctl.step_size
-    assert all(BudgetController(0.5).dual_step(k) == 1.0 for k in (2, 5, 50))
+    assert all(BudgetController(0.5, decreasing_step=True).dual_step(k) == 1.0 for k in (2, 5, 50))
 
 
 def test_controller_is_a_pure_function_of_its_state():
@@ -336,8 +325,7 @@ def test_square_diagram_meets_each_budget_within_10_percent():
     trigger.kind=budget --set trigger.budget_per_min=B), its KF EBGC variant: 10 B +- 10 % link requests,
     at most ceil(B) in any closed 60 s window (request times from the replies: t_reply - T_ss). The counts
     are round(0.98 * 10 B) = 5, 10, 20, 39, 78 to one query (the bucket fills at 98 % of B, the first
-    query half an interval in). The RMSE bound is a sanity check only: B = 2 has 0.105 m on this seed,
-    where one fix lands at a turn's onset and sets the heading 13 deg off."""
+    query at the start)."""
     from evloc_drake.scenarios.builder import run_scenario
     from evloc_drake.systems.ports import REPLY
     exp = load_experiment(DIAGRAM)
@@ -353,7 +341,7 @@ def test_square_diagram_meets_each_budget_within_10_percent():
         first = first[seq[first] > 0]
         sent = r.replies[first, REPLY.t_reply] - r.replies[first, REPLY.T_ss]
         assert max_in_window(sent, 60.0) <= math.ceil(budget)
-        assert r.metrics.rmse < 0.15
+        assert r.metrics.rmse < 0.1
 
 
 # ----------------------------------------------------------------------------- the group budget (ECLA)
@@ -456,15 +444,16 @@ def test_mrclam_group_budget_is_met_within_10_percent_and_holds_every_60_s_windo
 
 def test_a_budget_cell_rmse_band_against_the_fixed_limit_with_the_same_queries():
     """The 10-min square at B = 8 (seed 1; a cell of ``python benchmarks/budget.py``): the budget trigger
-    makes 78 queries at 0.0216 m RMSE; the fixed R_A,lim that meets the same target on this path (0.113,
-    interpolated from the benchmark's fixed sweep: 83 queries) has 0.0228 m, so the ratio is 0.95. Both are
-    pinned (RMSE to 8 %, ratio to +-0.1): a regression pin of one lottery draw, not a bug detector (the dual
-    step fixed at 1 gives 0.0206 m, inside the band; the controller's bugs are caught by the ramp tests)."""
+    makes 78 queries at 0.0166 m RMSE; the fixed R_A,lim that meets the same target on this path (0.113,
+    interpolated from the benchmark's fixed sweep: 83 queries) has 0.0228 m, so the ratio is 0.73. Both are
+    pinned (RMSE to 8 %, ratio to +-0.1). Injected bugs that spend the same queries at other times leave the
+    band: the dual step without its 1/(r H) scale (0.0209 m, ratio 0.92), R_A from the (x, theta)
+    block of P (0.0198 m, 0.87). On the circle, where R_A grows evenly, neither bug moved the RMSE."""
     from evloc_drake.scenarios.builder import run_scenario
     base = apply_overrides(load_experiment(DIAGRAM).scenario, ["duration=600", "seed=1"])
     budget = run_scenario(apply_overrides(base, ["trigger.kind=budget", "trigger.budget_per_min=8"])).metrics
     fixed = run_scenario(apply_overrides(base, ["trigger.ra_lim=0.113"])).metrics
     assert abs(budget.global_queries - 78) <= 2 and abs(fixed.global_queries - 83) <= 2
-    assert budget.rmse == pytest.approx(0.0216, rel=0.08)
+    assert budget.rmse == pytest.approx(0.0166, rel=0.08)
     assert fixed.rmse == pytest.approx(0.0228, rel=0.08)
-    assert budget.rmse / fixed.rmse == pytest.approx(0.95, abs=0.10)
+    assert budget.rmse / fixed.rmse == pytest.approx(0.73, abs=0.10)

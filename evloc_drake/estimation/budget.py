@@ -19,7 +19,7 @@ with variance-based triggering", IEEE TAC 59(12)):
   is held constant between queries, as a fixed limit would be, and the queries fall where R_A crosses
   it; only at each query is ``mu`` moved, by stochastic dual ascent on the rate with the step
   ``eta = 1 / (r H)`` (one over the queries in the horizon H = 120 s, at most 1; larger at the first
-  queries, see **Step**):
+  queries with ``decreasing_step``):
   ``mu <- mu + eta (g (m - mu) - k_i (b - 1/2))``. ``m`` is the look-ahead: the log of the fixed limit
   that would have fired this cycle after the target growth time ``1/r`` less the request-to-reply time,
   from the R_A seen when the request went out, grown like tau^a (the position variance of a random walk
@@ -32,24 +32,26 @@ with variance-based triggering", IEEE TAC 59(12)):
   integration, the anti-windup). The margin (2 %) leaves the window room: at the full rate B the window
   would fix every query time and the event would choose nothing. The small step is what lets the
   covariance choose: a step of one per query would make every interval 1/r, i.e. a periodic trigger.
-- **Overdue.** A query more than ``late_band`` (half a token) past due lowers the limit by k_p per
-  token of further lateness, and a full bucket lowers ``mu`` at that rate, so a limit far too high cannot
-  stall the trigger. The band keeps the queries on R_A crossings, as a fixed limit's are: without it the
-  limit falls with time while R_A is flat, which is during the square's in-place turns, and a query
-  fired mid-turn sets a heading far off (the simplified correction (8.2) takes the camera's heading,
-  stale by the link's delay). Where the window cannot catch a late query up (N_w = 1: queries at least W = 1.02 / r
-  apart) the band is 0.
-- **Start.** The bucket starts empty, so the first query is due at half a token, half an interval after
-  the start (the count is then n(t) = 1/2 + r (t - t1), which rounds to r t over any run longer than an
-  interval). Before it the limit is the prior growth law's prediction of R_A at that due time from the R_A
-  seen now, i.e. the first query is sent when due; the configured ``ra_lim0`` is the limit only while no
-  R_A has been seen. The first query sets the phase (the bucket restarts at half a token) and ``mu = m``.
-- **Step.** The dual step at the k-th query is ``max(1 / (g (k - 1)), 1 / (r H))``, at most 1: the first
-  look-aheads are averaged (Robbins & Monro 1951, "A stochastic approximation method", Ann. Math. Stat.
-  22: the step 1/k), then the constant step tracks a limit that moves with the path (constant-step
-  stochastic approximation, Kushner & Yin 2003, "Stochastic approximation and recursive algorithms",
-  ch. 8). On a noise-free cubic R_A ramp (the prior exponent 1.5 wrong) the start rule and this step
-  bring the RMSE ratio to the best fixed limit from 1.46 to 1.02 at B = 4 (tests/test_budget.py).
+- **Overdue.** While a query is overdue (b > 1/2, or past ``late_band`` tokens more) the limit falls by
+  k_p per token of lateness, and a full bucket lowers ``mu`` at that rate, so a first limit far too high
+  cannot stall the trigger. The first query (from ``ra_lim0``) sets the phase (the bucket restarts at half
+  a token) and ``mu = m``.
+- **Options (off by default).** ``start_due``: the bucket starts empty, so the first query is due half
+  an interval after the start (the count n(t) = 1/2 + r (t - t1) still rounds to r t), and before it the
+  limit is the prior growth law's prediction of R_A at that due time from the R_A seen now, i.e. the
+  first query is sent when due (:meth:`start_log_limit`), not at a configured ``ra_lim0`` that the
+  overdue term at once lowers. ``decreasing_step``: the dual step at the k-th query is
+  ``max(1 / (g (k - 1)), 1 / (r H))``, at most 1, so the first look-aheads are averaged (Robbins & Monro
+  1951, "A stochastic approximation method", Ann. Math. Stat. 22: the step 1/k) before the constant step
+  tracks a limit that moves with the path (constant-step stochastic approximation, Kushner & Yin 2003,
+  "Stochastic approximation and recursive algorithms", ch. 8). ``late_band``: the limit falls only past
+  that many tokens of lateness (where the window can catch a late query up, N_w >= 2), so queries stay on
+  R_A crossings instead of the limit sinking under a flat R_A (the square's in-place turns, where a fix
+  sets the heading far off: the simplified correction (8.2) takes the camera's heading, stale by the
+  link's delay). Together they bring a noise-free cubic R_A ramp (the prior exponent wrong) from 1.46 to
+  1.01 of the best fixed limit's RMSE at B = 4 (tests/test_budget.py); on the simulated paths they move
+  where the fixes land relative to the corners, which decides the RMSE more than the limit does, so they
+  are not the default (README, budget section).
 - **Gains.** With R_A ~ tau^a' a query corrects the fraction eta (g a + k_i) / a' of the log error in
   the limit; g = 0.5, k_i = 0.5, a = 1.5 keep it below 1 (no overshoot) for a' >= 1.25 eta and below 2
   (stable) for a' >= 0.63 eta. The window still caps the freedom: at 98 % of ceil(B) per 60 s the count
@@ -97,7 +99,9 @@ class BudgetController:
     gain: float = 0.5
     horizon: float = 120.0
     margin: float = 0.02
-    late_band: float = 0.5
+    start_due: bool = False
+    decreasing_step: bool = False
+    late_band: float = 0.0
     growth_exponent: float = 1.5
     exponent_range: tuple = (0.5, 3.0)
     measure_growth: bool = False
@@ -108,6 +112,8 @@ class BudgetController:
             raise ValueError(f"budget_per_min = {self.budget_per_min!r} must be a finite number > 0")
         if not (math.isfinite(self.ra_lim0) and self.ra_lim0 > 0):
             raise ValueError(f"ra_lim0 = {self.ra_lim0!r} must be a finite number > 0")
+        if not (math.isfinite(self.late_band) and self.late_band >= 0):
+            raise ValueError(f"late_band = {self.late_band!r} must be a finite number >= 0")
 
     @property
     def rate(self) -> float:
@@ -121,16 +127,19 @@ class BudgetController:
         return min(1.0, 1.0 / (self.rate * self.horizon))
 
     def dual_step(self, k: int) -> float:
-        """The step at the k-th query (k >= 2): ``max(1 / (g (k - 1)), 1 / (r H))``, at most 1. While the
+        """The step at the k-th query (k >= 2): ``1 / (r H)``; with ``decreasing_step``
+        ``max(1 / (g (k - 1)), 1 / (r H))``, at most 1. While the
         first term is the larger, ``mu`` is the running mean of the k - 1 look-aheads seen so far (the
         Robbins-Monro step 1/k, the least-variance estimate of a fixed limit); then the constant step,
         which tracks a limit that moves with the path (constant-step stochastic approximation, Kushner &
         Yin 2003, ch. 8)."""
+        if not self.decreasing_step:
+            return self.step_size
         return min(1.0, max(1.0 / (self.gain * max(k - 1, 1)), self.step_size))
 
     def start_log_limit(self, ra: float, tau: float, tokens: float, mu: float) -> float:
-        """log R_A,lim before the first query: the fixed limit that the prior growth law R_A ~ tau^a
-        predicts R_A to reach when the first query is due (half a token, half an interval after the
+        """log R_A,lim before the first query with ``start_due``: the fixed limit that the prior growth law
+        R_A ~ tau^a predicts R_A to reach when the first query is due (half a token, half an interval after the
         start), from the R_A seen now, ``tau`` s after the start. With the law exact it fires at the due
         time, and a faster R_A growth fires it no later (the overdue term); ``mu`` (the configured
         ``ra_lim0``) while no R_A has been seen."""
@@ -151,7 +160,8 @@ class BudgetController:
 
     def initial_state(self, t0: float = 0.0) -> np.ndarray:
         s = np.full(self.state_size, -np.inf)
-        s[:BUDGET_STATE.size] = [t0, B_REF - 0.5, math.log(self.ra_lim0), 0.0, 0.0, 0.0, 0.0, t0, 0.0, t0,
+        tokens0 = B_REF - 0.5 if self.start_due else B_REF
+        s[:BUDGET_STATE.size] = [t0, tokens0, math.log(self.ra_lim0), 0.0, 0.0, 0.0, 0.0, t0, 0.0, t0,
                                  0.0, 0.0, 0.0, 0.0, self.growth_exponent]
         return s
 
@@ -236,7 +246,7 @@ class BudgetController:
         if s[S.outstanding] < 0.5 and tau >= max(2.0 * s[S.tau_ck], 1.0) and ra > 0:   # an R_A checkpoint
             s[S.tau_ck0], s[S.ra_ck0] = s[S.tau_ck], s[S.ra_ck]
             s[S.tau_ck], s[S.ra_ck] = tau, ra
-        if s[S.queries] == 0:                   # before the first query: the prior growth law's limit
+        if s[S.queries] == 0 and self.start_due:    # before the first query: the prior growth law's limit
             log_lim = self.start_log_limit(ra, tau, tokens, mu)
         else:
             log_lim = self.log_limit(mu, tokens)

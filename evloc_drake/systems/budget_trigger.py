@@ -26,16 +26,20 @@ QUERY_BYTES = float(REQUEST_BYTES + REPLY_BYTES)
 class BudgetEvent(RequestGates):
     """R_A > R_A,lim with R_A,lim adapted to a budget: ``budget_per_min`` queries per minute, or
     ``budget_bytes_per_s`` bytes per second of link traffic at ``query_bytes`` per query (request + reply;
-    0 = the link's format, :data:`QUERY_BYTES`). Set exactly one budget. ``ra_lim`` is the limit only
-    until an R_A is seen (the first query is sent when due, half an interval in); ``measure_growth`` makes
-    the look-ahead use each cycle's measured R_A growth exponent instead of the prior 1.5
-    (:class:`~evloc_drake.estimation.budget.BudgetController`)."""
+    0 = the link's format, :data:`QUERY_BYTES`). Set exactly one budget. ``ra_lim`` is the first R_A,lim
+    (with ``start_due`` only the limit until an R_A is seen: the first query is sent when due, half an
+    interval in); ``measure_growth`` makes the look-ahead use each cycle's measured R_A growth exponent
+    instead of the prior 1.5; ``start_due``, ``decreasing_step`` and ``late_band`` are the controller's
+    options of the same names (:class:`~evloc_drake.estimation.budget.BudgetController`), off by default."""
     kind: str = "budget"
     budget_per_min: float = 0.0
     budget_bytes_per_s: float = 0.0
     query_bytes: float = 0.0
     ra_lim: float = 0.5
     measure_growth: bool = False
+    start_due: bool = False
+    decreasing_step: bool = False
+    late_band: float = 0.0
 
     @property
     def bytes_per_query(self) -> float:
@@ -49,7 +53,7 @@ class BudgetEvent(RequestGates):
 def check_budget(config: BudgetEvent, Ts: float) -> None:
     """ConfigError (one line) for a budget that is unset, set twice, not finite, <= 0 or above one query
     per step."""
-    for name in ("budget_per_min", "budget_bytes_per_s", "query_bytes", "ra_lim"):
+    for name in ("budget_per_min", "budget_bytes_per_s", "query_bytes", "ra_lim", "late_band"):
         v = getattr(config, name)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise ConfigError(f"trigger.{name} = {v!r} is not allowed: expected a finite number")
@@ -104,7 +108,10 @@ class BudgetTrigger(LeafSystem):
 def _make(config: BudgetEvent, robot_area: float, Ts: float) -> BudgetTrigger:
     check_budget(config, Ts)
     return BudgetTrigger(robot_area, BudgetController(config.queries_per_min, ra_lim0=config.ra_lim,
-                                                      measure_growth=bool(config.measure_growth)), Ts)
+                                                      measure_growth=bool(config.measure_growth),
+                                                      start_due=bool(config.start_due),
+                                                      decreasing_step=bool(config.decreasing_step),
+                                                      late_band=float(config.late_band)), Ts)
 
 
 register_trigger(TriggerKind("budget", BudgetEvent, _make, check=check_budget))
