@@ -32,6 +32,9 @@ prints the budget's RMSE over it: the fit is monotone by construction, and where
 the circle the 12-query limit is 1.05 laps apart, a lucky phase) it promises an RMSE that no fixed limit
 with the budget's count reaches.
 
+``--budget-set trigger.start_due=true,trigger.decreasing_step=true,trigger.late_band=0.5`` runs the budget
+trigger with the controller's options (estimation/budget.py; give it its own ``--out``).
+
 Runs are cached in OUT/results.json (``--reuse`` re-uses the runs it holds and adds the missing ones);
 ``--parts fixed`` / ``--parts budget`` run one half (e.g. in two processes with two ``--out``), ``--also``
 reads more caches, and ``--baseline CACHE`` compares these budget runs with another controller's, paired by
@@ -423,6 +426,10 @@ def main(argv=None):
                                                "run only the coop part")
     ap.add_argument("--coop-limits", default="3.73,11.2,22.4", help="fixed R_A,lim rows beside the coop budgets")
     ap.add_argument("--coop-duration", type=float, default=1200.0)
+    ap.add_argument("--budget-set", default="", help="more overrides for the budget runs, comma-separated (e.g. "
+                                                    "trigger.start_due=true,trigger.decreasing_step=true,"
+                                                    "trigger.late_band=0.5); use its own --out: the cache keys "
+                                                    "do not name them")
     ap.add_argument("--diagnose", default="", help="cells COND:B,... : the budget run against the fixed limits "
                                                   "bracketing its queries, per seed (see the module docstring)")
     ns = ap.parse_args(argv)
@@ -449,6 +456,7 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     cache = out / "results.json"
     res = json.loads(cache.read_text()) if ns.reuse and cache.exists() else {}
+    budget_set = [v for v in ns.budget_set.split(",") if v]
 
     def ensure(jobs):
         """Run the (key, overrides) jobs not in the cache, then save it."""
@@ -465,7 +473,8 @@ def main(argv=None):
             ensure([(f"{c}|fixed|{v:g}|{s}", CONDITIONS[c] + [f"trigger.ra_lim={v:.6g}", f"seed={s}"])
                     for v in limits if "fixed" in parts]
                    + [(f"{c}|budget|{b:g}|{s}", CONDITIONS[c] + ["trigger.kind=budget", f"trigger.budget_per_min={b:g}",
-                                                                f"seed={s}"]) for b in budgets if "budget" in parts])
+                                                                f"seed={s}"] + budget_set)
+                      for b in budgets if "budget" in parts])
     if "report" not in parts:
         return 0
     for path in [v for v in ns.also.split(",") if v]:           # read-only caches (e.g. a fixed sweep)
