@@ -17,13 +17,13 @@ TS = 0.05
 DIAGRAM = "diagrams/differential_square_30min.yaml"
 
 
-def simulate(budget, duration=600.0, a=1.5, c=None, ra_lim0=0.5, delay_ticks=2, gate=None):
+def simulate(budget, duration=600.0, a=1.5, c=None, ra_lim0=0.5, delay_ticks=2, gate=None, **options):
     """The controller in a loop with a synthetic R_A and the link's rules: R_A = 0.01 + c tau^a after the
     last correction (c: R_A = 0.5 at 24 s, the 10-min square at 0.14 m/s); a request is sent when the
     trigger asks, no request is outstanding, no reply arrives in the tick, and ``gate(t)`` is open; its
     reply is seen ``delay_ticks`` later. Returns (request times, limits over time, final state)."""
     c = 0.5 / 24.0 ** a if c is None else c
-    ctl = BudgetController(budget, ra_lim0=ra_lim0)
+    ctl = BudgetController(budget, ra_lim0=ra_lim0, **options)
     s = ctl.initial_state()
     seen, t_reset, arrival, sent, limits = 0, 0.0, None, [], []
     for k in range(int(round(duration / TS)) + 1):
@@ -167,11 +167,11 @@ def mean_ra_run(trigger, a, duration=600.0, delay_ticks=2):
     return n, total / steps
 
 
-def budget_over_best_fixed(budget, a, **kw):
+def budget_over_best_fixed(budget, a, controller=None, **kw):
     """sqrt(mean R_A of the budget trigger / that of the best fixed limit at the same count): the fixed
     limits' (queries, mean R_A), 64 limits a factor 1.26 apart, interpolated log-log at the budget's
     count (an RMSE ratio, as the benchmark's)."""
-    ctl = BudgetController(budget, **kw)
+    ctl = BudgetController(budget, **kw) if controller is None else controller
     box = [ctl.initial_state()]
 
     def step(t, ra, seen):
@@ -185,17 +185,84 @@ def budget_over_best_fixed(budget, a, **kw):
     return n, math.sqrt(cost / math.exp(np.interp(math.log(n), np.log(uq), np.log(uc))))
 
 
+#: the controller's options that start at the due time, average the first look-aheads, and hold the
+#: limit for half a token of lateness (off by default)
+OPTIONS = dict(start_due=True, decreasing_step=True, late_band=0.5)
+
+
+def budget_ratio(budget, a, **kw):
+    return budget_over_best_fixed(budget, a, controller=BudgetController(budget, **kw))
+
+
+def test_a_cubic_ramp_gets_the_best_fixed_limit_with_the_start_and_step_options():
+    """Noise-free R_A ramps (:func:`mean_ra_run`), the prior growth exponent 1.5 right (a = 1.5), or
+    wrong (a = 1, 3): the best fixed limit at the same count is known (the sweep of 64 limits), and the
+    budget trigger's RMSE ratio to it is within 3 % at B = 4 and 8 for every a (a = 3: 1.014 at both),
+    counts 39 and 78, with the options ``start_due``, ``decreasing_step`` and ``late_band`` (:data:`OPTIONS`).
+    Without one of the first two the cubic case breaks at B = 4: the first query due at the start with the
+    configured limit (1.077), the constant step from the first queries on (1.12; 1.29 at B = 8); the
+    default, none of the three: 1.46 and 1.37."""
+    for budget, n_target in ((4.0, 39), (8.0, 78)):
+        for a in (1.0, 1.5, 3.0):
+            n, ratio = budget_ratio(budget, a, **OPTIONS)
+            assert n == n_target and ratio <= 1.03, (budget, a, n, ratio)
+    assert budget_ratio(4.0, 3.0, **dict(OPTIONS, start_due=False))[1] > 1.05
+    assert budget_ratio(4.0, 3.0, **dict(OPTIONS, decreasing_step=False))[1] > 1.08
+    assert budget_ratio(8.0, 3.0, **dict(OPTIONS, decreasing_step=False))[1] > 1.2
+    assert budget_ratio(4.0, 3.0)[1] > 1.4                      # the default, none of the options
+    assert budget_ratio(8.0, 3.0)[1] > 1.3
+
+
+def test_the_limit_falls_only_past_the_overdue_band_where_the_window_can_catch_up():
+    """log R_A,lim = mu - k_p max(b - 1/2 - band, 0), k_p = 2: with ``late_band = 0.5`` at B = 4 (N_w = 4)
+    the band is half a token,
+    so at b = 0.9 the limit is still mu and at b = 1.25 it is mu - 0.5; at B = 1 (N_w = 1: queries at
+    least 60 s apart, a late query cannot be caught up) there is no band, so b = 0.9 gives mu - 0.8."""
+    mu = math.log(0.3)
+    four, one = BudgetController(4.0, late_band=0.5), BudgetController(1.0, late_band=0.5)
+    assert BudgetController(4.0).overdue_band == 0.0                       # the default: no band
+    assert four.overdue_band == 0.5 and one.overdue_band == 0.0
+    assert four.log_limit(mu, 0.9) == pytest.approx(mu)
+    assert four.log_limit(mu, 1.25) == pytest.approx(mu - 0.5)
+    assert one.log_limit(mu, 0.9) == pytest.approx(mu - 0.8)
+    assert one.log_limit(mu, 0.4) == pytest.approx(mu)
+
+
 def test_measured_growth_spends_the_budget_as_well_as_the_best_fixed_limit():
-    """Noise-free R_A ramps: at B = 4 the budget trigger (``measure_growth=True``) has the mean R_A of the
-    best fixed limit with the same queries to 10 % in RMSE (linear growth 1.005, cubic 1.003). The
-    look-ahead's growth exponent matters on the cubic ramp: with the prior 1.5 (the default) its ratio is
-    1.46, on the linear one 1.005. The counts stay 10 B to 10 % (39)."""
+    """With ``measure_growth`` (each cycle's own exponent in the look-ahead) the noise-free ramps at B = 4
+    stay within 10 % of the best fixed limit, linear and cubic, the counts 10 B to 10 %."""
     for a in (1.0, 3.0):
         n, ratio = budget_over_best_fixed(4.0, a, measure_growth=True)
         assert abs(n - 40) <= 4 and ratio <= 1.1, (a, n, ratio)
-    assert budget_over_best_fixed(4.0, 1.0)[1] <= 1.1
-    n, ratio = budget_over_best_fixed(4.0, 3.0)
-    assert ratio > 1.3, ratio
+
+
+def test_the_first_query_is_due_half_an_interval_after_the_start():
+    """``start_due``: the bucket starts empty, so the first query is due at half a token, 0.5 / r = 30.6 s at B = 1
+    (r = 0.98 / 60 per s), whatever the configured first limit (0.025 or 10, a factor 400 apart) and the
+    R_A growth (linear or cubic); before it, the limit reported is the prior growth law's prediction of
+    R_A at the due time, above R_A. The count then is n(t) = 1/2 + r (t - t1)."""
+    due = 0.5 * 60.0 / 0.98
+    for ra_lim0 in (0.025, 10.0):
+        for a in (1.0, 3.0):
+            sent, limits, _ = simulate(1.0, duration=200.0, a=a, ra_lim0=ra_lim0, start_due=True)
+            assert abs(simulate(1.0, duration=200.0, a=a, ra_lim0=ra_lim0)[0][0] - due) > 10.0   # the default
+            assert abs(sent[0] - due) <= 2 * TS, (ra_lim0, a, sent[0])
+    ctl = BudgetController(1.0, start_due=True)
+    _, lim, _ = ctl.step(ctl.initial_state(), 10.0, 0.2, 0)
+    assert lim == pytest.approx(0.2 * (due / 10.0) ** 1.5, rel=1e-6)
+
+
+def test_the_dual_step_decreases_as_one_over_the_queries_to_the_horizon_step():
+    """``decreasing_step``: ``dual_step(k) = min(1, max(1 / (g (k - 1)), 1 / (r H)))``, g = 0.5: 1 at the
+    second query (mu
+    becomes the mean of the first two look-aheads), 0.4 at the sixth, then 1/(r H) = 0.128 at B = 4 from
+    the 17th query on; at B = 0.5 the horizon step is 1 throughout."""
+    ctl = BudgetController(4.0, decreasing_step=True)
+    assert BudgetController(4.0).dual_step(2) == ctl.step_size             # the default: constant
+    assert [ctl.dual_step(k) for k in (2, 3, 6)] == pytest.approx([1.0, 1.0, 0.4])
+    assert ctl.dual_step(17) == pytest.approx(ctl.step_size) == pytest.approx(60.0 / (0.98 * 4.0 * 120.0))
+    assert ctl.dual_step(100) == ctl.step_size
+    assert all(BudgetController(0.5, decreasing_step=True).dual_step(k) == 1.0 for k in (2, 5, 50))
 
 
 def test_controller_is_a_pure_function_of_its_state():
@@ -256,7 +323,9 @@ def test_cli_refuses_a_bad_budget_in_one_line_with_exit_2(value, capsys):
 def test_square_diagram_meets_each_budget_within_10_percent():
     """The issue's command (evloc run diagrams/differential_square_30min.yaml --set duration=600 --set
     trigger.kind=budget --set trigger.budget_per_min=B), its KF EBGC variant: 10 B +- 10 % link requests,
-    at most ceil(B) in any closed 60 s window (request times from the replies: t_reply - T_ss)."""
+    at most ceil(B) in any closed 60 s window (request times from the replies: t_reply - T_ss). The counts
+    are round(0.98 * 10 B) = 5, 10, 20, 39, 78 to one query (the bucket fills at 98 % of B, the first
+    query at the start)."""
     from evloc_drake.scenarios.builder import run_scenario
     from evloc_drake.systems.ports import REPLY
     exp = load_experiment(DIAGRAM)
@@ -266,6 +335,7 @@ def test_square_diagram_meets_each_budget_within_10_percent():
         assert type(sc.trigger) is BudgetEvent and sc.trigger.budget_per_min == budget
         r = run_scenario(sc)
         assert abs(r.metrics.global_queries - 10 * budget) <= 0.1 * 10 * budget, (budget, r.metrics.global_queries)
+        assert abs(r.metrics.global_queries - round(0.98 * 10 * budget)) <= 1, (budget, r.metrics.global_queries)
         seq = r.replies[:, REPLY.seq]
         first = np.r_[0, np.nonzero(np.diff(seq) > 0)[0] + 1]
         first = first[seq[first] > 0]
