@@ -45,7 +45,8 @@ import math
 
 import numpy as np
 
-__all__ = ["RedundantChannelsR", "InnovationScale", "redundant_groups", "psd_part", "AdaptiveNoiseKernel"]
+__all__ = ["RedundantChannelsR", "GyroWhiteNoise", "InnovationScale", "redundant_groups", "psd_part",
+           "AdaptiveNoiseKernel"]
 
 
 def redundant_groups(H) -> list:
@@ -142,6 +143,113 @@ class RedundantChannelsR:
         self.r = v[:m].copy()
         self._head, self.count, self.steps, self.skipped = (int(x) for x in v[m:m + 4])
         self._ring = v[m + 4:m + 4 + self._ring.size].reshape(self._ring.shape).copy()
+
+
+class GyroWhiteNoise:
+    """The gyro's white rate noise, the term of the odometry error model that does not telescope in the
+    heading (``gyro_noise_sigma``), from the gyro-encoder pair with the sampling gap cancelled.
+
+    Grubbs' variance of the gyro channel (:class:`RedundantChannelsR`) is the local KF's R, but not the
+    gyro's white noise: it also holds the sampling gap between the gyro's instantaneous sample and the
+    encoders' step mean (:func:`~evloc_drake.models.sensors.step_means_at_boundary`; 0.137 rad/s on the x1
+    square, against a true 0.02). Here the gyro sample at t_k is compared with the encoders' rate at t_k
+    interpolated from the four step means around it (two steps late; exact for a rate cubic in time):
+
+        d_k = w_gyr,k - step_means_at_boundary(w_enc,k-1 .. w_enc,k+2) = n_k + s_k + e_k + c_k
+
+    with n_k the gyro's white noise, s_k the step's wheel slip as the gyro sees it (the encoders do not),
+    e_k the encoders' count rounding and c_k what changes slowly: the gyro bias and the calibration errors'
+    share (a radius, track or steering error scales the encoders' rate; on the weaving Ackermann robot it
+    held 1e-3 (rad/s)^2 of Var(d), 2.4x the gyro's). The difference at lag one cancels c_k, and
+
+        sigma_g^2 = mean((d_k - d_{k-1})^2) / 2 - mean(pred)
+
+    with ``pred`` (the caller's ``encoder_yaw_rate_variance`` of the step, :mod:`~evloc_drake.models.odometry_error`)
+    the slip and rounding part of ``(d_k - d_{k-1})^2 / 2`` predicted from the sensors' and the odometry
+    error model's own terms: the moment method of covariance matching (Mehra 1972) with the known parts of
+    the channel difference removed. The moments are exponentially weighted over ``window`` samples (O(1)
+    memory, as on the NXT). The result is clipped to ``[prior^2, ceil prior^2]``: like
+    :class:`InnovationScale` the adaptation adds what the model lacks and never removes the configured
+    noise (a slip prior larger than the robot's slip would otherwise take it below). It stays at the
+    prior for the first ``min_samples`` samples. A non-finite sample is skipped and counted; it and a step
+    without rates (:meth:`break_pair`) restart the stencil."""
+
+    def __init__(self, prior_sigma: float, window: int = 2000, min_samples: int = 200, ceil: float = 100.0):
+        from evloc_drake.models.sensors import BOUNDARY_WEIGHTS
+        if not (math.isfinite(prior_sigma) and prior_sigma > 0.0):
+            raise ValueError("prior_sigma must be positive and finite")
+        if int(window) < 2 or not (1 <= int(min_samples) <= int(window)) or not ceil >= 1.0:
+            raise ValueError("need window >= 2, 1 <= min_samples <= window and ceil >= 1")
+        self._wts = tuple(float(w) for w in BOUNDARY_WEIGHTS)
+        self.prior_var = float(prior_sigma) ** 2
+        self.window, self.min_samples, self.ceil = int(window), int(min_samples), float(ceil)
+        self.var = self.prior_var         # the estimate in use (clipped)
+        self.raw = float("nan")           # mean(delta^2)/2 - mean(pred), unclipped
+        self.count = 0
+        self.skipped = 0
+        self._m2 = self._mp = 0.0
+        self._hist = []                   # the last 3 steps' (w_gyr, w_enc, pred), oldest first
+        self._dprev = None                # (d, pred) of the previous stencil
+
+    @staticmethod
+    def rounding_weights():
+        """Weights on the step means of ``(d_k - d_{k-1}) / sqrt(2)`` (for the rounding part of ``pred``)."""
+        from evloc_drake.models.sensors import BOUNDARY_WEIGHTS
+        w = np.asarray(BOUNDARY_WEIGHTS, dtype=float)
+        return tuple((np.r_[w, 0.0] - np.r_[0.0, w]) / math.sqrt(2.0))
+
+    @property
+    def sigma(self) -> float:
+        return math.sqrt(self.var)
+
+    def update(self, w_enc: float, w_gyr: float, pred: float) -> float:
+        """One step's encoder and gyro yaw rates and ``pred``, the predicted slip and rounding variance of
+        the step [(rad/s)^2] (see the class docstring); returns the variance in use."""
+        if not (math.isfinite(w_enc) and math.isfinite(w_gyr) and math.isfinite(pred) and pred >= 0.0):
+            self.skipped += 1
+            self.break_pair()
+            return self.var
+        h = self._hist
+        if len(h) == 3:
+            a, b, c, e = self._wts
+            d = h[1][0] - (a * h[0][1] + b * h[1][1] + c * h[2][1] + e * w_enc)
+            if self._dprev is not None:
+                d0, p0 = self._dprev
+                self.count += 1
+                k = 1.0 / min(self.count, self.window)
+                self._m2 += k * (0.5 * (d - d0) ** 2 - self._m2)
+                self._mp += k * (0.5 * (h[1][2] + p0) - self._mp)
+                self.raw = self._m2 - self._mp
+                if self.count >= self.min_samples:
+                    self.var = min(max(self.raw, self.prior_var), self.ceil * self.prior_var)
+            self._dprev = (d, h[1][2])
+            h.pop(0)
+        h.append((float(w_gyr), float(w_enc), float(pred)))
+        return self.var
+
+    def break_pair(self) -> None:
+        """A step without encoder and gyro rates (missing velocity): the stencil starts again."""
+        self._hist = []
+        self._dprev = None
+
+    @property
+    def state_size(self) -> int:
+        return 19
+
+    def get_state(self) -> np.ndarray:
+        h = [v for t in self._hist for v in t] + [0.0] * (9 - 3 * len(self._hist))
+        dp = self._dprev if self._dprev is not None else (0.0, 0.0)
+        return np.array([self.var, self.raw, self.count, self.skipped, self._m2, self._mp,
+                         float(self._dprev is not None), *dp, len(self._hist)] + h, dtype=float)
+
+    def set_state(self, v) -> None:
+        v = np.asarray(v, dtype=float)
+        self.var, self.raw = float(v[0]), float(v[1])
+        self.count, self.skipped = int(v[2]), int(v[3])
+        self._m2, self._mp = float(v[4]), float(v[5])
+        self._dprev = (float(v[7]), float(v[8])) if v[6] else None
+        n = int(v[9])
+        self._hist = [tuple(float(x) for x in v[10 + 3 * i:13 + 3 * i]) for i in range(n)]
 
 
 class InnovationScale:
@@ -247,23 +355,39 @@ class InnovationScale:
 
 
 class _AdaptiveState:
-    """Both estimators' state as one vector (the filter LeafSystem keeps it as discrete state)."""
+    """The estimators' state as one vector (the filter LeafSystem keeps it as discrete state)."""
 
-    def __init__(self, r_est: RedundantChannelsR, scale: InnovationScale):
-        self.r_est, self.scale = r_est, scale
+    def __init__(self, r_est: RedundantChannelsR, scale: InnovationScale, gyro: GyroWhiteNoise | None = None):
+        self.r_est, self.scale, self.gyro = r_est, scale, gyro
         self._n = r_est.state_size
+        self._ng = gyro.state_size if gyro is not None else 0
 
     @property
     def r(self):
         return self.r_est.r
 
     def get_state(self) -> np.ndarray:
-        return np.concatenate([self.r_est.get_state(), self.scale.get_state()])
+        parts = [self.r_est.get_state()] + ([self.gyro.get_state()] if self.gyro is not None else [])
+        return np.concatenate(parts + [self.scale.get_state()])
 
     def set_state(self, v) -> None:
         v = np.asarray(v, dtype=float)
+        n, ng = self._n, self._ng
+        self.r_est.set_state(v[:n])
+        if self.gyro is not None:
+            self.gyro.set_state(v[n:n + ng])
+        self.scale.set_state(v[n + ng:])
+
+    def local_snapshot(self) -> np.ndarray:
+        """The estimators a local step feeds (R_v and the gyro noise; not the fixes' scale)."""
+        parts = [self.r_est.get_state()] + ([self.gyro.get_state()] if self.gyro is not None else [])
+        return np.concatenate(parts)
+
+    def local_restore(self, v) -> None:
+        v = np.asarray(v, dtype=float)
         self.r_est.set_state(v[:self._n])
-        self.scale.set_state(v[self._n:])
+        if self.gyro is not None:
+            self.gyro.set_state(v[self._n:self._n + self._ng])
 
 
 def psd_part(D) -> np.ndarray:
@@ -301,11 +425,21 @@ class AdaptiveNoiseKernel:
         self._inner = inner
         self._set_R = set_measurement_noise
         H = np.asarray(inner.H_v, dtype=float)
+        # the gyro's white noise for a MotionNoiseKernel's odometry error model (z_v = [v, w_enc, w_gyr, w_comp])
+        em = getattr(kernel, "error_model", None)
+        gyro = None
+        if (em is not None and hasattr(kernel, "set_yaw_noise") and em.gyro_weight > 0.0 and em.gyro_noise_sigma > 0.0
+                and H.shape[0] == 4):
+            from evloc_drake.models.sensors import step_means_rounding_variance
+            gyro = GyroWhiteNoise(em.gyro_noise_sigma)
+            self._wheel_var = step_means_rounding_variance(GyroWhiteNoise.rounding_weights(),
+                                                           float(inner.model.params.wheel_radius), float(inner.Ts))
         self.adapter = _AdaptiveState(
             RedundantChannelsR(np.diag(inner.R_v), redundant_groups(H), window=window, floor=floor, ceil=ceil),
-            InnovationScale(window=fix_window))
+            InnovationScale(window=fix_window), gyro)
         self._ip = list(inner.pose_index)
         self._r_applied = np.diag(np.asarray(inner.R_v, dtype=float)).copy()
+        self._g_applied = gyro.var if gyro is not None else None
 
     def __getattr__(self, name):
         return getattr(self._k, name)
@@ -327,18 +461,35 @@ class AdaptiveNoiseKernel:
     def alpha(self) -> float:
         return self.adapter.scale.alpha
 
+    @property
+    def gyro_noise_sigma(self):
+        """The gyro white noise the odometry error model uses now (None: not estimated)."""
+        g = self.adapter.gyro
+        return g.sigma if g is not None else None
+
     def local_step(self, x, P, u, z_v):
+        gyro = self.adapter.gyro
+        used = False
         if z_v is not None:
             z = np.asarray(z_v, dtype=float).reshape(-1)
             if z.shape == self.adapter.r.shape and np.all(np.isfinite(z)):
                 self.adapter.r_est.update(z)
+                if gyro is not None:
+                    pred = self._k.error_model.encoder_yaw_rate_variance(self._k.motion(z[0], z[1]), self._wheel_var)
+                    gyro.update(z[1], z[2], pred)
+                    used = True
+        if gyro is not None and not used:
+            gyro.break_pair()
         r = self.adapter.r               # also after the caller restored a saved state
-        if not np.array_equal(r, self._r_applied):
-            self._set_R(self._inner, r)
+        g = gyro.var if gyro is not None else None
+        if not np.array_equal(r, self._r_applied) or g != self._g_applied:
+            if not np.array_equal(r, self._r_applied):
+                self._set_R(self._inner, r)
             self._r_applied = r.copy()
+            self._g_applied = g
             yaw = getattr(self._k, "set_yaw_noise", None)     # a MotionNoiseKernel's yaw-rate shares
             if yaw is not None:
-                yaw(r)
+                yaw(r, math.sqrt(g) if g is not None else None)
         x2, P2 = self._k.local_step(x, P, u, z_v)
         sc = self.adapter.scale
         i = self._ip
@@ -374,7 +525,7 @@ class AdaptiveNoiseKernel:
         return sc.beta * R_p
 
     def adaptive_snapshot(self):
-        return self.adapter.r_est.get_state()
+        return self.adapter.local_snapshot()
 
     def adaptive_restore(self, state) -> None:
-        self.adapter.r_est.set_state(state)
+        self.adapter.local_restore(state)

@@ -534,20 +534,24 @@ class MotionNoiseKernel:
             n22 += m22
         return x, pose_velocity_cov(n00, n01, n02, n11, n12, n22, a, b, d)
 
-    def set_yaw_noise(self, r_v) -> None:
+    def set_yaw_noise(self, r_v, gyro_noise_sigma=None) -> None:
         """The local sensors' variances changed (``filter.adaptive_noise``: ``r_v`` the adapted diagonal of
-        z_v = [v_enc, w_enc, w_gyr, w_comp]): the encoder's and the gyro's shares of the fused yaw rate and
+        z_v = [v_enc, w_enc, w_gyr, w_comp]): the encoder's and the gyro's shares of the fused yaw rate
         (:func:`~evloc_drake.models.odometry_error.fused_yaw_weights`), as the local KF now weighs them.
         Without this the odometry error model kept the shares of the configured R_v: a 3x noisier gyro moved
-        weight to the encoders, whose slip then reached the heading more than the model said. The gyro's
-        white noise stays the prior: the Grubbs variance of the gyro channel also holds the difference
-        between its instantaneous sample and the encoders' step mean, which telescopes in the heading."""
+        weight to the encoders, whose slip then reached the heading more than the model said.
+        ``gyro_noise_sigma``: the gyro's white rate noise (:class:`~evloc_drake.estimation.adaptive.GyroWhiteNoise`;
+        None keeps the model's). Not Grubbs' gyro variance: that also holds the gap between the gyro's
+        instantaneous sample and the encoders' step mean, which telescopes in the heading."""
         em = self.error_model
         r = np.asarray(r_v, dtype=float).reshape(-1)
         if em.gyro_weight <= 0.0 or r.shape != (4,) or not np.all(r > 0.0):
             return
         w_enc, w_gyr = odo.fused_yaw_weights(r)
-        em = dataclasses.replace(em, heading_weight=w_enc, gyro_weight=w_gyr)
+        sg = em.gyro_noise_sigma
+        if gyro_noise_sigma is not None and math.isfinite(gyro_noise_sigma) and gyro_noise_sigma > 0.0:
+            sg = float(gyro_noise_sigma)
+        em = dataclasses.replace(em, heading_weight=w_enc, gyro_weight=w_gyr, gyro_noise_sigma=sg)
         self.error_model = em
         self.consider.model = em
 

@@ -110,6 +110,16 @@ class DifferentialOdometryError:
         g = self.gyro_weight * self.gyro_noise_sigma * self.Ts
         return 0.25 * (vl + vr), w * 0.5 * (vr - vl) / b, w * w * (vl + vr) / (b * b) + g * g
 
+    def encoder_yaw_rate_variance(self, motion, wheel_speed_variance: float = 0.0) -> float:
+        """Variance [(rad/s)^2] of the encoders' yaw rate against the true one in a step of ``motion``,
+        what does not come from the gyro: each wheel's slip ``k_wheel |ds_wheel|`` (the gyro sees the
+        slip's turn, the encoders do not) and ``wheel_speed_variance``, the speed variance of each wheel's
+        count rounding in the combination of step means used (``models.sensors.step_means_rounding_variance``).
+        Weights as one encoder alone (``heading_weight`` 1)."""
+        vl, vr = self.k_wheel * abs(float(motion[0])), self.k_wheel * abs(float(motion[1]))
+        b2 = self.track * self.track
+        return (vl + vr) / (b2 * self.Ts * self.Ts) + 2.0 * wheel_speed_variance / b2
+
     def calibration_floats(self, ds, dth):
         """:meth:`calibration` rows as two tuples (hot path)."""
         w = self.heading_weight
@@ -196,6 +206,16 @@ class AckermannOdometryError:
         h = self._dth_dphi(ds, phi)                 # d dth / d phi
         gn = self.gyro_weight * self.gyro_noise_sigma * self.Ts
         return vs, w * g * vs, w * w * (g * g * vs + h * h * self.sigma_steer ** 2) + gn * gn
+
+    def encoder_yaw_rate_variance(self, motion, wheel_speed_variance: float = 0.0) -> float:
+        """As :meth:`DifferentialOdometryError.encoder_yaw_rate_variance` for (3.39)'s ``w = v tan(phi) / l``:
+        the rear wheel's slip and the steering noise, and the rear wheel's count rounding
+        (``wheel_speed_variance``) through ``tan(phi) / l``."""
+        ds, phi = float(motion[0]), float(motion[1])
+        g = math.tan(phi) / self.wheelbase
+        h = self._dth_dphi(ds, phi)
+        white = g * g * self.k_wheel * abs(ds) + h * h * self.sigma_steer ** 2
+        return white / (self.Ts * self.Ts) + g * g * wheel_speed_variance
 
     def calibration_floats(self, ds, dth, phi):
         w = self.heading_weight

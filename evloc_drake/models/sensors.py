@@ -76,6 +76,39 @@ def encoders_to_body(dcount_L: float, dcount_R: float, radius: float, track: flo
     return vL, vR, 0.5 * (vL + vR), (vR - vL) / track
 
 
+def step_means_rounding_variance(weights, wheel_radius: float, Ts: float,
+                                 counts_per_rev: int = ENCODER_COUNTS_PER_REV) -> float:
+    """Variance [(m/s)^2] of one wheel's speed formed as ``sum_j weights[j] m_j`` over consecutive step means
+    ``m_j = (c_j - c_{j-1}) q / Ts`` (q = 2 pi r / cpr; :func:`encoder_speed`), from the counter's rounding
+    alone: the floor of the wheel angle leaves an error u_j ~ U(0, 1) count at each reading, independent
+    between readings while the wheel turns by a count or more per step. The combination weighs reading
+    c_j by ``weights[j] - weights[j+1]`` (0 outside), so its variance is ``(q/Ts)^2 / 12`` times the sum of
+    those squares: ``(q/Ts)^2 / 6`` for one step mean, ``(q/Ts)^2 / 24`` for the mean of two,
+    ``(65/72) (q/Ts)^2 / 12`` for :data:`BOUNDARY_WEIGHTS`. At rest the rounding errors are constant and telescope to zero."""
+    w = np.concatenate(([0.0], np.asarray(weights, dtype=float).reshape(-1), [0.0]))
+    q = _TWO_PI * wheel_radius / counts_per_rev
+    return float((q / Ts) ** 2 / 12.0 * np.sum(np.diff(w) ** 2))
+
+
+#: weights of :func:`step_means_at_boundary` on the step means (m_{k-1}, m_k, m_{k+1}, m_{k+2})
+BOUNDARY_WEIGHTS = (-1.0 / 12.0, 7.0 / 12.0, 7.0 / 12.0, -1.0 / 12.0)
+
+
+def step_means_at_boundary(m_km1: float, m_k: float, m_kp1: float, m_kp2: float) -> float:
+    """A rate at the sampling instant t_k from the four step means around it.
+
+    The encoders (and the compass) give the mean rate of each step, ``m_k = (1/Ts) int_{t_{k-1}}^{t_k} w``
+    (a count or reading difference over Ts), while the gyro samples the rate at t_k (``gyro_measure``
+    of the state at the step's instant). The two differ by the sampling gap ``w(t_k) - m_k``, about
+    ``(Ts/2) w'``: a lag, not noise, whose sum over steps telescopes (the right Riemann sum minus the
+    integral), but whose variance per sample (0.137 rad/s on the x1 square against a gyro noise of
+    0.02) dwarfs the gyro's white noise. ``(-m_{k-1} + 7 m_k + 7 m_{k+1} - m_{k+2}) / 12`` is exact
+    for a rate cubic in time (the step means are cell averages; the weights are the fourth-order
+    interpolation of their integral's derivative at the cell boundary)."""
+    a, b, c, d = BOUNDARY_WEIGHTS
+    return a * m_km1 + b * m_k + c * m_kp1 + d * m_kp2
+
+
 # ----------------------------------------------------------------------------------------------
 # Gyroscope
 # ----------------------------------------------------------------------------------------------
