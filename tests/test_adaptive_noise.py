@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from evloc_drake.estimation.adaptive import (AdaptiveNoiseKernel, InnovationScale, RedundantChannelsR, psd_part,
+from evloc_drake.estimation.adaptive import (AdaptiveNoiseKernel, HeadingScale, InnovationScale, RedundantChannelsR, psd_part,
                                              redundant_groups)
 from evloc_drake.estimation.kalman import kf_update
 from evloc_drake.estimation.variants import make_filter
@@ -154,6 +154,7 @@ def test_adaptive_kernel_scales_the_pose_growth_and_the_fix_covariance():
     ref = make_filter("KF2s4m")
     k = AdaptiveNoiseKernel(base)
     k.adapter.scale.alpha, k.adapter.scale.beta = 4.0, 3.0
+    k.adapter.heading.beta = 2.0
     x, P = k.initial_state(np.zeros(5))
     xr, Pr = ref.initial_state(np.zeros(5))
     z = np.array([0.14, 0.1, 0.1, 0.1])
@@ -167,8 +168,30 @@ def test_adaptive_kernel_scales_the_pose_growth_and_the_fix_covariance():
     assert np.all(np.linalg.eigvalsh(P1[:3, :3]) > 0)
     R = np.diag([1e-4, 1e-4, 1e-5])
     out = k.note_global_innovation(np.zeros(3), np.zeros(3), P1[:3, :3], R)
-    np.testing.assert_allclose(out, k.adapter.scale.beta * R)
+    np.testing.assert_allclose(out, np.diag([3e-4, 3e-4, 2e-5]))      # xy by beta, the heading by beta_th
     assert k.adapter.scale.g_acc == 0.0 and k.adapter.scale.count == 1
+    assert k.adapter.heading.g_acc == 0.0 and k.adapter.heading.count == 1
+    # a fix without a heading (GPS) leaves the heading scale alone
+    k.note_global_innovation(np.zeros(3), np.zeros(3), P1[:3, :3], np.diag([1e-4, 1e-4, 1e6]))
+    assert k.adapter.heading.count == 1
+
+
+@pytest.mark.parametrize("true_scale", [1.0, 9.0])
+def test_heading_scale_recovers_a_noisier_camera_heading(true_scale):
+    """Heading innovations nu = e_prior + v with e_prior ~ N(0, p0), v ~ N(0, s r): beta_th near s (the x3
+    camera's 0.03 rad against its configured 0.01 is s = 9) over a window of 15 fixes, prior p0 = 2 r."""
+    rng = np.random.default_rng(5)
+    est = []
+    for rep in range(40):
+        hs = HeadingScale(window=15)
+        r, p0 = 1e-4, 2e-4
+        for _ in range(15):
+            nu = rng.normal(0.0, math.sqrt(p0)) + rng.normal(0.0, math.sqrt(true_scale * r))
+            hs.observe(nu, p0, 0.0, r)
+        est.append(hs.beta)
+    med = float(np.median(est))
+    assert med == pytest.approx(true_scale, rel=0.35)
+    assert HeadingScale().observe(math.nan, 1.0, 0.0, 1.0) == 1.0
 
 
 def test_adaptive_noise_in_a_diagram():

@@ -128,7 +128,7 @@ def test_adaptive_noise_kernel_hooks():
     from evloc_drake.estimation.global_fusion import AdaptiveNoiseKernel
     k = AdaptiveNoiseKernel(make_filter("KF2s4m"))
     ref = make_filter("KF2s4m")
-    k.adapter.scale.beta = 4.0
+    k.adapter.scale.beta = k.adapter.heading.beta = 4.0     # position and heading scales
     x, P = k.initial_state(np.array([0.0, 0.0, 0.0, V, 0.0]))
     P[:3, :3] = np.diag([1e-2, 1e-2, 1e-4])
     R = np.diag([1e-4, 1e-4, 1e-5])

@@ -45,7 +45,10 @@ import math
 
 import numpy as np
 
-__all__ = ["RedundantChannelsR", "GyroWhiteNoise", "InnovationScale", "redundant_groups", "psd_part",
+#: a fix with this heading variance or more carries no heading (global_fusion.NO_HEADING_VAR)
+_NO_HEADING_VAR = 1.0e6
+
+__all__ = ["RedundantChannelsR", "GyroWhiteNoise", "InnovationScale", "HeadingScale", "redundant_groups", "psd_part",
            "AdaptiveNoiseKernel"]
 
 
@@ -354,13 +357,85 @@ class InnovationScale:
         self._buf = v[8:8 + self._buf.size].reshape(self._buf.shape).copy()
 
 
+class HeadingScale:
+    """The scale ``beta_th`` of a global fix's heading variance, from the heading innovations: the 1-D form
+    of :class:`InnovationScale` (windowed maximum-likelihood covariance matching with the one-decade
+    log-normal prior; Mehra 1972, Mohamed & Schwarz 1999). Fix j gives its heading innovation ``nu_j``
+    (wrapped), the heading prior without the adaptive growth ``p0_j``, the model's heading growth since
+    the previous fix ``g_j`` and the sensor's heading variance ``r_j``; the hypothesis predicts
+    ``s_j = p0_j + (alpha - 1) g_j + beta_th r_j`` with the position's ``alpha`` (the pose growth has one
+    scale). Without it a camera whose heading is noisier than configured (x3: 0.03 rad against 0.01)
+    leaves the heading after each fix overconfident, and the position error that heading error drives
+    along the next leg is not in P: ``InnovationScale``'s ``beta`` sees only (x, y) and, with the prior
+    at the event several times the camera's R, cannot tell. A fix without a heading (GPS) is not observed."""
+
+    def __init__(self, window: int = 15, min_fixes: int = 3, hi: float = 100.0, grid: int = 10,
+                 nis_cap: float = 25.0):
+        if int(window) < 1 or not (1 <= int(min_fixes) <= int(window)):
+            raise ValueError("need window >= 1 and 1 <= min_fixes <= window")
+        if not hi >= 1.0 or int(grid) < 1 or not nis_cap > 1.0:
+            raise ValueError("need hi >= 1, grid >= 1 and nis_cap > 1")
+        self.window, self.min_fixes, self.nis_cap = int(window), int(min_fixes), float(nis_cap)
+        n = max(2, int(round(math.log10(float(hi)) * int(grid))) + 1)
+        self._grid = np.logspace(0.0, math.log10(float(hi)), n)
+        self.beta = 1.0
+        self.g_acc = 0.0
+        self.infl_acc = 0.0
+        self._buf = np.zeros((self.window, 4))      # nu, p0, g, r
+        self._head = 0
+        self.count = 0
+        self.fixes = 0
+        self.skipped = 0
+
+    def objective(self, beta, alpha: float = 1.0):
+        w = self._buf[:self.count]
+        b = np.asarray(beta, dtype=float)[..., None]
+        sv = w[:, 1] + (alpha - 1.0) * w[:, 2] + b * w[:, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            nis = np.where(sv > 0.0, np.minimum(w[:, 0] ** 2 / sv, self.nis_cap), self.nis_cap)
+        ll = np.where(sv > 0.0, np.log(np.where(sv > 0.0, sv, 1.0)) + nis, np.inf).mean(axis=-1)
+        return ll + np.log(beta) ** 2 / (2.0 * math.log(10.0) ** 2 * self.count)
+
+    def observe(self, nu: float, p0: float, g: float, r: float, alpha: float = 1.0) -> float:
+        vals = (float(nu), float(p0), float(g), float(r))
+        if not (all(math.isfinite(v) for v in vals) and g >= 0.0 and r > 0.0):
+            self.skipped += 1
+            return self.beta
+        nu = math.atan2(math.sin(vals[0]), math.cos(vals[0]))
+        self._buf[self._head] = (nu, vals[1], vals[2], vals[3])
+        self._head = (self._head + 1) % self.window
+        self.count = min(self.count + 1, self.window)
+        self.fixes += 1
+        if self.count >= self.min_fixes:
+            L = self.objective(self._grid, alpha)
+            self.beta = float(self._grid[int(np.argmin(L))])
+        return self.beta
+
+    @property
+    def state_size(self) -> int:
+        return 7 + self._buf.size
+
+    def get_state(self) -> np.ndarray:
+        return np.concatenate([[self.beta, self.g_acc, self.infl_acc, self._head, self.count, self.fixes,
+                                self.skipped], self._buf.reshape(-1)])
+
+    def set_state(self, v) -> None:
+        v = np.asarray(v, dtype=float)
+        self.beta, self.g_acc, self.infl_acc = (float(x) for x in v[:3])
+        self._head, self.count, self.fixes, self.skipped = (int(x) for x in v[3:7])
+        self._buf = v[7:7 + self._buf.size].reshape(self._buf.shape).copy()
+
+
 class _AdaptiveState:
     """The estimators' state as one vector (the filter LeafSystem keeps it as discrete state)."""
 
-    def __init__(self, r_est: RedundantChannelsR, scale: InnovationScale, gyro: GyroWhiteNoise | None = None):
+    def __init__(self, r_est: RedundantChannelsR, scale: InnovationScale, gyro: GyroWhiteNoise | None = None,
+                 heading: HeadingScale | None = None):
         self.r_est, self.scale, self.gyro = r_est, scale, gyro
+        self.heading = heading if heading is not None else HeadingScale()
         self._n = r_est.state_size
         self._ng = gyro.state_size if gyro is not None else 0
+        self._ns = scale.state_size
 
     @property
     def r(self):
@@ -368,15 +443,16 @@ class _AdaptiveState:
 
     def get_state(self) -> np.ndarray:
         parts = [self.r_est.get_state()] + ([self.gyro.get_state()] if self.gyro is not None else [])
-        return np.concatenate(parts + [self.scale.get_state()])
+        return np.concatenate(parts + [self.scale.get_state(), self.heading.get_state()])
 
     def set_state(self, v) -> None:
         v = np.asarray(v, dtype=float)
-        n, ng = self._n, self._ng
+        n, ng, ns = self._n, self._ng, self._ns
         self.r_est.set_state(v[:n])
         if self.gyro is not None:
             self.gyro.set_state(v[n:n + ng])
-        self.scale.set_state(v[n + ng:])
+        self.scale.set_state(v[n + ng:n + ng + ns])
+        self.heading.set_state(v[n + ng + ns:])
 
     def local_snapshot(self) -> np.ndarray:
         """The estimators a local step feeds (R_v and the gyro noise; not the fixes' scale)."""
@@ -496,6 +572,8 @@ class AdaptiveNoiseKernel:
         D = psd_part(np.asarray(P2, dtype=float)[np.ix_(i, i)] - np.asarray(P, dtype=float)[np.ix_(i, i)])
         g = 0.5 * (D[0, 0] + D[1, 1])
         sc.g_acc += g
+        hs = self.adapter.heading
+        hs.g_acc += D[2, 2]
         if sc.alpha > 1.0:                 # the growth, scaled; isotropic in (x, y)
             P2 = np.array(P2, dtype=float, copy=True)
             e = (sc.alpha - 1.0) * g
@@ -503,6 +581,7 @@ class AdaptiveNoiseKernel:
             P2[i[1], i[1]] += e
             P2[i[2], i[2]] += (sc.alpha - 1.0) * D[2, 2]
             sc.infl_acc += e
+            hs.infl_acc += (sc.alpha - 1.0) * D[2, 2]
         return x2, P2
 
     def note_global_innovation(self, z, pose, P_p, R_p, extra=None) -> np.ndarray:
@@ -513,7 +592,8 @@ class AdaptiveNoiseKernel:
         or None. Covariance matching estimates the white measurement noise from the innovations, R = C_nu -
         H P^- H^T (Mehra 1972; Mohamed & Schwarz 1999's innovation-based estimator), so with a correlated
         error the model is ``E[nu nu^T] = P + extra + beta R``: ``extra`` counts with the prior, unscaled.
-        Returns ``beta R_p`` (the scales updated by this fix's innovation); the caller adds ``extra``."""
+        Returns ``beta R_p`` with the heading variance scaled by :class:`HeadingScale`'s ``beta_th`` instead (the
+        scales updated by this fix's innovation); the caller adds ``extra``."""
         sc = self.adapter.scale
         R_p = np.asarray(R_p, dtype=float)
         nu = np.asarray(z, dtype=float)[:2] - np.asarray(pose, dtype=float)[:2]
@@ -522,7 +602,20 @@ class AdaptiveNoiseKernel:
             P0 = P0 + np.asarray(extra, dtype=float)[:2, :2]
         sc.observe(nu, P0, sc.g_acc, R_p)
         sc.g_acc = sc.infl_acc = 0.0
-        return sc.beta * R_p
+        out = sc.beta * R_p
+        hs = self.adapter.heading
+        if R_p.shape[0] >= 3 and 0.0 < R_p[2, 2] < _NO_HEADING_VAR and len(z) >= 3 and len(pose) >= 3:
+            p0 = float(np.asarray(P_p, dtype=float)[2, 2]) - hs.infl_acc
+            if extra is not None and np.asarray(extra).shape[0] >= 3:
+                p0 += float(np.asarray(extra, dtype=float)[2, 2])
+            hs.observe(float(z[2]) - float(pose[2]), p0, hs.g_acc, float(R_p[2, 2]), sc.alpha)
+            # the heading row and column scaled by beta_th instead of beta (a diagonal R: its variance only)
+            f = math.sqrt(hs.beta / sc.beta)
+            out = np.array(out, dtype=float, copy=True)
+            out[2, :] *= f
+            out[:, 2] *= f
+        hs.g_acc = hs.infl_acc = 0.0
+        return out
 
     def adaptive_snapshot(self):
         return self.adapter.local_snapshot()
