@@ -91,3 +91,22 @@ def test_ackermann_local_at_0p28_mps_covers_the_tyre_slip():
     nees = [_cell("square", 0.28, "ackermann", "gps", 200.0, seed, ["trigger.kind=none"]).metrics.mean_nees
             for seed in (1, 2, 3)]
     assert 0.5 <= np.mean(nees) <= 4.0, nees
+
+
+def _adaptive_x3_nees(extra=()):
+    nees = []
+    for seed in (1, 2, 3):
+        sets = bench.cell_overrides("square", 0.14, 3.0, "differential", "camera", 200.0, seed)
+        r = run_scenario(apply_overrides(Scenario(), sets + ["filter.adaptive_noise=true"] + list(extra)))
+        nees.append(r.metrics.mean_nees)
+    return float(np.mean(nees))
+
+
+def test_adaptive_noise_at_x3_estimates_the_gyro_and_the_camera_heading():
+    """x3 sensor noise, square, 0.14 m/s. The local filter's motion noise needs the gyro's white noise
+    (GyroWhiteNoise: 5.43 with the prior's 0.02 rad/s, the true one being 0.06); EBGC also needs the camera
+    heading's variance scaled (HeadingScale: 4.18 without it, 5.56 with neither)."""
+    local = _adaptive_x3_nees(["trigger.kind=none"])
+    assert 1.0 <= local <= 3.5, local
+    ebgc = _adaptive_x3_nees()
+    assert 1.0 <= ebgc <= 3.7, ebgc
