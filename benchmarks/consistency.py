@@ -6,6 +6,7 @@ true sensor noise, robots and global sensors.
     python benchmarks/consistency.py --full --noise 1     # every cell at the assumed noise
     python benchmarks/consistency.py --full --noise 1 --speed 0.28 --sensor gps   # one slice of it
     python benchmarks/consistency.py --duration 600 --seeds 5 --jobs 2
+    python benchmarks/consistency.py --full --noise 3 --only-adaptive     # the x3 goal's rows only
 
 Each cell runs the default profile's local filter and its EBGC (KF2s4m on the differential robot,
 KF2e4m on the Ackermann) and, at noise x3 (every noise with ``--adaptive``), both with
@@ -138,6 +139,8 @@ def main(argv=None):
     ap.add_argument("--robot", choices=ROBOTS, nargs="+", default=None, help="only these robots")
     ap.add_argument("--jobs", type=int, default=0)
     ap.add_argument("--adaptive", action="store_true", help="adaptive filters in every cell (default: at x3)")
+    ap.add_argument("--only-adaptive", action="store_true",
+                    help="only the adaptive rows (their goal; the default filters' rows at x3 have none)")
     ns = ap.parse_args(argv)
     if ns.seeds < 1:
         ap.error("--seeds must be at least 1")
@@ -157,6 +160,10 @@ def main(argv=None):
     if not cells:
         ap.error("no cell is left after the filters")
     rows = rows_of(cells, ns.adaptive)
+    if ns.only_adaptive:
+        rows = [r for r in rows if "adaptive" in r[1]]
+        if not rows:
+            ap.error("--only-adaptive: no adaptive row is left (they run at x3, or everywhere with --adaptive)")
     items = []
     for c, label, extra in rows:
         for k in range(ns.seeds):
