@@ -13,12 +13,12 @@ from evloc_drake.models.sensors import (BOUNDARY_WEIGHTS, encoder_counts, encode
 TS, R, B = 0.05, 0.028, 0.15
 
 
-def _channels(sigma_g, n_steps=6000, slip=0.0, track_error=0.0, seed=0, sub=20):
-    """(w_enc, w_gyr, motion) per step of a differential robot at 0.14 m/s whose yaw rate follows a motor-like
-    first-order response (tau 0.12 s) to a square-like command (legs at 0, turns at +-1 rad/s); each wheel's
+def _channels(sigma_g, n_steps=6000, slip=0.0, track_error=0.0, seed=0, sub=20, v=0.14, turn=1.0):
+    """(w_enc, w_gyr, motion) per step of a differential robot at ``v`` whose yaw rate follows a motor-like
+    first-order response (tau 0.12 s) to a square-like command (legs at 0, turns at +-``turn``); each wheel's
     ground travel slips by N(0, slip |ds|) per step (the gyro sees the slip's turn, the encoders do not)."""
     rng = np.random.default_rng(seed)
-    h, tau, v = TS / sub, 0.12, 0.14
+    h, tau = TS / sub, 0.12
     w, cmd, t_switch = 0.0, 0.0, 0.0
     jL = jR = 0.0
     aL = aR = 0.0                                # rolled wheel angles (encoder shafts)
@@ -29,7 +29,7 @@ def _channels(sigma_g, n_steps=6000, slip=0.0, track_error=0.0, seed=0, sub=20):
         nL, nR = rng.normal(0.0, 0.005, 2)       # the wheels' PWM ripple, through the motor's lag below
         for _ in range(sub):
             if k * TS >= t_switch:              # legs of 3-10 s, turns of 0.5-2 s
-                cmd = rng.choice((-1.0, 1.0)) if cmd == 0.0 else 0.0
+                cmd = rng.choice((-turn, turn)) if cmd == 0.0 else 0.0
                 t_switch = k * TS + (rng.uniform(0.5, 2.0) if cmd else rng.uniform(3.0, 10.0))
             f = 1.0 - math.exp(-h / tau)
             w += (cmd - w) * f
@@ -58,11 +58,14 @@ def _estimate(chan, k_wheel=0.0, prior=0.02, skip_rounding=False):
     return est
 
 
-@pytest.mark.parametrize("sigma_g, lo, hi", [(0.06, 0.055, 0.066), (0.02, 0.018, 0.03)])
-def test_white_noise_recovered_through_the_sampling_gap(sigma_g, lo, hi):
+@pytest.mark.parametrize("sigma_g, v, turn, lo, hi", [(0.06, 0.14, 1.0, 0.055, 0.066), (0.02, 0.14, 1.0, 0.018, 0.03),
+                                                     (0.06, 0.28, 2.0, 0.057, 0.065)])
+def test_white_noise_recovered_through_the_sampling_gap(sigma_g, v, turn, lo, hi):
     """The x3 gyro (0.06) within 10 %; at 0.02 the stencil's residual at the motor's ripple (w'' jumps every
-    step) adds up to 0.02 rad/s in quadrature: the estimate errs high (a larger white heading noise)."""
-    chan = _channels(sigma_g)
+    step) adds up to 0.02 rad/s in quadrature: the estimate errs high (a larger white heading noise). With
+    fast turns (0.28 m/s, 2 rad/s) the gyro sample against the same step's encoder mean (no stencil) gives
+    0.067."""
+    chan = _channels(sigma_g, v=v, turn=turn)
     est = _estimate(chan, prior=0.005)
     assert lo <= math.sqrt(est.raw) <= hi
     # the pair without the stencil (gyro sample against the same step's encoder mean, rounding removed)
