@@ -1,6 +1,6 @@
 """Adaptive noise for robots whose sensors differ from the configured noise (``filter.adaptive_noise``).
 
-Off by default. Two estimators, each fed by data that identifies what it estimates:
+Off by default. Four estimators, each fed by data that identifies what it estimates:
 
 * **Local R_v, redundant channels** (:class:`RedundantChannelsR`). The yaw rate is measured three
   times (encoders, gyro, compass: rows of ``H_v`` that read the same state). Over a sliding window
@@ -15,6 +15,13 @@ Off by default. Two estimators, each fed by data that identifies what it estimat
   v) keeps its configured variance: without redundancy its noise cannot be told from the process
   noise.
 
+* **The gyro's white noise for the motion model** (:class:`GyroWhiteNoise`). The odometry error
+  model's white heading increment needs the gyro's white rate noise, not Grubbs' gyro variance (which
+  also holds the sampling gap between the gyro's instantaneous sample and the encoders' step mean,
+  0.137 rad/s at x1 against a true 0.02). The gyro sample is compared with the encoders' rate
+  interpolated to its instant, differenced at lag one, and the predicted slip and count rounding are
+  subtracted; it feeds ``MotionNoiseKernel.set_yaw_noise``.
+
 * **Pose process noise, from the global fixes** (:class:`InnovationScale`). Covariance matching on
   the global innovation (Mehra 1972; the windowed estimator of Mohamed & Schwarz 1999, J. Geodesy
   73:193-203) with one scalar unknown, the factor ``alpha`` on the pose covariance growth
@@ -27,6 +34,9 @@ Off by default. Two estimators, each fed by data that identifies what it estimat
   the normalised innovation squared (NIS) at its expectation (alpha in [1, 100]). The local step
   then scales the pose block's growth ``D = P_p,kernel - P_p``: ``P_p <- P_p,kernel + (alpha - 1) D+``
   with ``D+`` its positive semi-definite part (:func:`psd_part`), so P_p stays positive.
+
+* **The fix's heading variance** (:class:`HeadingScale`): the same matching on the heading innovation
+  of fixes that carry a heading (the camera), a scale ``beta_th`` of their heading variance.
 
 Why not Sage-Husa's ``R = E[nu nu^T] - H P^- H^T`` on the local innovations (this module's first
 version): with the Table 8.1 Q_v (far above how the true yaw rate changes in 50 ms), ``H P^- H^T``
