@@ -1,6 +1,6 @@
 """Adaptive noise for robots whose sensors differ from the configured noise (``filter.adaptive_noise``).
 
-Off by default. Two estimators, each fed by data that identifies what it estimates:
+Off by default. Four estimators, each fed by data that identifies what it estimates:
 
 * **Local R_v, redundant channels** (:class:`RedundantChannelsR`). The yaw rate is measured three
   times (encoders, gyro, compass: rows of ``H_v`` that read the same state). Over a sliding window
@@ -15,6 +15,13 @@ Off by default. Two estimators, each fed by data that identifies what it estimat
   v) keeps its configured variance: without redundancy its noise cannot be told from the process
   noise.
 
+* **The gyro's white noise for the motion model** (:class:`GyroWhiteNoise`). The odometry error
+  model's white heading increment needs the gyro's white rate noise, not Grubbs' gyro variance (which
+  also holds the sampling gap between the gyro's instantaneous sample and the encoders' step mean,
+  0.137 rad/s at x1 against a true 0.02). The gyro sample is compared with the encoders' rate
+  interpolated to its instant, differenced at lag one, and the predicted slip and count rounding are
+  subtracted; it feeds ``MotionNoiseKernel.set_yaw_noise``.
+
 * **Pose process noise, from the global fixes** (:class:`InnovationScale`). Covariance matching on
   the global innovation (Mehra 1972; the windowed estimator of Mohamed & Schwarz 1999, J. Geodesy
   73:193-203) with one scalar unknown, the factor ``alpha`` on the pose covariance growth
@@ -27,6 +34,9 @@ Off by default. Two estimators, each fed by data that identifies what it estimat
   the normalised innovation squared (NIS) at its expectation (alpha in [1, 100]). The local step
   then scales the pose block's growth ``D = P_p,kernel - P_p``: ``P_p <- P_p,kernel + (alpha - 1) D+``
   with ``D+`` its positive semi-definite part (:func:`psd_part`), so P_p stays positive.
+
+* **The fix's heading variance** (:class:`HeadingScale`): the same matching on the heading innovation
+  of fixes that carry a heading (the camera), a scale ``beta_th`` of their heading variance.
 
 Why not Sage-Husa's ``R = E[nu nu^T] - H P^- H^T`` on the local innovations (this module's first
 version): with the Table 8.1 Q_v (far above how the true yaw rate changes in 50 ms), ``H P^- H^T``
@@ -45,7 +55,11 @@ import math
 
 import numpy as np
 
-__all__ = ["RedundantChannelsR", "InnovationScale", "redundant_groups", "psd_part", "AdaptiveNoiseKernel"]
+#: a fix with this heading variance or more carries no heading (global_fusion.NO_HEADING_VAR)
+_NO_HEADING_VAR = 1.0e6
+
+__all__ = ["RedundantChannelsR", "GyroWhiteNoise", "InnovationScale", "HeadingScale", "redundant_groups", "psd_part",
+           "AdaptiveNoiseKernel"]
 
 
 def redundant_groups(H) -> list:
@@ -142,6 +156,113 @@ class RedundantChannelsR:
         self.r = v[:m].copy()
         self._head, self.count, self.steps, self.skipped = (int(x) for x in v[m:m + 4])
         self._ring = v[m + 4:m + 4 + self._ring.size].reshape(self._ring.shape).copy()
+
+
+class GyroWhiteNoise:
+    """The gyro's white rate noise, the term of the odometry error model that does not telescope in the
+    heading (``gyro_noise_sigma``), from the gyro-encoder pair with the sampling gap cancelled.
+
+    Grubbs' variance of the gyro channel (:class:`RedundantChannelsR`) is the local KF's R, but not the
+    gyro's white noise: it also holds the sampling gap between the gyro's instantaneous sample and the
+    encoders' step mean (:func:`~evloc_drake.models.sensors.step_means_at_boundary`; 0.137 rad/s on the x1
+    square, against a true 0.02). Here the gyro sample at t_k is compared with the encoders' rate at t_k
+    interpolated from the four step means around it (two steps late; exact for a rate cubic in time):
+
+        d_k = w_gyr,k - step_means_at_boundary(w_enc,k-1 .. w_enc,k+2) = n_k + s_k + e_k + c_k
+
+    with n_k the gyro's white noise, s_k the step's wheel slip as the gyro sees it (the encoders do not),
+    e_k the encoders' count rounding and c_k what changes slowly: the gyro bias and the calibration errors'
+    share (a radius, track or steering error scales the encoders' rate; on the weaving Ackermann robot it
+    held 1e-3 (rad/s)^2 of Var(d), 2.4x the gyro's). The difference at lag one cancels c_k, and
+
+        sigma_g^2 = mean((d_k - d_{k-1})^2) / 2 - mean(pred)
+
+    with ``pred`` (the caller's ``encoder_yaw_rate_variance`` of the step, :mod:`~evloc_drake.models.odometry_error`)
+    the slip and rounding part of ``(d_k - d_{k-1})^2 / 2`` predicted from the sensors' and the odometry
+    error model's own terms: the moment method of covariance matching (Mehra 1972) with the known parts of
+    the channel difference removed. The moments are exponentially weighted over ``window`` samples (O(1)
+    memory, as on the NXT). The result is clipped to ``[prior^2, ceil prior^2]``: like
+    :class:`InnovationScale` the adaptation adds what the model lacks and never removes the configured
+    noise (a slip prior larger than the robot's slip would otherwise take it below). It stays at the
+    prior for the first ``min_samples`` samples. A non-finite sample is skipped and counted; it and a step
+    without rates (:meth:`break_pair`) restart the stencil."""
+
+    def __init__(self, prior_sigma: float, window: int = 2000, min_samples: int = 200, ceil: float = 100.0):
+        from evloc_drake.models.sensors import BOUNDARY_WEIGHTS
+        if not (math.isfinite(prior_sigma) and prior_sigma > 0.0):
+            raise ValueError("prior_sigma must be positive and finite")
+        if int(window) < 2 or not (1 <= int(min_samples) <= int(window)) or not ceil >= 1.0:
+            raise ValueError("need window >= 2, 1 <= min_samples <= window and ceil >= 1")
+        self._wts = tuple(float(w) for w in BOUNDARY_WEIGHTS)
+        self.prior_var = float(prior_sigma) ** 2
+        self.window, self.min_samples, self.ceil = int(window), int(min_samples), float(ceil)
+        self.var = self.prior_var         # the estimate in use (clipped)
+        self.raw = float("nan")           # mean(delta^2)/2 - mean(pred), unclipped
+        self.count = 0
+        self.skipped = 0
+        self._m2 = self._mp = 0.0
+        self._hist = []                   # the last 3 steps' (w_gyr, w_enc, pred), oldest first
+        self._dprev = None                # (d, pred) of the previous stencil
+
+    @staticmethod
+    def rounding_weights():
+        """Weights on the step means of ``(d_k - d_{k-1}) / sqrt(2)`` (for the rounding part of ``pred``)."""
+        from evloc_drake.models.sensors import BOUNDARY_WEIGHTS
+        w = np.asarray(BOUNDARY_WEIGHTS, dtype=float)
+        return tuple((np.r_[w, 0.0] - np.r_[0.0, w]) / math.sqrt(2.0))
+
+    @property
+    def sigma(self) -> float:
+        return math.sqrt(self.var)
+
+    def update(self, w_enc: float, w_gyr: float, pred: float) -> float:
+        """One step's encoder and gyro yaw rates and ``pred``, the predicted slip and rounding variance of
+        the step [(rad/s)^2] (see the class docstring); returns the variance in use."""
+        if not (math.isfinite(w_enc) and math.isfinite(w_gyr) and math.isfinite(pred) and pred >= 0.0):
+            self.skipped += 1
+            self.break_pair()
+            return self.var
+        h = self._hist
+        if len(h) == 3:
+            a, b, c, e = self._wts
+            d = h[1][0] - (a * h[0][1] + b * h[1][1] + c * h[2][1] + e * w_enc)
+            if self._dprev is not None:
+                d0, p0 = self._dprev
+                self.count += 1
+                k = 1.0 / min(self.count, self.window)
+                self._m2 += k * (0.5 * (d - d0) ** 2 - self._m2)
+                self._mp += k * (0.5 * (h[1][2] + p0) - self._mp)
+                self.raw = self._m2 - self._mp
+                if self.count >= self.min_samples:
+                    self.var = min(max(self.raw, self.prior_var), self.ceil * self.prior_var)
+            self._dprev = (d, h[1][2])
+            h.pop(0)
+        h.append((float(w_gyr), float(w_enc), float(pred)))
+        return self.var
+
+    def break_pair(self) -> None:
+        """A step without encoder and gyro rates (missing velocity): the stencil starts again."""
+        self._hist = []
+        self._dprev = None
+
+    @property
+    def state_size(self) -> int:
+        return 19
+
+    def get_state(self) -> np.ndarray:
+        h = [v for t in self._hist for v in t] + [0.0] * (9 - 3 * len(self._hist))
+        dp = self._dprev if self._dprev is not None else (0.0, 0.0)
+        return np.array([self.var, self.raw, self.count, self.skipped, self._m2, self._mp,
+                         float(self._dprev is not None), *dp, len(self._hist)] + h, dtype=float)
+
+    def set_state(self, v) -> None:
+        v = np.asarray(v, dtype=float)
+        self.var, self.raw = float(v[0]), float(v[1])
+        self.count, self.skipped = int(v[2]), int(v[3])
+        self._m2, self._mp = float(v[4]), float(v[5])
+        self._dprev = (float(v[7]), float(v[8])) if v[6] else None
+        n = int(v[9])
+        self._hist = [tuple(float(x) for x in v[10 + 3 * i:13 + 3 * i]) for i in range(n)]
 
 
 class InnovationScale:
@@ -246,24 +367,113 @@ class InnovationScale:
         self._buf = v[8:8 + self._buf.size].reshape(self._buf.shape).copy()
 
 
-class _AdaptiveState:
-    """Both estimators' state as one vector (the filter LeafSystem keeps it as discrete state)."""
+class HeadingScale:
+    """The scale ``beta_th`` of a global fix's heading variance, from the heading innovations: the 1-D form
+    of :class:`InnovationScale` (windowed maximum-likelihood covariance matching with the one-decade
+    log-normal prior; Mehra 1972, Mohamed & Schwarz 1999). Fix j gives its heading innovation ``nu_j``
+    (wrapped), the heading prior without the adaptive growth ``p0_j``, the model's heading growth since
+    the previous fix ``g_j`` and the sensor's heading variance ``r_j``; the hypothesis predicts
+    ``s_j = p0_j + (alpha - 1) g_j + beta_th r_j`` with the position's ``alpha`` (the pose growth has one
+    scale). Without it a camera whose heading is noisier than configured (x3: 0.03 rad against 0.01)
+    leaves the heading after each fix overconfident, and the position error that heading error drives
+    along the next leg is not in P: ``InnovationScale``'s ``beta`` sees only (x, y) and, with the prior
+    at the event several times the camera's R, cannot tell. A fix without a heading (GPS) is not observed."""
 
-    def __init__(self, r_est: RedundantChannelsR, scale: InnovationScale):
-        self.r_est, self.scale = r_est, scale
+    def __init__(self, window: int = 15, min_fixes: int = 3, hi: float = 100.0, grid: int = 10,
+                 nis_cap: float = 25.0):
+        if int(window) < 1 or not (1 <= int(min_fixes) <= int(window)):
+            raise ValueError("need window >= 1 and 1 <= min_fixes <= window")
+        if not hi >= 1.0 or int(grid) < 1 or not nis_cap > 1.0:
+            raise ValueError("need hi >= 1, grid >= 1 and nis_cap > 1")
+        self.window, self.min_fixes, self.nis_cap = int(window), int(min_fixes), float(nis_cap)
+        n = max(2, int(round(math.log10(float(hi)) * int(grid))) + 1)
+        self._grid = np.logspace(0.0, math.log10(float(hi)), n)
+        self.beta = 1.0
+        self.g_acc = 0.0
+        self.infl_acc = 0.0
+        self._buf = np.zeros((self.window, 4))      # nu, p0, g, r
+        self._head = 0
+        self.count = 0
+        self.fixes = 0
+        self.skipped = 0
+
+    def objective(self, beta, alpha: float = 1.0):
+        w = self._buf[:self.count]
+        b = np.asarray(beta, dtype=float)[..., None]
+        sv = w[:, 1] + (alpha - 1.0) * w[:, 2] + b * w[:, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            nis = np.where(sv > 0.0, np.minimum(w[:, 0] ** 2 / sv, self.nis_cap), self.nis_cap)
+        ll = np.where(sv > 0.0, np.log(np.where(sv > 0.0, sv, 1.0)) + nis, np.inf).mean(axis=-1)
+        return ll + np.log(beta) ** 2 / (2.0 * math.log(10.0) ** 2 * self.count)
+
+    def observe(self, nu: float, p0: float, g: float, r: float, alpha: float = 1.0) -> float:
+        vals = (float(nu), float(p0), float(g), float(r))
+        if not (all(math.isfinite(v) for v in vals) and g >= 0.0 and r > 0.0):
+            self.skipped += 1
+            return self.beta
+        nu = math.atan2(math.sin(vals[0]), math.cos(vals[0]))
+        self._buf[self._head] = (nu, vals[1], vals[2], vals[3])
+        self._head = (self._head + 1) % self.window
+        self.count = min(self.count + 1, self.window)
+        self.fixes += 1
+        if self.count >= self.min_fixes:
+            L = self.objective(self._grid, alpha)
+            self.beta = float(self._grid[int(np.argmin(L))])
+        return self.beta
+
+    @property
+    def state_size(self) -> int:
+        return 7 + self._buf.size
+
+    def get_state(self) -> np.ndarray:
+        return np.concatenate([[self.beta, self.g_acc, self.infl_acc, self._head, self.count, self.fixes,
+                                self.skipped], self._buf.reshape(-1)])
+
+    def set_state(self, v) -> None:
+        v = np.asarray(v, dtype=float)
+        self.beta, self.g_acc, self.infl_acc = (float(x) for x in v[:3])
+        self._head, self.count, self.fixes, self.skipped = (int(x) for x in v[3:7])
+        self._buf = v[7:7 + self._buf.size].reshape(self._buf.shape).copy()
+
+
+class _AdaptiveState:
+    """The estimators' state as one vector (the filter LeafSystem keeps it as discrete state)."""
+
+    def __init__(self, r_est: RedundantChannelsR, scale: InnovationScale, gyro: GyroWhiteNoise | None = None,
+                 heading: HeadingScale | None = None):
+        self.r_est, self.scale, self.gyro = r_est, scale, gyro
+        self.heading = heading if heading is not None else HeadingScale()
         self._n = r_est.state_size
+        self._ng = gyro.state_size if gyro is not None else 0
+        self._ns = scale.state_size
 
     @property
     def r(self):
         return self.r_est.r
 
     def get_state(self) -> np.ndarray:
-        return np.concatenate([self.r_est.get_state(), self.scale.get_state()])
+        parts = [self.r_est.get_state()] + ([self.gyro.get_state()] if self.gyro is not None else [])
+        return np.concatenate(parts + [self.scale.get_state(), self.heading.get_state()])
 
     def set_state(self, v) -> None:
         v = np.asarray(v, dtype=float)
+        n, ng, ns = self._n, self._ng, self._ns
+        self.r_est.set_state(v[:n])
+        if self.gyro is not None:
+            self.gyro.set_state(v[n:n + ng])
+        self.scale.set_state(v[n + ng:n + ng + ns])
+        self.heading.set_state(v[n + ng + ns:])
+
+    def local_snapshot(self) -> np.ndarray:
+        """The estimators a local step feeds (R_v and the gyro noise; not the fixes' scale)."""
+        parts = [self.r_est.get_state()] + ([self.gyro.get_state()] if self.gyro is not None else [])
+        return np.concatenate(parts)
+
+    def local_restore(self, v) -> None:
+        v = np.asarray(v, dtype=float)
         self.r_est.set_state(v[:self._n])
-        self.scale.set_state(v[self._n:])
+        if self.gyro is not None:
+            self.gyro.set_state(v[self._n:self._n + self._ng])
 
 
 def psd_part(D) -> np.ndarray:
@@ -301,11 +511,21 @@ class AdaptiveNoiseKernel:
         self._inner = inner
         self._set_R = set_measurement_noise
         H = np.asarray(inner.H_v, dtype=float)
+        # the gyro's white noise for a MotionNoiseKernel's odometry error model (z_v = [v, w_enc, w_gyr, w_comp])
+        em = getattr(kernel, "error_model", None)
+        gyro = None
+        if (em is not None and hasattr(kernel, "set_yaw_noise") and em.gyro_weight > 0.0 and em.gyro_noise_sigma > 0.0
+                and H.shape[0] == 4):
+            from evloc_drake.models.sensors import step_means_rounding_variance
+            gyro = GyroWhiteNoise(em.gyro_noise_sigma)
+            self._wheel_var = step_means_rounding_variance(GyroWhiteNoise.rounding_weights(),
+                                                           float(inner.model.params.wheel_radius), float(inner.Ts))
         self.adapter = _AdaptiveState(
             RedundantChannelsR(np.diag(inner.R_v), redundant_groups(H), window=window, floor=floor, ceil=ceil),
-            InnovationScale(window=fix_window))
+            InnovationScale(window=fix_window), gyro)
         self._ip = list(inner.pose_index)
         self._r_applied = np.diag(np.asarray(inner.R_v, dtype=float)).copy()
+        self._g_applied = gyro.var if gyro is not None else None
 
     def __getattr__(self, name):
         return getattr(self._k, name)
@@ -327,24 +547,43 @@ class AdaptiveNoiseKernel:
     def alpha(self) -> float:
         return self.adapter.scale.alpha
 
+    @property
+    def gyro_noise_sigma(self):
+        """The gyro white noise the odometry error model uses now (None: not estimated)."""
+        g = self.adapter.gyro
+        return g.sigma if g is not None else None
+
     def local_step(self, x, P, u, z_v):
+        gyro = self.adapter.gyro
+        used = False
         if z_v is not None:
             z = np.asarray(z_v, dtype=float).reshape(-1)
             if z.shape == self.adapter.r.shape and np.all(np.isfinite(z)):
                 self.adapter.r_est.update(z)
+                if gyro is not None:
+                    pred = self._k.error_model.encoder_yaw_rate_variance(self._k.motion(z[0], z[1]), self._wheel_var)
+                    gyro.update(z[1], z[2], pred)
+                    used = True
+        if gyro is not None and not used:
+            gyro.break_pair()
         r = self.adapter.r               # also after the caller restored a saved state
-        if not np.array_equal(r, self._r_applied):
-            self._set_R(self._inner, r)
+        g = gyro.var if gyro is not None else None
+        if not np.array_equal(r, self._r_applied) or g != self._g_applied:
+            if not np.array_equal(r, self._r_applied):
+                self._set_R(self._inner, r)
             self._r_applied = r.copy()
+            self._g_applied = g
             yaw = getattr(self._k, "set_yaw_noise", None)     # a MotionNoiseKernel's yaw-rate shares
             if yaw is not None:
-                yaw(r)
+                yaw(r, math.sqrt(g) if g is not None else None)
         x2, P2 = self._k.local_step(x, P, u, z_v)
         sc = self.adapter.scale
         i = self._ip
         D = psd_part(np.asarray(P2, dtype=float)[np.ix_(i, i)] - np.asarray(P, dtype=float)[np.ix_(i, i)])
         g = 0.5 * (D[0, 0] + D[1, 1])
         sc.g_acc += g
+        hs = self.adapter.heading
+        hs.g_acc += D[2, 2]
         if sc.alpha > 1.0:                 # the growth, scaled; isotropic in (x, y)
             P2 = np.array(P2, dtype=float, copy=True)
             e = (sc.alpha - 1.0) * g
@@ -352,6 +591,7 @@ class AdaptiveNoiseKernel:
             P2[i[1], i[1]] += e
             P2[i[2], i[2]] += (sc.alpha - 1.0) * D[2, 2]
             sc.infl_acc += e
+            hs.infl_acc += (sc.alpha - 1.0) * D[2, 2]
         return x2, P2
 
     def note_global_innovation(self, z, pose, P_p, R_p, extra=None) -> np.ndarray:
@@ -362,7 +602,8 @@ class AdaptiveNoiseKernel:
         or None. Covariance matching estimates the white measurement noise from the innovations, R = C_nu -
         H P^- H^T (Mehra 1972; Mohamed & Schwarz 1999's innovation-based estimator), so with a correlated
         error the model is ``E[nu nu^T] = P + extra + beta R``: ``extra`` counts with the prior, unscaled.
-        Returns ``beta R_p`` (the scales updated by this fix's innovation); the caller adds ``extra``."""
+        Returns ``beta R_p`` with the heading variance scaled by :class:`HeadingScale`'s ``beta_th`` instead (the
+        scales updated by this fix's innovation); the caller adds ``extra``."""
         sc = self.adapter.scale
         R_p = np.asarray(R_p, dtype=float)
         nu = np.asarray(z, dtype=float)[:2] - np.asarray(pose, dtype=float)[:2]
@@ -371,10 +612,23 @@ class AdaptiveNoiseKernel:
             P0 = P0 + np.asarray(extra, dtype=float)[:2, :2]
         sc.observe(nu, P0, sc.g_acc, R_p)
         sc.g_acc = sc.infl_acc = 0.0
-        return sc.beta * R_p
+        out = sc.beta * R_p
+        hs = self.adapter.heading
+        if R_p.shape[0] >= 3 and 0.0 < R_p[2, 2] < _NO_HEADING_VAR and len(z) >= 3 and len(pose) >= 3:
+            p0 = float(np.asarray(P_p, dtype=float)[2, 2]) - hs.infl_acc
+            if extra is not None and np.asarray(extra).shape[0] >= 3:
+                p0 += float(np.asarray(extra, dtype=float)[2, 2])
+            hs.observe(float(z[2]) - float(pose[2]), p0, hs.g_acc, float(R_p[2, 2]), sc.alpha)
+            # the heading row and column scaled by beta_th instead of beta (a diagonal R: its variance only)
+            f = math.sqrt(hs.beta / sc.beta)
+            out = np.array(out, dtype=float, copy=True)
+            out[2, :] *= f
+            out[:, 2] *= f
+        hs.g_acc = hs.infl_acc = 0.0
+        return out
 
     def adaptive_snapshot(self):
-        return self.adapter.r_est.get_state()
+        return self.adapter.local_snapshot()
 
     def adaptive_restore(self, state) -> None:
-        self.adapter.r_est.set_state(state)
+        self.adapter.local_restore(state)
