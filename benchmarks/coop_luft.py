@@ -13,6 +13,8 @@ diagram's opportunistic fraction, 0, and with every detected neighbour, not only
 ``--reference`` also runs the diagram's thesis TCLA (kalman) on the same seed, through its network.
 ``--third-party``: the cross terms with robots outside an exchanging pair, ``bound`` (default,
 ``LuftRobot.bounded_prior``) or ``luft`` (Luft et al.'s approximation alone).
+``--first-order``: pair updates without the second-order noise term of the range/bearing model (the state
+before it; ``LuftGroupConfig.second_order``).
 ``--audit``: also the expected NEES, trace(P^-1 Sigma) with Sigma the estimator's actual error covariance to
 first order (its own Jacobians and gains over the whole team, ``luft_group.run(audit=True)``; slow): what the
 fusion itself gets wrong, before the nonlinearity.
@@ -69,6 +71,8 @@ def main(argv=None):
                     help="ECLA R_A,lim values (default: the diagram's coop.ra_lim)")
     ap.add_argument("--third-party", choices=("bound", "luft"), default="bound",
                     help="cross terms with robots outside a pair (default bound)")
+    ap.add_argument("--first-order", action="store_true",
+                    help="pair updates without the second-order noise term (LuftGroupConfig.second_order)")
     ap.add_argument("--audit", action="store_true", help="also the first-order expected NEES (slow)")
     a = ap.parse_args(argv)
     from dataclasses import replace
@@ -85,10 +89,12 @@ def main(argv=None):
         print(f"{seed:4d} {'(plant recorded)':22s} {'':7s} {'':7s} {'':7s} {'':9s} {time.perf_counter() - t0:6.1f}",
               flush=True)
         tcla_msgs = None
-        rows = [("TCLA-luft", lg.LuftGroupConfig(method="tcla", third_party=a.third_party))] + [
+        rows = [("TCLA-luft", lg.LuftGroupConfig(method="tcla", third_party=a.third_party,
+                                                    second_order=not a.first_order))] + [
             (f"ECLA-luft {lim:g}", lg.LuftGroupConfig(method="ecla", ra_lim=lim, robot_area=spec.robot_area,
                                                        opportunistic_fraction=spec.opportunistic_fraction,
-                                                       third_party=a.third_party))
+                                                       third_party=a.third_party,
+                                                       second_order=not a.first_order))
             for lim in ra_lims]
         for label, cfg in rows:
             t0 = time.perf_counter()

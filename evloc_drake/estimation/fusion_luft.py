@@ -149,6 +149,35 @@ def _finite(*arrays) -> bool:
     return all(math.isfinite(float(np.sum(a))) for a in arrays)
 
 
+def _stack_second_order(fns):
+    """One second-order function for stacked groups: biases concatenated, extra noise block diagonal."""
+    if not fns:
+        return None
+
+    def stacked(*args):
+        parts = [f(*args) for f in fns]
+        m = sum(len(b) for b, _ in parts)
+        R = np.zeros((m, m))
+        o = 0
+        for b, Re in parts:
+            R[o:o + len(b), o:o + len(b)] = Re
+            o += len(b)
+        return np.concatenate([np.atleast_1d(b) for b, _ in parts]), R
+    return stacked
+
+
+def _with_second_order(rows, relinearize, terms):
+    """Rows (and their relinearisation) with the second-order terms ``(bias, R_extra)`` applied."""
+    bias, R_extra = terms
+    bias = np.atleast_1d(np.asarray(bias, float))
+    R_extra = np.atleast_2d(np.asarray(R_extra, float))
+
+    def apply(r):
+        return np.atleast_1d(np.asarray(r[0], float)) - bias, r[1], r[2], np.atleast_2d(r[3]) + R_extra
+    lin = None if relinearize is None else (lambda xi, xj: apply(relinearize(xi, xj)))
+    return apply(rows), lin
+
+
 def _stack(groups):
     """Stack row groups ``(nu, H_own, H_peer, R)`` (R block diagonal)."""
     m_rows = sum(len(g[0]) for g in groups)
@@ -631,7 +660,7 @@ class LuftRobot:
         return None, reason
 
     def receive(self, m: FactorMessage, peer_pose, peer_P, rows=None, gate=math.inf, peer_update=False,
-                relinearize=None, iterations=1):
+                relinearize=None, iterations=1, second_order=None):
         """Handle a message from ``m.sender`` (its pose and P, and the factor fields ``m``).
 
         ``rows``: None to only keep the books (no fusion), or ``(nu, H_own, H_peer, R)`` for our own
@@ -647,6 +676,11 @@ class LuftRobot:
         single EKF step is badly overconfident when a robot with a large covariance fuses a close-range
         observation (cf. ``co.tcla_update``'s ``iterations``).
 
+        ``second_order(x_own, peer_pose, P_ii, P_jj, C) -> (bias, R_extra)`` (a list with a list of groups):
+        the second-order terms of the rows' model for the pair's prior (e.g. :func:`range_bearing_second_order`
+        with :func:`relative_position_cov`), evaluated once at the prior mean and the prior the update uses;
+        the innovation becomes ``nu - bias`` and the noise ``R + R_extra``, in every iteration too.
+
         ``peer_update=True``: the two-sided joint update.  The sender's posterior pose and covariance
         (``x_j + K_j nu``, P_jj+) are left in :attr:`peer_result` for a third message to the sender,
         which applies them with :meth:`apply_peer_result`; our new factor is the joint posterior's P_ij+.
@@ -658,6 +692,8 @@ class LuftRobot:
             if isinstance(relinearize, list):           # one function per group: stack the kept ones
                 fns = [relinearize[k] for k in kept]
                 relinearize = (lambda xi, xj: _stack([f(xi, xj) for f in fns])) if fns else None
+            if isinstance(second_order, list):
+                second_order = _stack_second_order([second_order[k] for k in kept])
             if rows is None:                         # every observation gated: keep the books only
                 st, _ = self.receive(m, peer_pose, peer_P, None)
                 return (REFUSED_GATE if st == OK else st), math.nan
@@ -682,6 +718,9 @@ class LuftRobot:
         if rows is not None:
             C, clipped = admissible_cross(Pii_prior, Pjj_prior, C)
             self.counts["cross_clipped"] += int(clipped)
+            if second_order is not None:
+                rows, relinearize = _with_second_order(rows, relinearize, second_order(
+                    self.x.copy(), np.asarray(peer_pose, float), Pii_prior, Pjj_prior, C))
         new_factor = C
         nis = math.nan
         fused = False
@@ -754,6 +793,46 @@ def range_bearing_rows(pose_i, pose_j, rho, phi, var_rho, var_phi, n=3, pose_ind
     Hi = np.zeros((2, n))
     Hi[:, list(pose_index)] = H1
     return nu, Hi, H2, np.diag([var_rho, var_phi])
+
+
+def relative_position_cov(Pii, Pjj, C, pose_index=(0, 1, 2)):
+    """Covariance of the error of ``p_j - p_i`` (the pair's relative position) from the joint prior:
+    ``P_ii,xy + P_jj,xy - C_xy - C_xy^T`` (C: own state x peer pose)."""
+    a = list(pose_index[:2])
+    Cxy = np.asarray(C, float)[np.ix_(a, [0, 1])]
+    Prel = np.asarray(Pii, float)[np.ix_(a, a)] + np.asarray(Pjj, float)[:2, :2] - Cxy - Cxy.T
+    return 0.5 * (Prel + Prel.T)
+
+
+def range_bearing_hessians(d):
+    """Hessians of the range ``|d|`` and of the bearing's ``atan2(d_y, d_x)`` with respect to the relative
+    position ``d = p_j - p_i`` (2 x 2 each).  (7.1) depends on the headings only linearly (``- theta_i``),
+    so these are its only second derivatives."""
+    dx, dy = float(d[0]), float(d[1])
+    q = dx * dx + dy * dy
+    r = math.sqrt(q)
+    u = np.array([dx, dy]) / r
+    H_rho = (np.eye(2) - np.outer(u, u)) / r
+    H_phi = np.array([[2.0 * dx * dy, dy * dy - dx * dx], [dy * dy - dx * dx, -2.0 * dx * dy]]) / (q * q)
+    return H_rho, H_phi
+
+
+def range_bearing_second_order(pose_obs, pose_tgt, P_rel):
+    """The second-order terms of the range/bearing (7.1) of the target seen from the observer, for a
+    relative-position error of covariance ``P_rel`` (:func:`relative_position_cov`): the second-order EKF
+    of Bar-Shalom, Li and Kirubarajan, "Estimation with Applications to Tracking and Navigation" (2001),
+    §10.3.3.  Returns ``(bias, R_extra)``: ``bias_k = tr(Hs_k P_rel) / 2`` (the mean of h's error beyond
+    the first order) and ``R_extra_kl = tr(Hs_k P_rel Hs_l P_rel) / 2`` (its covariance), Hs_k the
+    Hessians of :func:`range_bearing_hessians`.  The Jacobian rows see the relative position along a line;
+    the measurement's level sets are circles and rays, so with ``sqrt(P_rel)`` comparable to the range a
+    first-order update is far too sure (it ignores the curvature ``P_rel / rho``)."""
+    d = np.asarray(pose_tgt, float)[:2] - np.asarray(pose_obs, float)[:2]
+    Hs = range_bearing_hessians(d)
+    P_rel = np.asarray(P_rel, float)
+    HP = [H @ P_rel for H in Hs]
+    bias = 0.5 * np.array([np.trace(M) for M in HP])
+    R_extra = 0.5 * np.array([[np.sum(A * B.T) for B in HP] for A in HP])
+    return bias, 0.5 * (R_extra + R_extra.T)
 
 
 def centralized_update(x, P, nu, H, R):

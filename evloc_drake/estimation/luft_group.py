@@ -77,6 +77,10 @@ class LuftGroupConfig:
     # more than it does), it does not ask that peer again for this long (the thesis CI variant's 2-s
     # hold-off between requests, coop5_linear.yaml)
     no_gain_holdoff: float = 2.0
+    # the pair update's noise inflated by the second-order term of the range/bearing model
+    # (fusion_luft.range_bearing_second_order; Bar-Shalom et al. 2001, 10.3.3): the curvature the
+    # Jacobians ignore when the pair's relative position is uncertain on the scale of the range
+    second_order: bool = True
 
 
 @dataclass
@@ -118,6 +122,23 @@ class LuftGroupResult:
 def observer_rows(rho, phi, var_rho, var_phi):
     """Rows of our own measurement of the peer, as a function of (our state, the peer's pose)."""
     return lambda x_own, x_peer: fl.range_bearing_rows(x_own, x_peer, rho, phi, var_rho, var_phi)
+
+
+def _second_order_noise(x_obs, x_tgt, Pii, Pjj, C):
+    b, Re = fl.range_bearing_second_order(x_obs, x_tgt, fl.relative_position_cov(Pii, Pjj, C))
+    return np.zeros_like(b), Re
+
+
+def observer_second_order(x_own, x_peer, Pii, Pjj, C):
+    """``receive``'s ``second_order`` for our own measurement of the peer: the extra noise of
+    :func:`fusion_luft.range_bearing_second_order` (its bias is not applied: the iterated update already
+    moves the linearisation point to the posterior)."""
+    return _second_order_noise(x_own, x_peer, Pii, Pjj, C)
+
+
+def observed_second_order(x_own, x_peer, Pii, Pjj, C):
+    """The same for the peer's measurement of us."""
+    return _second_order_noise(x_peer, x_own, Pii, Pjj, C)
 
 
 def observed_rows(rho, phi, var_rho, var_phi):
@@ -176,6 +197,7 @@ def run(rec: GroupRecord, cfg: LuftGroupConfig, audit: bool = False) -> LuftGrou
     if cfg.third_party not in ("bound", "luft"):
         raise ValueError(f"unknown third_party {cfg.third_party!r} (bound | luft)")
     bound = cfg.third_party == "bound"
+    so = bool(cfg.second_order)
     wire = LUFT_WIRE_SIZE + (fl.BOUND_EXTRA_BYTES if bound else 0)
     K, N = rec.X.shape[:2]
     nz = rec.noise
@@ -236,20 +258,23 @@ def run(rec: GroupRecord, cfg: LuftGroupConfig, audit: bool = False) -> LuftGrou
                 # measurement of the requester, if it has one this step (no further message)
                 b_takes = (own_ab and cfg.method == "tcla" and cfg.fuser == "uncertain" and not adv[j]
                            and np.trace(b.P[:2, :2]) > np.trace(P_a[:2, :2]))
-                lin_b = None
+                lin_b = so_b = None
                 if b_takes:
                     lin_b = observed_rows(rho[r, j], phi[r, j], vr, vp)
+                    so_b = observed_second_order if so else None
                 elif cfg.method == "ecla" and not adv[j] and valid[j, r] and not used[j, r]:
                     used[j, r] = True
                     lin_b = observer_rows(rho[j, r], phi[j, r], vr, vp)
+                    so_b = observer_second_order if so else None
                 note(b.receive(m, pose_a, P_a, None if lin_b is None else lin_b(b.x, pose_a), gate=cfg.gate,
-                               relinearize=lin_b, iterations=cfg.iterations)[0])
+                               relinearize=lin_b, iterations=cfg.iterations, second_order=so_b)[0])
                 if aud is not None and b.last_gain is not None:
                     aud.fused(j, r, b.last_gain)
                 m, pose_b, P_b = send(b, a, mg.REPLY)
                 lin_a = observer_rows(rho[r, j], phi[r, j], vr, vp) if own_ab and not b_takes else None
+                so_a = observer_second_order if so and lin_a is not None else None
                 st = a.receive(m, pose_b, P_b, None if lin_a is None else lin_a(a.x, pose_b), gate=cfg.gate,
-                               relinearize=lin_a, iterations=cfg.iterations)[0]
+                               relinearize=lin_a, iterations=cfg.iterations, second_order=so_a)[0]
                 note(st)
                 if aud is not None and a.last_gain is not None:
                     aud.fused(r, j, a.last_gain)
