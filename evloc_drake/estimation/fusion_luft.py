@@ -30,6 +30,12 @@ cross-covariance, ``P_ij = sigma_ij sigma_ji^T`` (sigma_ji is held by j).  numpy
   added, not bounded, when they combine, and taken as uncorrelated with the rest of the own error; in the
   tests' linear teams every robot's P_ii covers its actual error covariance at every step.  With few
   limited robots it is conservative, so the MRCLAM replay keeps Luft's form.
+- Second-order noise (``receive(second_order=...)``, :func:`range_bearing_second_order`).  The range and
+  bearing (7.1) are curved in the pair's relative position (level sets: circles and rays); when that
+  position's uncertainty is comparable to the range, the linearised update takes the curvature's error as
+  information (a robot that wandered alone, P_xy ~ 0.4 m^2, meeting a neighbour at 1 m).  The second-order
+  EKF's term (Bar-Shalom, Li and Kirubarajan 2001, §10.3.3), ``R_kl += tr(Hs_k P_rel Hs_l P_rel) / 2``
+  with the Hessians Hs of h and the relative position's prior covariance P_rel, covers it.
 - Each measurement must be fused by one robot only (its observer): fusing the same range/bearing at
   both ends would count its noise twice, which the factors do not represent.
 
