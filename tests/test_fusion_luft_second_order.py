@@ -113,3 +113,5 @@ def test_second_order_noise_is_the_joint_update_with_inflated_R():
     J = fl.joint_update(Pii, Pjj, np.zeros((3, 3)), rows[0], rows[1], rows[2], rows[3] + Rx)
     assert a.P == pytest.approx(J["Pii"], abs=1e-12)
     assert a.x == pytest.approx(xi + J["Ki"] @ rows[0], abs=1e-12)
+    # the audit's record keeps the sensor's noise: the second-order term is the filter's, not the error's
+    assert a.last_gain[3] == pytest.approx(rows[3], abs=1e-15)

@@ -715,6 +715,7 @@ class LuftRobot:
             return status, math.nan
         Pii_prior, Pjj_prior = self.P, np.asarray(peer_P, float)
         candidates = None
+        R_extra = 0.0
         if rows is not None and self.bound_third_party:
             first = self.bounded_prior(s, Pjj_prior, m.dependent)
             if first[0] is not self.P:
@@ -725,8 +726,9 @@ class LuftRobot:
             C, clipped = admissible_cross(Pii_prior, Pjj_prior, C)
             self.counts["cross_clipped"] += int(clipped)
             if second_order is not None:
-                rows, relinearize = _with_second_order(rows, relinearize, second_order(
-                    self.x.copy(), np.asarray(peer_pose, float), Pii_prior, Pjj_prior, C))
+                terms = second_order(self.x.copy(), np.asarray(peer_pose, float), Pii_prior, Pjj_prior, C)
+                R_extra = np.atleast_2d(np.asarray(terms[1], float))
+                rows, relinearize = _with_second_order(rows, relinearize, terms)
         new_factor = C
         nis = math.nan
         fused = False
@@ -769,7 +771,8 @@ class LuftRobot:
                     self.x = self.x + J["Ki"] @ nu
                     self._wrap()
                     self.P = J["Pii"]
-                    self.last_gain = (J["Ki"], J["Hi"], J["Hj"], J["R"])
+                    # the sensor's noise (the second-order term models the linearisation, not the sensor)
+                    self.last_gain = (J["Ki"], J["Hi"], J["Hj"], J["R"] - R_extra)
                     fused = True
                     # the same cross term whether or not the peer applies its half (optimal gains)
                     new_factor = J["Pij"]
