@@ -81,8 +81,12 @@ def test_bad_config_refused():
 def test_audit_expected_nees_is_two_when_the_fusion_is_exact(third_party):
     """Two limited robots and an advanced one (zero error): no third party with an error, so the
     pairwise updates are exact and the audited covariance equals the filter's: expected NEES 2 at every
-    step (to rounding), with either treatment of the third-party terms."""
-    r = lg.run(_record(K=200), lg.LuftGroupConfig(method="tcla", third_party=third_party), audit=True)
+    step (to rounding), with either treatment of the third-party terms.  The second-order noise term only
+    adds to the filter's covariance: expected NEES <= 2 with it."""
+    r = lg.run(_record(K=200), lg.LuftGroupConfig(method="tcla", third_party=third_party, second_order=False),
+               audit=True)
     e = r.expected[:, 1:]
     assert np.abs(e - 2.0).max() < 1e-6
     assert r.group()["expected_nees"] == pytest.approx(2.0, abs=1e-6)
+    r = lg.run(_record(K=200), lg.LuftGroupConfig(method="tcla", third_party=third_party), audit=True)
+    assert r.expected[:, 1:].max() < 2.0 + 1e-6
