@@ -188,7 +188,7 @@ def latency(n_robots=10, duration=10.0, remote=False, mode="periodic", phase="sp
     try:
         sc = Scenario(name="bench", duration=duration, global_sensor="none")
         sc.trigger.kind = "none"
-        poll = poll_period_for(mode, 0.05)        # the bridge's: every 5 ms periodic; Ts/2 before the step on arrival
+        poll = poll_period_for(mode, 0.05)        # the bridge's: once per period, Ts/4 (periodic) or Ts/2 before the step
         if mode == "periodic" and periodic_poll is not None:
             poll = tuple(periodic_poll)
         kw = {"poll_period": poll[0], "poll_offset": poll[1]} if poll else {}
@@ -402,7 +402,7 @@ def main(argv=None):
                    help="robots' send times: spread over the period (independent clocks) or all at once")
     p.add_argument("--periodic-poll", type=float, nargs=2, default=None, metavar=("PERIOD", "OFFSET"),
                    help="experiment: poll the CAN link at this period and offset [s] in periodic mode instead "
-                        "of the bridge's every 5 ms (None: the bridge's)")
+                        "of the bridge's once per period, Ts/4 before the step (None: the bridge's)")
     p.add_argument("--load", action="store_true", help="also measure with a CPU hog running")
     p.add_argument("--load-procs", type=int, default=1, help="busy processes of --load")
     p.add_argument("--rt-priority", type=int, default=0,

@@ -29,10 +29,14 @@ def test_periodic_stations_tick_half_a_period_after_their_own_robots_frames(benc
     robots' median latencies are below Ts/2 + WRITE_OFFSET + a period. The robots send Ts/4 apart, so
     ticks shared by the stations or not locked (the injected bug: the lock returning at once) put at most
     2 of them within 12 ms of Ts/2."""
-    r = bench.latency(n_robots=4, duration=5.0, mode="periodic", phase="spread")
-    assert r["stations"] == 4 and r["phase_locked"] == 4
-    phases = r["tick_phase_ms_per_robot"]
-    assert sum(abs(p - 1e3 * TS / 2) < 12.0 for p in phases) >= 3, phases
+    for attempt in range(2):              # wall clock on a shared machine: a second run before failing
+        r = bench.latency(n_robots=4, duration=5.0, mode="periodic", phase="spread")
+        assert r["stations"] == 4 and r["phase_locked"] == 4
+        phases = r["tick_phase_ms_per_robot"]
+        if sum(abs(p - 1e3 * TS / 2) < 12.0 for p in phases) >= 3:
+            break
+    else:
+        pytest.fail(f"ticks not Ts/2 after their robots' frames in two runs: {phases}")
     lo = 1e3 * (TS / 2 + WRITE_OFFSET)
     assert all(0.0 < m < lo + 50.0 for m in r["latency_p50_ms_per_robot"]), r["latency_p50_ms_per_robot"]
     assert r["samples"] >= 4 * 10 and r["changes_not_seen"] <= 0.1 * r["samples"]

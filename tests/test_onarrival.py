@@ -93,7 +93,7 @@ def test_the_step_that_a_frame_triggers_publishes_an_estimate_that_contains_it()
 
 
 def test_poll_period_for_modes():
-    assert poll_period_for("periodic", TS) is None
+    assert poll_period_for("periodic", TS) == (TS, 0.75 * TS)   # a quarter period before the step
     assert poll_period_for("on-arrival", TS) == (TS, TS / 2)
     from evloc_drake.validation import ConfigError
     with pytest.raises(ConfigError, match="on-arrival"):

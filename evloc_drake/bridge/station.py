@@ -242,16 +242,18 @@ def phase_lock_start(watch, Ts: float, wait: float = PHASE_WAIT, cycles: int = L
     return start
 
 
-def poll_period_for(mode: str, Ts: float) -> tuple[float, float] | None:
-    """The links' ``(poll period, offset)`` in ``mode``: None (the interfaces' default, every 5 ms) when
-    periodic; one poll per period, half a period before the filter's step, on arrival. The sensor
-    adapter is a discrete update like the filter, and discrete updates at the same instant read the
-    same state, so the adapter must run before k Ts: the step then drains the frames at k Ts - Ts/2
-    and the filter fuses them at k Ts, in one AdvanceTo."""
+def poll_period_for(mode: str, Ts: float) -> tuple[float, float]:
+    """The links' ``(poll period, offset)`` in ``mode``: one poll per period, before the filter's step.
+    On arrival half a period before it: the sensor adapter is a discrete update like the filter, and
+    discrete updates at the same instant read the same state, so the adapter must run before k Ts: the
+    step then drains the frames at k Ts - Ts/2 and the filter fuses them at k Ts, in one AdvanceTo.
+    Periodic a quarter period before it: :func:`lock_phase` puts the robot's frames half a period before
+    the tick, so they are in by then with Ts/4 to spare for jitter (a 5-ms poll cost 10 stations 1.4
+    cores and their deadlines on a 2-core machine, ``benchmarks/bridge_latency.py``)."""
     if mode not in _clock.MODES:
         from evloc_drake.validation import ConfigError
         raise ConfigError(f"mode {mode!r}: use {' or '.join(_clock.MODES)}")
-    return (Ts, Ts / 2.0) if mode == "on-arrival" else None
+    return (Ts, Ts / 2.0) if mode == "on-arrival" else (Ts, 0.75 * Ts)
 
 
 class CanTransport:
