@@ -55,6 +55,8 @@ from pydrake.common.value import Value
 from pydrake.systems.framework import LeafSystem
 
 from evloc_drake.estimation import cooperative as co
+from evloc_drake.estimation import fusion_luft as fl
+from evloc_drake.estimation import luft_exchange as lx
 from evloc_drake.estimation.budget import GroupBudget
 from evloc_drake.estimation.coop_agent import CoopAgent, RetryPolicy
 from evloc_drake.estimation import messages as mg
@@ -67,7 +69,7 @@ __all__ = ["GroupSpec", "GroupPlant", "CooperativeEstimators", "Network", "STAT_
 #: per-robot counters on the ``stats`` port (columns)
 STAT_FIELDS = ("updates", "requests_started", "timeouts", "sensor_refused", "validator_refused",
                "refused_nan", "refused_unknown", "refused_duplicate", "refused_stale", "refused_range",
-               "refused_other", "fused_meas", "gated")
+               "refused_other", "fused_meas", "gated", "refused_factor", "factor_reset")
 _S = {n: i for i, n in enumerate(STAT_FIELDS)}
 _REASON_COL = {mg.Reason.NAN: "refused_nan", mg.Reason.UNKNOWN_SENDER: "refused_unknown",
                mg.Reason.DUPLICATE: "refused_duplicate", mg.Reason.STALE: "refused_stale",
@@ -114,7 +116,8 @@ class GroupSpec:
     dropout: np.ndarray = None             # (N,) time the robot leaves the network (inf = never)
     # cooperative localization
     method: str = "ecla"                   # none | tcla | ecla
-    fusion: str = "kf"                     # kf | ci   (ECLA relative update)
+    fusion: str = "kf"                     # kf | ci (ECLA relative update) | luft (TCLA and ECLA, fusion_luft)
+    luft_third_party: str = "bound"        # fusion luft: cross terms outside a pair, bound | luft (luft_exchange)
     ra_lim: float = 3.73
     robot_area: float = 0.9136
     best_only: bool = True
@@ -308,8 +311,14 @@ class _EstimatorState:
                               new_neighbour=spec.new_neighbour_event, nd_min=spec.nd_min)
         dr = dict(enumerate(spec.detection_range))
         retry = RetryPolicy(int(spec.retries), float(spec.retry_after), float(spec.retry_backoff))
-        self.agents: List[CoopAgent] = [CoopAgent(i, ids, tc, fusion=spec.fusion, detection_range=dr,
-                                                  max_age=spec.max_age, retry=retry) for i in ids]
+        luft = spec.fusion == "luft"
+        bound = spec.luft_third_party == "bound"
+        self.agents: List[CoopAgent] = [CoopAgent(
+            i, ids, tc, fusion=spec.fusion, detection_range=dr, max_age=spec.max_age, retry=retry,
+            luft=fl.LuftRobot(i, self.x[i].copy(), self.P[i].copy(), bound_third_party=bound) if luft else None,
+            luft_bound=bound) for i in ids]
+        # fusion luft, ECLA: no request to j before hold[i, j] (a peer whose bound left nothing to gain)
+        self.hold = np.full((N, N), -np.inf)
         self.outbox: list = []
         # the group's message budget (estimation.budget.GroupBudget): E2 on its shared limit
         self.budget = GroupBudget(spec.message_budget_per_min, spec.ra_lim) if spec.message_budget_per_min > 0 else None
@@ -325,7 +334,7 @@ class _EstimatorState:
         return c
 
     def own(self):
-        for name in ("x", "P", "stats", "vprev", "met"):
+        for name in ("x", "P", "stats", "vprev", "met", "hold"):
             setattr(self, name, getattr(self, name).copy())
         self.agents = list(self.agents)
         self._owned = set()
@@ -351,8 +360,10 @@ class CooperativeEstimators(LeafSystem):
         super().__init__()
         if spec.method not in ("none", "tcla", "ecla"):
             raise ValueError(f"unknown method {spec.method!r}")
-        if spec.fusion not in ("kf", "ci"):
+        if spec.fusion not in ("kf", "ci", "luft"):
             raise ValueError(f"unknown fusion {spec.fusion!r}")
+        if spec.luft_third_party not in lx.THIRD_PARTY:
+            raise ValueError(f"unknown luft_third_party {spec.luft_third_party!r}")
         self.spec = spec
         N = spec.N
         self.N = N
@@ -453,6 +464,12 @@ class CooperativeEstimators(LeafSystem):
         S.x[adv] = Xt[adv, :3]
         S.P[adv] = 0.0
         out: list = []
+        if sp.fusion == "luft":
+            self._luft_step(S, _Step(t, rho, phi, valid, t < sp.dropout, self._global_velocities(S, odo, Xt), out),
+                            self._inbox.Eval(context), Xt)
+            S.outbox = out
+            self._luft_predict(S, odo, Xt)
+            return
         if sp.method != "none":
             step = _Step(t, rho, phi, valid, t < sp.dropout, self._global_velocities(S, odo, Xt), out)
             fuse_in, replies = self._receive(S, step, self._inbox.Eval(context))
@@ -464,6 +481,135 @@ class CooperativeEstimators(LeafSystem):
                 self._push(S, step)
         S.outbox = out
         self._predict(S, odo, Xt)
+
+    # fusion luft (estimation.luft_exchange): the same phases, factor-carrying messages on each pair's turn --
+    def _luft_step(self, S: _EstimatorState, step: "_Step", inbox, Xt):
+        """One event with ``fusion="luft"``: every robot's :class:`LuftRobot` (in its agent) takes the
+        delivered messages (validator, then :func:`luft_exchange.fuse`: its own detection of the sender and,
+        from an advanced sender, the sender's measurement of it), answers every request, and starts
+        requests (TCLA: every neighbour in D_r; ECLA: on its event), each to a peer only on the pair's
+        turn (:func:`luft_exchange.holds_turn`)."""
+        sp = self.spec
+        N, t, adv = self.N, step.t, sp.advanced
+        k = int(round(t / self.Ts))
+        for i in range(N):
+            r = S.agent(i).luft
+            if adv[i]:                                # true pose, zero covariance: correlated with nothing
+                r.x = S.x[i].copy()
+                r.P = np.zeros((3, 3))
+                r.dependent.clear()
+        if sp.method == "none":
+            return
+        used = np.zeros((N, N), dtype=bool)           # (observer, target): own detection already fused
+        replies = []
+        for (snd, rcv, raw) in inbox:
+            if not step.alive[rcv]:
+                continue
+            ag = S.agent(rcv)
+            reason, m, fm = ag.accept_luft(raw, t)
+            if m is None:
+                S.stats[rcv, _S["validator_refused"]] += 1
+                S.stats[rcv, _S[_REASON_COL.get(reason, "refused_other")]] += 1
+                continue
+            if m.kind == mg.REQUEST:
+                replies.append((rcv, m.sender))
+            elif m.kind == mg.REPLY:
+                ag.reply_awaited(m.sender)
+            info = m.to_info()
+            s = m.sender
+            fns = []
+            if not adv[rcv]:
+                if step.valid[rcv, s] and not used[rcv, s]:
+                    used[rcv, s] = True
+                    fns.append(lx.own_rows(float(step.rho[rcv, s]), float(step.phi[rcv, s]),
+                                           self._var_rho, self._var_phi))
+                if adv[s] and info.sees_us:           # an advanced robot fuses nothing: its measurement here
+                    align_neighbour_measurement(info, S.vprev[rcv], t)
+                    fns.append(lx.carried_rows(info.rho_nb, info.phi_nb, self._var_rho, self._var_phi))
+            robot = ag.luft
+            st, _ = lx.fuse(robot, fm, co.time_align(info, t), info.P, fns, gate=sp.gate)
+            S.x[rcv] = robot.x
+            S.P[rcv] = robot.P
+            if fns and st == fl.OK:
+                S.stats[rcv, _S["updates"]] += 1
+                S.stats[rcv, _S["fused_meas"]] += len(fns)
+                ag.fused([s])
+            elif st == fl.REFUSED_GATE:
+                S.stats[rcv, _S["gated"]] += 1
+            elif st == fl.BOUND_NO_GAIN and sp.method == "ecla" and m.kind == mg.REPLY:
+                S.hold[rcv, s] = t + lx.NO_GAIN_HOLDOFF
+        for i in range(N):
+            c = S.agents[i].luft.counts
+            S.stats[i, _S["refused_factor"]] = c[fl.REFUSED_MISMATCH] + c[fl.REFUSED_MISSING]
+            S.stats[i, _S["factor_reset"]] = c[fl.PEER_RESTARTED] + c[fl.STALE_FACTOR]
+        sent = np.zeros((N, N), dtype=bool)
+        for (r, j) in replies:                        # principle 7; the request came on our turn
+            if step.alive[r] and lx.holds_turn(k, r, j):
+                self._request_to(S, step, mg.REPLY, r, j)
+                sent[r, j] = True
+        if sp.method == "tcla":
+            for r in np.nonzero(~adv & step.alive)[0]:
+                for j in np.nonzero(step.valid[r])[0]:
+                    if not sent[r, j] and lx.holds_turn(k, r, j):
+                        self._request_to(S, step, mg.REQUEST, r, int(j))
+            return
+        self._luft_initiate(S, step, k)
+
+    def _luft_initiate(self, S: _EstimatorState, step: "_Step", k):
+        """ECLA with ``fusion="luft"``: :meth:`_initiate`'s events, requests only to the neighbours whose
+        turn it is (none: the event is checked again at the next step) and not held off."""
+        sp = self.spec
+        N, t, valid = self.N, step.t, step.valid
+        ra = gm.area_ratios(S.P, sp.robot_area)
+        lim = S.ra_lim(sp, t)
+        for r in range(N):
+            if S.agents[r].exchange_over(t) and S.agent(r).close_exchange(t):
+                S.stats[r, _S["timeouts"]] += 1
+            ex = S.agents[r].exchange
+            if ex is not None and step.alive[r] and t >= ex.next_retry - 1e-9 and (
+                    S.budget is None or S.budget.claim(t, 2 * len(ex.awaited))):
+                turn = [j for j in ex.awaited if lx.holds_turn(k, r, j)]
+                for j in sorted(S.agent(r).retry_due(t, wanted=turn)):
+                    self._request_to(S, step, mg.REQUEST, r, int(j))
+        S.met &= valid
+        waiting = np.array([a.waiting for a in S.agents])
+        last_request = np.array([a.last_request for a in S.agents])
+        cand = (~sp.advanced & step.alive & valid.any(axis=1) & ~waiting
+                & (t - last_request >= sp.min_request_interval - 1e-9))
+        opp = np.zeros(N, dtype=bool)
+        if sp.opportunistic_fraction > 0.0:
+            opp = cand & (ra > sp.opportunistic_fraction * lim) & (valid & ~S.met).any(axis=1)
+        if not (sp.new_neighbour_event or sp.nd_min > 0):
+            cand &= (ra > lim) | opp
+        for r in np.nonzero(cand)[0]:
+            nb = np.nonzero(valid[r])[0]
+            targets = [int(j) for j in nb if lx.holds_turn(k, r, j) and t >= S.hold[r, j] - 1e-9]
+            if not targets:
+                continue
+            fired = (S.agent(r).event(S.P[r], nb.tolist(), S.x[r]) if S.budget is None else
+                     S.budget.event(S.agent(r).trigger, S.P[r], nb.tolist(), S.x[r], t))
+            if not fired and not (opp[r] and (S.budget is None or S.budget.claim(t, 2 * len(targets)))):
+                continue
+            S.met[r, targets] = True
+            for j in targets:
+                self._request_to(S, step, mg.REQUEST, r, j)
+            S.agent(r).open_exchange(targets, t, sp.reply_timeout)
+            S.stats[r, _S["requests_started"]] += 1
+
+    def _luft_predict(self, S: _EstimatorState, odo, Xt):
+        """:meth:`_predict`, then every LuftRobot's prediction with the same means (its covariance is
+        ``F P F^T + Q``, its factors and dependent parts ``F sigma``; ``F = A_p``, ``Q`` of (5.42))."""
+        sp, N = self.spec, self.N
+        x0 = S.x.copy()
+        self._predict(S, odo, Xt)
+        _, Q = gm.odometry_predict(x0, np.zeros((N, 3, 3)), odo[:, 0], odo[:, 1], self.Ts, sp.a_v, sp.b_v,
+                                   sp.a_w, sp.b_w, sp.q_p)
+        F = lx.transition_matrices(x0, odo, self.Ts)
+        for i in range(N):
+            r = S.agent(i).luft
+            r.predict(F[i], Q[i], S.x[i].copy())
+            if not sp.advanced[i]:
+                S.P[i] = r.P
 
     def _own_detections(self, S: _EstimatorState, rho, phi):
         """Valid own detections (N, N): NaN = not detected; a finite reading outside (0, D_r] is refused
@@ -659,9 +805,11 @@ class _NetState:
 
 
 def _craft(kind, raw, own_dr):
-    """A faulty copy of a delivered message (fault injection)."""
+    """A faulty copy of a delivered message (fault injection); bytes after the 79-byte pose message (the
+    Luft factor fields) are kept."""
     if kind == "duplicate":
         return raw
+    raw, tail = raw[:mg.WIRE_SIZE], raw[mg.WIRE_SIZE:]
     m = mg.decode(raw)
     if kind == "nan":
         m.pose = np.array([math.nan, m.pose[1], m.pose[2]])
@@ -673,7 +821,7 @@ def _craft(kind, raw, own_dr):
         m.seq = m.seq + 100000
         m.rho = float(own_dr) + 5.0
         m.phi = 0.0
-    return mg.encode(m)
+    return mg.encode(m) + tail
 
 
 class Network(LeafSystem):
@@ -763,8 +911,9 @@ class Network(LeafSystem):
             last = st.last_raw.get(r)
             if last is None:
                 continue            # nothing to corrupt yet: wait for the first message to r
-            sender = mg.decode(last).sender
-            crafted.append((sender, r, mg.decode(last).kind,
+            head = mg.decode(last[:mg.WIRE_SIZE])
+            sender = head.sender
+            crafted.append((sender, r, head.kind,
                             _craft(kind, last, sp.detection_range[sender]), False))
             fired.append(fi)
         # a corrupted copy of the last message arrives before this step's genuine ones

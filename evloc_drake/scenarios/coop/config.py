@@ -66,7 +66,8 @@ class CoopNetwork:
 @dataclass
 class CoopMethod:
     method: str = _SPEC.method          # none | tcla | ecla
-    fusion: str = _SPEC.fusion          # kf | ci  (ECLA relative update)
+    fusion: str = _SPEC.fusion          # kf | ci (ECLA relative update) | luft (TCLA and ECLA: Luft et al. 2018)
+    luft_third_party: str = _SPEC.luft_third_party  # fusion luft: bound (147-B messages) | luft (123 B)
     ra_lim: float = _SPEC.ra_lim        # R_A,lim
     robot_area: float = _SPEC.robot_area  # A_Ri (Fig. 11.2)
     best_only: bool = _SPEC.best_only   # fuse only the best (lowest R_r) neighbour (ch. 11)
@@ -128,7 +129,8 @@ class CoopExperiment:
 _CHOICES = {
     "behaviour.kind": ("linear", "braitenberg"),
     "coop.method": ("none", "tcla", "ecla"),
-    "coop.fusion": ("kf", "ci"),
+    "coop.fusion": ("kf", "ci", "luft"),
+    "coop.luft_third_party": ("bound", "luft"),
     "coop.covariance_model": ("consistent", "thesis"),
 }
 _RANGES = {   # path -> (lo, hi, closed at lo)
@@ -195,6 +197,13 @@ def validate_coop(sc: CoopScenario) -> CoopScenario:
     if budget * sc.Ts / 60.0 > n:
         raise ConfigError(f"coop.message_budget_per_min = {budget!r} is more than one message per robot per step "
                           f"(at most {60.0 * n / sc.Ts:g} for {n} robots at Ts = {sc.Ts:g} s)")
+    if sc.coop.fusion == "luft":
+        if sc.network.latency > sc.Ts:
+            raise ConfigError(f"network.latency = {sc.network.latency!r} is out of range for coop.fusion = luft; "
+                              f"must be <= Ts = {sc.Ts} (a factor is handed over on each pair's turn, one step)")
+        if sc.coop.altruistic:
+            raise ConfigError("coop.altruistic = true is not allowed with coop.fusion = luft (a push would hand "
+                              "over a factor outside an exchange); set coop.altruistic=false")
     if sc.duration < sc.Ts:
         raise ConfigError(f"duration = {sc.duration!r} is out of range; must be >= Ts = {sc.Ts}")
     return sc

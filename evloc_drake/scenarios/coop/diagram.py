@@ -25,7 +25,7 @@ def make_spec(sc: CoopScenario):
         comm_range=sc.network.comm_range, latency=sc.network.latency, jitter=sc.network.jitter,
         loss=sc.network.loss, reply_timeout=sc.network.reply_timeout, max_age=sc.network.max_age,
         dropout=np.array([r.dropout_time if r.dropout_time >= 0 else np.inf for r in R]),
-        method=sc.coop.method, fusion=sc.coop.fusion, ra_lim=sc.coop.ra_lim, robot_area=sc.coop.robot_area,
+        method=sc.coop.method, fusion=sc.coop.fusion, luft_third_party=sc.coop.luft_third_party, ra_lim=sc.coop.ra_lim, robot_area=sc.coop.robot_area,
         best_only=sc.coop.best_only, max_score=sc.coop.max_score or math.inf,
         use_requests=sc.coop.use_requests, altruistic=sc.coop.altruistic,
         altruistic_period=sc.coop.altruistic_period, min_request_interval=sc.coop.min_request_interval,

@@ -1,0 +1,129 @@
+"""The Luft fusion's exchanges over a network with one-step delivery (the group diagram).  numpy only.
+
+:mod:`~evloc_drake.estimation.fusion_luft` (Luft, Schubert, Roumeliotis and Burgard, IJRR 2018) hands a
+robot's cross-covariance factor to the peer in every message (:meth:`LuftRobot.outgoing` replaces it by
+the identity); the receiver multiplies it into its own factor.  That is exact only if the two halves never
+cross: if both robots of a pair send at the same step, each receives a factor that pairs with one the
+other has already given away, and :meth:`LuftRobot.receive` must refuse it (``factor_mismatch``: both
+covariances doubled, the pair restarts from zero cross-covariance).
+
+In the group diagram a message sent at t_k is delivered at t_{k+1} (latency <= Ts).  :func:`holds_turn`
+gives every pair a turn that alternates with the steps: the lower id may send at even steps, the higher
+at odd ones.  A message sent on one's turn arrives on the peer's turn, so a request and its reply always
+alternate and no two factors of a pair are ever in flight at once; a lost or late message (loss, latency
+> Ts) shows up as a version mismatch and is refused and counted by the receiver, as fusion_luft
+specifies.
+
+Message layout: the 79-byte pose message of :mod:`~evloc_drake.estimation.messages`, then the factor
+fields (:data:`fusion_luft.EXTRA_BYTES` = 44: 123 bytes), then, with the third-party bound, the sender's
+dependent pose covariance (:data:`fusion_luft.BOUND_EXTRA_BYTES` = 24: 147 bytes) (:func:`wire_size`).
+
+Measurement rows (:func:`own_rows`, :func:`carried_rows`): the receiver's own range/bearing (7.1) of the
+sender at the receive time, and, from an advanced sender (which fuses nothing itself), the sender's
+measurement of the receiver carried by the message.  The sender's pose is the message's, shifted to the
+receive time with its global velocity (:func:`~evloc_drake.estimation.cooperative.time_align`); the
+cross-covariance formed from the factors is the one with the sender's error at the message stamp.
+"""
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+
+from evloc_drake.estimation import fusion_luft as fl
+from evloc_drake.estimation import messages as mg
+
+#: relinearisations of each pairwise update (iterated EKF), as the numpy group loop
+#: (``luft_group.LuftGroupConfig.iterations``)
+ITERATIONS = 5
+#: the ways to treat the cross terms with robots outside a pair (``luft_group.LuftGroupConfig.third_party``)
+THIRD_PARTY = ("bound", "luft")
+
+
+def wire_size(bound: bool) -> int:
+    """Bytes of one message: 79 + 44 (factor fields) [+ 24 with the third-party bound]."""
+    return mg.WIRE_SIZE + fl.EXTRA_BYTES + (fl.BOUND_EXTRA_BYTES if bound else 0)
+
+
+def holds_turn(k: int, me: int, peer: int) -> bool:
+    """May robot ``me`` send a factor to ``peer`` at step ``k``?  The lower id at even steps, the higher at
+    odd ones."""
+    return (int(k) % 2 == 0) == (int(me) < int(peer))
+
+
+def pack(base: bytes, factor: fl.FactorMessage, bound: bool) -> bytes:
+    """The pose message followed by the factor fields."""
+    return base + factor.pack(bound=bound)
+
+
+def split(raw: bytes, bound: bool):
+    """``(pose message bytes, factor field bytes)``; ``ValueError`` when the length is not
+    :func:`wire_size` (a thesis-format message, or a truncated one)."""
+    n = wire_size(bound)
+    if len(raw) != n:
+        raise ValueError(f"Luft message of {len(raw)} bytes, expected {n}")
+    return raw[:mg.WIRE_SIZE], raw[mg.WIRE_SIZE:]
+
+
+def copy_robot(r: fl.LuftRobot) -> fl.LuftRobot:
+    """An independent copy of a :class:`LuftRobot` (a Drake abstract state is cloned every step).  The
+    arrays of the factors and dependent parts are replaced, never written in place, by LuftRobot, so
+    they are shared; the containers, the state and the counters are copied."""
+    c = copy.copy(r)
+    c.x = r.x.copy()
+    c.P = r.P.copy()
+    c.factors = {j: fl.Factor(f.sigma, f.version, f.paired_version, f.peer_epoch) for j, f in r.factors.items()}
+    c.counts = dict(r.counts)
+    c._dropped = set(r._dropped)
+    c.dependent = dict(r.dependent)
+    return c
+
+
+def own_rows(rho, phi, var_rho, var_phi):
+    """Rows of our own range/bearing of the peer as a function of (our state, the peer's pose)."""
+    return lambda x_own, x_peer: fl.range_bearing_rows(x_own, x_peer, rho, phi, var_rho, var_phi)
+
+
+def carried_rows(rho, phi, var_rho, var_phi):
+    """Rows of the peer's range/bearing of us (carried by its message), as a function of (our state, the
+    peer's pose)."""
+    def rows(x_own, x_peer):
+        nu, H_obs, H_tgt, R = fl.range_bearing_rows(x_peer, x_own, rho, phi, var_rho, var_phi)
+        return nu, H_tgt, H_obs, R
+    return rows
+
+
+def fuse(robot: fl.LuftRobot, factor: fl.FactorMessage, peer_pose, peer_P, row_fns, gate=math.inf,
+         iterations=ITERATIONS):
+    """One received message at ``robot``: :meth:`LuftRobot.receive` with the observation groups
+    ``row_fns`` (functions of (own state, peer pose), evaluated at the prior and relinearised), or the
+    books only when there are none.  Returns ``(status, nis)``."""
+    if not row_fns:
+        return robot.receive(factor, peer_pose, peer_P, None)
+    rows = [f(robot.x, peer_pose) for f in row_fns]
+    return robot.receive(factor, peer_pose, peer_P, rows, gate=gate, relinearize=list(row_fns),
+                         iterations=iterations)
+
+
+def predict_all(robots, x_new, F, Q):
+    """Every robot's prediction: ``x = x_new``, ``P = F P F^T + Q``, factors and dependent parts by F."""
+    for i, r in enumerate(robots):
+        r.predict(F[i], Q[i], x_new[i].copy())
+
+
+def transition_matrices(x, v, Ts):
+    """``A_p`` of :func:`~evloc_drake.models.differential.pose_jacobians` for a stack of poses (N, 3) and
+    measured speeds and turn rates ``v`` (N, 2): the same arithmetic, vectorised."""
+    N = len(x)
+    mid = x[:, 2] + 0.5 * Ts * v[:, 1]
+    tv = Ts * v[:, 0]
+    F = np.repeat(np.eye(3)[None], N, axis=0)
+    F[:, 0, 2] = -tv * np.sin(mid)
+    F[:, 1, 2] = tv * np.cos(mid)
+    return F
+
+
+#: [s] ECLA: after an exchange in which the requester's bound left nothing to gain, it does not ask that
+#: peer again for this long (``luft_group.LuftGroupConfig.no_gain_holdoff``)
+NO_GAIN_HOLDOFF = 2.0
