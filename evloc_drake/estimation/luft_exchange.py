@@ -127,3 +127,12 @@ def transition_matrices(x, v, Ts):
 #: [s] ECLA: after an exchange in which the requester's bound left nothing to gain, it does not ask that
 #: peer again for this long (``luft_group.LuftGroupConfig.no_gain_holdoff``)
 NO_GAIN_HOLDOFF = 2.0
+
+
+def no_gain(status, P_after, trace_asked) -> bool:
+    """ECLA's hold-off test on a fused reply: the third-party bound left nothing to gain
+    (``BOUND_NO_GAIN``), or the exchange left the requester's pose covariance no smaller (trace) than when
+    it asked.  The second is the test of the numpy loop (:mod:`luft_group`, exchanges within a step) with
+    the round trip's delay: two steps of prediction are added meanwhile, and a peer that knows no more than
+    we did only gives those back."""
+    return status == fl.BOUND_NO_GAIN or (status == fl.OK and float(np.trace(P_after)) >= trace_asked)

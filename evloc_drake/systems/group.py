@@ -317,8 +317,10 @@ class _EstimatorState:
             i, ids, tc, fusion=spec.fusion, detection_range=dr, max_age=spec.max_age, retry=retry,
             luft=fl.LuftRobot(i, self.x[i].copy(), self.P[i].copy(), bound_third_party=bound) if luft else None,
             luft_bound=bound) for i in ids]
-        # fusion luft, ECLA: no request to j before hold[i, j] (a peer whose bound left nothing to gain)
+        # fusion luft, ECLA: no request to j before hold[i, j] (a peer that left nothing to gain), and the
+        # trace of the pose covariance when i's open exchange was requested
         self.hold = np.full((N, N), -np.inf)
+        self.asked = np.full(N, np.inf)
         self.outbox: list = []
         # the group's message budget (estimation.budget.GroupBudget): E2 on its shared limit
         self.budget = GroupBudget(spec.message_budget_per_min, spec.ra_lim) if spec.message_budget_per_min > 0 else None
@@ -334,7 +336,7 @@ class _EstimatorState:
         return c
 
     def own(self):
-        for name in ("x", "P", "stats", "vprev", "met", "hold"):
+        for name in ("x", "P", "stats", "vprev", "met", "hold", "asked"):
             setattr(self, name, getattr(self, name).copy())
         self.agents = list(self.agents)
         self._owned = set()
@@ -511,10 +513,11 @@ class CooperativeEstimators(LeafSystem):
                 S.stats[rcv, _S["validator_refused"]] += 1
                 S.stats[rcv, _S[_REASON_COL.get(reason, "refused_other")]] += 1
                 continue
+            awaited = False
             if m.kind == mg.REQUEST:
                 replies.append((rcv, m.sender))
             elif m.kind == mg.REPLY:
-                ag.reply_awaited(m.sender)
+                awaited = ag.reply_awaited(m.sender)
             info = m.to_info()
             s = m.sender
             fns = []
@@ -536,7 +539,7 @@ class CooperativeEstimators(LeafSystem):
                 ag.fused([s])
             elif st == fl.REFUSED_GATE:
                 S.stats[rcv, _S["gated"]] += 1
-            elif st == fl.BOUND_NO_GAIN and sp.method == "ecla" and m.kind == mg.REPLY:
+            if sp.method == "ecla" and awaited and fns and lx.no_gain(st, robot.P, S.asked[rcv]):
                 S.hold[rcv, s] = t + lx.NO_GAIN_HOLDOFF
         for i in range(N):
             c = S.agents[i].luft.counts
@@ -594,6 +597,7 @@ class CooperativeEstimators(LeafSystem):
             for j in targets:
                 self._request_to(S, step, mg.REQUEST, r, j)
             S.agent(r).open_exchange(targets, t, sp.reply_timeout)
+            S.asked[r] = float(np.trace(S.P[r]))
             S.stats[r, _S["requests_started"]] += 1
 
     def _luft_predict(self, S: _EstimatorState, odo, Xt):
