@@ -42,6 +42,11 @@ scenario:
     - {x0: [3.5, 6.5, 0.0]}
 variants:
   - {label: "ECLA 3.73", set: [coop.ra_lim=3.73]}
+  # beyond the thesis: Luft et al.'s fusion through the network (estimation/luft_exchange.py), at the sweep's
+  # ends; the sweep itself with it: evloc sweep diagrams/coop10_braitenberg.yaml --set coop.fusion=luft
+  - {label: TCLA-luft, set: [coop.method=tcla, coop.fusion=luft]}
+  - {label: "ECLA-luft 0.2", set: [coop.fusion=luft, coop.ra_lim=0.2]}
+  - {label: "ECLA-luft 7", set: [coop.fusion=luft, coop.ra_lim=7.0]}
 sweep:
   param: coop.ra_lim
   values: [0.2, 0.5, 1.0, 2.0, 3.73, 5.0, 7.0]

@@ -59,6 +59,11 @@ variants:
   # 0 -> 1328 msgs, P_x 0.34; 2 s -> 708, 0.14, ratio 0.82; 5 s -> 692, 0.20, ratio 1.84 (R2 misses a
   # crossing late in the run); 10 s -> 332, 9.6 (robots miss whole crossings)
   - {label: "ECLA-CI 3.73", set: [coop.method=ecla, coop.fusion=ci, coop.ra_lim=3.73, coop.min_request_interval=2.0]}
+  # beyond the thesis: the decentralized fusion of Luft et al. (IJRR 2018, estimation/fusion_luft.py, with the
+  # third-party bound), through this diagram's network: 147-byte messages, each pair's factor handed over on
+  # the pair's turn (estimation/luft_exchange.py).  The thesis rows above keep fusion kf / ci.
+  - {label: TCLA-luft, set: [coop.method=tcla, coop.fusion=luft]}
+  - {label: "ECLA-luft 3.73", set: [coop.method=ecla, coop.fusion=luft, coop.ra_lim=3.73]}
 sweep:
   param: coop.ra_lim
   values: [3.73, 5.6, 11.2]

@@ -44,11 +44,13 @@ def test_one_diagram_exchange_is_one_luft_pair_update():
     r0, r1 = _pair_with_history()
     S = ctx.get_mutable_abstract_state(0).get_mutable_value()
     tc = co.TriggerConfig(ra_lim=spec.ra_lim, robot_area=spec.robot_area)
-    a0 = CoopAgent(0, [0, 1], tc, fusion="luft", luft=lx.copy_robot(r0), luft_bound=True)
-    a1 = CoopAgent(1, [0, 1], tc, fusion="luft", luft=lx.copy_robot(r1), luft_bound=True)
-    raw = a0.message(mg.REQUEST, 1, 0.0, r0.pose(), r0.pose_cov(), np.zeros(3))   # hands sigma_01 over
-    assert len(raw) == 147
+    a0 = CoopAgent(0, [0, 1], tc, fusion="luft", luft_bound=True)
+    a1 = CoopAgent(1, [0, 1], tc, fusion="luft", luft_bound=True)
+    l0 = lx.copy_robot(r0)
+    raw = a0.message(mg.REQUEST, 1, 0.0, r0.pose(), r0.pose_cov(), np.zeros(3), factor=l0.outgoing(1))
+    assert len(raw) == 147                             # robot 0 has handed sigma_01 over
     S.agents = [a0, a1]
+    S.luft = [l0, lx.copy_robot(r1)]
     S.x = np.array([r0.x, r1.x])
     S.P = np.array([r0.P, r1.P])
     rho, phi = 1.07, 2.95                              # robot 1's own detection of robot 0 at t = 0
@@ -81,7 +83,7 @@ def test_one_diagram_exchange_is_one_luft_pair_update():
     _, Q = gm.odometry_predict(ref.x[None], np.zeros((1, 3, 3)), np.zeros(1), np.zeros(1), spec.Ts, spec.a_v,
                                spec.b_v, spec.a_w, spec.b_w, spec.q_p)
     ref.predict(np.eye(3), Q[0], ref.x.copy())
-    got = out.agents[1].luft
+    got = out.luft[1]
     assert np.abs(got.x - ref.x).max() < 1e-12
     assert np.abs(got.P - ref.P).max() < 1e-12
     assert np.abs(got.factors[0].sigma - ref.factors[0].sigma).max() < 1e-12
@@ -128,9 +130,8 @@ def test_lost_messages_and_a_restart_are_refused_and_counted_and_the_others_go_o
     before = est.GetOutputPort("stats").Eval(ectx).reshape(5, k).copy()
     S = ectx.get_mutable_abstract_state(0).get_mutable_value()
     S.own()
-    a = S.agent(2)                                      # robot 3 reboots: fresh prior, new epoch
-    a.luft.restart(S.x[2], np.diag(parts["spec"].P0))
-    S.P[2] = a.luft.P
+    S.luft[2].restart(S.x[2], np.diag(parts["spec"].P0))   # robot 3 reboots: fresh prior, new epoch
+    S.P[2] = S.luft[2].P
     sim.AdvanceTo(60.0)
     after = est.GetOutputPort("stats").Eval(ectx).reshape(5, k)
     col = STAT_FIELDS.index
@@ -162,8 +163,7 @@ def test_config_errors():
 
 
 def test_a_thesis_format_message_is_refused_by_a_luft_agent():
-    r = fl.LuftRobot(1, np.zeros(3), np.eye(3))
-    a = CoopAgent(1, [0, 1], co.TriggerConfig(), fusion="luft", luft=r, luft_bound=False)
+    a = CoopAgent(1, [0, 1], co.TriggerConfig(), fusion="luft", luft_bound=False)
     raw = mg.encode(mg.CoopMessage(mg.REQUEST, 0, 1, 1, 0.0, np.zeros(3), np.eye(3)))
     reason, m, f = a.accept_luft(raw, 0.0)
     assert reason == mg.Reason.BAD_FORMAT and m is None and a.validator.counts[mg.Reason.BAD_FORMAT] == 1

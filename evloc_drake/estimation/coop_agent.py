@@ -22,9 +22,9 @@ each hold one :class:`CoopAgent` per robot and call the same phases:
 - **fusion**: :meth:`CoopAgent.fuse` is the relative correction ``z = H3 x_pose + noise(R)`` through a
   swappable kernel of :data:`~evloc_drake.estimation.cooperative.FUSION_KERNELS` (``fusion: kf | ci``),
   and :meth:`CoopAgent.fused` records a completed cooperative correction (resets E4/E7).
-- ``fusion="luft"``: the agent holds the robot's share of the decentralized filter of
-  :mod:`~evloc_drake.estimation.fusion_luft` (:attr:`CoopAgent.luft`, a ``LuftRobot``: state, covariance,
-  cross-covariance factors).  :meth:`CoopAgent.message` then appends the factor it hands to the receiver
+- ``fusion="luft"``: the decentralized filter of :mod:`~evloc_drake.estimation.fusion_luft` (the robot's
+  ``LuftRobot``: state, covariance, cross-covariance factors; held by the caller with the filter state).
+  :meth:`CoopAgent.message` appends the factor the robot hands to the receiver
   (:mod:`~evloc_drake.estimation.luft_exchange`: 123 bytes, 147 with the third-party bound) and
   :meth:`CoopAgent.accept_luft` splits an arriving message into the validated pose message and its
   factor fields; the pairwise update is :func:`~evloc_drake.estimation.luft_exchange.fuse`.
@@ -93,22 +93,17 @@ class CoopAgent:
     ``{sender: D_r}`` (a message whose range exceeds the sender's D_r is refused); ``max_age``: older
     message stamps are refused as stale; ``trigger``: the event configuration
     (:class:`~evloc_drake.estimation.cooperative.TriggerConfig`); ``fusion``: a key of
-    :data:`~evloc_drake.estimation.cooperative.FUSION_KERNELS` or a kernel function, or ``"luft"`` with
-    ``luft`` the robot's :class:`~evloc_drake.estimation.fusion_luft.LuftRobot` (``luft_bound``: its
-    messages carry the third-party bound's dependent covariance).
+    :data:`~evloc_drake.estimation.cooperative.FUSION_KERNELS` or a kernel function, or ``"luft"``
+    (``luft_bound``: the messages carry the third-party bound's dependent covariance, 147 bytes, else 123).
     """
 
     def __init__(self, robot_id: int, known: Iterable[int], trigger: co.TriggerConfig, fusion="kf",
                  detection_range=math.inf, max_age=math.inf, retry: RetryPolicy = RetryPolicy(),
-                 luft: Optional[fl.LuftRobot] = None, luft_bound: bool = False):
+                 luft_bound: bool = False):
         self.id = int(robot_id)
-        self.luft = None
         self.luft_bound = bool(luft_bound)
         if fusion == "luft":
-            if luft is None or int(luft.id) != self.id:
-                raise ValueError(f"fusion 'luft' needs the robot's LuftRobot (id {self.id})")
-            self.fusion = None                 # the pairwise update is luft_exchange.fuse on self.luft
-            self.luft = luft
+            self.fusion = None                 # the pairwise update is luft_exchange.fuse on the LuftRobot
         else:
             self.fusion = co.fusion_kernel(fusion)
         self.validator = mg.MessageValidator(self.id, known, detection_range=detection_range, max_age=max_age)
@@ -130,8 +125,6 @@ class CoopAgent:
         c.validator = self.validator.copy() if hasattr(self.validator, "copy") else _copy_validator(self.validator)
         c.trigger = self.trigger.copy()
         c.last_push = dict(self.last_push)
-        if self.luft is not None:
-            c.luft = lx.copy_robot(self.luft)
         return c
 
     # -- event check ---------------------------------------------------------------------------------
@@ -158,16 +151,17 @@ class CoopAgent:
 
     # -- messages out --------------------------------------------------------------------------------
 
-    def message(self, kind, receiver, stamp, pose, P, v_global, rho=math.nan, phi=math.nan) -> bytes:
-        """The next message of this robot (sequence number incremented), encoded for the wire.  With
-        ``fusion="luft"`` the factor for ``receiver`` is handed over and appended (:mod:`luft_exchange`)."""
+    def message(self, kind, receiver, stamp, pose, P, v_global, rho=math.nan, phi=math.nan,
+                factor: Optional[fl.FactorMessage] = None) -> bytes:
+        """The next message of this robot (sequence number incremented), encoded for the wire.  ``factor``
+        (``fusion="luft"``: ``LuftRobot.outgoing(receiver)``, handed over) is appended (:mod:`luft_exchange`)."""
         self.seq += 1
         if self.budget is not None:
             self.budget.spend(stamp)
         raw = mg.encode(mg.CoopMessage(kind, self.id, int(receiver), self.seq, stamp, pose, P, v_global,
                                        rho, phi, 0.0))
-        if self.luft is not None:
-            raw = lx.pack(raw, self.luft.outgoing(int(receiver)), self.luft_bound)
+        if factor is not None:
+            raw = lx.pack(raw, factor, self.luft_bound)
         return raw
 
     def open_exchange(self, targets, t, timeout):
@@ -253,7 +247,7 @@ class CoopAgent:
     def fuse(self, x, P, z, H3, R, idx=co.POSE, wrap_theta=True):
         """One relative correction through this agent's fusion kernel: ``(x, P, status, info)``."""
         if self.fusion is None:
-            raise ValueError("fusion 'luft' has no pose-correction kernel: use luft_exchange.fuse on agent.luft")
+            raise ValueError("fusion 'luft' has no pose-correction kernel: use luft_exchange.fuse on the LuftRobot")
         return self.fusion(x, P, z, H3, R, idx, wrap_theta=wrap_theta)
 
     def fused(self, senders):

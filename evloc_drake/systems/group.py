@@ -18,7 +18,13 @@ about 1 ms per step for everything; one Python system per robot and per agent wo
     ``fusion="ci"`` for covariance intersection), always answering requests, optional altruistic push.
     Every received message goes through the receiver's :class:`MessageValidator` (NaN, unknown sender,
     duplicate/stale, beyond D_r are refused and counted); own detections beyond D_r are refused and
-    counted too.  A neighbour that never answers (dropped out, lost message) costs a ``reply_timeout``.
+    counted too.  ``fusion="luft"`` (TCLA and ECLA, beyond the thesis): every robot has a
+    :class:`~evloc_drake.estimation.fusion_luft.LuftRobot` in the state (Luft et al., IJRR 2018, with the
+    third-party bound by default); messages carry the cross-covariance factor (147 bytes, 123 without the bound) and
+    are sent to a peer only on the pair's turn (:mod:`~evloc_drake.estimation.luft_exchange`); the receiver
+    fuses its own detection of the sender (and an advanced sender's measurement of it) in one pairwise
+    update; a factor that does not pair (a lost message, a restarted peer) is refused or reset and counted
+    (``refused_factor``, ``factor_reset``).  A neighbour that never answers (dropped out, lost message) costs a ``reply_timeout``.
     Inputs: ``true_state`` (N*5), ``odometry`` (N*2), ``detections`` (2*N*N), ``inbox`` (abstract).
     Outputs: ``estimate`` (N*3), ``covariance`` (N*9 row-major 3x3 per robot), ``ra`` (N), ``outbox``
     (abstract), ``stats`` (N*len(STAT_FIELDS)).
@@ -313,10 +319,13 @@ class _EstimatorState:
         retry = RetryPolicy(int(spec.retries), float(spec.retry_after), float(spec.retry_backoff))
         luft = spec.fusion == "luft"
         bound = spec.luft_third_party == "bound"
-        self.agents: List[CoopAgent] = [CoopAgent(
-            i, ids, tc, fusion=spec.fusion, detection_range=dr, max_age=spec.max_age, retry=retry,
-            luft=fl.LuftRobot(i, self.x[i].copy(), self.P[i].copy(), bound_third_party=bound) if luft else None,
-            luft_bound=bound) for i in ids]
+        self.agents: List[CoopAgent] = [CoopAgent(i, ids, tc, fusion=spec.fusion, detection_range=dr,
+                                                  max_age=spec.max_age, retry=retry, luft_bound=bound)
+                                        for i in ids]
+        # fusion luft: every robot's share of the decentralized filter (authoritative; x and P mirror it)
+        self.luft: Optional[List[fl.LuftRobot]] = (
+            [fl.LuftRobot(i, self.x[i].copy(), self.P[i].copy(), bound_third_party=bound) for i in ids]
+            if luft else None)
         # fusion luft, ECLA: no request to j before hold[i, j] (a peer that left nothing to gain), and the
         # trace of the pose covariance when i's open exchange was requested
         self.hold = np.full((N, N), -np.inf)
@@ -342,6 +351,8 @@ class _EstimatorState:
         self._owned = set()
         if self.budget is not None:
             self.budget = self.budget.copy()
+        if self.luft is not None:               # every robot's factors change at every prediction
+            self.luft = [lx.copy_robot(r) for r in self.luft]
 
     def ra_lim(self, spec, t) -> float:
         """E2's R_A,lim now: the group budget's shared limit, or the configured one."""
@@ -409,7 +420,8 @@ class CooperativeEstimators(LeafSystem):
 
     # helpers ----------------------------------------------------------------------------------------
     def _send(self, S: _EstimatorState, out, t, kind, snd, rcv, vglob, rho=math.nan, phi=math.nan):
-        raw = S.agent(snd).message(kind, rcv, t, S.x[snd], S.P[snd], vglob[snd], rho, phi)
+        factor = None if S.luft is None else S.luft[snd].outgoing(int(rcv))   # handed over (fusion luft)
+        raw = S.agent(snd).message(kind, rcv, t, S.x[snd], S.P[snd], vglob[snd], rho, phi, factor=factor)
         if S.budget is not None:
             S.budget.spend(t)
         out.append((t, snd, rcv, kind, raw))
@@ -486,7 +498,7 @@ class CooperativeEstimators(LeafSystem):
 
     # fusion luft (estimation.luft_exchange): the same phases, factor-carrying messages on each pair's turn --
     def _luft_step(self, S: _EstimatorState, step: "_Step", inbox, Xt):
-        """One event with ``fusion="luft"``: every robot's :class:`LuftRobot` (in its agent) takes the
+        """One event with ``fusion="luft"``: every robot's :class:`LuftRobot` (``S.luft``) takes the
         delivered messages (validator, then :func:`luft_exchange.fuse`: its own detection of the sender and,
         from an advanced sender, the sender's measurement of it), answers every request, and starts
         requests (TCLA: every neighbour in D_r; ECLA: on its event), each to a peer only on the pair's
@@ -495,7 +507,7 @@ class CooperativeEstimators(LeafSystem):
         N, t, adv = self.N, step.t, sp.advanced
         k = int(round(t / self.Ts))
         for i in range(N):
-            r = S.agent(i).luft
+            r = S.luft[i]
             if adv[i]:                                # true pose, zero covariance: correlated with nothing
                 r.x = S.x[i].copy()
                 r.P = np.zeros((3, 3))
@@ -529,7 +541,7 @@ class CooperativeEstimators(LeafSystem):
                 if adv[s] and info.sees_us:           # an advanced robot fuses nothing: its measurement here
                     align_neighbour_measurement(info, S.vprev[rcv], t)
                     fns.append(lx.carried_rows(info.rho_nb, info.phi_nb, self._var_rho, self._var_phi))
-            robot = ag.luft
+            robot = S.luft[rcv]
             st, _ = lx.fuse(robot, fm, co.time_align(info, t), info.P, fns, gate=sp.gate)
             S.x[rcv] = robot.x
             S.P[rcv] = robot.P
@@ -542,7 +554,7 @@ class CooperativeEstimators(LeafSystem):
             if sp.method == "ecla" and awaited and fns and lx.no_gain(st, robot.P, S.asked[rcv]):
                 S.hold[rcv, s] = t + lx.NO_GAIN_HOLDOFF
         for i in range(N):
-            c = S.agents[i].luft.counts
+            c = S.luft[i].counts
             S.stats[i, _S["refused_factor"]] = c[fl.REFUSED_MISMATCH] + c[fl.REFUSED_MISSING]
             S.stats[i, _S["factor_reset"]] = c[fl.PEER_RESTARTED] + c[fl.STALE_FACTOR]
         sent = np.zeros((N, N), dtype=bool)
@@ -604,13 +616,14 @@ class CooperativeEstimators(LeafSystem):
         """:meth:`_predict`, then every LuftRobot's prediction with the same means (its covariance is
         ``F P F^T + Q``, its factors and dependent parts ``F sigma``; ``F = A_p``, ``Q`` of (5.42))."""
         sp, N = self.spec, self.N
-        x0 = S.x.copy()
-        self._predict(S, odo, Xt)
-        _, Q = gm.odometry_predict(x0, np.zeros((N, 3, 3)), odo[:, 0], odo[:, 1], self.Ts, sp.a_v, sp.b_v,
-                                   sp.a_w, sp.b_w, sp.q_p)
-        F = lx.transition_matrices(x0, odo, self.Ts)
+        F = lx.transition_matrices(S.x, odo, self.Ts)
+        P = S.P
+        S.P = np.zeros_like(P)
+        self._predict(S, odo, Xt)                     # the means; from P = 0 its covariance is Q
+        Q = S.P
+        S.P = P
         for i in range(N):
-            r = S.agent(i).luft
+            r = S.luft[i]
             r.predict(F[i], Q[i], S.x[i].copy())
             if not sp.advanced[i]:
                 S.P[i] = r.P

@@ -111,7 +111,8 @@ class CoopResult:
                     messages=self.total_messages, TPy=float(self.Py_mean()[L].mean()),
                     bytes=int(self.bytes_sent.sum()), rmse=float(np.sqrt(np.mean(self.position_rmse()[L] ** 2))),
                     nees=float(np.nanmean(self.nees()[L])), max_quarter_ratio=float(np.nanmax(self.quarter_ratio())),
-                    refused=int(self.stats["validator_refused"].sum() + self.stats["sensor_refused"].sum()))
+                    refused=int(self.stats["validator_refused"].sum() + self.stats["sensor_refused"].sum()
+                                + self.stats.get("refused_factor", np.zeros(1)).sum()))
 
     def summary(self) -> dict:
         """JSON-able summary (per robot and group)."""
