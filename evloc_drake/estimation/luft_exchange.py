@@ -14,6 +14,18 @@ alternate and no two factors of a pair are ever in flight at once; a lost or lat
 > Ts) shows up as a version mismatch and is refused and counted by the receiver, as fusion_luft
 specifies.
 
+The schedule (:class:`~evloc_drake.systems.group.CooperativeEstimators`).  Every factor message is fused
+by its receiver, once per sender and step: its own detection of the sender, plus the sender's measurement
+of it when the sender is an advanced robot (which fuses nothing itself); otherwise the books only.  A
+request is always answered (on the next step, the responder's turn).  TCLA: on its turn a robot sends
+every neighbour in D_r a REQUEST, or the REPLY when it has one to send, so a pair in range exchanges one
+message per step and each robot fuses its detection of the other every second step (the numpy loop of
+:mod:`~evloc_drake.estimation.luft_group`, synchronous, makes two exchanges per pair and step, four
+messages).  ECLA: Alg. 14's event (R_A > R_A,lim, or the opportunistic exchange) sends requests to the
+neighbours whose turn it is; the responder fuses its detection of the requester, the requester its own
+detection of the responder when the reply comes; a reply that leaves the requester no better than when it
+asked (:func:`no_gain`) holds requests to that peer off for :data:`NO_GAIN_HOLDOFF` s.
+
 Message layout: the 79-byte pose message of :mod:`~evloc_drake.estimation.messages`, then the factor
 fields (:data:`fusion_luft.EXTRA_BYTES` = 44: 123 bytes), then, with the third-party bound, the sender's
 dependent pose covariance (:data:`fusion_luft.BOUND_EXTRA_BYTES` = 24: 147 bytes) (:func:`wire_size`).

@@ -480,7 +480,7 @@ class CooperativeEstimators(LeafSystem):
         out: list = []
         if sp.fusion == "luft":
             self._luft_step(S, _Step(t, rho, phi, valid, t < sp.dropout, self._global_velocities(S, odo, Xt), out),
-                            self._inbox.Eval(context), Xt)
+                            self._inbox.Eval(context))
             S.outbox = out
             self._luft_predict(S, odo, Xt)
             return
@@ -497,7 +497,7 @@ class CooperativeEstimators(LeafSystem):
         self._predict(S, odo, Xt)
 
     # fusion luft (estimation.luft_exchange): the same phases, factor-carrying messages on each pair's turn --
-    def _luft_step(self, S: _EstimatorState, step: "_Step", inbox, Xt):
+    def _luft_step(self, S: _EstimatorState, step: "_Step", inbox):
         """One event with ``fusion="luft"``: every robot's :class:`LuftRobot` (``S.luft``) takes the
         delivered messages (validator, then :func:`luft_exchange.fuse`: its own detection of the sender and,
         from an advanced sender, the sender's measurement of it), answers every request, and starts
@@ -559,7 +559,7 @@ class CooperativeEstimators(LeafSystem):
             S.stats[i, _S["factor_reset"]] = c[fl.PEER_RESTARTED] + c[fl.STALE_FACTOR]
         sent = np.zeros((N, N), dtype=bool)
         for (r, j) in replies:                        # principle 7; the request came on our turn
-            if step.alive[r] and lx.holds_turn(k, r, j):
+            if step.alive[r] and lx.holds_turn(k, r, j) and not sent[r, j]:
                 self._request_to(S, step, mg.REPLY, r, j)
                 sent[r, j] = True
         if sp.method == "tcla":
