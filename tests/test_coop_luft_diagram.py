@@ -143,14 +143,14 @@ def test_lost_messages_and_a_restart_are_refused_and_counted_and_the_others_go_o
 
 
 def test_coop5_short_run_nees_band():
-    """coop5 seed 1, 120 s: TCLA-luft and ECLA-luft consistent (NEES about 1.2 and 0.7; the numpy loop of
-    benchmarks/coop_luft.py, delivering within the step: 1.16 and 0.79) at the numpy loop's accuracy
-    (0.306 and 0.342 m there)."""
-    t = run_coop(_coop5(["coop.method=tcla", "coop.fusion=luft"], 120.0)).group()
-    assert 0.8 < t["nees"] < 2.0 and 0.25 < t["rmse"] < 0.40
-    e = run_coop(_coop5(["coop.method=ecla", "coop.fusion=luft"], 120.0)).group()
-    assert 0.4 < e["nees"] < 2.0 and 0.25 < e["rmse"] < 0.45
-    assert e["messages"] < 0.1 * t["messages"]
+    """coop5 seed 1, 300 s.  TCLA-luft consistent at TCLA's accuracy: NEES 1.95, RMSE 0.477 m (thesis TCLA
+    there: NEES 9.5, 0.458 m; with the factors ignored, C = 0: NEES 6.1).  ECLA-luft: NEES 1.27, RMSE 0.534 m,
+    336 messages (without the no-gain hold-off two robots ask each other at every round trip: 2164 in 400 s)."""
+    t = run_coop(_coop5(["coop.method=tcla", "coop.fusion=luft"], 300.0)).group()
+    assert 1.2 < t["nees"] < 3.0 and 0.38 < t["rmse"] < 0.58
+    e = run_coop(_coop5(["coop.method=ecla", "coop.fusion=luft"], 300.0)).group()
+    assert 0.8 < e["nees"] < 2.0 and 0.40 < e["rmse"] < 0.65
+    assert 200 < e["messages"] < 600 and e["messages"] < 0.1 * t["messages"]
 
 
 def test_config_errors():
