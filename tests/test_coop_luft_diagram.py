@@ -158,6 +158,8 @@ def test_config_errors():
         _coop5(["coop.fusion=luft", "network.latency=0.08"])
     with pytest.raises(ConfigError, match="altruistic"):
         _coop5(["coop.fusion=luft", "coop.altruistic=true"])
+    with pytest.raises(ConfigError, match="network.jitter"):
+        _coop5(["coop.fusion=luft", "network.jitter=0.01"])
     with pytest.raises(ConfigError, match="luft_third_party"):
         _coop5(["coop.fusion=luft", "coop.luft_third_party=exact"])
 

@@ -1,7 +1,7 @@
 """The periodic station's clock over the bridge (issue 12 item 10). Each robot's bridge runs its own
 station; ``HilStation.advance`` starts its 50 ms tick half a period after its robot's sensor frames
-(``station.lock_phase``), so the frame-to-estimate latency is Ts/2 plus the publisher's 1 ms and a drain
-poll (<= 5 ms), whatever the robot's send phase. ``benchmarks/bridge_latency.py`` measures it for 10
+(``station.lock_phase``), so the frame-to-estimate latency is Ts/2 plus the publisher's 1 ms and the
+poll Ts/4 before the tick, whatever the robot's send phase. ``benchmarks/bridge_latency.py`` measures it for 10
 robots at 20 Hz; here 4 robots whose frames are a quarter period apart, for a few seconds."""
 import importlib.util
 from pathlib import Path

@@ -210,7 +210,7 @@ def main(argv=None) -> int:
     log_t, log_x, log_P, log_true = [], [], [], []
     log_vw, log_rho, log_phi = [], [], []          # the agent's other inputs (the paired simulation's)
     log_in, log_out = [], []                       # (cycle, peer, raw 79 bytes): messages given / sent
-    k = missed = stale = no_arena = arena_frames = 0
+    k = missed = stale = no_arena = arena_frames = off_cycle = 0
     link_watch = LinkSilence()
     last_status = -math.inf
     K = int(round(a.duration / Ts))
@@ -246,12 +246,14 @@ def main(argv=None) -> int:
             no_arena += int(not got)
             if arena is not None:
                 state, rho, phi, pwm = arena.state, arena.rho, arena.phi, arena.pwm
+            off_cycle += int(arena is None or arena.k != k)    # a stale (or early) arena frame, counted
             t = k * Ts
             mode = 1 if arena is not None else 0
             pwm_sent = to_brick(pwm)
+            t_cmd = arena.k * Ts if arena is not None else t     # the command's own cycle: the brick counts a
             bus.send(can.Message(arbitration_id=cmd_msg.frame_id + r, is_extended_id=False, data=cmd_msg.encode(
-                {"PWM_L": int(pwm_sent[0]), "PWM_R": int(pwm_sent[1]), "PWM_AUX": 0, "MODE": mode,
-                 "T_MS": int(round(t * 1000)) % 65536})))
+                {"PWM_L": int(pwm_sent[0]), "PWM_R": int(pwm_sent[1]), "PWM_AUX": 0, "MODE": mode,   # stale one late
+                 "T_MS": int(round(t_cmd * 1000)) % 65536})))
             vw = odo.vw.copy()
             if noise is not None:          # GroupPlant._calc_odometry's noise for robot r at step k
                 n = noise.normal(k)
@@ -292,7 +294,7 @@ def main(argv=None) -> int:
                  **_messages("inbox", log_in), **_messages("outbox", log_out))
         _write_json(os.path.join(a.out, "coop_bridge.json"), dict(
             robot=r, cycles=k, missed_deadlines=missed, stale_odometry_cycles=stale, refused_encoder=odo.refused,
-            encoder_frames=odo.frames, arena_frames=arena_frames, cycles_without_arena_frame=no_arena,
+            encoder_frames=odo.frames, arena_frames=arena_frames, cycles_without_arena_frame=no_arena, cycles_off_arena_cycle=off_cycle,
             can_silences=link_watch.silences,
             link=link.counts.as_dict(), odometry_noise=a.odometry_noise, stats={n: int(v) for n, v in zip(STAT_FIELDS, stats)},
             stopped_by_signal=bool(stop.flag)))

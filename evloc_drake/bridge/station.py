@@ -220,7 +220,7 @@ def phase_lock_start(watch, Ts: float, wait: float = PHASE_WAIT, cycles: int = L
     Unlocked, the 50 ms tick had an arbitrary phase against the robot's 50 ms frames; when they came
     near the tick, a few ms of jitter moved a frame before or after it, so one tick saw no new frame
     (the missing-velocity step: the filter predicts only, its speed decays and the distance of that
-    period is lost) and the next saw two. Half a period away, jitter below Ts/2 never does. The phase is
+    period is lost) and the next saw two. Half a period away (the link polls Ts/4 before the tick), jitter below Ts/4 never does. The phase is
     the earliest of ``cycles`` cycles' first arrivals (a loaded machine only delays an arrival: one
     cycle's could put the lock 15 ms off). None without frames."""
     deadline = time.perf_counter() + wait
@@ -249,7 +249,8 @@ def poll_period_for(mode: str, Ts: float) -> tuple[float, float]:
     step then drains the frames at k Ts - Ts/2 and the filter fuses them at k Ts, in one AdvanceTo.
     Periodic a quarter period before it: :func:`lock_phase` puts the robot's frames half a period before
     the tick, so they are in by then with Ts/4 to spare for jitter (a 5-ms poll cost 10 stations 1.4
-    cores and their deadlines on a 2-core machine, ``benchmarks/bridge_latency.py``)."""
+    cores and their deadlines on a 2-core machine, ``benchmarks/bridge_latency.py``). For the CAN link;
+    periodic MAVLink keeps 5 ms (:func:`_poll_kw`)."""
     if mode not in _clock.MODES:
         from evloc_drake.validation import ConfigError
         raise ConfigError(f"mode {mode!r}: use {' or '.join(_clock.MODES)}")
@@ -472,12 +473,12 @@ def build_hil(scenario, *, can=None, mavlink=None, links: dict | None = None, ro
                 path_log = Path(logs[name]) if name in logs else (rep / t.log_name if rep else None)
                 if path_log is None or not path_log.exists():
                     continue
-                iface = t.open(None, record=None, replay=path_log, **_poll_kw(t, poll))
+                iface = t.open(None, record=None, replay=path_log, **_poll_kw(t, poll, mode))
             else:
                 if specs.get(name) is None:
                     continue
                 iface = t.open(specs[name], record=rec / t.log_name if rec else None, replay=None,
-                               **_poll_kw(t, poll))
+                               **_poll_kw(t, poll, mode))
             interfaces[name] = iface
             w._current = name
             t.add(w, iface)
@@ -505,8 +506,12 @@ def build_hil(scenario, *, can=None, mavlink=None, links: dict | None = None, ro
         raise
 
 
-def _poll_kw(transport, poll) -> dict:
+def _poll_kw(transport, poll, mode) -> dict:
+    """The poll for ``transport``. Periodic MAVLink keeps its 5 ms poll: a GPS fix's capture time is its
+    poll time less the receiver delay, and nothing locks the GPS's phase to the tick."""
     import inspect
+    if mode == "periodic" and transport.name == "mavlink":
+        return {}
     if poll and "poll" in inspect.signature(transport.open).parameters:
         return {"poll": tuple(poll)}
     return {}

@@ -44,6 +44,7 @@ import math
 import numpy as np
 
 from evloc_drake.estimation import fusion_luft as fl
+from evloc_drake.estimation import luft_group as lg
 from evloc_drake.estimation import messages as mg
 
 #: relinearisations of each pairwise update (iterated EKF), as the numpy group loop
@@ -92,18 +93,9 @@ def copy_robot(r: fl.LuftRobot) -> fl.LuftRobot:
     return c
 
 
-def own_rows(rho, phi, var_rho, var_phi):
-    """Rows of our own range/bearing of the peer as a function of (our state, the peer's pose)."""
-    return lambda x_own, x_peer: fl.range_bearing_rows(x_own, x_peer, rho, phi, var_rho, var_phi)
-
-
-def carried_rows(rho, phi, var_rho, var_phi):
-    """Rows of the peer's range/bearing of us (carried by its message), as a function of (our state, the
-    peer's pose)."""
-    def rows(x_own, x_peer):
-        nu, H_obs, H_tgt, R = fl.range_bearing_rows(x_peer, x_own, rho, phi, var_rho, var_phi)
-        return nu, H_tgt, H_obs, R
-    return rows
+# the same rows as the numpy group loop's: ours of the peer, and the peer's of us (carried by its message)
+own_rows = lg.observer_rows
+carried_rows = lg.observed_rows
 
 
 def fuse(robot: fl.LuftRobot, factor: fl.FactorMessage, peer_pose, peer_P, row_fns, gate=math.inf,

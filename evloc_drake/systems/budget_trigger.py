@@ -58,7 +58,7 @@ def check_budget(config: BudgetEvent, Ts: float) -> None:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise ConfigError(f"trigger.{name} = {v!r} is not allowed: expected a finite number")
         if v < 0 or (name == "ra_lim" and v == 0):
-            raise ConfigError(f"trigger.{name} = {v!r} is out of range; allowed > 0")
+            raise ConfigError(f"trigger.{name} = {v!r} is out of range; allowed {'> 0' if name == 'ra_lim' else '>= 0'}")
     per_min, per_s = config.budget_per_min, config.budget_bytes_per_s
     if per_min > 0 and per_s > 0:
         raise ConfigError("trigger.kind=budget: set one of trigger.budget_per_min and trigger.budget_bytes_per_s, "

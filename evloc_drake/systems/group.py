@@ -570,6 +570,23 @@ class CooperativeEstimators(LeafSystem):
             return
         self._luft_initiate(S, step, k)
 
+    def _close_or_retry(self, S: _EstimatorState, step: "_Step", r, turn_step=None):
+        """Robot ``r``'s open exchange: closed when complete or timed out (counted), else a lost request or
+        reply asked again when its retry is due and the budget has room; with ``turn_step`` (the Luft
+        fusion) only the neighbours whose turn it is at that step."""
+        t = step.t
+        if S.agents[r].exchange_over(t) and S.agent(r).close_exchange(t):
+            S.stats[r, _S["timeouts"]] += 1
+        ex = S.agents[r].exchange
+        if ex is None or not step.alive[r] or t < ex.next_retry - 1e-9:
+            return
+        turn = None if turn_step is None else [j for j in ex.awaited if lx.holds_turn(turn_step, r, j)]
+        if turn is not None and not turn:
+            return                              # no neighbour's turn: the retry waits for one
+        if S.budget is None or S.budget.claim(t, 2 * len(ex.awaited if turn is None else turn)):
+            for j in sorted(S.agent(r).retry_due(t, wanted=turn)):
+                self._request_to(S, step, mg.REQUEST, r, int(j))
+
     def _luft_initiate(self, S: _EstimatorState, step: "_Step", k):
         """ECLA with ``fusion="luft"``: :meth:`_initiate`'s events, requests only to the neighbours whose
         turn it is (none: the event is checked again at the next step) and not held off."""
@@ -578,14 +595,7 @@ class CooperativeEstimators(LeafSystem):
         ra = gm.area_ratios(S.P, sp.robot_area)
         lim = S.ra_lim(sp, t)
         for r in range(N):
-            if S.agents[r].exchange_over(t) and S.agent(r).close_exchange(t):
-                S.stats[r, _S["timeouts"]] += 1
-            ex = S.agents[r].exchange
-            if ex is not None and step.alive[r] and t >= ex.next_retry - 1e-9 and (
-                    S.budget is None or S.budget.claim(t, 2 * len(ex.awaited))):
-                turn = [j for j in ex.awaited if lx.holds_turn(k, r, j)]
-                for j in sorted(S.agent(r).retry_due(t, wanted=turn)):
-                    self._request_to(S, step, mg.REQUEST, r, int(j))
+            self._close_or_retry(S, step, r, turn_step=k)
         S.met &= valid
         waiting = np.array([a.waiting for a in S.agents])
         last_request = np.array([a.last_request for a in S.agents])
@@ -708,13 +718,7 @@ class CooperativeEstimators(LeafSystem):
         ra = gm.area_ratios(S.P, sp.robot_area)
         lim = S.ra_lim(sp, t)
         for r in range(N):
-            if S.agents[r].exchange_over(t) and S.agent(r).close_exchange(t):
-                S.stats[r, _S["timeouts"]] += 1
-            ex = S.agents[r].exchange
-            if ex is not None and step.alive[r] and t >= ex.next_retry - 1e-9 and (
-                    S.budget is None or S.budget.claim(t, 2 * len(ex.awaited))):   # a lost request or reply: again
-                for j in sorted(S.agent(r).retry_due(t)):
-                    self._request_to(S, step, mg.REQUEST, r, int(j))
+            self._close_or_retry(S, step, r)
         cand = ~sp.advanced & step.alive & valid.any(axis=1)
         opp = np.zeros(N, dtype=bool)
         if not tcla:

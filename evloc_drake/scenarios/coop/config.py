@@ -201,6 +201,9 @@ def validate_coop(sc: CoopScenario) -> CoopScenario:
         if sc.network.latency > sc.Ts:
             raise ConfigError(f"network.latency = {sc.network.latency!r} is out of range for coop.fusion = luft; "
                               f"must be <= Ts = {sc.Ts} (a factor is handed over on each pair's turn, one step)")
+        if sc.network.jitter > 0.0:
+            raise ConfigError(f"network.jitter = {sc.network.jitter!r} is not allowed with coop.fusion = luft; "
+                              f"set network.jitter=0 (a late message would land off its pair's turn)")
         if sc.coop.altruistic:
             raise ConfigError("coop.altruistic = true is not allowed with coop.fusion = luft (a push would hand "
                               "over a factor outside an exchange); set coop.altruistic=false")
