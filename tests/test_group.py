@@ -395,3 +395,16 @@ def test_a_user_override_of_a_variant_field_is_shown_in_the_label():
     assert all(sc.duration == 60.0 for sc in runs.values())
     plain = [label for label, _ in coop.coop_variants(exp, ["duration=60"])]
     assert "ECLA 3.73" in plain
+
+
+def test_pose_transition_matrices_equal_the_scalar_jacobian():
+    """models.group.pose_transition_matrices is differential.pose_jacobians' A_p, robot by robot."""
+    import numpy as np
+    from evloc_drake.models import differential, group
+    rng = np.random.default_rng(7)
+    x = rng.normal(size=(6, 3))
+    vw = rng.normal(size=(6, 2))
+    F = group.pose_transition_matrices(x, vw, 0.05)
+    for i in range(6):
+        A_p = np.asarray(differential.pose_jacobians(x[i], vw[i], 0.05)[0], dtype=float)
+        np.testing.assert_allclose(F[i], A_p, rtol=0, atol=1e-15)

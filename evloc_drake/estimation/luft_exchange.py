@@ -48,10 +48,9 @@ from evloc_drake.estimation import luft_group as lg
 from evloc_drake.estimation import messages as mg
 
 #: relinearisations of each pairwise update (iterated EKF), as the numpy group loop
-#: (``luft_group.LuftGroupConfig.iterations``)
-ITERATIONS = 5
-#: the ways to treat the cross terms with robots outside a pair (``luft_group.LuftGroupConfig.third_party``)
-THIRD_PARTY = ("bound", "luft")
+ITERATIONS = lg.LuftGroupConfig.iterations
+#: the ways to treat the cross terms with robots outside a pair, as the numpy group loop
+THIRD_PARTY = lg.THIRD_PARTY
 
 
 def wire_size(bound: bool) -> int:
@@ -114,18 +113,6 @@ def predict_all(robots, x_new, F, Q):
     """Every robot's prediction: ``x = x_new``, ``P = F P F^T + Q``, factors and dependent parts by F."""
     for i, r in enumerate(robots):
         r.predict(F[i], Q[i], x_new[i].copy())
-
-
-def transition_matrices(x, v, Ts):
-    """``A_p`` of :func:`~evloc_drake.models.differential.pose_jacobians` for a stack of poses (N, 3) and
-    measured speeds and turn rates ``v`` (N, 2): the same arithmetic, vectorised."""
-    N = len(x)
-    mid = x[:, 2] + 0.5 * Ts * v[:, 1]
-    tv = Ts * v[:, 0]
-    F = np.repeat(np.eye(3)[None], N, axis=0)
-    F[:, 0, 2] = -tv * np.sin(mid)
-    F[:, 1, 2] = tv * np.cos(mid)
-    return F
 
 
 #: [s] ECLA: after an exchange in which the requester's bound left nothing to gain, it does not ask that

@@ -45,6 +45,8 @@ from evloc_drake.models import differential
 from evloc_drake.models import group as gm
 
 LUFT_WIRE_SIZE = mg.WIRE_SIZE + fl.EXTRA_BYTES
+#: the ways to treat the cross terms with robots outside an exchanging pair (``LuftGroupConfig.third_party``)
+THIRD_PARTY = ("bound", "luft")
 
 
 @dataclass
@@ -198,8 +200,8 @@ def run(rec: GroupRecord, cfg: LuftGroupConfig, audit: bool = False) -> LuftGrou
     (:attr:`LuftGroupResult.expected`, 3N x 3N matrices per update: slow)."""
     if cfg.method not in ("tcla", "ecla") or cfg.fuser not in ("uncertain", "observer"):
         raise ValueError(f"unknown method {cfg.method!r} or fuser {cfg.fuser!r}")
-    if cfg.third_party not in ("bound", "luft"):
-        raise ValueError(f"unknown third_party {cfg.third_party!r} (bound | luft)")
+    if cfg.third_party not in THIRD_PARTY:
+        raise ValueError(f"unknown third_party {cfg.third_party!r} ({' | '.join(THIRD_PARTY)})")
     bound = cfg.third_party == "bound"
     so = bool(cfg.second_order)
     wire = LUFT_WIRE_SIZE + (fl.BOUND_EXTRA_BYTES if bound else 0)

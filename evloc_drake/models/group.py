@@ -275,6 +275,18 @@ def area_ratios(P, robot_area):
     return 9.0 * math.pi * np.sqrt(np.maximum(det, 0.0)) / robot_area
 
 
+def pose_transition_matrices(x, vw, Ts):
+    """``A_p`` of :func:`~evloc_drake.models.differential.pose_jacobians` for a stack of poses ``x`` (N, 3)
+    and measured speeds and turn rates ``vw`` (N, 2): the same arithmetic, vectorised (the one
+    :func:`odometry_predict` applies by row operations)."""
+    mid = x[:, 2] + 0.5 * Ts * vw[:, 1]
+    tv = Ts * vw[:, 0]
+    F = np.repeat(np.eye(3)[None], len(x), axis=0)
+    F[:, 0, 2] = -tv * np.sin(mid)
+    F[:, 1, 2] = tv * np.cos(mid)
+    return F
+
+
 def odometry_predict(x, P, v, w, Ts, a_v, b_v, a_w, b_w, q_p):
     """Vectorised :class:`evloc_drake.estimation.cooperative.OdometryEKF.predict` for N robots.
 

@@ -626,7 +626,7 @@ class CooperativeEstimators(LeafSystem):
         """:meth:`_predict`, then every LuftRobot's prediction with the same means (its covariance is
         ``F P F^T + Q``, its factors and dependent parts ``F sigma``; ``F = A_p``, ``Q`` of (5.42))."""
         sp, N = self.spec, self.N
-        F = lx.transition_matrices(S.x, odo, self.Ts)
+        F = gm.pose_transition_matrices(S.x, odo, self.Ts)
         P = S.P
         S.P = np.zeros_like(P)
         self._predict(S, odo, Xt)                     # the means; from P = 0 its covariance is Q
