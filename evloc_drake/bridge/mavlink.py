@@ -54,6 +54,7 @@ from evloc_drake.bridge._replay import (FrozenTuple, RecordIndex, TimedQueues, a
                                         index_path, load_index)
 from evloc_drake.bridge.clock import timed  # noqa: E402
 from evloc_drake.models.params import TS  # noqa: E402
+from evloc_drake.models.sensors import NO_HEADING_VAR  # noqa: E402
 from evloc_drake.systems.link import REPLY_FIELDS  # noqa: E402
 
 _log = logging.getLogger(__name__)
@@ -61,8 +62,6 @@ mavlink = mavutil.mavlink
 
 ALLOWED_SCHEMES = ("udpin:", "udpout:", "tcp:", "tcpin:")
 GPS_TYPES = ("GPS_RAW_INT", "GPS_INPUT", "HIL_GPS")
-NO_HEADING_VAR = 1.0e6
-"""R_tt given with a fix that carries no heading: the filter's theta is left alone."""
 RESTART_GAP_S = 2.0
 RESYNC_AFTER = 3
 """Consecutive fixes refused as a jump, each consistent with the one before, after which the gate

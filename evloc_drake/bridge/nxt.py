@@ -25,7 +25,7 @@ from pydrake.systems.framework import LeafSystem
 from evloc_drake.bridge.can import (STAMP_MODULO, SUB_STATUS, CanInterface, CanSubscriber,
                                     SubStatus, check_robot_id, stamp_diff)
 from evloc_drake.bridge.clock import timed
-from evloc_drake.estimation.global_fusion import NO_HEADING_VAR
+from evloc_drake.models.sensors import NO_HEADING_VAR
 from evloc_drake.models import differential as _diff
 from evloc_drake.models import sensors as _sensors
 from evloc_drake.models.params import NXT_MOTOR, TS, DifferentialParams, MotorParams

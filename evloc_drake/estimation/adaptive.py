@@ -55,8 +55,7 @@ import math
 
 import numpy as np
 
-#: a fix with this heading variance or more carries no heading (global_fusion.NO_HEADING_VAR)
-_NO_HEADING_VAR = 1.0e6
+from evloc_drake.models.sensors import NO_HEADING_VAR
 
 __all__ = ["RedundantChannelsR", "GyroWhiteNoise", "InnovationScale", "HeadingScale", "redundant_groups", "psd_part",
            "AdaptiveNoiseKernel"]
@@ -265,7 +264,66 @@ class GyroWhiteNoise:
         self._hist = [tuple(float(x) for x in v[10 + 3 * i:13 + 3 * i]) for i in range(n)]
 
 
-class InnovationScale:
+class _WindowedMatching:
+    """The window shared by :class:`InnovationScale` and :class:`HeadingScale`: a ring of the last
+    ``window`` fixes' terms, a log grid over ``[1, hi]`` with ``grid`` points per decade, and the
+    Gaussian matching objective (mean of ``log det S_j + min(cap, NIS_j)``) with its one-decade
+    log-normal prior on each scale. ``SCALARS`` names the float attributes kept in the state vector."""
+
+    WIDTH = 0
+    SCALARS: tuple = ()
+
+    def __init__(self, window: int, min_fixes: int, hi: float, grid: int, nis_cap: float, dof: int):
+        if int(window) < 1 or not (1 <= int(min_fixes) <= int(window)):
+            raise ValueError("need window >= 1 and 1 <= min_fixes <= window")
+        if not hi >= 1.0 or int(grid) < 1 or not nis_cap > dof:
+            raise ValueError(f"need hi >= 1, grid >= 1 and nis_cap > {dof}")
+        self.window, self.min_fixes, self.nis_cap = int(window), int(min_fixes), float(nis_cap)
+        self.hi = float(hi)
+        n = max(2, int(round(math.log10(self.hi) * int(grid))) + 1)
+        self._grid = np.logspace(0.0, math.log10(self.hi), n)
+        self.g_acc = 0.0          # model growth since the last fix (the kernel adds to it)
+        self.infl_acc = 0.0       # adaptive growth added since the last fix
+        self._buf = np.zeros((self.window, self.WIDTH))
+        self._head = 0
+        self.count = 0
+        self.fixes = 0
+        self.skipped = 0
+
+    def _push(self, row) -> bool:
+        """Store one fix's terms; True once the window holds ``min_fixes``."""
+        self._buf[self._head] = row
+        self._head = (self._head + 1) % self.window
+        self.count = min(self.count + 1, self.window)
+        self.fixes += 1
+        return self.count >= self.min_fixes
+
+    def _matching_objective(self, det, nis, *scales):
+        """Mean negative log-likelihood over the window (``det``, ``nis``: arrays over its fixes on the last
+        axis) plus the log-normal prior on ``scales``."""
+        nis = np.where(det > 0.0, np.minimum(nis, self.nis_cap), self.nis_cap)
+        ll = np.where(det > 0.0, np.log(np.where(det > 0.0, det, 1.0)) + nis, np.inf).mean(axis=-1)
+        prior = sum(np.log(sc) ** 2 for sc in scales) / (2.0 * math.log(10.0) ** 2 * self.count)
+        return ll + prior
+
+    @property
+    def state_size(self) -> int:
+        return len(self.SCALARS) + 4 + self._buf.size
+
+    def get_state(self) -> np.ndarray:
+        return np.concatenate([[getattr(self, a) for a in self.SCALARS],
+                               [self._head, self.count, self.fixes, self.skipped], self._buf.reshape(-1)])
+
+    def set_state(self, v) -> None:
+        v = np.asarray(v, dtype=float)
+        k = len(self.SCALARS)
+        for a, x in zip(self.SCALARS, v[:k]):
+            setattr(self, a, float(x))
+        self._head, self.count, self.fixes, self.skipped = (int(x) for x in v[k:k + 4])
+        self._buf = v[k + 4:k + 4 + self._buf.size].reshape(self._buf.shape).copy()
+
+
+class InnovationScale(_WindowedMatching):
     """Windowed maximum-a-posteriori covariance matching of the global innovations (module docstring):
     the scale ``alpha`` of the pose growth and ``beta`` of the fix covariance.
 
@@ -284,26 +342,13 @@ class InnovationScale:
     """
 
     DOF = 2
+    WIDTH = 9                 # per fix: nu0, nu1, P0 (xx, xy, yy), g, R (xx, xy, yy)
+    SCALARS = ("alpha", "beta", "g_acc", "infl_acc")
 
     def __init__(self, window: int = 15, min_fixes: int = 3, hi: float = 100.0, grid: int = 10,
                  nis_cap: float = 50.0):
-        if int(window) < 1 or not (1 <= int(min_fixes) <= int(window)):
-            raise ValueError("need window >= 1 and 1 <= min_fixes <= window")
-        if not hi >= 1.0 or int(grid) < 1 or not nis_cap > self.DOF:
-            raise ValueError("need hi >= 1, grid >= 1 and nis_cap > 2")
-        self.window, self.min_fixes = int(window), int(min_fixes)
-        self.hi, self.nis_cap = float(hi), float(nis_cap)
-        n = max(2, int(round(math.log10(self.hi) * int(grid))) + 1)
-        self._grid = np.logspace(0.0, math.log10(self.hi), n)
+        super().__init__(window, min_fixes, hi, grid, nis_cap, self.DOF)
         self.alpha = self.beta = 1.0
-        self.g_acc = 0.0          # model growth since the last fix (the kernel adds to it)
-        self.infl_acc = 0.0       # adaptive growth added since the last fix
-        # per fix: nu0, nu1, P0 (xx, xy, yy), g, R (xx, xy, yy)
-        self._buf = np.zeros((self.window, 9))
-        self._head = 0
-        self.count = 0
-        self.fixes = 0
-        self.skipped = 0
 
     def _terms(self, alpha, beta):
         al = np.asarray(alpha, dtype=float)[..., None] - 1.0
@@ -319,10 +364,7 @@ class InnovationScale:
 
     def objective(self, alpha, beta):
         """Mean negative log-likelihood of the window plus the prior term; arrays broadcast."""
-        det, nis = self._terms(alpha, beta)
-        ll = np.where(det > 0.0, np.log(np.where(det > 0.0, det, 1.0)) + nis, np.inf).mean(axis=-1)
-        prior = (np.log(alpha) ** 2 + np.log(beta) ** 2) / (2.0 * math.log(10.0) ** 2 * self.count)
-        return ll + prior
+        return self._matching_objective(*self._terms(alpha, beta), alpha, beta)
 
     def mean_nis(self, alpha: float = 1.0, beta: float = 1.0) -> float:
         """Mean capped NIS of the window under the scales ``(alpha, beta)``."""
@@ -340,34 +382,16 @@ class InnovationScale:
                                     and math.isfinite(g) and g >= 0.0):
             self.skipped += 1
             return self.alpha, self.beta
-        self._buf[self._head] = (nu[0], nu[1], P0[0, 0], 0.5 * (P0[0, 1] + P0[1, 0]), P0[1, 1], g,
-                                 R[0, 0], 0.5 * (R[0, 1] + R[1, 0]), R[1, 1])
-        self._head = (self._head + 1) % self.window
-        self.count = min(self.count + 1, self.window)
-        self.fixes += 1
-        if self.count >= self.min_fixes:
+        if self._push((nu[0], nu[1], P0[0, 0], 0.5 * (P0[0, 1] + P0[1, 0]), P0[1, 1], g,
+                       R[0, 0], 0.5 * (R[0, 1] + R[1, 0]), R[1, 1])):
             G = self._grid
             L = self.objective(G[:, None], G[None, :])
             i, j = np.unravel_index(int(np.argmin(L)), L.shape)
             self.alpha, self.beta = float(G[i]), float(G[j])
         return self.alpha, self.beta
 
-    @property
-    def state_size(self) -> int:
-        return 8 + self._buf.size
 
-    def get_state(self) -> np.ndarray:
-        return np.concatenate([[self.alpha, self.beta, self.g_acc, self.infl_acc, self._head, self.count,
-                                self.fixes, self.skipped], self._buf.reshape(-1)])
-
-    def set_state(self, v) -> None:
-        v = np.asarray(v, dtype=float)
-        self.alpha, self.beta, self.g_acc, self.infl_acc = (float(x) for x in v[:4])
-        self._head, self.count, self.fixes, self.skipped = (int(x) for x in v[4:8])
-        self._buf = v[8:8 + self._buf.size].reshape(self._buf.shape).copy()
-
-
-class HeadingScale:
+class HeadingScale(_WindowedMatching):
     """The scale ``beta_th`` of a global fix's heading variance, from the heading innovations: the 1-D form
     of :class:`InnovationScale` (windowed maximum-likelihood covariance matching with the one-decade
     log-normal prior; Mehra 1972, Mohamed & Schwarz 1999). Fix j gives its heading innovation ``nu_j``
@@ -379,32 +403,22 @@ class HeadingScale:
     along the next leg is not in P: ``InnovationScale``'s ``beta`` sees only (x, y) and, with the prior
     at the event several times the camera's R, cannot tell. A fix without a heading (GPS) is not observed."""
 
+    WIDTH = 4                 # per fix: nu, p0, g, r
+    SCALARS = ("beta", "g_acc", "infl_acc")
+
     def __init__(self, window: int = 15, min_fixes: int = 3, hi: float = 100.0, grid: int = 10,
                  nis_cap: float = 25.0):
-        if int(window) < 1 or not (1 <= int(min_fixes) <= int(window)):
-            raise ValueError("need window >= 1 and 1 <= min_fixes <= window")
-        if not hi >= 1.0 or int(grid) < 1 or not nis_cap > 1.0:
-            raise ValueError("need hi >= 1, grid >= 1 and nis_cap > 1")
-        self.window, self.min_fixes, self.nis_cap = int(window), int(min_fixes), float(nis_cap)
-        n = max(2, int(round(math.log10(float(hi)) * int(grid))) + 1)
-        self._grid = np.logspace(0.0, math.log10(float(hi)), n)
+        super().__init__(window, min_fixes, hi, grid, nis_cap, 1)
         self.beta = 1.0
-        self.g_acc = 0.0
-        self.infl_acc = 0.0
-        self._buf = np.zeros((self.window, 4))      # nu, p0, g, r
-        self._head = 0
-        self.count = 0
-        self.fixes = 0
-        self.skipped = 0
 
     def objective(self, beta, alpha: float = 1.0):
+        """Mean negative log-likelihood of the window plus the prior term on ``beta``; arrays broadcast."""
         w = self._buf[:self.count]
         b = np.asarray(beta, dtype=float)[..., None]
         sv = w[:, 1] + (alpha - 1.0) * w[:, 2] + b * w[:, 3]
         with np.errstate(divide="ignore", invalid="ignore"):
-            nis = np.where(sv > 0.0, np.minimum(w[:, 0] ** 2 / sv, self.nis_cap), self.nis_cap)
-        ll = np.where(sv > 0.0, np.log(np.where(sv > 0.0, sv, 1.0)) + nis, np.inf).mean(axis=-1)
-        return ll + np.log(beta) ** 2 / (2.0 * math.log(10.0) ** 2 * self.count)
+            nis = w[:, 0] ** 2 / sv
+        return self._matching_objective(sv, nis, beta)
 
     def observe(self, nu: float, p0: float, g: float, r: float, alpha: float = 1.0) -> float:
         vals = (float(nu), float(p0), float(g), float(r))
@@ -412,28 +426,10 @@ class HeadingScale:
             self.skipped += 1
             return self.beta
         nu = math.atan2(math.sin(vals[0]), math.cos(vals[0]))
-        self._buf[self._head] = (nu, vals[1], vals[2], vals[3])
-        self._head = (self._head + 1) % self.window
-        self.count = min(self.count + 1, self.window)
-        self.fixes += 1
-        if self.count >= self.min_fixes:
+        if self._push((nu, vals[1], vals[2], vals[3])):
             L = self.objective(self._grid, alpha)
             self.beta = float(self._grid[int(np.argmin(L))])
         return self.beta
-
-    @property
-    def state_size(self) -> int:
-        return 7 + self._buf.size
-
-    def get_state(self) -> np.ndarray:
-        return np.concatenate([[self.beta, self.g_acc, self.infl_acc, self._head, self.count, self.fixes,
-                                self.skipped], self._buf.reshape(-1)])
-
-    def set_state(self, v) -> None:
-        v = np.asarray(v, dtype=float)
-        self.beta, self.g_acc, self.infl_acc = (float(x) for x in v[:3])
-        self._head, self.count, self.fixes, self.skipped = (int(x) for x in v[3:7])
-        self._buf = v[7:7 + self._buf.size].reshape(self._buf.shape).copy()
 
 
 class _AdaptiveState:
@@ -614,7 +610,7 @@ class AdaptiveNoiseKernel:
         sc.g_acc = sc.infl_acc = 0.0
         out = sc.beta * R_p
         hs = self.adapter.heading
-        if R_p.shape[0] >= 3 and 0.0 < R_p[2, 2] < _NO_HEADING_VAR and len(z) >= 3 and len(pose) >= 3:
+        if R_p.shape[0] >= 3 and 0.0 < R_p[2, 2] < NO_HEADING_VAR and len(z) >= 3 and len(pose) >= 3:
             p0 = float(np.asarray(P_p, dtype=float)[2, 2]) - hs.infl_acc
             if extra is not None and np.asarray(extra).shape[0] >= 3:
                 p0 += float(np.asarray(extra, dtype=float)[2, 2])

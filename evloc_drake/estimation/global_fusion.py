@@ -40,6 +40,7 @@ import numpy as np
 from evloc_drake.estimation.kernels.cascaded_models import pose_step_cov, pose_velocity_cov, velocity_pose_cov
 from evloc_drake.models import odometry_error as odo
 from evloc_drake.models.request_timing import age_at_reception
+from evloc_drake.models.sensors import NO_HEADING_VAR
 
 from . import delay
 from .gating import ACCEPT, REINIT, InnovationGate
@@ -53,8 +54,6 @@ DELAY_MODES = ("thesis", "timestamped", "none", "history")
 CORRECTIONS = ("kalman", "simplified", "none")
 #: outcome of one reply; the history's reasons are prefixed ``history_``
 OUTCOMES = ("applied", "reinit", "gated", "invalid", "ignored", "duplicate")
-#: R_tt [rad^2] from which a fix carries no heading (its theta is ignored)
-NO_HEADING_VAR = 1.0e6
 #: heading variance after a kidnap recovery from a fix without heading (uniform on [-pi, pi))
 UNKNOWN_HEADING_VAR = math.pi ** 2 / 3.0
 

@@ -30,6 +30,10 @@ import numpy as np
 
 from .params import ENCODER_COUNTS_PER_REV
 
+#: R_tt [rad^2] from which a global fix carries no heading (a GPS without yaw, the CAN/MAVLink "no heading"):
+#: the global fusion leaves theta alone
+NO_HEADING_VAR = 1.0e6
+
 _TWO_PI = 2.0 * math.pi
 _DEG = math.pi / 180.0
 
