@@ -6,6 +6,7 @@ import pytest
 
 from evloc_drake.estimation import fusion_luft as fl
 from evloc_drake.estimation import luft_exchange as lx
+from evloc_drake.estimation import luft_group as lg
 from evloc_drake.estimation import messages as mg
 from evloc_drake.estimation import cooperative as co
 from evloc_drake.estimation.coop_agent import CoopAgent
@@ -78,7 +79,8 @@ def test_one_diagram_exchange_is_one_luft_pair_update():
 
     def rows(x_own, x_peer):
         return fl.range_bearing_rows(x_own, x_peer, rho, phi, spec.sigma_rho**2, spec.sigma_phi**2)
-    st, _ = ref.receive(fm, m.pose, m.P, [rows(ref.x, m.pose)], relinearize=[rows], iterations=5)
+    st, _ = ref.receive(fm, m.pose, m.P, [rows(ref.x, m.pose)], relinearize=[rows], iterations=5,
+                        second_order=[lg.observer_second_order])
     assert st == fl.OK
     _, Q = gm.odometry_predict(ref.x[None], np.zeros((1, 3, 3)), np.zeros(1), np.zeros(1), spec.Ts, spec.a_v,
                                spec.b_v, spec.a_w, spec.b_w, spec.q_p)
@@ -88,12 +90,16 @@ def test_one_diagram_exchange_is_one_luft_pair_update():
     assert np.abs(got.P - ref.P).max() < 1e-12
     assert np.abs(got.factors[0].sigma - ref.factors[0].sigma).max() < 1e-12
     assert np.abs(out.x[1] - ref.x).max() < 1e-12 and np.abs(out.P[1] - ref.P).max() < 1e-12
+    # the second-order noise is in it (coop.luft_second_order, as the numpy loop): first order differs
+    first = lx.copy_robot(r1)
+    first.receive(fm, m.pose, m.P, [rows(first.x, m.pose)], relinearize=[rows], iterations=5)
+    assert np.abs(first.P - (ref.P - Q[0])).max() > 1e-6
     # the update moved robot 1 by more than the tolerance, and the cross term changed it
     assert np.abs(ref.x - r1.x).max() > 1e-3
     no_cross = lx.copy_robot(r1)
     no_cross.factors.clear()
     no_cross.receive(fl.FactorMessage(0, 1, None, -1, -1, 0, -1), m.pose, m.P, [rows(no_cross.x, m.pose)],
-                     relinearize=[rows], iterations=5)
+                     relinearize=[rows], iterations=5, second_order=[lg.observer_second_order])
     assert np.abs(no_cross.P - (ref.P - Q[0])).max() > 1e-4
 
 

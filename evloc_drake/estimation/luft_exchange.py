@@ -32,7 +32,8 @@ dependent pose covariance (:data:`fusion_luft.BOUND_EXTRA_BYTES` = 24: 147 bytes
 
 Measurement rows (:func:`own_rows`, :func:`carried_rows`): the receiver's own range/bearing (7.1) of the
 sender at the receive time, and, from an advanced sender (which fuses nothing itself), the sender's
-measurement of the receiver carried by the message.  The sender's pose is the message's, shifted to the
+measurement of the receiver carried by the message, each with the range/bearing model's second-order
+noise (:func:`fusion_luft.range_bearing_second_order`, as the numpy group loop; ``luft_second_order``).  The sender's pose is the message's, shifted to the
 receive time with its global velocity (:func:`~evloc_drake.estimation.cooperative.time_align`); the
 cross-covariance formed from the factors is the one with the sender's error at the message stamp.
 """
@@ -92,21 +93,28 @@ def copy_robot(r: fl.LuftRobot) -> fl.LuftRobot:
     return c
 
 
-# the same rows as the numpy group loop's: ours of the peer, and the peer's of us (carried by its message)
-own_rows = lg.observer_rows
-carried_rows = lg.observed_rows
+def own_rows(rho, phi, var_rho, var_phi):
+    """Our own range/bearing of the peer: ``(rows, second-order noise)``, as the numpy group loop's."""
+    return lg.observer_rows(rho, phi, var_rho, var_phi), lg.observer_second_order
 
 
-def fuse(robot: fl.LuftRobot, factor: fl.FactorMessage, peer_pose, peer_P, row_fns, gate=math.inf,
-         iterations=ITERATIONS):
-    """One received message at ``robot``: :meth:`LuftRobot.receive` with the observation groups
-    ``row_fns`` (functions of (own state, peer pose), evaluated at the prior and relinearised), or the
-    books only when there are none.  Returns ``(status, nis)``."""
-    if not row_fns:
+def carried_rows(rho, phi, var_rho, var_phi):
+    """The peer's range/bearing of us, carried by its message: ``(rows, second-order noise)``."""
+    return lg.observed_rows(rho, phi, var_rho, var_phi), lg.observed_second_order
+
+
+def fuse(robot: fl.LuftRobot, factor: fl.FactorMessage, peer_pose, peer_P, groups, gate=math.inf,
+         iterations=ITERATIONS, second_order=True):
+    """One received message at ``robot``: :meth:`LuftRobot.receive` with the observation ``groups``
+    (pairs of :func:`own_rows` / :func:`carried_rows`: row functions of (own state, peer pose), evaluated at
+    the prior and relinearised, and their second-order noise, used when ``second_order``, as
+    ``LuftGroupConfig.second_order``), or the books only when there are none.  Returns ``(status, nis)``."""
+    if not groups:
         return robot.receive(factor, peer_pose, peer_P, None)
+    row_fns = [g[0] for g in groups]
     rows = [f(robot.x, peer_pose) for f in row_fns]
-    return robot.receive(factor, peer_pose, peer_P, rows, gate=gate, relinearize=list(row_fns),
-                         iterations=iterations)
+    return robot.receive(factor, peer_pose, peer_P, rows, gate=gate, relinearize=row_fns, iterations=iterations,
+                         second_order=[g[1] for g in groups] if second_order else None)
 
 
 def predict_all(robots, x_new, F, Q):

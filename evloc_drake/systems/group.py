@@ -124,6 +124,7 @@ class GroupSpec:
     method: str = "ecla"                   # none | tcla | ecla
     fusion: str = "kf"                     # kf | ci (ECLA relative update) | luft (TCLA and ECLA, fusion_luft)
     luft_third_party: str = "bound"        # fusion luft: cross terms outside a pair, bound | luft (luft_exchange)
+    luft_second_order: bool = True         # fusion luft: the range/bearing second-order noise (luft_group)
     ra_lim: float = 3.73
     robot_area: float = 0.9136
     best_only: bool = True
@@ -542,7 +543,8 @@ class CooperativeEstimators(LeafSystem):
                     align_neighbour_measurement(info, S.vprev[rcv], t)
                     fns.append(lx.carried_rows(info.rho_nb, info.phi_nb, self._var_rho, self._var_phi))
             robot = S.luft[rcv]
-            st, _ = lx.fuse(robot, fm, co.time_align(info, t), info.P, fns, gate=sp.gate)
+            st, _ = lx.fuse(robot, fm, co.time_align(info, t), info.P, fns, gate=sp.gate,
+                            second_order=sp.luft_second_order)
             S.x[rcv] = robot.x
             S.P[rcv] = robot.P
             if fns and st == fl.OK:

@@ -68,6 +68,7 @@ class CoopMethod:
     method: str = _SPEC.method          # none | tcla | ecla
     fusion: str = _SPEC.fusion          # kf | ci (ECLA relative update) | luft (TCLA and ECLA: Luft et al. 2018)
     luft_third_party: str = _SPEC.luft_third_party  # fusion luft: bound (147-B messages) | luft (123 B)
+    luft_second_order: bool = _SPEC.luft_second_order  # fusion luft: the range/bearing second-order noise
     ra_lim: float = _SPEC.ra_lim        # R_A,lim
     robot_area: float = _SPEC.robot_area  # A_Ri (Fig. 11.2)
     best_only: bool = _SPEC.best_only   # fuse only the best (lowest R_r) neighbour (ch. 11)
