@@ -28,7 +28,7 @@
    sent was accepted by its subscriber (none lost, none rejected) by 0.3 s after the burst.
 
     python benchmarks/bridge_latency.py [--robots 10] [--duration 10] [--remote]
-        [--mode periodic|on-arrival|both] [--load] [--skip-throughput]
+        [--mode periodic|on-arrival|both] [--load] [--skip-throughput] [--json FILE|-]
 
 ``--remote`` runs the bus through a python-can-remote server on 127.0.0.1 (as the HIL test does)
 instead of python-can's in-process virtual bus.
@@ -409,6 +409,8 @@ def main(argv=None):
                    help="run under SCHED_FIFO at this priority (1-99; 0: normal scheduling)")
     p.add_argument("--skip-latency", action="store_true")
     p.add_argument("--skip-throughput", action="store_true")
+    p.add_argument("--json", metavar="FILE", default=None,
+                   help="also write every measured field as JSON to FILE (- for standard output, after the summary)")
     a = p.parse_args(argv)
     out = {"latency": [], "rt_priority": a.rt_priority if a.rt_priority and set_rt_priority(a.rt_priority) else 0}
     modes = ("periodic", "on-arrival") if a.mode == "both" else (a.mode,)
@@ -425,8 +427,6 @@ def main(argv=None):
                 stop_load(hog)
     if not a.skip_throughput:
         out["throughput"] = sustained_rate(burst=a.burst, remote=a.remote, poll=a.poll)
-    print(json.dumps(out, indent=1))
-    print()
     for lat in out["latency"]:
         goal = 10.0 if lat["mode"] == "on-arrival" else 60.0
         print(f"{lat['mode']:>10s} {'loaded' if lat['cpu_hog_procs'] else 'idle':>6s}: {lat['robots']} robots x 20 Hz "
@@ -440,6 +440,10 @@ def main(argv=None):
     th = out.get("throughput")
     if th:
         print(f"max sustained rate without loss ({th['bus']}): {th['max_sustained_frames_per_s']} frames/s")
+    if a.json == "-":
+        print(json.dumps(out, indent=1))
+    elif a.json:
+        Path(a.json).write_text(json.dumps(out, indent=1) + "\n")
 
 
 if __name__ == "__main__":
