@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from evloc_drake.bridge.can import SUB_STATUS
+from evloc_drake.bridge.demo import stop_process
 from evloc_drake.bridge.station import load_recorded, replay_hil, run_hil
 from evloc_drake.bridge.mavlink import GPS_STATUS, MAV_LINK_STATUS
 from evloc_drake.models import navigation as nav
@@ -42,15 +43,7 @@ class Procs:
         self.procs.append(p)
         return p
 
-    @staticmethod
-    def stop(p, timeout=5.0):
-        if p.poll() is None:
-            p.terminate()
-            try:
-                p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(timeout)
+    stop = staticmethod(stop_process)
 
     def close(self):
         for p in reversed(self.procs):

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from evloc_drake.bridge.can import LINK_STATUS
-from evloc_drake.bridge.demo import Status, _Signals, bridge_errors, free_port, run_bridge
+from evloc_drake.bridge.demo import Status, _Signals, bridge_errors, free_port, run_bridge, stop_process
 from evloc_drake.scenarios.config import Scenario
 from evloc_drake.systems.ports import FILTER_STATS
 
@@ -30,17 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 SILENT_FROM, SILENT_FOR = 8.0, 3.0         # emulator clock [s]; the bridge starts ~2 s later
 
-
-
-
-def stop(p, timeout=5.0):
-    if p.poll() is None:
-        p.terminate()
-        try:
-            p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(timeout)
+stop = stop_process
 
 
 @pytest.fixture(scope="module")

@@ -17,6 +17,7 @@ import pytest
 from pydrake.systems.analysis import Simulator
 
 from evloc_drake.bridge.can import load_dbc
+from evloc_drake.bridge.demo import stop_process
 from evloc_drake.bridge.station import build_hil, choose_start_pose
 from evloc_drake.scenarios.config import Scenario
 from evloc_drake.bridge.demo import free_port
@@ -128,14 +129,7 @@ def can_server():
         stop(p)
 
 
-def stop(p, timeout=5.0):
-    if p.poll() is None:
-        p.terminate()
-        try:
-            p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(timeout)
+stop = stop_process
 
 
 def start_nxt(url, tmp_path, name, *extra):

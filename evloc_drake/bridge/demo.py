@@ -56,6 +56,23 @@ def free_port(kind=socket.SOCK_STREAM) -> int:
         return s.getsockname()[1]
 
 
+def stop_process(p: subprocess.Popen, timeout: float = 5.0, group: bool = False) -> None:
+    """Stop a child within bounded time: SIGTERM, then SIGKILL after ``timeout`` s; to its whole process
+    group when ``group`` (a child started with ``start_new_session``)."""
+    if p.poll() is not None:
+        return
+
+    def send(sig):
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, sig) if group else p.send_signal(sig)
+    send(signal.SIGTERM)
+    try:
+        p.wait(timeout)
+    except subprocess.TimeoutExpired:
+        send(signal.SIGKILL)
+        p.wait(timeout)
+
+
 class Children:
     """Child processes, each in its own process group (so a Ctrl-C reaches only this process, and
     a child's own children go with it). :meth:`close` stops all of them within bounded time."""
@@ -85,16 +102,8 @@ class Children:
 
     def stop(self, name: str, timeout: float = 5.0) -> None:
         p = self.procs.get(name)
-        if p is None or p.poll() is not None:
-            return
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(p.pid, signal.SIGTERM)
-        try:
-            p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGKILL)
-            p.wait(timeout)
+        if p is not None:
+            stop_process(p, timeout, group=True)
 
     def close(self) -> None:
         for name in reversed(list(self.procs)):
