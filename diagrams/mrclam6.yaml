@@ -5,6 +5,7 @@
 #   evloc run diagrams/mrclam6.yaml --set landmarks=true --set advanced=[]  (landmarks, no advanced robot)
 #   evloc run diagrams/mrclam6.yaml --set duration=120                    (the first 120 s)
 #   evloc run diagrams/mrclam6.yaml --set fusion=kf --set ra_lim=8        (the thesis's fusion)
+#   evloc run diagrams/mrclam6.yaml --set message_budget_per_min=20      (ECLA: a group budget, sent per minute)
 #   evloc run diagrams/mrclam6.yaml --set fusion=kf --set network.latency=0.1 --set network.loss=0.3 \
 #       --set network.retries=2                                           (a lossy radio, with retries)
 # Robot 1 is advanced (ground truth + noise at 1 Hz) and not evaluated; RMSE and NEES are over the others.

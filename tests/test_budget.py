@@ -457,3 +457,11 @@ def test_a_budget_cell_rmse_band_against_the_fixed_limit_with_the_same_queries()
     assert budget.rmse == pytest.approx(0.0166, rel=0.08)
     assert fixed.rmse == pytest.approx(0.0228, rel=0.08)
     assert budget.rmse / fixed.rmse == pytest.approx(0.73, abs=0.10)
+
+
+def test_most_in_window_counts_every_closed_60_s_window():
+    from evloc_drake.estimation.budget import most_in_window
+    assert most_in_window([]) == 0
+    assert most_in_window([0.0, 60.0]) == 2                    # closed: [0, 60] holds both
+    assert most_in_window([0.0, 60.001]) == 1
+    assert most_in_window([5.0, 0.0, 30.0, 61.0, 64.0, 90.5]) == 4   # [30, 90] or [5, 65]: 4; [0, 60]: 3

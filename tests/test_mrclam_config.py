@@ -42,6 +42,8 @@ def test_shipped_file_rows_and_overrides():
     (["network.loss=1.5", "fusion=kf"], r"network.loss = 1.5 is out of range"),
     (["fusion=ekf"], "fusion = 'ekf' is not allowed"),
     (["titel=x"], "titel is not a known field"),
+    (["message_budget_per_min=-1"], r"message_budget_per_min = -1.0 is out of range"),
+    (["message_budget_per_min=7000"], "more than one message per robot per step"),
 ])
 def test_bad_overrides_name_the_field(sets, match):
     exp = mcf.load_mrclam_experiment(DIAGRAM)
@@ -125,3 +127,24 @@ def test_evloc_run_mrclam6_landmark_mode_no_advanced_robot(tmp_path):
     assert rows["DR"]["rmse"] == pytest.approx(0.273, rel=0.05)
     assert rows["TCLA"]["rmse"] == pytest.approx(0.114, rel=0.05)
     assert rows["ECLA"]["rmse"] == pytest.approx(0.185, rel=0.05) and rows["ECLA"]["messages"] == 50
+
+
+@real
+def test_group_budget_with_the_luft_fusion_on_mrclam6(tmp_path, capsys):
+    """``--set message_budget_per_min=B`` with the default fusion (luft): one shared R_A,lim adapted to B
+    messages sent per minute, never more than floor(B) in any 60 s.  First 300 s, measured: at B = 20 it sends
+    94 (18.8 per min, -6 %: the hard window takes no catch-up) with at most 20 in 60 s (RMSE 0.251 m, NEES
+    1.34), where the fixed limit of the priors sends 291 (58 per min; 0.234 m); the TCLA row has no budget."""
+    assert DATA is not None, "MRCLAM_Dataset6 not found and CI is set"
+    out = tmp_path / "out"
+    argv = ["run", str(DIAGRAM), "--set", "duration=300", "--set", f"data={DATA}", "--out", str(out)]
+    assert cli.main(argv + ["--set", "message_budget_per_min=20"]) == 0
+    rows = {r["label"]: r for r in json.loads((out / "results.json").read_text())}
+    assert list(rows) == ["DR [no budget]", "TCLA [no budget]", "ECLA"]
+    b = rows["ECLA"]["budget"]
+    assert b["most_in_60s"] <= 20 and 0.85 * 20 <= b["sent_per_min"] <= 20.0
+    assert "ECLA: group budget 20/min: " in capsys.readouterr().out
+    assert cli.main(argv + ["--set", "method=ecla"]) == 0                     # the fixed limit breaks it
+    fixed = json.loads((out / "results.json").read_text())[0]
+    assert fixed["budget"] == {} and fixed["messages"] / 2 / 5.0 > 40.0
+    assert cli.main(argv + ["--set", "message_budget_per_min=1e5"]) == 2     # > one message per robot per step

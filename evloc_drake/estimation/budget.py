@@ -264,6 +264,14 @@ class BudgetController:
         return request, ra_lim, s
 
 
+def most_in_window(times, window: float = WINDOW) -> int:
+    """The most of ``times`` in any closed window [t, t + window] (exact: the windows that start at each time)."""
+    t = np.sort(np.asarray(times, dtype=float))
+    if t.size == 0:
+        return 0
+    return int((np.searchsorted(t, t + window + 1e-9, side="right") - np.arange(t.size)).max())
+
+
 class GroupBudget:
     """A message budget shared by a group of cooperative agents (ECLA, Alg. 14): ``messages_per_min``
     cooperative messages per minute over the whole group, every kind (requests, replies, pushes), counted
@@ -379,22 +387,30 @@ class GroupBudget:
         if ra > self.ra_lim(t) and set(neighbours):
             reasons |= co.EV_AREA
             trigger.fired[co.EV_AREA] += 1
-        if reasons:
-            if self.queue[0] != t:                           # a new step: the held R_A move back one
-                self.queue = [t, 0.0, self.queue[1]]
-            cost = 2 * max(len(set(neighbours)), 1)          # a request and a reply per neighbour
-            if not self.room(t, cost) or ra < self.queue[2]:
-                self.queue[1] = max(self.queue[1], ra)
-                if reasons & co.EV_AREA:
-                    trigger.fired[co.EV_AREA] -= 1
-                self.held += 1
-                self.blocked = True
-                return 0
-            self.blocked = False
-            self.events += 1
-            if self.window:
-                self.reserved.append([t + self.hold, cost])
+        if reasons and not self.admit(t, ra, len(set(neighbours))):
+            if reasons & co.EV_AREA:
+                trigger.fired[co.EV_AREA] -= 1
+            return 0
         return reasons
+
+    def admit(self, t, ra: float, n_neighbours: int) -> bool:
+        """An event of an agent at R_A ``ra`` with ``n_neighbours`` in D_r goes ahead: room in the window for
+        its request and reply per neighbour (reserved now), and no larger R_A held at the step before;
+        otherwise it is held (counted) and the integral stops."""
+        t = self._advance(t)
+        if self.queue[0] != t:                           # a new step: the held R_A move back one
+            self.queue = [t, 0.0, self.queue[1]]
+        cost = 2 * max(int(n_neighbours), 1)             # a request and a reply per neighbour
+        if not self.room(t, cost) or ra < self.queue[2]:
+            self.queue[1] = max(self.queue[1], ra)
+            self.held += 1
+            self.blocked = True
+            return False
+        self.blocked = False
+        self.events += 1
+        if self.window:
+            self.reserved.append([t + self.hold, cost])
+        return True
 
     def push_allowed(self, t) -> bool:
         """An altruistic push is sent while the group is not over its budget (e >= 0)."""

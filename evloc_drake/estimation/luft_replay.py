@@ -24,6 +24,10 @@ Per grid step of ``Ts``:
      and fuses those observations; the responder fuses its own buffered observations of the requester
      if its own event is active (no further message).  When the responder fused the observations itself
      (it is the more uncertain one) it sends no reply: it would carry nothing (TCLA keeps the reply).
+     With ``message_budget_per_min > 0`` the limit is one shared by the group and adapted to that many
+     messages sent per minute, at most floor(B) in any 60 s (:class:`~evloc_drake.estimation.budget.GroupBudget`,
+     as the kf replay and the group diagram use it): an event reserves room for its exchange, a pair
+     without room is not requested, a push needs the group within budget.
 
    Each observation is fused once, by one robot: the more uncertain robot of the pair (trace of P_xy,
    ``fuser="uncertain"``, default: the observed robot then uses the observation that travels in the
@@ -61,6 +65,7 @@ from evloc_drake.estimation import fusion_luft as fl
 from evloc_drake.estimation import landmark_fusion as lmf
 from evloc_drake.estimation import messages as mg
 from evloc_drake.estimation.batch_correction import back_propagate
+from evloc_drake.estimation.budget import GroupBudget
 from evloc_drake.estimation.mrclam_replay import MRCLAM_ODOMETRY_PRIOR, due_global_fixes, push_unneeded
 from evloc_drake.models import differential
 from evloc_drake.models import relative as rel
@@ -172,13 +177,16 @@ class LuftReplayConfig:
     #: cross terms with robots outside an exchanging pair: "luft" (Luft et al.'s approximation) | "bound"
     #: (fusion_luft.LuftRobot.bounded_prior; +24 bytes per message)
     third_party: str = "luft"
+    #: ECLA: > 0: one R_A,lim shared by the group and adapted to this many messages (sent) per minute, with
+    #: the hard 60-s window (estimation.budget.GroupBudget); 0: the fixed ra_lim
+    message_budget_per_min: float = 0.0
 
     def __post_init__(self):
         pos, nonneg = (0.0, math.inf, False), (0.0, math.inf, True)
         check_fields(self, _CHOICES, dict(
             {n: pos for n in ("robot_area", "max_range", "duration", "sigma_rho", "sigma_phi", "bias_tau")},
             **{n: nonneg for n in ("ecla_window", "ecla_defer", "global_rate", "gate", "altruistic_interval",
-                                   "align_acc", "min_interval")},
+                                   "align_acc", "min_interval", "message_budget_per_min")},
             bias_fraction=(0.0, 1.0, True),
             **({} if self.ra_lim is None else {"ra_lim": pos}), range_scale=pos,
             Ts=(0.0, 1.0, False)), prefix="LuftReplayConfig.")
@@ -194,6 +202,8 @@ class LuftReplayConfig:
 
     def label(self) -> str:
         lm = " +landmarks" if self.landmarks else ""
+        if self.method == "ecla" and self.message_budget_per_min > 0:
+            return f"ECLA-luft budget {self.message_budget_per_min:g}/min{lm}"
         if self.method == "ecla":
             return f"ECLA-luft R_A,lim={self.ra_limit():.3g}{lm}"
         return ("TCLA-luft" if self.method == "tcla" else "DR") + lm
@@ -377,6 +387,7 @@ class LuftReplay:
         self.may_fuse = {r: r not in cfg.advanced for r in robots}
         self.bias_a = math.exp(-cfg.Ts / cfg.bias_tau)
         self.ra_lim = cfg.ra_limit()
+        self.budget = None                 # ECLA's GroupBudget (run)
         self.q_p_dt = np.diag(cfg.odometry.q_p) * cfg.Ts
         self.odo_interp: Dict[tuple, np.ndarray] = {}
         self.channel_count: Dict[tuple, tuple] = {}   # (observer, target) -> (weighted count, last stamp)
@@ -530,8 +541,14 @@ class LuftReplay:
                 Rm = Rm + np.diag([vr, vp]) * (self.observation_scale(r, lmf.CAMERA_CHANNEL, tm) - 1.0)
             a.f.absolute_update(nu, H, Rm)
 
+    def _limit(self, t) -> float:
+        """ECLA's R_A,lim in force: the group budget's shared one, or the fixed one."""
+        return self.budget.ra_lim(t) if self.budget is not None else self.ra_lim
+
     def _send(self, log, t, a: _Robot, b: _Robot, kind):
         """a -> b: the pose message plus factor fields; returns what b receives."""
+        if self.budget is not None:
+            self.budget.spend(t)
         self.known_ra[(b.f.id, a.f.id)] = self._ra(a)
         m = a.f.outgoing(b.f.id)
         size = LUFT_WIRE_SIZE + (fl.BOUND_EXTRA_BYTES if self.cfg.third_party == "bound" else 0)
@@ -602,7 +619,7 @@ class LuftReplay:
         its own event is active, else only keeps the books.  The observation is then used up."""
         m, pose_a, P_a, v_a = self._send(log, t, a, b, mg.PUSH)
         groups, fns = [], []
-        if self.may_fuse[b.f.id] and self._ra(b) > self.ra_lim:
+        if self.may_fuse[b.f.id] and self._ra(b) > self._limit(t):
             groups, fns = self._rows_of_observer(b, obs, pose_a, v_a, t, a.f.id)
         st, _ = b.f.receive(m, pose_a, P_a, groups or None, gate=self.cfg.gate, **self._iekf(fns))
         counts["push_" + st] = counts.get("push_" + st, 0) + 1
@@ -670,8 +687,10 @@ class LuftReplay:
         cfg = self.cfg
         self.channel_count = {}
         self.known_ra = {}
+        B = cfg.message_budget_per_min
+        self.budget = GroupBudget(B, self.ra_lim) if cfg.method == "ecla" and B > 0 else None
         R = {r: _Robot(r, self.x0[r], cfg) for r in self.robots}
-        log = mg.MessageLog(self.robots, keep_entries=False)
+        log = mg.MessageLog(self.robots, keep_entries=self.budget is not None)   # send times: the budget's check
         K, N = len(self.t), len(self.robots)
         est = np.zeros((K, N, 3))
         Ps = np.zeros((K, N, 3, 3))
@@ -706,7 +725,9 @@ class LuftReplay:
                     a = R[r]
                     if not self.may_fuse[r]:
                         continue
-                    if a.pending is None and r in seen and self._ra(a) > self.ra_lim:
+                    if (a.pending is None and r in seen and self._ra(a) > self._limit(t)
+                            and (self.budget is None
+                                 or self.budget.admit(t, self._ra(a), len(a.buffer) if cfg.ecla_peers == "all" else 1))):
                         a.pending = t + cfg.ecla_defer
                     if a.pending is None or t < a.pending - 1e-9:
                         continue
@@ -718,11 +739,13 @@ class LuftReplay:
                         if cfg.ecla_peers == "better" and known_ra.get((r, peers[0]), 0.0) >= self._ra(a):
                             peers = []        # it knows its position no better than we do (unknown: ask)
                     for s in peers:
+                        if self.budget is not None and not self.budget.pair(t):
+                            continue                  # the group budget's 60-s window: no room for this pair
                         b = R[s]
                         obs = [o for o in a.buffer.pop(s) if t - o[0] <= cfg.ecla_window + cfg.Ts]
                         obs_ba = []
                         if cfg.use_requests and self.may_fuse[s] and (cfg.responder_fuses == "always"
-                                                                       or self._ra(b) > self.ra_lim):
+                                                                       or self._ra(b) > self._limit(t)):
                             obs_ba = [o for o in b.buffer.pop(r, []) if t - o[0] <= cfg.ecla_window + cfg.Ts]
                         self._exchange(log, t, a, b, obs, obs_ba, counts)
                 if cfg.altruistic_interval > 0:
@@ -731,7 +754,9 @@ class LuftReplay:
                         for s in sorted(seen[r]):
                             if s not in a.buffer or t - last_push.get((r, s), -math.inf) < cfg.altruistic_interval:
                                 continue
-                            if cfg.push_only_if_needed and push_unneeded(known_ra.get((r, s)), self.ra_lim):
+                            if cfg.push_only_if_needed and push_unneeded(known_ra.get((r, s)), self._limit(t)):
+                                continue
+                            if self.budget is not None and not self.budget.push_allowed(t):
                                 continue
                             last_push[(r, s)] = t
                             latest = a.buffer[s][-1]
@@ -776,7 +801,8 @@ def config_from(cfg) -> LuftReplayConfig:
         align_acc=cfg.align_acc, Ts=cfg.Ts, max_range=cfg.max_range, gate=cfg.gate, global_rate=cfg.global_rate,
         global_sigma=tuple(cfg.global_sigma), sigma_rho=cfg.sigma_rho, sigma_phi=cfg.sigma_phi,
         odometry=mrclam_luft_odometry() if cfg.luft_odometry is None else cfg.luft_odometry,
-        P0=tuple(cfg.P0), duration=cfg.duration, seed=cfg.seed)
+        P0=tuple(cfg.P0), duration=cfg.duration, seed=cfg.seed,
+        message_budget_per_min=cfg.message_budget_per_min if cfg.method == "ecla" else 0.0)
 
 
 def replay_as_result(data: mc.MrclamDataset, cfg):

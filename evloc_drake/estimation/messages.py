@@ -383,6 +383,10 @@ class MessageLog:
         if self.keep_entries:
             self.entries.append(LogEntry(t, robot, "rx", peer, kind, nbytes, int(reason)))
 
+    def send_times(self) -> List[float]:
+        """The time of every transmission, in order (``keep_entries`` only)."""
+        return sorted(e.t for e in self.entries if e.direction == "tx")
+
     def messages(self, robot) -> int:
         """Thesis count for one robot: sent + received."""
         return self.sent[robot] + self.received[robot]

@@ -23,7 +23,8 @@ robots at the ground-truth stamps [m]), ``messages`` (sent + received, the thesi
 2-D position NEES, 2 = consistent), and ``heading_rmse``, ``bytes``, ``percent_of_reference``,
 ``refused`` (observations and messages refused, by reason, e.g. ``unknown_landmark``; ``lost``: messages
 the network lost), ``exchanges`` (over a network, ECLA: opened, requested, complete, partial, retried),
-``wall_s`` and the row's settings.
+``wall_s`` and the row's settings; with ``message_budget_per_min: B`` (ECLA rows; DR and TCLA rows are
+labelled ``[no budget]``), ``budget``: ``sent`` (every message once), ``sent_per_min`` and ``most_in_60s``.
 """
 # (no "from __future__ import annotations": pydrake.yaml reads the dataclass field types)
 
@@ -63,6 +64,7 @@ class MrclamRun:
     ra_lim: float = 0.0                 # ECLA R_A,lim; 0: from the priors, 9 pi sigma_rho^2 / A_R
     duration: float = 0.0               # s replayed from the start; 0: the whole data set
     seed: int = 0                       # the advanced robots' global-pose noise and the network's loss
+    message_budget_per_min: float = 0.0  # ECLA: > 0: one R_A,lim shared by the group, adapted to this budget
     network: MrclamNetwork = field(default_factory=MrclamNetwork)
 
 
@@ -80,6 +82,7 @@ class MrclamExperiment:
     ra_lim: float = 0.0
     duration: float = 0.0
     seed: int = 0
+    message_budget_per_min: float = 0.0
     network: MrclamNetwork = field(default_factory=MrclamNetwork)
     variants: List[Variant] = field(default_factory=list)
 
@@ -90,7 +93,7 @@ class MrclamExperiment:
 
 
 _CHOICES = {"method": ("dr", "tcla", "ecla"), "fusion": ("luft", "kf", "ci")}
-_RANGES = {"ra_lim": (0.0, 1e6, True), "duration": (0.0, 1e6, True), "seed": (0, 2**31 - 1, True),
+_RANGES = {"ra_lim": (0.0, 1e6, True), "message_budget_per_min": (0.0, 1e6, True), "duration": (0.0, 1e6, True), "seed": (0, 2**31 - 1, True),
            "network.latency": (0.0, 60.0, True), "network.jitter": (0.0, 60.0, True),
            "network.loss": (0.0, 1.0, True), "network.reply_timeout": (0.0, 600.0, False),
            "network.retries": (0, 10, True), "network.retry_after": (0.0, 600.0, False),
@@ -107,6 +110,11 @@ def validate_run(run: MrclamRun) -> MrclamRun:
     if not run.advanced and not run.landmarks and run.method != "dr":
         raise ConfigError("advanced = [] is not allowed without landmarks = true: no robot would know its "
                           "global pose (thesis condition 6)")
+    from evloc_drake.estimation.mrclam_replay import ReplayConfig
+    n_robots, Ts = 5, ReplayConfig.Ts
+    if run.message_budget_per_min * Ts / 60.0 > n_robots:
+        raise ConfigError(f"message_budget_per_min = {run.message_budget_per_min:g} is more than one message per "
+                          f"robot per step (at most {60.0 * n_robots / Ts:g} for {n_robots} robots at Ts = {Ts:g} s)")
     if uses_network(run) and run.fusion == "luft" and run.method != "dr":
         raise ConfigError(f"network.latency = {run.network.latency:g}, network.loss = {run.network.loss:g} "
                           "need fusion = kf or ci (fusion = luft replays with in-process delivery only)")
@@ -151,7 +159,10 @@ def mrclam_rows(exp: MrclamExperiment, extra_overrides=None):
         own = {_override_key(o) for o in v.set}
         clash = [o for o in extra if _override_key(o) in own]
         label = v.label + (f" [{', '.join(clash)}]" if clash else "")
-        out.append((label, apply_mrclam_overrides(exp.base(), list(v.set) + extra)))
+        run = apply_mrclam_overrides(exp.base(), list(v.set) + extra)
+        if run.message_budget_per_min > 0 and run.method != "ecla":    # only ECLA's event has a limit
+            label += " [no budget]"
+        out.append((label, run))
     return out
 
 
@@ -210,10 +221,11 @@ def replay_config(run: MrclamRun):
     base = rp.ReplayConfig()
     lim = run.ra_lim if run.ra_lim > 0 else 9.0 * math.pi * base.sigma_rho**2 / base.robot_area
     n = run.network
+    budget = run.message_budget_per_min if run.method == "ecla" else 0.0
     return rp.ReplayConfig(method=run.method, fusion=run.fusion, landmarks=run.landmarks, ra_lim=lim,
                            advanced=tuple(run.advanced), duration=run.duration if run.duration > 0 else math.inf,
                            seed=run.seed, retries=n.retries, retry_after=n.retry_after,
-                           retry_backoff=n.retry_backoff)
+                           retry_backoff=n.retry_backoff, message_budget_per_min=budget, keep_log=budget > 0)
 
 
 def run_row(run: MrclamRun, data) -> dict:
@@ -237,7 +249,14 @@ def run_row(run: MrclamRun, data) -> dict:
     refused = {k: int(v) for k, v in res.refused.items() if v}
     if res.log is not None and res.log.lost:
         refused["lost"] = int(res.log.lost)
-    return dict(rmse=res.group_rmse(), messages=int(res.messages()), nees=res.nees_position(),
+    budget = {}
+    if cfg.message_budget_per_min > 0 and res.log is not None and res.log.keep_entries:   # each message once, when sent
+        from evloc_drake.estimation.budget import WINDOW, most_in_window
+        sent = res.log.send_times()
+        span = float(res.t[-1] - res.t[0])
+        budget = dict(budget_per_min=cfg.message_budget_per_min, sent=len(sent),
+                      sent_per_min=WINDOW * len(sent) / span, most_in_60s=most_in_window(sent))
+    return dict(rmse=res.group_rmse(), messages=int(res.messages()), nees=res.nees_position(), budget=budget,
                 heading_rmse=heading, bytes=int(res.log.total_bytes), wall_s=wall, refused=refused,
                 steps=int(len(res.t)), span_s=float(res.t[-1] - res.t[0]),
                 evaluated=[r for r in res.robots if r not in cfg.advanced], ra_lim=cfg.ra_lim,
@@ -300,6 +319,12 @@ def run_mrclam_file(path, overrides=None, out_dir="out", jobs=0) -> int:
     print(format_table(rows, reference))
     print(f"data {resolve_data(runs[0][1].data, diagram_dir).resolve()}; RMSE and NEES over the robots not in advanced; "
           f"messages = sent + received (% of the {reference} row)")
+    for r in rows:
+        b = r["budget"]
+        if b:
+            print(f"{r['label']}: group budget {b['budget_per_min']:g}/min: {b['sent']} sent, {b['sent_per_min']:.1f} "
+                  f"per min ({100.0 * (b['sent_per_min'] / b['budget_per_min'] - 1.0):+.1f} %), at most "
+                  f"{b['most_in_60s']} in any 60 s (window {math.floor(b['budget_per_min'] + 1e-9)})")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json_text(rows))
