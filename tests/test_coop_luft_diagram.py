@@ -39,7 +39,7 @@ def test_one_diagram_exchange_is_one_luft_pair_update():
     from pydrake.systems.analysis import Simulator
     from evloc_drake.systems.group import CooperativeEstimators, GroupSpec, STAT_FIELDS
     spec = GroupSpec(x0=np.array([[1.0, 1.0, 0.1], [2.1, 1.2, 3.0]]), advanced=np.array([False, False]),
-                     detection_range=np.array([1.5, 1.5]), method="tcla", fusion="luft")
+                     detection_range=np.array([1.5, 1.5]), method="tcla", fusion="luft", luft_second_order=True)
     est = CooperativeEstimators(spec)
     ctx = est.CreateDefaultContext()
     r0, r1 = _pair_with_history()
@@ -90,7 +90,7 @@ def test_one_diagram_exchange_is_one_luft_pair_update():
     assert np.abs(got.P - ref.P).max() < 1e-12
     assert np.abs(got.factors[0].sigma - ref.factors[0].sigma).max() < 1e-12
     assert np.abs(out.x[1] - ref.x).max() < 1e-12 and np.abs(out.P[1] - ref.P).max() < 1e-12
-    # the second-order noise is in it (coop.luft_second_order, as the numpy loop): first order differs
+    # the second-order noise is in it (coop.luft_second_order: true, the numpy loop's default): first order differs
     first = lx.copy_robot(r1)
     first.receive(fm, m.pose, m.P, [rows(first.x, m.pose)], relinearize=[rows], iterations=5)
     assert np.abs(first.P - (ref.P - Q[0])).max() > 1e-6

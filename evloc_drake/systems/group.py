@@ -124,7 +124,7 @@ class GroupSpec:
     method: str = "ecla"                   # none | tcla | ecla
     fusion: str = "kf"                     # kf | ci (ECLA relative update) | luft (TCLA and ECLA, fusion_luft)
     luft_third_party: str = "bound"        # fusion luft: cross terms outside a pair, bound | luft (luft_exchange)
-    luft_second_order: bool = True         # fusion luft: the range/bearing second-order noise (luft_group)
+    luft_second_order: bool = False        # fusion luft: the range/bearing second-order noise (luft_group)
     ra_lim: float = 3.73
     robot_area: float = 0.9136
     best_only: bool = True
