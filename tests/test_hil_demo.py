@@ -46,6 +46,24 @@ def test_demo_20s_corrects_and_tracks_the_simulation(tmp_path):
     for f in ("can.asc", "mavlink.tlog", "estimates.npz"):
         assert (out / "rec" / f).stat().st_size > 0
     assert "HIL bridge" in r.stdout and "simulation" in r.stdout and str(out / "rec") in r.stdout
+    # the pipeline's delay, measured: within a period of Ts/2 (the frames' phase before the tick)
+    assert -0.05 <= s["truth_alignment_s"] <= 0.1 and s["rmse_at_alignment_m"] <= s["rmse_m"]
+
+
+def test_truth_alignment_finds_a_known_delay(tmp_path):
+    """An estimate that is the truth 0.1 s late: the least RMSE is at a shift of 0.1 s, and 0 there."""
+    from types import SimpleNamespace
+    import numpy as np
+    from evloc_drake.bridge.demo import bridge_errors, truth_alignment
+    tw = 1000.0 + np.arange(0.0, 20.0, 0.01)
+    truth = np.column_stack([tw, 0.2 * (tw - 1000.0), np.sin(tw - 1000.0), np.zeros_like(tw)])
+    np.save(tmp_path / "truth.npy", truth)
+    t = np.arange(1.0, 19.0, 0.05)
+    est = np.column_stack([0.2 * (t - 0.1), np.sin(t - 0.1), np.zeros_like(t)])
+    res = SimpleNamespace(t=t, estimate=est, realtime=SimpleNamespace(wall_start=1000.0))
+    shift, rmse = truth_alignment(res, tmp_path / "truth.npy", 0.05)
+    assert shift == 0.1 and rmse < 1e-4
+    assert np.sqrt(np.mean(bridge_errors(res, tmp_path / "truth.npy") ** 2)) > 0.05
 
 
 def test_demo_sigterm_stops_everything_and_still_writes_the_summary(tmp_path, interrupt_demo):

@@ -30,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import math
 
 from evloc_drake.analysis.metrics import json_text
 import os
@@ -352,17 +353,28 @@ def main(ns) -> int:
                   list(getattr(ns, "set", ())), {n: p.pid for n, p in children.procs.items()})
 
 
-def bridge_errors(res, truth_npy: Path, with_cov: bool = False):
+def bridge_errors(res, truth_npy: Path, with_cov: bool = False, shift: float = 0.0):
     """Position error of the bridge's estimate against the NXT emulator's true pose (wall-clock
-    aligned); with ``with_cov`` also the (N, 2) error vectors and (N, 2, 2) position covariances."""
+    aligned; the truth taken ``shift`` s earlier); with ``with_cov`` also the (N, 2) error vectors and
+    (N, 2, 2) position covariances."""
     tr = np.load(truth_npy)
-    tw = res.realtime.wall_start + res.t
+    tw = res.realtime.wall_start + res.t - shift
     truth = np.stack([np.interp(tw, tr[:, 0], tr[:, i]) for i in (1, 2)], axis=1)
     ok = (tw >= tr[0, 0]) & (tw <= tr[-1, 0])
     e = res.estimate[ok, :2] - truth[ok]
     if not with_cov:
         return np.hypot(*e.T)
     return np.hypot(*e.T), e, res.pose_cov[ok].reshape(-1, 3, 3)[:, :2, :2]
+
+
+def truth_alignment(res, truth_npy: Path, Ts: float):
+    """``(shift, rmse)``: the shift of the truth log, in Ts/4 steps over [-Ts, 6 Ts], at which the estimate's
+    RMSE is least (a diagnostic of the pipeline's delay: the estimate at a tick describes the pose some
+    frames earlier; the table itself aligns by wall clock, shift 0)."""
+    shifts = np.arange(-4, 25) * (Ts / 4.0)
+    rmse = [float(np.sqrt(np.mean(bridge_errors(res, truth_npy, shift=s) ** 2))) for s in shifts]
+    i = int(np.nanargmin(rmse))
+    return float(shifts[i]), rmse[i]
 
 
 def consistency(e: np.ndarray, P: np.ndarray) -> dict:
@@ -384,8 +396,10 @@ def report(sc, path, res, out, rec, logs, truth_npy, duration, stopped_by, overr
     if truth_npy.exists():
         err, e_vec, P_xy = bridge_errors(res, truth_npy, with_cov=True)
         cons = consistency(e_vec, P_xy)
+        shift, rmse_shifted = truth_alignment(res, truth_npy, sc.Ts) if len(err) else (math.nan, math.nan)
     else:
         err, cons = np.array([np.nan]), consistency(np.zeros((0, 2)), np.zeros((0, 2, 2)))
+        shift = rmse_shifted = math.nan
     ran = float(res.t[-1]) if len(res.t) else 0.0
     print(f"simulating the same diagram and seed for {ran:g} s ...", file=sys.stderr, flush=True)
     sim_sc = dataclasses.replace(sc, duration=max(ran, sc.Ts), robot=dataclasses.replace(sc.robot))
@@ -415,6 +429,9 @@ def report(sc, path, res, out, rec, logs, truth_npy, duration, stopped_by, overr
               f"{r['corrections']:13d}{r['mean_sigma_m']:11.4f}{100 * r['within_3sigma']:10.1f}%")
     print(f"real-time rate {res.realtime.achieved_rate:.3f}, missed deadlines {missed} of {cycles} cycles, "
           f"CAN silences {silences}")
+    if math.isfinite(shift):
+        print(f"estimate against the truth log: least RMSE {rmse_shifted:.4f} m with the truth {1e3 * shift:+.0f} ms "
+              f"earlier (the pipeline's delay; the table aligns by wall clock)")
     dev = {}
     for name in ("nxt", "gps", "igep"):
         f = logs / f"{name}.json"
@@ -425,6 +442,7 @@ def report(sc, path, res, out, rec, logs, truth_npy, duration, stopped_by, overr
                "stopped_by": stopped_by,
                "mean_error_m": rows[0]["mean_error"], "rmse_m": rows[0]["rmse"], "max_error_m": rows[0]["max_error"],
                "sim_mean_error_m": rows[1]["mean_error"], "sim_rmse_m": rows[1]["rmse"],
+               "truth_alignment_s": shift, "rmse_at_alignment_m": rmse_shifted,
                "global_corrections": corr, "sim_global_corrections": rows[1]["corrections"],
                "mean_sigma_m": rows[0]["mean_sigma_m"], "within_3sigma": rows[0]["within_3sigma"],
                "sim_mean_sigma_m": rows[1]["mean_sigma_m"], "sim_within_3sigma": rows[1]["within_3sigma"],
