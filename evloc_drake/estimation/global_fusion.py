@@ -204,6 +204,9 @@ class GlobalFusion:
         k = kernel
         while getattr(k, "__dict__", {}).get("_k") is not None:     # the innermost kernel of the wrappers
             k = k.__dict__["_k"]
+        #: a Kalman fix is fused with the second-order prior (:meth:`_second_order_prior`) when the kernel
+        #: propagates the pose covariance with the odometry error model (the default profile's motion noise)
+        self.second_order = bool(getattr(kernel, "second_order_fix", False))
         from .kernels.base import PoseOnlyGlobal
         #: the kernel's global correction touches the pose only (its velocities are not corrected)
         self._pose_only = isinstance(k, PoseOnlyGlobal)
@@ -229,6 +232,8 @@ class GlobalFusion:
             if z_simplified is not None:
                 z_simplified = np.array(z_simplified, dtype=float)
                 z_simplified[2] = x[i[2]]
+        if self.second_order:                      # the dead-reckoned position's second-order moments
+            x, P = self._second_order_prior(x, P, i)
         fe = self.fix_error
         C = extra = None
         if fe is not None:                         # the bias: R_eff = R + C H_b^T + H_b C^T + var H_b H_b^T
@@ -269,6 +274,20 @@ class GlobalFusion:
         Pp = np.asarray(P)[np.ix_(i, i)]
         self.last_gain = np.linalg.solve((Pp + R).T, Pp.T).T      # P_p (P_p + R)^-1
         return self.kernel.global_correct(x, P, z, R)
+
+    @staticmethod
+    def _second_order_prior(x, P, i):
+        """The prior of a fix with the second-order terms of the position's dependence on the heading
+        (:func:`~evloc_drake.models.odometry_error.heading_second_order`): mean ``x_p + 1/2 J P_ptheta``,
+        covariance ``P_pp + 1/2 J P_ptheta P_ptheta^T J^T``. In the prior, not in R: they are the
+        position's own error, so the fix's gain along the displacement must grow with them."""
+        x = np.array(x, dtype=float)
+        P = np.array(P, dtype=float)
+        dp, T = odo.heading_second_order(P[np.ix_(i, i)])
+        x[i[0]] += dp[0]
+        x[i[1]] += dp[1]
+        P[np.ix_(i[:2], i[:2])] += T
+        return x, P
 
     def _schmidt_correct(self, x, P, z, R_eff, C, t_fix):
         """Kalman correction with the bias as a consider state (:class:`CorrelatedFixError`); ``R_eff``
@@ -413,6 +432,9 @@ class MotionNoiseKernel:
     cross-track covariance). A step without a usable velocity measurement (predict only) keeps (5.42)'s
     ``A_pv P_v A_pv^T``: its velocity is the model's prediction, whose error does not telescope.
     """
+
+    #: fixes are fused with the position's second-order moments (GlobalFusion._second_order_prior)
+    second_order_fix = True
 
     def __init__(self, kernel, error_model):
         self._k = kernel

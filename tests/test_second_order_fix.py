@@ -1,0 +1,109 @@
+"""A fix after a long dead-reckoned leg: the position's second-order dependence on the heading
+(models/odometry_error.heading_second_order, GlobalFusion._second_order_prior)."""
+import math
+
+import numpy as np
+import pytest
+
+from evloc_drake.estimation.global_fusion import GlobalFusion, GlobalReply, MotionNoiseKernel
+from evloc_drake.estimation.variants import make_filter
+from evloc_drake.models.odometry_error import DifferentialOdometryError, heading_second_order
+from evloc_drake.models.sensors import NO_HEADING_VAR
+
+J = np.array(((0.0, -1.0), (1.0, 0.0)))
+
+
+def _rot(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array(((c, -s), (s, c)))
+
+
+def test_second_order_terms_hand_computed():
+    # heading error sigma 0.3 rad common to a 6-m leg along x: P_ptheta = sigma^2 J D = (0, 0.54)
+    P = np.zeros((3, 3))
+    P[1, 2] = P[2, 1] = 0.09 * 6.0
+    P[2, 2] = 0.09
+    dp, T = heading_second_order(P)
+    # mean -sigma^2/2 D (the exact E[Rot(e) D] - D is (exp(-sigma^2/2) - 1) D = -0.264 m)
+    assert dp == pytest.approx([-0.27, 0.0], abs=1e-12)
+    assert math.expm1(-0.045) * 6.0 == pytest.approx(dp[0], abs=0.01)
+    # covariance Var(e^2)/4 D D^T = sigma^4/2 D D^T = 0.1458 m^2 along the leg, nothing across it
+    assert T.ravel() == pytest.approx([0.1458, 0.0, 0.0, 0.0], abs=1e-12)
+    # exact along-leg variance of cos(e) D: ((1 + exp(-2 s^2))/2 - exp(-s^2)) D^2 = 0.133 m^2 (the
+    # second-order term is 9 % above it at sigma 0.3 rad)
+    s2 = 0.09
+    assert 36.0 * (0.5 * (1.0 + math.exp(-2.0 * s2)) - math.exp(-s2)) == pytest.approx(T[0, 0], rel=0.1)
+
+
+def _kernel(second_order=True):
+    base = make_filter("KF2s4m")
+    return MotionNoiseKernel(base, DifferentialOdometryError()) if second_order else base
+
+
+def _one_fix_monte_carlo(second_order=True, n=1500, sigma=0.3, leg=6.0, along=0.2, r_xy=0.25, seed=3):
+    """The robot left a known anchor with heading error e ~ N(0, sigma^2) and drove ``leg`` m along
+    its estimated heading (0): truth = Rot(e) D + along-track error, estimate D, and the linear
+    filter's prior P_pp = sigma^2 J D D^T J^T + along^2 I, P_ptheta = sigma^2 J D. One position fix
+    (no heading) with white noise r_xy. Returns the posterior errors and covariances."""
+    k = _kernel(second_order)
+    D = np.array((leg, 0.0))
+    x0, P0 = k.initial_state(np.array((leg, 0.0, 0.0, 0.0, 0.0)))
+    P0 = np.array(P0, dtype=float)
+    P0[:2, :2] = sigma ** 2 * np.outer(J @ D, J @ D) + along ** 2 * np.eye(2)
+    P0[:2, 2] = P0[2, :2] = sigma ** 2 * (J @ D)
+    P0[2, 2] = sigma ** 2
+    fus = GlobalFusion(k, "kalman", "none")
+    rng = np.random.default_rng(seed)
+    errs, covs = [], []
+    for _ in range(n):
+        e = sigma * rng.standard_normal()
+        truth = np.r_[_rot(e) @ D + along * rng.standard_normal(2), e]
+        z = np.r_[truth[:2] + math.sqrt(r_xy) * rng.standard_normal(2), 0.0]
+        rep = GlobalReply(z, np.array((r_xy, r_xy, NO_HEADING_VAR)), (0.0, 0.0), (0.0, 0.0), 0.0, 0.0, 1.0)
+        x, P, outcome = fus.apply(np.array(x0, dtype=float), P0.copy(), rep, 1.0)
+        assert outcome == "applied"
+        err = truth - np.asarray(x)[:3]
+        errs.append(err)
+        covs.append(np.asarray(P)[:3, :3])
+    return np.array(errs), np.array(covs)
+
+
+def _nees(errs, covs, idx):
+    return float(np.mean([e[idx] @ np.linalg.solve(P[np.ix_(idx, idx)], e[idx]) for e, P in zip(errs, covs)]))
+
+
+def test_one_fix_from_a_heading_uncertain_prior_is_consistent():
+    errs, covs = _one_fix_monte_carlo(True)
+    nees_xy = _nees(errs, covs, [0, 1])
+    nees_th = _nees(errs, covs, [2])
+    # 1500 draws: the mean 2-D NEES is 2 within about +-0.15 (the 95 % band of a consistent filter)
+    assert 1.8 < nees_xy < 2.25, nees_xy
+    assert 0.8 < nees_th < 1.3, nees_th
+    # the posterior is unbiased along the leg (the second-order mean -sigma^2/2 D = -0.27 m is removed)
+    assert abs(np.mean(errs[:, 0])) < 0.03
+
+
+def test_without_the_second_order_terms_the_fix_is_overconfident():
+    # the linear prior (the thesis profile's kernel: no motion-noise wrapper) misses 0.15 m^2 along the
+    # leg and a 0.27 m mean: the fix's along-leg gain is too small and the posterior NEES is 6.4 (1.94 with them)
+    assert GlobalFusion(_kernel(False), "kalman", "none").second_order is False
+    errs, covs = _one_fix_monte_carlo(False, n=400)
+    assert _nees(errs, covs, [0, 1]) > 5.0
+    assert np.mean(errs[:, 0]) < -0.12
+
+
+def test_second_order_terms_vanish_for_a_fix_with_a_small_cross_covariance():
+    # a camera fixed every few seconds: P_ptheta ~ 1e-4, the terms are ~1e-8 m^2, the update unchanged
+    k = _kernel(True)
+    x0, P0 = k.initial_state(np.array((1.0, 0.5, 0.3, 0.1, 0.0)))
+    P0 = np.array(P0, dtype=float)
+    P0[:3, :3] = np.array(((4e-4, 0.0, -1e-4), (0.0, 4e-4, 1e-4), (-1e-4, 1e-4, 1e-3)))
+    rep = GlobalReply(np.array((1.01, 0.49, 0.31)), np.array((2.5e-5, 2.5e-5, 1e-4)), (0.0, 0.0), (0.0, 0.0),
+                      0.0, 0.0, 1.0)
+    a = GlobalFusion(k, "kalman", "none")
+    b = GlobalFusion(k, "kalman", "none")
+    b.second_order = False
+    xa, Pa, _ = a.apply(np.array(x0, float), P0.copy(), rep, 1.0)
+    xb, Pb, _ = b.apply(np.array(x0, float), P0.copy(), rep, 1.0)
+    assert np.max(np.abs(np.asarray(xa) - np.asarray(xb))) < 1e-5
+    assert np.max(np.abs(np.asarray(Pa) - np.asarray(Pb))) < 1e-7
