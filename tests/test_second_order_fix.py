@@ -1,5 +1,5 @@
 """A fix after a long dead-reckoned leg: the position's second-order dependence on the heading
-(models/odometry_error.heading_second_order, GlobalFusion._second_order_prior)."""
+(models/odometry_error.heading_second_order, the lever of MotionNoiseKernel, GlobalFusion._second_order_prior)."""
 import math
 
 import numpy as np
@@ -19,11 +19,8 @@ def _rot(a):
 
 
 def test_second_order_terms_hand_computed():
-    # heading error sigma 0.3 rad common to a 6-m leg along x: P_ptheta = sigma^2 J D = (0, 0.54)
-    P = np.zeros((3, 3))
-    P[1, 2] = P[2, 1] = 0.09 * 6.0
-    P[2, 2] = 0.09
-    dp, T = heading_second_order(P)
+    # heading error sigma 0.3 rad common to a 6-m leg along x: the lever u = sigma^2 D = (0.54, 0)
+    dp, T = heading_second_order((0.54, 0.0))
     # mean -sigma^2/2 D (the exact E[Rot(e) D] - D is (exp(-sigma^2/2) - 1) D = -0.264 m)
     assert dp == pytest.approx([-0.27, 0.0], abs=1e-12)
     assert math.expm1(-0.045) * 6.0 == pytest.approx(dp[0], abs=0.01)
@@ -53,6 +50,8 @@ def _one_fix_monte_carlo(second_order=True, n=1500, sigma=0.3, leg=6.0, along=0.
     P0[:2, 2] = P0[2, :2] = sigma ** 2 * (J @ D)
     P0[2, 2] = sigma ** 2
     fus = GlobalFusion(k, "kalman", "none")
+    if second_order:       # the lever the steps of the leg accumulated (test_lever_accumulates_...)
+        assert fus.second_order
     rng = np.random.default_rng(seed)
     errs, covs = [], []
     for _ in range(n):
@@ -60,8 +59,12 @@ def _one_fix_monte_carlo(second_order=True, n=1500, sigma=0.3, leg=6.0, along=0.
         truth = np.r_[_rot(e) @ D + along * rng.standard_normal(2), e]
         z = np.r_[truth[:2] + math.sqrt(r_xy) * rng.standard_normal(2), 0.0]
         rep = GlobalReply(z, np.array((r_xy, r_xy, NO_HEADING_VAR)), (0.0, 0.0), (0.0, 0.0), 0.0, 0.0, 1.0)
+        if second_order:
+            k.second_order_lever = sigma ** 2 * D
         x, P, outcome = fus.apply(np.array(x0, dtype=float), P0.copy(), rep, 1.0)
         assert outcome == "applied"
+        if second_order:
+            assert np.all(k.second_order_lever == 0.0)      # an applied fix starts it again
         err = truth - np.asarray(x)[:3]
         errs.append(err)
         covs.append(np.asarray(P)[:3, :3])
@@ -92,9 +95,50 @@ def test_without_the_second_order_terms_the_fix_is_overconfident():
     assert np.mean(errs[:, 0]) < -0.12
 
 
-def test_second_order_terms_vanish_for_a_fix_with_a_small_cross_covariance():
-    # a camera fixed every few seconds: P_ptheta ~ 1e-4, the terms are ~1e-8 m^2, the update unchanged
+def test_lever_accumulates_the_heading_variance_times_the_step():
+    # 120 steps of 0.05 s at 1 m/s straight along x from a heading variance of 0.09 (it grows a little with
+    # the gyro noise and the calibration terms)
     k = _kernel(True)
+    x, P = k.initial_state(np.array((0.0, 0.0, 0.0, 1.0, 0.0)))
+    P = np.array(P, dtype=float)
+    P[2, 2] = 0.09
+    z_v = np.array((1.0, 0.0, 0.0, 0.0))
+    u_expected = np.zeros(2)
+    for _ in range(120):
+        var0, x0 = float(P[2, 2]), np.array(x[:2], dtype=float)
+        x, P = k.local_step(x, P, np.zeros(2), z_v)
+        u_expected += var0 * (np.asarray(x[:2]) - x0)
+    assert np.asarray(x)[0] == pytest.approx(6.0, rel=0.02)
+    assert k.second_order_lever == pytest.approx(u_expected, rel=1e-9, abs=1e-12)
+    assert 0.09 * 6.0 < k.second_order_lever[0] < 0.1 * 6.0 and abs(k.second_order_lever[1]) < 1e-6
+    # it is part of the filter's state vector: stored and loaded with S
+    flat = k.state_vector()
+    assert flat.size == k.S.size + 2 and flat[-2:] == pytest.approx(k.second_order_lever)
+    k2 = _kernel(True)
+    k2.load_S(flat)
+    assert k2.second_order_lever == pytest.approx(k.second_order_lever)
+    out = np.zeros_like(flat)
+    k2.store_S(out)
+    assert out == pytest.approx(flat)
+    # a gated fix leaves it, an applied one zeroes it
+    fus = GlobalFusion(k, "kalman", "none")
+    far = GlobalReply(np.array((0.0, 5.0, 0.0)), np.array((1e-4, 1e-4, NO_HEADING_VAR)), (0.0, 0.0), (0.0, 0.0),
+                      0.0, 0.0, 1.0)
+    from evloc_drake.estimation.gating import InnovationGate
+    fus.gate = InnovationGate()
+    u0 = k.second_order_lever
+    _, _, outcome = fus.apply(x, P, far, 7.0)
+    assert outcome == "gated" and k.second_order_lever == pytest.approx(u0)
+    near = GlobalReply(np.r_[np.asarray(x)[:2], 0.0], np.array((0.01, 0.01, NO_HEADING_VAR)), (0.0, 0.0),
+                       (0.0, 0.0), 0.0, 0.0, 1.0)
+    _, _, outcome = fus.apply(x, P, near, 7.0)
+    assert outcome == "applied" and np.all(k.second_order_lever == 0.0)
+
+
+def test_second_order_terms_vanish_for_a_fix_with_a_small_lever():
+    # a camera fixed every few seconds: u ~ 1e-4 m rad^2, the terms are ~1e-8 m^2, the update unchanged
+    k = _kernel(True)
+    k.second_order_lever = (1e-4, -5e-5)
     x0, P0 = k.initial_state(np.array((1.0, 0.5, 0.3, 0.1, 0.0)))
     P0 = np.array(P0, dtype=float)
     P0[:3, :3] = np.array(((4e-4, 0.0, -1e-4), (0.0, 4e-4, 1e-4), (-1e-4, 1e-4, 1e-3)))

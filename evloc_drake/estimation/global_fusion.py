@@ -201,6 +201,7 @@ class GlobalFusion:
         self.fix_error_state = CorrelatedFixError.initial_state()
         self._fix_error_next = None    # the consider state after the fix being fused (kept if it is applied)
         self._S_saved, self._S_replayed = None, False   # the motion kernel's S before a fix (apply)
+        self._lever, self._u_replayed = None, False     # the second-order lever at the fix (apply)
         k = kernel
         while getattr(k, "__dict__", {}).get("_k") is not None:     # the innermost kernel of the wrappers
             k = k.__dict__["_k"]
@@ -232,7 +233,7 @@ class GlobalFusion:
             if z_simplified is not None:
                 z_simplified = np.array(z_simplified, dtype=float)
                 z_simplified[2] = x[i[2]]
-        if self.second_order:                      # the dead-reckoned position's second-order moments
+        if self.second_order and self._lever is not None:   # the position's second-order moments
             x, P = self._second_order_prior(x, P, i)
         fe = self.fix_error
         C = extra = None
@@ -275,15 +276,15 @@ class GlobalFusion:
         self.last_gain = np.linalg.solve((Pp + R).T, Pp.T).T      # P_p (P_p + R)^-1
         return self.kernel.global_correct(x, P, z, R)
 
-    @staticmethod
-    def _second_order_prior(x, P, i):
+    def _second_order_prior(self, x, P, i):
         """The prior of a fix with the second-order terms of the position's dependence on the heading
-        (:func:`~evloc_drake.models.odometry_error.heading_second_order`): mean ``x_p + 1/2 J P_ptheta``,
-        covariance ``P_pp + 1/2 J P_ptheta P_ptheta^T J^T``. In the prior, not in R: they are the
-        position's own error, so the fix's gain along the displacement must grow with them."""
+        (:func:`~evloc_drake.models.odometry_error.heading_second_order`) for the kernel's lever ``u``
+        at the fix's instant (:attr:`MotionNoiseKernel.second_order_lever`): mean ``x_p - u/2``,
+        covariance ``P_pp + 1/2 u u^T``. In the prior, not in R: they are the position's own error, so
+        the fix's gain along the displacement must grow with them."""
         x = np.array(x, dtype=float)
         P = np.array(P, dtype=float)
-        dp, T = odo.heading_second_order(P[np.ix_(i, i)])
+        dp, T = odo.heading_second_order(self._lever)
         x[i[0]] += dp[0]
         x[i[1]] += dp[1]
         P[np.ix_(i[:2], i[:2])] += T
@@ -328,9 +329,17 @@ class GlobalFusion:
         consider noise made the pose covariance non-positive-definite."""
         S_saved = getattr(self.kernel, "S", None)
         self._S_saved, self._S_replayed = S_saved, False
+        u_saved = self.kernel.second_order_lever if self.second_order else None
+        self._lever, self._u_replayed = u_saved, False
         snap = getattr(self.kernel, "adaptive_snapshot", None)
         ad_saved = snap() if snap is not None else None    # adaptive R: a replay must not count twice
         x, P, outcome = self._apply(x, P, reply, t)
+        if u_saved is not None and not self._u_replayed:
+            # a fix at now: the lever starts again after an applied one (the fix measured the position the
+            # steps so far led to); a replayed one (history) has set it at the capture entry and the replay
+            # re-accumulated it to now
+            self.kernel.second_order_lever = (0.0, 0.0) if outcome in ("applied", "reinit") else u_saved
+        self._lever = None
         if ad_saved is not None:
             self.kernel.adaptive_restore(ad_saved)
         if S_saved is not None and not self._S_replayed:   # consider state after a fix at now, or undo
@@ -340,6 +349,18 @@ class GlobalFusion:
             elif outcome == "applied":
                 self.kernel.corrected(self.last_gain)
         return x, P, outcome
+
+    def _lever_at_capture(self):
+        """The second-order lever at the history's capture entry: today's minus what the steps the replay
+        re-runs added (each step's ``P_thth d`` from the stored entries)."""
+        h = self.history
+        u = np.array(self._lever, dtype=float)
+        for r in range(h.last_rank):       # the step from entry r+1 to entry r (0 = newest)
+            x_r, x_prev = h._x[h._index(r)], h._x[h._index(r + 1)]
+            var = float(h._P[h._index(r + 1)][2, 2])
+            u[0] -= var * (float(x_r[0]) - float(x_prev[0]))
+            u[1] -= var * (float(x_r[1]) - float(x_prev[1]))
+        return u
 
     def _consider_at_capture(self):
         """Called when a fix was fused at the capture entry of the history, before the replay: set the
@@ -371,9 +392,14 @@ class GlobalFusion:
             if self.fix_error is not None and self.fix_error.same_fix(self.history.last_capture, t_cap):
                 return x, P, self._count("duplicate")
             def correct(xx, PP, zz, RR):
+                if self._lever is not None:
+                    self._lever = self._lever_at_capture()
                 out = self._correct_at(xx, PP, zz, RR, t=t, t_fix=t_cap)
                 if out is not None and self._S_saved is not None:
                     self._consider_at_capture()
+                if out is not None and self._lever is not None:
+                    self.kernel.second_order_lever = (0.0, 0.0)     # the replay re-accumulates it to now
+                    self._u_replayed = True
                 return out
 
             res, why = self.history.fuse(z, t_now=t, t_cap=t_cap, R_p=R, correct=correct)
@@ -442,6 +468,9 @@ class MotionNoiseKernel:
         self.consider = odo.ConsiderOdometry(error_model)
         self._diff = isinstance(error_model, odo.DifferentialOdometryError)
         self._S = [[0.0] * self.consider.n_c for _ in range(3)]
+        #: the second-order lever u = sum_k P_thth,k d_k over the steps d_k since the last applied fix
+        #: (odometry_error.heading_second_order); kept with S in the filter's state (state_vector)
+        self._u = [0.0, 0.0]
         self._Ts = float(kernel.Ts)
         self._ith = int(kernel.pose_index[2])
         if tuple(kernel.pose_index) != (0, 1, 2):
@@ -479,16 +508,32 @@ class MotionNoiseKernel:
     def S(self, value):
         self._S = np.asarray(value, dtype=float).tolist()       # rows of floats (the hot path's form)
 
+    @property
+    def second_order_lever(self) -> np.ndarray:
+        """``u`` (2): the sum of ``P_thth d`` over the steps since the last applied fix."""
+        return np.array(self._u, dtype=float)
+
+    @second_order_lever.setter
+    def second_order_lever(self, value):
+        self._u = [float(value[0]), float(value[1])]
+
+    def state_vector(self) -> np.ndarray:
+        """What the filter keeps in its state for this wrapper: ``S`` (row-major) then ``u``."""
+        return np.concatenate([self.S.reshape(-1), self._u])
+
     def load_S(self, flat) -> None:
-        """Take ``S`` from a flat row-major vector (the filter's state group; hot path)."""
+        """Take ``S`` (and ``u`` when the vector holds it, :meth:`state_vector`) from a flat vector
+        (the filter's state group; hot path)."""
         f = flat.tolist()
         k = self.consider.n_c
         self._S = [f[0:k], f[k:2 * k], f[2 * k:3 * k]]
+        if len(f) >= 3 * k + 2:
+            self._u = f[3 * k:3 * k + 2]
 
     def store_S(self, flat) -> None:
-        """Write ``S`` into a flat row-major vector (in place)."""
+        """Write ``S`` (and ``u`` if there is room) into a flat vector (in place)."""
         r0, r1, r2 = self._S
-        flat[:] = r0 + r1 + r2
+        flat[:] = r0 + r1 + r2 + self._u if len(flat) >= 3 * len(r0) + 2 else r0 + r1 + r2
 
     def motion(self, v: float, w: float):
         Ts = self._Ts
@@ -502,7 +547,10 @@ class MotionNoiseKernel:
     def local_step(self, x, P, u, z_v):
         theta0 = float(x[self._ith])
         if not self.owns_pose_covariance:
+            x0, y0, var0 = float(x[0]), float(x[1]), float(P[2][2])
             x, P = self._k.local_step(x, P, u, z_v)
+            self._u[0] += var0 * (float(x[0]) - x0)
+            self._u[1] += var0 * (float(x[1]) - y0)
             q, self._S = self.consider.process_noise_floats(self._S, theta0, self.motion(float(x[3]), float(x[4])))
             P = np.array(P, dtype=float, copy=True)
             P[0, 0] += q[0]
@@ -534,6 +582,9 @@ class MotionNoiseKernel:
         q, self._S = self.consider.process_noise_floats(self._S, theta0, self.motion(v, w))
         # A_p P_p A_p^T + Q_p + Q_k at the kernel's midpoint heading
         tv = Ts * v
+        U = self._u
+        U[0] += p22 * tv * c
+        U[1] += p22 * tv * sn
         a00, a01, a02, a11, a12 = pose_step_cov(p00, p01, p02, p11, p12, p22, -tv * sn, tv * c)
         Qp = self._Qp
         n00 = a00 + Qp[0][0] + q[0]

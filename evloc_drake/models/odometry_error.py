@@ -51,30 +51,28 @@ def encoder_speed_variance(wheel_radius: float, Ts: float, counts_per_rev: int =
     return (q / Ts) ** 2 / 6.0
 
 
-def heading_second_order(P_pose):
+def heading_second_order(lever):
     """``(dp, T)``: the second-order moments of the dead-reckoned position that the linear covariance
-    propagation leaves out, from the pose covariance ``P_pose`` (3x3, [x, y, theta]) alone.
+    propagation leaves out, from the lever ``u = sum_k Var(e_k) d_k`` (2) of the steps since the last fix.
 
     The position integrates the heading nonlinearly: ``p = p_0 + sum_k Rot(e_k) d_k`` for the steps
     ``d_k`` (world frame, at the estimated heading) and the heading errors ``e_k``; to second order
     ``Rot(e) d = d + e J d - (e^2 / 2) d`` (J the 90-degree rotation). The linear filter keeps the
-    first-order term, so ``P_ptheta = sum_k Cov(e_k, e) J d_k``. The second-order term, per step of the
-    second-order EKF prediction (Bar-Shalom, Li & Kirubarajan 2001, §10.3.2: ``+ 1/2 tr(f_xx P)``),
-    sums to
+    first-order term. The second-order term (the second-order EKF's ``1/2 tr(f_xx P)`` of each step,
+    Bar-Shalom, Li & Kirubarajan 2001, §10.3.2, summed over the steps) has
 
-    * a mean ``E[p - p^] = -1/2 sum_k Var(e_k) d_k = dp = 1/2 J P_ptheta`` (exact when the current
-      heading error is the steps' one, ``Cov(e_k, e) = Var(e_k)``: a heading error that only grows);
-    * a covariance ``1/4 sum_jk Cov(e_j^2, e_k^2) d_j d_k^T = 1/2 sum_jk Cov(e_j, e_k)^2 d_j d_k^T``
-      (Gaussian), which is ``T = 1/2 J P_ptheta P_ptheta^T J^T`` for a heading error common to the steps
-      (a gyro bias or a calibration error) and at most 3/2 of the true term for a random-walk heading
-      (a conservative bound).
+    * the mean ``E[p - p^] = -1/2 sum_k Var(e_k) d_k = dp = -u/2`` (exact to second order);
+    * the covariance ``1/4 sum_jk Cov(e_j^2, e_k^2) d_j d_k^T = 1/2 sum_jk Cov(e_j, e_k)^2 d_j d_k^T``
+      (Gaussian errors), bounded by ``T = 1/2 u u^T`` (``Cov(e_j, e_k) <= sigma_j sigma_k``): exact for a
+      heading error common to the steps (an initial heading error, a gyro bias, a calibration error), at
+      most 3/2 of the true term for a random-walk heading on a straight leg. The per-step terms alone
+      (``1/2 sum_k Var(e_k)^2 d_k d_k^T``) would miss the steps' cross terms, which dominate.
 
-    It lies along the displacement (across ``P_ptheta``), where the linear P only holds the along-track
-    odometry error: at sigma_theta 0.3 rad over a 6-m lever the term is 0.13 m^2 against 0.04 m^2.
-    Negligible when ``P_ptheta`` is small (a fix with heading every few seconds)."""
-    P = np.asarray(P_pose, dtype=float)
-    c = np.array((-P[1, 2], P[0, 2]))        # J P_ptheta, J = [[0, -1], [1, 0]]
-    return 0.5 * c, 0.5 * np.outer(c, c)
+    They lie along the displacement, where the linear P only holds the along-track odometry error: at
+    sigma_theta 0.3 rad over a 6-m leg (u = 0.54 m rad^2) T is 0.15 m^2 against the linear 0.04 m^2.
+    Negligible when the heading is known well between fixes (a camera fix with heading every few seconds)."""
+    u = np.asarray(lever, dtype=float).reshape(2)
+    return -0.5 * u, 0.5 * np.outer(u, u)
 
 
 def arc_jacobians(theta: float, ds: float, dth: float):

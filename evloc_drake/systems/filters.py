@@ -116,7 +116,7 @@ class LocalizationFilter(LeafSystem):
         if self.history is not None:
             self._i_hist = self.DeclareDiscreteState(self.history.buf.copy())
         if self._motion is not None:
-            self._i_S = self.DeclareDiscreteState(self._motion.S.reshape(-1))
+            self._i_S = self.DeclareDiscreteState(self._motion.state_vector())   # S, then the second-order lever
         self._fuse_before_step = (self.history is not None and self._motion is None
                                   and self._adaptive is None and fix_error is None)
         if self._adaptive is not None:
