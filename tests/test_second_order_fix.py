@@ -151,3 +151,25 @@ def test_second_order_terms_vanish_for_a_fix_with_a_small_lever():
     xb, Pb, _ = b.apply(np.array(x0, float), P0.copy(), rep, 1.0)
     assert np.max(np.abs(np.asarray(xa) - np.asarray(xb))) < 1e-5
     assert np.max(np.abs(np.asarray(Pa) - np.asarray(Pb))) < 1e-7
+
+
+def test_lever_through_the_adaptive_wrapper():
+    # filter.adaptive_noise wraps the motion kernel: the lever must be the inner kernel's, read and set
+    from evloc_drake.estimation.adaptive import AdaptiveNoiseKernel
+    inner = _kernel(True)
+    k = AdaptiveNoiseKernel(inner)
+    x, P = k.initial_state(np.array((0.0, 0.0, 0.0, 1.0, 0.0)))
+    P = np.array(P, dtype=float)
+    P[2, 2] = 0.09
+    for _ in range(40):
+        x, P = k.local_step(x, P, np.zeros(2), np.array((1.0, 0.0, 0.0, 0.0)))
+    assert inner.second_order_lever[0] > 0.09 * 1.9
+    fus = GlobalFusion(k, "kalman", "none")
+    assert fus.second_order
+    rep = GlobalReply(np.r_[np.asarray(x)[:2], 0.0], np.array((0.01, 0.01, NO_HEADING_VAR)), (0.0, 0.0), (0.0, 0.0),
+                      0.0, 0.0, 1.0)
+    x, P, outcome = fus.apply(x, P, rep, 2.0)
+    assert outcome == "applied"
+    assert np.all(inner.second_order_lever == 0.0) and np.all(k.second_order_lever == 0.0)
+    x, P = k.local_step(x, P, np.zeros(2), np.array((1.0, 0.0, 0.0, 0.0)))
+    assert k.second_order_lever == pytest.approx(inner.second_order_lever) and inner.second_order_lever[0] > 0.0

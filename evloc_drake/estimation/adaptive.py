@@ -536,6 +536,14 @@ class AdaptiveNoiseKernel:
         self._k.S = value
 
     @property
+    def second_order_lever(self):
+        return self._k.second_order_lever
+
+    @second_order_lever.setter
+    def second_order_lever(self, value):
+        self._k.second_order_lever = value
+
+    @property
     def wrapped(self):
         return self._k
 
