@@ -74,7 +74,9 @@ B_REF = 0.5            # tokens left when a query is due: queries on the target 
 #: the controller's scalar state (then the window's query stamps, ``window_size`` of them)
 BUDGET_STATE = Layout("BudgetState", ("t_last", "tokens", "mu", "seen", "outstanding", "queries",
                                            "blocked", "t_reset", "ra_sent", "t_sent",
-                                           "tau_ck", "ra_ck", "tau_ck0", "ra_ck0", "a_sent"))
+                                           "tau_ck", "ra_ck", "tau_ck0", "ra_ck0", "a_sent",
+                                           "theta_prev", "have_theta", "omega", "rtt", "defer_start", "defer_angle",
+                                           "deferred"))
 
 
 def window_size(budget_per_min: float):
@@ -106,6 +108,8 @@ class BudgetController:
     exponent_range: tuple = (0.5, 3.0)
     measure_growth: bool = False
     log_lim_range: tuple = (math.log(1e-4), math.log(1e4))
+    turn_guard: bool = False
+    turn_sigma: float = 0.01
 
     def __post_init__(self):
         if not (math.isfinite(self.budget_per_min) and self.budget_per_min > 0):
@@ -114,6 +118,8 @@ class BudgetController:
             raise ValueError(f"ra_lim0 = {self.ra_lim0!r} must be a finite number > 0")
         if not (math.isfinite(self.late_band) and self.late_band >= 0):
             raise ValueError(f"late_band = {self.late_band!r} must be a finite number >= 0")
+        if not (math.isfinite(self.turn_sigma) and self.turn_sigma > 0):
+            raise ValueError(f"turn_sigma = {self.turn_sigma!r} must be a finite number > 0")
 
     @property
     def rate(self) -> float:
@@ -162,7 +168,8 @@ class BudgetController:
         s = np.full(self.state_size, -np.inf)
         tokens0 = B_REF - 0.5 if self.start_due else B_REF
         s[:BUDGET_STATE.size] = [t0, tokens0, math.log(self.ra_lim0), 0.0, 0.0, 0.0, 0.0, t0, 0.0, t0,
-                                 0.0, 0.0, 0.0, 0.0, self.growth_exponent]
+                                 0.0, 0.0, 0.0, 0.0, self.growth_exponent,
+                                 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0]
         return s
 
     def log_limit(self, mu: float, tokens: float) -> float:
@@ -208,14 +215,60 @@ class BudgetController:
         """Queries stamped in the closed window [t - W, t]."""
         return int(np.count_nonzero(stamps >= t - self.window[1] - 1e-9))
 
-    def step(self, state: np.ndarray, t: float, ra: float, replies_seen: float):
-        """``(request, ra_lim, new_state)`` at time ``t`` given the current R_A and the number of replies the
-        filter has seen (a query is spent when its reply arrives). A pure function of its arguments."""
+    def stale_heading(self, s: np.ndarray) -> float:
+        """The heading a fix requested now would be off by when applied: |omega| d, the robot's yaw rate
+        (from its own heading estimate) times its measured round trip (0 before the first reply)."""
+        return abs(s[BUDGET_STATE.omega]) * s[BUDGET_STATE.rtt]
+
+    def turning(self, s: np.ndarray) -> bool:
+        """The stale heading exceeds ``turn_sigma`` (the camera's heading sigma)."""
+        return self.stale_heading(s) > self.turn_sigma
+
+    def update_heading(self, s: np.ndarray, theta, dt: float, new_reply: bool) -> None:
+        """In place: the yaw rate from the change of the heading estimate over the step (kept through a
+        step that applied a fix: the heading jumps there)."""
+        S = BUDGET_STATE
+        if theta is not None and math.isfinite(theta):
+            if s[S.have_theta] > 0.5 and not new_reply and dt > 0:
+                s[S.omega] = math.remainder(theta - s[S.theta_prev], 2.0 * math.pi) / dt
+            s[S.theta_prev], s[S.have_theta] = theta, 1.0
+
+    def update_round_trip(self, s: np.ndarray, sample: float) -> None:
+        """In place: the round trip d (request to reply seen) falls at once to a shorter sample and rises by
+        a quarter of a longer one's excess, counting at most 2 d (a request a gate held is not the link)."""
+        S = BUDGET_STATE
+        if not (sample > 0 and math.isfinite(sample)):
+            return
+        if s[S.rtt] <= 0 or sample < s[S.rtt]:
+            s[S.rtt] = sample
+        else:
+            s[S.rtt] += 0.25 * (min(sample, 2.0 * s[S.rtt]) - s[S.rtt])
+
+    def defers(self, s: np.ndarray, t: float, dt: float) -> bool:
+        """In place: whether the turn guard holds a due query now: while the robot turns, until it has
+        turned a quarter turn since the first held step (a corner is one: its sum of |omega| dt), for at
+        most a quarter of the query interval, 1 / (4 r)."""
+        S = BUDGET_STATE
+        if not self.turn_guard or not self.turning(s):
+            return False
+        if s[S.defer_start] < 0:
+            s[S.defer_start], s[S.defer_angle] = t, 0.0
+            s[S.deferred] += 1.0
+        else:
+            s[S.defer_angle] += abs(s[S.omega]) * dt
+        return s[S.defer_angle] < 0.5 * math.pi and t - s[S.defer_start] < 0.25 / self.rate - 1e-9
+
+    def step(self, state: np.ndarray, t: float, ra: float, replies_seen: float, theta=None):
+        """``(request, ra_lim, new_state)`` at time ``t`` given the current R_A, the number of replies the
+        filter has seen (a query is spent when its reply arrives) and the robot's heading estimate
+        ``theta`` (for the turn guard; None: no guard). A pure function of its arguments."""
         S = BUDGET_STATE
         s = np.array(state, float)
         n_w, _ = self.window
         stamps = s[S.size:]
-        tokens = s[S.tokens] + self.rate * max(t - s[S.t_last], 0.0)
+        dt = max(t - s[S.t_last], 0.0)
+        self.update_heading(s, theta, dt, replies_seen > s[S.seen] + 0.5)
+        tokens = s[S.tokens] + self.rate * dt
         mu = s[S.mu]
         lo, hi = self.log_lim_range
         if tokens > n_w:                    # a full bucket: tokens lost, the limit is far too high
@@ -224,6 +277,7 @@ class BudgetController:
             tokens = float(n_w)
         for _ in range(int(round(replies_seen - s[S.seen]))):      # replies seen since the last step
             late = tokens - B_REF
+            self.update_round_trip(s, t - s[S.t_sent])
             target = self.target_growth_time(t - s[S.t_sent])
             seen_lim = self.look_ahead(s[S.ra_sent], s[S.t_sent] - s[S.t_reset], target, mu,
                                        s[S.a_sent] if self.measure_growth else None)
@@ -253,8 +307,11 @@ class BudgetController:
         ra_lim = math.exp(log_lim)
         request = s[S.outstanding] > 0.5
         if not request and ra > ra_lim:
-            if self.window_count(stamps, t) + 1 <= n_w:
+            if self.window_count(stamps, t) + 1 <= n_w and self.defers(s, t, dt):
+                s[S.blocked] = 1.0                  # held by the turn guard: its lateness is not integrated
+            elif self.window_count(stamps, t) + 1 <= n_w:
                 request = True
+                s[S.defer_start] = -1.0
                 s[S.outstanding], s[S.ra_sent], s[S.t_sent] = 1.0, ra, t
                 s[S.a_sent] = self.growth_estimate(tau, ra, s[S.tau_ck], s[S.ra_ck], s[S.tau_ck0], s[S.ra_ck0])
             else:

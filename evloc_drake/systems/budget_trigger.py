@@ -11,7 +11,8 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 
 from evloc_drake.estimation import events
 from evloc_drake.estimation.budget import BudgetController, queries_per_min
-from evloc_drake.systems.ports import FILTER_STATS
+from evloc_drake.models.sensors import CameraConfig
+from evloc_drake.systems.ports import FILTER_STATS, POSE_VELOCITY
 from evloc_drake.systems.link import REPLY_BYTES, REQUEST_BYTES
 from evloc_drake.systems.triggers import RequestGates, TriggerKind, register_trigger
 from evloc_drake.validation import ConfigError
@@ -30,7 +31,9 @@ class BudgetEvent(RequestGates):
     (with ``start_due`` only the limit until an R_A is seen: the first query is sent when due, half an
     interval in); ``measure_growth`` makes the look-ahead use each cycle's measured R_A growth exponent
     instead of the prior 1.5; ``start_due``, ``decreasing_step`` and ``late_band`` are the controller's
-    options of the same names (:class:`~evloc_drake.estimation.budget.BudgetController`), off by default."""
+    options of the same names (:class:`~evloc_drake.estimation.budget.BudgetController`), off by default.
+    ``turn_guard`` holds a due query while the robot turns (its yaw rate times its round trip above
+    ``turn_sigma`` rad, by default the camera's heading sigma), for at most a quarter turn."""
     kind: str = "budget"
     budget_per_min: float = 0.0
     budget_bytes_per_s: float = 0.0
@@ -40,6 +43,8 @@ class BudgetEvent(RequestGates):
     start_due: bool = False
     decreasing_step: bool = False
     late_band: float = 0.0
+    turn_guard: bool = False
+    turn_sigma: float = CameraConfig.sigma_theta
 
     @property
     def bytes_per_query(self) -> float:
@@ -53,12 +58,13 @@ class BudgetEvent(RequestGates):
 def check_budget(config: BudgetEvent, Ts: float) -> None:
     """ConfigError (one line) for a budget that is unset, set twice, not finite, <= 0 or above one query
     per step."""
-    for name in ("budget_per_min", "budget_bytes_per_s", "query_bytes", "ra_lim", "late_band"):
+    for name in ("budget_per_min", "budget_bytes_per_s", "query_bytes", "ra_lim", "late_band", "turn_sigma"):
         v = getattr(config, name)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise ConfigError(f"trigger.{name} = {v!r} is not allowed: expected a finite number")
-        if v < 0 or (name == "ra_lim" and v == 0):
-            raise ConfigError(f"trigger.{name} = {v!r} is out of range; allowed {'> 0' if name == 'ra_lim' else '>= 0'}")
+        positive = name in ("ra_lim", "turn_sigma")
+        if v < 0 or (positive and v == 0):
+            raise ConfigError(f"trigger.{name} = {v!r} is out of range; allowed {'> 0' if positive else '>= 0'}")
     per_min, per_s = config.budget_per_min, config.budget_bytes_per_s
     if per_min > 0 and per_s > 0:
         raise ConfigError("trigger.kind=budget: set one of trigger.budget_per_min and trigger.budget_bytes_per_s, "
@@ -74,9 +80,10 @@ def check_budget(config: BudgetEvent, Ts: float) -> None:
 
 
 class BudgetTrigger(LeafSystem):
-    """The ellipse event with an adapted limit. Inputs ``pose_covariance`` (9) and ``stats``
+    """The ellipse event with an adapted limit. Inputs ``pose_covariance`` (9), ``stats``
     (:data:`~.ports.FILTER_STATS`: its ``last_seq`` counts the replies the filter has seen, each a spent
-    query); outputs ``request``, ``ra`` (R_A) and ``ra_lim`` (the limit now). The controller's state is
+    query) and ``pose_velocity`` (:data:`~.ports.POSE_VELOCITY`: the heading estimate, for the turn
+    guard); outputs ``request``, ``ra`` (R_A) and ``ra_lim`` (the limit now). The controller's state is
     discrete state updated every ``Ts``; the outputs are the same pure function of it and the inputs."""
 
     def __init__(self, robot_area: float, controller: BudgetController, Ts: float = 0.05):
@@ -87,6 +94,7 @@ class BudgetTrigger(LeafSystem):
         self.controller = controller
         self._P = self.DeclareVectorInputPort("pose_covariance", 9)
         self._stats = self.DeclareVectorInputPort("stats", FILTER_STATS.size)
+        self._pose = self.DeclareVectorInputPort("pose_velocity", POSE_VELOCITY.size)
         self._s = self.DeclareDiscreteState(BasicVector(controller.initial_state()))
         self.DeclarePeriodicDiscreteUpdateEvent(float(Ts), 0.0, self._update)
         self.DeclareVectorOutputPort("request", 1, lambda c, out: out.SetAtIndex(0, float(self._step(c)[0])))
@@ -99,7 +107,8 @@ class BudgetTrigger(LeafSystem):
 
     def _step(self, context):
         return self.controller.step(context.get_discrete_state(self._s).get_value(), context.get_time(),
-                                    self._ra(context), self._stats.Eval(context)[FILTER_STATS.last_seq])
+                                    self._ra(context), self._stats.Eval(context)[FILTER_STATS.last_seq],
+                                    self._pose.Eval(context)[POSE_VELOCITY.theta])
 
     def _update(self, context, discrete_state):
         discrete_state.get_mutable_vector(self._s).SetFromVector(self._step(context)[2])
@@ -111,7 +120,9 @@ def _make(config: BudgetEvent, robot_area: float, Ts: float) -> BudgetTrigger:
                                                       measure_growth=bool(config.measure_growth),
                                                       start_due=bool(config.start_due),
                                                       decreasing_step=bool(config.decreasing_step),
-                                                      late_band=float(config.late_band)), Ts)
+                                                      late_band=float(config.late_band),
+                                                      turn_guard=bool(config.turn_guard),
+                                                      turn_sigma=float(config.turn_sigma)), Ts)
 
 
 register_trigger(TriggerKind("budget", BudgetEvent, _make, check=check_budget))
