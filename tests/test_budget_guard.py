@@ -1,0 +1,158 @@
+"""The budget trigger's turn guard (``trigger.turn_guard``): a due query is held while the robot turns (its
+yaw rate times its measured round trip above the camera's heading sigma), for at most a quarter turn swept
+or a quarter of the query interval, and the count and the 60-s window are kept. Known answers on synthetic
+turns (the controller alone, the link's rules of tests/test_budget.py)."""
+import math
+
+import numpy as np
+import pytest
+
+from evloc_drake.estimation.budget import BUDGET_STATE as S
+from evloc_drake.estimation.budget import BudgetController
+
+TS = 0.05
+
+
+def turn_heading(t, start, duration, omega):
+    """A turn at ``omega`` rad/s from ``start`` for ``duration`` s, straight before and after."""
+    return omega * min(max(t - start, 0.0), duration)
+
+
+def run_loop(ctl, ra_of, theta_of, duration, delay_ticks=2):
+    """The controller with a synthetic R_A (``ra_of(t, t_reset)``) and heading (``theta_of(t)``): a request
+    is sent when the trigger asks and none is outstanding, its reply is seen ``delay_ticks`` later (a round
+    trip of 0.1 s). Returns (request times, the state after each step)."""
+    s = ctl.initial_state()
+    seen, t_reset, arrival, sent, states = 0, 0.0, None, [], []
+    for k in range(int(round(duration / TS)) + 1):
+        t = k * TS
+        delivered = arrival is not None and k >= arrival
+        if delivered:
+            seen, t_reset, arrival = seen + 1, t, None
+        request, _, s = ctl.step(s, t, ra_of(t, t_reset), seen, theta_of(t))
+        states.append(s)
+        if request and arrival is None and not delivered:
+            sent.append(t)
+            arrival = k + delay_ticks
+    return np.array(sent), states
+
+
+def due_at(t_due):
+    """R_A far above any limit at t = 1 s (the first query: it measures the round trip) and from ``t_due``
+    on; negligible between, so the second query is due at exactly ``t_due``."""
+    return lambda t, t_reset: 1e6 if (1.0 - 1e-9 <= t < 1.05 - 1e-9 or t >= t_due - 1e-9) else 1e-3
+
+
+def second_request(budget, turn_start, turn_length, omega, guard=True, delay_ticks=2):
+    ctl = BudgetController(budget, turn_guard=guard)
+    sent, _ = run_loop(ctl, due_at(30.0), lambda t: turn_heading(t, turn_start, turn_length, omega), 40.0,
+                       delay_ticks)
+    assert sent[0] == pytest.approx(1.0)
+    return sent[1]
+
+
+@pytest.mark.parametrize("omega", [1.0, -1.0])
+def test_a_query_due_inside_a_turn_is_sent_at_its_end(omega):
+    """The query comes due at 30 s inside a 1-rad/s turn from 29.525 s to 30.725 s (1.2 rad, less than a
+    quarter turn): the guard holds it until the first step whose heading change is below 0.1 rad/s x 0.05 s
+    (0.01 rad over the 0.1 s round trip): at 30.75 s the step still turned 0.025 rad (0.5 rad/s), at 30.80 s
+    none. Without the guard it goes at 30.00 s. Either turn direction."""
+    assert second_request(4.0, 29.525, 1.2, omega, guard=False) == pytest.approx(30.0)
+    assert second_request(4.0, 29.525, 1.2, omega) == pytest.approx(30.8)
+
+
+def test_the_guard_holds_a_query_for_at_most_a_quarter_turn():
+    """A 5-s turn at 1 rad/s: the hold ends once the yaw rate summed over the held steps reaches pi/2, 0.05
+    rad per step, i.e. after 32 steps: at 31.60 s (the turn goes on to 34.5 s)."""
+    assert second_request(4.0, 29.525, 5.0, 1.0) == pytest.approx(31.6)
+
+
+def test_the_guard_holds_a_query_for_at_most_a_quarter_of_the_query_interval():
+    """A slow 0.5-rad/s turn for 10 s at B = 8: a quarter turn would take 3.14 s, but the hold ends at a
+    quarter of the query interval, 60 / (4 x 0.98 x 8) = 1.913 s: the first step at or past it, 31.95 s."""
+    assert 0.25 / BudgetController(8.0).rate == pytest.approx(1.9133, abs=1e-4)
+    assert second_request(8.0, 29.525, 10.0, 0.5) == pytest.approx(31.95)
+
+
+def test_a_slow_curve_is_held_only_where_the_round_trip_makes_its_heading_stale():
+    """0.09 rad/s x the 0.1-s round trip is 0.009 rad, under the camera's 0.01 rad: sent when due. Over a
+    0.3-s round trip it is 0.027 rad: held, until the cap 60 / (4 x 0.98 x 4) = 3.83 s (the first step past
+    it, 33.85 s; a quarter turn would take 17 s)."""
+    assert second_request(4.0, 29.525, 10.0, 0.09) == pytest.approx(30.0)
+    assert second_request(4.0, 29.525, 10.0, 0.09, delay_ticks=6) == pytest.approx(33.85)
+
+
+def test_the_held_lateness_is_not_integrated():
+    """The second query sent at 30.8 s, once because the guard held it from 30 s, once because R_A came due
+    only then (no turn): the same tokens, the same R_A seen. The limit is at its ceiling 1e4 after the first
+    query (R_A 1e6); the plain query's lateness lowers it by the dual step times k_i times the tokens late,
+    the held one's does not."""
+    ctl = BudgetController(4.0, turn_guard=True)
+    held, s_held = run_loop(ctl, due_at(30.0), lambda t: turn_heading(t, 29.525, 1.2, 1.0), 31.0)
+    plain, s_plain = run_loop(ctl, due_at(30.8), lambda t: 0.0, 31.0)
+    assert held[1] == pytest.approx(30.8) and plain[1] == pytest.approx(30.8)
+    top = math.log(1e4)
+    late = -0.5 + ctl.rate * (30.9 - 1.1) - 0.5          # tokens past half at the reply (30.9 s)
+    assert s_held[-1][S.mu] == pytest.approx(top)
+    assert s_plain[-1][S.mu] == pytest.approx(top - ctl.step_size * ctl.k_i * late)
+    assert late == pytest.approx(0.9465, abs=1e-3)
+    assert s_held[-1][S.deferred] == 1 and s_plain[-1][S.deferred] == 0
+
+
+def test_the_yaw_rate_skips_the_step_of_a_fix_and_wraps():
+    """The heading estimate jumps when a fix is applied (not a turn: the rate is kept); across +-pi the
+    change is the short way round."""
+    ctl = BudgetController(4.0, turn_guard=True)
+    s = ctl.initial_state()
+    s[S.have_theta], s[S.theta_prev], s[S.omega] = 1.0, 0.2, 0.3
+    a = s.copy()
+    ctl.update_heading(a, 0.7, TS, new_reply=True)
+    assert a[S.omega] == 0.3 and a[S.theta_prev] == 0.7
+    ctl.update_heading(a, 0.71, TS, new_reply=False)
+    assert a[S.omega] == pytest.approx(0.2)
+    b = s.copy()
+    b[S.theta_prev] = math.pi - 0.01
+    ctl.update_heading(b, -math.pi + 0.04, TS, new_reply=False)
+    assert b[S.omega] == pytest.approx(1.0)
+
+
+def test_the_round_trip_falls_at_once_and_rises_by_a_quarter_at_most_doubling():
+    ctl = BudgetController(4.0, turn_guard=True)
+    s = ctl.initial_state()
+    for sample, expected in ((0.1, 0.1), (0.14, 0.11), (1.5, 0.1375), (0.08, 0.08), (float("nan"), 0.08)):
+        ctl.update_round_trip(s, sample)
+        assert s[S.rtt] == pytest.approx(expected)
+
+
+def square_turns(t, period=14.0, length=1.0, omega=1.5):
+    """A corner every ``period`` s: ``length`` s at ``omega`` (1.5 rad, the square's in-place turns)."""
+    laps, phase = divmod(t, period)
+    return (laps * length + min(max(phase - (period - length), 0.0), length)) * omega
+
+
+def in_turn(t, period=14.0, length=1.0):
+    return (t % period) > period - length + 1e-9
+
+
+@pytest.mark.parametrize("budget", [1.0, 4.0, 8.0])
+def test_with_turns_every_query_is_sent_outside_them_and_the_count_and_window_hold(budget):
+    """600 s of the R_A ramp of tests/test_budget.py (0.5 at 24 s) with a 1.5-rad/s corner of 1 s every 14 s:
+    with the guard no request is sent inside a corner (each held to its end, 1.5 rad < pi/2), the count is
+    the unguarded one's (10 B less the 2 % margin, to one query) and never more than ceil(B) in a closed 60 s;
+    without it some requests fall inside the corners (1 s of every 14)."""
+    c = 0.5 / 24.0 ** 1.5
+    ramp = lambda t, t_reset: 0.01 + c * (t - t_reset) ** 1.5
+    guarded, states = run_loop(BudgetController(budget, turn_guard=True), ramp, square_turns, 600.0)
+    plain, _ = run_loop(BudgetController(budget), ramp, square_turns, 600.0)
+    assert not any(in_turn(t) for t in guarded)
+    assert sum(in_turn(t) for t in plain) >= 1
+    assert abs(len(guarded) - len(plain)) <= 1
+    assert abs(len(guarded) - 0.98 * 10 * budget) <= 1.5
+    most = max(int(np.count_nonzero((guarded >= t - 1e-9) & (guarded <= t + 60.0 + 1e-9))) for t in guarded)
+    assert most <= math.ceil(budget)
+    assert states[-1][S.deferred] >= 1
+
+
+def test_turn_sigma_must_be_positive():
+    with pytest.raises(ValueError, match="turn_sigma"):
+        BudgetController(4.0, turn_sigma=0.0)
