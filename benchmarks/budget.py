@@ -44,7 +44,7 @@ seed. The Pareto plot is OUT/budget_pareto.png.
 query counts bracket it (from the cache of ``--reuse`` / ``--also`` if there, else the sweep is run):
 where the budget loses (the squared error of the first 120 s against the rest: a start transient), how
 its limit moves (the first query's time and limit, the spread of log R_A,lim at the queries after the
-first three: an oscillation, the share of queries fired overdue), and where the fixes land (the
+first three: an oscillation, the share of queries fired overdue, the queries the turn guard held), and where the fixes land (the
 interval's coefficient of variation; fixes setting the heading more than 5 deg off, i.e. captured in a
 turn, since the simplified correction takes the camera's heading).
 
@@ -79,6 +79,8 @@ CONDITIONS = {
     "fast": ["navigation.speed=0.28", "trigger.abrupt_motion=false"],
     # the square with the filter's process noise Q x 4 (a differently tuned filter): R_A grows faster
     "q4": ["filter.q_scale=4"],
+    # held out (not used while the turn guard was designed): the square at 0.21 m/s, the thesis's gates on
+    "speed021": ["navigation.speed=0.21"],
 }
 BUDGETS = [0.5, 1.0, 2.0, 4.0, 8.0]
 LIMITS = [2.0 ** (k / 2) for k in range(-7, 5)]          # 0.088 ... 4, a factor sqrt(2) apart
@@ -255,7 +257,8 @@ def traced_run(duration, overrides):
 
     def recording(self, context, discrete_state):
         _, lim, s = self._step(context)
-        trace.append((context.get_time(), self._ra(context), lim, s[BUDGET_STATE.mu], s[BUDGET_STATE.tokens]))
+        trace.append((context.get_time(), self._ra(context), lim, s[BUDGET_STATE.mu], s[BUDGET_STATE.tokens],
+                      s[BUDGET_STATE.deferred]))
         update(self, context, discrete_state)
     bt.BudgetTrigger._update = recording
     try:
@@ -280,12 +283,12 @@ def diagnosis_row(name, d, early=120.0):
            f"{gaps.std() / gaps.mean():.2f}" if gaps.size > 1 else "-", int(np.sum(np.abs(after) > 5.0))]
     tr = d["trace"]
     if tr is None:
-        return row + ["", "", ""]
+        return row + ["", "", "", ""]
     lim_at = np.interp(fixes - 0.25, tr[:, 0], tr[:, 2])
     tok_at = np.interp(fixes - 0.25, tr[:, 0], tr[:, 4])
     steady = np.log(lim_at[3:])
     return row + [f"{lim_at[0]:.3f} / {np.median(lim_at):.3f}", f"{steady.std():.2f}" if steady.size > 1 else "-",
-                  f"{np.mean(tok_at > B_DUE + 1e-6):.2f}"]
+                  f"{np.mean(tok_at > B_DUE + 1e-6):.2f}", int(tr[-1, 5])]
 
 
 B_DUE = 0.5          # tokens at which a budget query is due (estimation.budget.B_REF)
@@ -296,7 +299,7 @@ def diagnose_main(ns, res):
     count: the limits from the highest down (counts rising) until one sends at least as many queries,
     each count from the cache ``res`` where it holds the run."""
     header = ["run", "queries", "RMSE", "share <120 s", "first fix", "CV gaps", "fixes > 5 deg",
-              "lim first / median", "sd log lim", "overdue"]
+              "lim first / median", "sd log lim", "overdue", "held in turns"]
     limits = sorted((float(v) for v in ns.limits.split(",")), reverse=True)
     for cell in ns.diagnose.split(","):
         c, b = cell.split(":")
@@ -306,7 +309,7 @@ def diagnose_main(ns, res):
             return 2
         for s in parse_seeds(ns.seeds):
             budget = traced_run(ns.duration, CONDITIONS[c] + ["trigger.kind=budget", f"trigger.budget_per_min={b:g}",
-                                                              f"seed={s}"])
+                                                              f"seed={s}"] + [v for v in ns.budget_set.split(",") if v])
             below = above = None
             for v in limits:
                 key = f"{c}|fixed|{v:g}|{s}"
@@ -521,7 +524,12 @@ def main(argv=None):
         for v in limits:
             q, rmse, nees, worst = pooled(fixed[v])
             rows.append([f"{v:.3g}", f"{q:.1f}", f"{rmse:.4f}", f"{nees:.1f}", worst])
-        print(f"fixed R_A,lim on {c}:")
+        f_pts = [pooled(fixed[v])[:2] for v in limits]
+        fit = monotone_curve([p[0] for p in f_pts], [p[1] for p in f_pts])
+        resid = np.array([math.log(r / fit(q)) for q, r in f_pts if q > 0 and math.isfinite(fit(q))])
+        rough = float(np.sqrt(np.mean(resid ** 2))) if resid.size else math.nan
+        print(f"fixed R_A,lim on {c} (roughness: rms of log(RMSE / monotone fit) over the limits {rough:.2f}, "
+              f"largest {np.abs(resid).max():.2f}):")
         print(fmt_table(["R_A,lim", "queries", "RMSE [m]", "NEES xy", "max 60 s"], rows))
 
     cell = lambda v: f"{v['ratio']:.2f} +- {v['se']:.2f} {v['verdict']}"

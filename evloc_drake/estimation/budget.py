@@ -36,6 +36,20 @@ with variance-based triggering", IEEE TAC 59(12)):
   k_p per token of lateness, and a full bucket lowers ``mu`` at that rate, so a first limit far too high
   cannot stall the trigger. The first query (from ``ra_lim0``) sets the phase (the bucket restarts at half
   a token) and ``mu = m``.
+- **Turn guard** (``turn_guard``). The simplified correction (8.2) sets the heading to the camera's, and
+  neither it nor (8.1) moves the heading for the delay, so a fix captured while the robot turns at
+  omega is applied about omega d off (d the fix's age: more than the round trip). A budget trigger
+  chooses *when* to spend a scarce query, so it holds a due query while that error would exceed the
+  camera's own heading sigma: ``|omega| d > turn_sigma``, omega from the robot's heading estimate (its
+  gyro and encoders; the step that applied a fix is skipped) and d its measured round trip, request to
+  reply (it falls at once to a shorter one and rises by a quarter of a longer one, counting at most
+  twice d, since a gate can hold a request). The thesis's abrupt-motion inhibit (L13405-13440) holds
+  requests on the same ground (a fix is poor during abrupt motion); variance-based triggering (Trimpe &
+  D'Andrea 2014) fires on the prior's variance but assumes the measurement's noise does not depend on
+  when it is taken, which the stale heading breaks. The hold ends when the turn does, after a quarter
+  turn swept since the hold began (sum of |omega| dt: a corner is one), or after a quarter of the query
+  interval, 1/(4 r); its lateness is not integrated (as a window block), and the bucket still counts the
+  tokens, so the count and the window are kept.
 - **Options (off by default).** ``start_due``: the bucket starts empty, so the first query is due half
   an interval after the start (the count n(t) = 1/2 + r (t - t1) still rounds to r t), and before it the
   limit is the prior growth law's prediction of R_A at that due time from the R_A seen now, i.e. the
