@@ -156,3 +156,33 @@ def test_with_turns_every_query_is_sent_outside_them_and_the_count_and_window_ho
 def test_turn_sigma_must_be_positive():
     with pytest.raises(ValueError, match="turn_sigma"):
         BudgetController(4.0, turn_sigma=0.0)
+
+
+def test_in_the_diagram_the_guard_moves_the_fixes_out_of_the_turns():
+    """The square at 0.28 m/s (the abrupt-motion gate off, as in benchmarks/budget.py), B = 4, 200 s, seed 1:
+    the robot's yaw rate swings by about 1 rad/s all the time and the fixes of the plain budget trigger turn
+    the true heading by more than 3 deg between the camera's capture and the correction in 9 of its 12
+    fixes after the first (which the guard cannot hold: no round trip measured yet); with the guard in 2,
+    with the same 13 queries, and the RMSE falls from 0.187 to 0.134 m. Fails with the guard not passed
+    from the config to the controller, or with the heading read from another field of pose_velocity."""
+    from evloc_drake.scenarios.builder import run_scenario
+    from evloc_drake.scenarios.config import apply_overrides, load_experiment
+    from evloc_drake.systems.ports import REPLY
+    base = apply_overrides(load_experiment("diagrams/differential_square_30min.yaml").scenario,
+                           ["duration=200", "seed=1", "navigation.speed=0.28", "trigger.abrupt_motion=false",
+                            "trigger.kind=budget", "trigger.budget_per_min=4"])
+    out = {}
+    for guard in (False, True):
+        r = run_scenario(apply_overrides(base, [f"trigger.turn_guard={str(guard).lower()}"]))
+        seq = r.replies[:, REPLY.seq]
+        first = np.r_[0, np.nonzero(np.diff(seq) > 0)[0] + 1]
+        first = first[seq[first] > 0]
+        captured = r.replies[first, REPLY.t_capture]
+        heading = np.unwrap(r.truth[:, 2])
+        fixes = r.event_times()[:captured.size]
+        turned = np.degrees(np.abs(np.interp(fixes, r.t, heading) - np.interp(captured, r.t, heading)))
+        out[guard] = (r.metrics.global_queries, r.metrics.rmse, int(np.sum(turned[1:] > 3.0)))
+    assert out[False][0] == out[True][0] == 13
+    assert out[False][2] >= 8 and out[True][2] <= 3
+    assert out[False][1] == pytest.approx(0.187, rel=0.15)
+    assert out[True][1] == pytest.approx(0.134, rel=0.15)
