@@ -33,7 +33,8 @@ the circle the 12-query limit is 1.05 laps apart, a lucky phase) it promises an 
 with the budget's count reaches.
 
 ``--budget-set trigger.start_due=true,trigger.decreasing_step=true,trigger.late_band=0.5`` runs the budget
-trigger with the controller's options (estimation/budget.py; give it its own ``--out``).
+trigger with the controller's options (estimation/budget.py; give it its own ``--out``);
+``--budget-set trigger.turn_guard=false`` runs it without its default turn guard (the controller before it).
 
 Runs are cached in OUT/results.json (``--reuse`` re-uses the runs it holds and adds the missing ones);
 ``--parts fixed`` / ``--parts budget`` run one half (e.g. in two processes with two ``--out``), ``--also``

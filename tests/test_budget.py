@@ -444,16 +444,17 @@ def test_mrclam_group_budget_is_met_within_10_percent_and_holds_every_60_s_windo
 
 def test_a_budget_cell_rmse_band_against_the_fixed_limit_with_the_same_queries():
     """The 10-min square at B = 8 (seed 1; a cell of ``python benchmarks/budget.py``): the budget trigger
-    makes 78 queries at 0.0166 m RMSE; the fixed R_A,lim that meets the same target on this path (0.113,
-    interpolated from the benchmark's fixed sweep: 83 queries) has 0.0228 m, so the ratio is 0.73. Both are
-    pinned (RMSE to 8 %, ratio to +-0.1). Injected bugs that spend the same queries at other times leave the
-    band: the dual step without its 1/(r H) scale (0.0209 m, ratio 0.92), R_A from the (x, theta)
-    block of P (0.0198 m, 0.87). On the circle, where R_A grows evenly, neither bug moved the RMSE."""
+    makes 78 queries at 0.0163 m RMSE (with its default turn guard; 0.0166 m without); the fixed R_A,lim
+    that meets the same target on this path (0.113, interpolated from the benchmark's fixed sweep: 83
+    queries) has 0.0228 m, so the ratio is 0.71. Both are pinned (RMSE to 8 %, ratio to +-0.1). Injected
+    bugs that spend the same queries at other times leave the band (one run is a lottery of where the fixes
+    land, so they leave it downwards as well): the dual step without its 1/(r H) scale (0.0136 m), R_A from
+    the (x, theta) block of P (0.0147 m)."""
     from evloc_drake.scenarios.builder import run_scenario
     base = apply_overrides(load_experiment(DIAGRAM).scenario, ["duration=600", "seed=1"])
     budget = run_scenario(apply_overrides(base, ["trigger.kind=budget", "trigger.budget_per_min=8"])).metrics
     fixed = run_scenario(apply_overrides(base, ["trigger.ra_lim=0.113"])).metrics
     assert abs(budget.global_queries - 78) <= 2 and abs(fixed.global_queries - 83) <= 2
-    assert budget.rmse == pytest.approx(0.0166, rel=0.08)
+    assert budget.rmse == pytest.approx(0.0163, rel=0.08)
     assert fixed.rmse == pytest.approx(0.0228, rel=0.08)
-    assert budget.rmse / fixed.rmse == pytest.approx(0.73, abs=0.10)
+    assert budget.rmse / fixed.rmse == pytest.approx(0.71, abs=0.10)

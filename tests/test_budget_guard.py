@@ -143,7 +143,7 @@ def test_with_turns_every_query_is_sent_outside_them_and_the_count_and_window_ho
     c = 0.5 / 24.0 ** 1.5
     ramp = lambda t, t_reset: 0.01 + c * (t - t_reset) ** 1.5
     guarded, states = run_loop(BudgetController(budget, turn_guard=True), ramp, square_turns, 600.0)
-    plain, _ = run_loop(BudgetController(budget), ramp, square_turns, 600.0)
+    plain, _ = run_loop(BudgetController(budget, turn_guard=False), ramp, square_turns, 600.0)
     assert not any(in_turn(t) for t in guarded)
     assert sum(in_turn(t) for t in plain) >= 1
     assert abs(len(guarded) - len(plain)) <= 1

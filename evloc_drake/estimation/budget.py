@@ -49,7 +49,9 @@ with variance-based triggering", IEEE TAC 59(12)):
   when it is taken, which the stale heading breaks. The hold ends when the turn does, after a quarter
   turn swept since the hold began (sum of |omega| dt: a corner is one), or after a quarter of the query
   interval, 1/(4 r); its lateness is not integrated (as a window block), and the bucket still counts the
-  tokens, so the count and the window are kept.
+  tokens, so the count and the window are kept. On by default: over the benchmark's 20 cells (4 paths or
+  speeds x 5 budgets, 8 seeds) it lowers the RMSE's geometric mean over the best fixed limit from 1.07 to
+  0.84 at the same counts (README, budget section); ``turn_guard=False`` is the controller without it.
 - **Options (off by default).** ``start_due``: the bucket starts empty, so the first query is due half
   an interval after the start (the count n(t) = 1/2 + r (t - t1) still rounds to r t), and before it the
   limit is the prior growth law's prediction of R_A at that due time from the R_A seen now, i.e. the
@@ -122,7 +124,7 @@ class BudgetController:
     exponent_range: tuple = (0.5, 3.0)
     measure_growth: bool = False
     log_lim_range: tuple = (math.log(1e-4), math.log(1e4))
-    turn_guard: bool = False
+    turn_guard: bool = True
     turn_sigma: float = 0.01
 
     def __post_init__(self):

@@ -32,8 +32,8 @@ class BudgetEvent(RequestGates):
     interval in); ``measure_growth`` makes the look-ahead use each cycle's measured R_A growth exponent
     instead of the prior 1.5; ``start_due``, ``decreasing_step`` and ``late_band`` are the controller's
     options of the same names (:class:`~evloc_drake.estimation.budget.BudgetController`), off by default.
-    ``turn_guard`` holds a due query while the robot turns (its yaw rate times its round trip above
-    ``turn_sigma`` rad, by default the camera's heading sigma), for at most a quarter turn."""
+    ``turn_guard`` (on by default) holds a due query while the robot turns (its yaw rate times its round
+    trip above ``turn_sigma`` rad, by default the camera's heading sigma), for at most a quarter turn."""
     kind: str = "budget"
     budget_per_min: float = 0.0
     budget_bytes_per_s: float = 0.0
@@ -43,7 +43,7 @@ class BudgetEvent(RequestGates):
     start_due: bool = False
     decreasing_step: bool = False
     late_band: float = 0.0
-    turn_guard: bool = False
+    turn_guard: bool = True
     turn_sigma: float = CameraConfig.sigma_theta
 
     @property
