@@ -579,6 +579,17 @@ def main(argv=None):
               "(+- paired bootstrap SE) beside the ratio to the monotone fit")
         print(fmt_table(["condition", "B /min", "R_A,lim", "queries", "max 60 s", "fixed RMSE", "budget RMSE",
                          "budget / fixed", "budget / fit"], rows))
+        if rows:
+            direct_r = np.array([float(r[7].split()[0]) for r in rows])
+            fit_r = np.array([float(r[8]) for r in rows])
+            gap = np.log(direct_r / fit_r)          # log(fit RMSE / direct RMSE): > 0, the fit above the run
+            over = sum(int(r[4]) > math.ceil(float(r[1]) - 1e-9) for r in rows)
+            print(f"budget / fixed at the count <= 1.1 in {int(np.sum(direct_r <= 1.1))} of {len(rows)} (geometric "
+                  f"mean {math.exp(np.mean(np.log(direct_r))):.2f}), budget / fit in {int(np.sum(fit_r <= 1.1))} "
+                  f"(geometric mean {math.exp(np.mean(np.log(fit_r))):.2f}); the fit over the direct run: "
+                  f"geometric mean {math.exp(gap.mean()):.2f}, spread (sd of log) {gap.std(ddof=1) if gap.size > 1 else 0:.2f}; "
+                  f"the direct fixed limit breaks the budget's window (more than ceil(B) in some 60 s) in {over} of "
+                  f"{len(rows)} cells")
 
     # one fixed limit, tuned on the square, elsewhere (first seed: the query count barely moves with it)
     if "square" in conds and len(conds) > 1 and "transfer" in parts:

@@ -1,6 +1,6 @@
 """The budget trigger's turn guard (``trigger.turn_guard``): a due query is held while the robot turns (its
 yaw rate times its measured round trip above the camera's heading sigma), for at most a quarter turn swept
-or a quarter of the query interval, and the count and the 60-s window are kept. Known answers on synthetic
+and until the query is a quarter token late, and the count and the 60-s window are kept. Known answers on synthetic
 turns (the controller alone, the link's rules of tests/test_budget.py)."""
 import math
 
@@ -43,59 +43,74 @@ def due_at(t_due):
     return lambda t, t_reset: 1e6 if (1.0 - 1e-9 <= t < 1.05 - 1e-9 or t >= t_due - 1e-9) else 1e-3
 
 
-def second_request(budget, turn_start, turn_length, omega, guard=True, delay_ticks=2):
+def step_at(budget, tokens, delay_ticks=2):
+    """The first step at which the bucket holds ``tokens`` after the first query (its reply at 1 s plus the
+    round trip leaves -0.5 tokens, then r per second)."""
+    r = BudgetController(budget).rate
+    return math.ceil((1.0 + delay_ticks * TS + (tokens + 0.5) / r) / TS - 1e-9) * TS
+
+
+def second_request(budget, t_due, turn_start, turn_length, omega, guard=True, delay_ticks=2):
     ctl = BudgetController(budget, turn_guard=guard)
-    sent, _ = run_loop(ctl, due_at(30.0), lambda t: turn_heading(t, turn_start, turn_length, omega), 40.0,
+    sent, _ = run_loop(ctl, due_at(t_due), lambda t: turn_heading(t, turn_start, turn_length, omega), 40.0,
                        delay_ticks)
     assert sent[0] == pytest.approx(1.0)
     return sent[1]
 
 
+def test_the_steps_when_the_second_query_is_due_and_a_quarter_token_late():
+    """B = 4: r = 0.98 x 4 / 60 per s; half a token at 1.1 + 1 / r = 16.41 s (the step 16.45 s), three
+    quarters at 1.1 + 1.25 / r = 20.23 s (20.25 s); with a 0.3-s round trip 0.2 s later."""
+    assert step_at(4.0, 0.5) == pytest.approx(16.45) and step_at(4.0, 0.75) == pytest.approx(20.25)
+    assert step_at(4.0, 0.5, 6) == pytest.approx(16.65) and step_at(4.0, 0.75, 6) == pytest.approx(20.45)
+
+
 @pytest.mark.parametrize("omega", [1.0, -1.0])
 def test_a_query_due_inside_a_turn_is_sent_at_its_end(omega):
-    """The query comes due at 30 s inside a 1-rad/s turn from 29.525 s to 30.725 s (1.2 rad, less than a
-    quarter turn): the guard holds it until the first step whose heading change is below 0.1 rad/s x 0.05 s
-    (0.01 rad over the 0.1 s round trip): at 30.75 s the step still turned 0.025 rad (0.5 rad/s), at 30.80 s
-    none. Without the guard it goes at 30.00 s. Either turn direction."""
-    assert second_request(4.0, 29.525, 1.2, omega, guard=False) == pytest.approx(30.0)
-    assert second_request(4.0, 29.525, 1.2, omega) == pytest.approx(30.8)
+    """The query comes due on time at 16.45 s inside a 1-rad/s turn from 15.975 s to 17.175 s (1.2 rad, less
+    than a quarter turn): the guard holds it until the first step whose heading change is below
+    0.1 rad/s x 0.05 s (0.01 rad over the 0.1-s round trip): at 17.20 s the step still turned 0.025 rad
+    (0.5 rad/s), at 17.25 s none. Without the guard it goes at 16.45 s. Either turn direction."""
+    assert second_request(4.0, 16.45, 15.975, 1.2, omega, guard=False) == pytest.approx(16.45)
+    assert second_request(4.0, 16.45, 15.975, 1.2, omega) == pytest.approx(17.25)
 
 
 def test_the_guard_holds_a_query_for_at_most_a_quarter_turn():
     """A 5-s turn at 1 rad/s: the hold ends once the yaw rate summed over the held steps reaches pi/2, 0.05
-    rad per step, i.e. after 32 steps: at 31.60 s (the turn goes on to 34.5 s)."""
-    assert second_request(4.0, 29.525, 5.0, 1.0) == pytest.approx(31.6)
+    rad per step, i.e. after 32 steps: at 18.05 s (the turn goes on to 20.975 s)."""
+    assert second_request(4.0, 16.45, 15.975, 5.0, 1.0) == pytest.approx(18.05)
 
 
-def test_the_guard_holds_a_query_for_at_most_a_quarter_of_the_query_interval():
-    """A slow 0.5-rad/s turn for 10 s at B = 8: a quarter turn would take 3.14 s, but the hold ends at a
-    quarter of the query interval, 60 / (4 x 0.98 x 8) = 1.913 s: the first step at or past it, 31.95 s."""
-    assert 0.25 / BudgetController(8.0).rate == pytest.approx(1.9133, abs=1e-4)
-    assert second_request(8.0, 29.525, 10.0, 0.5) == pytest.approx(31.95)
+def test_the_guard_holds_a_query_until_it_is_a_quarter_token_late_and_a_late_one_not_at_all():
+    """A slow 0.3-rad/s turn for 10 s: a quarter turn would take 5.2 s, but the hold ends once the query is
+    a quarter of a token (a quarter of the query interval, 3.83 s) late: at 20.25 s. A query already late
+    by more (due at 30 s, 0.89 tokens late: its predecessor was held or gated) is not held."""
+    assert second_request(4.0, 16.45, 15.975, 10.0, 0.3) == pytest.approx(20.25)
+    assert second_request(4.0, 30.0, 29.525, 10.0, 0.3) == pytest.approx(30.0)
 
 
 def test_a_slow_curve_is_held_only_where_the_round_trip_makes_its_heading_stale():
     """0.09 rad/s x the 0.1-s round trip is 0.009 rad, under the camera's 0.01 rad: sent when due. Over a
-    0.3-s round trip it is 0.027 rad: held, until the cap 60 / (4 x 0.98 x 4) = 3.83 s (the first step past
-    it, 33.85 s; a quarter turn would take 17 s)."""
-    assert second_request(4.0, 29.525, 10.0, 0.09) == pytest.approx(30.0)
-    assert second_request(4.0, 29.525, 10.0, 0.09, delay_ticks=6) == pytest.approx(33.85)
+    0.3-s round trip it is 0.027 rad: held, until a quarter token late, 20.45 s (a quarter turn would
+    take 17 s)."""
+    assert second_request(4.0, 16.65, 16.0, 10.0, 0.09) == pytest.approx(16.65)
+    assert second_request(4.0, 16.65, 16.0, 10.0, 0.09, delay_ticks=6) == pytest.approx(20.45)
 
 
 def test_the_held_lateness_is_not_integrated():
-    """The second query sent at 30.8 s, once because the guard held it from 30 s, once because R_A came due
-    only then (no turn): the same tokens, the same R_A seen. The limit is at its ceiling 1e4 after the first
-    query (R_A 1e6); the plain query's lateness lowers it by the dual step times k_i times the tokens late,
-    the held one's does not."""
+    """The second query sent at 17.25 s, once because the guard held it from 16.45 s, once because R_A came
+    due only then (no turn): the same tokens, the same R_A seen. The limit is at its ceiling 1e4 after the
+    first query (R_A 1e6); the plain query's lateness lowers it by the dual step times k_i times the tokens
+    late (0.0617 at the reply, 17.35 s), the held one's does not."""
     ctl = BudgetController(4.0, turn_guard=True)
-    held, s_held = run_loop(ctl, due_at(30.0), lambda t: turn_heading(t, 29.525, 1.2, 1.0), 31.0)
-    plain, s_plain = run_loop(ctl, due_at(30.8), lambda t: 0.0, 31.0)
-    assert held[1] == pytest.approx(30.8) and plain[1] == pytest.approx(30.8)
+    held, s_held = run_loop(ctl, due_at(16.45), lambda t: turn_heading(t, 15.975, 1.2, 1.0), 17.4)
+    plain, s_plain = run_loop(ctl, due_at(17.25), lambda t: 0.0, 17.4)
+    assert held[1] == pytest.approx(17.25) and plain[1] == pytest.approx(17.25)
     top = math.log(1e4)
-    late = -0.5 + ctl.rate * (30.9 - 1.1) - 0.5          # tokens past half at the reply (30.9 s)
+    late = -0.5 + ctl.rate * (17.35 - 1.1) - 0.5          # tokens past half at the reply
+    assert late == pytest.approx(0.0617, abs=1e-4)
     assert s_held[-1][S.mu] == pytest.approx(top)
     assert s_plain[-1][S.mu] == pytest.approx(top - ctl.step_size * ctl.k_i * late)
-    assert late == pytest.approx(0.9465, abs=1e-3)
     assert s_held[-1][S.deferred] == 1 and s_plain[-1][S.deferred] == 0
 
 

@@ -47,8 +47,8 @@ with variance-based triggering", IEEE TAC 59(12)):
   requests on the same ground (a fix is poor during abrupt motion); variance-based triggering (Trimpe &
   D'Andrea 2014) fires on the prior's variance but assumes the measurement's noise does not depend on
   when it is taken, which the stale heading breaks. The hold ends when the turn does, after a quarter
-  turn swept since the hold began (sum of |omega| dt: a corner is one), or after a quarter of the query
-  interval, 1/(4 r); its lateness is not integrated (as a window block), and the bucket still counts the
+  turn swept since the hold began (sum of |omega| dt: a corner is one), or once the query is a quarter
+  token late (1/(4 r) for one due on time; one already that late is not held); its lateness is not integrated (as a window block), and the bucket still counts the
   tokens, so the count and the window are kept. On by default: over the benchmark's 20 cells (4 paths or
   speeds x 5 budgets, 8 seeds) it lowers the RMSE's geometric mean over the best fixed limit from 1.07 to
   0.84 at the same counts (README, budget section); ``turn_guard=False`` is the controller without it.
@@ -260,10 +260,12 @@ class BudgetController:
         else:
             s[S.rtt] += 0.25 * (min(sample, 2.0 * s[S.rtt]) - s[S.rtt])
 
-    def defers(self, s: np.ndarray, t: float, dt: float) -> bool:
+    def defers(self, s: np.ndarray, t: float, dt: float, tokens: float = 0.0) -> bool:
         """In place: whether the turn guard holds a due query now: while the robot turns, until it has
-        turned a quarter turn since the first held step (a corner is one: its sum of |omega| dt), for at
-        most a quarter of the query interval, 1 / (4 r)."""
+        turned a quarter turn since the first held step (a corner is one: its sum of |omega| dt), and only
+        while the query is less than a quarter token late (a quarter of the query interval, 1 / (4 r), for
+        a query due on time; a query already later, its predecessors held by a gate or the window, is not
+        held, so holds do not add up to a lost count)."""
         S = BUDGET_STATE
         if not self.turn_guard or not self.turning(s):
             return False
@@ -272,7 +274,7 @@ class BudgetController:
             s[S.deferred] += 1.0
         else:
             s[S.defer_angle] += abs(s[S.omega]) * dt
-        return s[S.defer_angle] < 0.5 * math.pi and t - s[S.defer_start] < 0.25 / self.rate - 1e-9
+        return s[S.defer_angle] < 0.5 * math.pi and tokens < B_REF + 0.25
 
     def step(self, state: np.ndarray, t: float, ra: float, replies_seen: float, theta=None):
         """``(request, ra_lim, new_state)`` at time ``t`` given the current R_A, the number of replies the
@@ -323,7 +325,7 @@ class BudgetController:
         ra_lim = math.exp(log_lim)
         request = s[S.outstanding] > 0.5
         if not request and ra > ra_lim:
-            if self.window_count(stamps, t) + 1 <= n_w and self.defers(s, t, dt):
+            if self.window_count(stamps, t) + 1 <= n_w and self.defers(s, t, dt, tokens):
                 s[S.blocked] = 1.0                  # held by the turn guard: its lateness is not integrated
             elif self.window_count(stamps, t) + 1 <= n_w:
                 request = True
