@@ -30,7 +30,13 @@ on the square (interpolated from the square's sweep): one fixed limit does not m
 interpolated (log-log, over the sweep's mean counts) to the budget's query count on the same seeds, and
 prints the budget's RMSE over it: the fit is monotone by construction, and where the curve is rough (on
 the circle the 12-query limit is 1.05 laps apart, a lucky phase) it promises an RMSE that no fixed limit
-with the budget's count reaches.
+with the budget's count reaches, or misses one that it does. A summary line gives both readings over the
+cells, the fit's geometric mean over the direct runs and the spread, and the cells where the direct fixed
+limit breaks the budget's 60-s window. Each fixed sweep's roughness (rms of log RMSE / monotone fit over
+its limits) is printed with it.
+
+``--conditions speed021`` (the square at 0.21 m/s, the thesis's gates on) was held out of the turn guard's
+design: its fixed sweep and budget runs were first run after the guard was fixed.
 
 ``--budget-set trigger.start_due=true,trigger.decreasing_step=true,trigger.late_band=0.5`` runs the budget
 trigger with the controller's options (estimation/budget.py; give it its own ``--out``);
