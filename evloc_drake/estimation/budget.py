@@ -51,7 +51,7 @@ with variance-based triggering", IEEE TAC 59(12)):
   token late (1/(4 r) for one due on time; one already that late is not held); its lateness is not integrated (as a window block), and the bucket still counts the
   tokens, so the count and the window are kept. On by default: over the benchmark's 20 cells (4 paths or
   speeds x 5 budgets, 8 seeds) it lowers the RMSE's geometric mean over the best fixed limit from 1.07 to
-  0.84 at the same counts (README, budget section); ``turn_guard=False`` is the controller without it.
+  0.87 at the same counts (README, budget section); ``turn_guard=False`` is the controller without it.
 - **Options (off by default).** ``start_due``: the bucket starts empty, so the first query is due half
   an interval after the start (the count n(t) = 1/2 + r (t - t1) still rounds to r t), and before it the
   limit is the prior growth law's prediction of R_A at that due time from the R_A seen now, i.e. the
