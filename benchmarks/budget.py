@@ -30,10 +30,17 @@ on the square (interpolated from the square's sweep): one fixed limit does not m
 interpolated (log-log, over the sweep's mean counts) to the budget's query count on the same seeds, and
 prints the budget's RMSE over it: the fit is monotone by construction, and where the curve is rough (on
 the circle the 12-query limit is 1.05 laps apart, a lucky phase) it promises an RMSE that no fixed limit
-with the budget's count reaches.
+with the budget's count reaches, or misses one that it does. A summary line gives both readings over the
+cells, the fit's geometric mean over the direct runs and the spread, and the cells where the direct fixed
+limit breaks the budget's 60-s window. Each fixed sweep's roughness (rms of log RMSE / monotone fit over
+its limits) is printed with it.
+
+``--conditions speed021`` (the square at 0.21 m/s, the thesis's gates on) was held out of the turn guard's
+design: its fixed sweep and budget runs were first run after the guard was fixed.
 
 ``--budget-set trigger.start_due=true,trigger.decreasing_step=true,trigger.late_band=0.5`` runs the budget
-trigger with the controller's options (estimation/budget.py; give it its own ``--out``).
+trigger with the controller's options (estimation/budget.py; give it its own ``--out``);
+``--budget-set trigger.turn_guard=false`` runs it without its default turn guard (the controller before it).
 
 Runs are cached in OUT/results.json (``--reuse`` re-uses the runs it holds and adds the missing ones);
 ``--parts fixed`` / ``--parts budget`` run one half (e.g. in two processes with two ``--out``), ``--also``
@@ -44,7 +51,7 @@ seed. The Pareto plot is OUT/budget_pareto.png.
 query counts bracket it (from the cache of ``--reuse`` / ``--also`` if there, else the sweep is run):
 where the budget loses (the squared error of the first 120 s against the rest: a start transient), how
 its limit moves (the first query's time and limit, the spread of log R_A,lim at the queries after the
-first three: an oscillation, the share of queries fired overdue), and where the fixes land (the
+first three: an oscillation, the share of queries fired overdue, the queries the turn guard held), and where the fixes land (the
 interval's coefficient of variation; fixes setting the heading more than 5 deg off, i.e. captured in a
 turn, since the simplified correction takes the camera's heading).
 
@@ -79,6 +86,8 @@ CONDITIONS = {
     "fast": ["navigation.speed=0.28", "trigger.abrupt_motion=false"],
     # the square with the filter's process noise Q x 4 (a differently tuned filter): R_A grows faster
     "q4": ["filter.q_scale=4"],
+    # held out (not used while the turn guard was designed): the square at 0.21 m/s, the thesis's gates on
+    "speed021": ["navigation.speed=0.21"],
 }
 BUDGETS = [0.5, 1.0, 2.0, 4.0, 8.0]
 LIMITS = [2.0 ** (k / 2) for k in range(-7, 5)]          # 0.088 ... 4, a factor sqrt(2) apart
@@ -255,7 +264,8 @@ def traced_run(duration, overrides):
 
     def recording(self, context, discrete_state):
         _, lim, s = self._step(context)
-        trace.append((context.get_time(), self._ra(context), lim, s[BUDGET_STATE.mu], s[BUDGET_STATE.tokens]))
+        trace.append((context.get_time(), self._ra(context), lim, s[BUDGET_STATE.mu], s[BUDGET_STATE.tokens],
+                      s[BUDGET_STATE.deferred]))
         update(self, context, discrete_state)
     bt.BudgetTrigger._update = recording
     try:
@@ -280,12 +290,12 @@ def diagnosis_row(name, d, early=120.0):
            f"{gaps.std() / gaps.mean():.2f}" if gaps.size > 1 else "-", int(np.sum(np.abs(after) > 5.0))]
     tr = d["trace"]
     if tr is None:
-        return row + ["", "", ""]
+        return row + ["", "", "", ""]
     lim_at = np.interp(fixes - 0.25, tr[:, 0], tr[:, 2])
     tok_at = np.interp(fixes - 0.25, tr[:, 0], tr[:, 4])
     steady = np.log(lim_at[3:])
     return row + [f"{lim_at[0]:.3f} / {np.median(lim_at):.3f}", f"{steady.std():.2f}" if steady.size > 1 else "-",
-                  f"{np.mean(tok_at > B_DUE + 1e-6):.2f}"]
+                  f"{np.mean(tok_at > B_DUE + 1e-6):.2f}", int(tr[-1, 5])]
 
 
 B_DUE = 0.5          # tokens at which a budget query is due (estimation.budget.B_REF)
@@ -296,7 +306,7 @@ def diagnose_main(ns, res):
     count: the limits from the highest down (counts rising) until one sends at least as many queries,
     each count from the cache ``res`` where it holds the run."""
     header = ["run", "queries", "RMSE", "share <120 s", "first fix", "CV gaps", "fixes > 5 deg",
-              "lim first / median", "sd log lim", "overdue"]
+              "lim first / median", "sd log lim", "overdue", "held in turns"]
     limits = sorted((float(v) for v in ns.limits.split(",")), reverse=True)
     for cell in ns.diagnose.split(","):
         c, b = cell.split(":")
@@ -306,7 +316,7 @@ def diagnose_main(ns, res):
             return 2
         for s in parse_seeds(ns.seeds):
             budget = traced_run(ns.duration, CONDITIONS[c] + ["trigger.kind=budget", f"trigger.budget_per_min={b:g}",
-                                                              f"seed={s}"])
+                                                              f"seed={s}"] + [v for v in ns.budget_set.split(",") if v])
             below = above = None
             for v in limits:
                 key = f"{c}|fixed|{v:g}|{s}"
@@ -521,7 +531,12 @@ def main(argv=None):
         for v in limits:
             q, rmse, nees, worst = pooled(fixed[v])
             rows.append([f"{v:.3g}", f"{q:.1f}", f"{rmse:.4f}", f"{nees:.1f}", worst])
-        print(f"fixed R_A,lim on {c}:")
+        f_pts = [pooled(fixed[v])[:2] for v in limits]
+        fit = monotone_curve([p[0] for p in f_pts], [p[1] for p in f_pts])
+        resid = np.array([math.log(r / fit(q)) for q, r in f_pts if q > 0 and math.isfinite(fit(q))])
+        rough = float(np.sqrt(np.mean(resid ** 2))) if resid.size else math.nan
+        print(f"fixed R_A,lim on {c} (roughness: rms of log(RMSE / monotone fit) over the limits {rough:.2f}, "
+              f"largest {np.abs(resid).max():.2f}):")
         print(fmt_table(["R_A,lim", "queries", "RMSE [m]", "NEES xy", "max 60 s"], rows))
 
     cell = lambda v: f"{v['ratio']:.2f} +- {v['se']:.2f} {v['verdict']}"
@@ -570,6 +585,17 @@ def main(argv=None):
               "(+- paired bootstrap SE) beside the ratio to the monotone fit")
         print(fmt_table(["condition", "B /min", "R_A,lim", "queries", "max 60 s", "fixed RMSE", "budget RMSE",
                          "budget / fixed", "budget / fit"], rows))
+        if rows:
+            direct_r = np.array([float(r[7].split()[0]) for r in rows])
+            fit_r = np.array([float(r[8]) for r in rows])
+            gap = np.log(direct_r / fit_r)          # log(fit RMSE / direct RMSE): > 0, the fit above the run
+            over = sum(int(r[4]) > math.ceil(float(r[1]) - 1e-9) for r in rows)
+            print(f"budget / fixed at the count <= 1.1 in {int(np.sum(direct_r <= 1.1))} of {len(rows)} (geometric "
+                  f"mean {math.exp(np.mean(np.log(direct_r))):.2f}), budget / fit in {int(np.sum(fit_r <= 1.1))} "
+                  f"(geometric mean {math.exp(np.mean(np.log(fit_r))):.2f}); the fit over the direct run: "
+                  f"geometric mean {math.exp(gap.mean()):.2f}, spread (sd of log) {gap.std(ddof=1) if gap.size > 1 else 0:.2f}; "
+                  f"the direct fixed limit breaks the budget's window (more than ceil(B) in some 60 s) in {over} of "
+                  f"{len(rows)} cells")
 
     # one fixed limit, tuned on the square, elsewhere (first seed: the query count barely moves with it)
     if "square" in conds and len(conds) > 1 and "transfer" in parts:
