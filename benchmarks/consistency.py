@@ -1,7 +1,7 @@
 """Consistency matrix of the default filters (issue #9): mean 2-D NEES and RMSE over paths, speeds,
 true sensor noise, robots and global sensors.
 
-    python benchmarks/consistency.py                  # the quick subset (38 rows, 3 seeds each)
+    python benchmarks/consistency.py                  # the quick subset (40 rows, 3 seeds each)
     python benchmarks/consistency.py --full           # every cell (4 paths x 3 speeds x 3 noises x 2 robots x 2 sensors)
     python benchmarks/consistency.py --full --noise 1     # every cell at the assumed noise
     python benchmarks/consistency.py --full --noise 1 --speed 0.28 --sensor gps   # one slice of it

@@ -143,6 +143,7 @@ def test_group_budget_with_the_luft_fusion_on_mrclam6(tmp_path, capsys):
     assert list(rows) == ["DR [no budget]", "TCLA [no budget]", "ECLA"]
     b = rows["ECLA"]["budget"]
     assert b["most_in_60s"] <= 20 and 0.85 * 20 <= b["sent_per_min"] <= 20.0
+    assert rows["ECLA"]["rmse"] == pytest.approx(0.251, rel=0.1) and rows["ECLA"]["nees"] == pytest.approx(1.34, rel=0.15)
     assert "ECLA: group budget 20/min: " in capsys.readouterr().out
     assert cli.main(argv + ["--set", "method=ecla"]) == 0                     # the fixed limit breaks it
     fixed = json.loads((out / "results.json").read_text())[0]

@@ -173,3 +173,33 @@ def test_lever_through_the_adaptive_wrapper():
     assert np.all(inner.second_order_lever == 0.0) and np.all(k.second_order_lever == 0.0)
     x, P = k.local_step(x, P, np.zeros(2), np.array((1.0, 0.0, 0.0, 0.0)))
     assert k.second_order_lever == pytest.approx(inner.second_order_lever) and inner.second_order_lever[0] > 0.0
+
+
+def test_a_failed_history_correction_keeps_the_lever():
+    """With the history, the lever is rewound to the capture entry and zeroed for the replay; a correction
+    that comes out non-finite (``history_correction_failed``) leaves x, P and the lever as they were
+    (review finding: the lever was lost)."""
+    from evloc_drake.estimation.history import DelayedFusionHistory
+    k = _kernel(True)
+    x, P = k.initial_state(np.array((0.0, 0.0, 0.0, 0.3, 0.0)))
+    P = np.array(P, dtype=float)
+    P[2, 2] = 0.05
+    hist = DelayedFusionHistory(k, capacity=40, Ts=0.05)
+    fus = GlobalFusion(k, "kalman", "history", history=hist)
+    z_v = np.array((0.3, 0.0, 0.0, 0.0))
+    for n in range(30):
+        x, P = k.local_step(x, P, np.zeros(2), z_v)
+        hist.push(0.05 * (n + 1), x, P, np.zeros(2), z_v)
+    u0 = k.second_order_lever
+    assert u0[0] > 0.01
+    rep = GlobalReply(np.r_[np.asarray(x)[:2], 0.0], np.array((0.01, 0.01, NO_HEADING_VAR)), (0.0, 0.0),
+                      (0.0, 0.0), 0.1, 0.1, 1.5, t_capture=1.4)
+    real = fus._correct_at
+
+    def non_finite(*a, **kw):
+        out = real(*a, **kw)
+        return None if out is None else (np.full_like(out[0], np.nan), out[1])
+    fus._correct_at = non_finite
+    x1, P1, outcome = fus.apply(np.array(x, dtype=float), P.copy(), rep, 1.5)
+    assert outcome == "history_correction_failed"
+    assert np.array_equal(x1, x) and k.second_order_lever == pytest.approx(u0, rel=1e-12)

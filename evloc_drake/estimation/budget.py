@@ -271,9 +271,10 @@ class BudgetController:
             return False
         if s[S.defer_start] < 0:
             s[S.defer_start], s[S.defer_angle] = t, 0.0
-            s[S.deferred] += 1.0
-        else:
-            s[S.defer_angle] += abs(s[S.omega]) * dt
+            held = tokens < B_REF + 0.25
+            s[S.deferred] += 1.0 if held else 0.0     # a query already late is sent, not counted as held
+            return held
+        s[S.defer_angle] += abs(s[S.omega]) * dt
         return s[S.defer_angle] < 0.5 * math.pi and tokens < B_REF + 0.25
 
     def step(self, state: np.ndarray, t: float, ra: float, replies_seen: float, theta=None):

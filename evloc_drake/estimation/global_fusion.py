@@ -233,7 +233,7 @@ class GlobalFusion:
             if z_simplified is not None:
                 z_simplified = np.array(z_simplified, dtype=float)
                 z_simplified[2] = x[i[2]]
-        if self.second_order and self._lever is not None:   # the position's second-order moments
+        if self.second_order and self._lever is not None and self.correction == "kalman":   # second-order moments
             x, P = self._second_order_prior(x, P, i)
         fe = self.fix_error
         C = extra = None
@@ -334,11 +334,13 @@ class GlobalFusion:
         snap = getattr(self.kernel, "adaptive_snapshot", None)
         ad_saved = snap() if snap is not None else None    # adaptive R: a replay must not count twice
         x, P, outcome = self._apply(x, P, reply, t)
-        if u_saved is not None and not self._u_replayed:
+        if u_saved is not None and outcome not in ("applied", "reinit"):
+            self.kernel.second_order_lever = u_saved       # nothing fused (gated, refused, a failed replay)
+        elif u_saved is not None and not self._u_replayed:
             # a fix at now: the lever starts again after an applied one (the fix measured the position the
             # steps so far led to); a replayed one (history) has set it at the capture entry and the replay
             # re-accumulated it to now
-            self.kernel.second_order_lever = (0.0, 0.0) if outcome in ("applied", "reinit") else u_saved
+            self.kernel.second_order_lever = (0.0, 0.0)
         self._lever = None
         if ad_saved is not None:
             self.kernel.adaptive_restore(ad_saved)

@@ -32,8 +32,9 @@ dependent pose covariance (:data:`fusion_luft.BOUND_EXTRA_BYTES` = 24: 147 bytes
 
 Measurement rows (:func:`own_rows`, :func:`carried_rows`): the receiver's own range/bearing (7.1) of the
 sender at the receive time, and, from an advanced sender (which fuses nothing itself), the sender's
-measurement of the receiver carried by the message, each with the range/bearing model's second-order
-noise (:func:`fusion_luft.range_bearing_second_order`, as the numpy group loop; ``luft_second_order``).  The sender's pose is the message's, shifted to the
+measurement of the receiver carried by the message; with ``coop.luft_second_order: true`` (off by default
+here, on in the numpy group loop) each with the range/bearing model's second-order noise
+(:func:`fusion_luft.range_bearing_second_order`).  The sender's pose is the message's, shifted to the
 receive time with its global velocity (:func:`~evloc_drake.estimation.cooperative.time_align`); the
 cross-covariance formed from the factors is the one with the sender's error at the message stamp.
 """
@@ -104,7 +105,7 @@ def carried_rows(rho, phi, var_rho, var_phi):
 
 
 def fuse(robot: fl.LuftRobot, factor: fl.FactorMessage, peer_pose, peer_P, groups, gate=math.inf,
-         iterations=ITERATIONS, second_order=True):
+         iterations=ITERATIONS, second_order=False):
     """One received message at ``robot``: :meth:`LuftRobot.receive` with the observation ``groups``
     (pairs of :func:`own_rows` / :func:`carried_rows`: row functions of (own state, peer pose), evaluated at
     the prior and relinearised, and their second-order noise, used when ``second_order``, as

@@ -669,6 +669,8 @@ class LuftReplay:
         counts[st] = counts.get(st, 0) + 1
         if joint and a.f.peer_result is not None:
             # the third message: b's half of the joint update (pose and covariance, the 79-byte layout)
+            if self.budget is not None:
+                self.budget.spend(t)
             log.tx(t, a.f.id, b.f.id, mg.PUSH, mg.WIRE_SIZE)
             log.rx(t, b.f.id, a.f.id, mg.PUSH, mg.WIRE_SIZE)
             st = b.f.apply_peer_result(a.f.id, *a.f.peer_result)

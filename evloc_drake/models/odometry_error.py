@@ -63,9 +63,10 @@ def heading_second_order(lever):
 
     * the mean ``E[p - p^] = -1/2 sum_k Var(e_k) d_k = dp = -u/2`` (exact to second order);
     * the covariance ``1/4 sum_jk Cov(e_j^2, e_k^2) d_j d_k^T = 1/2 sum_jk Cov(e_j, e_k)^2 d_j d_k^T``
-      (Gaussian errors), bounded by ``T = 1/2 u u^T`` (``Cov(e_j, e_k) <= sigma_j sigma_k``): exact for a
-      heading error common to the steps (an initial heading error, a gyro bias, a calibration error), at
-      most 3/2 of the true term for a random-walk heading on a straight leg. The per-step terms alone
+      (Gaussian errors), approximated by ``T = 1/2 u u^T``: exact for a heading error common to the steps
+      (an initial heading error, a gyro bias, a calibration error), up to 3/2 of the true term for a
+      random-walk heading on a straight leg, but below it (1.3-4x in trace, review) for a random-walk heading
+      on a path that turns back on itself (square, out-and-back), where the steps' terms cancel in u. The per-step terms alone
       (``1/2 sum_k Var(e_k)^2 d_k d_k^T``) would miss the steps' cross terms, which dominate.
 
     They lie along the displacement, where the linear P only holds the along-track odometry error: at
