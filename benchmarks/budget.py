@@ -111,9 +111,9 @@ def counts_in_windows(sent, t_start, t_end, window=60.0, step=1.0):
 
 
 def max_in_window(times, window=60.0):
-    """The most of ``times`` in any closed window [t, t + window] (exact: windows starting at each time)."""
-    times = np.sort(np.asarray(times))
-    return int(max((np.count_nonzero((times >= t) & (times <= t + window + 1e-9)) for t in times), default=0))
+    """The most of ``times`` in any closed window [t, t + window] (``estimation.budget.most_in_window``)."""
+    from evloc_drake.estimation.budget import most_in_window
+    return most_in_window(times, window)
 
 
 def run(job):
