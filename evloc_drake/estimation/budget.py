@@ -326,9 +326,10 @@ class BudgetController:
         ra_lim = math.exp(log_lim)
         request = s[S.outstanding] > 0.5
         if not request and ra > ra_lim:
-            if self.window_count(stamps, t) + 1 <= n_w and self.defers(s, t, dt, tokens):
+            room = self.window_count(stamps, t) + 1 <= n_w
+            if room and self.defers(s, t, dt, tokens):
                 s[S.blocked] = 1.0                  # held by the turn guard: its lateness is not integrated
-            elif self.window_count(stamps, t) + 1 <= n_w:
+            elif room:
                 request = True
                 s[S.defer_start] = -1.0
                 s[S.outstanding], s[S.ra_sent], s[S.t_sent] = 1.0, ra, t
