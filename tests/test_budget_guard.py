@@ -201,3 +201,38 @@ def test_in_the_diagram_the_guard_moves_the_fixes_out_of_the_turns():
     assert out[False][2] >= 8 and out[True][2] <= 3
     assert out[False][1] == pytest.approx(0.187, rel=0.15)
     assert out[True][1] == pytest.approx(0.134, rel=0.15)
+
+
+def _built_turn_guard(overrides):
+    """(turn_guard, turn_sigma) of the controller in the estimator built from the square's scenario."""
+    from evloc_drake.scenarios.builder import make_estimator
+    from evloc_drake.scenarios.config import apply_overrides, load_experiment
+    sc = apply_overrides(load_experiment("diagrams/differential_square_30min.yaml").scenario,
+                         ["trigger.kind=budget", "trigger.budget_per_min=4"] + overrides)
+    ctl = make_estimator(sc)[0].GetSubsystemByName("budget_event").controller
+    return ctl.turn_guard, ctl.turn_sigma
+
+
+@pytest.mark.parametrize("overrides, expected", [
+    ([], (True, 0.01)),                                             # the camera's default heading sigma
+    (["sensors.camera_noise_theta=0.03"], (True, 0.03)),           # the scenario's camera, not the model's
+    (["sensors.camera_noise_theta=0.03", "trigger.turn_sigma=0.02"], (True, 0.02)),    # the user's value
+    (["global_sensor=gps"], (True, 0.05)),                          # the GPS's heading sigma at n_ref
+    (["global_sensor=none"], (False, 0.01)),                        # no fix, no heading: no guard
+])
+def test_the_turn_sigma_is_the_scenario_global_sensors_heading_sigma(overrides, expected):
+    """``trigger.turn_sigma: 0`` (the default) takes the heading sigma of the scenario's own global sensor:
+    ``sensors.camera_noise_theta`` for the camera, GpsConfig.sigma_theta_ref (0.05 rad) for the GPS; no
+    global sensor (or a fix without heading, :func:`resolve_turn_sigma` with None) turns the guard off."""
+    guard, sigma = _built_turn_guard(overrides)
+    assert guard is expected[0]
+    assert sigma == pytest.approx(expected[1], rel=1e-12)
+
+
+def test_resolve_turn_sigma_keeps_a_set_value_and_floors_a_noise_free_sensor():
+    from evloc_drake.systems.budget_trigger import MIN_TURN_SIGMA, BudgetEvent, resolve_turn_sigma
+    cfg = BudgetEvent(budget_per_min=2.0)
+    assert resolve_turn_sigma(cfg, 0.02).turn_sigma == 0.02
+    assert resolve_turn_sigma(cfg, 0.0).turn_sigma == MIN_TURN_SIGMA
+    assert resolve_turn_sigma(cfg, None).turn_guard is False
+    assert resolve_turn_sigma(BudgetEvent(budget_per_min=2.0, turn_sigma=0.04), 0.02).turn_sigma == 0.04

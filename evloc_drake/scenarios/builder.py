@@ -140,6 +140,9 @@ def make_estimator(scenario: Scenario, kernel=None, qr=None):
         R_p=qr.get("R_p") if qr else None, gate=innovation_gate, history_horizon=f.history_horizon,
         fix_error=fix_error_model(scenario) if correction == "kalman" else None))
     area = robot_params(scenario, assumed=False).area
+    if trig.kind == "budget":                   # the turn guard's sigma: the global sensor's heading sigma
+        from evloc_drake.systems.budget_trigger import resolve_turn_sigma
+        trig = resolve_turn_sigma(trig, global_heading_sigma(scenario))
     ev = b.AddNamedSystem(f"{trig.kind}_event", make_trigger(trig, robot_area=area, Ts=scenario.Ts))
     _connect_from_filter(b, filt, ev)
     # the ratio R_A is always reported, whatever fires the request
@@ -184,6 +187,14 @@ def fix_error_model(scenario: Scenario):
     gps = sensor_configs(scenario)[5]
     var, tau = gps_bias_statistics(gps)
     return CorrelatedFixError(var, tau, fix_period=1.0 / gps.rate) if var > 0.0 else None
+
+
+def global_heading_sigma(scenario: Scenario):
+    """The heading sigma [rad] of the scenario's global fix: the camera's ``sensors.camera_noise_theta``, the
+    GPS's at its reference satellite count; None without a global sensor."""
+    from evloc_drake.scenarios.world import sensor_configs
+    cam, gps = sensor_configs(scenario)[4:6]
+    return {"camera": cam.sigma_theta, "gps": gps.sigma_theta_ref}.get(scenario.global_sensor)
 
 
 def _gates_on_n_sat(global_sensor):

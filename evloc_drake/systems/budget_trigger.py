@@ -4,7 +4,7 @@ online so the queries meet a budget (:mod:`evloc_drake.estimation.budget` has th
 One config dataclass (:class:`BudgetEvent`), one system (:class:`BudgetTrigger`), one registration.
 """
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
@@ -17,7 +17,7 @@ from evloc_drake.systems.link import REPLY_BYTES, REQUEST_BYTES
 from evloc_drake.systems.triggers import RequestGates, TriggerKind, register_trigger
 from evloc_drake.validation import ConfigError
 
-__all__ = ["BudgetEvent", "BudgetTrigger", "QUERY_BYTES", "check_budget"]
+__all__ = ["BudgetEvent", "BudgetTrigger", "QUERY_BYTES", "check_budget", "resolve_turn_sigma"]
 
 #: bytes one query costs on the link: the request and its reply (systems.link's message format)
 QUERY_BYTES = float(REQUEST_BYTES + REPLY_BYTES)
@@ -33,7 +33,9 @@ class BudgetEvent(RequestGates):
     instead of the prior 1.5; ``start_due``, ``decreasing_step`` and ``late_band`` are the controller's
     options of the same names (:class:`~evloc_drake.estimation.budget.BudgetController`), off by default.
     ``turn_guard`` (on by default) holds a due query while the robot turns (its yaw rate times its round
-    trip above ``turn_sigma`` rad, by default the camera's heading sigma), for at most a quarter turn."""
+    trip above ``turn_sigma`` rad), for at most a quarter turn. ``turn_sigma = 0`` (the default) is the
+    scenario's global sensor's heading sigma (:func:`resolve_turn_sigma`: ``sensors.camera_noise_theta``
+    for the camera, the GPS's heading sigma at its reference satellite count for the GPS)."""
     kind: str = "budget"
     budget_per_min: float = 0.0
     budget_bytes_per_s: float = 0.0
@@ -44,7 +46,7 @@ class BudgetEvent(RequestGates):
     decreasing_step: bool = False
     late_band: float = 0.0
     turn_guard: bool = True
-    turn_sigma: float = CameraConfig.sigma_theta
+    turn_sigma: float = 0.0
 
     @property
     def bytes_per_query(self) -> float:
@@ -62,7 +64,7 @@ def check_budget(config: BudgetEvent, Ts: float) -> None:
         v = getattr(config, name)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise ConfigError(f"trigger.{name} = {v!r} is not allowed: expected a finite number")
-        positive = name in ("ra_lim", "turn_sigma")
+        positive = name == "ra_lim"
         if v < 0 or (positive and v == 0):
             raise ConfigError(f"trigger.{name} = {v!r} is out of range; allowed {'> 0' if positive else '>= 0'}")
     per_min, per_s = config.budget_per_min, config.budget_bytes_per_s
@@ -77,6 +79,23 @@ def check_budget(config: BudgetEvent, Ts: float) -> None:
         what = (f"trigger.budget_per_min = {per_min!r}" if per_min > 0 else
                 f"trigger.budget_bytes_per_s = {per_s!r} ({q:g} queries per minute at {config.bytes_per_query:g} B)")
         raise ConfigError(f"{what} is more than one query per step (Ts = {Ts:g} s: at most {60.0 / Ts:g} per minute)")
+
+
+#: the least turn sigma [rad]: a heading sigma of 0 (a noise-free sensor) holds a query in any measurable turn
+MIN_TURN_SIGMA = 1e-6
+
+
+def resolve_turn_sigma(config: BudgetEvent, heading_sigma) -> BudgetEvent:
+    """``config`` with an automatic ``turn_sigma`` (0) set to the global sensor's heading sigma [rad]:
+    the stale heading |omega| d is compared with the error the fix's heading has anyway. ``heading_sigma``
+    None: the fix carries no heading (a GPS without yaw, the CAN reply's "no heading": the correction leaves
+    the heading alone, so a fix in a turn has no stale heading to avoid) and the guard is off. A
+    ``turn_sigma`` > 0 set by the user is kept."""
+    if config.turn_sigma > 0:
+        return config
+    if heading_sigma is None or not math.isfinite(heading_sigma):
+        return replace(config, turn_guard=False)
+    return replace(config, turn_sigma=max(float(heading_sigma), MIN_TURN_SIGMA))
 
 
 class BudgetTrigger(LeafSystem):
@@ -115,6 +134,8 @@ class BudgetTrigger(LeafSystem):
 
 
 def _make(config: BudgetEvent, robot_area: float, Ts: float) -> BudgetTrigger:
+    """The system; an automatic ``turn_sigma`` not resolved from a scenario (:func:`resolve_turn_sigma`) is
+    the camera model's default heading sigma."""
     check_budget(config, Ts)
     return BudgetTrigger(robot_area, BudgetController(config.queries_per_min, ra_lim0=config.ra_lim,
                                                       measure_growth=bool(config.measure_growth),
@@ -122,7 +143,8 @@ def _make(config: BudgetEvent, robot_area: float, Ts: float) -> BudgetTrigger:
                                                       decreasing_step=bool(config.decreasing_step),
                                                       late_band=float(config.late_band),
                                                       turn_guard=bool(config.turn_guard),
-                                                      turn_sigma=float(config.turn_sigma)), Ts)
+                                                      turn_sigma=float(config.turn_sigma or CameraConfig.sigma_theta)),
+                         Ts)
 
 
 register_trigger(TriggerKind("budget", BudgetEvent, _make, check=check_budget))
