@@ -88,6 +88,10 @@ CONDITIONS = {
     "q4": ["filter.q_scale=4"],
     # held out (not used while the turn guard was designed): the square at 0.21 m/s, the thesis's gates on
     "speed021": ["navigation.speed=0.21"],
+    # review only: the default profile (the Kalman correction, not the thesis's simplified one) on the square
+    # at 0.14 and 0.28 m/s, where the turn guard was not designed
+    "square_default": ["profile=default"],
+    "fast_default": ["profile=default", "navigation.speed=0.28", "trigger.abrupt_motion=false"],
 }
 BUDGETS = [0.5, 1.0, 2.0, 4.0, 8.0]
 LIMITS = [2.0 ** (k / 2) for k in range(-7, 5)]          # 0.088 ... 4, a factor sqrt(2) apart

@@ -200,8 +200,8 @@ def test_a_cubic_ramp_gets_the_best_fixed_limit_with_the_start_and_step_options(
     budget trigger's RMSE ratio to it is within 3 % at B = 4 and 8 for every a (a = 3: 1.014 at both),
     counts 39 and 78, with the options ``start_due``, ``decreasing_step`` and ``late_band`` (:data:`OPTIONS`).
     Without one of the first two the cubic case breaks at B = 4: the first query due at the start with the
-    configured limit (1.077), the constant step from the first queries on (1.12; 1.29 at B = 8); the
-    default, none of the three: 1.46 and 1.37."""
+    configured limit (1.077), the constant step from the first queries on (1.12; 1.29 at B = 8); none of
+    the three: 1.46 and 1.37; the default (``start_due`` only): 1.12 at B = 4."""
     for budget, n_target in ((4.0, 39), (8.0, 78)):
         for a in (1.0, 1.5, 3.0):
             n, ratio = budget_ratio(budget, a, **OPTIONS)
@@ -209,8 +209,9 @@ def test_a_cubic_ramp_gets_the_best_fixed_limit_with_the_start_and_step_options(
     assert budget_ratio(4.0, 3.0, **dict(OPTIONS, start_due=False))[1] > 1.05
     assert budget_ratio(4.0, 3.0, **dict(OPTIONS, decreasing_step=False))[1] > 1.08
     assert budget_ratio(8.0, 3.0, **dict(OPTIONS, decreasing_step=False))[1] > 1.2
-    assert budget_ratio(4.0, 3.0)[1] > 1.4                      # the default, none of the options
-    assert budget_ratio(8.0, 3.0)[1] > 1.3
+    assert budget_ratio(4.0, 3.0, start_due=False)[1] > 1.4     # none of the options
+    assert budget_ratio(8.0, 3.0, start_due=False)[1] > 1.3
+    assert budget_ratio(4.0, 3.0)[1] == pytest.approx(1.116, abs=0.01)     # the default: start_due only
 
 
 def test_the_limit_falls_only_past_the_overdue_band_where_the_window_can_catch_up():
@@ -237,15 +238,17 @@ def test_measured_growth_spends_the_budget_as_well_as_the_best_fixed_limit():
 
 
 def test_the_first_query_is_due_half_an_interval_after_the_start():
-    """``start_due``: the bucket starts empty, so the first query is due at half a token, 0.5 / r = 30.6 s at B = 1
+    """``start_due`` (the default): the bucket starts empty, so the first query is due at half a token, 0.5 / r = 30.6 s at B = 1
     (r = 0.98 / 60 per s), whatever the configured first limit (0.025 or 10, a factor 400 apart) and the
     R_A growth (linear or cubic); before it, the limit reported is the prior growth law's prediction of
-    R_A at the due time, above R_A. The count then is n(t) = 1/2 + r (t - t1)."""
+    R_A at the due time, above R_A. The count then is n(t) = 1/2 + r (t - t1). Without it the first query
+    goes as soon as R_A passes the configured limit, more than 10 s off the due time."""
     due = 0.5 * 60.0 / 0.98
     for ra_lim0 in (0.025, 10.0):
         for a in (1.0, 3.0):
             sent, limits, _ = simulate(1.0, duration=200.0, a=a, ra_lim0=ra_lim0, start_due=True)
-            assert abs(simulate(1.0, duration=200.0, a=a, ra_lim0=ra_lim0)[0][0] - due) > 10.0   # the default
+            assert abs(sent[0] - simulate(1.0, duration=200.0, a=a, ra_lim0=ra_lim0)[0][0]) < 1e-9   # the default
+            assert abs(simulate(1.0, duration=200.0, a=a, ra_lim0=ra_lim0, start_due=False)[0][0] - due) > 10.0
             assert abs(sent[0] - due) <= 2 * TS, (ra_lim0, a, sent[0])
     ctl = BudgetController(1.0, start_due=True)
     _, lim, _ = ctl.step(ctl.initial_state(), 10.0, 0.2, 0)

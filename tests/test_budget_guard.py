@@ -178,14 +178,15 @@ def test_in_the_diagram_the_guard_moves_the_fixes_out_of_the_turns():
     the robot's yaw rate swings by about 1 rad/s all the time and the fixes of the plain budget trigger turn
     the true heading by more than 3 deg between the camera's capture and the correction in 9 of its 12
     fixes after the first (which the guard cannot hold: no round trip measured yet); with the guard in 2,
-    with the same 13 queries, and the RMSE falls from 0.187 to 0.134 m. Fails with the guard not passed
-    from the config to the controller, or with the heading read from another field of pose_velocity."""
+    with the same 13 queries, and the RMSE falls from 0.187 to 0.134 m (the first query at the configured
+    limit, ``start_due=false``, as when the guard was measured). Fails with the guard not passed from the
+    config to the controller, or with the heading read from another field of pose_velocity."""
     from evloc_drake.scenarios.builder import run_scenario
     from evloc_drake.scenarios.config import apply_overrides, load_experiment
     from evloc_drake.systems.ports import REPLY
     base = apply_overrides(load_experiment("diagrams/differential_square_30min.yaml").scenario,
                            ["duration=200", "seed=1", "navigation.speed=0.28", "trigger.abrupt_motion=false",
-                            "trigger.kind=budget", "trigger.budget_per_min=4"])
+                            "trigger.kind=budget", "trigger.budget_per_min=4", "trigger.start_due=false"])
     out = {}
     for guard in (False, True):
         r = run_scenario(apply_overrides(base, [f"trigger.turn_guard={str(guard).lower()}"]))

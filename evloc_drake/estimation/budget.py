@@ -117,7 +117,7 @@ class BudgetController:
     gain: float = 0.5
     horizon: float = 120.0
     margin: float = 0.02
-    start_due: bool = False
+    start_due: bool = True
     decreasing_step: bool = False
     late_band: float = 0.0
     growth_exponent: float = 1.5

@@ -42,7 +42,7 @@ class BudgetEvent(RequestGates):
     query_bytes: float = 0.0
     ra_lim: float = 0.5
     measure_growth: bool = False
-    start_due: bool = False
+    start_due: bool = True
     decreasing_step: bool = False
     late_band: float = 0.0
     turn_guard: bool = True
