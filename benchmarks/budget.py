@@ -36,11 +36,14 @@ limit breaks the budget's 60-s window. Each fixed sweep's roughness (rms of log 
 its limits) is printed with it.
 
 ``--conditions speed021`` (the square at 0.21 m/s, the thesis's gates on) was held out of the turn guard's
-design: its fixed sweep and budget runs were first run after the guard was fixed.
+design: its fixed sweep and budget runs were first run after the guard was fixed. ``square_default`` and
+``fast_default`` are the square at 0.14 and 0.28 m/s with ``profile=default`` (the Kalman correction): a
+review of the guard off the thesis profile it was designed on.
 
-``--budget-set trigger.start_due=true,trigger.decreasing_step=true,trigger.late_band=0.5`` runs the budget
-trigger with the controller's options (estimation/budget.py; give it its own ``--out``);
-``--budget-set trigger.turn_guard=false`` runs it without its default turn guard (the controller before it).
+``--budget-set trigger.decreasing_step=true,trigger.late_band=0.5`` runs the budget trigger with the
+controller's options (estimation/budget.py; give it its own ``--out``); ``--budget-set
+trigger.turn_guard=false`` runs it without its default turn guard, ``--budget-set trigger.start_due=false``
+with the first query at the configured limit (the controller before the due start).
 
 Runs are cached in OUT/results.json (``--reuse`` re-uses the runs it holds and adds the missing ones);
 ``--parts fixed`` / ``--parts budget`` run one half (e.g. in two processes with two ``--out``), ``--also``
@@ -441,7 +444,7 @@ def main(argv=None):
     ap.add_argument("--coop-limits", default="3.73,11.2,22.4", help="fixed R_A,lim rows beside the coop budgets")
     ap.add_argument("--coop-duration", type=float, default=1200.0)
     ap.add_argument("--budget-set", default="", help="more overrides for the budget runs, comma-separated (e.g. "
-                                                    "trigger.start_due=true,trigger.decreasing_step=true,"
+                                                    "trigger.decreasing_step=true,"
                                                     "trigger.late_band=0.5); use its own --out: the cache keys "
                                                     "do not name them")
     ap.add_argument("--diagnose", default="", help="cells COND:B,... : the budget run against the fixed limits "

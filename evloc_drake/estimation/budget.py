@@ -34,13 +34,21 @@ with variance-based triggering", IEEE TAC 59(12)):
   covariance choose: a step of one per query would make every interval 1/r, i.e. a periodic trigger.
 - **Overdue.** While a query is overdue (b > 1/2, or past ``late_band`` tokens more) the limit falls by
   k_p per token of lateness, and a full bucket lowers ``mu`` at that rate, so a first limit far too high
-  cannot stall the trigger. The first query (from ``ra_lim0``) sets the phase (the bucket restarts at half
-  a token) and ``mu = m``.
+  cannot stall the trigger. The first query sets the phase (the bucket restarts at half a token) and
+  ``mu = m``.
+- **Start** (``start_due``, on by default). The bucket starts empty, so the first query is due half an
+  interval after the start (the count n(t) = 1/2 + r (t - t1) still rounds to r t), and before it the
+  limit is the prior growth law's prediction of R_A at that due time from the R_A seen now, i.e. the
+  first query is sent when due (:meth:`start_log_limit`). Without it the first query goes when R_A first
+  passes the configured ``ra_lim0`` (0.5: about 17 s in on the square, at every B), which at B <= 1 spends
+  one of 5 or 10 queries where the error is still small and, where the window allows one query per
+  window (N_w = 1), shifts every later query by the same amount.
 - **Turn guard** (``turn_guard``). The simplified correction (8.2) sets the heading to the camera's, and
   neither it nor (8.1) moves the heading for the delay, so a fix captured while the robot turns at
   omega is applied about omega d off (d the fix's age: more than the round trip). A budget trigger
   chooses *when* to spend a scarce query, so it holds a due query while that error would exceed the
-  camera's own heading sigma: ``|omega| d > turn_sigma``, omega from the robot's heading estimate (its
+  fix's own heading sigma: ``|omega| d > turn_sigma`` (the scenario's global sensor's heading sigma,
+  systems.budget_trigger.resolve_turn_sigma), omega from the robot's heading estimate (its
   gyro and encoders; the step that applied a fix is skipped) and d its measured round trip, request to
   reply (it falls at once to a shorter one and rises by a quarter of a longer one, counting at most
   twice d, since a gate can hold a request). The thesis's abrupt-motion inhibit (L13405-13440) holds
@@ -52,11 +60,7 @@ with variance-based triggering", IEEE TAC 59(12)):
   tokens, so the count and the window are kept. On by default: over the benchmark's 20 cells (4 paths or
   speeds x 5 budgets, 8 seeds) it lowers the RMSE's geometric mean over the best fixed limit from 1.07 to
   0.87 at the same counts (README, budget section); ``turn_guard=False`` is the controller without it.
-- **Options (off by default).** ``start_due``: the bucket starts empty, so the first query is due half
-  an interval after the start (the count n(t) = 1/2 + r (t - t1) still rounds to r t), and before it the
-  limit is the prior growth law's prediction of R_A at that due time from the R_A seen now, i.e. the
-  first query is sent when due (:meth:`start_log_limit`), not at a configured ``ra_lim0`` that the
-  overdue term at once lowers. ``decreasing_step``: the dual step at the k-th query is
+- **Options (off by default).** ``decreasing_step``: the dual step at the k-th query is
   ``max(1 / (g (k - 1)), 1 / (r H))``, at most 1, so the first look-aheads are averaged (Robbins & Monro
   1951, "A stochastic approximation method", Ann. Math. Stat. 22: the step 1/k) before the constant step
   tracks a limit that moves with the path (constant-step stochastic approximation, Kushner & Yin 2003,
@@ -64,10 +68,10 @@ with variance-based triggering", IEEE TAC 59(12)):
   that many tokens of lateness (where the window can catch a late query up, N_w >= 2), so queries stay on
   R_A crossings instead of the limit sinking under a flat R_A (the square's in-place turns, where a fix
   sets the heading far off: the simplified correction (8.2) takes the camera's heading, stale by the
-  link's delay). Together they bring a noise-free cubic R_A ramp (the prior exponent wrong) from 1.46 to
-  1.01 of the best fixed limit's RMSE at B = 4 (tests/test_budget.py); on the simulated paths they move
-  where the fixes land relative to the corners, which decides the RMSE more than the limit does, so they
-  are not the default (README, budget section).
+  link's delay). With ``start_due`` they bring a noise-free cubic R_A ramp (the prior exponent wrong) from
+  1.46 (none of the three) and 1.12 (``start_due`` alone) to 1.01 of the best fixed limit's RMSE at B = 4
+  (tests/test_budget.py); on the simulated paths they move where the fixes land relative to the corners,
+  which decides the RMSE more than the limit does, so they are not the default (README, budget section).
 - **Gains.** With R_A ~ tau^a' a query corrects the fraction eta (g a + k_i) / a' of the log error in
   the limit; g = 0.5, k_i = 0.5, a = 1.5 keep it below 1 (no overshoot) for a' >= 1.25 eta and below 2
   (stable) for a' >= 0.63 eta. The window still caps the freedom: at 98 % of ceil(B) per 60 s the count
@@ -237,7 +241,7 @@ class BudgetController:
         return abs(s[BUDGET_STATE.omega]) * s[BUDGET_STATE.rtt]
 
     def turning(self, s: np.ndarray) -> bool:
-        """The stale heading exceeds ``turn_sigma`` (the camera's heading sigma)."""
+        """The stale heading exceeds ``turn_sigma`` (the global sensor's heading sigma)."""
         return self.stale_heading(s) > self.turn_sigma
 
     def update_heading(self, s: np.ndarray, theta, dt: float, new_reply: bool) -> None:

@@ -28,10 +28,10 @@ class BudgetEvent(RequestGates):
     """R_A > R_A,lim with R_A,lim adapted to a budget: ``budget_per_min`` queries per minute, or
     ``budget_bytes_per_s`` bytes per second of link traffic at ``query_bytes`` per query (request + reply;
     0 = the link's format, :data:`QUERY_BYTES`). Set exactly one budget. ``ra_lim`` is the first R_A,lim
-    (with ``start_due`` only the limit until an R_A is seen: the first query is sent when due, half an
-    interval in); ``measure_growth`` makes the look-ahead use each cycle's measured R_A growth exponent
-    instead of the prior 1.5; ``start_due``, ``decreasing_step`` and ``late_band`` are the controller's
-    options of the same names (:class:`~evloc_drake.estimation.budget.BudgetController`), off by default.
+    (with ``start_due``, the default, only the limit until an R_A is seen: the first query is sent when due,
+    half an interval in); ``measure_growth`` makes the look-ahead use each cycle's measured R_A growth
+    exponent instead of the prior 1.5; ``start_due`` (on), ``decreasing_step`` and ``late_band`` (off) are
+    the controller's options of the same names (:class:`~evloc_drake.estimation.budget.BudgetController`).
     ``turn_guard`` (on by default) holds a due query while the robot turns (its yaw rate times its round
     trip above ``turn_sigma`` rad), for at most a quarter turn. ``turn_sigma = 0`` (the default) is the
     scenario's global sensor's heading sigma (:func:`resolve_turn_sigma`: ``sensors.camera_noise_theta``
