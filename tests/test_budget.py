@@ -135,6 +135,17 @@ def test_window_holds_when_a_gate_delays_the_requests():
         assert len(sent) >= 0.8 * 10 * budget
 
 
+def test_a_request_the_gate_held_is_caught_up_within_the_window():
+    """B = 8, the gate closed from 10 to 40 s: the query due at 11.5 s waits there, and the tokens that pile
+    up meanwhile (3.9 by 40 s) are spent as soon as the gate opens, one per round trip (40.0, 40.15, 40.3 s)
+    while the window has room: 8 queries in the first 60 s (ceil(B), the window full), 23 by 180 s, the
+    count 0.98 x 8 x 3 = 23.5 (the window then repeats the burst 60 s later: 100.15, 100.3, 100.45 s)."""
+    sent, _, _ = simulate(8.0, duration=180.0, gate=lambda t: not (10.0 <= t < 40.0))
+    assert sent[0] == pytest.approx(3.85) and sent[1:4] == pytest.approx([40.0, 40.15, 40.3])
+    assert np.count_nonzero(sent <= 60.0) == 8 and len(sent) == 23
+    assert max_in_window(sent, 60.0) == 8
+
+
 def test_growth_estimate_recovers_the_exponent_of_a_power_law():
     """R_A = c tau^a: the two-point slope between a checkpoint and the request is a, from the latest
     checkpoint at most tau / 1.5 (else the one before), clipped to [0.5, 3]; none: the prior 1.5."""
