@@ -639,6 +639,7 @@ def _plot(res, conds, budgets, limits, seeds, path, base=None):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib import ticker
     fig, axes = plt.subplots(1, len(conds), figsize=(4.2 * len(conds), 3.8), squeeze=False)
     for ax, c in zip(axes[0], conds):
         fixed = {v: [res[f"{c}|fixed|{v:g}|{s}"] for s in seeds] for v in limits}
@@ -659,6 +660,9 @@ def _plot(res, conds, budgets, limits, seeds, path, base=None):
                 ax.plot([qo], [ro], "x", color="tab:blue", label="baseline controller" if b == budgets[0] else None)
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.xaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))    # no overlapping minor labels
+        ax.xaxis.set_minor_formatter(ticker.NullFormatter())
+        ax.set_xticks([q for q in (3, 5, 10, 20, 40, 80, 160) if f[0][0] * 0.8 <= q <= f[-1][0] * 1.25])
         ax.set_xlabel("queries in the run (mean over seeds)")
         ax.set_title(c)
         ax.grid(True, which="both", alpha=0.3)
