@@ -43,9 +43,9 @@ with variance-based triggering", IEEE TAC 59(12)):
   passes the configured ``ra_lim0`` (0.5: about 17 s in on the square, at every B), which at B <= 1 spends
   one of 5 or 10 queries where the error is still small and, where the window allows one query per
   window (N_w = 1), shifts every later query by the same amount. Paired on the benchmark's seeds it gives
-  0.64-0.95 of the RMSE without it at B <= 1 off the plain square (circle B = 1: 1.19 -> 1.11 of the best
-  fixed limit; 0.28 m/s B = 0.5: 1.19 -> 0.77) and 1.07-1.27 at 0.28 m/s for B >= 2, where the shifted
-  phase moves the fixes relative to the corners (README, budget section).
+  0.64-1.00 of the RMSE without it at B <= 1 (1.08 on the square at B = 0.5; circle B = 1: 1.19 -> 1.11 of
+  the best fixed limit; 0.28 m/s B = 0.5: 1.19 -> 0.77) and 1.10-1.27 at 0.28 m/s for B >= 2, where the
+  shifted phase moves the fixes relative to the corners (README, budget section).
 - **Turn guard** (``turn_guard``). The simplified correction (8.2) sets the heading to the camera's, and
   neither it nor (8.1) moves the heading for the delay, so a fix captured while the robot turns at
   omega is applied about omega d off (d the fix's age: more than the round trip). A budget trigger
