@@ -36,11 +36,14 @@ limit breaks the budget's 60-s window. Each fixed sweep's roughness (rms of log 
 its limits) is printed with it.
 
 ``--conditions speed021`` (the square at 0.21 m/s, the thesis's gates on) was held out of the turn guard's
-design: its fixed sweep and budget runs were first run after the guard was fixed.
+design: its fixed sweep and budget runs were first run after the guard was fixed. ``square_default`` and
+``fast_default`` are the square at 0.14 and 0.28 m/s with ``profile=default`` (the Kalman correction): a
+review of the guard off the thesis profile it was designed on.
 
-``--budget-set trigger.start_due=true,trigger.decreasing_step=true,trigger.late_band=0.5`` runs the budget
-trigger with the controller's options (estimation/budget.py; give it its own ``--out``);
-``--budget-set trigger.turn_guard=false`` runs it without its default turn guard (the controller before it).
+``--budget-set trigger.decreasing_step=true,trigger.late_band=0.5`` runs the budget trigger with the
+controller's options (estimation/budget.py; give it its own ``--out``); ``--budget-set
+trigger.turn_guard=false`` runs it without its default turn guard, ``--budget-set trigger.start_due=false``
+with the first query at the configured limit (the controller before the due start).
 
 Runs are cached in OUT/results.json (``--reuse`` re-uses the runs it holds and adds the missing ones);
 ``--parts fixed`` / ``--parts budget`` run one half (e.g. in two processes with two ``--out``), ``--also``
@@ -88,6 +91,10 @@ CONDITIONS = {
     "q4": ["filter.q_scale=4"],
     # held out (not used while the turn guard was designed): the square at 0.21 m/s, the thesis's gates on
     "speed021": ["navigation.speed=0.21"],
+    # review only: the default profile (the Kalman correction, not the thesis's simplified one) on the square
+    # at 0.14 and 0.28 m/s, where the turn guard was not designed
+    "square_default": ["profile=default"],
+    "fast_default": ["profile=default", "navigation.speed=0.28", "trigger.abrupt_motion=false"],
 }
 BUDGETS = [0.5, 1.0, 2.0, 4.0, 8.0]
 LIMITS = [2.0 ** (k / 2) for k in range(-7, 5)]          # 0.088 ... 4, a factor sqrt(2) apart
@@ -437,7 +444,7 @@ def main(argv=None):
     ap.add_argument("--coop-limits", default="3.73,11.2,22.4", help="fixed R_A,lim rows beside the coop budgets")
     ap.add_argument("--coop-duration", type=float, default=1200.0)
     ap.add_argument("--budget-set", default="", help="more overrides for the budget runs, comma-separated (e.g. "
-                                                    "trigger.start_due=true,trigger.decreasing_step=true,"
+                                                    "trigger.decreasing_step=true,"
                                                     "trigger.late_band=0.5); use its own --out: the cache keys "
                                                     "do not name them")
     ap.add_argument("--diagnose", default="", help="cells COND:B,... : the budget run against the fixed limits "
@@ -632,6 +639,7 @@ def _plot(res, conds, budgets, limits, seeds, path, base=None):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib import ticker
     fig, axes = plt.subplots(1, len(conds), figsize=(4.2 * len(conds), 3.8), squeeze=False)
     for ax, c in zip(axes[0], conds):
         fixed = {v: [res[f"{c}|fixed|{v:g}|{s}"] for s in seeds] for v in limits}
@@ -652,6 +660,9 @@ def _plot(res, conds, budgets, limits, seeds, path, base=None):
                 ax.plot([qo], [ro], "x", color="tab:blue", label="baseline controller" if b == budgets[0] else None)
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.xaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))    # no overlapping minor labels
+        ax.xaxis.set_minor_formatter(ticker.NullFormatter())
+        ax.set_xticks([q for q in (3, 5, 10, 20, 40, 80, 160) if f[0][0] * 0.8 <= q <= f[-1][0] * 1.25])
         ax.set_xlabel("queries in the run (mean over seeds)")
         ax.set_title(c)
         ax.grid(True, which="both", alpha=0.3)

@@ -135,6 +135,17 @@ def test_window_holds_when_a_gate_delays_the_requests():
         assert len(sent) >= 0.8 * 10 * budget
 
 
+def test_a_request_the_gate_held_is_caught_up_within_the_window():
+    """B = 8, the gate closed from 10 to 40 s: the query due at 11.5 s waits there, and the tokens that pile
+    up meanwhile (3.9 by 40 s) are spent as soon as the gate opens, one per round trip (40.0, 40.15, 40.3 s)
+    while the window has room: 8 queries in the first 60 s (ceil(B), the window full), 23 by 180 s, the
+    count 0.98 x 8 x 3 = 23.5 (the window then repeats the burst 60 s later: 100.15, 100.3, 100.45 s)."""
+    sent, _, _ = simulate(8.0, duration=180.0, gate=lambda t: not (10.0 <= t < 40.0))
+    assert sent[0] == pytest.approx(3.85) and sent[1:4] == pytest.approx([40.0, 40.15, 40.3])
+    assert np.count_nonzero(sent <= 60.0) == 8 and len(sent) == 23
+    assert max_in_window(sent, 60.0) == 8
+
+
 def test_growth_estimate_recovers_the_exponent_of_a_power_law():
     """R_A = c tau^a: the two-point slope between a checkpoint and the request is a, from the latest
     checkpoint at most tau / 1.5 (else the one before), clipped to [0.5, 3]; none: the prior 1.5."""
@@ -200,8 +211,8 @@ def test_a_cubic_ramp_gets_the_best_fixed_limit_with_the_start_and_step_options(
     budget trigger's RMSE ratio to it is within 3 % at B = 4 and 8 for every a (a = 3: 1.014 at both),
     counts 39 and 78, with the options ``start_due``, ``decreasing_step`` and ``late_band`` (:data:`OPTIONS`).
     Without one of the first two the cubic case breaks at B = 4: the first query due at the start with the
-    configured limit (1.077), the constant step from the first queries on (1.12; 1.29 at B = 8); the
-    default, none of the three: 1.46 and 1.37."""
+    configured limit (1.077), the constant step from the first queries on (1.12; 1.29 at B = 8); none of
+    the three: 1.46 and 1.37; the default (``start_due`` only): 1.12 at B = 4."""
     for budget, n_target in ((4.0, 39), (8.0, 78)):
         for a in (1.0, 1.5, 3.0):
             n, ratio = budget_ratio(budget, a, **OPTIONS)
@@ -209,8 +220,9 @@ def test_a_cubic_ramp_gets_the_best_fixed_limit_with_the_start_and_step_options(
     assert budget_ratio(4.0, 3.0, **dict(OPTIONS, start_due=False))[1] > 1.05
     assert budget_ratio(4.0, 3.0, **dict(OPTIONS, decreasing_step=False))[1] > 1.08
     assert budget_ratio(8.0, 3.0, **dict(OPTIONS, decreasing_step=False))[1] > 1.2
-    assert budget_ratio(4.0, 3.0)[1] > 1.4                      # the default, none of the options
-    assert budget_ratio(8.0, 3.0)[1] > 1.3
+    assert budget_ratio(4.0, 3.0, start_due=False)[1] > 1.4     # none of the options
+    assert budget_ratio(8.0, 3.0, start_due=False)[1] > 1.3
+    assert budget_ratio(4.0, 3.0)[1] == pytest.approx(1.116, abs=0.01)     # the default: start_due only
 
 
 def test_the_limit_falls_only_past_the_overdue_band_where_the_window_can_catch_up():
@@ -237,15 +249,17 @@ def test_measured_growth_spends_the_budget_as_well_as_the_best_fixed_limit():
 
 
 def test_the_first_query_is_due_half_an_interval_after_the_start():
-    """``start_due``: the bucket starts empty, so the first query is due at half a token, 0.5 / r = 30.6 s at B = 1
+    """``start_due`` (the default): the bucket starts empty, so the first query is due at half a token, 0.5 / r = 30.6 s at B = 1
     (r = 0.98 / 60 per s), whatever the configured first limit (0.025 or 10, a factor 400 apart) and the
     R_A growth (linear or cubic); before it, the limit reported is the prior growth law's prediction of
-    R_A at the due time, above R_A. The count then is n(t) = 1/2 + r (t - t1)."""
+    R_A at the due time, above R_A. The count then is n(t) = 1/2 + r (t - t1). Without it the first query
+    goes as soon as R_A passes the configured limit, more than 10 s off the due time."""
     due = 0.5 * 60.0 / 0.98
     for ra_lim0 in (0.025, 10.0):
         for a in (1.0, 3.0):
             sent, limits, _ = simulate(1.0, duration=200.0, a=a, ra_lim0=ra_lim0, start_due=True)
-            assert abs(simulate(1.0, duration=200.0, a=a, ra_lim0=ra_lim0)[0][0] - due) > 10.0   # the default
+            assert abs(sent[0] - simulate(1.0, duration=200.0, a=a, ra_lim0=ra_lim0)[0][0]) < 1e-9   # the default
+            assert abs(simulate(1.0, duration=200.0, a=a, ra_lim0=ra_lim0, start_due=False)[0][0] - due) > 10.0
             assert abs(sent[0] - due) <= 2 * TS, (ra_lim0, a, sent[0])
     ctl = BudgetController(1.0, start_due=True)
     _, lim, _ = ctl.step(ctl.initial_state(), 10.0, 0.2, 0)

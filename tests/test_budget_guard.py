@@ -178,14 +178,15 @@ def test_in_the_diagram_the_guard_moves_the_fixes_out_of_the_turns():
     the robot's yaw rate swings by about 1 rad/s all the time and the fixes of the plain budget trigger turn
     the true heading by more than 3 deg between the camera's capture and the correction in 9 of its 12
     fixes after the first (which the guard cannot hold: no round trip measured yet); with the guard in 2,
-    with the same 13 queries, and the RMSE falls from 0.187 to 0.134 m. Fails with the guard not passed
-    from the config to the controller, or with the heading read from another field of pose_velocity."""
+    with the same 13 queries, and the RMSE falls from 0.187 to 0.134 m (the first query at the configured
+    limit, ``start_due=false``, as when the guard was measured). Fails with the guard not passed from the
+    config to the controller, or with the heading read from another field of pose_velocity."""
     from evloc_drake.scenarios.builder import run_scenario
     from evloc_drake.scenarios.config import apply_overrides, load_experiment
     from evloc_drake.systems.ports import REPLY
     base = apply_overrides(load_experiment("diagrams/differential_square_30min.yaml").scenario,
                            ["duration=200", "seed=1", "navigation.speed=0.28", "trigger.abrupt_motion=false",
-                            "trigger.kind=budget", "trigger.budget_per_min=4"])
+                            "trigger.kind=budget", "trigger.budget_per_min=4", "trigger.start_due=false"])
     out = {}
     for guard in (False, True):
         r = run_scenario(apply_overrides(base, [f"trigger.turn_guard={str(guard).lower()}"]))
@@ -201,3 +202,38 @@ def test_in_the_diagram_the_guard_moves_the_fixes_out_of_the_turns():
     assert out[False][2] >= 8 and out[True][2] <= 3
     assert out[False][1] == pytest.approx(0.187, rel=0.15)
     assert out[True][1] == pytest.approx(0.134, rel=0.15)
+
+
+def _built_turn_guard(overrides):
+    """(turn_guard, turn_sigma) of the controller in the estimator built from the square's scenario."""
+    from evloc_drake.scenarios.builder import make_estimator
+    from evloc_drake.scenarios.config import apply_overrides, load_experiment
+    sc = apply_overrides(load_experiment("diagrams/differential_square_30min.yaml").scenario,
+                         ["trigger.kind=budget", "trigger.budget_per_min=4"] + overrides)
+    ctl = make_estimator(sc)[0].GetSubsystemByName("budget_event").controller
+    return ctl.turn_guard, ctl.turn_sigma
+
+
+@pytest.mark.parametrize("overrides, expected", [
+    ([], (True, 0.01)),                                             # the camera's default heading sigma
+    (["sensors.camera_noise_theta=0.03"], (True, 0.03)),           # the scenario's camera, not the model's
+    (["sensors.camera_noise_theta=0.03", "trigger.turn_sigma=0.02"], (True, 0.02)),    # the user's value
+    (["global_sensor=gps"], (True, 0.05)),                          # the GPS's heading sigma at n_ref
+    (["global_sensor=none"], (False, 0.01)),                        # no fix, no heading: no guard
+])
+def test_the_turn_sigma_is_the_scenario_global_sensors_heading_sigma(overrides, expected):
+    """``trigger.turn_sigma: 0`` (the default) takes the heading sigma of the scenario's own global sensor:
+    ``sensors.camera_noise_theta`` for the camera, GpsConfig.sigma_theta_ref (0.05 rad) for the GPS; no
+    global sensor (or a fix without heading, :func:`resolve_turn_sigma` with None) turns the guard off."""
+    guard, sigma = _built_turn_guard(overrides)
+    assert guard is expected[0]
+    assert sigma == pytest.approx(expected[1], rel=1e-12)
+
+
+def test_resolve_turn_sigma_keeps_a_set_value_and_floors_a_noise_free_sensor():
+    from evloc_drake.systems.budget_trigger import MIN_TURN_SIGMA, BudgetEvent, resolve_turn_sigma
+    cfg = BudgetEvent(budget_per_min=2.0)
+    assert resolve_turn_sigma(cfg, 0.02).turn_sigma == 0.02
+    assert resolve_turn_sigma(cfg, 0.0).turn_sigma == MIN_TURN_SIGMA
+    assert resolve_turn_sigma(cfg, None).turn_guard is False
+    assert resolve_turn_sigma(BudgetEvent(budget_per_min=2.0, turn_sigma=0.04), 0.02).turn_sigma == 0.04
