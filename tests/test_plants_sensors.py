@@ -252,12 +252,16 @@ def test_gyro_and_accelerometers_bias_noise():
 def test_suite_ackermann_vectors_and_determinism():
     p = ACKERMANN_NXT
 
-    def run(seed, slip):
+    def run(seed, slip, steer_offset=0.0):
         plant = AckermannPlant(initial_pose=(1, 1, 0))
-        suite = NxtSensorSuite(p, robot="ackermann", seed=seed, slip=slip)
+        suite = NxtSensorSuite(p, robot="ackermann", seed=seed, slip=slip, steer_offset=steer_offset)
         return open_loop(plant, (50.0, 20.0), suite=suite, T=6.0, logs=("state", "steer"))[0]
 
     a, a2, b, ns = run(3, True), run(3, True), run(4, True), run(3, False)
+    # a steering zero error phi_0: the robot reads phi_true - phi_0, and (3.39) uses what it reads
+    off = run(3, True, steer_offset=0.01)
+    np.testing.assert_allclose(off["suite_z_enc"][1, 1:] - a["suite_z_enc"][1, 1:], -0.01, atol=1e-12)   # after the first step
+    np.testing.assert_allclose(off["suite_z_v"][2], off["suite_z_enc"][0] * np.tan(off["suite_z_enc"][1]) / p.wheelbase)
     assert np.array_equal(a["suite_z_v"], a2["suite_z_v"])                 # same seed, same numbers
     assert not np.array_equal(a["suite_z_v"], b["suite_z_v"])
     assert a["suite_u"].shape[0] == 3 and ns["suite_u"].shape[0] == 2

@@ -31,6 +31,7 @@ class RobotConfig:
     kind: str = "differential"          # differential | ackermann
     wheel_radius_error: float = 0.01    # relative calibration error of the radius the robot assumes
     track_error: float = 0.02           # relative error of the wheel track (or wheelbase) it assumes
+    steer_offset: float = 0.0           # rad, Ackermann steering zero error: the robot reads phi_true - steer_offset
     # auto (from the profile) | fixed (the two errors above and sensors.gyro_bias as given) | drawn (they
     # are the 1-sigma of N(0, sigma^2) draws from the seed, the priors the filter assumes)
     calibration: str = "auto"
@@ -171,6 +172,7 @@ _RANGES = {
     "duration": (0.0, 7 * 86400.0, False), "Ts": (1e-4, 1.0, False), "log_period": (1e-4, 60.0, False),
     "seed": (0, 2**31 - 1, True),
     "robot.wheel_radius_error": (-0.5, 0.5, True), "robot.track_error": (-0.5, 0.5, True),
+    "robot.steer_offset": (-0.5, 0.5, True),
     "filter.q_scale": (0.0, 1e6, False), "filter.r_scale": (0.0, 1e6, False),
     "filter.gate_prob": (0.5, 1.0 - 1e-12, False), "filter.gate_recover_after": (0, 1000, True),
     "filter.history_horizon": (0.05, 60.0, False),
@@ -545,6 +547,9 @@ def validate(scenario: Scenario) -> Scenario:
     if scenario.robot.wheel_slip > 0.0 and kind != "differential":
         raise ConfigError(f"robot.wheel_slip = {scenario.robot.wheel_slip!r} is not allowed for robot.kind = "
                           f"{kind!r}: only the differential plant slips (its tyres: AckermannSlip)")
+    if scenario.robot.steer_offset != 0.0 and kind != "ackermann":
+        raise ConfigError(f"robot.steer_offset = {scenario.robot.steer_offset!r} is not allowed for robot.kind = "
+                          f"{kind!r}: only the Ackermann robot steers")
     if kind not in get_variant(scenario.filter.name).robots:
         raise ConfigError(f"filter.name = {scenario.filter.name!r} is not allowed for robot.kind = {kind!r}")
     if scenario.filter.process_noise == "motion" and not motion_noise_supported(scenario.filter.name):

@@ -98,7 +98,8 @@ def make_world(scenario: Scenario) -> World:
     else:
         plant = AckermannPlant(true_p, Ts=Ts, initial_pose=x0)
         suite = NxtSensorSuite(true_p, "ackermann", Ts, seed, encoder=enc, gyro=gyro, compass=compass,
-                               accel=accel, slip=get_variant(scenario.filter.name).slip_sensors)
+                               accel=accel, slip=get_variant(scenario.filter.name).slip_sensors,
+                               steer_offset=scenario.robot.steer_offset)
     navi = WaypointNavigator(path, mode=kind, params=assumed_p, Ts=Ts, v_ref=n.speed, lookahead=n.lookahead,
                              estimate_size=5)
     systems = {"plant": plant, "sensors": suite, "navigator": navi}

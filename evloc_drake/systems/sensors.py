@@ -67,6 +67,8 @@ class NxtSensorSuite(LeafSystem):
         vy_factor: Ackermann vy_enc = vy_factor * vx_enc * tan(phi_enc). The thesis writes
             vy_enc ~ vx tan(phi) (L13229, factor 1); the default 0.5 = l_r/l is the kinematic
             lateral velocity of the body centre P0 (consistent with the plant).
+        steer_offset: Ackermann steering zero error phi_0 [rad]: the robot reads phi_true - phi_0 (the
+            steering offset of the odometry error model's calibration, ``AckermannOdometryError``).
 
     Input ports: ``state`` (5 differential / 6 Ackermann, the plant's true x), ``wheel_angles`` (2),
     ``wheel_accel`` (2 / 4).
@@ -86,7 +88,8 @@ class NxtSensorSuite(LeafSystem):
                  seed: int = 0, encoder: EncoderConfig = EncoderConfig(),
                  gyro: GyroConfig = GyroConfig(), compass: CompassConfig = CompassConfig(),
                  accel: AccelConfig = AccelConfig(), slip: bool = False,
-                 steer_gear: float = ACKERMANN_STEER_GEAR, vy_factor: float = 0.5):
+                 steer_gear: float = ACKERMANN_STEER_GEAR, vy_factor: float = 0.5,
+                 steer_offset: float = 0.0):
         super().__init__()
         if robot not in ("differential", "ackermann"):
             raise ValueError(f"robot must be 'differential' or 'ackermann', got {robot!r}")
@@ -111,6 +114,7 @@ class NxtSensorSuite(LeafSystem):
             self._l = params.wheelbase
             self._g = encoder.steer_gear if encoder.steer_gear is not None else steer_gear
             self._vyf = float(vy_factor)
+            self._phi0 = float(steer_offset)
             ns, na, nu, ne = ACKERMANN_STATE.size, 4, (3 if self.slip else 2), 3
         self._in_state = self.DeclareVectorInputPort("state", ns)
         self._in_ang = self.DeclareVectorInputPort("wheel_angles", 2)
@@ -179,7 +183,7 @@ class NxtSensorSuite(LeafSystem):
             dr, df = cr - it[_INTERNAL.count0], cf - it[_INTERNAL.count1]
             cf0 = it[_INTERNAL.front_count0]
         vx = dr * self._kc * self._r / self.Ts
-        phi = self._g * (cf - cf0) * self._kc
+        phi = self._g * (cf - cf0) * self._kc - self._phi0
         wfe = df * self._kc / self.Ts
         tphi = math.tan(phi)
         w_enc = vx * tphi / self._l                     # (3.39)
