@@ -459,13 +459,22 @@ class MotionNoiseKernel:
     skips, carries the heading uncertainty into the position (without it a straight leg never grows a
     cross-track covariance). A step without a usable velocity measurement (predict only) keeps (5.42)'s
     ``A_pv P_v A_pv^T``: its velocity is the model's prediction, whose error does not telescope.
+
+    ``accelerometers``: ``(Sigma_u, b_u)`` of :func:`~evloc_drake.models.odometry_error.accelerometer_input_statistics`
+    for the assumed accelerometer noise (None: no accelerometer terms). The local KF's DC gain of its input
+    (:func:`~evloc_drake.models.odometry_error.local_input_gains`, from the kernel's Q_v, R_v, H_v, B_v) turns
+    them into the error model's ``accel_white`` and ``accel_bias_column``; recomputed when R_v is adapted
+    (:meth:`set_yaw_noise`).
     """
 
     #: fixes are fused with the position's second-order moments (GlobalFusion._second_order_prior)
     second_order_fix = True
 
-    def __init__(self, kernel, error_model):
+    def __init__(self, kernel, error_model, accelerometers=None):
         self._k = kernel
+        self._accel = accelerometers
+        if accelerometers is not None:
+            error_model = self._with_accelerometers(error_model, getattr(kernel, "R_v", None))
         self.error_model = error_model
         self.consider = odo.ConsiderOdometry(error_model)
         self._diff = isinstance(error_model, odo.DifferentialOdometryError)
@@ -626,8 +635,19 @@ class MotionNoiseKernel:
         if gyro_noise_sigma is not None and math.isfinite(gyro_noise_sigma) and gyro_noise_sigma > 0.0:
             sg = float(gyro_noise_sigma)
         em = dataclasses.replace(em, heading_weight=w_enc, gyro_weight=w_gyr, gyro_noise_sigma=sg)
+        em = self._with_accelerometers(em, np.diag(r))      # the local KF's input gain at the adapted R_v
         self.error_model = em
         self.consider.model = em
+
+    def _with_accelerometers(self, em, R_v):
+        """``em`` with the accelerometers' white and bias terms for the local KF's gain at ``R_v``."""
+        k = self._k
+        if self._accel is None or R_v is None or not hasattr(k, "B_v") or not hasattr(k, "H_v"):
+            return em
+        Q_v = np.asarray(k.Q, dtype=float)[3:, 3:]
+        G = odo.local_input_gains(Q_v, R_v, k.H_v, k.B_v)
+        white, column = odo.accelerometer_terms(G, self._accel[0], self._accel[1], float(k.Ts))
+        return dataclasses.replace(em, accel_white=white, accel_bias_column=column)
 
     def _measured(self, z_v) -> bool:
         """The kernel corrects its velocity with ``z_v`` this step (the same test as its local step)."""

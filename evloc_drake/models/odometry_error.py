@@ -22,6 +22,15 @@ over steps (the pose error it causes stays below one count). It is a velocity me
 ``encoder_speed_variance`` = (q / Ts)^2 / 6 (the difference of two uniform rounding errors), not a
 process noise.
 
+The accelerometers do not telescope. The local KF predicts its velocity with them, ``x_v += B_v u``
+(3.23)/(3.52), and corrects it with the encoders, gyro and compass: in steady state its corrected velocity
+is ``(I - K H)`` times the accelerometer-integrated prediction plus ``K z`` (5.45), so the input's white
+noise and bias reach the velocity with the DC gain ``G_u = (K H)^-1 (I - K H) B_v`` (:func:`local_input_gains`;
+about 3.5 Ts for the differential speed with Table 8.1's Q_v and R_v_enc) and then the pose, step after step.
+The measurements' DC gains sum to one (their shares, :func:`fused_yaw_weights`); the input's is what the
+encoder error model alone leaves out. :func:`accelerometer_terms` gives its white ``(ds, dth)`` covariance
+per step and the column of a residual accelerometer bias (a consider parameter).
+
 :func:`step_noise` gives, for one step, the pose Jacobian ``A``, the white increment covariance
 ``Q_white`` and the calibration sensitivity ``J_c``; :class:`ConsiderOdometry` propagates
 ``(P, S)`` and returns the step's process noise ``Q = P_k - A P_{k-1} A^T`` that a filter adds.
@@ -37,7 +46,8 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["WHEEL_SLIP_PRIOR", "DifferentialOdometryError", "AckermannOdometryError", "arc_jacobians", "step_noise", "fused_yaw_weights",
-           "ConsiderOdometry", "encoder_speed_variance", "heading_second_order"]
+           "ConsiderOdometry", "encoder_speed_variance", "heading_second_order", "local_input_gains",
+           "accelerometer_terms", "accelerometer_input_statistics"]
 
 
 #: the filter's prior of the non-systematic wheel slip k_wheel [m]: wheel-distance variance per metre rolled
@@ -49,6 +59,58 @@ def encoder_speed_variance(wheel_radius: float, Ts: float, counts_per_rev: int =
     """Variance of one wheel's speed from a count difference: (q/Ts)^2/6 with q = 2 pi r / cpr."""
     q = 2.0 * math.pi * wheel_radius / counts_per_rev
     return (q / Ts) ** 2 / 6.0
+
+
+def local_input_gains(Q_v, R_v, H_v, B_v, tol: float = 1e-14, max_iter: int = 100000) -> np.ndarray:
+    """``G_u`` (nv x nu): the DC gain of the local KF's input ``u`` into its corrected velocity x_v.
+
+    The local KF of the cascades (5.45) is ``x^-_k = x^+_{k-1} + B_v u_k``, ``x^+_k = (I - K H) x^-_k + K z_k``
+    (A_v = I). Its steady-state gain follows from the Riccati recursion ``P^- = P^+ + Q_v``,
+    ``P^+ = (P^-^-1 + H^T R^-1 H)^-1`` (iterated to convergence). A constant input error ``du`` then moves
+    x^+ by ``(K H)^-1 (I - K H) B_v du``, and a white one moves the integrated x^+ by the same gain per step
+    at frequencies well below the filter's bandwidth, which the pose integrates. ``I - K H = P^+ (P^-)^-1``
+    and ``K H = P^+ H^T R^-1 H`` in the information form."""
+    Q = np.atleast_2d(np.asarray(Q_v, dtype=float))
+    R = np.asarray(R_v, dtype=float)
+    R = np.diag(R) if R.ndim == 1 else R
+    H = np.asarray(H_v, dtype=float)
+    B = np.asarray(B_v, dtype=float)
+    J = H.T @ np.linalg.solve(R, H)
+    P = Q.copy()
+    for _ in range(max_iter):
+        Pn = np.linalg.inv(np.linalg.inv(P + Q) + J)
+        if np.max(np.abs(Pn - P)) <= tol * max(1.0, float(np.max(np.abs(Pn)))):
+            P = Pn
+            break
+        P = Pn
+    KH = P @ J
+    I_KH = P @ np.linalg.inv(P + Q)
+    return np.linalg.solve(KH, I_KH @ B)
+
+
+def accelerometer_input_statistics(kind: str, axis_variance: float, gamma: float = 0.5, lam: float = 0.0):
+    """``(Sigma_u, b_u)``: the white covariance (2x2) of the local KF's input per sample for a white noise of
+    ``axis_variance`` [(m/s^2)^2] on every accelerometer axis, and the input's response to a residual bias
+    common to the axes (per m/s^2 of it).
+
+    Differential (3.22): ``u = (gamma (a_R + a_L), lam gamma (a_R - a_L))``: ``Sigma_u = 2 axis_variance
+    diag(gamma^2, lam^2 gamma^2)``, ``b_u = (2 gamma, 0)``. Ackermann no slip: ``u = (u1, u3) =
+    (a_fx + a_rx, a_fy - a_ry)`` (L3313-3323; B_v holds lambda_a, lambda_alpha_gamma): ``Sigma_u = 2
+    axis_variance I``, ``b_u = (2, 0)``. A bias common to the axes cancels in the difference channel."""
+    v = float(axis_variance)
+    if kind == "differential":
+        return np.diag((2.0 * v * gamma * gamma, 2.0 * v * (lam * gamma) ** 2)), np.array((2.0 * gamma, 0.0))
+    return np.diag((2.0 * v, 2.0 * v)), np.array((2.0, 0.0))
+
+
+def accelerometer_terms(G_u, Sigma_u, b_u, Ts: float):
+    """``((w00, w01, w11), (c_ds, c_dth))``: the white covariance of one step's ``(ds, dth)`` from the
+    accelerometers, ``Ts^2 G_u Sigma_u G_u^T`` (the step integrates the velocity over Ts), and the step's
+    sensitivity to the common bias, ``-Ts G_u b_u`` (the estimate runs ahead of the truth by it)."""
+    G = np.asarray(G_u, dtype=float)
+    W = Ts * Ts * G @ np.asarray(Sigma_u, dtype=float) @ G.T
+    c = -Ts * G @ np.asarray(b_u, dtype=float)
+    return (float(W[0, 0]), float(0.5 * (W[0, 1] + W[1, 0])), float(W[1, 1])), (float(c[0]), float(c[1]))
 
 
 def heading_second_order(lever):
@@ -104,7 +166,11 @@ class DifferentialOdometryError:
     ``heading_weight^2`` (the gyro sees the true turn, so a wheel's slip reaches the fused heading only
     through the encoder's share), the gyro's white rate noise ``gyro_noise_sigma`` [rad/s per sample]
     with ``(gyro_weight gyro_noise_sigma Ts)^2``. The compass's yaw rate is a difference of absolute
-    readings: its noise telescopes like the encoder counts and adds nothing."""
+    readings: its noise telescopes like the encoder counts and adds nothing.
+
+    The accelerometers' share (:func:`accelerometer_terms`): ``accel_white`` ``(w00, w01, w11)`` is added to
+    the step's white ``(ds, dth)`` covariance, ``accel_bias_column`` is the step's sensitivity to a residual
+    accelerometer bias ``b_a ~ N(0, accel_bias_sigma^2)``, the last calibration parameter (zero: no column)."""
     track: float = 0.148
     k_wheel: float = 1e-5
     sigma_radius: float = 0.01
@@ -114,10 +180,13 @@ class DifferentialOdometryError:
     gyro_bias_sigma: float = 0.0
     gyro_noise_sigma: float = 0.0
     Ts: float = 0.05
+    accel_white: tuple = (0.0, 0.0, 0.0)
+    accel_bias_column: tuple = (0.0, 0.0)
+    accel_bias_sigma: float = 0.0
 
     @property
     def sigma_c(self) -> np.ndarray:
-        return np.array((self.sigma_radius, self.sigma_track, self.gyro_bias_sigma))
+        return np.array((self.sigma_radius, self.sigma_track, self.gyro_bias_sigma, self.accel_bias_sigma))
 
     def arc(self, motion):
         ds_L, ds_R = float(motion[0]), float(motion[1])
@@ -133,7 +202,8 @@ class DifferentialOdometryError:
         k, b, w = self.k_wheel, self.track, self.heading_weight
         vl, vr = k * abs(ds_L), k * abs(ds_R)
         g = self.gyro_weight * self.gyro_noise_sigma * self.Ts
-        return 0.25 * (vl + vr), w * 0.5 * (vr - vl) / b, w * w * (vl + vr) / (b * b) + g * g
+        a00, a01, a11 = self.accel_white
+        return 0.25 * (vl + vr) + a00, w * 0.5 * (vr - vl) / b + a01, w * w * (vl + vr) / (b * b) + g * g + a11
 
     def encoder_yaw_rate_variance(self, motion, wheel_speed_variance: float = 0.0) -> float:
         """Variance [(rad/s)^2] of the encoders' yaw rate against the true one in a step of ``motion``,
@@ -148,11 +218,13 @@ class DifferentialOdometryError:
     def calibration_floats(self, ds, dth):
         """:meth:`calibration` rows as two tuples (hot path)."""
         w = self.heading_weight
-        return (-ds, 0.0, 0.0), (-w * dth, w * dth, self.gyro_weight * self.Ts)
+        c0, c1 = self.accel_bias_column
+        return (-ds, 0.0, 0.0, c0), (-w * dth, w * dth, self.gyro_weight * self.Ts, c1)
 
     def calibration(self, motion) -> np.ndarray:
-        """2x2 ``d (ds, dth)_true / d c``: true ds = ds_meas / (1 + eps_r),
-        true dth = dth_meas (1 + eps_b) / (1 + eps_r), linearised at c = 0."""
+        """2 x 4 ``d (ds, dth)_true / d c``: true ds = ds_meas / (1 + eps_r),
+        true dth = dth_meas (1 + eps_b) / (1 + eps_r), linearised at c = 0; the gyro bias; the accelerometer
+        bias (``accel_bias_column``)."""
         return np.array(self.calibration_floats(*self.arc(motion)))
 
 
@@ -164,7 +236,8 @@ class AckermannOdometryError:
     ``k_wheel`` [m]: rear-wheel distance variance per metre; ``sigma_steer`` [rad]: white steering
     noise per step; ``sigma_radius``, ``sigma_wheelbase``: relative calibration errors;
     ``sigma_steer_offset`` [rad]: constant steering offset. ``c = (eps_r, eps_l, phi_0, b_g, c_lat, k_slip,
-    k_us)``; ``heading_weight``, ``gyro_weight``, ``gyro_bias_sigma`` as for the differential robot.
+    k_us, b_a)``; the accelerometers' terms (``accel_white``, ``accel_bias_column``, ``accel_bias_sigma``)
+    as for the differential robot; ``heading_weight``, ``gyro_weight``, ``gyro_bias_sigma`` as for the differential robot.
 
     ``lateral_offset_sigma`` [m]: the no-slip model (3.52) moves the tracked point along the heading,
     but the body centre of a car-like robot also moves sideways by ``l_r dth`` in a turn (l_r: rear
@@ -195,11 +268,15 @@ class AckermannOdometryError:
     sigma_side_slip: float = 0.0
     sigma_understeer: float = 0.0
     Ts: float = 0.05
+    accel_white: tuple = (0.0, 0.0, 0.0)
+    accel_bias_column: tuple = (0.0, 0.0)
+    accel_bias_sigma: float = 0.0
 
     @property
     def sigma_c(self) -> np.ndarray:
         return np.array((self.sigma_radius, self.sigma_wheelbase, self.sigma_steer_offset, self.gyro_bias_sigma,
-                         self.lateral_offset_sigma, self.sigma_side_slip, self.sigma_understeer))
+                         self.lateral_offset_sigma, self.sigma_side_slip, self.sigma_understeer,
+                         self.accel_bias_sigma))
 
     def speed_squared(self, ds: float) -> float:
         v = ds / self.Ts
@@ -210,7 +287,7 @@ class AckermannOdometryError:
         lateral offset ``dth``, the side slip ``-v^2 dth``; zero for the other parameters."""
         ds, dth = self.arc(motion)
         m = theta + 0.5 * dth
-        J = np.zeros((3, 7))
+        J = np.zeros((3, 8))
         J[0, 4], J[1, 4] = -math.sin(m) * dth, math.cos(m) * dth
         k = -self.speed_squared(ds) * dth
         J[0, 5], J[1, 5] = -math.sin(m) * k, math.cos(m) * k
@@ -230,7 +307,8 @@ class AckermannOdometryError:
         g = math.tan(phi) / self.wheelbase          # d dth / d ds
         h = self._dth_dphi(ds, phi)                 # d dth / d phi
         gn = self.gyro_weight * self.gyro_noise_sigma * self.Ts
-        return vs, w * g * vs, w * w * (g * g * vs + h * h * self.sigma_steer ** 2) + gn * gn
+        a00, a01, a11 = self.accel_white
+        return vs + a00, w * g * vs + a01, w * w * (g * g * vs + h * h * self.sigma_steer ** 2) + gn * gn + a11
 
     def encoder_yaw_rate_variance(self, motion, wheel_speed_variance: float = 0.0) -> float:
         """As :meth:`DifferentialOdometryError.encoder_yaw_rate_variance` for (3.39)'s ``w = v tan(phi) / l``:
@@ -244,9 +322,10 @@ class AckermannOdometryError:
 
     def calibration_floats(self, ds, dth, phi):
         w = self.heading_weight
-        return ((-ds, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+        c0, c1 = self.accel_bias_column
+        return ((-ds, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, c0),
                 (-w * dth, w * dth, w * self._dth_dphi(ds, phi), self.gyro_weight * self.Ts, 0.0, 0.0,
-                 -w * self.speed_squared(ds) * dth))
+                 -w * self.speed_squared(ds) * dth, c1))
 
     def white(self, motion) -> np.ndarray:
         """2x2 covariance of the fused ``(ds, dth)``'s independent errors."""
@@ -258,11 +337,7 @@ class AckermannOdometryError:
         d ds = -ds eps_r; d dth = dth (eps_l - eps_r) + (d dth / d phi) phi_0 - v^2 dth k_us (the
         encoder-share weights as in :meth:`calibration_floats`)."""
         ds, phi = float(motion[0]), float(motion[1])
-        dth = ds * math.tan(phi) / self.wheelbase
-        w = self.heading_weight
-        return np.array(((-ds, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
-                         (-w * dth, w * dth, w * self._dth_dphi(ds, phi), self.gyro_weight * self.Ts, 0.0, 0.0,
-                          -w * self.speed_squared(ds) * dth)))
+        return np.array(self.calibration_floats(ds, ds * math.tan(phi) / self.wheelbase, phi))
 
 
 def fused_yaw_weights(R_v, yaw_rows=(1, 2, 3), encoder_row=1, gyro_row=2):
@@ -336,7 +411,7 @@ class ConsiderOdometry:
         else:                     # direct sensitivities along body y: lateral offset (4), side slip (5)
             C0, C1 = mdl.calibration_floats(ds, dth, b)
             k = -mdl.speed_squared(ds) * dth
-            lats = (None, None, None, None, (-s * dth, c * dth), (-s * k, c * k), None)
+            lats = (None, None, None, None, (-s * dth, c * dth), (-s * k, c * k), None, None)
         a02, a12 = -2.0 * hs, 2.0 * hc            # A = [[1, 0, -ds s], [0, 1, ds c], [0, 0, 1]]
         S0, S1, S2 = S
         n0, n1, n2 = [], [], []

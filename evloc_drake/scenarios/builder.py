@@ -86,7 +86,8 @@ def make_kernel(scenario: Scenario):
     assumed = robot_params(scenario, assumed=True)
     kernel = make_filter(f.name, assumed, scenario.Ts, qr)
     if motion:
-        kernel = MotionNoiseKernel(kernel, odometry_error_model(scenario, kernel, assumed))
+        kernel = MotionNoiseKernel(kernel, odometry_error_model(scenario, kernel, assumed),
+                                   accelerometers=accelerometer_model(scenario, assumed))
     if f.adaptive_noise:                     # outermost: its scale covers the motion noise too
         kernel = AdaptiveNoiseKernel(kernel)
     return kernel, qr
@@ -96,6 +97,20 @@ def make_kernel(scenario: Scenario):
 #: to about 1 % in radius and 2 % in track / wheelbase, the gyro's residual bias after the static test
 #: of §8.1.3 about 0.06 deg/s, its white rate noise 0.02 rad/s per sample (the assumed sensor noise)
 RADIUS_PRIOR, TRACK_PRIOR, GYRO_BIAS_PRIOR, GYRO_NOISE_PRIOR = 0.01, 0.02, 0.001, 0.02
+#: the accelerometers' assumed white noise per axis [m/s^2] (the sensor default) and residual bias after the
+#: static calibration [m/s^2] (the sensor default, common to the axes as the sensor model has it)
+ACCEL_NOISE_PRIOR, ACCEL_BIAS_PRIOR = 0.05, 0.003
+
+
+def accelerometer_model(scenario: Scenario, assumed):
+    """``(Sigma_u, b_u)`` of the local KF's accelerometer input (the assumed noise plus the 9.81/200 m/s^2
+    resolution's rounding, models.odometry_error.accelerometer_input_statistics)."""
+    from evloc_drake.models import odometry_error as odo
+    from evloc_drake.models.sensors import AccelConfig
+    var = ACCEL_NOISE_PRIOR ** 2 + AccelConfig().resolution ** 2 / 12.0
+    if scenario.robot.kind == "differential":
+        return odo.accelerometer_input_statistics("differential", var, assumed.gamma, assumed.lam)
+    return odo.accelerometer_input_statistics("ackermann", var)
 
 
 def odometry_error_model(scenario: Scenario, kernel, assumed):
@@ -109,7 +124,8 @@ def odometry_error_model(scenario: Scenario, kernel, assumed):
         w_enc, w_gyr = 1.0, 0.0
     common = dict(k_wheel=odo.WHEEL_SLIP_PRIOR, sigma_radius=RADIUS_PRIOR, heading_weight=w_enc, gyro_weight=w_gyr,
                   gyro_bias_sigma=GYRO_BIAS_PRIOR if w_gyr > 0 else 0.0,
-                  gyro_noise_sigma=GYRO_NOISE_PRIOR if w_gyr > 0 else 0.0, Ts=scenario.Ts)
+                  gyro_noise_sigma=GYRO_NOISE_PRIOR if w_gyr > 0 else 0.0, Ts=scenario.Ts,
+                  accel_bias_sigma=ACCEL_BIAS_PRIOR)
     if scenario.robot.kind == "differential":
         return odo.DifferentialOdometryError(track=assumed.wheel_track, sigma_track=TRACK_PRIOR, **common)
     # the tyre coefficients' priors: 1 sigma = the magnitudes of the plant's bicycle/tyre model (AckermannSlip)
