@@ -96,3 +96,21 @@ def test_without_the_terms_the_model_misses_most_of_the_error(errors):
     var_x = np.var(errors[:, 0])
     assert _model_covariance(accelerometers=False, bias=False)[0, 0] < 0.01 * var_x
     assert _model_covariance(bias=False)[0, 0] < 0.5 * var_x       # the white part alone: a third
+
+
+def test_closed_form_equals_the_riccati_iteration_and_the_adapted_path():
+    k, _ = _kernel()
+    Q = np.asarray(k.Q)[3:, 3:]
+    G = odo.local_input_gains(Q, k.R_v, k.H_v, k.B_v)
+    R = np.asarray(k.R_v).copy()
+    R[0, 1] = R[1, 0] = 1e-12                  # not diagonal: the iterated recursion
+    assert np.allclose(odo.local_input_gains(Q, R, k.H_v, k.B_v), G, rtol=1e-6, atol=1e-9)
+    # the wrapper's float path (used when the adaptive R_v changes) equals the numpy one
+    acc = odo.accelerometer_input_statistics("differential", SIGMA_AXIS ** 2, DIFFERENTIAL_NXT.gamma,
+                                             DIFFERENTIAL_NXT.lam)
+    mk = MotionNoiseKernel(k, odo.DifferentialOdometryError(Ts=TS, accel_bias_sigma=SIGMA_BIAS), accelerometers=acc)
+    r = np.array((0.002, 0.06, 0.06, 0.3))
+    em = mk._with_accelerometers(mk.error_model, np.diag(r))
+    white, column = odo.accelerometer_terms(odo.local_input_gains(Q, np.diag(r), k.H_v, k.B_v), acc[0], acc[1], TS)
+    assert np.allclose(em.accel_white, white, rtol=1e-9, atol=0.0) and np.allclose(em.accel_bias_column, column)
+    assert em.accel_white[2] > 1.5 * mk.error_model.accel_white[2]     # less weight on the yaw-rate sensors

@@ -644,9 +644,29 @@ class MotionNoiseKernel:
         k = self._k
         if self._accel is None or R_v is None or not hasattr(k, "B_v") or not hasattr(k, "H_v"):
             return em
+        fast = getattr(self, "_acc_fast", None)
+        R = np.asarray(R_v, dtype=float)
+        if fast is not None and R.shape == (len(fast[0]), len(fast[0])) and not np.any(R - np.diag(np.diag(R))):
+            # decoupled channels (odometry_error.local_input_gains' closed form) in floats: per step when adapted
+            rows, q, b, sig, bu, Ts = fast
+            r = np.diag(R).tolist()
+            G = []
+            for i in range(2):
+                j = sum(h[i] * h[i] / ri for h, ri in zip(rows, r))
+                pm = 0.5 * (q[i] + math.sqrt(q[i] * q[i] + 4.0 * q[i] / j))
+                G.append(b[i] / (pm * j))
+            white = (Ts * Ts * G[0] * G[0] * sig[0], 0.0, Ts * Ts * G[1] * G[1] * sig[1])
+            column = (-Ts * G[0] * bu[0], -Ts * G[1] * bu[1])
+            return dataclasses.replace(em, accel_white=white, accel_bias_column=column)
         Q_v = np.asarray(k.Q, dtype=float)[3:, 3:]
-        G = odo.local_input_gains(Q_v, R_v, k.H_v, k.B_v)
+        G = odo.local_input_gains(Q_v, R, k.H_v, k.B_v)
         white, column = odo.accelerometer_terms(G, self._accel[0], self._accel[1], float(k.Ts))
+        Sig, H, B = np.asarray(self._accel[0], float), np.asarray(k.H_v, float), np.asarray(k.B_v, float)
+        decoupled = all(not np.any(M - np.diag(np.diag(M))) for M in (Q_v, B, Sig, H.T @ H)) and \
+            np.all(np.diag(Q_v) > 0.0) and G.shape == (2, 2)
+        if decoupled:                          # the float path for later calls
+            self._acc_fast = (H.tolist(), np.diag(Q_v).tolist(), np.diag(B).tolist(), np.diag(Sig).tolist(),
+                              np.asarray(self._accel[1], float).tolist(), float(k.Ts))
         return dataclasses.replace(em, accel_white=white, accel_bias_column=column)
 
     def _measured(self, z_v) -> bool:

@@ -69,13 +69,22 @@ def local_input_gains(Q_v, R_v, H_v, B_v, tol: float = 1e-14, max_iter: int = 10
     ``P^+ = (P^-^-1 + H^T R^-1 H)^-1`` (iterated to convergence). A constant input error ``du`` then moves
     x^+ by ``(K H)^-1 (I - K H) B_v du``, and a white one moves the integrated x^+ by the same gain per step
     at frequencies well below the filter's bandwidth, which the pose integrates. ``I - K H = P^+ (P^-)^-1``
-    and ``K H = P^+ H^T R^-1 H`` in the information form."""
+    and ``K H = P^+ H^T R^-1 H`` in the information form.
+
+    Decoupled channels (Q_v, B_v and ``J = H^T R^-1 H`` diagonal, as KF2s4m/KF2e4m with a diagonal R_v) have
+    the closed form ``P^-_i = (Q_i + sqrt(Q_i^2 + 4 Q_i / J_i)) / 2``, ``G_ii = B_ii / (P^-_i J_i)`` (the
+    adaptive R_v recomputes it every step); otherwise the recursion is iterated."""
     Q = np.atleast_2d(np.asarray(Q_v, dtype=float))
     R = np.asarray(R_v, dtype=float)
     R = np.diag(R) if R.ndim == 1 else R
     H = np.asarray(H_v, dtype=float)
     B = np.asarray(B_v, dtype=float)
     J = H.T @ np.linalg.solve(R, H)
+    diag = lambda M: not np.any(M - np.diag(np.diag(M)))    # noqa: E731
+    q, j = np.diag(Q), np.diag(J)
+    if diag(Q) and diag(J) and diag(B) and np.all(q > 0.0) and np.all(j > 0.0):
+        pm = 0.5 * (q + np.sqrt(q * q + 4.0 * q / j))
+        return np.diag(np.diag(B) / (pm * j))
     P = Q.copy()
     for _ in range(max_iter):
         Pn = np.linalg.inv(np.linalg.inv(P + Q) + J)
