@@ -35,6 +35,8 @@ def one_line_error(r, *needles):
     (["--can", "virtual:x", "--mavlink", "udpin:127.0.0.1:notaport"], ["HOST:PORT"]),
     (["--can", "virtual:x", "--mavlink", "tcp:127.0.0.1:1"], ["tcp:127.0.0.1:1", "connection refused"]),
     (["--can", "virtual:x", "--set", "nosuchfield=1"], ["nosuchfield"]),
+    (["--can", "virtual:x", "--set", "robot.kind=ackermann", "--set", "filter.name=KF2e4m", "--set",
+      "robot.steer_offset=0.01"], ["robot.steer_offset = 0.01", "bridge"]),
 ])
 def test_bad_endpoint_is_one_line_exit_2(tmp_path, args, needles):
     one_line_error(evloc("hil", "run", *args, "--duration", 0.3, "--out", tmp_path), *needles)

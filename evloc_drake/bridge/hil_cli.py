@@ -32,7 +32,11 @@ def _scenario(path, overrides=()):
         sc = load_experiment(diagram_path(path)).scenario
     else:
         sc = Scenario()
-    return apply_overrides(sc, list(overrides)) if overrides else sc
+    sc = apply_overrides(sc, list(overrides)) if overrides else sc
+    if sc.robot.steer_offset != 0.0:      # a simulated robot's error: the bridge's robot has its own
+        raise ConfigError(f"robot.steer_offset = {sc.robot.steer_offset!r}: the bridge and its emulated NXT do not "
+                          "model a steering zero error (a simulation field); leave it 0 over the bridge")
+    return sc
 
 
 def _robot_id(ns) -> int:
