@@ -662,8 +662,8 @@ class MotionNoiseKernel:
         G = odo.local_input_gains(Q_v, R, k.H_v, k.B_v)
         white, column = odo.accelerometer_terms(G, self._accel[0], self._accel[1], float(k.Ts))
         Sig, H, B = np.asarray(self._accel[0], float), np.asarray(k.H_v, float), np.asarray(k.B_v, float)
-        decoupled = all(not np.any(M - np.diag(np.diag(M))) for M in (Q_v, B, Sig, H.T @ H)) and \
-            np.all(np.diag(Q_v) > 0.0) and G.shape == (2, 2)
+        decoupled = all(not np.any(M - np.diag(np.diag(M))) for M in (Q_v, B, Sig)) and \
+            bool(np.all(np.count_nonzero(H, axis=1) <= 1)) and np.all(np.diag(Q_v) > 0.0) and G.shape == (2, 2)
         if decoupled:                          # the float path for later calls
             self._acc_fast = (H.tolist(), np.diag(Q_v).tolist(), np.diag(B).tolist(), np.diag(Sig).tolist(),
                               np.asarray(self._accel[1], float).tolist(), float(k.Ts))

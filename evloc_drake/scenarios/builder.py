@@ -98,7 +98,9 @@ def make_kernel(scenario: Scenario):
 #: of §8.1.3 about 0.06 deg/s, its white rate noise 0.02 rad/s per sample (the assumed sensor noise)
 RADIUS_PRIOR, TRACK_PRIOR, GYRO_BIAS_PRIOR, GYRO_NOISE_PRIOR = 0.01, 0.02, 0.001, 0.02
 #: the accelerometers' assumed white noise per axis [m/s^2] (the sensor default) and residual bias after the
-#: static calibration [m/s^2] (the sensor default, common to the axes as the sensor model has it)
+#: static calibration [m/s^2] (the scenario's default ``sensors.accel_bias``, which the simulated suite applies
+#: to every axis; a bias common to the axes moves the speed only; independent per-axis biases, which would also
+#: bias the yaw rate, are not modelled)
 ACCEL_NOISE_PRIOR, ACCEL_BIAS_PRIOR = 0.05, 0.003
 
 
