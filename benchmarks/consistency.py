@@ -7,6 +7,8 @@ true sensor noise, robots and global sensors.
     python benchmarks/consistency.py --full --noise 1 --speed 0.28 --sensor gps   # one slice of it
     python benchmarks/consistency.py --duration 600 --seeds 5 --jobs 2
     python benchmarks/consistency.py --full --noise 3 --only-adaptive     # the x3 goal's rows only
+    python benchmarks/consistency.py --full --paths lemniscate polar_rose double_diagonal_square --speed 0.21 \
+        --noise 1 --seed 11 --duration 200 --jobs 2                        # held out: other paths, speed, robots
 
 Each cell runs the default profile's local filter and its EBGC (KF2s4m on the differential robot,
 KF2e4m on the Ackermann) and, at noise x3 (every noise with ``--adaptive``), both with
@@ -37,12 +39,14 @@ import itertools
 
 import numpy as np
 
+from evloc_drake.models.navigation import PATHS as PATH_REGISTRY
 from evloc_drake.models.odometry_error import WHEEL_SLIP_PRIOR
 from evloc_drake.scenarios.builder import run_scenario
 from evloc_drake.scenarios.config import Scenario, apply_overrides
 from evloc_drake.scenarios.parallel import run_all
 
 PATHS = ("square", "circle", "double_square", "rectangle")
+PATH_NAMES = tuple(PATH_REGISTRY)
 SPEEDS = (0.07, 0.14, 0.28)
 NOISE = (0.5, 1.0, 3.0)
 ROBOTS = ("differential", "ackermann")
@@ -133,8 +137,11 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=1, help="first seed")
     ap.add_argument("--seeds", type=int, default=3, help="Monte Carlo runs per row (seed, seed+1, ...)")
     ap.add_argument("--noise", type=float, nargs="+", default=None,
-                    help="only these noise factors (e.g. --full --noise 1: the x1 matrix)")
-    ap.add_argument("--speed", type=float, nargs="+", default=None, help="only these speeds [m/s]")
+                    help="only these noise factors (e.g. --full --noise 1: the x1 matrix; with --full any factor)")
+    ap.add_argument("--speed", type=float, nargs="+", default=None,
+                    help="only these speeds [m/s] (with --full: these speeds, any value)")
+    ap.add_argument("--paths", nargs="+", default=None, metavar="PATH",
+                    help=f"with --full: these paths instead of {', '.join(PATHS)} (any of {', '.join(PATH_NAMES)})")
     ap.add_argument("--sensor", choices=SENSORS, nargs="+", default=None, help="only these global sensors")
     ap.add_argument("--robot", choices=ROBOTS, nargs="+", default=None, help="only these robots")
     ap.add_argument("--jobs", type=int, default=0)
@@ -144,12 +151,24 @@ def main(argv=None):
     ns = ap.parse_args(argv)
     if ns.seeds < 1:
         ap.error("--seeds must be at least 1")
-    cells = list(itertools.product(PATHS, SPEEDS, NOISE, ROBOTS, SENSORS)) if ns.full else quick_cells()
-    if ns.noise:
+    if ns.paths and not ns.full:
+        ap.error("--paths needs --full")
+    bad = [p for p in ns.paths or () if p not in PATH_NAMES]
+    if bad:
+        ap.error(f"--paths {' '.join(bad)}: unknown; allowed: {', '.join(PATH_NAMES)}")
+    if any(not (0.0 < v <= 1.0) for v in ns.speed or ()):
+        ap.error(f"--speed {ns.speed}: each speed in (0, 1] m/s")
+    if any(not (0.0 < k <= 100.0) for k in ns.noise or ()):
+        ap.error(f"--noise {ns.noise}: each factor in (0, 100]")
+    if ns.full:
+        cells = list(itertools.product(ns.paths or PATHS, ns.speed or SPEEDS, ns.noise or NOISE, ROBOTS, SENSORS))
+    else:
+        cells = quick_cells()
+    if ns.noise and not ns.full:
         cells = [c for c in cells if c[2] in ns.noise]
         if not cells:
             ap.error(f"--noise {ns.noise}: no cell has that noise factor; the matrix has {', '.join(map(str, NOISE))}")
-    if ns.speed:
+    if ns.speed and not ns.full:
         cells = [c for c in cells if c[1] in ns.speed]
         if not cells:
             ap.error(f"--speed {ns.speed}: no cell has that speed; the matrix has {', '.join(map(str, SPEEDS))}")
