@@ -116,11 +116,32 @@ def test_the_limit_is_held_between_queries_while_they_are_on_time():
 
 
 def test_controller_with_the_limit_at_its_floor_queries_as_fast_as_the_window_allows():
-    """R_A far above any limit, B = 1: the first request at the first tick after t = 0, each next one the
-    tick after its predecessor's stamp (the reply, 2 ticks after the request) leaves the closed 60 s
-    window: t_k = 0.05 + 60.15 k."""
-    sent, _, _ = simulate(1.0, duration=300.0, c=1e9)
+    """R_A far above any limit, B = 1. Without ``start_due`` the first request goes at the first tick
+    after t = 0 (R_A(0) = 0.01 < ra_lim0), each next one the tick after its predecessor's stamp (the reply,
+    2 ticks after the request) leaves the closed 60 s window: t_k = 0.05 + 60.15 k. With it (the default)
+    the first goes when due, at the tick after 0.5 / r = 30.61 s (R_A = c tau^1.5 is the prior law, so its
+    prediction is exact however large c), and the window then spaces the rest the same: 30.65 + 60.15 k."""
+    sent, _, _ = simulate(1.0, duration=300.0, c=1e9, start_due=False)
     np.testing.assert_allclose(sent, 0.05 + 60.15 * np.arange(5), atol=1e-9)
+    sent, _, _ = simulate(1.0, duration=300.0, c=1e9)
+    np.testing.assert_allclose(sent, 30.65 + 60.15 * np.arange(5), atol=1e-9)
+
+
+@pytest.mark.parametrize("ra", [2.0, 1e5])
+def test_the_due_start_does_not_fire_at_t0_on_a_large_first_covariance(ra):
+    """A flat R_A above the configured limit from t = 0 (a large first covariance), B = 1: with ``start_due``
+    the first request waits for its due time 0.5 / r = 30.61 s (the tick after: 30.65 s), not t = 0 (no
+    growth seen yet) nor the first tick where the prediction R_A (due / tau)^1.5 exceeds the limit's
+    range (1e4: R_A = 1e5); without ``start_due`` it goes at t = 0, R_A > ra_lim0 = 0.5."""
+    for start_due, first in ((True, 30.65), (False, 0.0)):
+        ctl = BudgetController(1.0, start_due=start_due)
+        s, sent = ctl.initial_state(), None
+        for k in range(1000):
+            request, _, s = ctl.step(s, k * TS, ra, 0)
+            if request:
+                sent = k * TS
+                break
+        assert sent == pytest.approx(first, abs=1e-9), (start_due, sent)
 
 
 def test_window_holds_when_a_gate_delays_the_requests():
@@ -196,8 +217,8 @@ def budget_over_best_fixed(budget, a, controller=None, **kw):
     return n, math.sqrt(cost / math.exp(np.interp(math.log(n), np.log(uq), np.log(uc))))
 
 
-#: the controller's options that start at the due time, average the first look-aheads, and hold the
-#: limit for half a token of lateness (off by default)
+#: the controller's options that start at the due time (on by default), average the first look-aheads
+#: and hold the limit for half a token of lateness (both off by default)
 OPTIONS = dict(start_due=True, decreasing_step=True, late_band=0.5)
 
 
@@ -338,8 +359,8 @@ def test_square_diagram_meets_each_budget_within_10_percent():
     """The issue's command (evloc run diagrams/differential_square_30min.yaml --set duration=600 --set
     trigger.kind=budget --set trigger.budget_per_min=B), its KF EBGC variant: 10 B +- 10 % link requests,
     at most ceil(B) in any closed 60 s window (request times from the replies: t_reply - T_ss). The counts
-    are round(0.98 * 10 B) = 5, 10, 20, 39, 78 to one query (the bucket fills at 98 % of B, the first
-    query at the start)."""
+    are round(0.98 * 10 B) = 5, 10, 20, 39, 78 to one query (the bucket fills at r = 0.98 B / 60 per s and
+    the first query is due half an interval in, t1 = 0.5 / r, so n = 1/2 + r (600 s - t1) = 600 r)."""
     from evloc_drake.scenarios.builder import run_scenario
     from evloc_drake.systems.ports import REPLY
     exp = load_experiment(DIAGRAM)

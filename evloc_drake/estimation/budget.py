@@ -170,14 +170,16 @@ class BudgetController:
         """log R_A,lim before the first query with ``start_due``: the fixed limit that the prior growth law
         R_A ~ tau^a predicts R_A to reach when the first query is due (half a token, half an interval after the
         start), from the R_A seen now, ``tau`` s after the start. With the law exact it fires at the due
-        time, and a faster R_A growth fires it no later (the overdue term); ``mu`` (the configured
-        ``ra_lim0``) while no R_A has been seen."""
-        lo, hi = self.log_lim_range
+        time, and a faster R_A growth fires it no later (the overdue term). No upper clip: a prediction
+        above ``log_lim_range`` is still the due time's (a clip there would fire an R_A above it at once).
+        At ``tau <= 0`` (the start's own step: no growth seen yet) or with no R_A seen, +inf: no query
+        (the due start is time-driven)."""
+        lo, _ = self.log_lim_range
         if not (ra > 0 and tau > 0):
-            return self.log_limit(mu, tokens)
+            return math.inf
         due = tau + max(B_REF - tokens, 0.0) / self.rate
         lim = math.log(ra) + self.growth_exponent * math.log(due / tau) - self.k_p * max(tokens - B_REF, 0.0)
-        return min(max(lim, lo), hi)
+        return max(lim, lo)
 
     @property
     def window(self):
