@@ -38,8 +38,9 @@ def run_loop(ctl, ra_of, theta_of, duration, delay_ticks=2):
 
 
 def due_at(t_due):
-    """R_A far above any limit at t = 1 s (the first query: it measures the round trip) and from ``t_due``
-    on; negligible between, so the second query is due at exactly ``t_due``."""
+    """R_A far above any limit at t = 1 s (the first query: it measures the round trip; a controller
+    without ``start_due``, whose first query goes when R_A passes ra_lim0) and from ``t_due`` on;
+    negligible between, so the second query is due at exactly ``t_due``."""
     return lambda t, t_reset: 1e6 if (1.0 - 1e-9 <= t < 1.05 - 1e-9 or t >= t_due - 1e-9) else 1e-3
 
 
@@ -51,7 +52,7 @@ def step_at(budget, tokens, delay_ticks=2):
 
 
 def second_request(budget, t_due, turn_start, turn_length, omega, guard=True, delay_ticks=2):
-    ctl = BudgetController(budget, turn_guard=guard)
+    ctl = BudgetController(budget, turn_guard=guard, start_due=False)
     sent, _ = run_loop(ctl, due_at(t_due), lambda t: turn_heading(t, turn_start, turn_length, omega), 40.0,
                        delay_ticks)
     assert sent[0] == pytest.approx(1.0)
@@ -102,7 +103,7 @@ def test_the_held_lateness_is_not_integrated():
     due only then (no turn): the same tokens, the same R_A seen. The limit is at its ceiling 1e4 after the
     first query (R_A 1e6); the plain query's lateness lowers it by the dual step times k_i times the tokens
     late (0.0617 at the reply, 17.35 s), the held one's does not."""
-    ctl = BudgetController(4.0, turn_guard=True)
+    ctl = BudgetController(4.0, turn_guard=True, start_due=False)
     held, s_held = run_loop(ctl, due_at(16.45), lambda t: turn_heading(t, 15.975, 1.2, 1.0), 17.4)
     plain, s_plain = run_loop(ctl, due_at(17.25), lambda t: 0.0, 17.4)
     assert held[1] == pytest.approx(17.25) and plain[1] == pytest.approx(17.25)
@@ -237,3 +238,35 @@ def test_resolve_turn_sigma_keeps_a_set_value_and_floors_a_noise_free_sensor():
     assert resolve_turn_sigma(cfg, 0.0).turn_sigma == MIN_TURN_SIGMA
     assert resolve_turn_sigma(cfg, None).turn_guard is False
     assert resolve_turn_sigma(BudgetEvent(budget_per_min=2.0, turn_sigma=0.04), 0.02).turn_sigma == 0.04
+
+
+def test_a_registered_global_sensor_gives_the_turn_sigma_through_its_hook():
+    """A global sensor registered with ``register_global_sensor``: its kind's ``heading_sigma(scenario)`` is
+    the guard's sigma (0.07 rad here), None turns the guard off (a fix without heading); a kind without the
+    hook is refused in one line unless ``trigger.turn_sigma`` is set or the guard is off."""
+    from evloc_drake.scenarios.config import ConfigError
+    from evloc_drake.scenarios.world import GLOBAL_SENSORS, GlobalSensorKind, get_global_sensor, register_global_sensor
+    cam = get_global_sensor("camera")
+    kinds = {"toy_heading": lambda sc: 0.07, "toy_no_heading": lambda sc: None, "toy_no_hook": None}
+    for name, hook in kinds.items():
+        register_global_sensor(GlobalSensorKind(name, cam.make, cam.output, cam.layout, heading_sigma=hook))
+    try:
+        assert _built_turn_guard(["global_sensor=toy_heading"]) == (True, 0.07)
+        assert _built_turn_guard(["global_sensor=toy_no_heading"])[0] is False
+        with pytest.raises(ConfigError, match="global_sensor=toy_no_hook registers no heading_sigma"):
+            _built_turn_guard(["global_sensor=toy_no_hook"])
+        assert _built_turn_guard(["global_sensor=toy_no_hook", "trigger.turn_sigma=0.03"]) == (True, 0.03)
+        assert _built_turn_guard(["global_sensor=toy_no_hook", "trigger.turn_guard=false"])[0] is False
+    finally:
+        for name in kinds:
+            GLOBAL_SENSORS.pop(name)
+
+
+def test_an_unresolved_turn_sigma_turns_the_guard_off():
+    """``turn_sigma: 0`` built without a scenario (no :func:`resolve_turn_sigma`): no sensor sigma to compare
+    with, so no guard (not the camera model's default); a set sigma is used."""
+    from evloc_drake.systems.budget_trigger import BudgetEvent
+    from evloc_drake.systems.triggers import make_trigger
+    assert make_trigger(BudgetEvent(budget_per_min=2.0), robot_area=0.05, Ts=0.05).controller.turn_guard is False
+    ctl = make_trigger(BudgetEvent(budget_per_min=2.0, turn_sigma=0.02), robot_area=0.05, Ts=0.05).controller
+    assert ctl.turn_guard is True and ctl.turn_sigma == 0.02

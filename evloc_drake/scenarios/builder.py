@@ -156,9 +156,9 @@ def make_estimator(scenario: Scenario, kernel=None, qr=None):
         R_p=qr.get("R_p") if qr else None, gate=innovation_gate, history_horizon=f.history_horizon,
         fix_error=fix_error_model(scenario) if correction == "kalman" else None))
     area = robot_params(scenario, assumed=False).area
-    if trig.kind == "budget":                   # the turn guard's sigma: the global sensor's heading sigma
-        from evloc_drake.systems.budget_trigger import resolve_turn_sigma
-        trig = resolve_turn_sigma(trig, global_heading_sigma(scenario))
+    from evloc_drake.systems.budget_trigger import BudgetEvent, resolve_turn_sigma
+    if isinstance(trig, BudgetEvent) and trig.turn_guard and not trig.turn_sigma > 0:
+        trig = resolve_turn_sigma(trig, global_heading_sigma(scenario))   # the global sensor's heading sigma
     ev = b.AddNamedSystem(f"{trig.kind}_event", make_trigger(trig, robot_area=area, Ts=scenario.Ts))
     _connect_from_filter(b, filt, ev)
     # the ratio R_A is always reported, whatever fires the request
@@ -206,11 +206,17 @@ def fix_error_model(scenario: Scenario):
 
 
 def global_heading_sigma(scenario: Scenario):
-    """The heading sigma [rad] of the scenario's global fix: the camera's ``sensors.camera_noise_theta``, the
-    GPS's at its reference satellite count; None without a global sensor."""
-    from evloc_drake.scenarios.world import sensor_configs
-    cam, gps = sensor_configs(scenario)[4:6]
-    return {"camera": cam.sigma_theta, "gps": gps.sigma_theta_ref}.get(scenario.global_sensor)
+    """The heading sigma [rad] of the scenario's global fix, its kind's ``heading_sigma`` hook (the camera's
+    ``sensors.camera_noise_theta``, the GPS's at its reference satellite count); None without a global
+    sensor; ConfigError for a kind registered without the hook (the turn guard would be off unseen)."""
+    from evloc_drake.scenarios.world import get_global_sensor
+    if scenario.global_sensor == "none":
+        return None
+    kind = get_global_sensor(scenario.global_sensor)
+    if kind.heading_sigma is None:
+        raise ConfigError(f"global_sensor={kind.name} registers no heading_sigma, which trigger.turn_guard needs: "
+                          "set trigger.turn_sigma > 0 (rad) or trigger.turn_guard=false")
+    return kind.heading_sigma(scenario)
 
 
 def _gates_on_n_sat(global_sensor):

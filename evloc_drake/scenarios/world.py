@@ -123,13 +123,16 @@ class GlobalSensorKind:
     estimator then gates its requests on N_sat > trigger.n_sat_min. ``sampler(scenario)``: the same sensor
     as an object with ``capture(t_srv)`` and ``measure(pose, t_cap, key)``
     (:class:`~evloc_drake.systems.timed_link.CameraSampler`), so the link samples it at its capture
-    instant; without one the link samples ``output`` when the request is sent."""
+    instant; without one the link samples ``output`` when the request is sent. ``heading_sigma(scenario)``:
+    the fix's heading sigma [rad], None for a fix without heading (the budget trigger's turn guard,
+    ``trigger.turn_sigma: 0``); a kind without it needs ``trigger.turn_sigma`` set with that guard on."""
     name: str
     make: Callable[[Scenario], object]
     output: str
     layout: Callable[[], MeasurementLayout]
     n_sat: bool = False
     sampler: Callable[[Scenario], object] = None
+    heading_sigma: Callable[[Scenario], object] = None
 
 
 #: ``global_sensor`` name -> kind ("none" is always allowed: no global sensor, local-only filter)
@@ -154,10 +157,12 @@ def global_sensor_names():
 register_global_sensor(GlobalSensorKind(
     "camera", lambda sc: OverheadCamera(int(sc.seed) * 7919 + 11, sensor_configs(sc)[4]), "frame",
     MeasurementLayout.camera,
-    sampler=lambda sc: CameraSampler(sensor_configs(sc)[4], int(sc.seed) * 7919 + 11, protocol="latest")))
+    sampler=lambda sc: CameraSampler(sensor_configs(sc)[4], int(sc.seed) * 7919 + 11, protocol="latest"),
+    heading_sigma=lambda sc: sensor_configs(sc)[4].sigma_theta))
 register_global_sensor(GlobalSensorKind(
     "gps", lambda sc: Gps(int(sc.seed) * 7919 + 13, sensor_configs(sc)[5]), "fix", MeasurementLayout.gps,
-    n_sat=True, sampler=lambda sc: GpsSampler(sensor_configs(sc)[5], int(sc.seed) * 7919 + 13)))
+    n_sat=True, sampler=lambda sc: GpsSampler(sensor_configs(sc)[5], int(sc.seed) * 7919 + 13),
+    heading_sigma=lambda sc: sensor_configs(sc)[5].sigma_theta_ref))
 
 
 def reference_path(scenario: Scenario):

@@ -11,7 +11,6 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 
 from evloc_drake.estimation import events
 from evloc_drake.estimation.budget import BudgetController, queries_per_min
-from evloc_drake.models.sensors import CameraConfig
 from evloc_drake.systems.ports import FILTER_STATS, POSE_VELOCITY
 from evloc_drake.systems.link import REPLY_BYTES, REQUEST_BYTES
 from evloc_drake.systems.triggers import RequestGates, TriggerKind, register_trigger
@@ -34,8 +33,9 @@ class BudgetEvent(RequestGates):
     the controller's options of the same names (:class:`~evloc_drake.estimation.budget.BudgetController`).
     ``turn_guard`` (on by default) holds a due query while the robot turns (its yaw rate times its round
     trip above ``turn_sigma`` rad), for at most a quarter turn. ``turn_sigma = 0`` (the default) is the
-    scenario's global sensor's heading sigma (:func:`resolve_turn_sigma`: ``sensors.camera_noise_theta``
-    for the camera, the GPS's heading sigma at its reference satellite count for the GPS)."""
+    scenario's global sensor's heading sigma (:func:`resolve_turn_sigma`, from the sensor kind's
+    ``heading_sigma`` hook: ``sensors.camera_noise_theta`` for the camera, the GPS's heading sigma at its
+    reference satellite count for the GPS); left unresolved (no scenario), the guard is off."""
     kind: str = "budget"
     budget_per_min: float = 0.0
     budget_bytes_per_s: float = 0.0
@@ -134,16 +134,17 @@ class BudgetTrigger(LeafSystem):
 
 
 def _make(config: BudgetEvent, robot_area: float, Ts: float) -> BudgetTrigger:
-    """The system; an automatic ``turn_sigma`` not resolved from a scenario (:func:`resolve_turn_sigma`) is
-    the camera model's default heading sigma."""
+    """The system; an automatic ``turn_sigma`` (0) not resolved from a scenario (:func:`resolve_turn_sigma`)
+    turns the guard off: there is no sensor's heading sigma to compare with."""
     check_budget(config, Ts)
+    guard = dict(turn_guard=bool(config.turn_guard), turn_sigma=float(config.turn_sigma))
+    if not config.turn_sigma > 0:
+        guard = dict(turn_guard=False)
     return BudgetTrigger(robot_area, BudgetController(config.queries_per_min, ra_lim0=config.ra_lim,
                                                       measure_growth=bool(config.measure_growth),
                                                       start_due=bool(config.start_due),
                                                       decreasing_step=bool(config.decreasing_step),
-                                                      late_band=float(config.late_band),
-                                                      turn_guard=bool(config.turn_guard),
-                                                      turn_sigma=float(config.turn_sigma or CameraConfig.sigma_theta)),
+                                                      late_band=float(config.late_band), **guard),
                          Ts)
 
 
