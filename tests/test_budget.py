@@ -157,14 +157,66 @@ def test_window_holds_when_a_gate_delays_the_requests():
 
 
 def test_a_request_the_gate_held_is_caught_up_within_the_window():
-    """B = 8, the gate closed from 10 to 40 s: the query due at 11.5 s waits there, and the tokens that pile
-    up meanwhile (3.9 by 40 s) are spent as soon as the gate opens, one per round trip (40.0, 40.15, 40.3 s)
-    while the window has room: 8 queries in the first 60 s (ceil(B), the window full), 23 by 180 s, the
-    count 0.98 x 8 x 3 = 23.5 (the window then repeats the burst 60 s later: 100.15, 100.3, 100.45 s)."""
+    """B = 8, the gate closed from 10 to 40 s: the query due at 11.6 s waits there, and the tokens that pile
+    up meanwhile (4.21 by 40 s: -0.5 after the first reply at 3.95 s, then r = 0.98 x 8 / 60 per s) are
+    spent once the gate opens, one per minimum spacing (30 / B = 3.75 s from a reply, so 3.85 s from one
+    request to the next: 40.0, 43.85, 47.7 s) while the window has room: 7 queries in the first 60 s,
+    8 in the fullest 60 s, 23 by 180 s, the count 0.98 x 8 x 3 = 23.5."""
     sent, _, _ = simulate(8.0, duration=180.0, gate=lambda t: not (10.0 <= t < 40.0))
-    assert sent[0] == pytest.approx(3.85) and sent[1:4] == pytest.approx([40.0, 40.15, 40.3])
-    assert np.count_nonzero(sent <= 60.0) == 8 and len(sent) == 23
+    assert BudgetController(8.0).min_spacing == pytest.approx(3.75)
+    assert sent[0] == pytest.approx(3.85) and sent[1:4] == pytest.approx([40.0, 43.85, 47.7])
+    assert np.count_nonzero(sent <= 60.0) == 7 and len(sent) == 23
     assert max_in_window(sent, 60.0) == 8
+
+
+def test_a_caught_up_backlog_is_spread_not_echoed_by_the_window():
+    """B = 8, the gate closed 10-40 s, 600 s. Without the minimum spacing the catch-up is a burst one round
+    trip apart (40.0, 40.15, 40.3 s) and the 60-s window re-opens in the same pattern every minute for the
+    whole run (11 pairs < 1 s apart after 120 s, each second fix finding R_A just reset); with it no two
+    requests are within 1 s after 120 s (none within 3.75 s after the first), and the count is the one
+    without the gate, 78 (0.98 x 80), to 10 %."""
+    sent, _, _ = simulate(8.0, duration=600.0, gate=lambda t: not (10.0 <= t < 40.0))
+    late = sent[sent > 120.0]
+    assert np.diff(late).min() >= 1.0
+    assert np.diff(sent[1:]).min() >= 3.75
+    assert len(sent) == pytest.approx(len(simulate(8.0, duration=600.0)[0]), rel=0.10)
+    assert len(sent) == pytest.approx(78, abs=1)
+
+
+def test_the_lateness_a_gate_held_request_accrued_is_not_integrated():
+    """B = 8, the gate closed 10-40 s: the request made at 11.95 s (R_A crossed the limit just after the due
+    time) is answered at 40.1 s. At that reply the bucket holds 3.72 tokens past half, but the limit's dual
+    step integrates only the lateness accrued before twice the round trip (0.1 s) elapsed: 0.071 tokens. The
+    state's mu after the reply is mu + eta (g (m - mu) - k_i late_link), and integrating the full 3.7
+    tokens would lower it by a further eta k_i 3.7 = 0.12."""
+    ctl = BudgetController(8.0)
+    c = 0.5 / 24.0 ** 1.5
+    s = ctl.initial_state()
+    seen, t_reset, arrival, states = 0, 0.0, None, []
+    for k in range(int(round(41.0 / TS)) + 1):
+        t = k * TS
+        delivered = arrival is not None and k >= arrival
+        if delivered:
+            seen, t_reset, arrival = seen + 1, t, None
+        before = s
+        request, _, s = ctl.step(s, t, 0.01 + c * (t - t_reset) ** 1.5, seen)
+        states.append((t, before, s))
+        if request and arrival is None and not delivered and not (10.0 <= t < 40.0):
+            arrival = k + 2
+    t, before, after = next((t, b, a) for t, b, a in states if a[BUDGET_STATE.queries] == 2)
+    assert t == pytest.approx(40.1)
+    S = BUDGET_STATE
+    t_sent, mu = before[S.t_sent], before[S.mu]
+    assert t_sent == pytest.approx(11.95)                 # R_A crossed the limit 0.35 s after due
+    tokens = before[S.tokens] + ctl.rate * (t - before[S.t_last])
+    late = tokens - 0.5
+    late_link = late - ctl.rate * (t - t_sent - 2.0 * 0.1)
+    assert late == pytest.approx(-1.0 + ctl.rate * (40.1 - 3.95), abs=1e-9) == pytest.approx(3.72, abs=0.01)
+    assert late_link == pytest.approx(-1.0 + ctl.rate * (11.95 + 0.2 - 3.95), abs=1e-9)     # 0.071
+    m = ctl.look_ahead(before[S.ra_sent], t_sent - before[S.t_reset], ctl.target_growth_time(t - t_sent), mu, None)
+    step = ctl.step_size
+    assert after[S.mu] == pytest.approx(mu + step * (ctl.gain * (m - mu) - ctl.k_i * late_link), abs=1e-9)
+    assert step * ctl.k_i * (late - late_link) == pytest.approx(0.12, abs=0.01)
 
 
 def test_growth_estimate_recovers_the_exponent_of_a_power_law():

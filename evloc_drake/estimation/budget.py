@@ -28,10 +28,18 @@ with variance-based triggering", IEEE TAC 59(12)):
   request, for filters whose R_A grows unlike the prior). ``b`` is a token bucket filled at
   ``r = (1 - margin) B/60`` per s (capped at ``N_w``) and emptied by one per query; queries are due at
   half a token, so ``b - 1/2`` is the count's debt, and the integral term keeps the count on
-  ``1/2 + r (t - t1)``. A debt that the window or a held request caused is not integrated (conditional
-  integration, the anti-windup). The margin (2 %) leaves the window room: at the full rate B the window
+  ``1/2 + r (t - t1)``. A debt that the window, the spacing or the turn guard caused (they held the
+  request: ``blocked``) is not integrated (conditional integration, the anti-windup), nor the lateness a
+  request accrued after it went out past twice the measured round trip (a gate downstream, e.g. the
+  abrupt-motion inhibit, held it: the limit fired on time). The margin (2 %) leaves the window room: at the full rate B the window
   would fix every query time and the event would choose nothing. The small step is what lets the
   covariance choose: a step of one per query would make every interval 1/r, i.e. a periodic trigger.
+- **Spacing** (:attr:`BudgetController.min_spacing`). A request needs half the budget interval, 30 / B s,
+  since the last reply. Without it a backlog (tokens piled up while a gate held the requests) is spent in
+  a burst one round trip apart, each fix finding R_A just reset, and the window, re-opening as each burst
+  leaves it, repeats the burst every W for as long as the debt lasts (the 2 % margin pays it at 0.02 B per
+  minute: 23 min for the 3.7 tokens of a 30-s hold at B = 8). With it the backlog is paid at twice the
+  budget's rate at most; on the target rate (intervals 1 / r, twice the spacing) it does not bind.
 - **Overdue.** While a query is overdue (b > 1/2, or past ``late_band`` tokens more) the limit falls by
   k_p per token of lateness, and a full bucket lowers ``mu`` at that rate, so a first limit far too high
   cannot stall the trigger. The first query sets the phase (the bucket restarts at half a token) and
@@ -186,6 +194,15 @@ class BudgetController:
         return window_size(self.budget_per_min)
 
     @property
+    def min_spacing(self) -> float:
+        """The least time from a query's reply to the next request: half the budget interval, 30 / B s
+        (W / (2 N_w)). A backlog (a gate held the requests) is then paid at twice the budget's rate, not in
+        a burst of round trips whose fixes find R_A just reset; on the target rate (intervals 1 / r) it does
+        not bind, and with R_A ~ tau^1.5 a fix sooner would find under (1/2)^1.5 = 35 % of the R_A a due
+        one does."""
+        return 0.5 * WINDOW / self.budget_per_min
+
+    @property
     def state_size(self) -> int:
         return BUDGET_STATE.size + self.window[0]
 
@@ -305,6 +322,8 @@ class BudgetController:
             tokens = float(n_w)
         for _ in range(int(round(replies_seen - s[S.seen]))):      # replies seen since the last step
             late = tokens - B_REF
+            held = max(t - s[S.t_sent] - 2.0 * s[S.rtt], 0.0) if s[S.rtt] > 0 else 0.0
+            late_link = late - self.rate * held     # less what accrued past twice the round trip: a gate held it
             self.update_round_trip(s, t - s[S.t_sent])
             target = self.target_growth_time(t - s[S.t_sent])
             seen_lim = self.look_ahead(s[S.ra_sent], s[S.t_sent] - s[S.t_reset], target, mu,
@@ -312,9 +331,9 @@ class BudgetController:
             if s[S.queries] == 0:               # the first query sets the phase and the limit
                 mu, tokens = seen_lim, B_REF
             else:                               # dual ascent: towards this cycle's limit, minus the debt
-                skip = s[S.blocked] > 0.5 and late > 0                  # the window made it late
+                skip = s[S.blocked] > 0.5 and late > 0     # the window, the spacing or the guard made it late
                 step = self.dual_step(int(s[S.queries]) + 1)
-                mu = mu + step * (self.gain * (seen_lim - mu) - (0.0 if skip else self.k_i * late))
+                mu = mu + step * (self.gain * (seen_lim - mu) - (0.0 if skip else self.k_i * late_link))
                 mu = min(max(mu, lo), hi)
             s[S.blocked] = 0.0
             tokens -= 1.0
@@ -335,7 +354,8 @@ class BudgetController:
         ra_lim = math.exp(log_lim)
         request = s[S.outstanding] > 0.5
         if not request and ra > ra_lim:
-            room = self.window_count(stamps, t) + 1 <= n_w
+            spaced = s[S.queries] < 0.5 or tau >= self.min_spacing - 1e-9
+            room = self.window_count(stamps, t) + 1 <= n_w and spaced
             if room and self.defers(s, t, dt, tokens):
                 s[S.blocked] = 1.0                  # held by the turn guard: its lateness is not integrated
             elif room:
