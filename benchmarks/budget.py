@@ -45,7 +45,8 @@ controller's options (estimation/budget.py; give it its own ``--out``); ``--budg
 trigger.turn_guard=false`` runs it without its default turn guard, ``--budget-set trigger.start_due=false``
 with the first query at the configured limit (the controller before the due start).
 
-Runs are cached in OUT/results.json (``--reuse`` re-uses the runs it holds and adds the missing ones);
+Runs are cached in OUT/results.json with the budget config's defaults and the git revision (``--reuse``
+re-uses the runs it holds and adds the missing ones, if both match; else it says so in one line and redoes them);
 ``--parts fixed`` / ``--parts budget`` run one half (e.g. in two processes with two ``--out``), ``--also``
 reads more caches, and ``--baseline CACHE`` compares these budget runs with another controller's, paired by
 seed. The Pareto plot is OUT/budget_pareto.png.
@@ -121,6 +122,38 @@ def max_in_window(times, window=60.0):
     """The most of ``times`` in any closed window [t, t + window] (``estimation.budget.most_in_window``)."""
     from evloc_drake.estimation.budget import most_in_window
     return most_in_window(times, window)
+
+
+def cache_meta():
+    """What a cache's runs depend on beyond their overrides: the budget config's defaults (the controller's
+    options) and the git revision (``+dirty`` with uncommitted changes; left out without git)."""
+    import subprocess
+    from dataclasses import asdict
+    from evloc_drake.systems.budget_trigger import BudgetEvent
+    meta = {"budget_defaults": asdict(BudgetEvent())}
+    try:
+        root = Path(__file__).resolve().parents[1]
+        rev = subprocess.run(["git", "-C", str(root), "describe", "--always", "--dirty", "--abbrev=12"],
+                             capture_output=True, text=True, timeout=10)
+        if rev.returncode == 0 and rev.stdout.strip():
+            meta["git"] = rev.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return meta
+
+
+def meta_mismatch(cached: dict, meta: dict):
+    """The first field of ``meta`` that the cache ``cached`` records otherwise (or does not record), or None."""
+    old = cached.get(META_KEY)
+    if not isinstance(old, dict):
+        return "no recorded defaults or revision"
+    for name, value in meta.items():
+        if old.get(name) != value:
+            return f"{name} {old.get(name)!r} (now {value!r})" if name == "git" else f"other {name}"
+    return None
+
+
+META_KEY = "_meta"
 
 
 def run(job):
@@ -473,6 +506,12 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     cache = out / "results.json"
     res = json.loads(cache.read_text()) if ns.reuse and cache.exists() else {}
+    meta = cache_meta()
+    if res and meta_mismatch(res, meta):
+        print(f"budget.py: --reuse ignores {cache}: made with {meta_mismatch(res, meta)}; its runs are redone",
+              file=sys.stderr)
+        res = {}
+    res[META_KEY] = meta
     budget_set = [v for v in ns.budget_set.split(",") if v]
 
     def ensure(jobs):
@@ -495,7 +534,10 @@ def main(argv=None):
     if "report" not in parts:
         return 0
     for path in [v for v in ns.also.split(",") if v]:           # read-only caches (e.g. a fixed sweep)
-        for k, v in json.loads(Path(path).read_text()).items():
+        also = json.loads(Path(path).read_text())
+        if meta_mismatch(also, meta):
+            print(f"budget.py: note: --also {path} was made with {meta_mismatch(also, meta)}", file=sys.stderr)
+        for k, v in also.items():
             res.setdefault(k, v)
     base = json.loads(Path(ns.baseline).read_text()) if ns.baseline else {}
     missing = [f"{c}|{kind}|{x:g}|{s}" for c in conds for s in seeds

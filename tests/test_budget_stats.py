@@ -80,3 +80,29 @@ def test_paired_change_and_verdict():
     assert ratio == pytest.approx(0.5) and se == pytest.approx(0.0, abs=1e-12)
     assert verdict(1.0, 0.9, 1.05) == "holds" and verdict(1.3, 1.15, 1.5) == "fails"
     assert verdict(1.05, 0.9, 1.2) == "holds?" and verdict(1.15, 1.0, 1.3) == "fails?"
+
+
+def test_reuse_redoes_a_cache_made_with_other_budget_defaults_or_revision(tmp_path, capsys):
+    """``--reuse`` keeps a cached run only when the cache records the same budget config defaults and git
+    revision (:func:`cache_meta`); otherwise one line on stderr and the run is redone (a 5-s run here)."""
+    import json
+    meta = _bench.cache_meta()
+    assert meta["budget_defaults"]["start_due"] is True and meta["budget_defaults"]["turn_guard"] is True
+    assert _bench.meta_mismatch({"_meta": meta}, meta) is None
+    assert _bench.meta_mismatch({}, meta) == "no recorded defaults or revision"
+    other = dict(meta, budget_defaults=dict(meta["budget_defaults"], start_due=False))
+    assert _bench.meta_mismatch({"_meta": other}, meta) == "other budget_defaults"
+    key, fake = "square|budget|8|1", {"queries": -1}
+    args = ["--parts", "budget", "--budgets", "8", "--seeds", "1", "--conditions", "square", "--duration", "5",
+            "--jobs", "1", "--out", str(tmp_path), "--reuse"]
+    cache = tmp_path / "results.json"
+    cache.write_text(json.dumps({"_meta": meta, key: fake}))
+    assert _bench.main(args) == 0
+    assert json.loads(cache.read_text())[key] == fake                     # the same: reused
+    capsys.readouterr()
+    cache.write_text(json.dumps({"_meta": other, key: fake}))
+    assert _bench.main(args) == 0
+    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("budget.py")]
+    assert len(err) == 1 and "--reuse ignores" in err[0] and "other budget_defaults" in err[0]
+    saved = json.loads(cache.read_text())
+    assert saved[key]["queries"] >= 0 and saved["_meta"] == meta          # redone, the new record
