@@ -39,7 +39,11 @@ with variance-based triggering", IEEE TAC 59(12)):
   a burst one round trip apart, each fix finding R_A just reset, and the window, re-opening as each burst
   leaves it, repeats the burst every W for as long as the debt lasts (the 2 % margin pays it at 0.02 B per
   minute: 23 min for the 3.7 tokens of a 30-s hold at B = 8). With it the backlog is paid at twice the
-  budget's rate at most; on the target rate (intervals 1 / r, twice the spacing) it does not bind.
+  budget's rate at most; on the target rate (intervals 1 / r, twice the spacing) it does not bind: on the
+  benchmark's square, circle, double square and 0.28 m/s at B = 4 and 8 (8 seeds) no run changes. Where
+  the abrupt-motion gate holds requests 25-50 % of the time (the square at 0.21 m/s) it does: fewer
+  queries (B = 8: 70 -> 53 of 80) at a lower RMSE (0.81 of it, paired), the bursts' fixes having bought
+  little (README, budget section).
 - **Overdue.** While a query is overdue (b > 1/2, or past ``late_band`` tokens more) the limit falls by
   k_p per token of lateness, and a full bucket lowers ``mu`` at that rate, so a first limit far too high
   cannot stall the trigger. The first query sets the phase (the bucket restarts at half a token) and
