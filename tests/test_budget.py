@@ -116,11 +116,32 @@ def test_the_limit_is_held_between_queries_while_they_are_on_time():
 
 
 def test_controller_with_the_limit_at_its_floor_queries_as_fast_as_the_window_allows():
-    """R_A far above any limit, B = 1: the first request at the first tick after t = 0, each next one the
-    tick after its predecessor's stamp (the reply, 2 ticks after the request) leaves the closed 60 s
-    window: t_k = 0.05 + 60.15 k."""
-    sent, _, _ = simulate(1.0, duration=300.0, c=1e9)
+    """R_A far above any limit, B = 1. Without ``start_due`` the first request goes at the first tick
+    after t = 0 (R_A(0) = 0.01 < ra_lim0), each next one the tick after its predecessor's stamp (the reply,
+    2 ticks after the request) leaves the closed 60 s window: t_k = 0.05 + 60.15 k. With it (the default)
+    the first goes when due, at the tick after 0.5 / r = 30.61 s (R_A = c tau^1.5 is the prior law, so its
+    prediction is exact however large c), and the window then spaces the rest the same: 30.65 + 60.15 k."""
+    sent, _, _ = simulate(1.0, duration=300.0, c=1e9, start_due=False)
     np.testing.assert_allclose(sent, 0.05 + 60.15 * np.arange(5), atol=1e-9)
+    sent, _, _ = simulate(1.0, duration=300.0, c=1e9)
+    np.testing.assert_allclose(sent, 30.65 + 60.15 * np.arange(5), atol=1e-9)
+
+
+@pytest.mark.parametrize("ra", [2.0, 1e5])
+def test_the_due_start_does_not_fire_at_t0_on_a_large_first_covariance(ra):
+    """A flat R_A above the configured limit from t = 0 (a large first covariance), B = 1: with ``start_due``
+    the first request waits for its due time 0.5 / r = 30.61 s (the tick after: 30.65 s), not t = 0 (no
+    growth seen yet) nor the first tick where the prediction R_A (due / tau)^1.5 exceeds the limit's
+    range (1e4: R_A = 1e5); without ``start_due`` it goes at t = 0, R_A > ra_lim0 = 0.5."""
+    for start_due, first in ((True, 30.65), (False, 0.0)):
+        ctl = BudgetController(1.0, start_due=start_due)
+        s, sent = ctl.initial_state(), None
+        for k in range(1000):
+            request, _, s = ctl.step(s, k * TS, ra, 0)
+            if request:
+                sent = k * TS
+                break
+        assert sent == pytest.approx(first, abs=1e-9), (start_due, sent)
 
 
 def test_window_holds_when_a_gate_delays_the_requests():
@@ -136,14 +157,66 @@ def test_window_holds_when_a_gate_delays_the_requests():
 
 
 def test_a_request_the_gate_held_is_caught_up_within_the_window():
-    """B = 8, the gate closed from 10 to 40 s: the query due at 11.5 s waits there, and the tokens that pile
-    up meanwhile (3.9 by 40 s) are spent as soon as the gate opens, one per round trip (40.0, 40.15, 40.3 s)
-    while the window has room: 8 queries in the first 60 s (ceil(B), the window full), 23 by 180 s, the
-    count 0.98 x 8 x 3 = 23.5 (the window then repeats the burst 60 s later: 100.15, 100.3, 100.45 s)."""
+    """B = 8, the gate closed from 10 to 40 s: the query due at 11.6 s waits there, and the tokens that pile
+    up meanwhile (4.21 by 40 s: -0.5 after the first reply at 3.95 s, then r = 0.98 x 8 / 60 per s) are
+    spent once the gate opens, one per minimum spacing (30 / B = 3.75 s from a reply, so 3.85 s from one
+    request to the next: 40.0, 43.85, 47.7 s) while the window has room: 7 queries in the first 60 s,
+    8 in the fullest 60 s, 23 by 180 s, the count 0.98 x 8 x 3 = 23.5."""
     sent, _, _ = simulate(8.0, duration=180.0, gate=lambda t: not (10.0 <= t < 40.0))
-    assert sent[0] == pytest.approx(3.85) and sent[1:4] == pytest.approx([40.0, 40.15, 40.3])
-    assert np.count_nonzero(sent <= 60.0) == 8 and len(sent) == 23
+    assert BudgetController(8.0).min_spacing == pytest.approx(3.75)
+    assert sent[0] == pytest.approx(3.85) and sent[1:4] == pytest.approx([40.0, 43.85, 47.7])
+    assert np.count_nonzero(sent <= 60.0) == 7 and len(sent) == 23
     assert max_in_window(sent, 60.0) == 8
+
+
+def test_a_caught_up_backlog_is_spread_not_echoed_by_the_window():
+    """B = 8, the gate closed 10-40 s, 600 s. Without the minimum spacing the catch-up is a burst one round
+    trip apart (40.0, 40.15, 40.3 s) and the 60-s window re-opens in the same pattern every minute for the
+    whole run (11 pairs < 1 s apart after 120 s, each second fix finding R_A just reset); with it no two
+    requests are within 1 s after 120 s (none within 3.75 s after the first), and the count is the one
+    without the gate, 78 (0.98 x 80), to 10 %."""
+    sent, _, _ = simulate(8.0, duration=600.0, gate=lambda t: not (10.0 <= t < 40.0))
+    late = sent[sent > 120.0]
+    assert np.diff(late).min() >= 1.0
+    assert np.diff(sent[1:]).min() >= 3.75
+    assert len(sent) == pytest.approx(len(simulate(8.0, duration=600.0)[0]), rel=0.10)
+    assert len(sent) == pytest.approx(78, abs=1)
+
+
+def test_the_lateness_a_gate_held_request_accrued_is_not_integrated():
+    """B = 8, the gate closed 10-40 s: the request made at 11.95 s (R_A crossed the limit just after the due
+    time) is answered at 40.1 s. At that reply the bucket holds 3.72 tokens past half, but the limit's dual
+    step integrates only the lateness accrued before twice the round trip (0.1 s) elapsed: 0.071 tokens. The
+    state's mu after the reply is mu + eta (g (m - mu) - k_i late_link), and integrating the full 3.7
+    tokens would lower it by a further eta k_i 3.7 = 0.12."""
+    ctl = BudgetController(8.0)
+    c = 0.5 / 24.0 ** 1.5
+    s = ctl.initial_state()
+    seen, t_reset, arrival, states = 0, 0.0, None, []
+    for k in range(int(round(41.0 / TS)) + 1):
+        t = k * TS
+        delivered = arrival is not None and k >= arrival
+        if delivered:
+            seen, t_reset, arrival = seen + 1, t, None
+        before = s
+        request, _, s = ctl.step(s, t, 0.01 + c * (t - t_reset) ** 1.5, seen)
+        states.append((t, before, s))
+        if request and arrival is None and not delivered and not (10.0 <= t < 40.0):
+            arrival = k + 2
+    t, before, after = next((t, b, a) for t, b, a in states if a[BUDGET_STATE.queries] == 2)
+    assert t == pytest.approx(40.1)
+    S = BUDGET_STATE
+    t_sent, mu = before[S.t_sent], before[S.mu]
+    assert t_sent == pytest.approx(11.95)                 # R_A crossed the limit 0.35 s after due
+    tokens = before[S.tokens] + ctl.rate * (t - before[S.t_last])
+    late = tokens - 0.5
+    late_link = late - ctl.rate * (t - t_sent - 2.0 * 0.1)
+    assert late == pytest.approx(-1.0 + ctl.rate * (40.1 - 3.95), abs=1e-9) == pytest.approx(3.72, abs=0.01)
+    assert late_link == pytest.approx(-1.0 + ctl.rate * (11.95 + 0.2 - 3.95), abs=1e-9)     # 0.071
+    m = ctl.look_ahead(before[S.ra_sent], t_sent - before[S.t_reset], ctl.target_growth_time(t - t_sent), mu, None)
+    step = ctl.step_size
+    assert after[S.mu] == pytest.approx(mu + step * (ctl.gain * (m - mu) - ctl.k_i * late_link), abs=1e-9)
+    assert step * ctl.k_i * (late - late_link) == pytest.approx(0.12, abs=0.01)
 
 
 def test_growth_estimate_recovers_the_exponent_of_a_power_law():
@@ -196,8 +269,8 @@ def budget_over_best_fixed(budget, a, controller=None, **kw):
     return n, math.sqrt(cost / math.exp(np.interp(math.log(n), np.log(uq), np.log(uc))))
 
 
-#: the controller's options that start at the due time, average the first look-aheads, and hold the
-#: limit for half a token of lateness (off by default)
+#: the controller's options that start at the due time (on by default), average the first look-aheads
+#: and hold the limit for half a token of lateness (both off by default)
 OPTIONS = dict(start_due=True, decreasing_step=True, late_band=0.5)
 
 
@@ -338,8 +411,8 @@ def test_square_diagram_meets_each_budget_within_10_percent():
     """The issue's command (evloc run diagrams/differential_square_30min.yaml --set duration=600 --set
     trigger.kind=budget --set trigger.budget_per_min=B), its KF EBGC variant: 10 B +- 10 % link requests,
     at most ceil(B) in any closed 60 s window (request times from the replies: t_reply - T_ss). The counts
-    are round(0.98 * 10 B) = 5, 10, 20, 39, 78 to one query (the bucket fills at 98 % of B, the first
-    query at the start)."""
+    are round(0.98 * 10 B) = 5, 10, 20, 39, 78 to one query (the bucket fills at r = 0.98 B / 60 per s and
+    the first query is due half an interval in, t1 = 0.5 / r, so n = 1/2 + r (600 s - t1) = 600 r)."""
     from evloc_drake.scenarios.builder import run_scenario
     from evloc_drake.systems.ports import REPLY
     exp = load_experiment(DIAGRAM)
