@@ -159,13 +159,13 @@ def test_window_holds_when_a_gate_delays_the_requests():
 def test_a_request_the_gate_held_is_caught_up_within_the_window():
     """B = 8, the gate closed from 10 to 40 s: the query due at 11.6 s waits there, and the tokens that pile
     up meanwhile (4.21 by 40 s: -0.5 after the first reply at 3.95 s, then r = 0.98 x 8 / 60 per s) are
-    spent once the gate opens, one per minimum spacing (30 / B = 3.75 s from a reply, so 3.85 s from one
-    request to the next: 40.0, 43.85, 47.7 s) while the window has room: 7 queries in the first 60 s,
-    8 in the fullest 60 s, 23 by 180 s, the count 0.98 x 8 x 3 = 23.5."""
+    spent once the gate opens, one per minimum spacing (15 / B = 1.875 s from a reply, so 2.0 s from one
+    request to the next on the 0.05-s grid: 40.0, 42.0, 44.0, 46.0 s) while the window has room: 8 queries in
+    the first 60 s, 8 in the fullest 60 s, 23 by 180 s, the count 0.98 x 8 x 3 = 23.5."""
     sent, _, _ = simulate(8.0, duration=180.0, gate=lambda t: not (10.0 <= t < 40.0))
-    assert BudgetController(8.0).min_spacing == pytest.approx(3.75)
-    assert sent[0] == pytest.approx(3.85) and sent[1:4] == pytest.approx([40.0, 43.85, 47.7])
-    assert np.count_nonzero(sent <= 60.0) == 7 and len(sent) == 23
+    assert BudgetController(8.0).min_spacing == pytest.approx(1.875)
+    assert sent[0] == pytest.approx(3.85) and sent[1:5] == pytest.approx([40.0, 42.0, 44.0, 46.0])
+    assert np.count_nonzero(sent <= 60.0) == 8 and len(sent) == 23
     assert max_in_window(sent, 60.0) == 8
 
 
@@ -173,12 +173,12 @@ def test_a_caught_up_backlog_is_spread_not_echoed_by_the_window():
     """B = 8, the gate closed 10-40 s, 600 s. Without the minimum spacing the catch-up is a burst one round
     trip apart (40.0, 40.15, 40.3 s) and the 60-s window re-opens in the same pattern every minute for the
     whole run (11 pairs < 1 s apart after 120 s, each second fix finding R_A just reset); with it no two
-    requests are within 1 s after 120 s (none within 3.75 s after the first), and the count is the one
+    requests are within 1 s after 120 s (none within 1.875 s after the first), and the count is the one
     without the gate, 78 (0.98 x 80), to 10 %."""
     sent, _, _ = simulate(8.0, duration=600.0, gate=lambda t: not (10.0 <= t < 40.0))
     late = sent[sent > 120.0]
     assert np.diff(late).min() >= 1.0
-    assert np.diff(sent[1:]).min() >= 3.75
+    assert np.diff(sent[1:]).min() >= 1.875
     assert len(sent) == pytest.approx(len(simulate(8.0, duration=600.0)[0]), rel=0.10)
     assert len(sent) == pytest.approx(78, abs=1)
 

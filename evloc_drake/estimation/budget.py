@@ -34,16 +34,16 @@ with variance-based triggering", IEEE TAC 59(12)):
   abrupt-motion inhibit, held it: the limit fired on time). The margin (2 %) leaves the window room: at the full rate B the window
   would fix every query time and the event would choose nothing. The small step is what lets the
   covariance choose: a step of one per query would make every interval 1/r, i.e. a periodic trigger.
-- **Spacing** (:attr:`BudgetController.min_spacing`). A request needs half the budget interval, 30 / B s,
-  since the last reply. Without it a backlog (tokens piled up while a gate held the requests) is spent in
-  a burst one round trip apart, each fix finding R_A just reset, and the window, re-opening as each burst
-  leaves it, repeats the burst every W for as long as the debt lasts (the 2 % margin pays it at 0.02 B per
-  minute: 23 min for the 3.7 tokens of a 30-s hold at B = 8). With it the backlog is paid at twice the
-  budget's rate at most; on the target rate (intervals 1 / r, twice the spacing) it does not bind: on the
-  benchmark's square, circle, double square and 0.28 m/s at B = 4 and 8 (8 seeds) no run changes. Where
-  the abrupt-motion gate holds requests 25-50 % of the time (the square at 0.21 m/s) it does: fewer
-  queries (B = 8: 70 -> 53 of 80) at a lower RMSE (0.81 of it, paired), the bursts' fixes having bought
-  little (README, budget section).
+- **Spacing** (:attr:`BudgetController.min_spacing`). A request needs a quarter of the budget interval,
+  15 / B s, since the last reply. Without it a backlog (tokens piled up while a gate held the requests) is
+  spent in a burst one round trip apart, each fix finding R_A just reset, and the window, re-opening as each
+  burst leaves it, repeats the burst every W for as long as the debt lasts (the 2 % margin pays it at
+  0.02 B per minute: 23 min for the 3.7 tokens of a 30-s hold at B = 8). With it the backlog is paid at up to
+  four times the budget's rate; on the target rate (intervals 1 / r) it does not bind: half the interval
+  changed no run on the benchmark's square, circle, double square and 0.28 m/s at B = 4 and 8 (8 seeds), so
+  a quarter cannot either. Where the abrupt-motion gate holds requests 25-50 % of the time (the square at
+  0.21 m/s) it binds: against no spacing, fewer queries at a lower RMSE; a quarter interval was chosen over
+  half after measuring both there (B = 8: 60 against 53 of 80 queries, RMSE 0.91 of half's, paired).
 - **Overdue.** While a query is overdue (b > 1/2, or past ``late_band`` tokens more) the limit falls by
   k_p per token of lateness, and a full bucket lowers ``mu`` at that rate, so a first limit far too high
   cannot stall the trigger. The first query sets the phase (the bucket restarts at half a token) and
@@ -199,12 +199,12 @@ class BudgetController:
 
     @property
     def min_spacing(self) -> float:
-        """The least time from a query's reply to the next request: half the budget interval, 30 / B s
-        (W / (2 N_w)). A backlog (a gate held the requests) is then paid at twice the budget's rate, not in
-        a burst of round trips whose fixes find R_A just reset; on the target rate (intervals 1 / r) it does
-        not bind, and with R_A ~ tau^1.5 a fix sooner would find under (1/2)^1.5 = 35 % of the R_A a due
-        one does."""
-        return 0.5 * WINDOW / self.budget_per_min
+        """The least time from a query's reply to the next request: a quarter of the budget interval, 15 / B s
+        (W / (4 N_w)). A backlog (a gate held the requests) is then paid at up to four times the budget's rate
+        (the window caps it at B per 60 s), not in a burst of round trips whose fixes find R_A just reset; on
+        the target rate (intervals 1 / r) it does not bind, and with R_A ~ tau^1.5 a fix sooner would find
+        under (1/4)^1.5 = 12.5 % of the R_A a due one does."""
+        return 0.25 * WINDOW / self.budget_per_min
 
     @property
     def state_size(self) -> int:
