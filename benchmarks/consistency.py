@@ -8,7 +8,7 @@ true sensor noise, robots and global sensors.
     python benchmarks/consistency.py --duration 600 --seeds 5 --jobs 2
     python benchmarks/consistency.py --full --noise 3 --only-adaptive     # the x3 goal's rows only
     python benchmarks/consistency.py --full --paths lemniscate polar_rose double_diagonal_square --speed 0.21 \
-        --noise 1 --seed 11 --duration 200 --jobs 2                        # held out: other paths, speed, robots
+        --noise 1 --seed 11 --duration 200 --jobs 2                        # held out: other paths, speed, seeds
 
 Each cell runs the default profile's local filter and its EBGC (KF2s4m on the differential robot,
 KF2e4m on the Ackermann) and, at noise x3 (every noise with ``--adaptive``), both with
@@ -114,6 +114,11 @@ def summarise(label, runs):
                 seeds=len(runs))
 
 
+def has_goal(row) -> bool:
+    """The issue's goals cover this row: every row at x1, the adaptive rows at any noise."""
+    return float(row["label"].split()[0].split("/")[2]) == 1.0 or "adaptive" in row["label"]
+
+
 def goal_failures(row):
     """The issue's goals this row misses (strings; empty if it meets them)."""
     label, fails = row["label"], []
@@ -160,6 +165,8 @@ def main(argv=None):
         ap.error(f"--speed {ns.speed}: each speed in (0, 1] m/s")
     if any(not (0.0 < k <= 100.0) for k in ns.noise or ()):
         ap.error(f"--noise {ns.noise}: each factor in (0, 100]")
+    uniq = lambda v: list(dict.fromkeys(v)) if v else v          # a value given twice is one axis value
+    ns.paths, ns.speed, ns.noise = uniq(ns.paths), uniq(ns.speed), uniq(ns.noise)
     if ns.full:
         cells = list(itertools.product(ns.paths or PATHS, ns.speed or SPEEDS, ns.noise or NOISE, ROBOTS, SENSORS))
     else:
@@ -193,13 +200,16 @@ def main(argv=None):
           f"2-D NEES (2 is consistent)")
     print(f"{'cell (path/speed/noise/robot/sensor) filter':<52} {'RMSE [m]':>8} {'NEES':>7} {'min':>6} {'max':>6} "
           f"{'in band':>7} {'queries':>7}")
-    fails = []
+    fails, no_goal = [], 0
     for r in out:
         print(f"{r['label']:<52} {r['rmse']:8.4f} {r['nees']:7.2f} {r['nees_min']:6.2f} {r['nees_max']:6.2f} "
               f"{r['band']:7.2f} {r['queries']:7.1f}")
         fails += goal_failures(r)
+        no_goal += not has_goal(r)
     n_fail_rows = len({f.split(':')[0] for f in fails})
-    print(f"\n{len(out) - n_fail_rows} of {len(out)} rows meet the goals" + (":" if fails else "."))
+    checked = len(out) - no_goal
+    print(f"\n{checked - n_fail_rows} of {checked} rows with a goal meet the goals" + (":" if fails else ".")
+          + (f" ({no_goal} rows have no goal: the default filters away from x1)" if no_goal else ""))
     for f in fails:
         print("  FAIL " + f)
     return 0 if not fails else 1

@@ -169,16 +169,19 @@ def test_a_request_the_gate_held_is_caught_up_within_the_window():
     assert max_in_window(sent, 60.0) == 8
 
 
-def test_a_caught_up_backlog_is_spread_not_echoed_by_the_window():
+def test_a_caught_up_backlog_is_spaced_and_the_window_echoes_it_as_clusters():
     """B = 8, the gate closed 10-40 s, 600 s. Without the minimum spacing the catch-up is a burst one round
     trip apart (40.0, 40.15, 40.3 s) and the 60-s window re-opens in the same pattern every minute for the
-    whole run (11 pairs < 1 s apart after 120 s, each second fix finding R_A just reset); with it no two
-    requests are within 1 s after 120 s (none within 1.875 s after the first), and the count is the one
-    without the gate, 78 (0.98 x 80), to 10 %."""
+    whole run (11 pairs < 1 s apart after 120 s, each second fix finding R_A just reset). With it the backlog
+    is spent one spacing apart (2.0 s on the grid), and the window still repeats that cluster of 4 every
+    minute while the debt lasts (the 2 % margin pays it off slowly): 20 gaps under 2.5 s after 120 s, the
+    last at 585 s; without the gate the least gap is 7.6 s. The count is the one without the gate, 78."""
     sent, _, _ = simulate(8.0, duration=600.0, gate=lambda t: not (10.0 <= t < 40.0))
     late = sent[sent > 120.0]
-    assert np.diff(late).min() >= 1.0
+    assert np.diff(late).min() >= 1.875
     assert np.diff(sent[1:]).min() >= 1.875
+    assert np.count_nonzero(np.diff(late) < 2.5) == 20          # the echo: clusters of 4, one spacing apart
+    assert np.diff(simulate(8.0, duration=600.0)[0]).min() > 7.0
     assert len(sent) == pytest.approx(len(simulate(8.0, duration=600.0)[0]), rel=0.10)
     assert len(sent) == pytest.approx(78, abs=1)
 

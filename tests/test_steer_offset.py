@@ -28,3 +28,16 @@ def test_wired_to_the_suite_and_biases_the_heading():
     # v phi_0 / l ~ 0.016 rad/s (3.39), of which the local KF keeps the encoder's share (~0.27), so over 20 s the
     # heading estimate falls behind by about 0.08 rad (less the start-up ramp)
     assert -0.12 < d < -0.03, d
+
+
+def test_a_recording_made_before_the_field_still_replays():
+    # a manifest written before robot.steer_offset existed lacks the key: no difference while the given value is
+    # the default (the field was not used), a difference once it is not
+    from evloc_drake.bridge.manifest import _diff, _plain
+    sc = Scenario()
+    recorded = _plain(sc)
+    del recorded["robot"]["steer_offset"]
+    assert _diff(recorded, _plain(sc), default=_plain(Scenario())) == []
+    other = apply_overrides(Scenario(), ["robot.kind=ackermann", "filter.name=KF2e4m", "robot.steer_offset=0.01"])
+    keys = [k for k, _, _ in _diff(recorded, _plain(other), default=_plain(Scenario()))]
+    assert "robot.steer_offset" in keys and "robot.kind" in keys

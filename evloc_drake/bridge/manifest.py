@@ -54,11 +54,16 @@ def load_manifest(rec) -> dict | None:
         raise ConfigError(f"{path}: not a readable manifest ({e})") from None
 
 
-def _diff(a, b, prefix=""):
+def _diff(a, b, prefix="", default=None):
+    """``(key, recorded, given)`` where they differ; a field the recording predates (missing from ``a``) is
+    no difference while the given value is its ``default`` (the field did not exist, so it was not used)."""
     if isinstance(a, dict) and isinstance(b, dict):
         out = []
+        d = default if isinstance(default, dict) else {}
         for k in sorted(set(a) | set(b)):
-            out += _diff(a.get(k), b.get(k), f"{prefix}{k}.")
+            if k not in a and k in d and b.get(k) == d[k]:
+                continue
+            out += _diff(a.get(k), b.get(k), f"{prefix}{k}.", d.get(k))
         return out
     return [] if a == b else [(prefix[:-1], a, b)]
 
@@ -82,7 +87,7 @@ def replay_scenario(rec, manifest: dict, given_scenario, given_file, overrides, 
                        [*manifest.get("overrides", ()), *(overrides or ())])
     else:
         sc = given_scenario
-    diffs = _diff(manifest.get("scenario", {}), _plain(sc))
+    diffs = _diff(manifest.get("scenario", {}), _plain(sc), default=_plain(type(sc)()))
     # the replay's duration comes from the recording, not the scenario
     diffs = [d for d in diffs if d[0] != "duration"]
     if diffs:

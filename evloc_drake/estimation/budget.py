@@ -39,11 +39,13 @@ with variance-based triggering", IEEE TAC 59(12)):
   spent in a burst one round trip apart, each fix finding R_A just reset, and the window, re-opening as each
   burst leaves it, repeats the burst every W for as long as the debt lasts (the 2 % margin pays it at
   0.02 B per minute: 23 min for the 3.7 tokens of a 30-s hold at B = 8). With it the backlog is paid at up to
-  four times the budget's rate; on the target rate (intervals 1 / r) it does not bind: half the interval
-  changed no run on the benchmark's square, circle, double square and 0.28 m/s at B = 4 and 8 (8 seeds), so
-  a quarter cannot either. Where the abrupt-motion gate holds requests 25-50 % of the time (the square at
-  0.21 m/s) it binds: against no spacing, fewer queries at a lower RMSE; a quarter interval was chosen over
-  half after measuring both there (B = 8: 60 against 53 of 80 queries, RMSE 0.91 of half's, paired).
+  four times the budget's rate, one spacing apart; the window still repeats that cluster (4 queries 2 s apart
+  at B = 8) every minute while the debt lasts, but no fix comes one round trip after another. On the target
+  rate (intervals 1 / r) it does not bind: half the interval changed no run on the benchmark's square,
+  circle, double square and 0.28 m/s at B = 4 and 8 (8 seeds), so a quarter cannot there either. Where the
+  abrupt-motion gate holds requests 25-50 % of the time (the square at 0.21 m/s) it binds: half the interval
+  sent fewer queries than no spacing at a lower RMSE (B = 8: 53 against 70 of 80, 0.81 of its RMSE, paired); a
+  quarter was chosen over half after measuring both there (60 of 80, 0.91 of half's RMSE, paired).
 - **Overdue.** While a query is overdue (b > 1/2, or past ``late_band`` tokens more) the limit falls by
   k_p per token of lateness, and a full bucket lowers ``mu`` at that rate, so a first limit far too high
   cannot stall the trigger. The first query sets the phase (the bucket restarts at half a token) and

@@ -172,7 +172,7 @@ _RANGES = {
     "duration": (0.0, 7 * 86400.0, False), "Ts": (1e-4, 1.0, False), "log_period": (1e-4, 60.0, False),
     "seed": (0, 2**31 - 1, True),
     "robot.wheel_radius_error": (-0.5, 0.5, True), "robot.track_error": (-0.5, 0.5, True),
-    "robot.steer_offset": (-0.5, 0.5, True),
+    "robot.steer_offset": (-0.1, 0.1, True),
     "filter.q_scale": (0.0, 1e6, False), "filter.r_scale": (0.0, 1e6, False),
     "filter.gate_prob": (0.5, 1.0 - 1e-12, False), "filter.gate_recover_after": (0, 1000, True),
     "filter.history_horizon": (0.05, 60.0, False),
