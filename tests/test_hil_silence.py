@@ -22,11 +22,13 @@ import numpy as np
 import pytest
 
 from evloc_drake.bridge.can import LINK_STATUS
-from evloc_drake.bridge.demo import Status, _Signals, bridge_errors, free_port, run_bridge, stop_process
+from evloc_drake.bridge.demo import (Status, _Signals, bridge_errors, free_port, run_bridge, stop_process,
+                                     truth_alignment)
 from evloc_drake.scenarios.config import Scenario
 from evloc_drake.systems.ports import FILTER_STATS
 
 ROOT = Path(__file__).resolve().parents[1]
+TS = Scenario().Ts
 PY = sys.executable
 SILENT_FROM, SILENT_FOR = 8.0, 3.0         # emulator clock [s]; the bridge starts ~2 s later
 
@@ -107,13 +109,17 @@ def test_silent_brick_is_shown_and_the_covariance_grows(silent_run):
 def test_error_while_silent_stays_within_the_grown_3_sigma(silent_run):
     r = silent_run
     res = r["res"]
-    err, e, Pxy = bridge_errors(res, r["truth"], with_cov=True)
-    tw = res.realtime.wall_start + res.t
+    # the estimate at a tick describes the pose some frames earlier, by a wall-clock lag that grows with the
+    # machine's load (25 ms quiet, 125 ms under the suite): the truth is taken at the run's measured lag
+    # (demo.truth_alignment), so that a lag against a small covariance just before the cut is not counted
+    shift, _ = truth_alignment(res, r["truth"], TS)
+    err, e, Pxy = bridge_errors(res, r["truth"], with_cov=True, shift=shift)
+    tw = res.realtime.wall_start + res.t - shift
     tr_ = np.load(r["truth"])
     ok = (tw >= tr_[0, 0]) & (tw <= tr_[-1, 0])
     d = ((res.t >= r["t0"]) & (res.t <= r["t1"]))[ok]
     m2 = np.einsum("ni,nij,nj->n", e[d], np.linalg.inv(Pxy[d]), e[d])
-    print(f"silence {r['t0']:.2f}-{r['t1']:.2f} s: error max {err[d].max():.3f} m, "
+    print(f"silence {r['t0']:.2f}-{r['t1']:.2f} s (truth lag {shift * 1e3:.0f} ms): error max {err[d].max():.3f} m, "
           f"Mahalanobis max {np.sqrt(m2.max()):.2f}")
     assert np.all(m2 <= 9.0), np.sqrt(m2.max())
     # the brick stopped: its motors run on for --cmd-timeout (0.5 s) and decay with tau, so it moves at most
