@@ -487,6 +487,11 @@ def _innermost(kernel):
     return k
 
 
+def _forwarded(name: str) -> property:
+    """A property read from and written to the wrapped kernel ``self._k``."""
+    return property(lambda self: getattr(self._k, name), lambda self, value: setattr(self._k, name, value))
+
+
 class AdaptiveNoiseKernel:
     """A linear-local cascade kernel (KF2s4m, KF2e4m; possibly inside a
     :class:`~evloc_drake.estimation.global_fusion.MotionNoiseKernel`) with adaptive noise
@@ -526,22 +531,10 @@ class AdaptiveNoiseKernel:
     def __getattr__(self, name):
         return getattr(self._k, name)
 
-    # the MotionNoiseKernel's consider state, when it is wrapped (GlobalFusion saves and restores it)
-    @property
-    def S(self):
-        return self._k.S
-
-    @S.setter
-    def S(self, value):
-        self._k.S = value
-
-    @property
-    def second_order_lever(self):
-        return self._k.second_order_lever
-
-    @second_order_lever.setter
-    def second_order_lever(self, value):
-        self._k.second_order_lever = value
+    # the MotionNoiseKernel's consider state and second-order lever, when it is wrapped (GlobalFusion saves
+    # and restores them): read and written through (__getattr__ alone would set them on this wrapper)
+    S = _forwarded("S")
+    second_order_lever = _forwarded("second_order_lever")
 
     @property
     def wrapped(self):
