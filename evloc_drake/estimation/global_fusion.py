@@ -533,18 +533,17 @@ class MotionNoiseKernel:
         return np.concatenate([self.S.reshape(-1), self._u])
 
     def load_S(self, flat) -> None:
-        """Take ``S`` (and ``u`` when the vector holds it, :meth:`state_vector`) from a flat vector
-        (the filter's state group; hot path)."""
+        """Take ``S`` and ``u`` from a flat vector laid out as :meth:`state_vector` (the filter's state
+        group; hot path)."""
         f = flat.tolist()
         k = self.consider.n_c
         self._S = [f[0:k], f[k:2 * k], f[2 * k:3 * k]]
-        if len(f) >= 3 * k + 2:
-            self._u = f[3 * k:3 * k + 2]
+        self._u = f[3 * k:3 * k + 2]
 
     def store_S(self, flat) -> None:
-        """Write ``S`` (and ``u`` if there is room) into a flat vector (in place)."""
+        """Write ``S`` and ``u`` into a flat vector laid out as :meth:`state_vector` (in place)."""
         r0, r1, r2 = self._S
-        flat[:] = r0 + r1 + r2 + self._u if len(flat) >= 3 * len(r0) + 2 else r0 + r1 + r2
+        flat[:] = r0 + r1 + r2 + self._u
 
     def motion(self, v: float, w: float):
         Ts = self._Ts
