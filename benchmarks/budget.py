@@ -507,9 +507,9 @@ def main(argv=None):
     cache = out / "results.json"
     res = json.loads(cache.read_text()) if ns.reuse and cache.exists() else {}
     meta = cache_meta()
-    if res and meta_mismatch(res, meta):
-        print(f"budget.py: --reuse ignores {cache}: made with {meta_mismatch(res, meta)}; its runs are redone",
-              file=sys.stderr)
+    why = meta_mismatch(res, meta) if res else None
+    if why:
+        print(f"budget.py: --reuse ignores {cache}: made with {why}; its runs are redone", file=sys.stderr)
         res = {}
     res[META_KEY] = meta
     budget_set = [v for v in ns.budget_set.split(",") if v]
@@ -535,8 +535,9 @@ def main(argv=None):
         return 0
     for path in [v for v in ns.also.split(",") if v]:           # read-only caches (e.g. a fixed sweep)
         also = json.loads(Path(path).read_text())
-        if meta_mismatch(also, meta):
-            print(f"budget.py: note: --also {path} was made with {meta_mismatch(also, meta)}", file=sys.stderr)
+        why = meta_mismatch(also, meta)
+        if why:
+            print(f"budget.py: note: --also {path} was made with {why}", file=sys.stderr)
         for k, v in also.items():
             res.setdefault(k, v)
     base = json.loads(Path(ns.baseline).read_text()) if ns.baseline else {}
