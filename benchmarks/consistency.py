@@ -114,23 +114,28 @@ def summarise(label, runs):
                 seeds=len(runs))
 
 
+def _row_kind(label):
+    """``(noise, sensor, ebgc, adaptive)`` of a row label ("path/speed/noise/robot/sensor filter")."""
+    parts = label.split()[0].split("/")
+    return float(parts[2]), parts[4], "EBGC" in label, "adaptive" in label
+
+
 def has_goal(row) -> bool:
     """The issue's goals cover this row: every row at x1, the adaptive rows at any noise."""
-    return float(row["label"].split()[0].split("/")[2]) == 1.0 or "adaptive" in row["label"]
+    noise, _, _, adaptive = _row_kind(row["label"])
+    return noise == 1.0 or adaptive
 
 
 def goal_failures(row):
     """The issue's goals this row misses (strings; empty if it meets them)."""
     label, fails = row["label"], []
-    parts = label.split()[0].split("/")
-    noise, sensor = float(parts[2]), parts[4]
-    ebgc = "EBGC" in label
+    noise, sensor, ebgc, adaptive = _row_kind(label)
     lo, hi = NEES_GOAL
     if noise == 1.0 and not (lo <= row["nees"] <= hi):
         fails.append(f"{label}: NEES {row['nees']:.2f} outside [{lo}, {hi}]")
     if noise == 1.0 and ebgc and sensor == "camera" and not (row["rmse"] <= RMSE_GOAL):
         fails.append(f"{label}: RMSE {row['rmse']:.3f} > {RMSE_GOAL} m")
-    if "adaptive" in label and not (row["nees"] <= hi):
+    if adaptive and not (row["nees"] <= hi):
         fails.append(f"{label}: adaptive NEES {row['nees']:.2f} > {hi}")
     return fails
 
