@@ -75,6 +75,7 @@ from pathlib import Path
 
 import numpy as np
 
+from evloc_drake.estimation.budget import most_in_window
 from evloc_drake.scenarios.builder import run_scenario
 from evloc_drake.scenarios.config import apply_overrides, load_experiment
 from evloc_drake.scenarios.parallel import run_all
@@ -118,12 +119,6 @@ def counts_in_windows(sent, t_start, t_end, window=60.0, step=1.0):
     return np.searchsorted(sent, ends, side="right") - np.searchsorted(sent, ends - window, side="right")
 
 
-def max_in_window(times, window=60.0):
-    """The most of ``times`` in any closed window [t, t + window] (``estimation.budget.most_in_window``)."""
-    from evloc_drake.estimation.budget import most_in_window
-    return most_in_window(times, window)
-
-
 def cache_meta():
     """What a cache's runs depend on beyond their overrides: the budget config's defaults (the controller's
     options) and the git revision (``+dirty`` with uncommitted changes; left out without git)."""
@@ -163,7 +158,7 @@ def run(job):
     r = run_scenario(apply_overrides(base, overrides))
     m = r.metrics
     return {"set": overrides, "queries": m.global_queries, "rmse": m.rmse, "nees": m.mean_nees,
-            "max60": max_in_window(request_times(r)), "wall": r.wall_time}
+            "max60": most_in_window(request_times(r)), "wall": r.wall_time}
 
 
 def pooled(runs):
@@ -392,7 +387,7 @@ def group_run(job):
     in_window = counts_in_windows(sent, r.t[0], r.t[-1])
     return {"label": cfg.label(), "span": span, "sent": int(sent.size), "per_min": 60.0 * sent.size / span,
             "window_min": int(in_window.min()) if in_window.size else 0,
-            "window_max": max_in_window(sent),                  # exact: every closed 60-s window
+            "window_max": most_in_window(sent),                  # exact: every closed 60-s window
             "rmse": r.group_rmse(), "nees": r.nees_position()}
 
 
@@ -432,7 +427,7 @@ def coop_run(job):
     in_window = counts_in_windows(sent, 0.0, duration)
     err = np.hypot(*(r.est[..., :2] - r.truth[..., :2]).transpose(2, 0, 1))[:, ~r.advanced]
     return {"sent": int(sent.size), "per_min": 60.0 * sent.size / duration,
-            "window": f"{in_window.min()}-{max_in_window(sent)}" if in_window.size else "-",
+            "window": f"{in_window.min()}-{most_in_window(sent)}" if in_window.size else "-",
             "rmse": float(np.sqrt(np.mean(err ** 2))), "wall": r.wall_time}
 
 
