@@ -249,16 +249,15 @@ def run_row(run: MrclamRun, data) -> dict:
     refused = {k: int(v) for k, v in res.refused.items() if v}
     if res.log is not None and res.log.lost:
         refused["lost"] = int(res.log.lost)
-    budget = {}
+    budget, span = {}, float(res.t[-1] - res.t[0])
     if cfg.message_budget_per_min > 0 and res.log is not None and res.log.keep_entries:   # each message once, when sent
         from evloc_drake.estimation.budget import WINDOW, most_in_window
         sent = res.log.send_times()
-        span = float(res.t[-1] - res.t[0])
         budget = dict(budget_per_min=cfg.message_budget_per_min, sent=len(sent),
                       sent_per_min=WINDOW * len(sent) / span, most_in_60s=most_in_window(sent))
     return dict(rmse=res.group_rmse(), messages=int(res.messages()), nees=res.nees_position(), budget=budget,
                 heading_rmse=heading, bytes=int(res.log.total_bytes), wall_s=wall, refused=refused,
-                steps=int(len(res.t)), span_s=float(res.t[-1] - res.t[0]),
+                steps=int(len(res.t)), span_s=span,
                 evaluated=[r for r in res.robots if r not in cfg.advanced], ra_lim=cfg.ra_lim,
                 exchanges=dict(getattr(res, "exchanges", {}) or {}),
                 settings=dataclasses.asdict(run))
