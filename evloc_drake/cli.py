@@ -102,7 +102,7 @@ def cmd_run(ns):
     for r in results:
         print(f"{r.label}: {r.scenario.duration:g} s simulated in {r.wall_time:.2f} s wall "
               f"({r.realtime_factor:.0f}x real time); rejected z_v {int(r.stats[-1, FILTER_STATS.rejected_z_v])}, "
-              f"global corrections {int(r.stats[-1, FILTER_STATS.global_corrections])}")
+              f"global corrections {int(r.stats[-1, FILTER_STATS.global_corrections])}{_gates_and_budget(r)}")
     lim = next((sc.trigger.ra_lim for _, sc in runs if hasattr(sc.trigger, "ra_lim")), None)
     plots.trajectory(results, out / "trajectory.png", max_time=min(r.scenario.duration for r in results))
     plots.trajectory(results, out / "trajectory_first_lap.png", max_time=60.0)
@@ -113,6 +113,21 @@ def cmd_run(ns):
     if view is not None:
         view.hold(sys.stdin)
     return 0
+
+
+def _gates_and_budget(r):
+    """The run line's tail: each request gate's closed share and the requests it held, and a budget
+    trigger's target against the queries sent (so a budget a gate makes unreachable is said, not hidden)."""
+    parts = []
+    T = r.scenario.duration
+    for name, (closed, held) in r.gates.items():
+        parts.append(f"{name} gate closed {100 * closed / T:.0f} % of the run, held requests {held:.0f} s")
+    per_min = getattr(r.scenario.trigger, "queries_per_min", None)
+    if per_min:
+        target = per_min * T / 60.0
+        q = r.metrics.global_queries
+        parts.append(f"budget {per_min:g}/min: {q} queries of {target:g} ({100 * (q / target - 1):+.1f} %)")
+    return "".join("; " + p for p in parts)
 
 
 def _live_view(ns):

@@ -1,5 +1,6 @@
 """The budget trigger (trigger.kind=budget): the controller on synthetic R_A ramps against known answers,
 the configuration's refusals, and the 10-min square diagram at B = 0.5 ... 8 queries per minute."""
+import json
 import math
 
 import numpy as np
@@ -556,3 +557,24 @@ def test_most_in_window_counts_every_closed_60_s_window():
     assert most_in_window([0.0, 60.0]) == 2                    # closed: [0, 60] holds both
     assert most_in_window([0.0, 60.001]) == 1
     assert most_in_window([5.0, 0.0, 30.0, 61.0, 64.0, 90.5]) == 4   # [30, 90] or [5, 65]: 4; [0, 60]: 3
+
+
+def test_run_line_says_what_a_gate_held_and_the_budget_missed(tmp_path, capsys):
+    """At 0.24 m/s the thesis's abrupt-motion gate is closed (the wheels' PID error stays above 2 rad/s):
+    ``evloc run`` says so, and that the budget of 4 per minute sent at most 1 of its 4 queries in 60 s,
+    instead of a bare 0 in the queries column. The local-only rows have no gate."""
+    rc = cli.main(["run", DIAGRAM, "--set", "duration=60", "--set", "navigation.speed=0.24",
+                   "--set", "trigger.kind=budget", "--set", "trigger.budget_per_min=4",
+                   "--jobs", "1", "--out", str(tmp_path)])
+    assert rc == 0
+    lines = capsys.readouterr().out.splitlines()
+    ebgc = next(line for line in lines if line.startswith("KF EBGC:"))
+    closed = float(ebgc.split("abrupt_motion gate closed ")[1].split(" %")[0])
+    held = float(ebgc.split("held requests ")[1].split(" s")[0])
+    assert closed >= 90 and 20 <= held <= 60, ebgc
+    sent = int(ebgc.split("budget 4/min: ")[1].split(" queries of 4 (")[0])
+    assert sent <= 1 and f"({100 * (sent / 4 - 1):+.1f} %)" in ebgc, ebgc
+    local = next(line for line in lines if line.startswith("KF (local):"))
+    assert "gate" not in local and "budget" not in local
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert next(r for r in saved if r["label"] == "KF EBGC")["request_held_s"] == pytest.approx(held, abs=0.5)

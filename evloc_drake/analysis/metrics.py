@@ -102,6 +102,7 @@ class RunMetrics:
     link_bytes: int
     improvement_pct: float = float("nan")
     nees_in_band: float = float("nan")     # fraction of steps with the 2-D NEES in its chi2 95 % band
+    request_held_s: float = float("nan")   # s a request gate (GPS satellites, abrupt motion) held a request
 
     def as_dict(self):
         return asdict(self)

@@ -43,7 +43,7 @@ with variance-based triggering", IEEE TAC 59(12)):
   at B = 8) every minute while the debt lasts, but no fix comes one round trip after another. On the target
   rate (intervals 1 / r) it does not bind: half the interval changed no run on the benchmark's square,
   circle, double square and 0.28 m/s at B = 4 and 8 (8 seeds), so a quarter cannot there either. Where the
-  abrupt-motion gate holds requests 25-50 % of the time (the square at 0.21 m/s) it binds: half the interval
+  abrupt-motion gate is closed about 80 % of the time (the square at 0.21 m/s) it binds: half the interval
   sent fewer queries than no spacing at a lower RMSE (B = 8: 53 against 70 of 80, 0.81 of its RMSE, paired); a
   quarter was chosen over half after measuring both there (60 of 80, 0.91 of half's RMSE, paired).
 - **Overdue.** While a query is overdue (b > 1/2, or past ``late_band`` tokens more) the limit falls by

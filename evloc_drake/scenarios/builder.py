@@ -171,7 +171,7 @@ def make_estimator(scenario: Scenario, kernel=None, qr=None):
         _connect_from_filter(b, filt, ra)
     request = ev.GetOutputPort("request")
     if _gates_on_n_sat(scenario.global_sensor):
-        gate = b.AddNamedSystem("gps_gate", GpsGate(trig.n_sat_min))
+        gate = b.AddNamedSystem("gps_gate", GpsGate(trig.n_sat_min, scenario.Ts))
         b.Connect(request, gate.GetInputPort("request"))
         b.ExportInput(gate.GetInputPort("n_sat"), "n_sat")
         request = gate.GetOutputPort("request")
@@ -334,6 +334,7 @@ class RunResult:
     wall_time: float
     replies: np.ndarray = None  # (N, REPLY.size) last delivered global reply at each sample
     metrics: metrics.RunMetrics = None
+    gates: dict = field(default_factory=dict)   # request gate -> (s closed, s it held a request)
 
     @property
     def realtime_factor(self):
@@ -413,9 +414,25 @@ def run_scenario(scenario: Scenario, label=None, progress=False, chunks=50, exte
     sl = slice(L, n)
     res = RunResult(label, scenario, t[sl], truth[sl], est[sl], pc[sl].reshape(-1, 3, 3), ra[sl, 0], st[sl],
                     link[sl], wall, None if replies is None else replies[sl])
+    res.gates = gate_seconds(h.estimator, ctx)
     queries = int(link[-1, LINK_STATS.requests]) if len(link) else 0
     nbytes = int(link[-1, LINK_STATS.bytes]) if len(link) else 0
     origin = (0.0, 0.0)
     res.metrics = metrics.run_metrics(label, res.t, res.truth[:, :3], res.estimate[:, :3], res.pose_cov,
                                       global_queries=queries, link_bytes=nbytes, origin=origin)
+    if res.gates:
+        res.metrics.request_held_s = sum(held for _, held in res.gates.values())
     return res
+
+
+REQUEST_GATES = ("gps_gate", "abrupt_motion")
+
+
+def gate_seconds(estimator, root_context):
+    """``{gate: (s closed, s it held a request)}`` for the request gates in the estimator diagram."""
+    out = {}
+    for name in REQUEST_GATES:
+        if estimator.HasSubsystemNamed(name):
+            gate = estimator.GetSubsystemByName(name)
+            out[name] = gate.held_seconds(gate.GetMyContextFromRoot(root_context))
+    return out

@@ -26,7 +26,7 @@ from evloc_drake.registry import Registry
 
 __all__ = ["RequestGates", "EllipseEvent", "TraceEvent", "PeriodicEvent", "NoEvent", "TriggerUnion",
            "TriggerKind", "TRIGGERS", "register_trigger", "get_trigger", "make_trigger", "trigger_config",
-           "PeriodicTrigger", "EllipseAreaTrigger", "TraceTrigger", "NeverTrigger", "GpsGate",
+           "PeriodicTrigger", "EllipseAreaTrigger", "TraceTrigger", "NeverTrigger", "RequestGate", "GpsGate",
            "AbruptMotionInhibit", "TriggerLogic", "AndTrigger", "OrTrigger"]
 
 
@@ -195,59 +195,87 @@ class TraceTrigger(LeafSystem):
         out.SetAtIndex(0, 1.0 if self._trace(context) > self.trace_lim else 0.0)
 
 
-class GpsGate(LeafSystem):
-    """Outdoor gate N_sat > N_sat,min (L11015-11024): passes ``request`` only with enough satellites.
+class RequestGate(LeafSystem):
+    """A gate between a trigger and the link: passes ``request`` while not :meth:`closed`. Input
+    ``request``, outputs ``request`` and ``inhibited`` (1.0 while closed). It counts, each step Ts, the
+    steps it was closed and those it held a request (the trigger asked while closed), so a run can say
+    how much of it a gate blocked (:meth:`held_seconds`): a query a gate held is not lost silently."""
 
-    Inputs ``request`` and ``n_sat``; output ``request``.
-    """
-
-    def __init__(self, n_sat_min: int):
+    def __init__(self, Ts: float):
         super().__init__()
-        self.n_sat_min = int(n_sat_min)
+        self.Ts = float(Ts)
         self._req = self.DeclareVectorInputPort("request", 1)
-        self._nsat = self.DeclareVectorInputPort("n_sat", 1)
-        self.DeclareVectorOutputPort("request", 1, self._calc)
-
-    def _calc(self, context, out):
-        ok = events.gps_gate(self._nsat.Eval(context)[0], self.n_sat_min)
-        out.SetAtIndex(0, 1.0 if (ok and self._req.Eval(context)[0] > 0.5) else 0.0)
-
-
-class AbruptMotionInhibit(LeafSystem):
-    """Abrupt-motion gate (L13405-13440): no request while |PID error| > threshold, nor for
-    ``holdoff`` seconds after it drops back below (the NXT PID settling time, >= 1 s).
-
-    Inputs ``request`` and ``control_error``; output ``request``. Discrete state: the time the error
-    was last above the threshold (-inf at start).
-    """
-
-    def __init__(self, threshold: float = 2.0, holdoff: float = 1.0, Ts: float = 0.05):
-        super().__init__()
-        self.threshold = float(threshold)
-        self.holdoff = float(holdoff)
-        self._req = self.DeclareVectorInputPort("request", 1)
-        self._err = self.DeclareVectorInputPort("control_error", 1)
-        self._i_last_above = int(self.DeclareDiscreteState(np.array([-1e9])))   # last time |error| > threshold
-        self.DeclarePeriodicDiscreteUpdateEvent(Ts, 0.0, self._update)
+        self._i_counts = int(self.DeclareDiscreteState(np.zeros(2)))        # closed steps, held steps
+        self.DeclarePeriodicDiscreteUpdateEvent(self.Ts, 0.0, self._update)
         self.DeclareVectorOutputPort("request", 1, self._calc)
         self.DeclareVectorOutputPort("inhibited", 1, self._calc_inhibited)
 
+    def closed(self, context) -> bool:
+        raise NotImplementedError
+
+    def _count(self, context, discrete_state):
+        if self.closed(context):
+            c = discrete_state.get_mutable_vector(self._i_counts)
+            c.SetAtIndex(0, c.GetAtIndex(0) + 1.0)
+            if self._req.Eval(context)[0] > 0.5:
+                c.SetAtIndex(1, c.GetAtIndex(1) + 1.0)
+
     def _update(self, context, discrete_state):
+        self._count(context, discrete_state)
+
+    def held_seconds(self, context):
+        """(seconds closed, seconds a request was held) so far, in this gate's ``context``."""
+        c = context.get_discrete_state(self._i_counts).get_value()
+        return float(c[0]) * self.Ts, float(c[1]) * self.Ts
+
+    def _calc_inhibited(self, context, out):
+        out.SetAtIndex(0, 1.0 if self.closed(context) else 0.0)
+
+    def _calc(self, context, out):
+        want = self._req.Eval(context)[0] > 0.5
+        out.SetAtIndex(0, 1.0 if (want and not self.closed(context)) else 0.0)
+
+
+class GpsGate(RequestGate):
+    """Outdoor gate N_sat > N_sat,min (L11015-11024): passes ``request`` only with enough satellites.
+
+    Inputs ``request`` and ``n_sat``; outputs ``request`` and ``inhibited``.
+    """
+
+    def __init__(self, n_sat_min: int, Ts: float = 0.05):
+        super().__init__(Ts)
+        self.n_sat_min = int(n_sat_min)
+        self._nsat = self.DeclareVectorInputPort("n_sat", 1)
+
+    def closed(self, context) -> bool:
+        return not events.gps_gate(self._nsat.Eval(context)[0], self.n_sat_min)
+
+
+class AbruptMotionInhibit(RequestGate):
+    """Abrupt-motion gate (L13405-13440): no request while |PID error| > threshold, nor for
+    ``holdoff`` seconds after it drops back below (the NXT PID settling time, >= 1 s).
+
+    Inputs ``request`` and ``control_error``; outputs ``request`` and ``inhibited``. Discrete state: the
+    time the error was last above the threshold (-inf at start).
+    """
+
+    def __init__(self, threshold: float = 2.0, holdoff: float = 1.0, Ts: float = 0.05):
+        super().__init__(Ts)
+        self.threshold = float(threshold)
+        self.holdoff = float(holdoff)
+        self._err = self.DeclareVectorInputPort("control_error", 1)
+        self._i_last_above = int(self.DeclareDiscreteState(np.array([-1e9])))   # last time |error| > threshold
+
+    def _update(self, context, discrete_state):
+        self._count(context, discrete_state)
         if abs(self._err.Eval(context)[0]) > self.threshold:
             discrete_state.get_mutable_vector(self._i_last_above).SetAtIndex(0, context.get_time())
 
-    def _inhibited(self, context):
+    def closed(self, context) -> bool:
         if abs(self._err.Eval(context)[0]) > self.threshold:
             return True
         last = context.get_discrete_state(self._i_last_above).GetAtIndex(0)
         return context.get_time() - last < self.holdoff
-
-    def _calc_inhibited(self, context, out):
-        out.SetAtIndex(0, 1.0 if self._inhibited(context) else 0.0)
-
-    def _calc(self, context, out):
-        want = self._req.Eval(context)[0] > 0.5
-        out.SetAtIndex(0, 1.0 if (want and not self._inhibited(context)) else 0.0)
 
 
 class TriggerLogic(LeafSystem):
