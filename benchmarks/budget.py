@@ -36,7 +36,9 @@ limit breaks the budget's 60-s window. Each fixed sweep's roughness (rms of log 
 its limits) is printed with it.
 
 ``--conditions speed021`` (the square at 0.21 m/s, the thesis's gates on) was held out of the turn guard's
-design: its fixed sweep and budget runs were first run after the guard was fixed. ``square_default`` and
+design: its fixed sweep and budget runs were first run after the guard was fixed. ``rectangle``,
+``lemniscate`` and ``slow`` (the square at 0.10 m/s) were added after the controller was final and were
+never tuned on. ``square_default`` and
 ``fast_default`` are the square at 0.14 and 0.28 m/s with ``profile=default`` (the Kalman correction): a
 review of the guard off the thesis profile it was designed on.
 
@@ -93,6 +95,10 @@ CONDITIONS = {
     "q4": ["filter.q_scale=4"],
     # held out (not used while the turn guard was designed): the square at 0.21 m/s, the thesis's gates on
     "speed021": ["navigation.speed=0.21"],
+    # held out (added after the controller was final, never tuned on): two more paths and a slower speed
+    "rectangle": ["navigation.path=rectangle"],
+    "lemniscate": ["navigation.path=lemniscate"],
+    "slow": ["navigation.speed=0.10"],
     # review only: the default profile (the Kalman correction, not the thesis's simplified one) on the square
     # at 0.14 and 0.28 m/s, where the turn guard was not designed
     "square_default": ["profile=default"],
