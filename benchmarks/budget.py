@@ -21,7 +21,8 @@ monotone (isotonic: log RMSE non-increasing in log queries) and read linearly in
 runs' mean queries; the ratio is budget RMSE / that (issue target <= 1.1). Its uncertainty is a paired
 bootstrap over seeds (each resample recomputes the budget's pooled RMSE and the fixed fit from the same
 resampled seeds): "+-" is the standard error, "90 %" the percentile interval, "holds" / "fails" say the
-interval is on one side of 1.1 and "holds?" / "fails?" that it straddles it. "max 60 s" is the most
+interval is on one side of 1.1 and "holds?" / "fails?" that it straddles it. "gate shut %" is the share of the run the request gates were closed (the thesis's abrupt-motion inhibit
+holds every request while the wheels' PID error exceeds 2 rad/s: most of the run from about 0.2 m/s). "max 60 s" is the most
 queries in any closed 60 s window over all seeds (request times from the replies: t_reply - T_ss). The
 last table runs, on every other condition and the first seed, the fixed R_A,lim that meets 10 B queries
 on the square (interpolated from the square's sweep): one fixed limit does not meet the budget elsewhere.
@@ -37,7 +38,7 @@ its limits) is printed with it.
 
 ``--conditions speed021`` (the square at 0.21 m/s, the thesis's gates on) was held out of the turn guard's
 design: its fixed sweep and budget runs were first run after the guard was fixed. ``rectangle``,
-``lemniscate`` and ``slow`` (the square at 0.10 m/s) were added after the controller was final and were
+``lemniscate``, ``slow`` (the square at 0.10 m/s) and ``speed017`` were added after the controller was final and were
 never tuned on. ``square_default`` and
 ``fast_default`` are the square at 0.14 and 0.28 m/s with ``profile=default`` (the Kalman correction): a
 review of the guard off the thesis profile it was designed on.
@@ -99,6 +100,7 @@ CONDITIONS = {
     "rectangle": ["navigation.path=rectangle"],
     "lemniscate": ["navigation.path=lemniscate"],
     "slow": ["navigation.speed=0.10"],
+    "speed017": ["navigation.speed=0.17"],
     # review only: the default profile (the Kalman correction, not the thesis's simplified one) on the square
     # at 0.14 and 0.28 m/s, where the turn guard was not designed
     "square_default": ["profile=default"],
@@ -164,7 +166,15 @@ def run(job):
     r = run_scenario(apply_overrides(base, overrides))
     m = r.metrics
     return {"set": overrides, "queries": m.global_queries, "rmse": m.rmse, "nees": m.mean_nees,
-            "max60": most_in_window(request_times(r)), "wall": r.wall_time}
+            "max60": most_in_window(request_times(r)), "wall": r.wall_time,
+            "gate_closed": sum(closed for closed, _ in r.gates.values()) / duration}
+
+
+def gate_share(runs):
+    """Mean share of the run (%) the request gates (the abrupt-motion inhibit, the GPS gate) were closed,
+    over the runs; "-" for runs cached before it was recorded."""
+    shares = [r.get("gate_closed") for r in runs]
+    return "-" if None in shares else f"{100 * float(np.mean(shares)):.0f}"
 
 
 def pooled(runs):
@@ -573,10 +583,11 @@ def main(argv=None):
                                    hi=hi, old=old, verdict=verdict(ratio, lo, hi))
             rows.append([f"{b:g}", f"{target:g}", f"{q:.1f} ({min(qs)}-{max(qs)})", f"{100 * (q / target - 1):+.1f}",
                          worst, math.ceil(b - 1e-9), f"{rmse:.4f}", f"{best:.4f}", f"{ratio:.2f} +- {se:.2f}",
-                         f"{lo:.2f}-{hi:.2f}", summary[(c, b)]["verdict"], f"{nees:.1f}"] + ([old] if base else []))
+                         f"{lo:.2f}-{hi:.2f}", summary[(c, b)]["verdict"], f"{nees:.1f}", gate_share(runs)]
+                        + ([old] if base else []))
         print(f"\n{c} ({' '.join(CONDITIONS[c]) or 'navigation.path=square, speed 0.14 m/s'}):")
         print(fmt_table(["B /min", "10B", "queries (min-max)", "dev %", "max 60 s", "cap", "RMSE [m]",
-                         "best fixed", "ratio +- SE", "90 %", "<= 1.1", "NEES xy"]
+                         "best fixed", "ratio +- SE", "90 %", "<= 1.1", "NEES xy", "gate shut %"]
                         + (["baseline ratio | new / baseline"] if base else []), rows))
         rows = []
         for v in limits:

@@ -115,18 +115,28 @@ def cmd_run(ns):
     return 0
 
 
+GATE_NAMES = {"gps_gate": "GPS gate (N_sat)", "abrupt_motion": "abrupt-motion gate"}
+
+
 def _gates_and_budget(r):
-    """The run line's tail: each request gate's closed share and the requests it held, and a budget
-    trigger's target against the queries sent (so a budget a gate makes unreachable is said, not hidden)."""
+    """The run line's tail: each request gate's closed share and how long it held a request, and a budget
+    trigger's target against the queries sent (so a budget a gate makes unreachable is said, not hidden).
+    Nothing for a run without a link or with a local-only trigger."""
+    if r.scenario.global_sensor == "none":
+        return ""
     parts = []
     T = r.scenario.duration
     for name, (closed, held) in r.gates.items():
-        parts.append(f"{name} gate closed {100 * closed / T:.0f} % of the run, held requests {held:.0f} s")
-    per_min = getattr(r.scenario.trigger, "queries_per_min", None)
+        parts.append(f"{GATE_NAMES.get(name, name)} closed {100 * closed / T:.1f} % of the run, "
+                     f"a request waited {held:.0f} s")
+    trig = r.scenario.trigger
+    per_min = getattr(trig, "queries_per_min", None)
     if per_min:
         target = per_min * T / 60.0
         q = r.metrics.global_queries
-        parts.append(f"budget {per_min:g}/min: {q} queries of {target:g} ({100 * (q / target - 1):+.1f} %)")
+        source = f" ({trig.budget_bytes_per_s:g} B/s)" if getattr(trig, "budget_bytes_per_s", 0) else ""
+        parts.append(f"budget {per_min:.4g}/min{source}: {q} {'query' if q == 1 else 'queries'} of "
+                     f"{target:.4g} ({100 * (q / target - 1):+.1f} %)")
     return "".join("; " + p for p in parts)
 
 

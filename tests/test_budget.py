@@ -569,12 +569,34 @@ def test_run_line_says_what_a_gate_held_and_the_budget_missed(tmp_path, capsys):
     assert rc == 0
     lines = capsys.readouterr().out.splitlines()
     ebgc = next(line for line in lines if line.startswith("KF EBGC:"))
-    closed = float(ebgc.split("abrupt_motion gate closed ")[1].split(" %")[0])
-    held = float(ebgc.split("held requests ")[1].split(" s")[0])
+    closed = float(ebgc.split("abrupt-motion gate closed ")[1].split(" %")[0])
+    held = float(ebgc.split("a request waited ")[1].split(" s")[0])
     assert closed >= 90 and 20 <= held <= 60, ebgc
-    sent = int(ebgc.split("budget 4/min: ")[1].split(" queries of 4 (")[0])
+    sent = int(ebgc.split("budget 4/min: ")[1].split(" of 4 (")[0].split()[0])
     assert sent <= 1 and f"({100 * (sent / 4 - 1):+.1f} %)" in ebgc, ebgc
     local = next(line for line in lines if line.startswith("KF (local):"))
     assert "gate" not in local and "budget" not in local
     saved = json.loads((tmp_path / "results.json").read_text())
     assert next(r for r in saved if r["label"] == "KF EBGC")["request_held_s"] == pytest.approx(held, abs=0.5)
+
+
+def test_gps_gate_share_is_reported_on_the_gps_diagram():
+    """``diagrams/ackermann_gps_outdoor.yaml`` for 120 s: the EBGC run reports the GPS gate closed for the
+    share of steps whose satellite count fails N_sat > 6 (the GPS model's own count, computed here), and
+    the local-only odometry row reports no gate."""
+    from evloc_drake.scenarios.builder import run_scenario
+    from evloc_drake.scenarios.config import variant_scenarios
+    from evloc_drake.scenarios.world import get_global_sensor
+    from evloc_drake.estimation import events
+    exp = load_experiment("diagrams/ackermann_gps_outdoor.yaml")
+    runs = dict(variant_scenarios(exp, ["duration=120"]))
+    ebgc = run_scenario(runs["KF2e4m GPS EBGC"])
+    sc = ebgc.scenario
+    gps = get_global_sensor("gps").make(sc)
+    steps = int(round(sc.duration / sc.Ts))
+    shut = [not events.gps_gate(gps.model.n_sat(gps.model.fix_index(k * sc.Ts) / gps.cfg.rate), 6)
+            for k in range(steps)]
+    closed, held = ebgc.gates["gps_gate"]
+    assert closed == pytest.approx(sum(shut) * sc.Ts, abs=1e-6) and 0 < closed < sc.duration
+    assert 0 <= held <= closed
+    assert run_scenario(runs["odometry"]).gates == {}

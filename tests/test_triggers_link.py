@@ -72,13 +72,11 @@ def test_abrupt_motion_holdoff_like_fig_9_8():
     assert np.all(r[t < 7.2] == 0.0)
 
 
-def _gate_run(gate, request, inputs, steps):
-    """Run ``gate`` with a constant ``request`` and its other inputs fixed to ``inputs`` (name -> list
-    of (t_until, value)) for ``steps`` of 0.05 s; (log of its output, its context)."""
+def _gate_run(gate, inputs, steps):
+    """Run ``gate`` with its inputs (``request`` among them) fixed piecewise: name -> [(t_until, value)],
+    for ``steps`` of 0.05 s; (log of its output ``request``, its context)."""
     b = DiagramBuilder()
     b.AddSystem(gate)
-    req = b.AddSystem(ConstantVectorSource([request]))
-    b.Connect(req.get_output_port(), gate.GetInputPort("request"))
     for name in inputs:
         b.ExportInput(gate.GetInputPort(name), name)
     log = LogVectorOutput(gate.GetOutputPort("request"), b, 0.05)
@@ -99,7 +97,7 @@ def test_gates_count_the_time_they_held_a_request():
     1-s hold-off): it reports 7.2 s closed out of 10 s (updates each 0.05 s), all of it holding the constant request, and holds
     nothing when nothing is asked; the GPS gate with 3 satellites until 4 s (N_sat,min 4) reports 4 s."""
     gate = triggers.AbruptMotionInhibit(2.0, 1.0, 0.05)
-    lg, gctx = _gate_run(gate, 1.0, {"control_error": [(6.25, 3.0), (10.0, 0.5)]}, 200)
+    lg, gctx = _gate_run(gate, {"request": [(10.0, 1.0)], "control_error": [(6.25, 3.0), (10.0, 0.5)]}, 200)
     closed, held = gate.held_seconds(gctx)
     # updates at 0, 0.05, ... 9.95 s: closed at 0 ... 7.15 s (144 steps, the last one less than the 1-s
     # hold-off after the error's last high sample at 6.2 s)
@@ -107,11 +105,23 @@ def test_gates_count_the_time_they_held_a_request():
     t, r = lg.sample_times(), lg.data()[0]
     assert np.all(r[t < 7.2] == 0.0) and np.all(r[t > 7.3] == 1.0)
     gate = triggers.AbruptMotionInhibit(2.0, 1.0, 0.05)
-    _, gctx = _gate_run(gate, 0.0, {"control_error": [(6.25, 3.0), (10.0, 0.5)]}, 200)
+    _, gctx = _gate_run(gate, {"request": [(10.0, 0.0)], "control_error": [(6.25, 3.0), (10.0, 0.5)]}, 200)
     assert gate.held_seconds(gctx) == (pytest.approx(7.2, abs=1e-9), 0.0)
     gps = triggers.GpsGate(4, 0.05)
-    _, gctx = _gate_run(gps, 1.0, {"n_sat": [(4.0, 3.0), (10.0, 6.0)]}, 200)
+    _, gctx = _gate_run(gps, {"request": [(10.0, 1.0)], "n_sat": [(4.0, 3.0), (10.0, 6.0)]}, 200)
     assert gps.held_seconds(gctx) == (pytest.approx(4.0, abs=1e-9), pytest.approx(4.0, abs=1e-9))
+
+
+def test_a_request_in_flight_is_not_held():
+    """A request passes the GPS gate at 0-1 s and stays high (in flight at the link) while the gate is
+    closed at 1-3 s: nothing is held. The next request, from 4 s, meets the gate closed until 5 s: 1 s
+    held, then it passes, and closing again at 6-7 s while it is in flight holds nothing more."""
+    gps = triggers.GpsGate(4, 0.05)
+    _, gctx = _gate_run(gps, {"request": [(3.0, 1.0), (4.0, 0.0), (8.0, 1.0)],
+                              "n_sat": [(1.0, 6.0), (3.0, 3.0), (4.0, 6.0), (5.0, 3.0), (6.0, 6.0),
+                                        (7.0, 3.0), (8.0, 6.0)]}, 160)
+    closed, held = gps.held_seconds(gctx)
+    assert closed == pytest.approx(4.0, abs=1e-9) and held == pytest.approx(1.0, abs=1e-9)
 
 
 def _link_diagram(timing, request_value=1.0, meas=None, T_end=3.0, seed=3):

@@ -414,14 +414,15 @@ def run_scenario(scenario: Scenario, label=None, progress=False, chunks=50, exte
     sl = slice(L, n)
     res = RunResult(label, scenario, t[sl], truth[sl], est[sl], pc[sl].reshape(-1, 3, 3), ra[sl, 0], st[sl],
                     link[sl], wall, None if replies is None else replies[sl])
-    res.gates = gate_seconds(h.estimator, ctx)
+    if h.systems.get("link") is not None and not get_trigger(scenario.trigger.kind).local_only:
+        res.gates = gate_seconds(h.estimator, ctx)       # gates matter only where a request can go out
     queries = int(link[-1, LINK_STATS.requests]) if len(link) else 0
     nbytes = int(link[-1, LINK_STATS.bytes]) if len(link) else 0
     origin = (0.0, 0.0)
     res.metrics = metrics.run_metrics(label, res.t, res.truth[:, :3], res.estimate[:, :3], res.pose_cov,
                                       global_queries=queries, link_bytes=nbytes, origin=origin)
     if res.gates:
-        res.metrics.request_held_s = sum(held for _, held in res.gates.values())
+        res.metrics.request_held_s = round(sum(held for _, held in res.gates.values()), 6)
     return res
 
 

@@ -1,7 +1,9 @@
 """Event triggers as Drake systems: when should the robot ask for a global correction?
 
 Each trigger outputs ``request`` (1-vector, 1.0 = ask now). Stateless triggers compute it directly from
-their inputs; the abrupt-motion gate keeps its hold-off clock in discrete state. The math is in
+their inputs. The request gates after a trigger (:class:`GpsGate`, :class:`AbruptMotionInhibit`) are
+:class:`CountingGate` systems: they count in discrete state the time they were closed and held a request,
+and the abrupt-motion gate keeps its hold-off clock there too. The math is in
 :mod:`evloc_drake.estimation.events`.
 
 Configuration: one dataclass per trigger kind (:class:`EllipseEvent`, :class:`TraceEvent`,
@@ -26,7 +28,7 @@ from evloc_drake.registry import Registry
 
 __all__ = ["RequestGates", "EllipseEvent", "TraceEvent", "PeriodicEvent", "NoEvent", "TriggerUnion",
            "TriggerKind", "TRIGGERS", "register_trigger", "get_trigger", "make_trigger", "trigger_config",
-           "PeriodicTrigger", "EllipseAreaTrigger", "TraceTrigger", "NeverTrigger", "RequestGate", "GpsGate",
+           "PeriodicTrigger", "EllipseAreaTrigger", "TraceTrigger", "NeverTrigger", "CountingGate", "GpsGate",
            "AbruptMotionInhibit", "TriggerLogic", "AndTrigger", "OrTrigger"]
 
 
@@ -195,17 +197,20 @@ class TraceTrigger(LeafSystem):
         out.SetAtIndex(0, 1.0 if self._trace(context) > self.trace_lim else 0.0)
 
 
-class RequestGate(LeafSystem):
+class CountingGate(LeafSystem):
     """A gate between a trigger and the link: passes ``request`` while not :meth:`closed`. Input
-    ``request``, outputs ``request`` and ``inhibited`` (1.0 while closed). It counts, each step Ts, the
-    steps it was closed and those it held a request (the trigger asked while closed), so a run can say
-    how much of it a gate blocked (:meth:`held_seconds`): a query a gate held is not lost silently."""
+    ``request``, outputs ``request`` and ``inhibited`` (1.0 while closed). Each step Ts it counts the steps
+    it was closed and the steps it held a request: closed while its input asks for a query that has not
+    yet passed it (a request that passed and is in flight at the link is not held; a gate's input is what
+    the gate before it passed). :meth:`held_seconds` gives both, so a query a gate held is reported, not
+    lost silently. A request re-sent while the input stays high (a lost one timed out) is not counted."""
 
     def __init__(self, Ts: float):
         super().__init__()
         self.Ts = float(Ts)
         self._req = self.DeclareVectorInputPort("request", 1)
-        self._i_counts = int(self.DeclareDiscreteState(np.zeros(2)))        # closed steps, held steps
+        # closed steps, held steps, and 1 once the input's current request has passed the gate
+        self._i_counts = int(self.DeclareDiscreteState(np.zeros(3)))
         self.DeclarePeriodicDiscreteUpdateEvent(self.Ts, 0.0, self._update)
         self.DeclareVectorOutputPort("request", 1, self._calc)
         self.DeclareVectorOutputPort("inhibited", 1, self._calc_inhibited)
@@ -214,11 +219,15 @@ class RequestGate(LeafSystem):
         raise NotImplementedError
 
     def _count(self, context, discrete_state):
-        if self.closed(context):
-            c = discrete_state.get_mutable_vector(self._i_counts)
-            c.SetAtIndex(0, c.GetAtIndex(0) + 1.0)
-            if self._req.Eval(context)[0] > 0.5:
-                c.SetAtIndex(1, c.GetAtIndex(1) + 1.0)
+        closed, held, passed = context.get_discrete_state(self._i_counts).get_value()
+        want = self._req.Eval(context)[0] > 0.5
+        shut = self.closed(context)
+        if shut:
+            closed += 1.0
+            if want and passed < 0.5:
+                held += 1.0
+        passed = 0.0 if not want else (1.0 if not shut else passed)
+        discrete_state.get_mutable_vector(self._i_counts).SetFromVector([closed, held, passed])
 
     def _update(self, context, discrete_state):
         self._count(context, discrete_state)
@@ -226,7 +235,7 @@ class RequestGate(LeafSystem):
     def held_seconds(self, context):
         """(seconds closed, seconds a request was held) so far, in this gate's ``context``."""
         c = context.get_discrete_state(self._i_counts).get_value()
-        return float(c[0]) * self.Ts, float(c[1]) * self.Ts
+        return round(float(c[0]) * self.Ts, 9), round(float(c[1]) * self.Ts, 9)
 
     def _calc_inhibited(self, context, out):
         out.SetAtIndex(0, 1.0 if self.closed(context) else 0.0)
@@ -236,7 +245,7 @@ class RequestGate(LeafSystem):
         out.SetAtIndex(0, 1.0 if (want and not self.closed(context)) else 0.0)
 
 
-class GpsGate(RequestGate):
+class GpsGate(CountingGate):
     """Outdoor gate N_sat > N_sat,min (L11015-11024): passes ``request`` only with enough satellites.
 
     Inputs ``request`` and ``n_sat``; outputs ``request`` and ``inhibited``.
@@ -251,7 +260,7 @@ class GpsGate(RequestGate):
         return not events.gps_gate(self._nsat.Eval(context)[0], self.n_sat_min)
 
 
-class AbruptMotionInhibit(RequestGate):
+class AbruptMotionInhibit(CountingGate):
     """Abrupt-motion gate (L13405-13440): no request while |PID error| > threshold, nor for
     ``holdoff`` seconds after it drops back below (the NXT PID settling time, >= 1 s).
 
