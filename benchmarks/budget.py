@@ -359,12 +359,7 @@ def diagnose_main(ns, res):
     header = ["run", "queries", "RMSE", "share <120 s", "first fix", "CV gaps", "fixes > 5 deg",
               "lim first / median", "sd log lim", "overdue", "held in turns"]
     limits = sorted((float(v) for v in ns.limits.split(",")), reverse=True)
-    for cell in ns.diagnose.split(","):
-        c, b = cell.split(":")
-        b = float(b)
-        if c not in CONDITIONS:
-            print(f"budget.py: unknown condition {c!r}; known: {', '.join(CONDITIONS)}", file=sys.stderr)
-            return 2
+    for c, b in parse_cells(ns.diagnose):
         for s in parse_seeds(ns.seeds):
             budget = traced_run(ns.duration, CONDITIONS[c] + ["trigger.kind=budget", f"trigger.budget_per_min={b:g}",
                                                               f"seed={s}"] + [v for v in ns.budget_set.split(",") if v])
@@ -461,6 +456,44 @@ def coop_main(ns):
     return 0
 
 
+def parse_cells(text):
+    """``COND:B,...`` -> [(COND, B)]; ValueError (one line) for a cell without ``:`` or a B not a number."""
+    cells = []
+    for cell in (x for x in text.split(",") if x):
+        c, sep, b = cell.partition(":")
+        if not sep:
+            raise ValueError(f"cell {cell!r} is not COND:B (e.g. circle:1)")
+        try:
+            cells.append((c, float(b)))
+        except ValueError:
+            raise ValueError(f"cell {cell!r}: budget {b!r} is not a number") from None
+    return cells
+
+
+def bad_arguments(ns):
+    """The first problem with the command line's numbers, budgets and cells (one line), or None: every
+    budget is checked as the trigger's configuration would check it."""
+    from evloc_drake.validation import ConfigError
+    try:
+        budgets = [float(v) for v in ns.budgets.split(",")]
+        [float(v) for v in ns.limits.split(",")]
+        seeds = parse_seeds(ns.seeds)
+        cells = parse_cells(ns.diagnose) + parse_cells(ns.direct_cells)
+    except ValueError as e:
+        return str(e)
+    if not seeds:
+        return f"--seeds {ns.seeds!r} names no seed"
+    for c, _ in cells:
+        if c not in CONDITIONS:
+            return f"unknown condition {c!r}; known: {', '.join(CONDITIONS)}"
+    for b in budgets + [b for _, b in cells]:
+        try:
+            apply_overrides(load_experiment(DIAGRAM).scenario, ["trigger.kind=budget", f"trigger.budget_per_min={b!r}"])
+        except ConfigError as e:
+            return str(e)
+    return None
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--budgets", default=",".join(f"{b:g}" for b in BUDGETS))
@@ -494,6 +527,10 @@ def main(argv=None):
     ap.add_argument("--diagnose", default="", help="cells COND:B,... : the budget run against the fixed limits "
                                                   "bracketing its queries, per seed (see the module docstring)")
     ns = ap.parse_args(argv)
+    why = bad_arguments(ns)
+    if why:
+        print(f"budget.py: {why}", file=sys.stderr)
+        return 2
     if ns.coop:
         return coop_main(ns)
     if ns.diagnose:

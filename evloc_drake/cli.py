@@ -128,15 +128,16 @@ def _gates_and_budget(r):
     T = r.scenario.duration
     for name, (closed, held) in r.gates.items():
         parts.append(f"{GATE_NAMES.get(name, name)} closed {100 * closed / T:.1f} % of the run, "
-                     f"a request waited {held:.0f} s")
+                     f"requests held {held:.0f} s in all")
     trig = r.scenario.trigger
     per_min = getattr(trig, "queries_per_min", None)
     if per_min:
         target = per_min * T / 60.0
         q = r.metrics.global_queries
         source = f" ({trig.budget_bytes_per_s:g} B/s)" if getattr(trig, "budget_bytes_per_s", 0) else ""
+        dev = round(100 * (q / target - 1), 1) + 0.0         # + 0.0: no "-0.0 %"
         parts.append(f"budget {per_min:.4g}/min{source}: {q} {'query' if q == 1 else 'queries'} of "
-                     f"{target:.4g} ({100 * (q / target - 1):+.1f} %)")
+                     f"{target:.4g} ({dev:+.1f} %)")
     return "".join("; " + p for p in parts)
 
 
@@ -301,7 +302,7 @@ def build_parser():
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run", help="simulate a diagram file and print its result table")
     r.add_argument("file", nargs="?", default=None, help=f"diagram YAML (default: {DEFAULT_DIAGRAM})")
-    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a field")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a field (repeatable: --set a=1 --set b=2)")
     r.add_argument("--out", default="out", help="folder for the PNG plots and results.json (coop_results.json)")
     r.add_argument("--jobs", type=_count(0), default=0, help="parallel processes (0 = up to 2, one per core)")
     add_meshcat_options(r, realtime=True)
@@ -311,7 +312,7 @@ def build_parser():
     s.add_argument("--param", default=None, help="field to sweep, e.g. trigger.ra_lim")
     s.add_argument("--values", nargs="+", type=float, default=None, help="values of --param (default: the file's sweep:)")
     s.add_argument("--seeds", type=_count(1), default=None, help="seeds per value (default: the file's sweep:)")
-    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a field of every run")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a field of every run (repeatable)")
     s.add_argument("--jobs", type=_count(0), default=0, help="parallel processes (0 = up to 2, one per core)")
     s.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://127.0.0.1:8786")
     s.add_argument("--out", default="out", help="folder for the trade-off PNG and the sweep JSON")

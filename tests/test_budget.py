@@ -382,7 +382,7 @@ def test_budget_config_loads_and_carries_the_gates():
 @pytest.mark.parametrize("overrides, message", [
     (["trigger.budget_per_min=0"], "needs a budget > 0"),
     ([], "needs a budget > 0"),
-    (["trigger.budget_per_min=-1"], r"trigger.budget_per_min = -1.0 is out of range"),
+    (["trigger.budget_per_min=-1"], r"trigger.budget_per_min = -1.0 is out of range; allowed > 0 \(0 = unset"),
     (["trigger.budget_per_min=nan"], "expected a finite number"),
     (["trigger.budget_per_min=inf"], "expected a finite number"),
     (["trigger.budget_per_min=1200.5"], r"more than one query per step \(Ts = 0.05 s: at most 1200 per minute\)"),
@@ -570,7 +570,7 @@ def test_run_line_says_what_a_gate_held_and_the_budget_missed(tmp_path, capsys):
     lines = capsys.readouterr().out.splitlines()
     ebgc = next(line for line in lines if line.startswith("KF EBGC:"))
     closed = float(ebgc.split("abrupt-motion gate closed ")[1].split(" %")[0])
-    held = float(ebgc.split("a request waited ")[1].split(" s")[0])
+    held = float(ebgc.split("requests held ")[1].split(" s in all")[0])
     assert closed >= 90 and 20 <= held <= 60, ebgc
     sent = int(ebgc.split("budget 4/min: ")[1].split(" of 4 (")[0].split()[0])
     assert sent <= 1 and f"({100 * (sent / 4 - 1):+.1f} %)" in ebgc, ebgc
@@ -600,3 +600,23 @@ def test_gps_gate_share_is_reported_on_the_gps_diagram():
     assert closed == pytest.approx(sum(shut) * sc.Ts, abs=1e-6) and 0 < closed < sc.duration
     assert 0 <= held <= closed
     assert run_scenario(runs["odometry"]).gates == {}
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--budgets", "0"], "needs a budget > 0"),
+    (["--budgets", "-1"], "is out of range; allowed > 0"),
+    (["--diagnose", "circle:0"], "needs a budget > 0"),
+    (["--diagnose", "circle"], "is not COND:B"),
+    (["--diagnose", "circle:x"], "is not a number"),
+    (["--diagnose", "foo:1"], "unknown condition 'foo'"),
+])
+def test_budget_benchmark_refuses_bad_arguments_in_one_line(args, message, tmp_path, capsys):
+    """``python benchmarks/budget.py`` with a bad budget or cell: one line on stderr, exit 2, no run."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("budget_bench", "benchmarks/budget.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    assert bench.main(args + ["--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("budget.py: ") and message in err, err
+    assert not (tmp_path / "out").exists()
