@@ -358,7 +358,7 @@ def diagnose_main(ns, res):
     each count from the cache ``res`` where it holds the run."""
     header = ["run", "queries", "RMSE", "share <120 s", "first fix", "CV gaps", "fixes > 5 deg",
               "lim first / median", "sd log lim", "overdue", "held in turns"]
-    limits = sorted((float(v) for v in ns.limits.split(",")), reverse=True)
+    limits = sorted(_numbers("--limits", ns.limits), reverse=True)
     for c, b in parse_cells(ns.diagnose):
         for s in parse_seeds(ns.seeds):
             budget = traced_run(ns.duration, CONDITIONS[c] + ["trigger.kind=budget", f"trigger.budget_per_min={b:g}",
@@ -470,31 +470,60 @@ def parse_cells(text):
     return cells
 
 
+def _numbers(flag, text, positive=True):
+    """The comma list of a flag as floats (empty items skipped); ValueError naming the flag."""
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"{flag} {text!r}: expected numbers separated by commas") from None
+    bad = [v for v in values if not (math.isfinite(v) and (v > 0 or not positive))]
+    if bad:
+        raise ValueError(f"{flag} {text!r}: {bad[0]:g} is not a finite number > 0")
+    return values
+
+
 def bad_arguments(ns):
-    """The first problem with the command line's numbers, budgets and cells (one line), or None: every
-    budget is checked as the trigger's configuration would check it."""
+    """The first problem with the command line's numbers, budgets and cells (one line naming the flag), or
+    None. Every budget is checked as the runs will set it (``{B:g}``, with ``--budget-set``), by the
+    trigger's own configuration check."""
     from evloc_drake.validation import ConfigError
     try:
-        budgets = [float(v) for v in ns.budgets.split(",")]
-        [float(v) for v in ns.limits.split(",")]
-        seeds = parse_seeds(ns.seeds)
-        cells = parse_cells(ns.diagnose) + parse_cells(ns.direct_cells)
+        budgets = _numbers("--budgets", ns.budgets)
+        _numbers("--limits", ns.limits)
+        _numbers("--group", ns.group)
+        _numbers("--coop", ns.coop)
+        _numbers("--group-limits", ns.group_limits)
+        _numbers("--coop-limits", ns.coop_limits)
+        if not ns.duration > 0:
+            raise ValueError(f"--duration {ns.duration:g}: expected seconds > 0")
+        try:
+            seeds = parse_seeds(ns.seeds)
+        except ValueError:
+            raise ValueError(f"--seeds {ns.seeds!r}: expected A-B or A,B,...") from None
+        if not seeds:
+            raise ValueError(f"--seeds {ns.seeds!r} names no seed")
+        diagnose = [("--diagnose", c) for c in parse_cells(ns.diagnose)]
+        direct = [("--direct-cells", c) for c in parse_cells(ns.direct_cells)]
     except ValueError as e:
         return str(e)
-    if not seeds:
-        return f"--seeds {ns.seeds!r} names no seed"
-    for c, _ in cells:
+    conds = ns.conditions.split(",")
+    for flag, (c, b) in diagnose + direct:
         if c not in CONDITIONS:
-            return f"unknown condition {c!r}; known: {', '.join(CONDITIONS)}"
-    for b in budgets + [b for _, b in cells]:
+            return f"{flag} {c}:{b:g}: unknown condition {c!r}; known: {', '.join(CONDITIONS)}"
+        if flag == "--direct-cells" and (c not in conds or b not in budgets):
+            return f"--direct-cells {c}:{b:g}: the cell is not run (--conditions {ns.conditions}, --budgets {ns.budgets})"
+    base = load_experiment(DIAGRAM).scenario
+    extra = [v for v in ns.budget_set.split(",") if v]
+    items = [(f"--budgets {b:g}", b) for b in budgets] + [(f"--diagnose {c}:{b:g}", b) for _, (c, b) in diagnose]
+    for what, b in items:
         try:
-            apply_overrides(load_experiment(DIAGRAM).scenario, ["trigger.kind=budget", f"trigger.budget_per_min={b!r}"])
+            apply_overrides(base, ["trigger.kind=budget", f"trigger.budget_per_min={b:g}"] + extra)
         except ConfigError as e:
-            return str(e)
+            return f"{what}{' with --budget-set ' + ns.budget_set if extra else ''}: {e}"
     return None
 
 
-def main(argv=None):
+def build_parser():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--budgets", default=",".join(f"{b:g}" for b in BUDGETS))
     ap.add_argument("--limits", default=",".join(f"{v:.6g}" for v in LIMITS))
@@ -526,7 +555,11 @@ def main(argv=None):
                                                     "do not name them")
     ap.add_argument("--diagnose", default="", help="cells COND:B,... : the budget run against the fixed limits "
                                                   "bracketing its queries, per seed (see the module docstring)")
-    ns = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None):
+    ns = build_parser().parse_args(argv)
     why = bad_arguments(ns)
     if why:
         print(f"budget.py: {why}", file=sys.stderr)
@@ -541,8 +574,8 @@ def main(argv=None):
         return diagnose_main(ns, cached)
     if ns.group:
         return group_main(ns)
-    budgets = [float(v) for v in ns.budgets.split(",")]
-    limits = [float(v) for v in ns.limits.split(",")]
+    budgets = _numbers("--budgets", ns.budgets)
+    limits = _numbers("--limits", ns.limits)
     seeds = parse_seeds(ns.seeds)
     parts = ns.parts.split(",")
     conds = ns.conditions.split(",")
@@ -663,8 +696,8 @@ def main(argv=None):
 
     # the fixed limit that sends the budget's count, run: the monotone fit smooths a rough curve
     if "direct" in parts:
-        wanted = {tuple(x.split(":")) for x in ns.direct_cells.split(",") if x}
-        cells = [(c, b) for c in conds for b in budgets if not wanted or (c, f"{b:g}") in wanted]
+        wanted = set(parse_cells(ns.direct_cells))
+        cells = [(c, b) for c in conds for b in budgets if not wanted or (c, b) in wanted]
         rows, plan = [], []
         for c, b in cells:
             fixed = {v: [res[f"{c}|fixed|{v:g}|{s}"] for s in seeds] for v in limits}

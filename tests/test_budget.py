@@ -382,7 +382,7 @@ def test_budget_config_loads_and_carries_the_gates():
 @pytest.mark.parametrize("overrides, message", [
     (["trigger.budget_per_min=0"], "needs a budget > 0"),
     ([], "needs a budget > 0"),
-    (["trigger.budget_per_min=-1"], r"trigger.budget_per_min = -1.0 is out of range; allowed > 0 \(0 = unset"),
+    (["trigger.budget_per_min=-1"], r"trigger.budget_per_min = -1.0 is out of range; allowed > 0, or 0 to leave it unset"),
     (["trigger.budget_per_min=nan"], "expected a finite number"),
     (["trigger.budget_per_min=inf"], "expected a finite number"),
     (["trigger.budget_per_min=1200.5"], r"more than one query per step \(Ts = 0.05 s: at most 1200 per minute\)"),
@@ -602,21 +602,72 @@ def test_gps_gate_share_is_reported_on_the_gps_diagram():
     assert run_scenario(runs["odometry"]).gates == {}
 
 
+def _budget_bench():
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "budget.py"
+    spec = importlib.util.spec_from_file_location("budget_bench", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    return bench
+
+
 @pytest.mark.parametrize("args, message", [
-    (["--budgets", "0"], "needs a budget > 0"),
-    (["--budgets", "-1"], "is out of range; allowed > 0"),
-    (["--diagnose", "circle:0"], "needs a budget > 0"),
+    (["--budgets", "0"], "--budgets '0': 0 is not a finite number > 0"),
+    (["--budgets", "-1"], "--budgets '-1': -1 is not a finite number > 0"),
+    (["--budgets", "2,nan"], "nan is not a finite number > 0"),
+    (["--budgets", "1200.5"], "--budgets 1200.5: trigger.budget_per_min = 1200.5 is more than one query per step"),
+    (["--budgets", "2", "--budget-set", "trigger.late_band=-1"], "--budgets 2 with --budget-set trigger.late_band=-1:"),
+    (["--limits", "0.5,x"], "--limits '0.5,x': expected numbers"),
+    (["--group", "-5"], "--group '-5'"),
+    (["--coop", "0"], "--coop '0'"),
+    (["--seeds", "1-2-3"], "--seeds '1-2-3': expected A-B"),
+    (["--seeds", "3-1"], "names no seed"),
+    (["--diagnose", "circle:0"], "--diagnose circle:0: trigger.kind=budget needs a budget > 0"),
     (["--diagnose", "circle"], "is not COND:B"),
     (["--diagnose", "circle:x"], "is not a number"),
     (["--diagnose", "foo:1"], "unknown condition 'foo'"),
+    (["--parts", "direct", "--direct-cells", "circle:3"], "--direct-cells circle:3: the cell is not run"),
+    (["--parts", "direct", "--direct-cells", "q4:1"], "--direct-cells q4:1: the cell is not run"),
 ])
-def test_budget_benchmark_refuses_bad_arguments_in_one_line(args, message, tmp_path, capsys):
-    """``python benchmarks/budget.py`` with a bad budget or cell: one line on stderr, exit 2, no run."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location("budget_bench", "benchmarks/budget.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+def test_budget_benchmark_refuses_bad_arguments_in_one_line(args, message, tmp_path, capsys, monkeypatch):
+    """``python benchmarks/budget.py`` with a bad budget, number or cell: one line naming the flag on
+    stderr, exit 2, and no run started."""
+    bench = _budget_bench()
+    def no_run(*a, **k):
+        raise AssertionError("a run was started")
+    for name in ("run", "traced_run", "run_all", "group_main", "coop_main", "diagnose_main"):
+        if hasattr(bench, name):
+            monkeypatch.setattr(bench, name, no_run)
     assert bench.main(args + ["--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("budget.py: ") and message in err, err
-    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("args", [
+    [], ["--group", "20,40,60"], ["--coop", "20,30,40"], ["--parts", "report"], ["--direct-cells", ""],
+    ["--seeds", "1,2,5"], ["--diagnose", "circle:1,fast:4"], ["--diagnose", "circle:1,"], ["--budgets", "0.5, 1"],
+    ["--parts", "direct", "--direct-cells", "circle:1.0,fast:4"], ["--budgets", "1200"],
+    ["--budget-set", "trigger.decreasing_step=true,trigger.late_band=0.5"],
+])
+def test_budget_benchmark_accepts_valid_command_lines(args):
+    bench = _budget_bench()
+    assert bench.bad_arguments(bench.build_parser().parse_args(args)) is None
+
+
+def test_run_line_budget_part_by_hand():
+    """The budget part of the run line for stub runs: 40 queries against 40.01 (no "-0.0 %"), one query
+    (singular), a byte budget named, and nothing without a global sensor."""
+    from types import SimpleNamespace
+    def line(trigger, queries, sensor="camera", gates=None):
+        sc = SimpleNamespace(duration=600.0, global_sensor=sensor, trigger=trigger)
+        return cli._gates_and_budget(SimpleNamespace(scenario=sc, gates=gates or {},
+                                                     metrics=SimpleNamespace(global_queries=queries)))
+    per_min = SimpleNamespace(kind="budget", queries_per_min=4.001, budget_bytes_per_s=0.0)
+    assert line(per_min, 40) == "; budget 4.001/min: 40 queries of 40.01 (+0.0 %)"
+    assert line(per_min, 1).endswith(": 1 query of 40.01 (-97.5 %)")
+    by_bytes = SimpleNamespace(kind="budget", queries_per_min=2.0, budget_bytes_per_s=1.0666667)
+    assert line(by_bytes, 20) == "; budget 2/min (1.06667 B/s): 20 queries of 20 (+0.0 %)"
+    assert line(per_min, 0, sensor="none") == ""
+    assert line(SimpleNamespace(kind="ellipse"), 7, gates={"abrupt_motion": (300.0, 120.4)}) == (
+        "; abrupt-motion gate closed 50.0 % of the run, requests held 120 s in all")

@@ -67,7 +67,8 @@ def check_budget(config: BudgetEvent, Ts: float) -> None:
         positive = name == "ra_lim"
         if v < 0 or (positive and v == 0):
             allowed = ("> 0" if positive else
-                       "> 0 (0 = unset: set one budget)" if name.startswith("budget_") else ">= 0")
+                       "> 0, or 0 to leave it unset (exactly one of budget_per_min and budget_bytes_per_s is set)"
+                       if name.startswith("budget_") else ">= 0")
             raise ConfigError(f"trigger.{name} = {v!r} is out of range; allowed {allowed}")
     per_min, per_s = config.budget_per_min, config.budget_bytes_per_s
     if per_min > 0 and per_s > 0:
