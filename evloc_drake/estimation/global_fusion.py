@@ -648,14 +648,7 @@ class MotionNoiseKernel:
         if fast is not None and R.shape == (len(fast[0]), len(fast[0])) and not np.any(R - np.diag(np.diag(R))):
             # decoupled channels (odometry_error.local_input_gains' closed form) in floats: per step when adapted
             rows, q, b, sig, bu, Ts = fast
-            r = np.diag(R).tolist()
-            G = []
-            for i in range(2):
-                j = sum(h[i] * h[i] / ri for h, ri in zip(rows, r))
-                pm = 0.5 * (q[i] + math.sqrt(q[i] * q[i] + 4.0 * q[i] / j))
-                G.append(b[i] / (pm * j))
-            white = (Ts * Ts * G[0] * G[0] * sig[0], 0.0, Ts * Ts * G[1] * G[1] * sig[1])
-            column = (-Ts * G[0] * bu[0], -Ts * G[1] * bu[1])
+            white, column = odo.decoupled_accelerometer_terms(rows, np.diag(R).tolist(), q, b, sig, bu, Ts)
             return dataclasses.replace(em, accel_white=white, accel_bias_column=column)
         Q_v = np.asarray(k.Q, dtype=float)[3:, 3:]
         G = odo.local_input_gains(Q_v, R, k.H_v, k.B_v)

@@ -47,7 +47,8 @@ import numpy as np
 
 __all__ = ["WHEEL_SLIP_PRIOR", "DifferentialOdometryError", "AckermannOdometryError", "arc_jacobians", "step_noise", "fused_yaw_weights",
            "ConsiderOdometry", "encoder_speed_variance", "heading_second_order", "local_input_gains",
-           "accelerometer_terms", "accelerometer_input_statistics"]
+           "decoupled_input_gain", "decoupled_accelerometer_terms", "accelerometer_terms",
+           "accelerometer_input_statistics"]
 
 
 #: the filter's prior of the non-systematic wheel slip k_wheel [m]: wheel-distance variance per metre rolled
@@ -83,8 +84,8 @@ def local_input_gains(Q_v, R_v, H_v, B_v, tol: float = 1e-14, max_iter: int = 10
     diag = lambda M: not np.any(M - np.diag(np.diag(M)))    # noqa: E731
     q, j = np.diag(Q), np.diag(J)
     if diag(Q) and diag(J) and diag(B) and np.all(q > 0.0) and np.all(j > 0.0):
-        pm = 0.5 * (q + np.sqrt(q * q + 4.0 * q / j))
-        return np.diag(np.diag(B) / (pm * j))
+        return np.diag([decoupled_input_gain(qi, ji, bi) for qi, ji, bi in zip(q.tolist(), j.tolist(),
+                                                                                np.diag(B).tolist())])
     P = Q.copy()
     for _ in range(max_iter):
         Pn = np.linalg.inv(np.linalg.inv(P + Q) + J)
@@ -95,6 +96,22 @@ def local_input_gains(Q_v, R_v, H_v, B_v, tol: float = 1e-14, max_iter: int = 10
     KH = P @ J
     I_KH = P @ np.linalg.inv(P + Q)
     return np.linalg.solve(KH, I_KH @ B)
+
+
+def decoupled_input_gain(q: float, j: float, b: float) -> float:
+    """One decoupled channel's ``G_ii`` of :func:`local_input_gains` (floats): ``P^- = (q + sqrt(q^2 +
+    4 q / j)) / 2``, ``G = b / (P^- j)``, with ``q = Q_ii``, ``j = (H^T R^-1 H)_ii``, ``b = B_ii``."""
+    pm = 0.5 * (q + math.sqrt(q * q + 4.0 * q / j))
+    return b / (pm * j)
+
+
+def decoupled_accelerometer_terms(h_rows, r, q, b, sigma_u, b_u, Ts: float):
+    """:func:`accelerometer_terms` of :func:`local_input_gains` for decoupled channels, in floats (the
+    adaptive R_v recomputes it every step): ``h_rows`` the rows of H_v, ``r`` the diagonal of R_v, ``q``,
+    ``b``, ``sigma_u`` the diagonals of Q_v, B_v and Sigma_u, ``b_u`` the bias response."""
+    G = [decoupled_input_gain(q[i], sum(h[i] * h[i] / ri for h, ri in zip(h_rows, r)), b[i]) for i in range(2)]
+    white = (Ts * Ts * G[0] * G[0] * sigma_u[0], 0.0, Ts * Ts * G[1] * G[1] * sigma_u[1])
+    return white, (-Ts * G[0] * b_u[0], -Ts * G[1] * b_u[1])
 
 
 def accelerometer_input_statistics(kind: str, axis_variance: float, gamma: float = 0.5, lam: float = 0.0):
