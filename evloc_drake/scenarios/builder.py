@@ -33,7 +33,7 @@ from evloc_drake.systems.filters import LocalizationFilter
 from evloc_drake.systems.link import GlobalSensorLink, LinkTiming
 from evloc_drake.systems.ports import FILTER_STATS, LINK_STATS, REPLY
 from evloc_drake.systems.timed_link import TimedGlobalLink
-from evloc_drake.systems.triggers import (AbruptMotionInhibit, EllipseAreaTrigger, GpsGate, get_trigger,
+from evloc_drake.systems.triggers import (AbruptMotionInhibit, CountingGate, EllipseAreaTrigger, GpsGate, get_trigger,
                                           make_trigger)
 from evloc_drake.validation import ConfigError
 
@@ -426,14 +426,11 @@ def run_scenario(scenario: Scenario, label=None, progress=False, chunks=50, exte
     return res
 
 
-REQUEST_GATES = ("gps_gate", "abrupt_motion")
-
-
 def gate_seconds(estimator, root_context):
-    """``{gate: (s closed, s it held a request)}`` for the request gates in the estimator diagram."""
+    """``{gate: (s closed, s it held a request)}`` for the request gates (every
+    :class:`~evloc_drake.systems.triggers.CountingGate`) in the estimator diagram, by system name."""
     out = {}
-    for name in REQUEST_GATES:
-        if estimator.HasSubsystemNamed(name):
-            gate = estimator.GetSubsystemByName(name)
-            out[name] = gate.held_seconds(gate.GetMyContextFromRoot(root_context))
+    for gate in estimator.GetSystems():
+        if isinstance(gate, CountingGate):
+            out[gate.get_name()] = gate.held_seconds(gate.GetMyContextFromRoot(root_context))
     return out
