@@ -507,6 +507,9 @@ def bad_arguments(ns):
     except ValueError as e:
         return str(e)
     conds = ns.conditions.split(",")
+    for c in conds:
+        if c not in CONDITIONS:
+            return f"--conditions: unknown condition {c!r}; known: {', '.join(CONDITIONS)}"
     for flag, (c, b) in diagnose + direct:
         if c not in CONDITIONS:
             return f"{flag} {c}:{b:g}: unknown condition {c!r}; known: {', '.join(CONDITIONS)}"
@@ -579,10 +582,6 @@ def main(argv=None):
     seeds = parse_seeds(ns.seeds)
     parts = ns.parts.split(",")
     conds = ns.conditions.split(",")
-    unknown = [c for c in conds if c not in CONDITIONS]
-    if unknown:
-        print(f"budget.py: unknown condition {unknown[0]!r}; known: {', '.join(CONDITIONS)}", file=sys.stderr)
-        return 2
     out = Path(ns.out)
     out.mkdir(parents=True, exist_ok=True)
     cache = out / "results.json"

@@ -627,6 +627,7 @@ def _budget_bench():
     (["--diagnose", "circle"], "is not COND:B"),
     (["--diagnose", "circle:x"], "is not a number"),
     (["--diagnose", "foo:1"], "unknown condition 'foo'"),
+    (["--conditions", "square,foo"], "--conditions: unknown condition 'foo'"),
     (["--parts", "direct", "--direct-cells", "circle:3"], "--direct-cells circle:3: the cell is not run"),
     (["--parts", "direct", "--direct-cells", "q4:1"], "--direct-cells q4:1: the cell is not run"),
 ])
