@@ -89,9 +89,9 @@ CONDITIONS = {
     "square": [],
     "circle": ["navigation.path=circle"],
     "double_square": ["navigation.path=double_square"],
-    # the square at 0.28 m/s: the PID error stays above the abrupt-motion threshold, so that gate would
-    # block every request (of any trigger); it is off here, for the fixed and the budget runs alike
-    "fast": ["navigation.speed=0.28", "trigger.abrupt_motion=false"],
+    # the square at 0.28 m/s, the thesis's gates on (the look-ahead scales with speed, so the robot does not
+    # weave and the abrupt-motion gate opens on the straights)
+    "fast": ["navigation.speed=0.28"],
     # the square with the filter's process noise Q x 4 (a differently tuned filter): R_A grows faster
     "q4": ["filter.q_scale=4"],
     # held out (not used while the turn guard was designed): the square at 0.21 m/s, the thesis's gates on
@@ -104,7 +104,7 @@ CONDITIONS = {
     # review only: the default profile (the Kalman correction, not the thesis's simplified one) on the square
     # at 0.14 and 0.28 m/s, where the turn guard was not designed
     "square_default": ["profile=default"],
-    "fast_default": ["profile=default", "navigation.speed=0.28", "trigger.abrupt_motion=false"],
+    "fast_default": ["profile=default", "navigation.speed=0.28"],
 }
 BUDGETS = [0.5, 1.0, 2.0, 4.0, 8.0]
 LIMITS = [2.0 ** (k / 2) for k in range(-7, 5)]          # 0.088 ... 4, a factor sqrt(2) apart

@@ -560,10 +560,12 @@ def test_most_in_window_counts_every_closed_60_s_window():
 
 
 def test_run_line_says_what_a_gate_held_and_the_budget_missed(tmp_path, capsys):
-    """At 0.24 m/s the thesis's abrupt-motion gate is closed (the wheels' PID error stays above 2 rad/s):
+    """At 0.24 m/s with a fixed 0.15 m look-ahead (``navigation.lookahead_time=0``) the robot weaves and the
+    thesis's abrupt-motion gate is closed (the wheels' PID error stays above 2 rad/s):
     ``evloc run`` says so, and that the budget of 4 per minute sent at most 1 of its 4 queries in 60 s,
     instead of a bare 0 in the queries column. The local-only rows have no gate."""
     rc = cli.main(["run", DIAGRAM, "--set", "duration=60", "--set", "navigation.speed=0.24",
+                   "--set", "navigation.lookahead_time=0",
                    "--set", "trigger.kind=budget", "--set", "trigger.budget_per_min=4",
                    "--jobs", "1", "--out", str(tmp_path)])
     assert rc == 0

@@ -175,8 +175,9 @@ def test_turn_sigma_must_be_positive():
 
 
 def test_in_the_diagram_the_guard_moves_the_fixes_out_of_the_turns():
-    """The square at 0.28 m/s (the abrupt-motion gate off, as in benchmarks/budget.py), B = 4, 200 s, seed 1:
-    the robot's yaw rate swings by about 1 rad/s all the time and the fixes of the plain budget trigger turn
+    """The square at 0.28 m/s with a fixed 0.15 m look-ahead (``navigation.lookahead_time=0``: the robot
+    weaves) and the abrupt-motion gate off, B = 4, 200 s, seed 1: the robot's yaw rate swings by about 1 rad/s
+    all the time and the fixes of the plain budget trigger turn
     the true heading by more than 3 deg between the camera's capture and the correction in 9 of its 12
     fixes after the first (which the guard cannot hold: no round trip measured yet); with the guard in 2,
     with the same 13 queries, and the RMSE falls from 0.187 to 0.134 m (the first query at the configured
@@ -186,8 +187,8 @@ def test_in_the_diagram_the_guard_moves_the_fixes_out_of_the_turns():
     from evloc_drake.scenarios.config import apply_overrides, load_experiment
     from evloc_drake.systems.ports import REPLY
     base = apply_overrides(load_experiment("diagrams/differential_square_30min.yaml").scenario,
-                           ["duration=200", "seed=1", "navigation.speed=0.28", "trigger.abrupt_motion=false",
-                            "trigger.kind=budget", "trigger.budget_per_min=4", "trigger.start_due=false"])
+                           ["duration=200", "seed=1", "navigation.speed=0.28", "navigation.lookahead_time=0",
+                            "trigger.abrupt_motion=false", "trigger.kind=budget", "trigger.budget_per_min=4", "trigger.start_due=false"])
     out = {}
     for guard in (False, True):
         r = run_scenario(apply_overrides(base, [f"trigger.turn_guard={str(guard).lower()}"]))

@@ -87,9 +87,12 @@ def test_gps_bias_in_the_fix_covariance_keeps_nees_at_0p28_mps():
 
 
 def test_ackermann_local_at_0p28_mps_covers_the_tyre_slip():
-    """At 0.28 m/s the Ackermann robot weaves (|w| up to 1 rad/s) and its rear tyre's side slip (-k v^2 w)
-    moves it sideways; without the tyre terms in the odometry error model the local NEES was 5.2 here."""
-    nees = [_cell("square", 0.28, "ackermann", "gps", 200.0, seed, ["trigger.kind=none"]).metrics.mean_nees
+    """At 0.28 m/s with a fixed 0.15 m look-ahead (``navigation.lookahead_time=0``) the Ackermann robot weaves
+    (|w| up to 1 rad/s) and its rear tyre's side slip (-k v^2 w) moves it sideways; without the tyre terms in
+    the odometry error model the local NEES was 5.2 here. (With the look-ahead scaled to the speed it does not
+    weave, and the tyre terms matter less.)"""
+    nees = [_cell("square", 0.28, "ackermann", "gps", 200.0, seed,
+                  ["trigger.kind=none", "navigation.lookahead_time=0"]).metrics.mean_nees
             for seed in (1, 2, 3)]
     assert 0.5 <= np.mean(nees) <= 4.0, nees
 

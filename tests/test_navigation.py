@@ -173,3 +173,36 @@ def test_navigator_is_deterministic_and_validates_mode():
     assert np.array_equal(a[1], b[1])
     with pytest.raises(ValueError):
         WaypointNavigator(nav.square(), mode="hovercraft")
+
+
+# ----------------------------------------------------------------------------------------------
+# Look-ahead proportional to speed
+# ----------------------------------------------------------------------------------------------
+
+def test_lookahead_distance_keeps_the_shipped_distance_and_scales_with_speed():
+    assert nav.lookahead_distance(0.14, 0.15, 1.07) == 0.15          # the shipped diagrams, bit for bit
+    assert nav.lookahead_distance(0.07, 0.15, 1.07) == 0.15
+    assert nav.lookahead_distance(0.28, 0.15, 1.07) == pytest.approx(0.2996)
+    assert nav.lookahead_distance(0.28, 0.15, 0.0) == 0.15           # lookahead_time 0: a fixed distance
+
+
+def test_fast_robots_do_not_weave_with_the_speed_scaled_lookahead():
+    """At 0.28 m/s a fixed 0.15 m look-ahead weaves the differential robot on the straights (yaw-rate
+    std 0.76 rad/s, the abrupt-motion guard's |e| > 2 on 52 % of the steps) and the Ackermann cuts 0.41 m
+    off the double square; at 1.07 s x v: 0.40 rad/s, 1 %, 0.13 m."""
+    L = nav.lookahead_distance(0.28, 0.15, 1.07)
+    path, X, err, pwm, laps = _closed_loop("differential", "square", 120.0, v_ref=0.28, lookahead=L)
+    assert np.mean(err > 2.0) < 0.05
+    assert X[4, 200:].std() < 0.5
+    path, X, err, pwm, laps = _closed_loop("ackermann", "double_square", 120.0, v_ref=0.28, lookahead=L)
+    cte = np.array([nav.cross_track_error(path, X[:2, i]) for i in range(0, X.shape[1], 5)])
+    assert cte.max() < 0.2 and cte.mean() < 0.08
+
+
+def test_scenario_navigator_uses_the_speed_scaled_lookahead():
+    from evloc_drake.scenarios.builder import build_simulation
+    from evloc_drake.scenarios.config import Scenario, apply_overrides
+    for over, want in ((["navigation.speed=0.28"], 0.2996), (["navigation.speed=0.14"], 0.15),
+                       (["navigation.speed=0.28", "navigation.lookahead_time=0"], 0.15)):
+        h = build_simulation(apply_overrides(Scenario(duration=1.0), over))
+        assert h.systems["navigator"].lookahead == pytest.approx(want, abs=1e-12)

@@ -234,6 +234,18 @@ def cross_track_error(path: np.ndarray, p) -> float:
 # Look-ahead target
 # ----------------------------------------------------------------------------------------------
 
+def lookahead_distance(speed: float, minimum: float, lookahead_time: float) -> float:
+    """Look-ahead distance ``max(minimum, lookahead_time * speed)`` (m) of the path followers.
+
+    Pure pursuit closes the heading loop with bandwidth about 2 v / L (linearised: natural frequency
+    sqrt(2) v / L, damping 0.71), so a fixed L that suits 0.14 m/s leaves too little phase margin over
+    the wheel-speed PIDs' lag at twice the speed, and the robot weaves. A look-ahead proportional to
+    speed keeps the bandwidth (Coulter 1992, CMU-RI-TR-92-01 §4; Snider 2009, CMU-RI-TR-09-08 §2.2,
+    l_d = k v). The default 1.07 s is the shipped diagrams' 0.15 m at 0.14 m/s, so those are unchanged.
+    """
+    return max(float(minimum), float(lookahead_time) * float(speed))
+
+
 def lookahead_target(path: np.ndarray, p, lookahead: float, last_index: int,
                      window: int | None = None, spacing: float | None = None):
     """Nearest waypoint plus a constant look-ahead distance along the path (§8.1.4).

@@ -101,7 +101,8 @@ class NavigationConfig:
     size: float = 2.0                   # m, side of the square (or diameter)
     origin: List[float] = field(default_factory=lambda: [0.25, 0.25])
     speed: float = 0.14                 # m/s reference
-    lookahead: float = 0.15             # m
+    lookahead: float = 0.15             # m, the shortest look-ahead distance
+    lookahead_time: float = 1.07        # s; look-ahead = max(lookahead, lookahead_time * speed), 0 = fixed
 
 
 @dataclass
@@ -181,7 +182,7 @@ _RANGES = {
     "link.latency": (0.0, 10.0, True), "link.jitter": (0.0, 10.0, True), "link.loss": (0.0, 1.0, True),
     "link.bitrate": (1.0, 1e10, False), "link.timeout": (1e-3, 60.0, False),
     "navigation.size": (0.05, 1e4, False), "navigation.speed": (0.0, 2.0, False),
-    "navigation.lookahead": (0.0, 10.0, False),
+    "navigation.lookahead": (0.0, 10.0, False), "navigation.lookahead_time": (0.0, 60.0, True),
     "sensors.encoder_counts_per_rev": (1, 1e6, True), "sensors.camera_fps": (0.1, 1000.0, False),
     "sensors.gps_rate": (0.01, 100.0, False), "sensors.gps_nsat_mean": (0.0, 40.0, True),
 }
