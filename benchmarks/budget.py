@@ -49,7 +49,9 @@ trigger.turn_guard=false`` runs it without its default turn guard, ``--budget-se
 with the first query at the configured limit (the controller before the due start).
 
 Runs are cached in OUT/results.json with the budget config's defaults and the git revision (``--reuse``
-re-uses the runs it holds and adds the missing ones, if both match; else it says so in one line and redoes them);
+re-uses the runs it holds and adds the missing ones, if both match; else it says so in one line, keeps the old
+cache as OUT/results.stale.json and redoes them; the revision counts edits to evloc_drake/, benchmarks/, diagrams/
+and pyproject.toml only);
 ``--parts fixed`` / ``--parts budget`` run one half (e.g. in two processes with two ``--out``), ``--also``
 reads more caches, and ``--baseline CACHE`` compares these budget runs with another controller's, paired by
 seed. The Pareto plot is OUT/budget_pareto.png.
@@ -127,19 +129,26 @@ def counts_in_windows(sent, t_start, t_end, window=60.0, step=1.0):
     return np.searchsorted(sent, ends, side="right") - np.searchsorted(sent, ends - window, side="right")
 
 
+#: what a run's result depends on in the tree (an edit elsewhere, e.g. the README, keeps a cache valid)
+RUN_SOURCES = ("evloc_drake", "benchmarks", "diagrams", "pyproject.toml")
+
+
 def cache_meta():
     """What a cache's runs depend on beyond their overrides: the budget config's defaults (the controller's
-    options) and the git revision (``+dirty`` with uncommitted changes; left out without git)."""
+    options) and the git revision (``-dirty`` with uncommitted changes in :data:`RUN_SOURCES`; left out
+    without git)."""
     import subprocess
     from dataclasses import asdict
     from evloc_drake.systems.budget_trigger import BudgetEvent
     meta = {"budget_defaults": asdict(BudgetEvent())}
     try:
-        root = Path(__file__).resolve().parents[1]
-        rev = subprocess.run(["git", "-C", str(root), "describe", "--always", "--dirty", "--abbrev=12"],
+        root = str(Path(__file__).resolve().parents[1])
+        rev = subprocess.run(["git", "-C", root, "rev-parse", "--short=12", "HEAD"],
                              capture_output=True, text=True, timeout=10)
-        if rev.returncode == 0 and rev.stdout.strip():
-            meta["git"] = rev.stdout.strip()
+        dirty = subprocess.run(["git", "-C", root, "status", "--porcelain", "--untracked-files=no", "--",
+                                *RUN_SOURCES], capture_output=True, text=True, timeout=10)
+        if rev.returncode == 0 and rev.stdout.strip() and dirty.returncode == 0:
+            meta["git"] = rev.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         pass
     return meta
@@ -589,7 +598,10 @@ def main(argv=None):
     meta = cache_meta()
     why = meta_mismatch(res, meta) if res else None
     if why:
-        print(f"budget.py: --reuse ignores {cache}: made with {why}; its runs are redone", file=sys.stderr)
+        kept = cache.with_name("results.stale.json")
+        cache.replace(kept)
+        print(f"budget.py: --reuse ignores {cache}: made with {why}; its runs are redone (the old cache is "
+              f"kept as {kept})", file=sys.stderr)
         res = {}
     res[META_KEY] = meta
     budget_set = [v for v in ns.budget_set.split(",") if v]

@@ -106,3 +106,4 @@ def test_reuse_redoes_a_cache_made_with_other_budget_defaults_or_revision(tmp_pa
     assert len(err) == 1 and "--reuse ignores" in err[0] and "other budget_defaults" in err[0]
     saved = json.loads(cache.read_text())
     assert saved[key]["queries"] >= 0 and saved["_meta"] == meta          # redone, the new record
+    assert json.loads((tmp_path / "results.stale.json").read_text())[key] == fake   # the old one kept aside
