@@ -22,7 +22,9 @@ runs' mean queries; the ratio is budget RMSE / that (issue target <= 1.1). Its u
 bootstrap over seeds (each resample recomputes the budget's pooled RMSE and the fixed fit from the same
 resampled seeds): "+-" is the standard error, "90 %" the percentile interval, "holds" / "fails" say the
 interval is on one side of 1.1 and "holds?" / "fails?" that it straddles it. "gate shut %" is the share of the run the request gates were closed (the thesis's abrupt-motion inhibit
-holds every request while the wheels' PID error exceeds 2 rad/s: most of the run from about 0.2 m/s). "max 60 s" is the most
+holds every request while the wheels' PID error exceeds 2 rad/s, and 1 s after: the corners and the transients
+after each correction, 19-33 % of the run at 0.17-0.28 m/s; with a fixed look-ahead, ``navigation.lookahead_time=0``,
+the robot weaves above about 0.17 m/s and the gate is shut most of the run). "max 60 s" is the most
 queries in any closed 60 s window over all seeds (request times from the replies: t_reply - T_ss). The
 last table runs, on every other condition and the first seed, the fixed R_A,lim that meets 10 B queries
 on the square (interpolated from the square's sweep): one fixed limit does not meet the budget elsewhere.
