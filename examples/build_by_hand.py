@@ -50,7 +50,7 @@ def main(argv=None):
     filt = b.AddNamedSystem("filter", LocalizationFilter(kernel, Ts, np.r_[x0, 0.0, 0.0], qr["P0"],
                                                          correction="simplified"))
     nav = b.AddNamedSystem("navigator", WaypointNavigator(path, "differential", robot, Ts, v_ref=0.14,
-                                                          estimate_size=5))
+                                                          lookahead=0.15, lookahead_time=1.07, estimate_size=5))
     event = b.AddNamedSystem("event", EllipseAreaTrigger(robot.area, ns.ra_lim))
     gate = b.AddNamedSystem("abrupt_motion", AbruptMotionInhibit(2.0, 1.0, Ts))
     camera = b.AddNamedSystem("camera", OverheadCamera(seed=2, cfg=CameraConfig()))

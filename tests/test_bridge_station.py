@@ -86,3 +86,13 @@ def test_shipped_transports_are_registered():
     assert {"can", "mavlink"} <= set(ST.TRANSPORTS)
     assert ST.TRANSPORTS["can"].log_name == "can.asc"
     assert ST.TRANSPORTS["mavlink"].log_name == "mavlink.tlog"
+
+
+def test_station_navigator_uses_the_scenarios_speed_scaled_lookahead(toy):
+    """The HIL station's path follower gets the same look-ahead as ``evloc run``'s:
+    max(navigation.lookahead, navigation.lookahead_time * speed)."""
+    for speed, lookahead_time, want in ((0.28, 1.07, 0.2996), (0.14, 1.07, 0.15), (0.28, 0.0, 0.15)):
+        sc = scenario()
+        sc.navigation.speed, sc.navigation.lookahead_time = speed, lookahead_time
+        with ST.build_hil(sc, links={"toy": "anything"}) as station:
+            assert station.systems["control"].lookahead == pytest.approx(want, abs=1e-12)

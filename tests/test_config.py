@@ -21,6 +21,8 @@ def test_override_types_and_values():
     ("trigger.ra_lim=abc", ["trigger.ra_lim", "abc", "float"]),
     ("nosuch.field=1", ["nosuch.field"]),
     ("duration", ["key=value"]),
+    ("navigation.lookahead_time=-1", ["navigation.lookahead_time", "-1", "[0.0, 10.0]"]),
+    ("navigation.lookahead_time=abc", ["navigation.lookahead_time", "abc", "float"]),
 ])
 def test_bad_override_names_field_value_and_range(assignment, words):
     with pytest.raises(ConfigError) as e:
@@ -255,3 +257,12 @@ def test_an_override_error_lists_the_files_own_fields_or_names_the_variant():
     with pytest.raises(ConfigError, match=r"^variant 'periodic' \(trigger.kind=periodic\): trigger.ra_lim is "
                                           r"not a field of trigger.kind=periodic"):
         variant_scenarios(exp, ["trigger.ra_lim=1"])
+
+
+def test_lookahead_longer_than_ten_metres_is_refused():
+    """The look-ahead distance lookahead_time * speed is bounded like navigation.lookahead (10 m): a
+    longer one wraps round a lab-sized path and the robot stands still."""
+    apply_overrides(Scenario(), ["navigation.speed=1.0", "navigation.lookahead_time=10"])   # exactly 10 m
+    with pytest.raises(ConfigError, match=r"navigation.lookahead_time = 10.0 is not allowed at navigation.speed = "
+                                          r"2.0: the look-ahead lookahead_time \* speed = 20 m exceeds 10 m"):
+        apply_overrides(Scenario(), ["navigation.speed=2.0", "navigation.lookahead_time=10"])

@@ -80,7 +80,7 @@ def _gps_periodic_nees(robot, seeds, extra=()):
 def test_gps_bias_in_the_fix_covariance_keeps_nees_at_0p28_mps():
     """The bias is common to successive fixes; fused as white noise they average it away and the filter
     becomes overconfident (NEES 13 over these seeds). As a consider state of the fix (the default) the
-    covariance keeps it (NEES 1.7)."""
+    covariance keeps it (NEES 1.8)."""
     seeds = (1, 2, 3)
     assert 0.5 <= _gps_periodic_nees("differential", seeds) <= 4.0
     assert _gps_periodic_nees("differential", seeds, ["filter.fix_bias=none"]) > 8.0

@@ -36,7 +36,6 @@ import numpy as np
 
 from evloc_drake.bridge import clock as _clock
 from evloc_drake.bridge.clock import RealtimeReport, TaskTimer, _TimedKernel, advance_wall_clock
-from evloc_drake.models.navigation import lookahead_distance
 
 
 class Transport(Protocol):
@@ -579,7 +578,7 @@ def _wire(w, b, interfaces, path, assumed, lp, make_estimator, kernel_qr,
     else:
         ctl = b.AddNamedSystem("navigator", _timed_navigator()(
             path, mode=sc.robot.kind, params=assumed, Ts=Ts, v_ref=n.speed,
-            lookahead=lookahead_distance(n.speed, n.lookahead, n.lookahead_time), estimate_size=3))
+            lookahead=n.lookahead, lookahead_time=n.lookahead_time, estimate_size=3))
         b.Connect(pose_sel.get_output_port(), ctl.GetInputPort("estimate"))
         b.Connect(sensors.ports["wheel_speed"], ctl.GetInputPort("wheel_speed"))
         if "control_error" in in_names:

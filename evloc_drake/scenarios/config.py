@@ -169,6 +169,8 @@ _CHOICES = {
     "navigation.path": ("square", "double_square", "rectangle", "circle", "lemniscate", "polar_rose",
                         "rectangular_spiral", "double_diagonal_square"),
 }
+#: the longest look-ahead distance (m), fixed or lookahead_time * speed
+MAX_LOOKAHEAD = 10.0
 _RANGES = {
     "duration": (0.0, 7 * 86400.0, False), "Ts": (1e-4, 1.0, False), "log_period": (1e-4, 60.0, False),
     "seed": (0, 2**31 - 1, True),
@@ -182,7 +184,7 @@ _RANGES = {
     "link.latency": (0.0, 10.0, True), "link.jitter": (0.0, 10.0, True), "link.loss": (0.0, 1.0, True),
     "link.bitrate": (1.0, 1e10, False), "link.timeout": (1e-3, 60.0, False),
     "navigation.size": (0.05, 1e4, False), "navigation.speed": (0.0, 2.0, False),
-    "navigation.lookahead": (0.0, 10.0, False), "navigation.lookahead_time": (0.0, 60.0, True),
+    "navigation.lookahead": (0.0, MAX_LOOKAHEAD, False), "navigation.lookahead_time": (0.0, 10.0, True),
     "sensors.encoder_counts_per_rev": (1, 1e6, True), "sensors.camera_fps": (0.1, 1000.0, False),
     "sensors.gps_rate": (0.01, 100.0, False), "sensors.gps_nsat_mean": (0.0, 40.0, True),
 }
@@ -542,6 +544,11 @@ def validate(scenario: Scenario) -> Scenario:
             raise ConfigError(f"filter.{name} = {vals!r} is not allowed: variances must be >= 0")
     if scenario.filter.P0 and len(scenario.filter.P0) != 3:
         raise ConfigError(f"filter.P0 = {scenario.filter.P0!r} is not allowed: expected 3 variances [x, y, theta]")
+    n = scenario.navigation
+    if n.lookahead_time * n.speed > MAX_LOOKAHEAD:
+        raise ConfigError(f"navigation.lookahead_time = {n.lookahead_time!r} is not allowed at navigation.speed = "
+                          f"{n.speed!r}: the look-ahead lookahead_time * speed = {n.lookahead_time * n.speed:g} m "
+                          f"exceeds {MAX_LOOKAHEAD:g} m")
     if scenario.duration < scenario.Ts:
         raise ConfigError(f"duration = {scenario.duration!r} is out of range; must be >= Ts = {scenario.Ts}")
     kind = scenario.robot.kind

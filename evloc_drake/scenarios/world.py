@@ -100,8 +100,8 @@ def make_world(scenario: Scenario) -> World:
         suite = NxtSensorSuite(true_p, "ackermann", Ts, seed, encoder=enc, gyro=gyro, compass=compass,
                                accel=accel, slip=get_variant(scenario.filter.name).slip_sensors,
                                steer_offset=scenario.robot.steer_offset)
-    navi = WaypointNavigator(path, mode=kind, params=assumed_p, Ts=Ts, v_ref=n.speed, lookahead=nav.lookahead_distance(n.speed, n.lookahead, n.lookahead_time),
-                             estimate_size=5)
+    navi = WaypointNavigator(path, mode=kind, params=assumed_p, Ts=Ts, v_ref=n.speed, lookahead=n.lookahead,
+                             lookahead_time=n.lookahead_time, estimate_size=5)
     systems = {"plant": plant, "sensors": suite, "navigator": navi}
     meas, layout, nsat, kind = None, None, None, None
     if scenario.global_sensor != "none":

@@ -15,7 +15,7 @@ import numpy as np
 from pydrake.systems.framework import LeafSystem
 
 from evloc_drake.layouts import Layout
-from evloc_drake.models.navigation import (PidGains, lookahead_target, path_spacing,
+from evloc_drake.models.navigation import (PidGains, lookahead_distance, lookahead_target, path_spacing,
                                            pid_step_scalar, pure_pursuit_ackermann,
                                            pure_pursuit_differential)
 from evloc_drake.models.params import ACKERMANN_NXT, DIFFERENTIAL_NXT, TS
@@ -37,7 +37,9 @@ class WaypointNavigator(LeafSystem):
         params: robot parameters assumed by the robot (wheel radius, track / wheelbase, max_steer).
         Ts: period (0.05 s).
         v_ref: cruise speed (m/s), default 0.13 (a 8 m lap in ~1 min, 30 laps in 30 min).
-        lookahead: look-ahead distance (m), default 0.2.
+        lookahead: look-ahead distance (m), default 0.2; with ``lookahead_time`` > 0 the shortest one.
+        lookahead_time: look-ahead time (s): the distance is ``max(lookahead, lookahead_time * v_ref)``
+            (``models.navigation.lookahead_distance``); 0 (default) keeps ``lookahead`` fixed.
         gains: ``PidGains`` of the wheel-speed PIDs (rad/s -> PWM %).
         estimate_size: size of the ``estimate`` input (pose in its first 3 entries); 3 connects a
             ``pose`` port, 5/6/7 a filter ``estimate``.
@@ -65,7 +67,7 @@ class WaypointNavigator(LeafSystem):
                  estimate_size: int = 3, w_max: float = 1.5,
                  steer_gear: float = ACKERMANN_STEER_GEAR, k_steer: float = 2.0,
                  w_front_max: float = 3.0, initial_index: int | None = None,
-                 window: int | None = None):
+                 window: int | None = None, lookahead_time: float = 0.0):
         super().__init__()
         if mode not in ("differential", "ackermann"):
             raise ValueError(f"mode must be 'differential' or 'ackermann', got {mode!r}")
@@ -73,7 +75,7 @@ class WaypointNavigator(LeafSystem):
         self.path = np.ascontiguousarray(path, dtype=float)
         self.Ts = float(Ts)
         self.v_ref = float(v_ref)
-        self.lookahead = float(lookahead)
+        self.lookahead = lookahead_distance(v_ref, lookahead, lookahead_time)
         self.gains = gains
         self._spacing = path_spacing(self.path)
         self._window = window
