@@ -52,8 +52,8 @@ with the first query at the configured limit (the controller before the due star
 
 Runs are cached in OUT/results.json with the budget config's defaults and the git revision (``--reuse``
 re-uses the runs it holds and adds the missing ones, if both match; else it says so in one line, keeps the old
-cache as OUT/results.stale.json and redoes them; the revision counts edits to evloc_drake/, benchmarks/, diagrams/
-and pyproject.toml only);
+cache as OUT/results.stale-REV.json and redoes them; the revision is the last commit, and any uncommitted edit, of
+evloc_drake/, benchmarks/, diagrams/ and pyproject.toml, so a README edit keeps a cache);
 ``--parts fixed`` / ``--parts budget`` run one half (e.g. in two processes with two ``--out``), ``--also``
 reads more caches, and ``--baseline CACHE`` compares these budget runs with another controller's, paired by
 seed. The Pareto plot is OUT/budget_pareto.png.
@@ -131,26 +131,28 @@ def counts_in_windows(sent, t_start, t_end, window=60.0, step=1.0):
     return np.searchsorted(sent, ends, side="right") - np.searchsorted(sent, ends - window, side="right")
 
 
-#: what a run's result depends on in the tree (an edit elsewhere, e.g. the README, keeps a cache valid)
+#: what a run's result depends on in the tree (a commit or edit elsewhere, e.g. the README, keeps a cache valid)
 RUN_SOURCES = ("evloc_drake", "benchmarks", "diagrams", "pyproject.toml")
 
 
 def cache_meta():
     """What a cache's runs depend on beyond their overrides: the budget config's defaults (the controller's
-    options) and the git revision (``-dirty`` with uncommitted changes in :data:`RUN_SOURCES`; left out
-    without git)."""
+    options) and the run sources' revision: the last commit that changed :data:`RUN_SOURCES`, plus
+    ``-dirty-<hash of their uncommitted diff>`` (left out without git)."""
+    import hashlib
     import subprocess
     from dataclasses import asdict
     from evloc_drake.systems.budget_trigger import BudgetEvent
     meta = {"budget_defaults": asdict(BudgetEvent())}
+    root = str(Path(__file__).resolve().parents[1])
+
+    def git(*args):
+        return subprocess.run(["git", "-C", root, *args, "--", *RUN_SOURCES], capture_output=True, timeout=10)
     try:
-        root = str(Path(__file__).resolve().parents[1])
-        rev = subprocess.run(["git", "-C", root, "rev-parse", "--short=12", "HEAD"],
-                             capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(["git", "-C", root, "status", "--porcelain", "--untracked-files=no", "--",
-                                *RUN_SOURCES], capture_output=True, text=True, timeout=10)
-        if rev.returncode == 0 and rev.stdout.strip() and dirty.returncode == 0:
-            meta["git"] = rev.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+        rev, diff = git("log", "-1", "--format=%H"), git("diff", "HEAD")
+        if rev.returncode == 0 and rev.stdout.strip() and diff.returncode == 0:
+            meta["git"] = rev.stdout.decode().strip()[:12] + (
+                f"-dirty-{hashlib.sha1(diff.stdout).hexdigest()[:8]}" if diff.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         pass
     return meta
@@ -161,7 +163,8 @@ def meta_mismatch(cached: dict, meta: dict):
     old = cached.get(META_KEY)
     if not isinstance(old, dict):
         return "no recorded defaults or revision"
-    for name, value in meta.items():
+    for name in list(meta) + [k for k in old if k not in meta]:
+        value = meta.get(name)
         if old.get(name) != value:
             return f"{name} {old.get(name)!r} (now {value!r})" if name == "git" else f"other {name}"
     return None
@@ -600,10 +603,16 @@ def main(argv=None):
     meta = cache_meta()
     why = meta_mismatch(res, meta) if res else None
     if why:
-        kept = cache.with_name("results.stale.json")
-        cache.replace(kept)
-        print(f"budget.py: --reuse ignores {cache}: made with {why}; its runs are redone (the old cache is "
-              f"kept as {kept})", file=sys.stderr)
+        if "fixed" in parts or "budget" in parts:          # runs will be redone and saved: keep the old file
+            old = res.get(META_KEY)
+            old_rev = old.get("git", "unknown") if isinstance(old, dict) else "unknown"
+            kept = cache.with_name(f"results.stale-{old_rev}.json")
+            cache.replace(kept)
+            print(f"budget.py: --reuse ignores {cache}: made with {why}; its runs are redone (the old cache is "
+                  f"kept as {kept})", file=sys.stderr)
+        else:
+            print(f"budget.py: --reuse ignores {cache}: made with {why}; run with --parts fixed,budget to redo "
+                  "its runs", file=sys.stderr)
         res = {}
     res[META_KEY] = meta
     budget_set = [v for v in ns.budget_set.split(",") if v]

@@ -106,4 +106,22 @@ def test_reuse_redoes_a_cache_made_with_other_budget_defaults_or_revision(tmp_pa
     assert len(err) == 1 and "--reuse ignores" in err[0] and "other budget_defaults" in err[0]
     saved = json.loads(cache.read_text())
     assert saved[key]["queries"] >= 0 and saved["_meta"] == meta          # redone, the new record
-    assert json.loads((tmp_path / "results.stale.json").read_text())[key] == fake   # the old one kept aside
+    stale = list(tmp_path.glob("results.stale-*.json"))                  # the old one kept aside
+    assert len(stale) == 1 and json.loads(stale[0].read_text())[key] == fake
+    assert _bench.meta_mismatch({"_meta": dict(meta, extra=1)}, meta) == "other extra"   # a key only the cache has
+
+
+def test_reuse_with_report_only_leaves_a_mismatched_cache_in_place(tmp_path, capsys):
+    """``--reuse --parts report`` on a cache from another revision runs nothing, so it must not move the
+    cache aside: one line says how to redo it, the file stays, and the missing runs exit 2."""
+    import json
+    meta = _bench.cache_meta()
+    other = dict(meta, budget_defaults=dict(meta["budget_defaults"], start_due=False))
+    cache = tmp_path / "results.json"
+    cache.write_text(json.dumps({"_meta": other, "square|budget|8|1": {"queries": -1}}))
+    args = ["--parts", "report", "--budgets", "8", "--seeds", "1", "--conditions", "square", "--duration", "5",
+            "--jobs", "1", "--out", str(tmp_path), "--reuse"]
+    assert _bench.main(args) == 2
+    err = capsys.readouterr().err
+    assert "--parts fixed,budget to redo" in err and "runs missing" in err
+    assert json.loads(cache.read_text())["_meta"] == other and not list(tmp_path.glob("results.stale*"))
