@@ -149,10 +149,19 @@ def cache_meta():
     def git(*args):
         return subprocess.run(["git", "-C", root, *args, "--", *RUN_SOURCES], capture_output=True, timeout=10)
     try:
-        rev, diff = git("log", "-1", "--format=%H"), git("diff", "HEAD")
-        if rev.returncode == 0 and rev.stdout.strip() and diff.returncode == 0:
-            meta["git"] = rev.stdout.decode().strip()[:12] + (
-                f"-dirty-{hashlib.sha1(diff.stdout).hexdigest()[:8]}" if diff.stdout.strip() else "")
+        rev = git("log", "-1", "--format=%H")
+        diff = git("diff", "--no-ext-diff", "--no-textconv", "--binary", "HEAD")
+        new = git("ls-files", "-z", "--others", "--exclude-standard")
+        if rev.returncode == 0 and rev.stdout.strip() and diff.returncode == 0 and new.returncode == 0:
+            h = hashlib.sha1(diff.stdout)
+            for name in sorted(n for n in new.stdout.decode().split("\0") if n):   # untracked sources count too
+                h.update(name.encode())
+                try:
+                    h.update((Path(root) / name).read_bytes())
+                except OSError:
+                    pass
+            dirty = bool(diff.stdout.strip() or new.stdout.strip())
+            meta["git"] = rev.stdout.decode().strip()[:12] + (f"-dirty-{h.hexdigest()[:8]}" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         pass
     return meta
@@ -210,6 +219,8 @@ def interp_loglog(x, xs, ys):
 
 
 def fmt_table(header, rows):
+    if not rows:
+        return "  ".join(str(h) for h in header) + "\n(no rows)"
     widths = [max(len(str(h)), *(len(str(r[i])) for r in rows)) for i, h in enumerate(header)]
     line = lambda cells: "  ".join(str(c).rjust(w) for c, w in zip(cells, widths))
     return "\n".join([line(header), line(["-" * w for w in widths])] + [line(r) for r in rows])
@@ -250,6 +261,8 @@ def monotone_curve(qs, rmses):
     limit one point), then linear between the fitted points in log-log. Returns ``f(q)`` (NaN outside the
     queries of the sweep)."""
     pts = [(q, r) for q, r in zip(qs, rmses) if q > 0 and r > 0]
+    if not pts:                                   # no fixed limit sent a query (e.g. a very short run)
+        return lambda q: float("nan")
     lq = np.log([p[0] for p in pts])
     fit = isotonic_decreasing(lq, np.log([p[1] for p in pts]))
     ux = np.unique(lq)
@@ -603,19 +616,24 @@ def main(argv=None):
     meta = cache_meta()
     why = meta_mismatch(res, meta) if res else None
     if why:
-        if "fixed" in parts or "budget" in parts:          # runs will be redone and saved: keep the old file
+        if {"fixed", "budget", "direct", "transfer"} & set(parts):     # these parts save the cache: keep the old one
             old = res.get(META_KEY)
             old_rev = old.get("git", "unknown") if isinstance(old, dict) else "unknown"
-            kept = cache.with_name(f"results.stale-{old_rev}.json")
+            kept, k = cache.with_name(f"results.stale-{old_rev}.json"), 1
+            while kept.exists():
+                k += 1
+                kept = cache.with_name(f"results.stale-{old_rev}-{k}.json")
             cache.replace(kept)
             print(f"budget.py: --reuse ignores {cache}: made with {why}; its runs are redone (the old cache is "
                   f"kept as {kept})", file=sys.stderr)
         else:
-            print(f"budget.py: --reuse ignores {cache}: made with {why}; run with --parts fixed,budget to redo "
-                  "its runs", file=sys.stderr)
+            print(f"budget.py: --reuse ignores {cache}: made with {why}; re-run with --reuse --parts "
+                  "fixed,budget,report to redo its runs (the old cache is then kept as results.stale-REV.json)",
+                  file=sys.stderr)
         res = {}
     res[META_KEY] = meta
     budget_set = [v for v in ns.budget_set.split(",") if v]
+    also_keys = set()                  # runs read from --also caches: used, never saved as this revision's
 
     def ensure(jobs):
         """Run the (key, overrides) jobs not in the cache, then save it."""
@@ -625,7 +643,8 @@ def main(argv=None):
             part = todo[i:i + chunk]
             done = run_all(run, [(ns.duration, o) for _, o in part], jobs=ns.jobs, label=lambda j: " ".join(j[1]))
             res.update({k: r for (k, _), r in zip(part, done)})
-            cache.write_text(json.dumps(res, indent=1))
+            also_keys.difference_update(k for k, _ in part)
+            cache.write_text(json.dumps({k: v for k, v in res.items() if k not in also_keys}, indent=1))
 
     for s in seeds:                 # one seed at a time over every condition: a cut run leaves whole seeds
         for c in conds:
@@ -642,7 +661,9 @@ def main(argv=None):
         if why:
             print(f"budget.py: note: --also {path} was made with {why}", file=sys.stderr)
         for k, v in also.items():
-            res.setdefault(k, v)
+            if k not in res:
+                res[k] = v
+                also_keys.add(k)
     base = json.loads(Path(ns.baseline).read_text()) if ns.baseline else {}
     missing = [f"{c}|{kind}|{x:g}|{s}" for c in conds for s in seeds
                for kind, xs in (("fixed", limits), ("budget", budgets)) for x in xs
@@ -690,7 +711,7 @@ def main(argv=None):
         resid = np.array([math.log(r / fit(q)) for q, r in f_pts if q > 0 and math.isfinite(fit(q))])
         rough = float(np.sqrt(np.mean(resid ** 2))) if resid.size else math.nan
         print(f"fixed R_A,lim on {c} (roughness: rms of log(RMSE / monotone fit) over the limits {rough:.2f}, "
-              f"largest {np.abs(resid).max():.2f}):")
+              f"largest {np.abs(resid).max() if resid.size else math.nan:.2f}):")
         print(fmt_table(["R_A,lim", "queries", "RMSE [m]", "NEES xy", "max 60 s"], rows))
 
     cell = lambda v: f"{v['ratio']:.2f} +- {v['se']:.2f} {v['verdict']}"
@@ -793,8 +814,10 @@ def _plot(res, conds, budgets, limits, seeds, path, base=None):
         f = sorted(pooled(runs)[:2] for runs in fixed.values())
         ax.plot(*zip(*f), "o", color="tab:gray", ms=4, label="fixed R_A,lim")
         curve = monotone_curve([p[0] for p in f], [p[1] for p in f])
-        qq = np.geomspace(f[0][0], f[-1][0], 200)
-        ax.plot(qq, [curve(q) for q in qq], "-", color="tab:gray", lw=1, label="monotone fit")
+        sent = [p[0] for p in f if p[0] > 0]
+        if sent:                                  # the fit needs fixed limits that sent queries
+            qq = np.geomspace(min(sent), max(sent), 200)
+            ax.plot(qq, [curve(q) for q in qq], "-", color="tab:gray", lw=1, label="monotone fit")
         for b in budgets:
             runs = [res[f"{c}|budget|{b:g}|{s}"] for s in seeds]
             q, r = pooled(runs)[:2]

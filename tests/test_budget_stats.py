@@ -123,5 +123,5 @@ def test_reuse_with_report_only_leaves_a_mismatched_cache_in_place(tmp_path, cap
             "--jobs", "1", "--out", str(tmp_path), "--reuse"]
     assert _bench.main(args) == 2
     err = capsys.readouterr().err
-    assert "--parts fixed,budget to redo" in err and "runs missing" in err
+    assert "--reuse --parts fixed,budget,report to redo" in err and "runs missing" in err
     assert json.loads(cache.read_text())["_meta"] == other and not list(tmp_path.glob("results.stale*"))

@@ -547,7 +547,7 @@ def validate(scenario: Scenario) -> Scenario:
     n = scenario.navigation
     if n.lookahead_time * n.speed > MAX_LOOKAHEAD:
         raise ConfigError(f"navigation.lookahead_time = {n.lookahead_time!r} is not allowed at navigation.speed = "
-                          f"{n.speed!r}: the look-ahead lookahead_time * speed = {n.lookahead_time * n.speed:g} m "
+                          f"{n.speed!r}: the look-ahead lookahead_time * speed = {n.lookahead_time * n.speed:.9g} m "
                           f"exceeds {MAX_LOOKAHEAD:g} m")
     if scenario.duration < scenario.Ts:
         raise ConfigError(f"duration = {scenario.duration!r} is out of range; must be >= Ts = {scenario.Ts}")
