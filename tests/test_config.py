@@ -124,12 +124,22 @@ def test_unreadable_files_are_config_errors_naming_the_file(tmp_path):
     ("duration=1_000", ["duration", "1_000"]),
     ("duration=" + "9" * 400, ["duration"]),                    # int too large for a float
     ("trigger.abrupt_motion=yes", ["trigger.abrupt_motion", "bool"]),   # YAML 1.1 bool
+    ("filter.R_p=[1e-4,1e-4]", ["filter.R_p", "expected 3"]),           # a traceback in make_filter before
+    ("filter.Q=[1,2]", ["filter.Q", "KF2s4m", "expected 5"]),
+    ("filter.R_v=[1,2,3]", ["filter.R_v", "KF2s4m", "expected 4"]),
 ])
 def test_bad_overrides_are_config_errors(assignment, words):
     with pytest.raises(ConfigError) as e:
         apply_overrides(Scenario(), [assignment])
     for w in words:
         assert w in str(e.value), (w, str(e.value))
+
+
+def test_filter_diagonals_of_the_right_length_are_accepted():
+    s = apply_overrides(Scenario(), ["filter.R_p=[1e-4,1e-4,1e-4]", "filter.Q=[1,1,1,1,1]", "filter.R_v=[1,1,1,1]"])
+    assert s.filter.R_p == [1e-4, 1e-4, 1e-4] and len(s.filter.Q) == 5
+    s = apply_overrides(Scenario(), ["filter.name=KF2e4m", "robot.kind=ackermann", f"filter.Q=[{','.join(['1'] * 5)}]"])
+    assert len(s.filter.Q) == 5
 
 
 @pytest.mark.parametrize("section, field, value", [

@@ -544,6 +544,17 @@ def validate(scenario: Scenario) -> Scenario:
             raise ConfigError(f"filter.{name} = {vals!r} is not allowed: variances must be >= 0")
     if scenario.filter.P0 and len(scenario.filter.P0) != 3:
         raise ConfigError(f"filter.P0 = {scenario.filter.P0!r} is not allowed: expected 3 variances [x, y, theta]")
+    if scenario.filter.R_p and len(scenario.filter.R_p) != 3:
+        raise ConfigError(f"filter.R_p = {scenario.filter.R_p!r} is not allowed: expected 3 variances [x, y, theta]")
+    if (scenario.filter.Q or scenario.filter.R_v) and scenario.filter.name in variant_names():
+        from evloc_drake.estimation.qr_tables import default_qr
+        qr = default_qr(scenario.filter.name)
+        for name in ("Q", "R_v"):
+            vals, ref = getattr(scenario.filter, name), qr.get(name)
+            n = None if ref is None else len(ref)
+            if vals and n is not None and len(vals) != n:
+                raise ConfigError(f"filter.{name} = {vals!r} is not allowed for filter.name = {scenario.filter.name!r}: "
+                                  f"expected {n} variances (its diagonal)")
     n = scenario.navigation
     if n.lookahead_time * n.speed > MAX_LOOKAHEAD:
         raise ConfigError(f"navigation.lookahead_time = {n.lookahead_time!r} is not allowed at navigation.speed = "
