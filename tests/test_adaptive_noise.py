@@ -194,6 +194,86 @@ def test_heading_scale_recovers_a_noisier_camera_heading(true_scale):
     assert HeadingScale().observe(math.nan, 1.0, 0.0, 1.0) == 1.0
 
 
+def _scalar_heading_filter(true_scale, note=True, reps=30, fixes=40, r=1e-5, g=1e-3):
+    """A 1-D heading filter fed by HeadingScale: the heading walks by N(0, g) between fixes, the fix has
+    variance true_scale * r, and the prior at each fix (about 1e-3) dwarfs r, as with the default camera
+    heading r = 1e-5 (Table 8.1). Median beta_th after ``fixes`` fixes, over ``reps`` runs."""
+    rng = np.random.default_rng(7)
+    est = []
+    for _ in range(reps):
+        hs = HeadingScale(window=15)
+        th = x = 0.0
+        P = 1e-4
+        for _ in range(fixes):
+            th += rng.normal(0.0, math.sqrt(g))
+            P += g
+            nu = th + rng.normal(0.0, math.sqrt(true_scale * r)) - x
+            k = P / (P + hs.observe(nu, P, g, r) * r)
+            x += k * nu
+            P *= 1.0 - k
+            if note:
+                hs.note_correction(k * nu)
+        est.append(hs.beta)
+    return float(np.median(est))
+
+
+@pytest.mark.parametrize("true_scale, lo, hi", [(1.0, 1.0, 1.3), (30.0, 8.0, 40.0), (90.0, 40.0, 100.0)])
+def test_heading_scale_sees_the_posterior_a_noisier_camera_leaves(true_scale, lo, hi):
+    """Where the prior dwarfs r, only the posterior tells a 30x or 90x noisier camera heading (each fix's
+    heading error carried to the next innovation): 12.6 and 79 with the re-run filter (medians); the
+    innovations' variance alone (no correction replayed) leaves beta_th at 1 in both."""
+    assert lo <= _scalar_heading_filter(true_scale) <= hi
+    if true_scale > 1.0:
+        assert _scalar_heading_filter(true_scale, note=False) < 1.3
+
+
+def test_heading_scale_objective_is_the_rerun_filter_in_time_order():
+    """Window 3 after 5 fixes (the ring has wrapped), one fix gated: the objective against the recursion
+    written out by hand for the last three fixes, oldest first."""
+    hs = HeadingScale(window=3, min_fixes=1)
+    fixes = [(0.02, 2e-3, 1e-3, 1e-5, 0.019), (-0.01, 1.5e-3, 1e-3, 2e-5, -0.009), (0.03, 1.2e-3, 8e-4, 1e-5, None),
+             (0.015, 1.9e-3, 9e-4, 1e-5, 0.012), (-0.02, 1.1e-3, 7e-4, 3e-5, None)]
+    for nu, p0, g, r, dth in fixes:
+        hs.observe(nu, p0, g, r, alpha=1.5)
+        if dth is not None:
+            hs.note_correction(dth)
+    beta, alpha = 7.0, 1.5
+    total, delta, post = 0.0, 0.0, None
+    for j, (nu, p0, g, r, dth) in enumerate(fixes[2:]):
+        p = p0 + (alpha - 1.0) * g if j == 0 else post + alpha * g
+        s_j = p + beta * r
+        nu_h = nu - delta
+        total += math.log(s_j) + min(hs.nis_cap, nu_h ** 2 / s_j)
+        if dth is not None:
+            k = p / s_j
+            post, delta = (1.0 - k) * p, delta + k * nu_h - dth
+        else:
+            post = p
+    expected = total / 3 + math.log(beta) ** 2 / (2.0 * math.log(10.0) ** 2 * 3)
+    assert hs.objective(beta, alpha) == pytest.approx(expected, rel=1e-12)
+
+
+def test_heading_scale_replays_only_the_fix_it_observed():
+    hs = HeadingScale(window=4)
+    hs.note_correction(0.1)                  # nothing observed yet: ignored
+    assert hs.count == 0 and not hs.pending
+    hs.observe(0.01, 1e-3, 1e-3, 1e-5)
+    hs.note_correction(2.0 * math.pi + 0.01)  # wrapped
+    assert hs._buf[0, 4] == pytest.approx(0.01) and hs._buf[0, 5] == 1.0
+    hs.note_correction(0.5)                  # the same fix twice: ignored
+    assert hs._buf[0, 4] == pytest.approx(0.01)
+    hs.observe(math.nan, 1e-3, 1e-3, 1e-5)   # skipped: the next correction is not its
+    hs.note_correction(0.3)
+    assert hs.count == 1 and hs.skipped == 1
+    hs.observe(0.02, 1e-3, 1e-3, 1e-5)
+    hs.note_correction(math.inf)
+    assert hs.skipped == 2 and hs._buf[1, 5] == 0.0
+    v = hs.get_state()
+    hs2 = HeadingScale(window=4)
+    hs2.set_state(v)
+    assert hs2.objective(3.0) == pytest.approx(hs.objective(3.0))
+
+
 def test_adaptive_noise_in_a_diagram():
     # end to end (builder -> filter LeafSystem state -> fusion hooks): a 3x noisier robot, 40 s
     from evloc_drake.scenarios.builder import make_kernel, run_scenario

@@ -133,12 +133,14 @@ def test_adaptive_noise_kernel_hooks():
     P[:3, :3] = np.diag([1e-2, 1e-2, 1e-4])
     R = np.diag([1e-4, 1e-4, 1e-5])
     fus = GlobalFusion(k, "kalman", "none", R_p_default=R)
-    rep = GlobalReply(np.array([0.05, 0.0, 0.0]), None, (V, 0.0), (0.0, 0.0), 0.05, 0.1, 1.0)
+    rep = GlobalReply(np.array([0.05, 0.0, 0.01]), None, (V, 0.0), (0.0, 0.0), 0.05, 0.1, 1.0)
     x2, P2, outcome = fus.apply(x, P, rep, 1.0)
-    xr, Pr = ref.global_correct(x, P, np.array([0.05, 0.0, 0.0]), 4.0 * R)
+    xr, Pr = ref.global_correct(x, P, np.array([0.05, 0.0, 0.01]), 4.0 * R)
     assert outcome == "applied" and k.adapter.scale.count == 1
     np.testing.assert_allclose(P2, Pr, rtol=1e-12)
     np.testing.assert_allclose(x2, xr, rtol=1e-12)
+    hs = k.adapter.heading                                   # the heading correction, for its re-run filter
+    assert hs._buf[0, 5] == 1.0 and x2[2] - x[2] > 0.005 and hs._buf[0, 4] == pytest.approx(x2[2] - x[2], rel=1e-12) and not hs.pending
     hist = DelayedFusionHistory(k, 60, TS)
     fus = GlobalFusion(k, "kalman", "history", R_p_default=R, history=hist)
     z_v = np.array([V, 0.0, 0.0, 0.0])

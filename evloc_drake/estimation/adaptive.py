@@ -392,44 +392,95 @@ class InnovationScale(_WindowedMatching):
 
 
 class HeadingScale(_WindowedMatching):
-    """The scale ``beta_th`` of a global fix's heading variance, from the heading innovations: the 1-D form
-    of :class:`InnovationScale` (windowed maximum-likelihood covariance matching with the one-decade
-    log-normal prior; Mehra 1972, Mohamed & Schwarz 1999). Fix j gives its heading innovation ``nu_j``
-    (wrapped), the heading prior without the adaptive growth ``p0_j``, the model's heading growth since
-    the previous fix ``g_j`` and the sensor's heading variance ``r_j``; the hypothesis predicts
-    ``s_j = p0_j + (alpha - 1) g_j + beta_th r_j`` with the position's ``alpha`` (the pose growth has one
-    scale). Without it a camera whose heading is noisier than configured (x3: 0.03 rad against 0.01)
-    leaves the heading after each fix overconfident, and the position error that heading error drives
-    along the next leg is not in P: ``InnovationScale``'s ``beta`` sees only (x, y) and, with the prior
-    at the event several times the camera's R, cannot tell. A fix without a heading (GPS) is not observed."""
+    """The scale ``beta_th`` of a global fix's heading variance, from the heading innovations: windowed
+    maximum-likelihood covariance matching with the one-decade log-normal prior of :class:`InnovationScale`
+    (Mehra 1972, Mohamed & Schwarz 1999), in which each hypothesis is a 1-D heading filter re-run over the
+    window (the maximum-likelihood method of Mehra 1972, section 5: the innovations' likelihood under the
+    filter the hypothesis gives).
 
-    WIDTH = 4                 # per fix: nu, p0, g, r
-    SCALARS = ("beta", "g_acc", "infl_acc")
+    Fix j stores its heading innovation ``nu_j`` (wrapped), the heading prior without the adaptive growth
+    ``p0_j``, the model's heading growth since the previous fix ``g_j``, the sensor's heading variance
+    ``r_j`` and, once fused (:meth:`note_correction`), the heading correction ``dth_j`` the filter applied.
+    The heading is integrated between fixes, so a filter run with ``(alpha, beta_th)`` differs from the one
+    that ran by an offset ``delta`` that changes only at fixes. Over the window, oldest first:
+
+        p_h = post_h + alpha g_j   (the first fix: p0_j + (alpha - 1) g_j),   s_j = p_h + beta_th r_j,
+        nu_h = nu_j - delta,   k = p_h / s_j,   post_h = (1 - k) p_h,   delta += k nu_h - dth_j,
+
+    and the objective is the mean of ``log s_j + min(cap, nu_h^2 / s_j)``. Its first form,
+    ``s_j = p0_j + (alpha - 1) g_j + beta_th r_j``, left out that a larger ``beta_th`` also leaves a larger
+    posterior: where the prior at the event dwarfs ``r`` (the default camera heading r = 1e-5 rad^2 against
+    p0 ~ 1e-3) a camera 90x noisier than configured changed s by 60 %, the estimate stayed near 1 for most
+    of a run, and each fix left the heading with a tenth of its true error (x3 double square: heading NEES
+    5.1, 2-D NEES 6.6). With the posterior in the hypothesis the same camera changes s by about 2x.
+    ``alpha`` is the position's scale (the pose growth has one scale). A fix without a heading (GPS) is not
+    observed; a fix the gate refused (no :meth:`note_correction`) counts in the likelihood but moves
+    neither filter."""
+
+    WIDTH = 6                 # per fix: nu, p0, g, r, dth, fused
+    SCALARS = ("beta", "g_acc", "infl_acc", "pending")
 
     def __init__(self, window: int = 15, min_fixes: int = 3, hi: float = 100.0, grid: int = 10,
                  nis_cap: float = 25.0):
         super().__init__(window, min_fixes, hi, grid, nis_cap, 1)
         self.beta = 1.0
+        self.pending = 0.0        # 1: the last fix observed awaits its correction
+
+    def _chronological(self):
+        n = self.count
+        return self._buf[(self._head - n + np.arange(n)) % self.window]
 
     def objective(self, beta, alpha: float = 1.0):
-        """Mean negative log-likelihood of the window plus the prior term on ``beta``; arrays broadcast."""
-        w = self._buf[:self.count]
-        b = np.asarray(beta, dtype=float)[..., None]
-        sv = w[:, 1] + (alpha - 1.0) * w[:, 2] + b * w[:, 3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            nis = w[:, 0] ** 2 / sv
-        return self._matching_objective(sv, nis, beta)
+        """Mean negative log-likelihood of the window under the re-run heading filter, plus the prior term
+        on ``beta``; ``beta`` is a scalar or a 1-D array."""
+        w = self._chronological()
+        b = np.atleast_1d(np.asarray(beta, dtype=float))
+        s_all = np.empty((b.size, len(w)))
+        nis_all = np.empty_like(s_all)
+        post = delta = None
+        for j, (nu, p0, g, r, dth, fused) in enumerate(w):
+            p = p0 + (alpha - 1.0) * g + np.zeros_like(b) if post is None else post + alpha * g
+            s = p + b * r
+            nu_h = nu - (0.0 if delta is None else delta)
+            s_all[:, j] = s
+            with np.errstate(divide="ignore", invalid="ignore"):
+                nis_all[:, j] = nu_h * nu_h / s
+                k = np.where(s > 0.0, p / s, 0.0)
+            if fused:
+                post = (1.0 - k) * p
+                delta = (0.0 if delta is None else delta) + k * nu_h - dth
+            else:
+                post = p
+        out = self._matching_objective(s_all, nis_all, b)
+        return out if np.ndim(beta) else float(out[0])
 
     def observe(self, nu: float, p0: float, g: float, r: float, alpha: float = 1.0) -> float:
+        self.pending = 0.0
         vals = (float(nu), float(p0), float(g), float(r))
         if not (all(math.isfinite(v) for v in vals) and g >= 0.0 and r > 0.0):
             self.skipped += 1
             return self.beta
         nu = math.atan2(math.sin(vals[0]), math.cos(vals[0]))
-        if self._push((nu, vals[1], vals[2], vals[3])):
+        ready = self._push((nu, vals[1], vals[2], vals[3], 0.0, 0.0))
+        self.pending = 1.0
+        if ready:
             L = self.objective(self._grid, alpha)
             self.beta = float(self._grid[int(np.argmin(L))])
         return self.beta
+
+    def note_correction(self, dth: float) -> None:
+        """The heading correction (posterior minus prior, wrapped) the filter applied for the fix last
+        observed; nothing if that fix was not observed. A non-finite value is skipped and counted."""
+        if not self.pending:
+            return
+        self.pending = 0.0
+        d = float(dth)
+        if not math.isfinite(d):
+            self.skipped += 1
+            return
+        row = (self._head - 1) % self.window
+        self._buf[row, 4] = math.atan2(math.sin(d), math.cos(d))
+        self._buf[row, 5] = 1.0
 
 
 class _AdaptiveState:
@@ -623,6 +674,11 @@ class AdaptiveNoiseKernel:
             out[:, 2] *= f
         hs.g_acc = hs.infl_acc = 0.0
         return out
+
+    def note_global_correction(self, prior_pose, posterior_pose) -> None:
+        """The pose before and after the filter fused the fix last given to :meth:`note_global_innovation`
+        (not called for a fix the gate refused): :class:`HeadingScale` replays the heading correction."""
+        self.adapter.heading.note_correction(float(posterior_pose[2]) - float(prior_pose[2]))
 
     def adaptive_snapshot(self):
         return self.adapter.local_snapshot()

@@ -221,8 +221,17 @@ class GlobalFusion:
             return np.diag(np.asarray(reply.R_diag, dtype=float))
         return self.R_p_default if self.R_p_default is not None else self.kernel.R_p
 
-    # the correction at the fix's instant: gate, then Kalman / (8.2) / re-initialisation
     def _correct_at(self, x, P, z, R, z_simplified=None, t=None, t_fix=None):
+        """The correction at the fix's instant (:meth:`_fuse_fix`); an adaptive kernel is told what it did."""
+        out = self._fuse_fix(x, P, z, R, z_simplified, t, t_fix)
+        note = getattr(self.kernel, "note_global_correction", None)
+        if note is not None and out is not None:
+            i = list(self.kernel.pose_index)
+            note(np.asarray(x, dtype=float)[i], np.asarray(out[0], dtype=float)[i])
+        return out
+
+    # gate, then Kalman / (8.2) / re-initialisation
+    def _fuse_fix(self, x, P, z, R, z_simplified=None, t=None, t_fix=None):
         i = list(self.kernel.pose_index)
         self.last_gain = None
         self._fix_error_next = None
