@@ -42,7 +42,7 @@ import numpy as np
 from evloc_drake.models.navigation import PATHS as PATH_REGISTRY
 from evloc_drake.models.odometry_error import WHEEL_SLIP_PRIOR
 from evloc_drake.scenarios.builder import run_scenario
-from evloc_drake.scenarios.config import Scenario, apply_overrides
+from evloc_drake.scenarios.config import ConfigError, Scenario, apply_overrides
 from evloc_drake.scenarios.parallel import run_all
 
 PATHS = ("square", "circle", "double_square", "rectangle")
@@ -158,6 +158,9 @@ def main(argv=None):
     ap.add_argument("--adaptive", action="store_true", help="adaptive filters in every cell (default: at x3)")
     ap.add_argument("--only-adaptive", action="store_true",
                     help="only the adaptive rows (their goal; the default filters' rows at x3 have none)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a scenario override applied to every run after the cell's own (repeatable), "
+                         "e.g. --set filter.R_p=[1.5e-4,1.5e-4,1e-4]")
     ns = ap.parse_args(argv)
     if ns.seeds < 1:
         ap.error("--seeds must be at least 1")
@@ -198,7 +201,13 @@ def main(argv=None):
     items = []
     for c, label, extra in rows:
         for k in range(ns.seeds):
-            items.append((f"{label} seed {ns.seed + k}", cell_overrides(*c, ns.duration, ns.seed + k) + extra))
+            items.append((f"{label} seed {ns.seed + k}",
+                          cell_overrides(*c, ns.duration, ns.seed + k) + extra + list(ns.set)))
+    if ns.set:
+        try:
+            apply_overrides(Scenario(), items[0][1])
+        except (ConfigError, ValueError) as e:
+            ap.error(f"--set: {e}")
     res = run_all(_run, items, jobs=ns.jobs, label=lambda it: it[0])
     out = [summarise(label, res[i * ns.seeds:(i + 1) * ns.seeds]) for i, (_, label, _) in enumerate(rows)]
     print(f"\n{ns.seeds} seed(s) per row, {ns.duration:.0f} s runs; NEES = mean over the seeds of each run's mean "
