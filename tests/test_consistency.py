@@ -20,6 +20,18 @@ def _cell(path, speed, robot, sensor, duration, seed, extra=()):
     return run_scenario(apply_overrides(Scenario(), sets))
 
 
+def test_camera_fix_heading_is_consistent_at_the_assumed_noise():
+    """Double square, 0.14 m/s, x1, KF2s4m EBGC, seeds 1-3: the 1-D heading NEES over the run (1 is
+    consistent) is 0.96 with the default profile's R_theta (the camera's 1e-4 rad^2), 1.47 with Table 8.1's
+    1e-5, under which each fix left the heading with a third of its true error sigma."""
+    nees = []
+    for seed in (1, 2, 3):
+        r = _cell("double_square", 0.14, "differential", "camera", 200.0, seed)
+        e = np.arctan2(np.sin(r.truth[:, 2] - r.estimate[:, 2]), np.cos(r.truth[:, 2] - r.estimate[:, 2]))
+        nees.append(float(np.mean(e ** 2 / r.pose_cov[:, 2, 2])))
+    assert 0.6 <= float(np.mean(nees)) <= 1.25, nees
+
+
 def test_gps_straight_leg_grows_a_cross_track_covariance():
     """20 m GPS square, local KF2s4m: the first 14 m are one straight leg. The heading uncertainty must
     reach the cross-track position (KF2s4m's NXT form skipped A_p P_p A_p^T: NEES 303, 0 queries)."""

@@ -51,3 +51,17 @@ def test_resolving_twice_keeps_the_draw_and_thesis_keeps_the_file():
 def test_bad_calibration_value_is_refused():
     with pytest.raises(ConfigError, match="robot.calibration"):
         apply_overrides(Scenario(), ["robot.calibration=random"])
+
+
+def test_default_profile_takes_the_cameras_heading_variance():
+    """The camera fix's R_theta: the simulated camera's (0.01 rad)^2 under the default profile, Table 8.1's
+    1e-5 under the thesis's; the position's R stays the table's; filter.R_p wins over both."""
+    from evloc_drake.models.sensors import CameraConfig
+    from evloc_drake.scenarios.builder import make_kernel
+    R = {p: np.diag(make_kernel(apply_overrides(Scenario(), [f"profile={p}"]))[1]["R_p"]) for p in ("default", "thesis")}
+    np.testing.assert_allclose(R["default"], [1.5e-4, 1.5e-4, CameraConfig().sigma_theta ** 2], rtol=1e-12)
+    np.testing.assert_allclose(R["thesis"], [1.5e-4, 1.5e-4, 1e-5], rtol=1e-12)
+    ack = apply_overrides(Scenario(), ["robot.kind=ackermann", "filter.name=KF2e4m"])
+    assert make_kernel(ack)[1]["R_p"][2, 2] == pytest.approx(1e-4)
+    own = apply_overrides(Scenario(), ["filter.R_p=[1e-4,1e-4,2e-5]"])
+    np.testing.assert_allclose(np.diag(make_kernel(own)[1]["R_p"]), [1e-4, 1e-4, 2e-5])

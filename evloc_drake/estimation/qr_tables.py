@@ -97,6 +97,16 @@ def _diff(column, L):
     return Q_p, Q_v, R_v, R_p
 
 
+#: the default profile's heading variance of a global fix that does not state its own (the camera) [rad^2]:
+#: the simulated camera's nominal heading sigma, 0.01 rad (models/sensors.py ``CameraConfig``), where Tables
+#: 8.1/8.2 give theta_GM = 1e-5, ten times below it. An R below the sensor's noise left each fix's heading
+#: overconfident (x1 camera EBGC heading NEES 1.5 where 1 is consistent; x3 with adaptive_noise, 2-D NEES
+#: up to 4.4), and the innovations cannot tell it where the prior dwarfs R. The tables' x, y (1.5e-4 m^2,
+#: 6x the camera's (5 mm)^2) stay: an R above the noise is the side the adaptation (which only scales up)
+#: and a worse camera leave safe.
+DEFAULT_PROFILE_R_THETA = 1.0e-4
+
+
 def default_qr(name: str, length_variance_scale: float = LENGTH_VARIANCE_SCALE,
                wheel_track: float = 0.148) -> dict:
     """SI defaults for a ``variants.make_filter`` name: :func:`table_qr` of its spec's ``qr`` column.

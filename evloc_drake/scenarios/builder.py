@@ -21,7 +21,7 @@ from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantVectorSource, DiscreteTimeDelay, LogVectorOutput
 
 from evloc_drake.analysis import metrics
-from evloc_drake.estimation.qr_tables import default_qr
+from evloc_drake.estimation.qr_tables import DEFAULT_PROFILE_R_THETA, default_qr
 from evloc_drake.estimation.variants import make_filter
 from evloc_drake.models import params as robot_models
 from evloc_drake.scenarios.config import Scenario
@@ -65,6 +65,9 @@ def make_kernel(scenario: Scenario):
         qr["R_v"] = np.diag(f.R_v)
     if f.R_p:
         qr["R_p"] = np.diag(f.R_p)
+    elif scenario.profile == "default" and qr.get("R_p") is not None:    # the camera's heading sigma
+        qr["R_p"] = np.array(qr["R_p"], float)
+        qr["R_p"][2, 2] = max(qr["R_p"][2, 2], DEFAULT_PROFILE_R_THETA)
     if qr.get("Q") is not None:
         qr["Q"] = qr["Q"] * f.q_scale
     for k in ("R_v", "R_p"):

@@ -9,7 +9,8 @@ fixed``).
 ``default`` is this library's honest filter (issue #9): process noise from the odometry error model
 (it grows with distance and turning), the out-of-sequence Kalman update at the capture instant
 (``history``), a Kalman correction, the chi-square innovation gate with kidnap recovery, the GPS bias
-as a consider state of the fix (``filter.fix_bias: consider``), and no
+as a consider state of the fix (``filter.fix_bias: consider``), a camera fix's heading variance of the
+simulated camera's (0.01 rad)^2 instead of the tables' 1e-5 (``qr_tables.DEFAULT_PROFILE_R_THETA``), and no
 abrupt-motion guard (the guard protected (8.1)'s straight-line assumption during the delay, which the
 history replay does not make).
 
