@@ -211,7 +211,7 @@ def main(argv=None):
     res = run_all(_run, items, jobs=ns.jobs, label=lambda it: it[0])
     out = [summarise(label, res[i * ns.seeds:(i + 1) * ns.seeds]) for i, (_, label, _) in enumerate(rows)]
     print(f"\n{ns.seeds} seed(s) per row, {ns.duration:.0f} s runs; NEES = mean over the seeds of each run's mean "
-          f"2-D NEES (2 is consistent)")
+          f"2-D NEES (2 is consistent)" + (f"; overrides: {' '.join(ns.set)}" if ns.set else ""))
     print(f"{'cell (path/speed/noise/robot/sensor) filter':<52} {'RMSE [m]':>8} {'NEES':>7} {'min':>6} {'max':>6} "
           f"{'in band':>7} {'queries':>7}")
     fails, no_goal = [], 0
