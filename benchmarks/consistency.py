@@ -203,11 +203,12 @@ def main(argv=None):
         for k in range(ns.seeds):
             items.append((f"{label} seed {ns.seed + k}",
                           cell_overrides(*c, ns.duration, ns.seed + k) + extra + list(ns.set)))
-    if ns.set:
-        try:
-            apply_overrides(Scenario(), items[0][1])
-        except (ConfigError, ValueError) as e:
-            ap.error(f"--set: {e}")
+    if ns.set:                              # every run's overrides: a filter may not suit every cell's robot
+        for name, sets in items:
+            try:
+                apply_overrides(Scenario(), sets)
+            except (ConfigError, ValueError) as e:
+                ap.error(f"--set: {name.rsplit(' seed ', 1)[0]}: {e}")
     res = run_all(_run, items, jobs=ns.jobs, label=lambda it: it[0])
     out = [summarise(label, res[i * ns.seeds:(i + 1) * ns.seeds]) for i, (_, label, _) in enumerate(rows)]
     print(f"\n{ns.seeds} seed(s) per row, {ns.duration:.0f} s runs; NEES = mean over the seeds of each run's mean "

@@ -227,15 +227,30 @@ def test_heading_scale_sees_the_posterior_a_noisier_camera_leaves(true_scale, lo
         assert _scalar_heading_filter(true_scale, note=False) < 1.3
 
 
+def test_a_fix_without_heading_does_not_take_the_last_ones_correction():
+    """A heading fix the gate refused (no correction noted), then a fix without a heading fused: its heading
+    move (through the covariance) is not the refused fix's."""
+    k = AdaptiveNoiseKernel(make_filter("KF2s4m"))
+    P = np.diag([1e-3, 1e-3, 1e-3])
+    k.note_global_innovation(np.array([0.0, 0.0, 1.0]), np.zeros(3), P, np.diag([1e-4, 1e-4, 1e-4]))
+    assert k.adapter.heading.pending
+    k.note_global_innovation(np.array([0.01, 0.0, 0.0]), np.zeros(3), P, np.diag([1e-4, 1e-4, 1e6]))
+    k.note_global_correction(np.zeros(3), np.array([0.005, 0.0, 0.003]))
+    assert k.adapter.heading._buf[0, 5] == 0.0 and k.adapter.heading.count == 1
+
+
 def test_heading_scale_objective_is_the_rerun_filter_in_time_order():
-    """Window 3 after 5 fixes (the ring has wrapped), one fix gated: the objective against the recursion
-    written out by hand for the last three fixes, oldest first."""
-    hs = HeadingScale(window=3, min_fixes=1)
+    """Window 4 after 6 fixes (the ring has wrapped), one fix gated, one a pose reset: the objective against
+    the recursion written out by hand for the last four fixes, oldest first."""
+    hs = HeadingScale(window=4, min_fixes=1)
     fixes = [(0.02, 2e-3, 1e-3, 1e-5, 0.019), (-0.01, 1.5e-3, 1e-3, 2e-5, -0.009), (0.03, 1.2e-3, 8e-4, 1e-5, None),
-             (0.015, 1.9e-3, 9e-4, 1e-5, 0.012), (-0.02, 1.1e-3, 7e-4, 3e-5, None)]
+             (0.015, 1.9e-3, 9e-4, 1e-5, "reset"), (0.025, 1.3e-3, 6e-4, 2e-5, 0.02),
+             (-0.02, 1.1e-3, 7e-4, 3e-5, None)]
     for nu, p0, g, r, dth in fixes:
         hs.observe(nu, p0, g, r, alpha=1.5)
-        if dth is not None:
+        if dth == "reset":
+            hs.note_correction(nu, reset=True)
+        elif dth is not None:
             hs.note_correction(dth)
     beta, alpha = 7.0, 1.5
     total, delta, post = 0.0, 0.0, None
@@ -244,12 +259,14 @@ def test_heading_scale_objective_is_the_rerun_filter_in_time_order():
         s_j = p + beta * r
         nu_h = nu - delta
         total += math.log(s_j) + min(hs.nis_cap, nu_h ** 2 / s_j)
-        if dth is not None:
+        if dth == "reset":
+            post, delta = beta * r, 0.0
+        elif dth is not None:
             k = p / s_j
             post, delta = (1.0 - k) * p, delta + k * nu_h - dth
         else:
             post = p
-    expected = total / 3 + math.log(beta) ** 2 / (2.0 * math.log(10.0) ** 2 * 3)
+    expected = total / 4 + math.log(beta) ** 2 / (2.0 * math.log(10.0) ** 2 * 4)
     assert hs.objective(beta, alpha) == pytest.approx(expected, rel=1e-12)
 
 
@@ -262,15 +279,19 @@ def test_heading_scale_replays_only_the_fix_it_observed():
     assert hs._buf[0, 4] == pytest.approx(0.01) and hs._buf[0, 5] == 1.0
     hs.note_correction(0.5)                  # the same fix twice: ignored
     assert hs._buf[0, 4] == pytest.approx(0.01)
+    hs.pending = 1.0
     hs.observe(math.nan, 1e-3, 1e-3, 1e-5)   # skipped: the next correction is not its
+    assert not hs.pending
     hs.note_correction(0.3)
     assert hs.count == 1 and hs.skipped == 1
     hs.observe(0.02, 1e-3, 1e-3, 1e-5)
     hs.note_correction(math.inf)
     assert hs.skipped == 2 and hs._buf[1, 5] == 0.0
+    hs.observe(0.03, 1e-3, 1e-3, 1e-5)
     v = hs.get_state()
     hs2 = HeadingScale(window=4)
     hs2.set_state(v)
+    assert hs2.pending == 1.0 and hs2.count == 3
     assert hs2.objective(3.0) == pytest.approx(hs.objective(3.0))
 
 

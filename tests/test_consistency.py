@@ -120,9 +120,11 @@ def _adaptive_x3_nees(extra=()):
 
 def test_adaptive_noise_at_x3_estimates_the_gyro_and_the_camera_heading():
     """x3 sensor noise, square, 0.14 m/s. The local filter's motion noise needs the gyro's white noise
-    (GyroWhiteNoise: 5.43 with the prior's 0.02 rad/s, the true one being 0.06); EBGC also needs the camera
-    heading's variance scaled (HeadingScale: 4.18 without it, 5.56 with neither)."""
+    (GyroWhiteNoise: 5.43 with the prior's 0.02 rad/s, the true one being 0.06). EBGC with Table 8.1's camera
+    heading R_theta = 1e-5 (90x below the x3 camera's) also needs the fix's heading variance scaled:
+    HeadingScale gives 2.46, 4.36 without it (the default profile's R_theta = 1e-4 leaves it little to do:
+    2.36 against 2.69)."""
     local = _adaptive_x3_nees(["trigger.kind=none"])
     assert 1.0 <= local <= 3.5, local
-    ebgc = _adaptive_x3_nees()
-    assert 1.0 <= ebgc <= 3.7, ebgc
+    ebgc = _adaptive_x3_nees(["filter.R_p=[1.5e-4,1.5e-4,1e-5]"])
+    assert 1.0 <= ebgc <= 3.5, ebgc

@@ -407,17 +407,21 @@ class HeadingScale(_WindowedMatching):
         p_h = post_h + alpha g_j   (the first fix: p0_j + (alpha - 1) g_j),   s_j = p_h + beta_th r_j,
         nu_h = nu_j - delta,   k = p_h / s_j,   post_h = (1 - k) p_h,   delta += k nu_h - dth_j,
 
+(a fix that reset the pose, a kidnap re-initialisation or (8.2): ``post_h = beta_th r_j``, ``delta = 0``)
+
     and the objective is the mean of ``log s_j + min(cap, nu_h^2 / s_j)``. Its first form,
     ``s_j = p0_j + (alpha - 1) g_j + beta_th r_j``, left out that a larger ``beta_th`` also leaves a larger
-    posterior: where the prior at the event dwarfs ``r`` (the default camera heading r = 1e-5 rad^2 against
+    posterior: where the prior at the event dwarfs ``r`` (Table 8.1's camera heading r = 1e-5 rad^2 against
     p0 ~ 1e-3) a camera 90x noisier than configured changed s by 60 %, the estimate stayed near 1 for most
     of a run, and each fix left the heading with a tenth of its true error (x3 double square: heading NEES
     5.1, 2-D NEES 6.6). With the posterior in the hypothesis the same camera changes s by about 2x.
     ``alpha`` is the position's scale (the pose growth has one scale). A fix without a heading (GPS) is not
     observed; a fix the gate refused (no :meth:`note_correction`) counts in the likelihood but moves
-    neither filter."""
+    neither filter. The re-run is 1-D: the real correction also moves the heading through its covariance
+    with the position, and ``g_j`` is the PSD part's heading growth, which can exceed the heading's own
+    (both approximations, not measured as a bias of ``beta_th``)."""
 
-    WIDTH = 6                 # per fix: nu, p0, g, r, dth, fused
+    WIDTH = 6                 # per fix: nu, p0, g, r, dth, fused (0 no, 1 Kalman update, 2 pose reset)
     SCALARS = ("beta", "g_acc", "infl_acc", "pending")
 
     def __init__(self, window: int = 15, min_fixes: int = 3, hi: float = 100.0, grid: int = 10,
@@ -442,11 +446,15 @@ class HeadingScale(_WindowedMatching):
             p = p0 + (alpha - 1.0) * g + np.zeros_like(b) if post is None else post + alpha * g
             s = p + b * r
             nu_h = nu - (0.0 if delta is None else delta)
+            nu_h = np.arctan2(np.sin(nu_h), np.cos(nu_h))
             s_all[:, j] = s
             with np.errstate(divide="ignore", invalid="ignore"):
                 nis_all[:, j] = nu_h * nu_h / s
                 k = np.where(s > 0.0, p / s, 0.0)
-            if fused:
+            if fused == 2.0:              # the pose was reset to the fix
+                post = b * r + np.zeros_like(p)
+                delta = np.zeros_like(p)
+            elif fused:
                 post = (1.0 - k) * p
                 delta = (0.0 if delta is None else delta) + k * nu_h - dth
             else:
@@ -468,9 +476,10 @@ class HeadingScale(_WindowedMatching):
             self.beta = float(self._grid[int(np.argmin(L))])
         return self.beta
 
-    def note_correction(self, dth: float) -> None:
+    def note_correction(self, dth: float, reset: bool = False) -> None:
         """The heading correction (posterior minus prior, wrapped) the filter applied for the fix last
-        observed; nothing if that fix was not observed. A non-finite value is skipped and counted."""
+        observed, ``reset`` if the fix replaced the pose (re-initialisation, (8.2)); nothing if that fix
+        was not observed. A non-finite value is skipped and counted."""
         if not self.pending:
             return
         self.pending = 0.0
@@ -480,7 +489,7 @@ class HeadingScale(_WindowedMatching):
             return
         row = (self._head - 1) % self.window
         self._buf[row, 4] = math.atan2(math.sin(d), math.cos(d))
-        self._buf[row, 5] = 1.0
+        self._buf[row, 5] = 2.0 if reset else 1.0
 
 
 class _AdaptiveState:
@@ -653,6 +662,7 @@ class AdaptiveNoiseKernel:
         Returns ``beta R_p`` with the heading variance scaled by :class:`HeadingScale`'s ``beta_th`` instead (the
         scales updated by this fix's innovation); the caller adds ``extra``."""
         sc = self.adapter.scale
+        self.adapter.heading.pending = 0.0     # a fix without a heading: no later correction is the last one's
         R_p = np.asarray(R_p, dtype=float)
         nu = np.asarray(z, dtype=float)[:2] - np.asarray(pose, dtype=float)[:2]
         P0 = np.array(P_p, dtype=float)[:2, :2] - sc.infl_acc * np.eye(2)
@@ -675,10 +685,11 @@ class AdaptiveNoiseKernel:
         hs.g_acc = hs.infl_acc = 0.0
         return out
 
-    def note_global_correction(self, prior_pose, posterior_pose) -> None:
+    def note_global_correction(self, prior_pose, posterior_pose, reset: bool = False) -> None:
         """The pose before and after the filter fused the fix last given to :meth:`note_global_innovation`
-        (not called for a fix the gate refused): :class:`HeadingScale` replays the heading correction."""
-        self.adapter.heading.note_correction(float(posterior_pose[2]) - float(prior_pose[2]))
+        (not called for a fix the gate refused; ``reset``: the fix replaced the pose): :class:`HeadingScale`
+        replays the heading correction."""
+        self.adapter.heading.note_correction(float(posterior_pose[2]) - float(prior_pose[2]), reset)
 
     def adaptive_snapshot(self):
         return self.adapter.local_snapshot()

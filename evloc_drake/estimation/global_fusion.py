@@ -227,7 +227,8 @@ class GlobalFusion:
         note = getattr(self.kernel, "note_global_correction", None)
         if note is not None and out is not None:
             i = list(self.kernel.pose_index)
-            note(np.asarray(x, dtype=float)[i], np.asarray(out[0], dtype=float)[i])
+            reset = self._verdict == "reinit" or self.correction == "simplified"
+            note(np.asarray(x, dtype=float)[i], np.asarray(out[0], dtype=float)[i], reset)
         return out
 
     # gate, then Kalman / (8.2) / re-initialisation
