@@ -407,7 +407,7 @@ class HeadingScale(_WindowedMatching):
         p_h = post_h + alpha g_j   (the first fix: p0_j + (alpha - 1) g_j),   s_j = p_h + beta_th r_j,
         nu_h = nu_j - delta,   k = p_h / s_j,   post_h = (1 - k) p_h,   delta += k nu_h - dth_j,
 
-(a fix that reset the pose, a kidnap re-initialisation or (8.2): ``post_h = beta_th r_j``, ``delta = 0``)
+    (a fix that reset the pose, a kidnap re-initialisation or (8.2): ``post_h = beta_th r_j``, ``delta = 0``)
 
     and the objective is the mean of ``log s_j + min(cap, nu_h^2 / s_j)``. Its first form,
     ``s_j = p0_j + (alpha - 1) g_j + beta_th r_j``, left out that a larger ``beta_th`` also leaves a larger
@@ -441,22 +441,19 @@ class HeadingScale(_WindowedMatching):
         b = np.atleast_1d(np.asarray(beta, dtype=float))
         s_all = np.empty((b.size, len(w)))
         nis_all = np.empty_like(s_all)
-        post = delta = None
+        post, delta = None, np.zeros_like(b)
         for j, (nu, p0, g, r, dth, fused) in enumerate(w):
             p = p0 + (alpha - 1.0) * g + np.zeros_like(b) if post is None else post + alpha * g
             s = p + b * r
-            nu_h = nu - (0.0 if delta is None else delta)
-            nu_h = np.arctan2(np.sin(nu_h), np.cos(nu_h))
+            nu_h = np.arctan2(np.sin(nu - delta), np.cos(nu - delta))
             s_all[:, j] = s
             with np.errstate(divide="ignore", invalid="ignore"):
                 nis_all[:, j] = nu_h * nu_h / s
                 k = np.where(s > 0.0, p / s, 0.0)
             if fused == 2.0:              # the pose was reset to the fix
-                post = b * r + np.zeros_like(p)
-                delta = np.zeros_like(p)
+                post, delta = b * r, np.zeros_like(b)
             elif fused:
-                post = (1.0 - k) * p
-                delta = (0.0 if delta is None else delta) + k * nu_h - dth
+                post, delta = (1.0 - k) * p, delta + k * nu_h - dth
             else:
                 post = p
         out = self._matching_objective(s_all, nis_all, b)
