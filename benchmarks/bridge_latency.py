@@ -35,7 +35,6 @@ instead of python-can's in-process virtual bus.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import socket
@@ -389,7 +388,8 @@ def sustained_rate(rates=(1000, 2000, 4000, 8000, 16000, 32000), burst=2.0, remo
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from evloc_drake.validation import OneLineArgumentParser
+    p = OneLineArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--robots", type=int, default=10, help="emulated robots")
     p.add_argument("--duration", type=float, default=10.0, help="seconds per latency run")
     p.add_argument("--burst", type=float, default=2.0, help="seconds per throughput step")

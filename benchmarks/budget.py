@@ -74,7 +74,6 @@ the group RMSE and NEES.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -554,7 +553,8 @@ def bad_arguments(ns):
 
 
 def build_parser():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    from evloc_drake.validation import OneLineArgumentParser
+    ap = OneLineArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--budgets", default=",".join(f"{b:g}" for b in BUDGETS))
     ap.add_argument("--limits", default=",".join(f"{v:.6g}" for v in LIMITS))
     ap.add_argument("--seeds", default=f"{SEEDS[0]}-{SEEDS[-1]}")

@@ -125,7 +125,8 @@ def flops_per_step(gen, with_event=False):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    from evloc_drake.validation import OneLineArgumentParser
+    ap = OneLineArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=4000, help="steps of the numpy and diagram timings")
     ap.add_argument("--c-steps", type=int, default=1_000_000, help="steps of the C timing")
     ap.add_argument("--variants", nargs="+", default=["KF2s4m", "KF2e4m", "EKF5s4m"])

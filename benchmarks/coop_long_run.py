@@ -34,7 +34,8 @@ def _run(item):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    from evloc_drake.validation import OneLineArgumentParser
+    ap = OneLineArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--file", default=str(ROOT / "diagrams" / "coop10_braitenberg.yaml"))
     ap.add_argument("--hours", type=float, default=6.0)
     ap.add_argument("--ra-lims", default="0.2,1,3.73,7")

@@ -21,7 +21,6 @@ fusion itself gets wrong, before the nonlinearity.
 Columns: group RMSE (root mean of the limited robots' RMSE^2), mean position NEES of the limited robots,
 messages (sent + received), bytes.
 """
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -62,7 +61,8 @@ def record(sc):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from evloc_drake.validation import OneLineArgumentParser
+    ap = OneLineArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--duration", type=float, default=None, help="seconds (default: the diagram's)")
     ap.add_argument("--reference", action="store_true", help="also the diagram's thesis TCLA")

@@ -12,7 +12,6 @@ where fusing as if independent is worst.
 Columns: group RMSE (limited robots), mean position NEES, messages (sent + received), refused (validator,
 sensor and factor refusals).
 """
-import argparse
 import copy
 import sys
 import time
@@ -34,7 +33,8 @@ def pair_scenario(base):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from evloc_drake.validation import OneLineArgumentParser
+    ap = OneLineArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[1])
     ap.add_argument("--duration", type=float, default=None, help="seconds (default: the diagram's)")
     ap.add_argument("--pair", action="store_true", help="two limited robots alone (60 s)")

@@ -260,7 +260,8 @@ def default_profile_case(steps, every, age_steps):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    from evloc_drake.validation import OneLineArgumentParser
+    ap = OneLineArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=4000)
     ap.add_argument("--every", type=int, default=20, help="steps between fixes of an event-based filter")
     ap.add_argument("--age", type=float, default=0.1, help="fix age at reception [s] (default-run mean)")
@@ -268,7 +269,7 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=REPEATS)
     ns = ap.parse_args(argv)
     if ns.steps < 100 or ns.every < 1 or ns.repeats < 1 or not (0.0 <= ns.age < HISTORY_HORIZON):
-        ap.error(f"need --steps >= 100, --every >= 1, --repeats >= 1 and 0 <= --age < 2 s")
+        ap.error("need --steps >= 100, --every >= 1, --repeats >= 1 and 0 <= --age < 2 s")
     names = list(VARIANTS) if not ns.only else ns.only.split(",")
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:

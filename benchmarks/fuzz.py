@@ -28,7 +28,6 @@ per-input time bound (interrupted by SIGALRM).  Deterministic for a given ``--se
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import importlib.util
@@ -662,7 +661,8 @@ def format_table(rows):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    from evloc_drake.validation import OneLineArgumentParser
+    ap = OneLineArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=100_000, help="inputs per target (rosbag: n/50)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--only", nargs="*", default=None, help="run only these targets")

@@ -19,7 +19,6 @@ ASC and tlog replay readers. Half of the inputs are random, half are mutations o
 """
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import struct
@@ -368,7 +367,8 @@ TARGETS.update(mavlink_gps=mavlink_gps, mavlink_setpoint=mavlink_setpoint, asc_r
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from evloc_drake.validation import OneLineArgumentParser
+    ap = OneLineArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=100_000, help="inputs per target (default 100000)")
     ap.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
     ap.add_argument("--only", nargs="*", default=None, help="target names (default: all)")

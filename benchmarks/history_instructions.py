@@ -82,7 +82,8 @@ def instructions(mode, steps, name, age, tmp):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from evloc_drake.validation import OneLineArgumentParser
+    ap = OneLineArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--variants", nargs="+", default=["EKF5s7m", "KF2s4m"])
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--age", type=float, default=0.1, help="age of every fix [s]")

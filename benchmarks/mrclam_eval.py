@@ -100,7 +100,8 @@ def load_data(path=None):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    from evloc_drake.validation import OneLineArgumentParser
+    ap = OneLineArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=None, help="MRCLAM_DatasetN directory (default: find shared/data)")
     ap.add_argument("--advanced", default="1", help="comma-separated ids of the advanced robots")
     ap.add_argument("--ra-lims", default="0.5,1,2,4,8,16,32")

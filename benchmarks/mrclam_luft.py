@@ -8,7 +8,6 @@ evaluated robots (pooled at the ground-truth stamps), mean 2-D position NEES (2 
 RMSE, messages (thesis count: sent + received), bytes on the medium, wall time.  Parameters are the
 replay's priors; R_A,lim = 9 pi sigma_rho^2 / A_R.
 """
-import argparse
 import sys
 import time
 from dataclasses import replace
@@ -27,7 +26,8 @@ def rows(quick=False, grid=False, iterations=5):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    from evloc_drake.validation import OneLineArgumentParser
+    ap = OneLineArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", help="an MRCLAM_DatasetN folder (default: shared/data/mrclam/MRCLAM_Dataset6)")
     ap.add_argument("--quick", action="store_true", help="first 300 s only")
     ap.add_argument("--grid", action="store_true", help="also ECLA at R_A,lim 2, 3, 6, 8 (information only)")

@@ -38,7 +38,8 @@ def _floats(s):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    from evloc_drake.validation import OneLineArgumentParser
+    ap = OneLineArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=None, help="MRCLAM_DatasetN directory (default: find shared/data)")
     ap.add_argument("--latency", default="0.02,0.1,0.3", help="one-way latencies [s]")
     ap.add_argument("--loss", default="0,0.1,0.3", help="loss probabilities")

@@ -127,7 +127,8 @@ def gps_table(data, variant, ra_lims, window):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    from evloc_drake.validation import OneLineArgumentParser
+    ap = OneLineArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=None, help="folder with test1.bag / test2.bag")
     ap.add_argument("--ra-lims", default="5,10,20,40,80")
     ap.add_argument("--window", type=float, default=30.0, help="alignment window [s of motion]")

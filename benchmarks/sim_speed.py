@@ -43,7 +43,8 @@ def chunk_times(handles, duration):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    from evloc_drake.validation import OneLineArgumentParser
+    ap = OneLineArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("file", nargs="?", default="differential_square_30min.yaml")
     ap.add_argument("--variant", default="KF EBGC")
     ap.add_argument("--profiles", default="default,thesis",

@@ -95,7 +95,10 @@ def cmd_run(ns):
         metrics.add_improvement(rows, exp.reference)
     profiles = sorted({sc.profile for _, sc in runs})
     durations = sorted({sc.duration for _, sc in runs})
-    print(f"{exp.title or exp.scenario.name}  [profile {', '.join(profiles)}; "
+    title = exp.title or exp.scenario.name
+    if durations != [exp.scenario.duration]:    # a --set duration: the file's title names its own length
+        title += f" (the file's {exp.scenario.duration:g} s overridden)"
+    print(f"{title}  [profile {', '.join(profiles)}; "
           f"{', '.join(f'{d:g}' for d in durations)} s simulated]")
     print(metrics.format_table(rows))
     print()
@@ -298,7 +301,8 @@ def add_meshcat_options(p, realtime=False):
 
 
 def build_parser():
-    p = argparse.ArgumentParser(prog="evloc", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    from evloc_drake.validation import OneLineArgumentParser
+    p = OneLineArgumentParser(prog="evloc", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run", help="simulate a diagram file and print its result table")
     r.add_argument("file", nargs="?", default=None, help=f"diagram YAML (default: {DEFAULT_DIAGRAM})")

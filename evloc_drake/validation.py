@@ -4,9 +4,11 @@ This is the bottom of the package: it imports nothing from ``evloc_drake``, so `
 ``estimation/``, ``data/`` and ``systems/`` may validate their own configs without importing
 ``scenarios/``.
 """
+import argparse
 import math
+import sys
 
-__all__ = ["ConfigError", "DataError", "check_fields", "get_field", "non_finite"]
+__all__ = ["ConfigError", "DataError", "OneLineArgumentParser", "check_fields", "get_field", "non_finite"]
 
 
 class ConfigError(ValueError):
@@ -16,6 +18,16 @@ class ConfigError(ValueError):
 class DataError(ValueError):
     """A data file (log, bag, data set) that is missing, damaged or implausible; the message names the
     file (and line where there is one).  ``evloc`` prints it as one line and exits with code 2."""
+
+
+class OneLineArgumentParser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` whose usage errors are one line on stderr and exit code 2, like
+    every other user error here (argparse's own prints the usage block first). Subcommands made with
+    ``add_subparsers`` inherit it."""
+
+    def error(self, message):
+        print(f"{self.prog}: error: {' '.join(message.split())} (--help for usage)", file=sys.stderr)
+        sys.exit(2)
 
 
 def get_field(obj, path):

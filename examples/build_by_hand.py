@@ -31,7 +31,8 @@ from evloc_drake.systems.triggers import AbruptMotionInhibit, EllipseAreaTrigger
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    from evloc_drake.validation import OneLineArgumentParser
+    ap = OneLineArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=180.0)
     ap.add_argument("--ra-lim", type=float, default=0.5)
     ap.add_argument("--out", default="out/example.png")

@@ -12,6 +12,21 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
+WALL_CLOCK_FILES = {
+    "test_bridge_gates.py", "test_bridge_mavlink.py", "test_gps_truth_heading.py", "test_hil_ackermann.py",
+    "test_hil_cli.py", "test_hil_coop.py", "test_hil_demo.py", "test_hil_e2e.py", "test_hil_latency.py",
+    "test_hil_silence.py", "test_hil_start_pose.py", "test_meshcat.py", "test_onarrival.py", "test_recordings.py"}
+"""Test files paced by the wall clock (the bridge, its emulators, Meshcat)."""
+
+
+def pytest_collection_modifyitems(config, items):
+    """On ``pytest -n 2 --dist loadgroup`` (the README's command), the wall-clock tests (the files above and
+    ``@pytest.mark.wallclock``) run one after another on one worker, so no two of them share the machine's
+    two cores with each other's processes; the other worker runs the rest."""
+    for item in items:
+        if item.path.name in WALL_CLOCK_FILES or item.get_closest_marker("wallclock"):
+            item.add_marker(pytest.mark.xdist_group("wall_clock"))
+
 
 def _interrupt_demo(args, ready: Path, *, settle: float, sig=signal.SIGINT, start_timeout: float = 90.0,
                     stop_timeout: float = 180.0):

@@ -43,14 +43,36 @@ def test_periodic_stations_tick_half_a_period_after_their_own_robots_frames():
     robots' median latencies are below Ts/2 + WRITE_OFFSET + a period. The robots send Ts/4 apart, so
     ticks shared by the stations or not locked (the injected bug: the lock returning at once) put at most
     2 of them within 12 ms of Ts/2."""
-    for attempt in range(2):              # wall clock on a shared machine: a second run before failing
+    for attempt in range(3):              # wall clock on a shared machine: more runs before failing
         r = _periodic_run()
         assert r["stations"] == 4 and r["phase_locked"] == 4
         phases = r["tick_phase_ms_per_robot"]
         if sum(abs(p - 1e3 * TS / 2) < 12.0 for p in phases) >= 3:
             break
     else:
-        pytest.fail(f"ticks not Ts/2 after their robots' frames in two runs: {phases}")
+        pytest.fail(f"ticks not Ts/2 after their robots' frames in three runs: {phases}")
     lo = 1e3 * (TS / 2 + WRITE_OFFSET)
     assert all(0.0 < m < lo + 50.0 for m in r["latency_p50_ms_per_robot"]), r["latency_p50_ms_per_robot"]
     assert r["samples"] >= 4 * 10 and r["changes_not_seen"] <= 0.1 * r["samples"]
+
+
+def test_a_clock_that_wakes_late_starts_a_whole_period_later(monkeypatch):
+    """A station thread that wakes 30 ms late from its phase-lock sleep (seen on this loaded machine:
+    two of four stations 26-35 ms off) starts its paced clock on the locked phase of a later period,
+    not 30 ms off it (the bug: starting where it woke)."""
+    import time as _time
+
+    from evloc_drake.bridge import clock
+
+    real_sleep = _time.sleep
+    late = [0.03]
+
+    def sleep_late(d):
+        real_sleep(d + (late.pop() if late else 0.0))
+
+    monkeypatch.setattr(clock.time, "sleep", sleep_late)
+    start_at = _time.perf_counter() + 0.02
+    clock._sleep_to_phase(start_at, TS)
+    off = (_time.perf_counter() - start_at) % TS
+    assert off < clock.START_TOLERANCE * TS + 0.004, f"{1e3 * off:.1f} ms off the locked phase"
+    assert not late

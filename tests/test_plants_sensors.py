@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import ConstantVectorSource, LogVectorOutput
 
 from evloc_drake.models import sensors as ms
@@ -358,6 +358,27 @@ def test_gps_outages_and_sigma_vs_nsat():
 # Per-step cost
 # ----------------------------------------------------------------------------------------------
 
+MAX_STEP_COST_RATIO = 12.0
+"""A plant, sensor suite or navigator step costs at most this many minimal Python steps."""
+
+
+class _Counter(LeafSystem):
+    """The least a Python LeafSystem step does: one periodic discrete update of one number."""
+
+    def __init__(self):
+        super().__init__()
+        self._x = self.DeclareDiscreteState(1)
+        self.DeclarePeriodicDiscreteUpdateEvent(0.05, 0.0, self._update)
+        self.DeclareStateOutputPort("x", self._x)
+
+    def _update(self, context, state):
+        state.get_mutable_vector().SetAtIndex(0, context.get_discrete_state_vector().GetAtIndex(0) + 1.0)
+
+
+def _minimal_step(b):
+    b.AddSystem(_Counter())
+
+
 def _us_per_step(build, T=100.0):
     b = DiagramBuilder()
     build(b)
@@ -368,6 +389,7 @@ def _us_per_step(build, T=100.0):
     return (time.perf_counter() - t0) / (T / 0.05) * 1e6
 
 
+@pytest.mark.wallclock
 def test_per_step_cost(capsys):
     def plant(b):
         p = b.AddSystem(DifferentialPlant())
@@ -403,6 +425,7 @@ def test_per_step_cost(capsys):
                   n.GetInputPort("wheel_speed"))
 
     _us_per_step(plant, T=10.0)                                          # warm-up
+    t0 = min(_us_per_step(_minimal_step) for _ in range(2))
     tp = _us_per_step(plant)
     ts = _us_per_step(plant_suite) - tp
     ta = _us_per_step(aplant)
@@ -411,5 +434,8 @@ def test_per_step_cost(capsys):
     with capsys.disabled():
         print(f"\n[per-step cost] DifferentialPlant {tp:.1f} us, NxtSensorSuite(diff) {ts:.1f} us, "
               f"AckermannPlant {ta:.1f} us, NxtSensorSuite(ack) {tas:.1f} us, "
-              f"WaypointNavigator {tn:.1f} us")
-    assert max(tp, ts, ta, tas, tn) < 100                                # loose: CI noise
+              f"WaypointNavigator {tn:.1f} us; a minimal Python step {t0:.1f} us")
+    # against a minimal Python LeafSystem step in the same run (a loaded machine slows both)
+    ratios = {"DifferentialPlant": tp / t0, "NxtSensorSuite(diff)": ts / t0, "AckermannPlant": ta / t0,
+              "NxtSensorSuite(ack)": tas / t0, "WaypointNavigator": tn / t0}
+    assert max(ratios.values()) < MAX_STEP_COST_RATIO, ratios

@@ -138,13 +138,27 @@ def advance_wall_clock(simulator, duration: float, Ts: float = 0.05, rate: float
     gc.collect()
     gc.freeze()       # full collections of the (large, long-lived) pydrake heap cost ~90 ms
     if start_at is not None:
-        while start_at < time.perf_counter():
-            start_at += Ts / rate
-        time.sleep(max(0.0, start_at - time.perf_counter()))
+        _sleep_to_phase(start_at, Ts / rate)
     try:
         return _advance(simulator, duration, Ts, rate, on_cycle, t_start)
     finally:
         gc.unfreeze()
+
+
+START_TOLERANCE = 0.1
+"""A paced clock starts at most this fraction of a period after its locked instant (:func:`_sleep_to_phase`)."""
+
+
+def _sleep_to_phase(start_at: float, period: float, tries: int = 20) -> None:
+    """Sleep to ``start_at`` or a whole number of periods after it.
+    A thread that wakes late (a loaded machine: 25-35 ms were seen) aims at the next period instead of
+    starting its clock that late, up to ``tries`` periods; then it starts where it woke."""
+    for _ in range(max(1, int(tries))):
+        while start_at < time.perf_counter():
+            start_at += period
+        time.sleep(max(0.0, start_at - time.perf_counter()))
+        if time.perf_counter() - start_at <= START_TOLERANCE * period:
+            return
 
 
 def _advance(simulator, duration, Ts, rate, on_cycle, t_start):

@@ -160,8 +160,9 @@ def main(argv=None) -> int:
     from evloc_drake.models.params import DIFFERENTIAL_NXT
     from evloc_drake.systems.group import STAT_FIELDS
 
-    p = argparse.ArgumentParser(prog="python -m evloc_drake.bridge.coop_bridge", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    from evloc_drake.validation import OneLineArgumentParser
+    p = OneLineArgumentParser(prog="python -m evloc_drake.bridge.coop_bridge", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("diagram", help="the coop diagram file")
     p.add_argument("--set", action="append", default=[], help="override, as evloc run --set (repeatable)")
     p.add_argument("--robot", type=int, required=True, help="this robot's index (0-based) and CAN id offset")

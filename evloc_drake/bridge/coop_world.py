@@ -130,8 +130,9 @@ class ArenaLaw:
 def main(argv=None) -> int:
     from evloc_drake.hil.devices._common import Stop
 
-    p = argparse.ArgumentParser(prog="python -m evloc_drake.bridge.coop_world", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    from evloc_drake.validation import OneLineArgumentParser
+    p = OneLineArgumentParser(prog="python -m evloc_drake.bridge.coop_world", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("diagram", help="the coop diagram file")
     p.add_argument("--set", action="append", default=[], help="override, as evloc run --set (repeatable)")
     p.add_argument("--truth-ports", required=True, help="UDP ports where each brick's true state arrives")

@@ -67,7 +67,8 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefau
 
 def base_parser(desc: str, prog: str | None = None) -> argparse.ArgumentParser:
     """``desc``: the emulator's module docstring; ``prog``: ``python -m evloc_drake.hil.devices.X``."""
-    p = argparse.ArgumentParser(prog=prog, description=desc, formatter_class=HelpFormatter)
+    from evloc_drake.validation import OneLineArgumentParser
+    p = OneLineArgumentParser(prog=prog, description=desc, formatter_class=HelpFormatter)
     p.add_argument("--duration", type=float, default=0.0, help="seconds to run (0: until SIGTERM)")
     p.add_argument("--summary", default=None, help="write a JSON summary here at exit (also printed to stderr)")
     return p
