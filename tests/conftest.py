@@ -19,13 +19,23 @@ WALL_CLOCK_FILES = {
 """Test files paced by the wall clock (the bridge, its emulators, Meshcat)."""
 
 
+LONGEST_FIRST = (
+    "test_coop10_trade_off_ends_and_no_divergence", "test_innovation_scale_learns_the_missing_process_noise",
+    "test_coop5_full_run_meets_the_message_target_and_stays_bounded", "test_covariance_spd_over_long_run",
+    "test_coop5_opportunistic_exchange_keeps_seed_2_bounded", "test_nees_two_robot_chain_is_consistent_over_seeds",
+    "test_square_diagram_meets_each_budget_within_10_percent")
+"""The longest tests (1-5 min each on this 2-core machine), started first so that none is left running alone
+at the end of a parallel run."""
+
+
 def pytest_collection_modifyitems(config, items):
     """On ``pytest -n 2 --dist loadgroup`` (the README's command), the wall-clock tests (the files above and
     ``@pytest.mark.wallclock``) run one after another on one worker, so no two of them share the machine's
-    two cores with each other's processes; the other worker runs the rest."""
+    two cores with each other's processes; the other worker runs the rest, the longest first."""
     for item in items:
         if item.path.name in WALL_CLOCK_FILES or item.get_closest_marker("wallclock"):
             item.add_marker(pytest.mark.xdist_group("wall_clock"))
+    items.sort(key=lambda item: item.originalname not in LONGEST_FIRST)
 
 
 def _interrupt_demo(args, ready: Path, *, settle: float, sig=signal.SIGINT, start_timeout: float = 90.0,

@@ -355,14 +355,16 @@ def _group_quarter_ratio(r):
 
 
 def test_coop10_trade_off_ends_and_no_divergence():
-    # the whole 46-min diagram (~30-40 s per run) at both ends of the thesis's range, seed 1, and the same
+    # the whole 46-min diagram (~30-100 s per run) at both ends of the thesis's range, seed 1, and the same
     # group without cooperation as the case the divergence checks must catch.  Fig. 11.9 (thesis): TP_y
     # 0.0204 -> 0.1262 and T.M. 158265 -> 4904 from R_A,lim 0.2 to 7; measured here 0.028 -> 0.166 and
     # ~22000 -> ~1900 (3-seed means, README).  benchmarks/coop_long_run.py runs the same diagram for
     # hours, where each robot's last/second-quarter ratio is no longer set by one gap.
     lo = coop.run_coop(_coop10(["coop.ra_lim=0.2"]), label="ECLA 0.2")
     hi = coop.run_coop(_coop10(["coop.ra_lim=7"]), label="ECLA 7")
-    dr = coop.run_coop(_coop10(["coop.method=none"]), label="DR")
+    # without cooperation the trace grows linearly from the start (q4/q2 -> 2.33 at any length): a third
+    # of the diagram (920 s: q4/q2 2.30, max trace 16.5 m^2, every quarter's minimum >= 1.2 m^2)
+    dr = coop.run_coop(_coop10(["coop.method=none", "duration=920"]), label="DR")
     assert lo.total_messages > 5 * hi.total_messages > 0
     assert lo.group()["TPy"] < 0.3 * hi.group()["TPy"]
     tr = {r.label: r.trace_xy()[:, r.limited] for r in (lo, hi, dr)}

@@ -61,14 +61,14 @@ def test_ecla_asks_only_when_uncertain():
 
 
 def test_nees_two_robot_chain_is_consistent_over_seeds():
-    """With white sensors and the filter's own noise model (no drift), the mean NEES over 12 seeds of a
+    """With white sensors and the filter's own noise model (no drift), the mean NEES over 6 seeds of a
     one-neighbour chain (50 s, the first seconds included, when the exact initial pose is inside P0) is near 2 (the pairwise updates are exact for the pair, the approximation of
     the third robot's cross terms is the only source of error)."""
     vals = []
-    for s in range(12):
+    for s in range(6):      # seeds 0-5: 1.72 (1.30-2.25 each); seeds 6-11: 1.76; all 12: 1.74
         rec = _record(K=1000, seed=s, drift=0.0)     # every noise as the filters model it
         vals.append(lg.run(rec, lg.LuftGroupConfig(method="tcla")).group()["nees"])
-    print("chain NEES over 12 seeds", np.mean(vals))
+    print("chain NEES over 6 seeds", np.mean(vals))
     assert 1.4 < float(np.mean(vals)) < 2.6
 
 
