@@ -276,3 +276,27 @@ def test_lookahead_longer_than_ten_metres_is_refused():
     with pytest.raises(ConfigError, match=r"navigation.lookahead_time = 10.0 is not allowed at navigation.speed = "
                                           r"2.0: the look-ahead lookahead_time \* speed = 20 m exceeds 10 m"):
         apply_overrides(Scenario(), ["navigation.speed=2.0", "navigation.lookahead_time=10"])
+
+
+@pytest.mark.parametrize("argv", [["run", "--jobs", "-1"], ["run", "--bogus"], [], ["sweep"],
+                                  ["export-c"], ["hil", "demo", "--duration", "x"]])
+def test_evloc_usage_errors_are_one_line_exit_2(capsys, argv):
+    """argparse's own errors (a bad flag, a missing argument) are one line too, without the usage block."""
+    from evloc_drake import cli
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("evloc") and "error: " in err[0] and "usage:" not in err[0], err
+
+
+def test_benchmark_usage_errors_are_one_line_exit_2():
+    """The benchmark scripts use the same parser: ``benchmarks/consistency.py --set foo=1`` is one line."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    for args in (["benchmarks/consistency.py", "--set", "foo=1"], ["benchmarks/filter_cost.py", "--steps", "5"]):
+        out = subprocess.run([sys.executable, *args], cwd=root, capture_output=True, text=True, timeout=120)
+        lines = out.stderr.strip().splitlines()
+        assert out.returncode == 2 and len(lines) == 1 and "error: " in lines[0], out.stderr
