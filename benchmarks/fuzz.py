@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evloc_drake.validation import ConfigError, DataError
+from evloc_drake.validation import ConfigError, DataError, OneLineArgumentParser
 
 HERE = Path(__file__).resolve().parent
 TIME_BOUND = 5.0          # s per input before it counts as a hang
@@ -661,7 +661,6 @@ def format_table(rows):
 
 
 def main(argv=None):
-    from evloc_drake.validation import OneLineArgumentParser
     ap = OneLineArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=100_000, help="inputs per target (rosbag: n/50)")
     ap.add_argument("--seed", type=int, default=0)

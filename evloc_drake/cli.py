@@ -96,8 +96,8 @@ def cmd_run(ns):
     profiles = sorted({sc.profile for _, sc in runs})
     durations = sorted({sc.duration for _, sc in runs})
     title = exp.title or exp.scenario.name
-    if durations != [exp.scenario.duration]:    # a --set duration: the file's title names its own length
-        title += f" (the file's {exp.scenario.duration:g} s overridden)"
+    if any(item.partition("=")[0].strip() == "duration" for item in ns.set):
+        title += f"; --set duration, the file's {exp.scenario.duration:g} s overridden"   # the title names its own length
     print(f"{title}  [profile {', '.join(profiles)}; "
           f"{', '.join(f'{d:g}' for d in durations)} s simulated]")
     print(metrics.format_table(rows))

@@ -28,14 +28,17 @@ LONGEST_FIRST = (
 at the end of a parallel run."""
 
 
+@pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
     """On ``pytest -n 2 --dist loadgroup`` (the README's command), the wall-clock tests (the files above and
     ``@pytest.mark.wallclock``) run one after another on one worker, so no two of them share the machine's
-    two cores with each other's processes; the other worker runs the rest, the longest first."""
+    two cores with each other's processes; the other worker runs the rest, the longest first. (First among
+    the hooks: pytest-xdist reads the group marks in its own.)"""
     for item in items:
         if item.path.name in WALL_CLOCK_FILES or item.get_closest_marker("wallclock"):
             item.add_marker(pytest.mark.xdist_group("wall_clock"))
-    items.sort(key=lambda item: item.originalname not in LONGEST_FIRST)
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(getattr(item, "originalname", item.name), len(rank)))
 
 
 def _interrupt_demo(args, ready: Path, *, settle: float, sig=signal.SIGINT, start_timeout: float = 90.0,

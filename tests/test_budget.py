@@ -570,7 +570,7 @@ def test_run_line_says_what_a_gate_held_and_the_budget_missed(tmp_path, capsys):
                    "--jobs", "1", "--out", str(tmp_path)])
     assert rc == 0
     lines = capsys.readouterr().out.splitlines()
-    assert "30 min (thesis Table 9.3) (the file's 1800 s overridden)  [profile thesis; 60 s simulated]" in lines[0]
+    assert "30 min (thesis Table 9.3); --set duration, the file's 1800 s overridden  [profile thesis; 60 s simulated]" in lines[0]
     ebgc = next(line for line in lines if line.startswith("KF EBGC:"))
     closed = float(ebgc.split("abrupt-motion gate closed ")[1].split(" %")[0])
     held = float(ebgc.split("requests held ")[1].split(" s in all")[0])

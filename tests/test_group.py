@@ -379,7 +379,7 @@ def test_coop10_trade_off_ends_and_no_divergence():
         # every robot is re-localised in every quarter: its trace falls below 0.2 m^2 (sigma ~0.3 m)
         assert np.all(minima[r.label] < 0.2), minima[r.label]
     print("DR group q4/q2", _group_quarter_ratio(dr), "max trace", tr["DR"].max(), "NEES hi", hi.group()["nees"])
-    assert _group_quarter_ratio(dr) > 2.0                 # 2.6: it grows without bound
+    assert _group_quarter_ratio(dr) > 2.0                 # 2.30 over 920 s: it grows without bound
     assert tr["DR"].max() > 10.0
     assert np.all(minima["DR"][1:] > 0.2)
     # ECLA at the high end is consistent (mean 2-D NEES ~2); at 0.2 it fuses at almost every encounter

@@ -358,8 +358,9 @@ def test_gps_outages_and_sigma_vs_nsat():
 # Per-step cost
 # ----------------------------------------------------------------------------------------------
 
-MAX_STEP_COST_RATIO = 12.0
-"""A plant, sensor suite or navigator step costs at most this many minimal Python steps."""
+MAX_STEP_COST_RATIO = 15.0
+"""A plant, sensor suite or navigator step costs at most this many minimal Python steps (measured 4-11 on
+this machine, loaded and not; an accidental per-step rebuild or solve costs far more)."""
 
 
 class _Counter(LeafSystem):
@@ -425,12 +426,12 @@ def test_per_step_cost(capsys):
                   n.GetInputPort("wheel_speed"))
 
     _us_per_step(plant, T=10.0)                                          # warm-up
-    t0 = min(_us_per_step(_minimal_step) for _ in range(2))
-    tp = _us_per_step(plant)
-    ts = _us_per_step(plant_suite) - tp
-    ta = _us_per_step(aplant)
-    tas = _us_per_step(aplant_suite) - ta
-    tn = _us_per_step(navigator)
+    best = {}
+    for _ in range(2):          # each the faster of two runs, the baseline interleaved with the others
+        for f in (_minimal_step, plant, plant_suite, aplant, aplant_suite, navigator):
+            best[f] = min(best.get(f, math.inf), _us_per_step(f))
+    t0, tp, ta, tn = best[_minimal_step], best[plant], best[aplant], best[navigator]
+    ts, tas = best[plant_suite] - tp, best[aplant_suite] - ta
     with capsys.disabled():
         print(f"\n[per-step cost] DifferentialPlant {tp:.1f} us, NxtSensorSuite(diff) {ts:.1f} us, "
               f"AckermannPlant {ta:.1f} us, NxtSensorSuite(ack) {tas:.1f} us, "

@@ -131,8 +131,8 @@ def advance_wall_clock(simulator, duration: float, Ts: float = 0.05, rate: float
     A cycle k is late when it completes more than Ts after its wall-clock deadline
     t0 + k Ts / rate. ``on_cycle(k, t)`` is called after each period (e.g. to stop early by
     raising StopIteration). ``start_at``: the ``time.perf_counter()`` instant of t0 (a phase lock's,
-    ``station.phase_lock_start``; a past one is moved on by whole periods), reached after the
-    collection below; None: now."""
+    ``station.phase_lock_start``; a past one is moved on by whole periods, and so is one the thread wakes
+    late for, :func:`_sleep_to_phase`), reached after the collection below; None: now."""
     simulator.set_target_realtime_rate(rate)
     t_start = simulator.get_context().get_time()
     gc.collect()
@@ -153,6 +153,8 @@ def _sleep_to_phase(start_at: float, period: float, tries: int = 20) -> None:
     """Sleep to ``start_at`` or a whole number of periods after it.
     A thread that wakes late (a loaded machine: 25-35 ms were seen) aims at the next period instead of
     starting its clock that late, up to ``tries`` periods; then it starts where it woke."""
+    if not period > 0.0:
+        raise ValueError(f"a paced clock's period must be > 0, got {period!r}")
     for _ in range(max(1, int(tries))):
         while start_at < time.perf_counter():
             start_at += period

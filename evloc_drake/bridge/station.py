@@ -208,7 +208,7 @@ def lock_phase(watch, Ts: float, wait: float = PHASE_WAIT, cycles: int = LOCK_CY
     start = phase_lock_start(watch, Ts, wait, cycles)
     if start is None:
         return None
-    time.sleep(max(0.0, start - time.perf_counter()))
+    _clock._sleep_to_phase(start, Ts)
     return Ts / 2.0
 
 
