@@ -667,6 +667,8 @@ def main(argv=None):
     ap.add_argument("--only", nargs="*", default=None, help="run only these targets")
     ap.add_argument("--examples", type=int, default=3, help="failure examples printed per kind")
     a = ap.parse_args(argv)
+    if a.n < 1 or a.examples < 0:
+        ap.error(f"--n {a.n} and --examples {a.examples}: need --n >= 1 and --examples >= 0")
     rows = run_targets(a.n, a.seed, a.only, progress=True)
     print(format_table(rows))
     for name, r in rows.items():

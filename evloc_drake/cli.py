@@ -3,8 +3,8 @@
     evloc run [FILE] [--set key=value ...] [--out DIR] [--jobs N] [--meshcat [--realtime RATE]]
     evloc sweep FILE --param P --values V1 V2 ... [--seeds N] [--jobs N] [--scheduler ADDRESS]
     evloc hil demo [FILE] [--duration S] [--out DIR] [--set key=value ...]
-    evloc hil run FILE --can INTERFACE:CHANNEL --mavlink URL [--set key=value ...]
-    evloc hil replay FILE --record DIR
+    evloc hil run FILE --can INTERFACE:CHANNEL [--mavlink URL] [--duration S] [--set key=value ...] [--record DIR]
+    evloc hil replay --record DIR
     evloc export-c NAME --out DIR [--float32]
 """
 from __future__ import annotations
@@ -253,11 +253,11 @@ def cmd_export_c(ns):
     try:
         from evloc_drake.codegen import export_c, kernel_for
         kernel = kernel_for(ns.name)
+        gen = export_c(ns.name, ns.out, ns.float32, kernel)     # imports sympy
     except ImportError as e:
         raise ConfigError(f"export-c needs sympy ({e}); install it with pip install 'evloc-drake[codegen]'") from None
     except ValueError as e:
         raise ConfigError(str(e)) from None
-    gen = export_c(ns.name, ns.out, ns.float32, kernel)
     for fname in gen.files:
         print(Path(ns.out) / fname)
     return 0

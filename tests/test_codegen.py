@@ -282,6 +282,19 @@ def test_cli_export_c(tmp_path, capsys):
         assert err.count("\n") == 0 and "export-c covers: KF2s4m" in err
 
 
+def test_cli_export_c_without_sympy_is_one_line(tmp_path, capsys, monkeypatch):
+    """After a plain ``pip install .`` (no sympy) ``evloc export-c`` says which extra to install, in one
+    line with exit 2 (it was a ModuleNotFoundError traceback: sympy is imported by the generator)."""
+    import sys
+    from evloc_drake.cli import main
+    monkeypatch.setitem(sys.modules, "sympy", None)          # import sympy raises ImportError
+    for mod in [m for m in sys.modules if m.startswith("evloc_drake.codegen.")]:
+        monkeypatch.delitem(sys.modules, mod)
+    assert main(["export-c", "KF2s4m", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "evloc-drake[codegen]" in err, err
+
+
 @needs_cc
 @pytest.mark.parametrize("name", ["CEKF5s4m", "EKF5s7m"])
 def test_other_covered_kernels_match_on_the_differential_recording(name, tmp_root):
