@@ -66,7 +66,7 @@ def _jobs(n):
 
 def cmd_run(ns):
     from evloc_drake.analysis import metrics, plots
-    from evloc_drake.scenarios.config import load_experiment, variant_scenarios
+    from evloc_drake.scenarios.config import _override_key, load_experiment, variant_scenarios
     from evloc_drake.systems.ports import FILTER_STATS
     path = diagram_path(ns.file)
     if _is_coop(path):
@@ -96,7 +96,7 @@ def cmd_run(ns):
     profiles = sorted({sc.profile for _, sc in runs})
     durations = sorted({sc.duration for _, sc in runs})
     title = exp.title or exp.scenario.name
-    if any(item.partition("=")[0].strip() == "duration" for item in ns.set):
+    if any(_override_key(item) == "duration" for item in ns.set):
         title += f"; --set duration, the file's {exp.scenario.duration:g} s overridden"   # the title names its own length
     print(f"{title}  [profile {', '.join(profiles)}; "
           f"{', '.join(f'{d:g}' for d in durations)} s simulated]")
